@@ -26,7 +26,6 @@
 //! same directory, flushed, then renamed over the destination).
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use limbrig_geometry::{RigidTransform, TransformError};
@@ -419,34 +418,12 @@ impl Calibration {
     }
 }
 
-/// Write `bytes` to `path` via a temporary sibling and a rename.
+/// Write `bytes` to `path` atomically and durably ([`limbrig_geometry::fsio::write_atomic`]).
 ///
 /// # Errors
 /// The I/O error.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path.file_name().ok_or_else(|| {
-        std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name")
-    })?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+    limbrig_geometry::fsio::write_atomic(path, bytes)
 }
 
 /// Round every float to 12 significant digits, so the id does not depend on the last bits of a

@@ -15,7 +15,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::{self, File};
-use std::io::{Read as _, Write as _};
+use std::io::Read as _;
 use std::path::{Path, PathBuf};
 
 /// File magic of a spooled acquisition.
@@ -314,22 +314,13 @@ fn read_entry(path: &Path) -> Result<Vec<u8>, SpoolError> {
 }
 
 fn sync_dir(dir: &Path) -> Result<(), SpoolError> {
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io(dir, "syncing the directory"))
+    limbrig_geometry::fsio::sync_dir(dir).map_err(io(dir, "syncing the directory"))
 }
 
-/// Write `name` in `dir` atomically and durably: temp file, fsync, rename, fsync the directory.
+/// Write `name` in `dir` atomically and durably ([`limbrig_geometry::fsio::write_atomic`]).
 fn write_atomic(dir: &Path, name: &str, data: &[u8]) -> Result<(), SpoolError> {
-    let tmp = dir.join(format!("{name}.tmp"));
     let dest = dir.join(name);
-    {
-        let mut f = File::create(&tmp).map_err(io(&tmp, "creating"))?;
-        f.write_all(data).map_err(io(&tmp, "writing"))?;
-        f.sync_all().map_err(io(&tmp, "syncing"))?;
-    }
-    fs::rename(&tmp, &dest).map_err(io(&dest, "renaming into place"))?;
-    sync_dir(dir)
+    limbrig_geometry::fsio::write_atomic(&dest, data).map_err(io(&dest, "writing atomically"))
 }
 
 #[cfg(test)]

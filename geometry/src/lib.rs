@@ -8,6 +8,7 @@
 pub mod aabb;
 pub mod bvh;
 pub mod cloud;
+pub mod fsio;
 pub mod icp;
 pub mod image;
 pub mod kabsch;

@@ -21,10 +21,9 @@
 //! target.
 
 use std::fmt;
-use std::fs::{self, File, OpenOptions};
+use std::fs::{self, File};
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use glam::Vec3;
 
@@ -1931,48 +1930,13 @@ pub fn write_ply_mesh(
     write_ply(path, PlyVertices::from_mesh(mesh), mesh.triangles(), format)
 }
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// Write through `body` into a temporary sibling of `path`, sync it, and rename it over `path`.
-/// On any failure the temporary file is removed and `path` is untouched.
-pub(crate) fn write_atomic(
+/// Write through `body` into a temporary sibling of `path`, sync it, and rename it over `path`
+/// ([`crate::fsio::write_atomic_with`]).
+fn write_atomic(
     path: &Path,
     body: impl FnOnce(&mut BufWriter<File>) -> Result<(), PlyError>,
 ) -> Result<(), PlyError> {
-    let io = |e: io::Error| PlyError::new(Location::default(), e.into());
-    let Some(name) = path.file_name() else {
-        return Err(io(io::Error::new(
-            io::ErrorKind::InvalidInput,
-            "the path has no file name",
-        )));
-    };
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}-{}",
-        name.to_string_lossy(),
-        std::process::id(),
-        TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-    ));
-    let file = OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&tmp)
-        .map_err(io)?;
-    let result = (|| {
-        let mut w = BufWriter::with_capacity(1 << 16, file);
-        body(&mut w)?;
-        let file = w.into_inner().map_err(|e| io(e.into_error()))?;
-        file.sync_all().map_err(io)?;
-        drop(file);
-        fs::rename(&tmp, path).map_err(io)
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result
+    crate::fsio::write_atomic_with(path, body, |e| PlyError::new(Location::default(), e.into()))
 }
 
 #[cfg(test)]

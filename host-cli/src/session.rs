@@ -20,8 +20,7 @@
 //! `limbrig capture` to the same path resumes (the ring still holds what was not acknowledged).
 
 use std::collections::BTreeMap;
-use std::fs::{self, File};
-use std::io::Write as _;
+use std::fs;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -142,21 +141,12 @@ fn partial_path(dest: &Path) -> PathBuf {
 }
 
 fn sync_dir(dir: &Path) -> Result<(), SessionError> {
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io(dir, "syncing the directory"))
+    limbrig_geometry::fsio::sync_dir(dir).map_err(io(dir, "syncing the directory"))
 }
 
 fn write_atomic(dir: &Path, name: &str, data: &[u8]) -> Result<(), SessionError> {
-    let tmp = dir.join(format!(".{name}.tmp"));
     let dest = dir.join(name);
-    {
-        let mut f = File::create(&tmp).map_err(io(&tmp, "creating"))?;
-        f.write_all(data).map_err(io(&tmp, "writing"))?;
-        f.sync_all().map_err(io(&tmp, "syncing"))?;
-    }
-    fs::rename(&tmp, &dest).map_err(io(&dest, "renaming into place"))?;
-    sync_dir(dir)
+    limbrig_geometry::fsio::write_atomic(&dest, data).map_err(io(&dest, "writing atomically"))
 }
 
 /// Lowercase hex SHA-256.

@@ -6,7 +6,6 @@
 //! temporary name, synced and renamed.
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use glam::{DVec3, Vec3};
@@ -80,16 +79,7 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
 /// # Errors
 /// [`OutputError::Io`].
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OutputError> {
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ));
-    {
-        let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
-        f.write_all(bytes).map_err(io_err(&tmp))?;
-        f.sync_all().map_err(io_err(&tmp))?;
-    }
-    fs::rename(&tmp, path).map_err(io_err(path))
+    limbrig_geometry::fsio::write_atomic(path, bytes).map_err(io_err(path))
 }
 
 /// Encode a depth image as a 16-bit greyscale PNG (raw counts, big-endian as PNG requires).
