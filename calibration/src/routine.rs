@@ -391,9 +391,15 @@ fn analyse_view(
             } else if found.spheres.is_empty() {
                 "no target spheres are visible (blocked, or the target is outside its view)"
                     .to_owned()
+            } else if found.spheres.len() < MIN_SPHERES_PER_VIEW {
+                format!(
+                    "it sees only {} sphere(s) of the target's size (its view of the target is blocked, or the target is outside it)",
+                    found.spheres.len()
+                )
             } else {
                 format!(
-                    "{} sphere-like object(s) do not match the target geometry (wrong target file, or clutter)",
+                    "it sees {} sphere-like object(s) but no three of them match the target's layout \
+                     (its view of the target is blocked, clutter, or the wrong target file)",
                     found.spheres.len()
                 )
             };

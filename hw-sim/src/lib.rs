@@ -6,6 +6,7 @@
 //! the ring frame has z along the ring axis; cameras follow RealSense (x right, y down, z
 //! forward). Transforms are `target_from_source`.
 
+pub mod calibration;
 pub mod camera;
 pub mod implicit;
 pub mod output;
