@@ -135,3 +135,50 @@ fn daemon_path_and_missing_source_are_refused_clearly() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--sim"));
 }
+
+#[test]
+fn check_flags_a_knocked_camera_for_recalibration() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let fresh = dir.path().join("fresh.toml");
+    let o = limbrig(&[
+        "calibrate",
+        "--sim",
+        "--seed",
+        "7",
+        "--out",
+        fresh.to_str().expect("utf-8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The ring is knocked: camera 1 turns by 0.5 deg and shifts by 1 mm.
+    let mut cal = limbrig_calibration::Calibration::load(&fresh).expect("fresh calibration");
+    let k = &mut cal.cameras[1].extrinsics.ring_from_depth;
+    *k = limbrig_geometry::RigidTransform::from_scaled_axis(
+        glam::DVec3::new(0.3, -1.0, 0.6).normalize() * 0.5_f64.to_radians(),
+        glam::DVec3::new(0.0, 0.0006, -0.0008),
+    ) * *k;
+    let knocked = dir.path().join("knocked.toml");
+    cal.save(&knocked).expect("save knocked");
+    let check = |file: &std::path::Path| {
+        let o = limbrig(&[
+            "calibrate",
+            "check",
+            "--sim",
+            "--seed",
+            "7",
+            "--json",
+            "--calibration",
+            file.to_str().expect("utf-8"),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("JSON check report")
+    };
+    let good = check(&fresh);
+    assert_eq!(good["recalibrate"], false, "{good:#}");
+    let bad = check(&knocked);
+    assert_eq!(bad["recalibrate"], true, "{bad:#}");
+    let verdict = bad["verdict"].as_str().expect("verdict");
+    assert!(verdict.contains("recalibrate"), "{verdict}");
+    let seam = bad["seam"]["rms_mm"].as_f64().expect("seam");
+    assert!(seam > 0.3, "knocked seam {seam} mm");
+    println!("fresh: {}\nknocked: {verdict}", good["verdict"]);
+}
