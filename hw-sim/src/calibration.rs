@@ -723,16 +723,24 @@ mod tests {
 
     #[test]
     fn clutter_meshes_are_closed_and_face_outward() {
+        // A closed, outward mesh encloses its solid's volume (positive); tessellation loses a
+        // fraction of a percent on curved surfaces.
         let pi = std::f64::consts::PI;
+        let rel = |m: &TriangleMesh, expected: f64| (volume(m) / expected - 1.0).abs();
         let s = sphere_mesh(Vec3::ZERO, 0.02).expect("sphere");
-        assert!((volume(&s) - 4.0 / 3.0 * pi * 0.02_f64.powi(3)).abs() < 1e-6);
+        assert!(rel(&s, 4.0 / 3.0 * pi * 0.02_f64.powi(3)) < 0.01);
         let axes = [Vec3::X, Vec3::Y, Vec3::Z];
         let b = box_mesh(Vec3::ONE, axes, [0.01, 0.02, 0.03]).expect("box");
-        assert!((volume(&b) - 8.0 * 0.01 * 0.02 * 0.03).abs() < 1e-8);
+        assert!(rel(&b, 8.0 * 0.01 * 0.02 * 0.03) < 1e-4);
         let c = cylinder_mesh(Vec3::ZERO, Vec3::new(0.0, 0.0, 0.1), 0.01, 64).expect("cyl");
-        assert!((volume(&c) - pi * 1e-4 * 0.1).abs() < 1e-6);
+        assert!(rel(&c, pi * 1e-4 * 0.1) < 0.01);
         let e = ellipsoid_mesh(Vec3::ZERO, axes, [0.01, 0.02, 0.03]).expect("ellipsoid");
-        assert!((volume(&e) - 4.0 / 3.0 * pi * 0.01 * 0.02 * 0.03).abs() < 1e-7);
+        assert!(rel(&e, 4.0 / 3.0 * pi * 0.01 * 0.02 * 0.03) < 0.01);
+        // Turned inside out, the volume goes negative (the test can fail).
+        let (v, t) = e.clone().into_parts();
+        let flipped =
+            TriangleMesh::new(v, t.into_iter().map(|[a, b, c]| [a, c, b]).collect()).expect("mesh");
+        assert!(volume(&flipped) < 0.0);
     }
 
     #[test]
