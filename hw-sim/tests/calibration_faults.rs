@@ -50,7 +50,16 @@ fn messages(reports: &[PlacementReport]) -> Vec<String> {
 fn assert_accurate(r: &CalibrationRing, out: &CalibrationOutcome, what: &str) {
     let solved = out.calibration.ring_from_depth();
     let truth = r.true_ring_from_depth();
-    for e in routine::pose_errors(&solved, &truth) {
+    let errors = routine::pose_errors(&solved, &truth);
+    let worst = |f: fn(&routine::PoseError) -> f64| errors.iter().map(f).fold(0.0, f64::max);
+    println!(
+        "{what}: worst pose error {:.4} deg, {:.4} mm; seam {:.4} mm RMS; {} captures",
+        worst(|e| e.rotation_deg.max(e.relative_rotation_deg)),
+        worst(|e| e.translation_mm.max(e.relative_translation_mm)),
+        out.seam.as_ref().map_or(f64::NAN, |s| s.rms_mm),
+        out.placements.len()
+    );
+    for e in errors {
         assert!(
             e.rotation_deg.max(e.relative_rotation_deg) <= 0.05
                 && e.translation_mm.max(e.relative_translation_mm) <= 0.2,
