@@ -84,7 +84,8 @@ pub struct KdTree {
 #[derive(Debug, Default, Clone)]
 pub struct SelfKnnScratch {
     centre: Vec<Neighbour>,
-    candidates: Vec<(Vec3, u32)>,
+    /// Leaf nodes that may hold neighbours of the current leaf's points.
+    near: Vec<u32>,
     distances: Vec<Neighbour>,
     stack: Vec<usize>,
 }
@@ -190,11 +191,8 @@ impl KdTree {
     /// The `k` nearest indexed points of every indexed point of leaf `leaf` (`0..leaf_count()`),
     /// closest first and including the point itself: `f(point_index, neighbours)` per point.
     ///
-    /// The batch form of [`Self::knn_into`] for "k-NN of every point" jobs (normals, outlier
-    /// removal), several times faster: one k-NN query from the leaf's centre bounds the k-th
-    /// neighbour distance of all its points (by that distance plus the leaf's half-diagonal),
-    /// one range gather collects every candidate within that bound of the leaf's box, and each
-    /// point then selects its k nearest among those contiguous candidates. Exact: the same
+    /// The batch form of [`Self::knn_into`] for "k-NN of every point" jobs, several times
+    /// faster (see [`Self::self_knn_in_leaf_unordered`], which this sorts). Exact: the same
     /// distances as `knn_into` (ties may order differently).
     pub fn self_knn_in_leaf(
         &self,
@@ -202,6 +200,39 @@ impl KdTree {
         k: usize,
         scratch: &mut SelfKnnScratch,
         mut f: impl FnMut(u32, &[Neighbour]),
+    ) {
+        self.self_knn_core(leaf, k, scratch, |i, nb| {
+            nb.sort_unstable_by(|a, b| a.distance_squared.total_cmp(&b.distance_squared));
+            f(i, nb);
+        });
+    }
+
+    /// As [`Self::self_knn_in_leaf`], but each point's `k` neighbours come in no particular
+    /// order: for jobs that only sum or accumulate over them (outlier statistics, covariances),
+    /// which saves the sort.
+    ///
+    /// One k-NN query from the leaf's box centre gives k points; the farthest of them from a
+    /// leaf point `p` bounds `p`'s k-th neighbour distance (they are k distinct points). The
+    /// leaves within the largest such bound of the leaf's box are gathered once; each point then
+    /// scans only those gathered leaves whose box is within its own bound, keeps the candidates
+    /// inside the bound (a branch-free compaction) and selects its k nearest among them. Exact:
+    /// the same distances as `knn_into`.
+    pub fn self_knn_in_leaf_unordered(
+        &self,
+        leaf: usize,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        mut f: impl FnMut(u32, &[Neighbour]),
+    ) {
+        self.self_knn_core(leaf, k, scratch, |i, nb| f(i, nb));
+    }
+
+    fn self_knn_core(
+        &self,
+        leaf: usize,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        mut f: impl FnMut(u32, &mut [Neighbour]),
     ) {
         let Some(node) = self.leaves.get(leaf).map(|&n| self.nodes[n as usize]) else {
             return;
@@ -214,14 +245,22 @@ impl KdTree {
             return;
         }
         let centre = (node.min + node.max) * 0.5;
-        let half = (node.max - node.min).length() * 0.5;
-        self.knn_into(centre, k, &mut scratch.centre);
-        let rk = scratch
-            .centre
-            .last()
-            .map_or(f32::INFINITY, |n| n.distance_squared.sqrt());
+        self.knn_slots_into(centre, k, &mut scratch.centre);
+        // Each point's bound: the squared distance to the farthest of the centre's k
+        // neighbours. The same f32 expression as the scan below, so those k points pass it.
+        let mut own = [0.0f32; LEAF];
+        let mut widest = 0.0f32;
+        for (o, s) in own.iter_mut().zip(range.clone()) {
+            let p = self.points[s];
+            let mut m = 0.0f32;
+            for nb in &scratch.centre {
+                m = m.max((self.points[nb.index as usize] - p).length_squared());
+            }
+            *o = m;
+            widest = widest.max(m);
+        }
         // Slightly inflated against rounding; exactness only needs it not to be too small.
-        let bound = (rk + half) * (1.0 + 1e-5) + 1e-12;
+        let bound = widest.sqrt() * (1.0 + 1e-5) + 1e-12;
         let bound2 = bound * bound;
         let box_dist2 = |n: &Node| {
             let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
@@ -230,7 +269,8 @@ impl KdTree {
         // A sparse leaf (outliers) has a huge bound and would gather half the cloud: past this
         // many candidates, answer its points one by one instead.
         let cap = 64 * k + 8 * LEAF;
-        scratch.candidates.clear();
+        let mut gathered = 0usize;
+        scratch.near.clear();
         scratch.stack.clear();
         scratch.stack.push(0);
         while let Some(ni) = scratch.stack.pop() {
@@ -239,10 +279,9 @@ impl KdTree {
                 continue;
             }
             if let Some(r) = n.leaf() {
-                for s in r {
-                    scratch.candidates.push((self.points[s], s as u32));
-                }
-                if scratch.candidates.len() > cap {
+                scratch.near.push(ni as u32);
+                gathered += r.len();
+                if gathered > cap {
                     break;
                 }
                 continue;
@@ -250,40 +289,58 @@ impl KdTree {
             scratch.stack.push(n.b as usize);
             scratch.stack.push(ni + 1);
         }
-        if scratch.candidates.len() > cap {
+        if gathered > cap {
             for s in range {
                 self.knn_into(self.points[s], k, &mut scratch.distances);
-                f(self.ids[s], &scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
             }
             return;
         }
-        for s in range {
+        let by_distance =
+            |a: &Neighbour, b: &Neighbour| a.distance_squared.total_cmp(&b.distance_squared);
+        for (s, own2) in range.zip(own) {
             let p = self.points[s];
-            // This point's own bound: the centre's k neighbours are within rk + |p - c|.
-            let own = (rk + (p - centre).length()) * (1.0 + 1e-5) + 1e-12;
-            let own2 = own * own;
-            scratch.distances.clear();
-            for (c, i) in &scratch.candidates {
-                let d = (*c - p).length_squared();
-                if d <= own2 {
-                    scratch.distances.push(Neighbour {
-                        index: *i,
+            let buf = &mut scratch.distances;
+            buf.clear();
+            buf.resize(
+                gathered + 1,
+                Neighbour {
+                    index: 0,
+                    distance_squared: 0.0,
+                },
+            );
+            let mut n = 0usize;
+            for &ni in &scratch.near {
+                let leaf_node = &self.nodes[ni as usize];
+                if leaf_node.dist2(p) > own2 {
+                    continue;
+                }
+                let Some(r) = leaf_node.leaf() else {
+                    continue;
+                };
+                for t in r {
+                    let d = (self.points[t] - p).length_squared();
+                    buf[n] = Neighbour {
+                        index: t as u32,
                         distance_squared: d,
-                    });
+                    };
+                    n += usize::from(d <= own2);
                 }
             }
-            let d = &mut scratch.distances;
-            if d.len() > k {
-                d.select_nth_unstable_by(k - 1, |a, b| {
-                    a.distance_squared.total_cmp(&b.distance_squared)
-                });
-                d.truncate(k);
+            if n < k {
+                // Cannot happen (the centre's k neighbours are within the bound); stay exact
+                // regardless.
+                self.knn_into(p, k, buf);
+                f(self.ids[s], buf);
+                continue;
             }
-            d.sort_unstable_by(|a, b| a.distance_squared.total_cmp(&b.distance_squared));
-            for n in d.iter_mut() {
-                n.index = self.ids[n.index as usize];
+            if n > k {
+                buf[..n].select_nth_unstable_by(k - 1, by_distance);
             }
-            f(self.ids[s], d);
+            for nb in &mut buf[..k] {
+                nb.index = self.ids[nb.index as usize];
+            }
+            f(self.ids[s], &mut buf[..k]);
         }
     }
 
@@ -363,6 +420,18 @@ impl KdTree {
         if k == 0 || self.points.is_empty() || !q.is_finite() {
             return;
         }
+        self.knn_slots_into(q, k, out);
+        for n in out.iter_mut() {
+            n.index = self.ids[n.index as usize];
+        }
+    }
+
+    /// [`Self::knn_into`] with indices into the tree's leaf order (finite `q`, `k > 0`).
+    fn knn_slots_into(&self, q: Vec3, k: usize, out: &mut Vec<Neighbour>) {
+        out.clear();
+        if k == 0 || self.points.is_empty() {
+            return;
+        }
         let k = k.min(self.points.len());
         out.reserve(k + 1);
         let mut best = Best {
@@ -371,9 +440,6 @@ impl KdTree {
             worst: f32::INFINITY,
         };
         self.knn_rec(0, q, &mut best);
-        for n in out.iter_mut() {
-            n.index = self.ids[n.index as usize];
-        }
     }
 
     fn knn_rec(&self, ni: usize, q: Vec3, best: &mut Best<'_>) {
@@ -518,7 +584,12 @@ fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
         2
     };
     let mid = n / 2;
-    items.select_nth_unstable_by(mid, |a, b| a.0[axis].total_cmp(&b.0[axis]));
+    // One comparator per axis (not `p[axis]`): the build is mostly this selection.
+    match axis {
+        0 => items.select_nth_unstable_by(mid, |a, b| a.0.x.total_cmp(&b.0.x)),
+        1 => items.select_nth_unstable_by(mid, |a, b| a.0.y.total_cmp(&b.0.y)),
+        _ => items.select_nth_unstable_by(mid, |a, b| a.0.z.total_cmp(&b.0.z)),
+    };
     nodes.push(Node {
         min: lo,
         a: 0,

@@ -124,7 +124,7 @@ pub fn estimate_normals_with_tree(
         .with_min_len(32)
         .map_init(SelfKnnScratch::default, |scratch, leaf| {
             let mut out = Vec::with_capacity(LEAF);
-            tree.self_knn_in_leaf(leaf, k, scratch, |i, nb| {
+            tree.self_knn_in_leaf_unordered(leaf, k, scratch, |i, nb| {
                 out.push((i, pca_normal(points, nb)))
             });
             out
@@ -140,7 +140,7 @@ pub fn estimate_normals_with_tree(
             .with_min_len(32)
             .map_init(SelfKnnScratch::default, |scratch, leaf| {
                 let mut out = Vec::with_capacity(LEAF);
-                tree.self_knn_in_leaf(leaf, k, scratch, |i, nb| {
+                tree.self_knn_in_leaf_unordered(leaf, k, scratch, |i, nb| {
                     out.push((i, nb.iter().map(|n| n.index).collect()));
                 });
                 out

@@ -75,7 +75,7 @@ pub fn statistical_outlier_removal(
         .with_min_len(64)
         .map_init(SelfKnnScratch::default, |scratch, leaf| {
             let mut out = Vec::with_capacity(LEAF);
-            tree.self_knn_in_leaf(leaf, k, scratch, |i, nb| {
+            tree.self_knn_in_leaf_unordered(leaf, k, scratch, |i, nb| {
                 let s: f32 = nb.iter().map(|n| n.distance_squared.sqrt()).sum();
                 out.push((i, s / nb.len() as f32));
             });

@@ -1,6 +1,6 @@
 //! A bounding volume hierarchy over a [`TriangleMesh`]: closest point, signed distance, ray casts.
 //!
-//! Split by phase, like parry: [`build`] makes the tree (binned surface area heuristic),
+//! Split by phase, like parry: [`build`] makes the tree (Morton splits, then binned SAH),
 //! [`closest`] answers closest-point queries, [`ray`] first-hit and any-hit ray casts, and
 //! [`signed`] signs distances with angle-weighted pseudo-normals (exact for closed meshes).
 //!
@@ -72,7 +72,8 @@ impl std::fmt::Debug for Bvh {
 }
 
 impl Bvh {
-    /// Build over all triangles of the mesh (binned SAH, at most 4 triangles per leaf).
+    /// Build over all triangles of the mesh (Morton top, binned SAH bottom, at most 4 triangles
+    /// per leaf).
     ///
     /// # Errors
     /// [`BvhError::TooManyTriangles`].
@@ -156,6 +157,61 @@ pub(crate) mod tests {
             }
         }
         assert!(seen.iter().all(|&c| c == 1));
+    }
+
+    #[test]
+    fn duplicate_and_clustered_triangles_build_and_answer_exactly() {
+        // Thousands of copies of one triangle (one Morton code, zero centroid extent) plus a
+        // tiny far cluster and a random mesh: the build must terminate within its depth bound
+        // and closest points must still equal brute force.
+        let base = random_mesh(800, 21);
+        let mut v = base.vertices().to_vec();
+        let mut t = base.triangles().to_vec();
+        let o = v.len() as u32;
+        v.extend([
+            Vec3::new(0.2, 0.3, 0.4),
+            Vec3::new(0.25, 0.3, 0.4),
+            Vec3::new(0.2, 0.35, 0.4),
+        ]);
+        t.extend(std::iter::repeat_n([o, o + 1, o + 2], 3000));
+        let c = v.len() as u32;
+        for i in 0..200 {
+            let p = Vec3::new(5.0, 5.0, 5.0) + Vec3::splat(i as f32 * 1e-6);
+            v.extend([p, p + Vec3::X * 1e-5, p + Vec3::Y * 1e-5]);
+            t.push([c + 3 * i, c + 3 * i + 1, c + 3 * i + 2]);
+        }
+        let mesh = TriangleMesh::new(v, t).unwrap();
+        let bvh = Bvh::build(&mesh).unwrap();
+        let mut seen = vec![0u32; mesh.triangle_count()];
+        let mut stack = vec![(0usize, 0usize)];
+        while let Some((i, depth)) = stack.pop() {
+            assert!(depth <= build::MAX_DEPTH);
+            let n = bvh.nodes[i];
+            if n.count > 0 {
+                for s in n.first..n.first + n.count {
+                    seen[bvh.ids[s as usize] as usize] += 1;
+                }
+            } else {
+                stack.push((n.first as usize, depth + 1));
+                stack.push((n.first as usize + 1, depth + 1));
+            }
+        }
+        assert!(seen.iter().all(|&c| c == 1));
+        let mut rng = crate::synthetic::SplitMix64::new(4);
+        for _ in 0..200 {
+            let q = Vec3::new(
+                rng.range(-0.5, 6.0) as f32,
+                rng.range(-0.5, 6.0) as f32,
+                rng.range(-0.5, 6.0) as f32,
+            );
+            let want = (0..mesh.triangle_count())
+                .map(|t| {
+                    let (p, _, _) = closest::closest_on_triangle(q, mesh.triangle(t));
+                    (p - q).length_squared()
+                })
+                .fold(f32::INFINITY, f32::min);
+            assert_eq!(bvh.closest_point(q).unwrap().distance_squared, want);
+        }
     }
 
     #[test]
