@@ -119,11 +119,15 @@ impl Best<'_> {
         } else if let Some(last) = self.buf.last_mut() {
             *last = item;
         }
+        // Shift larger entries up one slot, then write: element moves rather than swaps
+        // (a swap's 16-byte load overlaps the previous iteration's store, which stalls
+        // store-to-load forwarding; this was 40 % of the k-NN search).
         let mut i = self.buf.len() - 1;
         while i > 0 && self.buf[i - 1].distance_squared > d {
-            self.buf.swap(i - 1, i);
+            self.buf[i] = self.buf[i - 1];
             i -= 1;
         }
+        self.buf[i] = item;
         if self.buf.len() == self.k {
             self.worst = self.buf[self.k - 1].distance_squared;
         }
@@ -245,11 +249,24 @@ impl KdTree {
             return;
         }
         let centre = (node.min + node.max) * 0.5;
-        self.knn_slots_into(centre, k, &mut scratch.centre);
+        // Seed the centre's query with the previous leaf's answer: any k distinct points of
+        // this tree bound the k-th distance, and the previous leaf is usually the neighbour.
+        let prev = &scratch.centre;
+        let seed = (prev.len() == k
+            && prev.iter().all(|n| (n.index as usize) < self.points.len()))
+        .then(|| {
+            prev.iter().fold(0.0f32, |m, n| {
+                m.max((self.points[n.index as usize] - centre).length_squared())
+            })
+        });
+        match seed {
+            Some(b) => self.knn_bounded_slots(centre, k, b, &mut scratch.centre),
+            None => self.knn_slots_into(centre, k, &mut scratch.centre),
+        }
         // Each point's bound: the squared distance to the farthest of the centre's k
         // neighbours. The same f32 expression as the scan below, so those k points pass it.
         let mut own = [0.0f32; LEAF];
-        let mut widest = 0.0f32;
+        let len = range.len();
         for (o, s) in own.iter_mut().zip(range.clone()) {
             let p = self.points[s];
             let mut m = 0.0f32;
@@ -257,8 +274,15 @@ impl KdTree {
                 m = m.max((self.points[nb.index as usize] - p).length_squared());
             }
             *o = m;
-            widest = widest.max(m);
         }
+        // A point whose bound is far above the leaf's tightest (an outlier sharing a leaf with
+        // surface points) would widen the gather for all: it is answered alone, pruned by its
+        // bound from the start. Four times the tightest distance, squared.
+        let lone = 16.0 * own[..len].iter().fold(f32::INFINITY, |a, &b| a.min(b));
+        let widest = own[..len]
+            .iter()
+            .filter(|&&o| o <= lone)
+            .fold(0.0f32, |a, &b| a.max(b));
         // Slightly inflated against rounding; exactness only needs it not to be too small.
         let bound = widest.sqrt() * (1.0 + 1e-5) + 1e-12;
         let bound2 = bound * bound;
@@ -290,8 +314,8 @@ impl KdTree {
             scratch.stack.push(ni + 1);
         }
         if gathered > cap {
-            for s in range {
-                self.knn_into(self.points[s], k, &mut scratch.distances);
+            for (s, own2) in range.zip(own) {
+                self.knn_bounded_into(self.points[s], k, own2, &mut scratch.distances);
                 f(self.ids[s], &mut scratch.distances);
             }
             return;
@@ -301,6 +325,11 @@ impl KdTree {
         for (s, own2) in range.zip(own) {
             let p = self.points[s];
             let buf = &mut scratch.distances;
+            if own2 > lone {
+                self.knn_bounded_into(p, k, own2, buf);
+                f(self.ids[s], buf);
+                continue;
+            }
             buf.clear();
             buf.resize(
                 gathered + 1,
@@ -423,6 +452,36 @@ impl KdTree {
         self.knn_slots_into(q, k, out);
         for n in out.iter_mut() {
             n.index = self.ids[n.index as usize];
+        }
+    }
+
+    /// [`Self::knn_into`] for a query known to have at least `k` points within squared
+    /// distance `bound2`: the search prunes by the bound from the start.
+    fn knn_bounded_into(&self, q: Vec3, k: usize, bound2: f32, out: &mut Vec<Neighbour>) {
+        self.knn_bounded_slots(q, k, bound2, out);
+        for n in out.iter_mut() {
+            n.index = self.ids[n.index as usize];
+        }
+    }
+
+    /// [`Self::knn_bounded_into`] with indices into the tree's leaf order.
+    fn knn_bounded_slots(&self, q: Vec3, k: usize, bound2: f32, out: &mut Vec<Neighbour>) {
+        out.clear();
+        let k = k.min(self.points.len());
+        if k == 0 {
+            return;
+        }
+        out.reserve(k + 1);
+        let mut best = Best {
+            buf: out,
+            k,
+            // Pushes need `d < worst`; one ulp up keeps a point exactly at the bound.
+            worst: bound2.next_up_(),
+        };
+        self.knn_rec(0, q, &mut best);
+        if out.len() < k {
+            // The bound was not one (cannot happen for bounds from real points): search fully.
+            self.knn_slots_into(q, k, out);
         }
     }
 
