@@ -15,13 +15,21 @@
 //!   closest-point queries near a scan);
 //! - keeps the k best in a small sorted array, with no allocation per query.
 //!
-//! Batch users (normals, outlier removal) iterate queries in [`KdTree::leaf_order`], so
-//! consecutive queries touch the same leaves.
+//! "k-NN of every point" jobs (normals, outlier removal) go leaf by leaf through
+//! [`KdTree::self_knn_in_leaf_unordered`]: one k-NN query from the leaf's centre (seeded with
+//! the previous leaf's answer) bounds every leaf point's k-th distance, the leaves near the leaf
+//! are gathered once, and each point scans only those within its own bound. Exact (tested
+//! against brute force), and several times faster than one query per point.
 
 use glam::Vec3;
 
 /// Most points per leaf.
 pub const LEAF: usize = 12;
+
+/// The next leaf's k-th distance is predicted as the last leaf's largest times 1.2 (squared
+/// here): neighbouring leaves of a scan have similar density, and a miss only costs that point
+/// a single query.
+const PREDICT_MARGIN: f32 = 1.21;
 
 /// Errors from building a tree.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -88,6 +96,8 @@ pub struct SelfKnnScratch {
     near: Vec<u32>,
     distances: Vec<Neighbour>,
     stack: Vec<usize>,
+    /// Predicted squared k-th distance for the next leaf (0: none), from the last leaf.
+    predict: f32,
 }
 
 impl std::fmt::Debug for KdTree {
@@ -215,7 +225,10 @@ impl KdTree {
     /// order: for jobs that only sum or accumulate over them (outlier statistics, covariances),
     /// which saves the sort.
     ///
-    /// One k-NN query from the leaf's box centre gives k points; the farthest of them from a
+    /// Fast path: the previous leaf's largest k-th distance (times a margin) predicts this
+    /// leaf's; the leaves within it are gathered and every point whose k-th neighbour is inside
+    /// it is exact (all points not gathered are farther); misses are answered alone.
+    /// Otherwise one k-NN query from the leaf's box centre gives k points; the farthest of them from a
     /// leaf point `p` bounds `p`'s k-th neighbour distance (they are k distinct points). The
     /// leaves within the largest such bound of the leaf's box are gathered once; each point then
     /// scans only those gathered leaves whose box is within its own bound, keeps the candidates
@@ -248,17 +261,19 @@ impl KdTree {
         if k == 0 {
             return;
         }
+        if self.self_knn_predicted(&node, k, scratch, &mut f) {
+            return;
+        }
         let centre = (node.min + node.max) * 0.5;
         // Seed the centre's query with the previous leaf's answer: any k distinct points of
         // this tree bound the k-th distance, and the previous leaf is usually the neighbour.
         let prev = &scratch.centre;
-        let seed = (prev.len() == k
-            && prev.iter().all(|n| (n.index as usize) < self.points.len()))
-        .then(|| {
-            prev.iter().fold(0.0f32, |m, n| {
-                m.max((self.points[n.index as usize] - centre).length_squared())
-            })
-        });
+        let seed = (prev.len() == k && prev.iter().all(|n| (n.index as usize) < self.points.len()))
+            .then(|| {
+                prev.iter().fold(0.0f32, |m, n| {
+                    m.max((self.points[n.index as usize] - centre).length_squared())
+                })
+            });
         match seed {
             Some(b) => self.knn_bounded_slots(centre, k, b, &mut scratch.centre),
             None => self.knn_slots_into(centre, k, &mut scratch.centre),
@@ -283,15 +298,100 @@ impl KdTree {
             .iter()
             .filter(|&&o| o <= lone)
             .fold(0.0f32, |a, &b| a.max(b));
-        // Slightly inflated against rounding; exactness only needs it not to be too small.
-        let bound = widest.sqrt() * (1.0 + 1e-5) + 1e-12;
+        let Some(gathered) = self.gather_near(&node, widest, k, scratch) else {
+            for (s, own2) in range.zip(own) {
+                self.knn_bounded_into(self.points[s], k, own2, &mut scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
+            }
+            scratch.predict = 0.0;
+            return;
+        };
+        let mut kth_max = 0.0f32;
+        for (s, own2) in range.zip(own) {
+            let p = self.points[s];
+            if own2 > lone {
+                self.knn_bounded_into(p, k, own2, &mut scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
+                continue;
+            }
+            match self.scan_near(p, own2, k, gathered, scratch) {
+                Some(kth) => {
+                    kth_max = kth_max.max(kth);
+                    f(self.ids[s], &mut scratch.distances[..k]);
+                }
+                None => {
+                    // Cannot happen (the centre's k neighbours are within the bound); stay
+                    // exact regardless.
+                    self.knn_into(p, k, &mut scratch.distances);
+                    f(self.ids[s], &mut scratch.distances);
+                }
+            }
+        }
+        scratch.predict = kth_max * PREDICT_MARGIN;
+    }
+
+    /// The fast path of [`Self::self_knn_core`]: gather the leaves within the predicted k-th
+    /// distance `r` of the leaf (from the previous leaf) and answer every point whose k-th
+    /// neighbour lies within `r`, which is then exact: every point not gathered is farther than
+    /// `r`. Points whose k-th neighbour is farther are answered alone. Returns `false`, having
+    /// answered nothing, if there is no prediction or it gathers too much.
+    fn self_knn_predicted(
+        &self,
+        node: &Node,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        f: &mut impl FnMut(u32, &mut [Neighbour]),
+    ) -> bool {
+        let r2 = scratch.predict;
+        let Some(range) = node.leaf() else {
+            return false;
+        };
+        if !(r2 > 0.0 && r2.is_finite()) {
+            return false;
+        }
+        let Some(gathered) = self.gather_near(node, r2, k, scratch) else {
+            scratch.predict = 0.0;
+            return false;
+        };
+        let (mut kth_max, mut failed) = (0.0f32, 0usize);
+        let len = range.len();
+        for s in range {
+            let p = self.points[s];
+            if let Some(kth) = self.scan_near(p, r2, k, gathered, scratch) {
+                kth_max = kth_max.max(kth);
+                f(self.ids[s], &mut scratch.distances[..k]);
+            } else {
+                failed += 1;
+                self.knn_into(p, k, &mut scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
+            }
+        }
+        // A leaf where the prediction mostly failed (a density change, outliers): start the
+        // next leaf from its own centre query.
+        scratch.predict = if 2 * failed > len {
+            0.0
+        } else {
+            kth_max * PREDICT_MARGIN
+        };
+        true
+    }
+
+    /// Gather into `scratch.near` the leaves whose box is within squared distance `r2` of
+    /// `node`'s box (slightly inflated against rounding); their point count, or `None` past a
+    /// cap (a sparse leaf, whose bound would gather half the cloud).
+    fn gather_near(
+        &self,
+        node: &Node,
+        r2: f32,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<usize> {
+        let bound = r2.sqrt() * (1.0 + 1e-5) + 1e-12;
         let bound2 = bound * bound;
         let box_dist2 = |n: &Node| {
             let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
             d.length_squared()
         };
-        // A sparse leaf (outliers) has a huge bound and would gather half the cloud: past this
-        // many candidates, answer its points one by one instead.
         let cap = 64 * k + 8 * LEAF;
         let mut gathered = 0usize;
         scratch.near.clear();
@@ -306,71 +406,71 @@ impl KdTree {
                 scratch.near.push(ni as u32);
                 gathered += r.len();
                 if gathered > cap {
-                    break;
+                    return None;
                 }
                 continue;
             }
             scratch.stack.push(n.b as usize);
             scratch.stack.push(ni + 1);
         }
-        if gathered > cap {
-            for (s, own2) in range.zip(own) {
-                self.knn_bounded_into(self.points[s], k, own2, &mut scratch.distances);
-                f(self.ids[s], &mut scratch.distances);
-            }
-            return;
-        }
-        let by_distance =
-            |a: &Neighbour, b: &Neighbour| a.distance_squared.total_cmp(&b.distance_squared);
-        for (s, own2) in range.zip(own) {
-            let p = self.points[s];
-            let buf = &mut scratch.distances;
-            if own2 > lone {
-                self.knn_bounded_into(p, k, own2, buf);
-                f(self.ids[s], buf);
+        Some(gathered)
+    }
+
+    /// The k nearest of `p` among the gathered leaves' points with squared distance at most
+    /// `r2`, into `scratch.distances[..k]` (original indices, unordered); returns the k-th
+    /// squared distance, or `None` if fewer than `k` are that close.
+    fn scan_near(
+        &self,
+        p: Vec3,
+        r2: f32,
+        k: usize,
+        gathered: usize,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<f32> {
+        let buf = &mut scratch.distances;
+        buf.clear();
+        buf.resize(
+            gathered + 1,
+            Neighbour {
+                index: 0,
+                distance_squared: 0.0,
+            },
+        );
+        let mut n = 0usize;
+        for &ni in &scratch.near {
+            let leaf_node = &self.nodes[ni as usize];
+            if leaf_node.dist2(p) > r2 {
                 continue;
             }
-            buf.clear();
-            buf.resize(
-                gathered + 1,
-                Neighbour {
-                    index: 0,
-                    distance_squared: 0.0,
-                },
-            );
-            let mut n = 0usize;
-            for &ni in &scratch.near {
-                let leaf_node = &self.nodes[ni as usize];
-                if leaf_node.dist2(p) > own2 {
-                    continue;
-                }
-                let Some(r) = leaf_node.leaf() else {
-                    continue;
+            let Some(r) = leaf_node.leaf() else {
+                continue;
+            };
+            for t in r {
+                let d = (self.points[t] - p).length_squared();
+                buf[n] = Neighbour {
+                    index: t as u32,
+                    distance_squared: d,
                 };
-                for t in r {
-                    let d = (self.points[t] - p).length_squared();
-                    buf[n] = Neighbour {
-                        index: t as u32,
-                        distance_squared: d,
-                    };
-                    n += usize::from(d <= own2);
-                }
+                // Branch-free compaction: the slot is kept only if within the bound.
+                n += usize::from(d <= r2);
             }
-            if n < k {
-                // Cannot happen (the centre's k neighbours are within the bound); stay exact
-                // regardless.
-                self.knn_into(p, k, buf);
-                f(self.ids[s], buf);
-                continue;
-            }
-            if n > k {
-                buf[..n].select_nth_unstable_by(k - 1, by_distance);
-            }
-            for nb in &mut buf[..k] {
-                nb.index = self.ids[nb.index as usize];
-            }
-            f(self.ids[s], &mut buf[..k]);
         }
+        if n < k {
+            return None;
+        }
+        let kth = if n > k {
+            // Squared distances are non-negative, so their bit patterns order as they do.
+            buf[..n].select_nth_unstable_by_key(k - 1, |a| a.distance_squared.to_bits());
+            buf[k - 1].distance_squared
+        } else {
+            buf[..k]
+                .iter()
+                .fold(0.0f32, |m, nb| m.max(nb.distance_squared))
+        };
+        for nb in &mut buf[..k] {
+            nb.index = self.ids[nb.index as usize];
+        }
+        Some(kth)
     }
 
     /// The nearest point (`None` for an empty tree).
@@ -777,6 +877,37 @@ mod tests {
             });
         }
         assert_eq!(seen, pts.len());
+    }
+
+    #[test]
+    fn unordered_batches_equal_knn_with_a_reused_scratch() {
+        // One scratch across two trees of different density (a stale prediction and stale
+        // centre neighbours from the other tree) must not change any answer.
+        let dense: Vec<Vec3> = random_points(3000, 41).iter().map(|p| *p * 0.01).collect();
+        let mut sparse = random_points(2000, 42);
+        sparse.extend(random_points(50, 43).iter().map(|p| *p * 0.001));
+        let mut scratch = SelfKnnScratch::default();
+        for pts in [&dense, &sparse, &dense] {
+            let tree = KdTree::build(pts).unwrap();
+            let mut seen = vec![false; pts.len()];
+            for leaf in 0..tree.leaf_count() {
+                tree.self_knn_in_leaf_unordered(leaf, 16, &mut scratch, |i, nb| {
+                    seen[i as usize] = true;
+                    let mut got: Vec<f32> = nb.iter().map(|n| n.distance_squared).collect();
+                    got.sort_by(f32::total_cmp);
+                    let want: Vec<f32> = brute(pts, pts[i as usize])[..16]
+                        .iter()
+                        .map(|b| b.0)
+                        .collect();
+                    assert_eq!(got, want);
+                    for n in nb {
+                        let d = (pts[n.index as usize] - pts[i as usize]).length_squared();
+                        assert_eq!(d, n.distance_squared);
+                    }
+                });
+            }
+            assert!(seen.iter().all(|&s| s));
+        }
     }
 
     #[test]

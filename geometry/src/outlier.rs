@@ -146,11 +146,15 @@ mod tests {
         let mut rng = SplitMix64::new(8);
         let pts: Vec<Vec3> = (0..1500).map(|_| rng.gaussian_vec(1.0).as_vec3()).collect();
         let r = statistical_outlier_removal(&pts, 8, 1.0).unwrap();
-        for (i, p) in pts.iter().enumerate().step_by(37) {
+        // Every point, against brute force (the sums differ only in summation order).
+        for (i, p) in pts.iter().enumerate() {
             let mut d: Vec<f32> = pts.iter().map(|q| (*q - *p).length()).collect();
             d.sort_by(f32::total_cmp);
             let m = d[..8].iter().sum::<f32>() / 8.0;
-            assert!((r.mean_distances[i] - m).abs() < 1e-5);
+            assert!(
+                (r.mean_distances[i] - m).abs() <= 1e-6 * m.max(1e-3),
+                "point {i}"
+            );
         }
         let kept_brute = r
             .mean_distances
@@ -159,6 +163,40 @@ mod tests {
             .count();
         assert_eq!(r.inliers.len(), kept_brute);
         assert!(r.removed() > 0);
+    }
+
+    #[test]
+    fn dense_scan_with_outliers_matches_brute_force() {
+        // A dense noisy sheet (the batched fast path) plus scattered outliers (the fallbacks),
+        // k = 20 as in the benchmark: every mean distance against brute force.
+        let mut rng = SplitMix64::new(31);
+        let mut pts: Vec<Vec3> = (0..6000)
+            .map(|_| {
+                let (u, v) = (rng.range(0.0, 0.08) as f32, rng.range(0.0, 0.05) as f32);
+                Vec3::new(u, v, 0.01 * (u * 40.0).sin()) + rng.gaussian_vec(0.0003).as_vec3()
+            })
+            .collect();
+        pts.extend((0..60).map(|_| {
+            Vec3::new(
+                rng.range(-0.02, 0.1) as f32,
+                rng.range(-0.02, 0.07) as f32,
+                rng.range(-0.03, 0.03) as f32,
+            )
+        }));
+        let r = statistical_outlier_removal(&pts, 20, 2.0).unwrap();
+        let mut removed_brute = 0;
+        let mut d = vec![0.0f32; pts.len()];
+        for (i, p) in pts.iter().enumerate() {
+            for (dj, q) in d.iter_mut().zip(&pts) {
+                *dj = (*q - *p).length_squared();
+            }
+            d.sort_by(f32::total_cmp);
+            let m = d[..20].iter().map(|v| v.sqrt()).sum::<f32>() / 20.0;
+            assert!((r.mean_distances[i] - m).abs() <= 1e-6 * m, "point {i}");
+            removed_brute += usize::from(f64::from(r.mean_distances[i]) > r.threshold);
+        }
+        assert_eq!(r.removed(), removed_brute);
+        assert!(r.removed() >= 30, "{} removed", r.removed());
     }
 
     #[test]
