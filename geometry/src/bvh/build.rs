@@ -150,11 +150,12 @@ pub(crate) fn build(tris: Vec<[Vec3; 3]>) -> Bvh {
 }
 
 /// Most triangles under a node split by Morton code; below this, binned SAH. Measured on the
-/// peer mesh (301k triangles, one core): all-SAH builds in ~120 ms, 1024 in ~75, 16 in ~50,
-/// pure Morton (4) in ~38, and the 20k closest-point queries take the same time (within 5 %)
-/// on all of them, so the Morton top costs the queries nothing there while the SAH bottom keeps
-/// leaves tight on unevenly tessellated meshes.
-pub const MORTON_NODE: usize = 16;
+/// peer mesh (301k triangles, one core, CPU time on a loaded machine): all-SAH builds in
+/// ~120 ms, 1024 in ~75, 16 in ~50, 8 in ~45, pure Morton (4) in ~38, and the 20k
+/// closest-point queries take the same time (within 5 %) on all of them, so the Morton top
+/// costs the queries nothing there while the SAH bottom keeps leaves tight on unevenly
+/// tessellated meshes.
+pub const MORTON_NODE: usize = 8;
 
 /// The prims sorted by the 30-bit Morton code of their centroid over `lo..hi` (doubled
 /// centroids), with the sorted codes. LSD radix sort, three 10-bit passes.
