@@ -15,13 +15,21 @@
 //!   closest-point queries near a scan);
 //! - keeps the k best in a small sorted array, with no allocation per query.
 //!
-//! Batch users (normals, outlier removal) iterate queries in [`KdTree::leaf_order`], so
-//! consecutive queries touch the same leaves.
+//! "k-NN of every point" jobs (normals, outlier removal) go leaf by leaf through
+//! [`KdTree::self_knn_in_leaf_unordered`]: one k-NN query from the leaf's centre (seeded with
+//! the previous leaf's answer) bounds every leaf point's k-th distance, the leaves near the leaf
+//! are gathered once, and each point scans only those within its own bound. Exact (tested
+//! against brute force), and several times faster than one query per point.
 
 use glam::Vec3;
 
 /// Most points per leaf.
 pub const LEAF: usize = 12;
+
+/// The next leaf's k-th distance is predicted as the last leaf's largest times 1.2 (squared
+/// here): neighbouring leaves of a scan have similar density, and a miss only costs that point
+/// a single query.
+const PREDICT_MARGIN: f32 = 1.21;
 
 /// Errors from building a tree.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -84,9 +92,12 @@ pub struct KdTree {
 #[derive(Debug, Default, Clone)]
 pub struct SelfKnnScratch {
     centre: Vec<Neighbour>,
-    candidates: Vec<(Vec3, u32)>,
+    /// Leaf nodes that may hold neighbours of the current leaf's points.
+    near: Vec<u32>,
     distances: Vec<Neighbour>,
     stack: Vec<usize>,
+    /// Predicted squared k-th distance for the next leaf (0: none), from the last leaf.
+    predict: f32,
 }
 
 impl std::fmt::Debug for KdTree {
@@ -118,11 +129,15 @@ impl Best<'_> {
         } else if let Some(last) = self.buf.last_mut() {
             *last = item;
         }
+        // Shift larger entries up one slot, then write: element moves rather than swaps
+        // (a swap's 16-byte load overlaps the previous iteration's store, which stalls
+        // store-to-load forwarding; this was 40 % of the k-NN search).
         let mut i = self.buf.len() - 1;
         while i > 0 && self.buf[i - 1].distance_squared > d {
-            self.buf.swap(i - 1, i);
+            self.buf[i] = self.buf[i - 1];
             i -= 1;
         }
+        self.buf[i] = item;
         if self.buf.len() == self.k {
             self.worst = self.buf[self.k - 1].distance_squared;
         }
@@ -190,11 +205,8 @@ impl KdTree {
     /// The `k` nearest indexed points of every indexed point of leaf `leaf` (`0..leaf_count()`),
     /// closest first and including the point itself: `f(point_index, neighbours)` per point.
     ///
-    /// The batch form of [`Self::knn_into`] for "k-NN of every point" jobs (normals, outlier
-    /// removal), several times faster: one k-NN query from the leaf's centre bounds the k-th
-    /// neighbour distance of all its points (by that distance plus the leaf's half-diagonal),
-    /// one range gather collects every candidate within that bound of the leaf's box, and each
-    /// point then selects its k nearest among those contiguous candidates. Exact: the same
+    /// The batch form of [`Self::knn_into`] for "k-NN of every point" jobs, several times
+    /// faster (see [`Self::self_knn_in_leaf_unordered`], which this sorts). Exact: the same
     /// distances as `knn_into` (ties may order differently).
     pub fn self_knn_in_leaf(
         &self,
@@ -202,6 +214,42 @@ impl KdTree {
         k: usize,
         scratch: &mut SelfKnnScratch,
         mut f: impl FnMut(u32, &[Neighbour]),
+    ) {
+        self.self_knn_core(leaf, k, scratch, |i, nb| {
+            nb.sort_unstable_by(|a, b| a.distance_squared.total_cmp(&b.distance_squared));
+            f(i, nb);
+        });
+    }
+
+    /// As [`Self::self_knn_in_leaf`], but each point's `k` neighbours come in no particular
+    /// order: for jobs that only sum or accumulate over them (outlier statistics, covariances),
+    /// which saves the sort.
+    ///
+    /// Fast path: the previous leaf's largest k-th distance (times a margin) predicts this
+    /// leaf's; the leaves within it are gathered and every point whose k-th neighbour is inside
+    /// it is exact (all points not gathered are farther); misses are answered alone.
+    /// Otherwise one k-NN query from the leaf's box centre gives k points; the farthest of them from a
+    /// leaf point `p` bounds `p`'s k-th neighbour distance (they are k distinct points). The
+    /// leaves within the largest such bound of the leaf's box are gathered once; each point then
+    /// scans only those gathered leaves whose box is within its own bound, keeps the candidates
+    /// inside the bound (a branch-free compaction) and selects its k nearest among them. Exact:
+    /// the same distances as `knn_into`.
+    pub fn self_knn_in_leaf_unordered(
+        &self,
+        leaf: usize,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        mut f: impl FnMut(u32, &[Neighbour]),
+    ) {
+        self.self_knn_core(leaf, k, scratch, |i, nb| f(i, nb));
+    }
+
+    fn self_knn_core(
+        &self,
+        leaf: usize,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        mut f: impl FnMut(u32, &mut [Neighbour]),
     ) {
         let Some(node) = self.leaves.get(leaf).map(|&n| self.nodes[n as usize]) else {
             return;
@@ -213,24 +261,140 @@ impl KdTree {
         if k == 0 {
             return;
         }
+        if self.self_knn_predicted(&node, k, scratch, &mut f) {
+            return;
+        }
         let centre = (node.min + node.max) * 0.5;
-        let half = (node.max - node.min).length() * 0.5;
-        self.knn_into(centre, k, &mut scratch.centre);
-        let rk = scratch
-            .centre
-            .last()
-            .map_or(f32::INFINITY, |n| n.distance_squared.sqrt());
-        // Slightly inflated against rounding; exactness only needs it not to be too small.
-        let bound = (rk + half) * (1.0 + 1e-5) + 1e-12;
+        // Seed the centre's query with the previous leaf's answer: any k distinct points of
+        // this tree bound the k-th distance, and the previous leaf is usually the neighbour.
+        let prev = &scratch.centre;
+        let seed = (prev.len() == k && prev.iter().all(|n| (n.index as usize) < self.points.len()))
+            .then(|| {
+                prev.iter().fold(0.0f32, |m, n| {
+                    m.max((self.points[n.index as usize] - centre).length_squared())
+                })
+            });
+        match seed {
+            Some(b) => self.knn_bounded_slots(centre, k, b, &mut scratch.centre),
+            None => self.knn_slots_into(centre, k, &mut scratch.centre),
+        }
+        // Each point's bound: the squared distance to the farthest of the centre's k
+        // neighbours. The same f32 expression as the scan below, so those k points pass it.
+        let mut own = [0.0f32; LEAF];
+        let len = range.len();
+        for (o, s) in own.iter_mut().zip(range.clone()) {
+            let p = self.points[s];
+            let mut m = 0.0f32;
+            for nb in &scratch.centre {
+                m = m.max((self.points[nb.index as usize] - p).length_squared());
+            }
+            *o = m;
+        }
+        // A point whose bound is far above the leaf's tightest (an outlier sharing a leaf with
+        // surface points) would widen the gather for all: it is answered alone, pruned by its
+        // bound from the start. Four times the tightest distance, squared.
+        let lone = 16.0 * own[..len].iter().fold(f32::INFINITY, |a, &b| a.min(b));
+        let widest = own[..len]
+            .iter()
+            .filter(|&&o| o <= lone)
+            .fold(0.0f32, |a, &b| a.max(b));
+        let Some(gathered) = self.gather_near(&node, widest, k, scratch) else {
+            for (s, own2) in range.zip(own) {
+                self.knn_bounded_into(self.points[s], k, own2, &mut scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
+            }
+            scratch.predict = 0.0;
+            return;
+        };
+        let mut kth_max = 0.0f32;
+        for (s, own2) in range.zip(own) {
+            let p = self.points[s];
+            if own2 > lone {
+                self.knn_bounded_into(p, k, own2, &mut scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
+                continue;
+            }
+            match self.scan_near(p, own2, k, gathered, scratch) {
+                Some(kth) => {
+                    kth_max = kth_max.max(kth);
+                    f(self.ids[s], &mut scratch.distances[..k]);
+                }
+                None => {
+                    // Cannot happen (the centre's k neighbours are within the bound); stay
+                    // exact regardless.
+                    self.knn_into(p, k, &mut scratch.distances);
+                    f(self.ids[s], &mut scratch.distances);
+                }
+            }
+        }
+        scratch.predict = kth_max * PREDICT_MARGIN;
+    }
+
+    /// The fast path of [`Self::self_knn_core`]: gather the leaves within the predicted k-th
+    /// distance `r` of the leaf (from the previous leaf) and answer every point whose k-th
+    /// neighbour lies within `r`, which is then exact: every point not gathered is farther than
+    /// `r`. Points whose k-th neighbour is farther are answered alone. Returns `false`, having
+    /// answered nothing, if there is no prediction or it gathers too much.
+    fn self_knn_predicted(
+        &self,
+        node: &Node,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        f: &mut impl FnMut(u32, &mut [Neighbour]),
+    ) -> bool {
+        let r2 = scratch.predict;
+        let Some(range) = node.leaf() else {
+            return false;
+        };
+        if !(r2 > 0.0 && r2.is_finite()) {
+            return false;
+        }
+        let Some(gathered) = self.gather_near(node, r2, k, scratch) else {
+            scratch.predict = 0.0;
+            return false;
+        };
+        let (mut kth_max, mut failed) = (0.0f32, 0usize);
+        let len = range.len();
+        for s in range {
+            let p = self.points[s];
+            if let Some(kth) = self.scan_near(p, r2, k, gathered, scratch) {
+                kth_max = kth_max.max(kth);
+                f(self.ids[s], &mut scratch.distances[..k]);
+            } else {
+                failed += 1;
+                self.knn_into(p, k, &mut scratch.distances);
+                f(self.ids[s], &mut scratch.distances);
+            }
+        }
+        // A leaf where the prediction mostly failed (a density change, outliers): start the
+        // next leaf from its own centre query.
+        scratch.predict = if 2 * failed > len {
+            0.0
+        } else {
+            kth_max * PREDICT_MARGIN
+        };
+        true
+    }
+
+    /// Gather into `scratch.near` the leaves whose box is within squared distance `r2` of
+    /// `node`'s box (slightly inflated against rounding); their point count, or `None` past a
+    /// cap (a sparse leaf, whose bound would gather half the cloud).
+    fn gather_near(
+        &self,
+        node: &Node,
+        r2: f32,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<usize> {
+        let bound = r2.sqrt() * (1.0 + 1e-5) + 1e-12;
         let bound2 = bound * bound;
         let box_dist2 = |n: &Node| {
             let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
             d.length_squared()
         };
-        // A sparse leaf (outliers) has a huge bound and would gather half the cloud: past this
-        // many candidates, answer its points one by one instead.
         let cap = 64 * k + 8 * LEAF;
-        scratch.candidates.clear();
+        let mut gathered = 0usize;
+        scratch.near.clear();
         scratch.stack.clear();
         scratch.stack.push(0);
         while let Some(ni) = scratch.stack.pop() {
@@ -239,52 +403,74 @@ impl KdTree {
                 continue;
             }
             if let Some(r) = n.leaf() {
-                for s in r {
-                    scratch.candidates.push((self.points[s], s as u32));
-                }
-                if scratch.candidates.len() > cap {
-                    break;
+                scratch.near.push(ni as u32);
+                gathered += r.len();
+                if gathered > cap {
+                    return None;
                 }
                 continue;
             }
             scratch.stack.push(n.b as usize);
             scratch.stack.push(ni + 1);
         }
-        if scratch.candidates.len() > cap {
-            for s in range {
-                self.knn_into(self.points[s], k, &mut scratch.distances);
-                f(self.ids[s], &scratch.distances);
+        Some(gathered)
+    }
+
+    /// The k nearest of `p` among the gathered leaves' points with squared distance at most
+    /// `r2`, into `scratch.distances[..k]` (original indices, unordered); returns the k-th
+    /// squared distance, or `None` if fewer than `k` are that close.
+    fn scan_near(
+        &self,
+        p: Vec3,
+        r2: f32,
+        k: usize,
+        gathered: usize,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<f32> {
+        let buf = &mut scratch.distances;
+        buf.clear();
+        buf.resize(
+            gathered + 1,
+            Neighbour {
+                index: 0,
+                distance_squared: 0.0,
+            },
+        );
+        let mut n = 0usize;
+        for &ni in &scratch.near {
+            let leaf_node = &self.nodes[ni as usize];
+            if leaf_node.dist2(p) > r2 {
+                continue;
             }
-            return;
+            let Some(r) = leaf_node.leaf() else {
+                continue;
+            };
+            for t in r {
+                let d = (self.points[t] - p).length_squared();
+                buf[n] = Neighbour {
+                    index: t as u32,
+                    distance_squared: d,
+                };
+                // Branch-free compaction: the slot is kept only if within the bound.
+                n += usize::from(d <= r2);
+            }
         }
-        for s in range {
-            let p = self.points[s];
-            // This point's own bound: the centre's k neighbours are within rk + |p - c|.
-            let own = (rk + (p - centre).length()) * (1.0 + 1e-5) + 1e-12;
-            let own2 = own * own;
-            scratch.distances.clear();
-            for (c, i) in &scratch.candidates {
-                let d = (*c - p).length_squared();
-                if d <= own2 {
-                    scratch.distances.push(Neighbour {
-                        index: *i,
-                        distance_squared: d,
-                    });
-                }
-            }
-            let d = &mut scratch.distances;
-            if d.len() > k {
-                d.select_nth_unstable_by(k - 1, |a, b| {
-                    a.distance_squared.total_cmp(&b.distance_squared)
-                });
-                d.truncate(k);
-            }
-            d.sort_unstable_by(|a, b| a.distance_squared.total_cmp(&b.distance_squared));
-            for n in d.iter_mut() {
-                n.index = self.ids[n.index as usize];
-            }
-            f(self.ids[s], d);
+        if n < k {
+            return None;
         }
+        let kth = if n > k {
+            // Squared distances are non-negative, so their bit patterns order as they do.
+            buf[..n].select_nth_unstable_by_key(k - 1, |a| a.distance_squared.to_bits());
+            buf[k - 1].distance_squared
+        } else {
+            buf[..k]
+                .iter()
+                .fold(0.0f32, |m, nb| m.max(nb.distance_squared))
+        };
+        for nb in &mut buf[..k] {
+            nb.index = self.ids[nb.index as usize];
+        }
+        Some(kth)
     }
 
     /// The nearest point (`None` for an empty tree).
@@ -363,6 +549,48 @@ impl KdTree {
         if k == 0 || self.points.is_empty() || !q.is_finite() {
             return;
         }
+        self.knn_slots_into(q, k, out);
+        for n in out.iter_mut() {
+            n.index = self.ids[n.index as usize];
+        }
+    }
+
+    /// [`Self::knn_into`] for a query known to have at least `k` points within squared
+    /// distance `bound2`: the search prunes by the bound from the start.
+    fn knn_bounded_into(&self, q: Vec3, k: usize, bound2: f32, out: &mut Vec<Neighbour>) {
+        self.knn_bounded_slots(q, k, bound2, out);
+        for n in out.iter_mut() {
+            n.index = self.ids[n.index as usize];
+        }
+    }
+
+    /// [`Self::knn_bounded_into`] with indices into the tree's leaf order.
+    fn knn_bounded_slots(&self, q: Vec3, k: usize, bound2: f32, out: &mut Vec<Neighbour>) {
+        out.clear();
+        let k = k.min(self.points.len());
+        if k == 0 {
+            return;
+        }
+        out.reserve(k + 1);
+        let mut best = Best {
+            buf: out,
+            k,
+            // Pushes need `d < worst`; one ulp up keeps a point exactly at the bound.
+            worst: bound2.next_up_(),
+        };
+        self.knn_rec(0, q, &mut best);
+        if out.len() < k {
+            // The bound was not one (cannot happen for bounds from real points): search fully.
+            self.knn_slots_into(q, k, out);
+        }
+    }
+
+    /// [`Self::knn_into`] with indices into the tree's leaf order (finite `q`, `k > 0`).
+    fn knn_slots_into(&self, q: Vec3, k: usize, out: &mut Vec<Neighbour>) {
+        out.clear();
+        if k == 0 || self.points.is_empty() {
+            return;
+        }
         let k = k.min(self.points.len());
         out.reserve(k + 1);
         let mut best = Best {
@@ -371,9 +599,6 @@ impl KdTree {
             worst: f32::INFINITY,
         };
         self.knn_rec(0, q, &mut best);
-        for n in out.iter_mut() {
-            n.index = self.ids[n.index as usize];
-        }
     }
 
     fn knn_rec(&self, ni: usize, q: Vec3, best: &mut Best<'_>) {
@@ -518,7 +743,12 @@ fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
         2
     };
     let mid = n / 2;
-    items.select_nth_unstable_by(mid, |a, b| a.0[axis].total_cmp(&b.0[axis]));
+    // One comparator per axis (not `p[axis]`): the build is mostly this selection.
+    match axis {
+        0 => items.select_nth_unstable_by(mid, |a, b| a.0.x.total_cmp(&b.0.x)),
+        1 => items.select_nth_unstable_by(mid, |a, b| a.0.y.total_cmp(&b.0.y)),
+        _ => items.select_nth_unstable_by(mid, |a, b| a.0.z.total_cmp(&b.0.z)),
+    };
     nodes.push(Node {
         min: lo,
         a: 0,
@@ -647,6 +877,37 @@ mod tests {
             });
         }
         assert_eq!(seen, pts.len());
+    }
+
+    #[test]
+    fn unordered_batches_equal_knn_with_a_reused_scratch() {
+        // One scratch across two trees of different density (a stale prediction and stale
+        // centre neighbours from the other tree) must not change any answer.
+        let dense: Vec<Vec3> = random_points(3000, 41).iter().map(|p| *p * 0.01).collect();
+        let mut sparse = random_points(2000, 42);
+        sparse.extend(random_points(50, 43).iter().map(|p| *p * 0.001));
+        let mut scratch = SelfKnnScratch::default();
+        for pts in [&dense, &sparse, &dense] {
+            let tree = KdTree::build(pts).unwrap();
+            let mut seen = vec![false; pts.len()];
+            for leaf in 0..tree.leaf_count() {
+                tree.self_knn_in_leaf_unordered(leaf, 16, &mut scratch, |i, nb| {
+                    seen[i as usize] = true;
+                    let mut got: Vec<f32> = nb.iter().map(|n| n.distance_squared).collect();
+                    got.sort_by(f32::total_cmp);
+                    let want: Vec<f32> = brute(pts, pts[i as usize])[..16]
+                        .iter()
+                        .map(|b| b.0)
+                        .collect();
+                    assert_eq!(got, want);
+                    for n in nb {
+                        let d = (pts[n.index as usize] - pts[i as usize]).length_squared();
+                        assert_eq!(d, n.distance_squared);
+                    }
+                });
+            }
+            assert!(seen.iter().all(|&s| s));
+        }
     }
 
     #[test]
