@@ -10,10 +10,15 @@
 //! three clouds are then merged and thinned again across cameras (positions, normals and colours
 //! averaged per cell), so overlap between cameras does not double the density.
 //!
-//! Everything works on the image grid or a hash grid: no k-d tree, so a frameset takes tens of
-//! milliseconds on one core (see the daemon's `pipeline` benchmark).
+//! Everything works on the image grid or a hash grid: no k-d tree. Each depth pixel is visited
+//! once and accumulated straight into its camera's voxel cell (no per-pixel point list); the
+//! voxel cells are keyed by one `u64` (indices from the crop box's lower corner) in a hash map
+//! with a cheap multiplicative hash, and kept in first-seen order, so no sort is needed for a
+//! deterministic result and the colour lookups walk each colour image roughly in scan order.
+//! A frameset takes tens of milliseconds on one core (see the daemon's `pipeline` benchmark).
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 
 use glam::{DVec2, Vec3};
 use limbrig_calibration::Intrinsics;
@@ -116,14 +121,7 @@ pub struct Processor {
     cameras: Vec<CameraPrep>,
     config: ProcessingConfig,
     crop: Aabb,
-}
-
-#[derive(Clone, Copy)]
-struct Acc {
-    p: Vec3,
-    n: Vec3,
-    count: u32,
-    source: u32,
+    grid: VoxelGrid,
 }
 
 impl Processor {
@@ -134,10 +132,12 @@ impl Processor {
             min: Vec3::from_array(config.crop_min_m),
             max: Vec3::from_array(config.crop_max_m),
         };
+        let grid = VoxelGrid::new(&crop, config.thinning_spacing_m);
         Self {
             cameras: cameras.into_iter().map(CameraPrep::new).collect(),
             config,
             crop,
+            grid,
         }
     }
 
@@ -151,8 +151,9 @@ impl Processor {
     /// # Errors
     /// [`ProcessError`] for a frame that does not fit the calibration.
     pub fn process(&self, frames: &[Frame]) -> Result<Processed, ProcessError> {
-        let spacing = self.config.thinning_spacing_m;
-        let mut merged: HashMap<Cell, Acc> = HashMap::new();
+        // Roughly what one camera contributes at 1 mm on an arm; the maps grow if needed.
+        let mut per_camera = Cells::with_capacity(1 << 16);
+        let mut merged = Cells::with_capacity(1 << 17);
         let mut points_per_camera = Vec::new();
         let mut raw_points = 0;
         for frame in frames {
@@ -164,35 +165,26 @@ impl Processor {
                 .ok_or_else(|| ProcessError::UnknownCamera {
                     serial: frame.serial.clone(),
                 })?;
-            let (points, normals, raw) = self.camera_points(cam, frame)?;
-            raw_points += raw;
             // Per-camera thinning first: averaging within a camera keeps its noise statistics.
-            let thinned = voxel_average(&points, &normals, spacing);
-            points_per_camera.push((frame.serial.clone(), thinned.len()));
-            for (p, n) in thinned {
-                let key = cell(p, spacing);
-                let e = merged.entry(key).or_insert(Acc {
-                    p: Vec3::ZERO,
-                    n: Vec3::ZERO,
-                    count: 0,
-                    source: ci as u32,
-                });
-                e.p += p;
-                e.n += n;
-                e.count += 1;
+            per_camera.clear();
+            raw_points += self.camera_cells(cam, frame, &mut per_camera)?;
+            points_per_camera.push((frame.serial.clone(), per_camera.len()));
+            for c in &per_camera.acc {
+                let p = c.p / c.count as f32;
+                let n = c.n.normalize_or(Vec3::Z);
+                merged.add(c.key, p, n, ci as u32);
             }
         }
-        // Deterministic order: sort the cells.
-        let mut cells: Vec<(Cell, Acc)> = merged.into_iter().collect();
-        cells.sort_unstable_by_key(|(k, _)| *k);
-        let mut positions = Vec::with_capacity(cells.len());
-        let mut normals = Vec::with_capacity(cells.len());
-        let mut sources = Vec::with_capacity(cells.len());
-        for (_, a) in &cells {
+        let n = merged.len();
+        let mut positions = Vec::with_capacity(n);
+        let mut normals = Vec::with_capacity(n);
+        let mut sources = Vec::with_capacity(n);
+        for a in &merged.acc {
             positions.push(a.p / a.count as f32);
             normals.push(a.n.normalize_or(Vec3::Z));
             sources.push(a.source as usize);
         }
+        drop(merged);
         let colors = self.colour(&positions, &sources, frames);
         let coverage = coverage(&positions);
         let cloud = PointCloud::new(positions)
@@ -206,13 +198,14 @@ impl Processor {
         })
     }
 
-    /// Deproject, filter, estimate normals and crop one camera's depth image; returns ring-frame
-    /// points and normals, and the count of valid depth pixels.
-    fn camera_points(
+    /// Deproject, filter, estimate normals and crop one camera's depth image, accumulating the
+    /// ring-frame points and unit normals into `cells`; returns the count of valid depth pixels.
+    fn camera_cells(
         &self,
         cam: &CameraPrep,
         frame: &Frame,
-    ) -> Result<(Vec<Vec3>, Vec<Vec3>, usize), ProcessError> {
+        cells: &mut Cells,
+    ) -> Result<usize, ProcessError> {
         let depth = &frame.depth;
         let (w, h) = (depth.width(), depth.height());
         if w != cam.model.depth.width || h != cam.model.depth.height {
@@ -225,27 +218,35 @@ impl Processor {
             });
         }
         let (w, h) = (w as usize, h as usize);
+        if w < 3 || h < 3 {
+            return Ok(0);
+        }
         let units = depth.depth_units();
         let data = depth.data();
-        let z_at = |i: usize| f32::from(data[i]) * units;
         let ratio = self.config.flying_pixel_ratio;
         let ring_from_depth = cam.model.ring_from_depth.to_f32();
-        let mut points = Vec::new();
-        let mut normals = Vec::new();
         let mut raw = 0;
-        let point = |i: usize, z: f32| {
-            let r = cam.rays[i];
-            Vec3::new(r[0] * z, r[1] * z, z)
-        };
-        for y in 1..h.saturating_sub(1) {
-            for x in 1..w.saturating_sub(1) {
-                let i = y * w + x;
-                let z = z_at(i);
-                if z <= 0.0 {
+        for y in 1..h - 1 {
+            // The three rows around y, and their rays.
+            let up = &data[(y - 1) * w..y * w];
+            let mid = &data[y * w..(y + 1) * w];
+            let down = &data[(y + 1) * w..(y + 2) * w];
+            let rays_up = &cam.rays[(y - 1) * w..y * w];
+            let rays_mid = &cam.rays[y * w..(y + 1) * w];
+            let rays_down = &cam.rays[(y + 1) * w..(y + 2) * w];
+            let point = |rays: &[[f32; 2]], x: usize, z: f32| {
+                let r = rays[x];
+                Vec3::new(r[0] * z, r[1] * z, z)
+            };
+            for x in 1..w - 1 {
+                let zc = mid[x];
+                if zc == 0 {
                     continue;
                 }
                 raw += 1;
-                let (l, r, u, d) = (z_at(i - 1), z_at(i + 1), z_at(i - w), z_at(i + w));
+                let z = f32::from(zc) * units;
+                let m = |v: u16| f32::from(v) * units;
+                let (l, r, u, d) = (m(mid[x - 1]), m(mid[x + 1]), m(up[x]), m(down[x]));
                 // Flying pixels: a large depth step to any valid 4-neighbour.
                 let limit = ratio * z;
                 let mut valid4 = 0;
@@ -253,40 +254,38 @@ impl Processor {
                 for nz in [l, r, u, d] {
                     if nz > 0.0 {
                         valid4 += 1;
-                        if (nz - z).abs() > limit {
-                            flying = true;
-                        }
+                        flying |= (nz - z).abs() > limit;
                     }
                 }
                 if flying || valid4 < 3 {
                     continue;
                 }
                 // Isolated pixels: few valid diagonal neighbours as well.
-                let diag = [i - w - 1, i - w + 1, i + w - 1, i + w + 1]
-                    .into_iter()
-                    .filter(|&j| {
-                        let nz = z_at(j);
-                        nz > 0.0 && (nz - z).abs() <= 2.0 * limit
-                    })
-                    .count();
+                let mut diag = 0;
+                for nz in [up[x - 1], up[x + 1], down[x - 1], down[x + 1]] {
+                    let nz = m(nz);
+                    if nz > 0.0 && (nz - z).abs() <= 2.0 * limit {
+                        diag += 1;
+                    }
+                }
                 if valid4 + diag < 6 {
                     continue;
                 }
-                let p = point(i, z);
+                let p = point(rays_mid, x, z);
                 // Central differences where both sides are valid, else one-sided.
                 let dx = if l > 0.0 && r > 0.0 {
-                    point(i + 1, r) - point(i - 1, l)
+                    point(rays_mid, x + 1, r) - point(rays_mid, x - 1, l)
                 } else if r > 0.0 {
-                    point(i + 1, r) - p
+                    point(rays_mid, x + 1, r) - p
                 } else {
-                    p - point(i - 1, l)
+                    p - point(rays_mid, x - 1, l)
                 };
                 let dy = if u > 0.0 && d > 0.0 {
-                    point(i + w, d) - point(i - w, u)
+                    point(rays_down, x, d) - point(rays_up, x, u)
                 } else if d > 0.0 {
-                    point(i + w, d) - p
+                    point(rays_down, x, d) - p
                 } else {
-                    p - point(i - w, u)
+                    p - point(rays_up, x, u)
                 };
                 let mut n = dx.cross(dy);
                 let len = n.length();
@@ -302,11 +301,10 @@ impl Processor {
                 if !self.crop.contains(q) {
                     continue;
                 }
-                points.push(q);
-                normals.push(ring_from_depth.transform_vector(n));
+                cells.add(self.grid.key(q), q, ring_from_depth.transform_vector(n), 0);
             }
         }
-        Ok((points, normals, raw))
+        Ok(raw)
     }
 
     /// Colour each merged point from the camera that contributed its cell first.
@@ -334,8 +332,8 @@ impl Processor {
                     return [128, 128, 128];
                 };
                 // Scale if the colour frame is streamed at another resolution than calibrated.
-                let sx = f64::from(frame.color.width()) / f64::from(intr.width);
-                let sy = f64::from(frame.color.height()) / f64::from(intr.height);
+                let sx = f64::from(frame.color.width()) / f64::from(intr.width.max(1));
+                let sy = f64::from(frame.color.height()) / f64::from(intr.height.max(1));
                 let (u, v) = ((px.x + 0.5) * sx - 0.5, (px.y + 0.5) * sy - 0.5);
                 if u < -0.5 || v < -0.5 {
                     return [128, 128, 128];
@@ -349,31 +347,133 @@ impl Processor {
     }
 }
 
-/// A voxel index.
-type Cell = (i32, i32, i32);
+/// Cells per axis at most (so three indices pack into one `u64`): 2^21.
+const MAX_CELLS_PER_AXIS: u64 = 1 << 21;
 
-fn cell(p: Vec3, spacing: f32) -> Cell {
-    let c = (p / spacing).floor();
-    (c.x as i32, c.y as i32, c.z as i32)
+/// The thinning grid over the crop box: a point's cell as one `u64`, exact (no collisions).
+#[derive(Debug, Clone, Copy)]
+struct VoxelGrid {
+    origin: Vec3,
+    inv_spacing: f32,
+    last: [u64; 3],
+    nx: u64,
+    nxy: u64,
 }
 
-/// Average points and normals per voxel of side `spacing`.
-fn voxel_average(points: &[Vec3], normals: &[Vec3], spacing: f32) -> Vec<(Vec3, Vec3)> {
-    let mut grid: HashMap<Cell, (Vec3, Vec3, u32)> = HashMap::with_capacity(points.len() / 4 + 1);
-    for (p, n) in points.iter().zip(normals) {
-        let e = grid
-            .entry(cell(*p, spacing))
-            .or_insert((Vec3::ZERO, Vec3::ZERO, 0));
-        e.0 += *p;
-        e.1 += *n;
-        e.2 += 1;
+impl VoxelGrid {
+    /// A grid of cubes of side `spacing` from `crop.min`. The side is raised where needed so each
+    /// axis has at most [`MAX_CELLS_PER_AXIS`] cells (0.2 um over a 0.4 m box: never in practice).
+    fn new(crop: &Aabb, spacing: f32) -> Self {
+        let extent = crop.extent().max(Vec3::ZERO);
+        let spacing = spacing
+            .max(extent.max_element() / (MAX_CELLS_PER_AXIS - 1) as f32)
+            .max(1e-7);
+        let inv_spacing = 1.0 / spacing;
+        let dims = (extent * inv_spacing).floor();
+        let last = [
+            (dims.x as u64).min(MAX_CELLS_PER_AXIS - 1),
+            (dims.y as u64).min(MAX_CELLS_PER_AXIS - 1),
+            (dims.z as u64).min(MAX_CELLS_PER_AXIS - 1),
+        ];
+        let nx = last[0] + 1;
+        Self {
+            origin: crop.min,
+            inv_spacing,
+            last,
+            nx,
+            nxy: nx * (last[1] + 1),
+        }
     }
-    let mut out: Vec<(Cell, (Vec3, Vec3))> = grid
-        .into_iter()
-        .map(|(k, (p, n, c))| (k, (p / c as f32, n.normalize_or(Vec3::Z))))
-        .collect();
-    out.sort_unstable_by_key(|(k, _)| *k);
-    out.into_iter().map(|(_, v)| v).collect()
+
+    /// The cell of a point inside the crop box (points outside are clamped to its border cells).
+    #[inline]
+    fn key(&self, p: Vec3) -> u64 {
+        let c = ((p - self.origin) * self.inv_spacing).max(Vec3::ZERO);
+        let x = (c.x as u64).min(self.last[0]);
+        let y = (c.y as u64).min(self.last[1]);
+        let z = (c.z as u64).min(self.last[2]);
+        x + self.nx * y + self.nxy * z
+    }
+}
+
+/// A hasher for voxel keys: one folded 64x64->128 bit multiply. The keys are not attacker
+/// controlled (they come from our own grid), so `SipHash`'s flood resistance buys nothing and
+/// costs most of the thinning time.
+#[derive(Debug, Default, Clone, Copy)]
+struct CellHasher(u64);
+
+impl Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(self.0 ^ u64::from(b));
+        }
+    }
+
+    #[inline]
+    fn write_u64(&mut self, k: u64) {
+        let m = u128::from(k ^ 0x243f_6a88_85a3_08d3) * 0x9e37_79b9_7f4a_7c15_u128;
+        self.0 = (m as u64) ^ ((m >> 64) as u64);
+    }
+}
+
+/// One voxel cell's running sums.
+#[derive(Debug, Clone, Copy)]
+struct Acc {
+    key: u64,
+    p: Vec3,
+    n: Vec3,
+    count: u32,
+    /// The camera that first reached the cell (colours come from it).
+    source: u32,
+}
+
+/// Voxel cells in first-seen order (deterministic without sorting).
+#[derive(Debug)]
+struct Cells {
+    slot: HashMap<u64, u32, BuildHasherDefault<CellHasher>>,
+    acc: Vec<Acc>,
+}
+
+impl Cells {
+    fn with_capacity(n: usize) -> Self {
+        Self {
+            slot: HashMap::with_capacity_and_hasher(n, BuildHasherDefault::default()),
+            acc: Vec::with_capacity(n),
+        }
+    }
+
+    fn clear(&mut self) {
+        self.slot.clear();
+        self.acc.clear();
+    }
+
+    fn len(&self) -> usize {
+        self.acc.len()
+    }
+
+    #[inline]
+    fn add(&mut self, key: u64, p: Vec3, n: Vec3, source: u32) {
+        let next = self.acc.len() as u32;
+        let i = *self.slot.entry(key).or_insert(next) as usize;
+        if i == self.acc.len() {
+            self.acc.push(Acc {
+                key,
+                p,
+                n,
+                count: 1,
+                source,
+            });
+        } else {
+            let a = &mut self.acc[i];
+            a.p += p;
+            a.n += n;
+            a.count += 1;
+        }
+    }
 }
 
 /// Fraction of the 36 sectors round the ring's z axis that hold at least
