@@ -60,7 +60,20 @@ fn spool(spool: &mut Spool, id: EntryId, body: Vec<u8>) -> Arc<Vec<u8>> {
     Arc::new(body)
 }
 
+/// A field of `/proc/self/status` in MiB (Linux), e.g. `VmHWM` (peak RSS).
+fn status_mib(field: &str) -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix(field)?.strip_prefix(':').map(str::to_owned))
+        })
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
 fn bench(c: &mut Criterion) {
+    let before_sim = status_mib("VmHWM");
     let sim = SimSession::new(Preset::Healthy, Side::Right, 1, 1).expect("sim");
     let mut rig = Rig::open(
         Box::new(SimFactory::new(sim.world.clone())),
@@ -70,7 +83,9 @@ fn bench(c: &mut Criterion) {
     )
     .expect("rig");
     sim.pose(0, false).expect("pose");
+    let with_sim = status_mib("VmHWM");
     let fs = rig.capture(&CaptureConfig::default()).expect("frameset");
+    let with_frames = status_mib("VmHWM");
     let processor = Processor::new(sim.cameras.clone(), ProcessingConfig::default());
     let cams = sim.cameras.clone();
     let dir = tempfile::tempdir().expect("spool dir");
@@ -78,6 +93,15 @@ fn bench(c: &mut Criterion) {
 
     let first = processor.process(&fs.frames).expect("process");
     let bytes = encode(&cams, &fs, &first, EntryId { session: 1, seq: 1 });
+    let after_first = status_mib("VmHWM");
+    // Peak RSS in this process, single-threaded: what the simulator takes (world, then one
+    // rendered frameset) and what one processed acquisition adds on top.
+    eprintln!(
+        "peak RSS: {before_sim:.1} MiB at start, {with_sim:.1} with the simulated ring built, \
+         {with_frames:.1} after rendering one frameset, {after_first:.1} after processing \
+         and encoding it (daemon work on a frameset in hand: +{:.1} MiB)",
+        after_first - with_frames
+    );
     let raw: usize = fs
         .frames
         .iter()

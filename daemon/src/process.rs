@@ -21,7 +21,7 @@ use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 
 use glam::{DVec2, Vec3};
-use limbrig_calibration::Intrinsics;
+use limbrig_calibration::{DistortionModel, Intrinsics};
 use limbrig_geometry::{Aabb, PointCloud, RigidTransform};
 
 use crate::camera::Frame;
@@ -73,26 +73,81 @@ pub struct CameraModel {
     pub depth_from_color: RigidTransform,
 }
 
-/// Per-camera precomputation: the ray table of the depth intrinsics.
+/// Per-camera precomputation: the rays of the depth intrinsics.
 #[derive(Debug, Clone)]
 struct CameraPrep {
     model: CameraModel,
-    /// `(x/z, y/z)` per pixel, row-major.
+    rays: RayTable,
+}
+
+/// `(x/z, y/z)` of a depth pixel.
+trait Rays {
+    fn ray(&self, x: usize, y: usize) -> [f32; 2];
+}
+
+/// Without distortion a ray is `((u - ppx) / fx, (v - ppy) / fy)`: one table per axis
+/// (a few kilobytes instead of 7 MB per camera at 1280x720).
+#[derive(Debug, Clone)]
+struct SeparableRays {
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+}
+
+impl Rays for SeparableRays {
+    #[inline]
+    fn ray(&self, x: usize, y: usize) -> [f32; 2] {
+        [self.xs[x], self.ys[y]]
+    }
+}
+
+/// One ray per pixel, row-major: exact for any distortion model.
+#[derive(Debug, Clone)]
+struct FullRays {
+    width: usize,
     rays: Vec<[f32; 2]>,
+}
+
+impl Rays for FullRays {
+    #[inline]
+    fn ray(&self, x: usize, y: usize) -> [f32; 2] {
+        self.rays[y * self.width + x]
+    }
+}
+
+#[derive(Debug, Clone)]
+enum RayTable {
+    Separable(SeparableRays),
+    Full(FullRays),
 }
 
 impl CameraPrep {
     fn new(model: CameraModel) -> Self {
-        let (w, h) = (model.depth.width, model.depth.height);
-        let mut rays = Vec::with_capacity(w as usize * h as usize);
-        for v in 0..h {
-            for u in 0..w {
-                let p = model
-                    .depth
-                    .deproject(DVec2::new(f64::from(u), f64::from(v)), 1.0);
-                rays.push([p.x as f32, p.y as f32]);
+        let k = &model.depth;
+        let (w, h) = (k.width, k.height);
+        let undistorted =
+            matches!(k.model, DistortionModel::None) || k.coeffs.iter().all(|&c| c == 0.0);
+        let rays = if undistorted {
+            RayTable::Separable(SeparableRays {
+                xs: (0..w)
+                    .map(|u| ((f64::from(u) - k.ppx) / k.fx) as f32)
+                    .collect(),
+                ys: (0..h)
+                    .map(|v| ((f64::from(v) - k.ppy) / k.fy) as f32)
+                    .collect(),
+            })
+        } else {
+            let mut rays = Vec::with_capacity(w as usize * h as usize);
+            for v in 0..h {
+                for u in 0..w {
+                    let p = k.deproject(DVec2::new(f64::from(u), f64::from(v)), 1.0);
+                    rays.push([p.x as f32, p.y as f32]);
+                }
             }
-        }
+            RayTable::Full(FullRays {
+                width: w as usize,
+                rays,
+            })
+        };
         Self { model, rays }
     }
 }
@@ -221,21 +276,34 @@ impl Processor {
         if w < 3 || h < 3 {
             return Ok(0);
         }
+        Ok(match &cam.rays {
+            RayTable::Separable(r) => self.grid_cells(r, cam, frame, cells),
+            RayTable::Full(r) => self.grid_cells(r, cam, frame, cells),
+        })
+    }
+
+    /// The per-pixel pass of [`Processor::camera_cells`] over a checked depth image.
+    fn grid_cells<R: Rays>(
+        &self,
+        rays: &R,
+        cam: &CameraPrep,
+        frame: &Frame,
+        cells: &mut Cells,
+    ) -> usize {
+        let depth = &frame.depth;
+        let (w, h) = (depth.width() as usize, depth.height() as usize);
         let units = depth.depth_units();
         let data = depth.data();
         let ratio = self.config.flying_pixel_ratio;
         let ring_from_depth = cam.model.ring_from_depth.to_f32();
         let mut raw = 0;
         for y in 1..h - 1 {
-            // The three rows around y, and their rays.
+            // The three rows around y.
             let up = &data[(y - 1) * w..y * w];
             let mid = &data[y * w..(y + 1) * w];
             let down = &data[(y + 1) * w..(y + 2) * w];
-            let rays_up = &cam.rays[(y - 1) * w..y * w];
-            let rays_mid = &cam.rays[y * w..(y + 1) * w];
-            let rays_down = &cam.rays[(y + 1) * w..(y + 2) * w];
-            let point = |rays: &[[f32; 2]], x: usize, z: f32| {
-                let r = rays[x];
+            let point = |x: usize, y: usize, z: f32| {
+                let r = rays.ray(x, y);
                 Vec3::new(r[0] * z, r[1] * z, z)
             };
             for x in 1..w - 1 {
@@ -271,21 +339,21 @@ impl Processor {
                 if valid4 + diag < 6 {
                     continue;
                 }
-                let p = point(rays_mid, x, z);
+                let p = point(x, y, z);
                 // Central differences where both sides are valid, else one-sided.
                 let dx = if l > 0.0 && r > 0.0 {
-                    point(rays_mid, x + 1, r) - point(rays_mid, x - 1, l)
+                    point(x + 1, y, r) - point(x - 1, y, l)
                 } else if r > 0.0 {
-                    point(rays_mid, x + 1, r) - p
+                    point(x + 1, y, r) - p
                 } else {
-                    p - point(rays_mid, x - 1, l)
+                    p - point(x - 1, y, l)
                 };
                 let dy = if u > 0.0 && d > 0.0 {
-                    point(rays_down, x, d) - point(rays_up, x, u)
+                    point(x, y + 1, d) - point(x, y - 1, u)
                 } else if d > 0.0 {
-                    point(rays_down, x, d) - p
+                    point(x, y + 1, d) - p
                 } else {
-                    p - point(rays_up, x, u)
+                    p - point(x, y - 1, u)
                 };
                 let mut n = dx.cross(dy);
                 let len = n.length();
@@ -304,7 +372,7 @@ impl Processor {
                 cells.add(self.grid.key(q), q, ring_from_depth.transform_vector(n), 0);
             }
         }
-        Ok(raw)
+        raw
     }
 
     /// Colour each merged point from the camera that contributed its cell first.
@@ -436,6 +504,9 @@ struct Acc {
 struct Cells {
     slot: HashMap<u64, u32, BuildHasherDefault<CellHasher>>,
     acc: Vec<Acc>,
+    /// The cell added last and its slot: neighbouring pixels mostly share a cell (a 1 mm cell
+    /// spans about three D415 pixels at the ring's working distance), so this skips the map.
+    last: Option<(u64, usize)>,
 }
 
 impl Cells {
@@ -443,12 +514,14 @@ impl Cells {
         Self {
             slot: HashMap::with_capacity_and_hasher(n, BuildHasherDefault::default()),
             acc: Vec::with_capacity(n),
+            last: None,
         }
     }
 
     fn clear(&mut self) {
         self.slot.clear();
         self.acc.clear();
+        self.last = None;
     }
 
     fn len(&self) -> usize {
@@ -457,8 +530,15 @@ impl Cells {
 
     #[inline]
     fn add(&mut self, key: u64, p: Vec3, n: Vec3, source: u32) {
-        let next = self.acc.len() as u32;
-        let i = *self.slot.entry(key).or_insert(next) as usize;
+        let i = match self.last {
+            Some((k, i)) if k == key => i,
+            _ => {
+                let next = self.acc.len() as u32;
+                let i = *self.slot.entry(key).or_insert(next) as usize;
+                self.last = Some((key, i));
+                i
+            }
+        };
         if i == self.acc.len() {
             self.acc.push(Acc {
                 key,
@@ -626,6 +706,91 @@ mod tests {
             .process(&[plane_frame(&model("Z", RigidTransform::IDENTITY), 0.3)])
             .expect_err("unknown");
         assert!(err.to_string().contains('Z'));
+    }
+
+    #[test]
+    fn voxel_keys_are_exact_cells_of_the_crop_box() {
+        let crop = Aabb {
+            min: Vec3::new(-0.2, -0.2, -0.25),
+            max: Vec3::new(0.2, 0.2, 0.25),
+        };
+        let g = VoxelGrid::new(&crop, 0.001);
+        // Same cell, same key; a step of one cell along any axis, another key.
+        let p = Vec3::new(0.0123, -0.0456, 0.1781);
+        assert_eq!(g.key(p), g.key(p + Vec3::splat(0.0004)));
+        let mut keys = vec![g.key(p)];
+        for d in [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z] {
+            keys.push(g.key(p + d * 0.001));
+        }
+        keys.sort_unstable();
+        keys.dedup();
+        assert_eq!(keys.len(), 7);
+        // The corners are the first and the last cell of the box.
+        assert_eq!(g.key(crop.min), 0);
+        let n = g.last.map(|l| l + 1);
+        assert!(
+            (400..=401).contains(&n[0]) && (500..=501).contains(&n[2]),
+            "{n:?}"
+        );
+        assert_eq!(g.key(crop.max), n[0] * n[1] * n[2] - 1);
+        // A spacing too fine for 21 bits per axis is raised, never wrapped into collisions.
+        let fine = VoxelGrid::new(&crop, 1e-9);
+        assert!(fine.key(crop.max) < (1u64 << 63));
+        assert_ne!(fine.key(crop.min), fine.key(crop.max));
+    }
+
+    #[test]
+    fn ray_tables_match_the_intrinsics() {
+        // Pinhole: the separable tables; with distortion: one ray per pixel.
+        let pinhole = CameraPrep::new(model("A", RigidTransform::IDENTITY));
+        let mut m = model("B", RigidTransform::IDENTITY);
+        m.depth.model = DistortionModel::InverseBrownConrady;
+        m.depth.coeffs = [0.08, -0.03, 0.001, -0.002, 0.0];
+        let distorted = CameraPrep::new(m.clone());
+        for (prep, k) in [(&pinhole, &pinhole.model.depth), (&distorted, &m.depth)] {
+            for (u, v) in [(0, 0), (17, 93), (159, 119), (80, 60)] {
+                let want = k.deproject(DVec2::new(f64::from(u), f64::from(v)), 1.0);
+                let got = match &prep.rays {
+                    RayTable::Separable(r) => r.ray(u as usize, v as usize),
+                    RayTable::Full(r) => r.ray(u as usize, v as usize),
+                };
+                assert!((f64::from(got[0]) - want.x).abs() < 1e-6, "{u},{v}");
+                assert!((f64::from(got[1]) - want.y).abs() < 1e-6, "{u},{v}");
+            }
+        }
+        assert!(matches!(pinhole.rays, RayTable::Separable(_)));
+        assert!(matches!(distorted.rays, RayTable::Full(_)));
+        // A plane seen through the distorted camera is still the plane.
+        let p = Processor::new(vec![m.clone()], config());
+        let out = p.process(&[plane_frame(&m, 0.3)]).expect("process");
+        assert!(out.cloud.len() > 1000);
+        for (q, n) in out
+            .cloud
+            .positions()
+            .iter()
+            .zip(out.cloud.normals().expect("normals"))
+        {
+            assert!((q.z - 0.3).abs() < 1e-4, "z = {}", q.z);
+            assert!(n.z < -0.99, "normal {n} faces the camera");
+        }
+    }
+
+    #[test]
+    fn processing_is_deterministic() {
+        let a = model("A", RigidTransform::IDENTITY);
+        let mut b = model(
+            "B",
+            RigidTransform::from_translation(DVec3::new(0.01, 0.0, 0.0)),
+        );
+        b.depth_from_color = RigidTransform::IDENTITY;
+        let p = Processor::new(vec![a.clone(), b.clone()], config());
+        let frames = [plane_frame(&a, 0.3), plane_frame(&b, 0.28)];
+        let one = p.process(&frames).expect("one");
+        let two = p.process(&frames).expect("two");
+        assert_eq!(one.cloud.positions(), two.cloud.positions());
+        assert_eq!(one.cloud.normals(), two.cloud.normals());
+        assert_eq!(one.cloud.colors(), two.cloud.colors());
+        assert_eq!(one.points_per_camera, two.points_per_camera);
     }
 
     #[test]
