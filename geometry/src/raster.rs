@@ -176,57 +176,164 @@ where
                         w: 1.0 / vc.z,
                     },
                 ];
-                draw_triangle(
-                    fb,
-                    s,
-                    [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]],
-                    id,
-                    cull,
-                    &mut stats,
-                );
+                draw_triangle(fb, s, UNIT_BARY, id, cull, &mut stats);
             }
-            _ => {
-                // Clip against the near plane in camera space, then fan-triangulate.
-                let corners = [va, vb, vc];
-                if corners.iter().all(|v| v.z < near) {
-                    stats.culled += 1;
-                    continue;
-                }
-                let bc = [Vec2::ZERO, Vec2::X, Vec2::Y];
-                let mut poly: Vec<(Vec3, Vec2)> = Vec::with_capacity(4);
-                for i in 0..3 {
-                    let (p, q) = (corners[i], corners[(i + 1) % 3]);
-                    let (bp, bq) = (bc[i], bc[(i + 1) % 3]);
-                    if p.z >= near {
-                        poly.push((p, bp));
-                    }
-                    if (p.z >= near) != (q.z >= near) {
-                        let s = (near - p.z) / (q.z - p.z);
-                        poly.push((p.lerp(q, s), bp.lerp(bq, s)));
-                    }
-                }
-                let projected: Option<Vec<Screen>> = poly
-                    .iter()
-                    .map(|(v, _)| {
-                        project(*v).map(|p| Screen {
-                            p,
-                            w: 1.0 / v.z.max(near),
-                        })
-                    })
-                    .collect();
-                let Some(projected) = projected else {
-                    stats.culled += 1;
-                    continue;
-                };
-                for k in 1..poly.len().saturating_sub(1) {
-                    let s = [projected[0], projected[k], projected[k + 1]];
-                    let b = [poly[0].1, poly[k].1, poly[k + 1].1].map(|v| [v.x, v.y]);
-                    draw_triangle(fb, s, b, id, cull, &mut stats);
-                }
-            }
+            _ => draw_clipped(fb, [va, vb, vc], id, near, cull, &project, &mut stats),
         }
     }
     stats
+}
+
+/// Camera-frame positions and projections of a vertex array, computed on first use within a
+/// view and reused by every later triangle of that view (see [`draw_triangles_cached`]).
+///
+/// Drawing only the triangles that survive a coarse cull then transforms and projects only the
+/// vertices those triangles use, instead of the whole vertex array.
+#[derive(Debug, Clone, Default)]
+pub struct VertexCache {
+    generation: u32,
+    stamp: Vec<u32>,
+    camera: Vec<Vec3>,
+    screen: Vec<Vec2>,
+    valid: Vec<bool>,
+}
+
+impl VertexCache {
+    /// Start a new view of a vertex array with `n` vertices: every cached value is forgotten.
+    pub fn begin(&mut self, n: usize) {
+        if self.stamp.len() != n || self.generation == u32::MAX {
+            self.stamp.clear();
+            self.stamp.resize(n, 0);
+            self.camera.resize(n, Vec3::ZERO);
+            self.screen.resize(n, Vec2::ZERO);
+            self.valid.resize(n, false);
+            self.generation = 0;
+        }
+        self.generation += 1;
+    }
+}
+
+/// Draw `triangles` (indices into `positions`, any frame) into `fb`, transforming vertices with
+/// `to_camera` and projecting them with `project` on first use, through `cache` (call
+/// [`VertexCache::begin`] once per view, with `positions.len()`, before the first draw).
+///
+/// Same conventions and results as [`draw_mesh`] on the transformed vertices: triangle `t` is
+/// recorded as id `first_id + t`, triangles crossing `near` are clipped, out-of-range indices are
+/// counted as culled.
+#[allow(clippy::too_many_arguments)]
+pub fn draw_triangles_cached<T, P>(
+    fb: &mut Framebuffer,
+    positions: &[Vec3],
+    to_camera: T,
+    project: P,
+    triangles: &[[u32; 3]],
+    first_id: u32,
+    near: f32,
+    cull: Cull,
+    cache: &mut VertexCache,
+) -> DrawStats
+where
+    T: Fn(Vec3) -> Vec3,
+    P: Fn(Vec3) -> Option<Vec2>,
+{
+    let mut stats = DrawStats::default();
+    if cache.stamp.len() != positions.len() {
+        cache.begin(positions.len());
+    }
+    let generation = cache.generation;
+    for (t, tri) in triangles.iter().enumerate() {
+        let id = first_id.wrapping_add(t as u32);
+        let [a, b, c] = tri.map(|i| i as usize);
+        if a >= positions.len() || b >= positions.len() || c >= positions.len() {
+            stats.culled += 1;
+            continue;
+        }
+        for v in [a, b, c] {
+            if cache.stamp[v] != generation {
+                cache.stamp[v] = generation;
+                let cam = to_camera(positions[v]);
+                cache.camera[v] = cam;
+                let s = if cam.z >= near { project(cam) } else { None };
+                cache.valid[v] = s.is_some();
+                cache.screen[v] = s.unwrap_or(Vec2::ZERO);
+            }
+        }
+        let (va, vb, vc) = (cache.camera[a], cache.camera[b], cache.camera[c]);
+        if cache.valid[a] && cache.valid[b] && cache.valid[c] {
+            let s = [
+                Screen {
+                    p: cache.screen[a],
+                    w: 1.0 / va.z,
+                },
+                Screen {
+                    p: cache.screen[b],
+                    w: 1.0 / vb.z,
+                },
+                Screen {
+                    p: cache.screen[c],
+                    w: 1.0 / vc.z,
+                },
+            ];
+            draw_triangle(fb, s, UNIT_BARY, id, cull, &mut stats);
+        } else {
+            draw_clipped(fb, [va, vb, vc], id, near, cull, &project, &mut stats);
+        }
+    }
+    stats
+}
+
+/// Barycentrics of the corners of an unclipped triangle.
+const UNIT_BARY: [[f32; 2]; 3] = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]];
+
+/// Clip a camera-frame triangle against the near plane, project and fan-triangulate the rest
+/// (also drops a triangle that has a corner the lens model cannot project).
+fn draw_clipped<P: Fn(Vec3) -> Option<Vec2>>(
+    fb: &mut Framebuffer,
+    corners: [Vec3; 3],
+    id: u32,
+    near: f32,
+    cull: Cull,
+    project: &P,
+    stats: &mut DrawStats,
+) {
+    if corners.iter().all(|v| v.z < near) {
+        stats.culled += 1;
+        return;
+    }
+    let bc = [Vec2::ZERO, Vec2::X, Vec2::Y];
+    // At most four corners after clipping one triangle by one plane.
+    let mut poly = [(Vec3::ZERO, Vec2::ZERO); 4];
+    let mut n = 0;
+    for i in 0..3 {
+        let (p, q) = (corners[i], corners[(i + 1) % 3]);
+        let (bp, bq) = (bc[i], bc[(i + 1) % 3]);
+        if p.z >= near {
+            poly[n] = (p, bp);
+            n += 1;
+        }
+        if (p.z >= near) != (q.z >= near) {
+            let s = (near - p.z) / (q.z - p.z);
+            poly[n] = (p.lerp(q, s), bp.lerp(bq, s));
+            n += 1;
+        }
+    }
+    let mut projected = [Screen::default(); 4];
+    for k in 0..n {
+        let (v, _) = poly[k];
+        let Some(p) = project(v) else {
+            stats.culled += 1;
+            return;
+        };
+        projected[k] = Screen {
+            p,
+            w: 1.0 / v.z.max(near),
+        };
+    }
+    for k in 1..n.saturating_sub(1) {
+        let s = [projected[0], projected[k], projected[k + 1]];
+        let b = [poly[0].1, poly[k].1, poly[k + 1].1].map(|v| [v.x, v.y]);
+        draw_triangle(fb, s, b, id, cull, stats);
+    }
 }
 
 /// Rasterise one projected triangle. `bc` are the barycentric coordinates (of the original

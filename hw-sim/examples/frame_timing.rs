@@ -37,7 +37,8 @@ fn main() {
     let prepared = scene.prepare().expect("scene fits");
     let plan = session::plan(&session::SessionConfig::default(), &params);
     let mounts = limbrig_sim::camera::default_mounts();
-    let info = CameraInfo::d415(0, DepthMode::Hd, 0.001);
+    let units = limbrig_sim::ring::DEFAULT_DEPTH_UNITS;
+    let info = CameraInfo::d415(0, DepthMode::Hd, units);
     let mut scratch = RenderScratch::default();
     let radiance = render::vertex_radiance(&prepared, &Lighting::default());
     for round in 0..3 {
@@ -50,7 +51,7 @@ fn main() {
                 &info.depth_intrinsics,
                 &wfd,
                 &DepthErrorModel::default(),
-                0.001,
+                units,
                 Noise::new(1, 2),
                 &mut scratch,
             );

@@ -23,8 +23,8 @@ pub use patient::{
     Preset, Side,
 };
 pub use ring::{
-    CameraFrame, CameraHandle, DeviceError, RingConfig, SimRing, StreamConfig, UsbDeviceInfo,
-    UsbLink,
+    CameraFrame, CameraHandle, DeviceError, RingConfig, SimRing, StreamConfig, SyncRole,
+    UsbDeviceInfo, UsbLink,
 };
 pub use scene::{Albedo, ObjectKind, Scene, SceneObject};
 pub use session::{AcquisitionTruth, SessionConfig};

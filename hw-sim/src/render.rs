@@ -17,7 +17,7 @@
 
 use glam::{DVec2, Vec2, Vec3};
 use limbrig_calibration::{DistortionModel, Intrinsics};
-use limbrig_geometry::raster::{Cull, Framebuffer, NO_TRIANGLE, draw_mesh};
+use limbrig_geometry::raster::{Cull, Framebuffer, NO_TRIANGLE, VertexCache, draw_triangles_cached};
 use limbrig_geometry::{DepthImage, RgbImage, RigidTransform};
 
 use crate::camera::DepthErrorModel;
@@ -91,11 +91,13 @@ fn mix64(mut z: u64) -> u64 {
 /// Reusable buffers for rendering (avoids reallocating per frame).
 #[derive(Debug, Default)]
 pub struct RenderScratch {
-    camera_vertices: Vec<Vec3>,
-    projected: Vec<Option<Vec2>>,
+    cache: VertexCache,
     depth_fb: Option<Framebuffer>,
     color_fb: Option<Framebuffer>,
-    linear: Vec<Vec3>,
+    depth_z: Vec<f32>,
+    depth_out: Vec<f32>,
+    rows: [Vec<Vec3>; 3],
+    shaded: Vec<Vec3>,
 }
 
 /// What a depth render produced besides the image.
@@ -125,7 +127,15 @@ pub fn render_ideal_depth(
     scratch: &mut RenderScratch,
 ) -> Result<(Vec<f32>, Vec<u32>), RenderError> {
     k.validate()?;
-    raster_view(scene, k, world_from_depth, false, scratch, |_| true);
+    raster_view(
+        scene,
+        k,
+        world_from_depth,
+        false,
+        f32::INFINITY,
+        scratch,
+        |_| true,
+    );
     let Some(fb) = scratch.depth_fb.as_ref() else {
         return Ok((Vec::new(), Vec::new()));
     };
@@ -137,22 +147,24 @@ pub fn render_ideal_depth(
     Ok((z, fb.triangle_ids().to_vec()))
 }
 
+/// Rasterise the scene from `world_from_cam` into the depth (`bary = false`) or colour buffer.
+///
+/// Whole clusters are skipped when their bounding sphere is outside the (slightly widened) view
+/// frustum, behind the near plane, entirely beyond `far` (nothing there can be measured, and it
+/// hides only what is even farther), or when every face in them faces away from the camera (the
+/// rasteriser would cull each of them); the vertices of the rest are transformed and projected
+/// once, on first use.
 fn raster_view<F: Fn(ObjectKind) -> bool>(
     scene: &PreparedScene,
     k: &Intrinsics,
     world_from_cam: &RigidTransform,
     bary: bool,
+    far: f32,
     scratch: &mut RenderScratch,
     include: F,
 ) {
     let cam_from_world = world_from_cam.inverse().to_f32();
-    scratch.camera_vertices.clear();
-    scratch.camera_vertices.extend(
-        scene
-            .positions
-            .iter()
-            .map(|&p| cam_from_world.transform_point(p)),
-    );
+    let camera_centre = world_from_cam.translation().as_vec3();
     let slot = if bary {
         &mut scratch.color_fb
     } else {
@@ -188,19 +200,77 @@ fn raster_view<F: Fn(ObjectKind) -> bool>(
         let yd = y * f + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y);
         Some(Vec2::new(fx * xd + cx, fy * yd + cy))
     };
-    for (oi, &(a, b)) in scene.object_ranges.iter().enumerate() {
-        if !include(scene.kinds[oi]) {
+    // Frustum side planes through the optical centre (inward unit normals), widened by a few
+    // pixels, and by a tenth of the image where lens distortion moves the edges.
+    let (w, h) = (k.width as f32, k.height as f32);
+    let (mx, my) = if distort {
+        (0.1 * w, 0.1 * h)
+    } else {
+        (2.0, 2.0)
+    };
+    let (x_lo, x_hi) = ((-0.5 - mx - cx) / fx, (w - 0.5 + mx - cx) / fx);
+    let (y_lo, y_hi) = ((-0.5 - my - cy) / fy, (h - 0.5 + my - cy) / fy);
+    let planes = [
+        Vec3::new(1.0, 0.0, -x_lo).normalize(),
+        Vec3::new(-1.0, 0.0, x_hi).normalize(),
+        Vec3::new(0.0, 1.0, -y_lo).normalize(),
+        Vec3::new(0.0, -1.0, y_hi).normalize(),
+    ];
+    let cache = &mut scratch.cache;
+    cache.begin(scene.positions.len());
+    let to_camera = |p: Vec3| cam_from_world.transform_point(p);
+    if scene.clusters.is_empty() {
+        // A scene assembled by hand, without clusters: draw every object whole.
+        for (oi, &(a, b)) in scene.object_ranges.iter().enumerate() {
+            if include(scene.kinds[oi]) {
+                draw_triangles_cached(
+                    fb,
+                    &scene.positions,
+                    to_camera,
+                    project,
+                    &scene.triangles[a as usize..b as usize],
+                    a,
+                    NEAR,
+                    Cull::Back,
+                    cache,
+                );
+            }
+        }
+        return;
+    }
+    for cl in &scene.clusters {
+        if !include(scene.kinds[cl.object as usize]) {
             continue;
         }
-        draw_mesh(
+        let c = to_camera(cl.centre);
+        let r = cl.radius;
+        if c.z + r < NEAR || c.z - r > far || planes.iter().any(|n| n.dot(c) < -r) {
+            continue;
+        }
+        if cl.cos_half > 0.0 {
+            // Back-facing throughout: n . (p - camera) > 0 for every face normal n in the cone
+            // and point p in the sphere, i.e. |d| cos(beta + alpha) > r.
+            let d = cl.centre - camera_centre;
+            let dd = d.length();
+            if dd > r {
+                let cb = cl.axis.dot(d) / dd;
+                let sb = (1.0 - cb * cb).max(0.0).sqrt();
+                let cos_sum = cb * cl.cos_half - sb * cl.sin_half;
+                if cos_sum > 0.0 && dd * cos_sum > r + 1e-5 {
+                    continue;
+                }
+            }
+        }
+        draw_triangles_cached(
             fb,
-            &scratch.camera_vertices,
-            &scene.triangles[a as usize..b as usize],
-            a,
+            &scene.positions,
+            to_camera,
+            project,
+            &scene.triangles[cl.first as usize..cl.end as usize],
+            cl.first,
             NEAR,
             Cull::Back,
-            project,
-            &mut scratch.projected,
+            cache,
         );
     }
 }
@@ -223,8 +293,17 @@ pub fn render_depth(
     k.validate()?;
     model.validate()?;
     let mut image = DepthImage::zeros(k.width, k.height, depth_units)?;
-    raster_view(scene, k, world_from_depth, false, scratch, |_| true);
-    let Some(fb) = scratch.depth_fb.as_ref() else {
+    // Nothing beyond the far end of the disparity window can be measured (a little margin for
+    // the disparity noise is not needed: noise is added to in-range pixels only).
+    let far = model.max_z(k.fx) as f32 * 1.001;
+    raster_view(scene, k, world_from_depth, false, far, scratch, |_| true);
+    let RenderScratch {
+        depth_fb,
+        depth_z,
+        depth_out,
+        ..
+    } = scratch;
+    let Some(fb) = depth_fb.as_ref() else {
         return Ok((image, DepthStats::default()));
     };
     let (w, h) = (k.width as usize, k.height as usize);
@@ -234,10 +313,14 @@ pub fn render_depth(
     let d_max = (model.disparity_shift + model.disparity_range) as f32;
     let cos_max = (model.grazing_max_deg.to_radians().cos()) as f32;
     let cos_start = (model.grazing_start_deg.to_radians().cos()) as f32;
-    let verts = &scratch.camera_vertices;
+    // Face normals are taken in the world frame; view rays are turned into it.
+    let world_rot = world_from_depth.rotation_matrix().as_mat3();
+    let positions = &scene.positions;
     let mut stats = DepthStats::default();
     // Metres per pixel, 0 = invalid.
-    let mut z = vec![0.0_f32; w * h];
+    let z = depth_z;
+    z.clear();
+    z.resize(w * h, 0.0);
     let inv = fb.inv_depth();
     let ids = fb.triangle_ids();
     let (cx, cy) = (k.ppx as f32, k.ppy as f32);
@@ -257,10 +340,15 @@ pub fn render_depth(
             if t == NO_TRIANGLE {
                 continue;
             }
-            let [a, b, c] = scene.triangles[t as usize].map(|j| verts[j as usize]);
-            let n = (b - a).cross(c - a).normalize_or_zero();
-            let ray = Vec3::new((x as f32 - cx) / fx, (y as f32 - cy) / fx, 1.0).normalize();
-            let cos = n.dot(ray).abs();
+            let [a, b, c] = scene.triangles[t as usize].map(|j| positions[j as usize]);
+            let n = (b - a).cross(c - a);
+            let ray = world_rot * Vec3::new((x as f32 - cx) / fx, (y as f32 - cy) / fx, 1.0);
+            let nr = n.length_squared() * ray.length_squared();
+            let cos = if nr > 0.0 {
+                n.dot(ray).abs() / nr.sqrt()
+            } else {
+                0.0
+            };
             if cos < cos_max {
                 stats.grazing += 1;
                 continue;
@@ -299,7 +387,9 @@ pub fn render_depth(
     }
     // Flying pixels: at a depth edge the matcher mixes the two sides.
     let step = model.edge_step_m as f32;
-    let mut out = z.clone();
+    let out = depth_out;
+    out.clear();
+    out.extend_from_slice(z);
     for y in 1..h - 1 {
         for x in 1..w - 1 {
             let i = y * w + x;
@@ -470,10 +560,23 @@ pub fn render_color(
     k.validate()?;
     let camera_centre = world_from_color.translation().as_vec3();
     let (w, h) = (k.width as usize, k.height as usize);
-    // Rasterise (fills scratch.color_fb), then shade.
-    raster_view(scene, k, world_from_color, true, scratch, |_| true);
+    // Rasterise (fills scratch.color_fb), then shade row by row into a three-row window of the
+    // horizontally blurred image, and finish each row (vertical blur, noise, sRGB) as soon as
+    // the row below it is shaded.
+    raster_view(
+        scene,
+        k,
+        world_from_color,
+        true,
+        f32::INFINITY,
+        scratch,
+        |_| true,
+    );
     let RenderScratch {
-        color_fb, linear, ..
+        color_fb,
+        rows,
+        shaded,
+        ..
     } = scratch;
     let Some(fb) = color_fb.as_ref() else {
         return Ok(RgbImage::black(k.width, k.height));
@@ -482,58 +585,77 @@ pub fn render_color(
     let Some(bary) = fb.barycentrics() else {
         return Ok(RgbImage::black(k.width, k.height));
     };
-    if radiance.len() != scene.positions.len() {
+    if radiance.len() != scene.positions.len() || w == 0 || h == 0 {
         return Ok(RgbImage::black(k.width, k.height));
     }
-    linear.clear();
-    linear.resize(w * h, Vec3::ZERO);
-    for (i, (&t, &[b1, b2])) in ids.iter().zip(bary).enumerate() {
-        if t == NO_TRIANGLE {
-            continue;
-        }
-        let [a, b, c] = scene.triangles[t as usize].map(|j| j as usize);
-        let b0 = 1.0 - b1 - b2;
-        let mut col = radiance[a] * b0 + radiance[b] * b1 + radiance[c] * b2;
-        let spec_k = scene.specular[scene.triangle_object[t as usize] as usize];
-        if spec_k > 0.0 {
-            let n = scene.normals[a] * b0 + scene.normals[b] * b1 + scene.normals[c] * b2;
-            let p = scene.positions[a] * b0 + scene.positions[b] * b1 + scene.positions[c] * b2;
-            let v = (camera_centre - p).normalize_or_zero();
-            let hv = (v + lighting.key_dir).normalize_or_zero();
-            let cos = n.dot(hv) / n.length().max(1e-6);
-            if cos > 0.5 {
-                let s2 = cos * cos;
-                let s8 = s2 * s2 * s2 * s2;
-                col += lighting.key * (spec_k * s8 * s8 * s8);
-            }
-        }
-        linear[i] = col;
-    }
+    let key_dir = lighting.key_dir;
+    let key = lighting.key;
+    let shade_row = |y: usize, out: &mut Vec<Vec3>| {
+        out.clear();
+        out.extend(
+            ids[y * w..(y + 1) * w]
+                .iter()
+                .zip(&bary[y * w..(y + 1) * w])
+                .map(|(&t, &[b1, b2])| {
+                    if t == NO_TRIANGLE {
+                        return Vec3::ZERO;
+                    }
+                    let [a, b, c] = scene.triangles[t as usize].map(|j| j as usize);
+                    let b0 = 1.0 - b1 - b2;
+                    let mut col = radiance[a] * b0 + radiance[b] * b1 + radiance[c] * b2;
+                    let spec_k = scene.specular[scene.triangle_object[t as usize] as usize];
+                    if spec_k > 0.0 {
+                        let n =
+                            scene.normals[a] * b0 + scene.normals[b] * b1 + scene.normals[c] * b2;
+                        let p = scene.positions[a] * b0
+                            + scene.positions[b] * b1
+                            + scene.positions[c] * b2;
+                        let v = (camera_centre - p).normalize_or_zero();
+                        // cos of the normal to the half vector, one square root for both norms.
+                        let hv = v + key_dir;
+                        let nh = n.dot(hv);
+                        if nh > 0.0 {
+                            let cos2 = nh * nh / (n.length_squared() * hv.length_squared()).max(1e-12);
+                            if cos2 > 0.25 {
+                                let s4 = cos2 * cos2;
+                                let s8 = s4 * s4;
+                                col += key * (spec_k * s8 * s8 * s8);
+                            }
+                        }
+                    }
+                    col
+                }),
+        );
+    };
+    let hblur = |src: &[Vec3], dst: &mut Vec<Vec3>| {
+        dst.clear();
+        dst.extend((0..w).map(|x| {
+            let l = src[x.saturating_sub(1)];
+            let r = src[(x + 1).min(w - 1)];
+            (l + r + src[x] * 2.0) * 0.25
+        }));
+    };
     // 3x3 binomial blur (lens and demosaicing softness) in linear light, then sensor noise and
-    // sRGB encoding, in one pass over three rows.
+    // sRGB encoding.
     let lut = linear_to_srgb_lut();
     let noise_amp: Vec<f32> = (0..4096)
         .map(|i| 0.004 + 0.02 * (i as f32 / 4095.0).sqrt())
         .collect();
     let mut img = RgbImage::black(k.width, k.height);
     let data = img.data_mut();
-    let mut rows = [
-        vec![Vec3::ZERO; w],
-        vec![Vec3::ZERO; w],
-        vec![Vec3::ZERO; w],
-    ];
-    let hblur = |src: &[Vec3], dst: &mut [Vec3]| {
-        for x in 0..w {
-            let l = src[x.saturating_sub(1)];
-            let r = src[(x + 1).min(w - 1)];
-            dst[x] = (l + r + src[x] * 2.0) * 0.25;
-        }
-    };
-    hblur(&linear[0..w], &mut rows[0]);
-    hblur(&linear[0..w], &mut rows[1]);
+    shade_row(0, shaded);
+    hblur(shaded, &mut rows[1]);
+    let [r0, r1, _] = &mut *rows;
+    r0.clone_from(r1);
     for y in 0..h {
         let next = (y + 1).min(h - 1);
-        hblur(&linear[next * w..(next + 1) * w], &mut rows[2]);
+        if next != y {
+            shade_row(next, shaded);
+            hblur(shaded, &mut rows[2]);
+        } else {
+            let [_, r1, r2] = &mut *rows;
+            r2.clone_from(r1);
+        }
         let row = y * w;
         for (x, ((&above, &here), &below)) in rows[0].iter().zip(&rows[1]).zip(&rows[2]).enumerate()
         {

@@ -14,6 +14,9 @@ use crate::camera::{
 use crate::render::{self, DepthStats, Lighting, Noise, RenderError, RenderScratch};
 use crate::scene::{PreparedScene, Scene, SceneError};
 
+/// Default depth units of the simulated ring, metres per count (see [`RingConfig::depth_units`]).
+pub const DEFAULT_DEPTH_UNITS: f32 = 0.0001;
+
 /// Intel's USB vendor id.
 pub const INTEL_VID: u16 = 0x8086;
 /// The D415's product id.
@@ -118,6 +121,14 @@ pub enum RingError {
 }
 
 /// Per-camera clock behaviour.
+///
+/// Free-running D415s (no sync cable) each start their sensor at an arbitrary moment, so their
+/// exposures keep a fixed random phase to each other (drifting slowly with the crystals' rate
+/// errors, tens of ppm); the best frameset software matching can find then spreads over
+/// `period - largest phase gap` (for three cameras ~0.39 of a period on average, up to 2/3).
+/// With the inter-camera sync cable (one master, slaves in inter-cam sync mode) every slave
+/// exposure starts on the master's pulse after a small fixed trigger delay, so the exposures
+/// agree to tens of microseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TimingModel {
@@ -131,6 +142,35 @@ pub struct TimingModel {
     pub drop_probability: f64,
     /// Colour exposure lag behind the depth exposure, microseconds.
     pub color_lag_us: f64,
+    /// Spread of the sensors' frame-rate errors (crystal tolerance), parts per million: each
+    /// camera's period is `(1 + e) / fps` with `e` uniform in `[-spread, spread]`.
+    #[serde(default = "default_rate_error_ppm")]
+    pub rate_error_ppm: f64,
+    /// Largest delay of a slave's exposure behind the master's sync pulse, microseconds (each
+    /// slave gets a fixed delay in `[0.2, 1] *` this).
+    #[serde(default = "default_sync_delay_us")]
+    pub sync_delay_us: f64,
+}
+
+fn default_rate_error_ppm() -> f64 {
+    20.0
+}
+
+fn default_sync_delay_us() -> f64 {
+    60.0
+}
+
+/// A camera's role on the inter-camera sync cable (the D4xx `inter_cam_sync_mode` option).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum SyncRole {
+    /// Free-running on its own clock (mode 0).
+    #[default]
+    FreeRun,
+    /// Drives the sync line (mode 1); its own exposures are free-running.
+    Master,
+    /// Starts each exposure on the master's pulse (mode 2). Without a streaming master the
+    /// simulated slave free-runs.
+    Slave,
 }
 
 impl Default for TimingModel {
@@ -141,6 +181,8 @@ impl Default for TimingModel {
             jitter_us: 120.0,
             drop_probability: 0.0,
             color_lag_us: 900.0,
+            rate_error_ppm: default_rate_error_ppm(),
+            sync_delay_us: default_sync_delay_us(),
         }
     }
 }
@@ -153,7 +195,12 @@ pub struct RingConfig {
     pub mounts: Vec<CameraMount>,
     /// Depth mode.
     pub mode: DepthMode,
-    /// Depth units, metres per count.
+    /// Depth units, metres per count. Default 0.0001 m (0.1 mm), not the D415's factory
+    /// 0.001 m: at the ring's 0.2-0.35 m the depth noise RMS is 0.07-0.2 mm, so 1 mm steps
+    /// (quantisation RMS 0.29 mm) would dominate the error and hide the surface's shape; the
+    /// ring sets the depth sensor's `depth_units` option to 0.0001 as Intel advises for close
+    /// range, which still covers 6.5 m in 16 bits. 0.001 stays selectable to test the factory
+    /// setting.
     pub depth_units: f32,
     /// Depth error model.
     pub depth_model: DepthErrorModel,
@@ -168,7 +215,7 @@ impl Default for RingConfig {
         Self {
             mounts: default_mounts().to_vec(),
             mode: DepthMode::Hd,
-            depth_units: 0.001,
+            depth_units: DEFAULT_DEPTH_UNITS,
             depth_model: DepthErrorModel::default(),
             timing: TimingModel::default(),
             seed: 1,
@@ -239,6 +286,11 @@ struct SimCamera {
     pending_timeouts: u32,
     clock_offset_us: i64,
     phase_us: f64,
+    /// Frame-rate error of this sensor (fraction, e.g. 2e-5).
+    rate_error: f64,
+    /// Fixed exposure delay behind the master's pulse when a slave, microseconds.
+    sync_delay_us: f64,
+    sync_role: SyncRole,
     frame_counter: u64,
     generation: u64,
 }
@@ -311,6 +363,12 @@ impl SimRing {
                     * 2.0
                     * config.timing.clock_offset_spread_us) as i64,
                 phase_us: f64::from(noise.uniform(i as u64 * 2 + 1)) * 1e6 / config.timing.fps,
+                rate_error: (f64::from(noise.uniform(0x100 + i as u64)) * 2.0 - 1.0)
+                    * config.timing.rate_error_ppm
+                    * 1e-6,
+                sync_delay_us: (0.2 + 0.8 * f64::from(noise.uniform(0x200 + i as u64)))
+                    * config.timing.sync_delay_us,
+                sync_role: SyncRole::FreeRun,
                 frame_counter: 0,
                 generation: 0,
             })
@@ -462,6 +520,17 @@ impl SimRing {
         Ok(self.check_handle(h)?.info.depth_from_color)
     }
 
+    /// Set a camera's role on the inter-camera sync cable (takes effect from the next frame,
+    /// as the D4xx option does while streaming).
+    ///
+    /// # Errors
+    /// [`DeviceError::Disconnected`].
+    pub fn set_sync_role(&mut self, h: &CameraHandle, role: SyncRole) -> Result<(), DeviceError> {
+        self.check_handle(h)?;
+        self.cameras[h.camera].sync_role = role;
+        Ok(())
+    }
+
     /// Start streaming.
     ///
     /// # Errors
@@ -605,16 +674,31 @@ impl SimRing {
         );
         self.frames_rendered += 1;
         let cam = &self.cameras[i];
-        // Free-running sensor: the first exposure at or after the trigger, maybe dropped.
-        let since = trigger_us as f64 - cam.phase_us;
-        let mut n = (since / period).ceil();
+        // Exposure schedule: a free-running sensor follows its own phase and (slightly wrong)
+        // rate; a slave follows the streaming master's pulses after its fixed trigger delay.
+        let master = self
+            .cameras
+            .iter()
+            .find(|c| c.sync_role == SyncRole::Master && c.attached && c.streaming.is_some());
+        let (phase, cam_period, pulse_jitter) = match (cam.sync_role, master) {
+            (SyncRole::Slave, Some(m)) => (
+                m.phase_us + cam.sync_delay_us,
+                period * (1.0 + m.rate_error),
+                // Exposure start jitter behind the pulse, a few microseconds.
+                f64::from(frame_noise.normal(30)) * 3.0,
+            ),
+            _ => (cam.phase_us, period * (1.0 + cam.rate_error), 0.0),
+        };
+        // The first exposure at or after the trigger, maybe dropped.
+        let since = trigger_us as f64 - phase;
+        let mut n = (since / cam_period).ceil();
         let mut dropped = 0;
         while f64::from(frame_noise.uniform(10 + dropped)) < timing.drop_probability && dropped < 5
         {
             n += 1.0;
             dropped += 1;
         }
-        let host_time = cam.phase_us + n * period;
+        let host_time = phase + n * cam_period + pulse_jitter;
         let jitter = f64::from(frame_noise.normal(20)) * timing.jitter_us;
         let device_time = (host_time + jitter) as i64 + cam.clock_offset_us;
         // Ring pose at the exposure: the operator keeps moving.

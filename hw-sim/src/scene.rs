@@ -191,6 +191,7 @@ impl Scene {
                 p.triangle_object[t as usize] = oi as u16;
             }
         }
+        p.clusters = clusters(&p);
         Ok(p)
     }
 }
@@ -214,6 +215,87 @@ pub struct PreparedScene {
     pub kinds: Vec<ObjectKind>,
     /// Specular strength per object.
     pub specular: Vec<f32>,
+    /// Runs of consecutive triangles with bounds, for culling whole runs per view.
+    pub clusters: Vec<Cluster>,
+}
+
+/// A run of consecutive triangles of one object, bounded by a sphere and a cone of face normals,
+/// so that a renderer can skip it whole when it is out of view or faces away.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cluster {
+    /// Object index.
+    pub object: u16,
+    /// First triangle.
+    pub first: u32,
+    /// One past the last triangle.
+    pub end: u32,
+    /// Bounding sphere centre, world frame.
+    pub centre: Vec3,
+    /// Bounding sphere radius, metres.
+    pub radius: f32,
+    /// Mean face normal (unit; zero when the normals do not fit a cone under 90 degrees).
+    pub axis: Vec3,
+    /// Cosine of the largest angle between `axis` and a face normal (<= 0: no cone).
+    pub cos_half: f32,
+    /// Sine of that angle.
+    pub sin_half: f32,
+}
+
+/// Triangles per cluster: small enough to cull tightly on a finely tessellated arm, large enough
+/// that the per-view cluster tests cost nothing.
+const CLUSTER_TRIANGLES: u32 = 128;
+
+fn clusters(p: &PreparedScene) -> Vec<Cluster> {
+    let mut out = Vec::new();
+    for (oi, &(a, b)) in p.object_ranges.iter().enumerate() {
+        let mut first = a;
+        while first < b {
+            let end = (first + CLUSTER_TRIANGLES).min(b);
+            let tris = &p.triangles[first as usize..end as usize];
+            let (mut lo, mut hi) = (Vec3::splat(f32::MAX), Vec3::splat(f32::MIN));
+            let mut sum = Vec3::ZERO;
+            for t in tris {
+                let [x, y, z] = t.map(|i| p.positions[i as usize]);
+                lo = lo.min(x).min(y).min(z);
+                hi = hi.max(x).max(y).max(z);
+                sum += (y - x).cross(z - x).normalize_or_zero();
+            }
+            let centre = (lo + hi) * 0.5;
+            let mut radius = 0.0_f32;
+            for t in tris {
+                for &i in t {
+                    radius = radius.max(p.positions[i as usize].distance(centre));
+                }
+            }
+            let axis = sum.normalize_or_zero();
+            let mut cos_half = if axis == Vec3::ZERO { -1.0 } else { 1.0_f32 };
+            for t in tris {
+                let [x, y, z] = t.map(|i| p.positions[i as usize]);
+                let n = (y - x).cross(z - x).normalize_or_zero();
+                if n != Vec3::ZERO {
+                    cos_half = cos_half.min(axis.dot(n));
+                }
+            }
+            let (axis, cos_half) = if cos_half > 0.0 {
+                (axis, cos_half)
+            } else {
+                (Vec3::ZERO, -1.0)
+            };
+            out.push(Cluster {
+                object: oi as u16,
+                first,
+                end,
+                centre,
+                // A hair more, for rounding in the view transform.
+                radius: radius * (1.0 + 1e-5) + 1e-6,
+                axis,
+                cos_half,
+                sin_half: (1.0 - cos_half * cos_half).max(0.0).sqrt(),
+            });
+            first = end;
+        }
+    }
+    out
 }
 
 impl PreparedScene {

@@ -176,3 +176,77 @@ fn bad_configuration_is_rejected_with_names() {
     };
     assert!(SimRing::new(c, &Scene::empty()).is_err());
 }
+
+/// Spread of the three cameras' exposure times (host truth) when each takes the frame nearest
+/// to the first camera's, microseconds: what software matching by timestamp can reach.
+fn nearest_frame_spread(r: &mut SimRing, trigger_us: i64) -> f64 {
+    let period = 1e6 / 30.0;
+    let fs: Vec<_> = r
+        .frameset(trigger_us)
+        .into_iter()
+        .map(|f| f.expect("attached").truth_host_time_us as f64)
+        .collect();
+    // Fold each exposure to the one nearest the first camera's (frames come every period).
+    let t0 = fs[0];
+    let folded: Vec<f64> = fs
+        .iter()
+        .map(|&t| t - ((t - t0) / period).round() * period)
+        .collect();
+    let lo = folded.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = folded.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    hi - lo
+}
+
+#[test]
+fn free_run_phases_differ_and_hardware_sync_aligns_exposures() {
+    let period = 1e6 / 30.0;
+    // Free run: every camera keeps its own random phase, so across seeds the nearest-frame
+    // spread is spread over (0, period), averaging well above a millisecond.
+    let mut spreads = Vec::new();
+    for seed in 1..=12 {
+        let mut r = ring(RingConfig {
+            seed,
+            ..RingConfig::default()
+        });
+        let s = nearest_frame_spread(&mut r, 5_000_000);
+        assert!(s <= period + 1.0, "{s}");
+        spreads.push(s);
+    }
+    let mean = spreads.iter().sum::<f64>() / spreads.len() as f64;
+    assert!(mean > 3_000.0 && mean < 0.7 * period, "{spreads:?}");
+    // The phase is fixed per sensor: a second later the spread is nearly the same (rate errors
+    // of tens of ppm drift it by tens of microseconds per second).
+    let mut r = ring(RingConfig {
+        seed: 3,
+        ..RingConfig::default()
+    });
+    let a = nearest_frame_spread(&mut r, 5_000_000);
+    let b = nearest_frame_spread(&mut r, 6_000_000);
+    assert!((a - b).abs() < 200.0, "{a} vs {b}");
+    // Hardware sync: camera 0 master, the others slaves: exposures within ~0.1 ms.
+    for seed in 1..=6 {
+        let mut r = ring(RingConfig {
+            seed,
+            ..RingConfig::default()
+        });
+        let serials: Vec<String> = r.enumerate().into_iter().map(|u| u.serial).collect();
+        for (i, s) in serials.iter().enumerate() {
+            let h = r.open(s).expect("attached");
+            let role = if i == 0 {
+                limbrig_sim::SyncRole::Master
+            } else {
+                limbrig_sim::SyncRole::Slave
+            };
+            r.set_sync_role(&h, role).expect("open handle");
+        }
+        let s = nearest_frame_spread(&mut r, 5_000_000);
+        assert!(s < 1_000.0, "seed {seed}: {s} us");
+        let fs: Vec<_> = r
+            .frameset(7_000_000)
+            .into_iter()
+            .map(|f| f.expect("attached").truth_host_time_us)
+            .collect();
+        let spread = fs.iter().max().copied().unwrap_or(0) - fs.iter().min().copied().unwrap_or(0);
+        assert!(spread < 1_000, "seed {seed}: {fs:?}");
+    }
+}

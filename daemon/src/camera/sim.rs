@@ -16,7 +16,7 @@ use limbrig_calibration::Intrinsics;
 use limbrig_geometry::{RgbImage, RigidTransform};
 use limbrig_sim::{CameraHandle, DeviceError, SimRing, UsbLink};
 
-use super::{Camera, CameraError, DeviceFactory, DeviceInfo, Frame, StreamConfig};
+use super::{Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, StreamConfig};
 use crate::usb::{LinkSpeed, UsbBus, UsbCamera, UsbError};
 
 const BACKEND: &str = "sim";
@@ -210,6 +210,7 @@ impl Camera for SimCamera {
                 },
             )
             .map_err(map_err)?;
+        self.set_hardware_sync(config.hardware_sync)?;
         self.streaming = true;
         Ok(())
     }
@@ -250,6 +251,22 @@ impl Camera for SimCamera {
             color_frame_number: f.frame_number,
             exposure_us: Some(8_000),
         })
+    }
+
+    fn supports_hardware_sync(&self) -> bool {
+        true
+    }
+
+    fn set_hardware_sync(&mut self, role: HardwareSync) -> Result<(), CameraError> {
+        let role = match role {
+            HardwareSync::Off => limbrig_sim::SyncRole::FreeRun,
+            HardwareSync::Master => limbrig_sim::SyncRole::Master,
+            HardwareSync::Slave => limbrig_sim::SyncRole::Slave,
+        };
+        self.world
+            .lock()
+            .set_sync_role(&self.handle, role)
+            .map_err(map_err)
     }
 
     fn hardware_reset(&mut self) -> Result<(), CameraError> {
