@@ -389,14 +389,39 @@ fn draw_triangle(
     let width = fb.width as usize;
     // A tiny tolerance keeps samples exactly on shared edges covered by both neighbours.
     let eps = -1e-6;
+    // Wide triangles: per row, only the span where all three edge functions can be inside is
+    // visited (bounds solved per edge, widened by a pixel; the per-pixel test stays exact).
+    let wide = x1 - x0 >= 12;
     for y in y0..=y1 {
         let fy = y as f32;
         let row = y as usize * width;
-        for x in x0..=x1 {
+        let (c0, c1, c2) = (e0.1 * fy + e0.2, e1.1 * fy + e1.2, e2.1 * fy + e2.2);
+        let (xs, xe) = if wide {
+            let (mut lo, mut hi) = (x0 as f32, x1 as f32);
+            let mut empty = false;
+            for (a, c) in [(e0.0, c0), (e1.0, c1), (e2.0, c2)] {
+                if a > 0.0 {
+                    lo = lo.max((eps - c) / a);
+                } else if a < 0.0 {
+                    hi = hi.min((eps - c) / a);
+                } else if c < eps {
+                    empty = true;
+                }
+            }
+            if empty || lo > hi + 2.0 {
+                continue;
+            }
+            let xs = (lo.floor() - 1.0).max(x0 as f32) as u32;
+            let xe = (hi.ceil() + 1.0).min(x1 as f32) as u32;
+            (xs, xe)
+        } else {
+            (x0, x1)
+        };
+        for x in xs..=xe {
             let fx = x as f32;
-            let l0 = e0.0 * fx + e0.1 * fy + e0.2;
-            let l1 = e1.0 * fx + e1.1 * fy + e1.2;
-            let l2 = e2.0 * fx + e2.1 * fy + e2.2;
+            let l0 = e0.0 * fx + c0;
+            let l1 = e1.0 * fx + c1;
+            let l2 = e2.0 * fx + c2;
             if l0 < eps || l1 < eps || l2 < eps {
                 continue;
             }

@@ -1,4 +1,6 @@
-//! Time the phases of one frameset (single thread): `cargo run -p limbrig-sim --release --example frame_timing`.
+//! Time the phases of one frameset (single thread), CPU time per phase and the median over
+//! `ROUNDS` (default 10) rounds:
+//! `taskset -c 0 cargo run -p limbrig-sim --release --example frame_timing`.
 use std::time::Instant;
 
 use limbrig_geometry::RigidTransform;
@@ -41,7 +43,12 @@ fn main() {
     let info = CameraInfo::d415(0, DepthMode::Hd, units);
     let mut scratch = RenderScratch::default();
     let radiance = render::vertex_radiance(&prepared, &Lighting::default());
-    for round in 0..3 {
+    let rounds: usize = std::env::var("ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10);
+    let mut totals = Vec::new();
+    for round in 0..rounds {
         let (mut td, mut tc) = (0.0, 0.0);
         for m in &mounts {
             let wfd = plan[0].world_from_ring * m.ring_from_depth();
@@ -73,6 +80,13 @@ fn main() {
             td * 1e3,
             tc * 1e3,
             (td + tc) * 1e3
+        );
+        totals.push((td + tc) * 1e3);
+    }
+    totals.sort_by(f64::total_cmp);
+    if let (Some(min), Some(med)) = (totals.first(), totals.get(totals.len() / 2)) {
+        println!(
+            "frameset CPU time over {rounds} rounds: median {med:.1} ms, min {min:.1} ms (goal 150 ms)"
         );
     }
 }

@@ -1404,9 +1404,8 @@ mod tests {
             p.max_surface_error_m * 1e3,
             p.measurements
         );
-        assert!(p.defect_edges <= 24, "{} defect edges", p.defect_edges);
-        // The geometry crate's topology: one piece; a handful of defect edges at most (surface
-        // nets' ambiguous cells where two sheets pass through one cell, between close fingers).
+        assert_eq!(p.defect_edges, 0, "{} defect edges", p.defect_edges);
+        // The geometry crate's topology: one closed, edge- and vertex-manifold piece of genus 0.
         let topo = limbrig_geometry::topology::MeshTopology::new(&p.mesh);
         let (boundary, non_manifold) =
             (topo.boundary_edges().len(), topo.non_manifold_edges().len());
@@ -1417,7 +1416,10 @@ mod tests {
             topo.components().count,
             topo.euler_characteristic()
         );
-        assert!(boundary + non_manifold <= 24);
+        assert_eq!(boundary + non_manifold, 0);
+        assert_eq!(topo.non_manifold_vertices().len(), 0);
+        assert_eq!(topo.components().count, 1);
+        assert_eq!(topo.euler_characteristic(), 2);
         assert_eq!(topo.components().count, 1);
         assert!(p.max_surface_error_m < 0.05e-3);
         assert!(p.mesh.triangle_count() > 400_000);
@@ -1455,6 +1457,7 @@ mod tests {
                 );
                 assert!((160.0..=215.0).contains(&m.hand_length_mm), "{m:?}");
                 assert!((65.0..=105.0).contains(&m.hand_breadth_mm), "{m:?}");
+                assert_eq!(p.defect_edges, 0, "{preset:?} {size:?}: mesh not closed");
             }
         }
     }

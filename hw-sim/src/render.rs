@@ -17,7 +17,9 @@
 
 use glam::{DVec2, Vec2, Vec3};
 use limbrig_calibration::{DistortionModel, Intrinsics};
-use limbrig_geometry::raster::{Cull, Framebuffer, NO_TRIANGLE, VertexCache, draw_triangles_cached};
+use limbrig_geometry::raster::{
+    Cull, Framebuffer, NO_TRIANGLE, VertexCache, draw_triangles_cached,
+};
 use limbrig_geometry::{DepthImage, RgbImage, RigidTransform};
 
 use crate::camera::DepthErrorModel;
@@ -238,7 +240,16 @@ fn raster_view<F: Fn(ObjectKind) -> bool>(
         }
         return;
     }
-    for cl in &scene.clusters {
+    // Foreground first, so that the room behind the patient mostly fails the depth test.
+    let foreground = scene
+        .clusters
+        .iter()
+        .filter(|cl| scene.kinds[cl.object as usize] != ObjectKind::Background);
+    let background = scene
+        .clusters
+        .iter()
+        .filter(|cl| scene.kinds[cl.object as usize] == ObjectKind::Background);
+    for cl in foreground.chain(background) {
         if !include(scene.kinds[cl.object as usize]) {
             continue;
         }
@@ -495,18 +506,35 @@ impl Default for Lighting {
     }
 }
 
-fn linear_to_srgb_lut() -> Vec<u8> {
-    (0..4096)
-        .map(|i| {
-            let c = i as f32 / 4095.0;
-            let s = if c <= 0.003_130_8 {
-                c * 12.92
-            } else {
-                1.055 * c.powf(1.0 / 2.4) - 0.055
-            };
-            (s * 255.0 + 0.5).clamp(0.0, 255.0) as u8
-        })
-        .collect()
+fn linear_to_srgb_lut() -> [u8; 4096] {
+    std::array::from_fn(|i| {
+        let c = i as f32 / 4095.0;
+        let s = if c <= 0.003_130_8 {
+            c * 12.92
+        } else {
+            1.055 * c.powf(1.0 / 2.4) - 0.055
+        };
+        (s * 255.0 + 0.5).clamp(0.0, 255.0) as u8
+    })
+}
+
+/// Sensor noise and sRGB encoding in one table: entry `(idx << 4) | u` is the sRGB byte of the
+/// linear value `idx / 4095` after adding shot-like noise (amplitude growing with brightness,
+/// `0.004 + 0.02 sqrt(v)`, read noise included) at uniform level `u` of 16 in `[-0.5, 0.5)`.
+fn sensor_noise_table() -> &'static [u8; 65536] {
+    static TABLE: std::sync::OnceLock<Box<[u8; 65536]>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let lut = linear_to_srgb_lut();
+        let mut t = Box::new([0_u8; 65536]);
+        for (i, e) in t.iter_mut().enumerate() {
+            let v = (i >> 4) as f32 / 4095.0;
+            let u = ((i & 15) as f32 + 0.5) / 16.0 - 0.5;
+            let amp = 0.004 + 0.02 * v.sqrt();
+            let nv = (v + u * amp).clamp(0.0, 1.0);
+            *e = lut[(nv * 4095.0) as usize & 4095];
+        }
+        t
+    })
 }
 
 /// Per-vertex diffuse radiance (albedo times the view-independent lighting), linear light.
@@ -615,7 +643,8 @@ pub fn render_color(
                         let hv = v + key_dir;
                         let nh = n.dot(hv);
                         if nh > 0.0 {
-                            let cos2 = nh * nh / (n.length_squared() * hv.length_squared()).max(1e-12);
+                            let cos2 =
+                                nh * nh / (n.length_squared() * hv.length_squared()).max(1e-12);
                             if cos2 > 0.25 {
                                 let s4 = cos2 * cos2;
                                 let s8 = s4 * s4;
@@ -637,10 +666,7 @@ pub fn render_color(
     };
     // 3x3 binomial blur (lens and demosaicing softness) in linear light, then sensor noise and
     // sRGB encoding.
-    let lut = linear_to_srgb_lut();
-    let noise_amp: Vec<f32> = (0..4096)
-        .map(|i| 0.004 + 0.02 * (i as f32 / 4095.0).sqrt())
-        .collect();
+    let table = sensor_noise_table();
     let mut img = RgbImage::black(k.width, k.height);
     let data = img.data_mut();
     shade_row(0, shaded);
@@ -657,18 +683,18 @@ pub fn render_color(
             r2.clone_from(r1);
         }
         let row = y * w;
-        for (x, ((&above, &here), &below)) in rows[0].iter().zip(&rows[1]).zip(&rows[2]).enumerate()
+        let out = &mut data[row * 3..(row + w) * 3];
+        for (x, (px, ((&above, &here), &below))) in out
+            .chunks_exact_mut(3)
+            .zip(rows[0].iter().zip(&rows[1]).zip(&rows[2]))
+            .enumerate()
         {
             let c = (above + below + here * 2.0) * 0.25;
-            let i = row + x;
-            let b = noise.bits(i as u64);
-            for (ch, v) in [c.x, c.y, c.z].into_iter().enumerate() {
-                // Shot-like noise grows with brightness (amplitude from a table indexed by the
-                // linear value, avoiding a square root per channel), plus a read-noise floor.
-                let u = ((b >> (ch * 16)) & 0xffff) as f32 / 65536.0 - 0.5;
-                let idx = (v.clamp(0.0, 1.0) * 4095.0) as usize;
-                let nv = (v + u * noise_amp[idx]).clamp(0.0, 1.0);
-                data[i * 3 + ch] = lut[(nv * 4095.0) as usize];
+            let b = noise.bits((row + x) as u64);
+            for (ch, (v, o)) in [c.x, c.y, c.z].into_iter().zip(px).enumerate() {
+                let idx = (v.clamp(0.0, 1.0) * 4095.0) as usize & 4095;
+                let u = ((b >> (ch * 4)) & 15) as usize;
+                *o = table[(idx << 4) | u];
             }
         }
         rows.rotate_left(1);

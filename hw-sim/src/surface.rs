@@ -1,14 +1,16 @@
-//! Polygonising an implicit [`Field`] into a closed triangle mesh: surface nets over a sparse
-//! narrow band of 8x8x8-cell blocks, vertices projected onto the zero set.
+//! Polygonising an implicit [`Field`] into a closed triangle mesh: marching cubes over a sparse
+//! narrow band of 8x8x8-cell blocks, with face ambiguities resolved by the bilinear saddle
+//! (the same decision on both sides of a face, so the mesh is closed and edge-manifold), each
+//! cell's contour loops triangulated directly, vertices on the grid edges refined onto the zero
+//! set.
 //!
 //! Only blocks the surface can pass through are sampled (the field is Lipschitz-bounded, so a
 //! block whose centre value exceeds `L * half-diagonal` holds no sign change), and inside a block
 //! only the groups that can change a bit of the field there are evaluated
 //! ([`Field::active_groups`]), so corner samples shared by two blocks are bitwise equal and the
-//! mesh closes across block seams. Each grid edge with a sign change yields one quad joining the
-//! vertices of its four cells, so the result is closed whenever the surface lies inside the grid.
+//! mesh closes across block seams. The result is closed whenever the surface lies inside the grid.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
@@ -129,12 +131,13 @@ pub fn polygonise(field: &Field, cell: f32) -> Result<Polygonised, SurfaceError>
     let blocks: Vec<BlockSamples> = active
         .into_par_iter()
         .map(|(key, groups)| {
-            let o = origin(key);
             let mut values = Vec::with_capacity((SAMPLES * SAMPLES * SAMPLES) as usize);
             for z in 0..SAMPLES {
                 for y in 0..SAMPLES {
                     for x in 0..SAMPLES {
-                        let p = o + Vec3::new(x as f32, y as f32, z as f32) * cell;
+                        // From the global lattice index, so that a sample shared by two blocks
+                        // is taken at the same point, bit for bit.
+                        let p = lattice_point(key * BLOCK + IVec3::new(x, y, z), cell, grid_offset);
                         values.push(field.eval_subset(p, &groups));
                     }
                 }
@@ -147,32 +150,61 @@ pub fn polygonise(field: &Field, cell: f32) -> Result<Polygonised, SurfaceError>
         })
         .collect();
 
-    // Vertices: one per cell with a sign change, at the mean edge crossing, then projected.
-    let per_block: Vec<Vec<(IVec3, Vec3, Vec3)>> = blocks
+    // Vertices: one per sign-changing grid edge, on the edge, refined onto the zero set. Each
+    // block makes the vertices of the edges that start inside it (the block holding the other
+    // cells of a boundary edge is active too: the surface passes through it).
+    // Where the field's Lipschitz bound is loose the neighbour may have been skipped; then the
+    // block makes those edges' vertices itself.
+    let active_keys: HashSet<IVec3> = blocks.iter().map(|b| b.key).collect();
+    let per_block: Vec<Vec<(u64, Vec3, Vec3)>> = blocks
         .par_iter()
-        .map(|b| block_vertices(field, b, cell, block_size, grid_offset))
+        .map(|b| block_edge_vertices(field, b, cell, grid_offset, &active_keys))
         .collect();
-    let mut cell_index: HashMap<IVec3, u32> = HashMap::new();
+    let mut edge_index: HashMap<u64, u32> = HashMap::new();
     let mut vertices = Vec::new();
     let mut normals = Vec::new();
     for list in per_block {
-        for (c, p, n) in list {
-            cell_index.insert(c, vertices.len() as u32);
-            vertices.push(p);
-            normals.push(n);
+        for (k, p, n) in list {
+            if let std::collections::hash_map::Entry::Vacant(e) = edge_index.entry(k) {
+                e.insert(vertices.len() as u32);
+                vertices.push(p);
+                normals.push(n);
+            }
         }
     }
 
-    // Quads: one per sign-changing grid edge owned by a block.
-    let quads: Vec<(Vec<[u32; 3]>, usize)> = blocks
+    // Faces: per cell, the loops of the marching-cubes contour on the cell's faces, each
+    // triangulated; loops that use a face twice get a centre vertex (kept per block).
+    let faces: Vec<BlockFaces> = blocks
         .par_iter()
-        .map(|b| block_quads(b, &cell_index, &vertices))
+        .map(|b| {
+            block_faces(
+                field,
+                b,
+                cell,
+                block_size,
+                grid_offset,
+                &edge_index,
+                &vertices,
+            )
+        })
         .collect();
     let mut triangles = Vec::new();
     let mut missing_quads = 0;
-    for (t, m) in quads {
-        triangles.extend(t);
-        missing_quads += m;
+    for f in faces {
+        let base = vertices.len() as u32;
+        vertices.extend(f.centres.iter().map(|c| c.0));
+        normals.extend(f.centres.iter().map(|c| c.1));
+        triangles.extend(f.triangles.into_iter().map(|t| {
+            t.map(|i| {
+                if i & CENTRE_FLAG != 0 {
+                    base + (i & !CENTRE_FLAG)
+                } else {
+                    i
+                }
+            })
+        }));
+        missing_quads += f.missing;
     }
     Ok(Polygonised {
         vertices,
@@ -182,6 +214,7 @@ pub fn polygonise(field: &Field, cell: f32) -> Result<Polygonised, SurfaceError>
     })
 }
 
+/// Corner offsets of a cell: corner `i` is `(i & 1, (i >> 1) & 1, (i >> 2) & 1)`.
 const CORNERS: [IVec3; 8] = [
     IVec3::new(0, 0, 0),
     IVec3::new(1, 0, 0),
@@ -192,30 +225,157 @@ const CORNERS: [IVec3; 8] = [
     IVec3::new(0, 1, 1),
     IVec3::new(1, 1, 1),
 ];
-const EDGES: [(usize, usize); 12] = [
-    (0, 1),
-    (2, 3),
-    (4, 5),
-    (6, 7),
-    (0, 2),
-    (1, 3),
-    (4, 6),
-    (5, 7),
-    (0, 4),
-    (1, 5),
-    (2, 6),
-    (3, 7),
+
+/// The six faces of a cell: corners counter-clockwise seen from outside the cell.
+const FACES: [[usize; 4]; 6] = [
+    [0, 2, 3, 1], // z = 0, outward -z
+    [4, 5, 7, 6], // z = 1, outward +z
+    [0, 1, 5, 4], // y = 0, outward -y
+    [2, 6, 7, 3], // y = 1, outward +y
+    [0, 4, 6, 2], // x = 0, outward -x
+    [1, 3, 7, 5], // x = 1, outward +x
 ];
 
-fn block_vertices(
+/// Flag on a triangle corner index that refers to a block's centre vertex.
+const CENTRE_FLAG: u32 = 1 << 31;
+
+/// Bits per lattice coordinate in an edge key, and the offset making coordinates non-negative.
+const KEY_BITS: u32 = 20;
+const KEY_OFFSET: i32 = 1 << (KEY_BITS - 1);
+
+/// Key of the grid edge from lattice point `g` along axis `axis` (0, 1, 2).
+#[inline]
+fn edge_key(g: IVec3, axis: usize) -> u64 {
+    let c = |v: i32| (v + KEY_OFFSET) as u64 & ((1 << KEY_BITS) - 1);
+    c(g.x) | (c(g.y) << KEY_BITS) | (c(g.z) << (2 * KEY_BITS)) | ((axis as u64) << (3 * KEY_BITS))
+}
+
+/// The cell edge between corners `a` and `b` as (lattice start offset, axis).
+#[inline]
+fn cell_edge(a: usize, b: usize) -> (IVec3, usize) {
+    let (lo, hi) = (a.min(b), a.max(b));
+    let axis = match hi ^ lo {
+        1 => 0,
+        2 => 1,
+        _ => 2,
+    };
+    (CORNERS[lo], axis)
+}
+
+const AXES: [IVec3; 3] = [IVec3::X, IVec3::Y, IVec3::Z];
+
+/// Position of global lattice point `g`.
+#[inline]
+fn lattice_point(g: IVec3, cell: f32, grid_offset: Vec3) -> Vec3 {
+    g.as_vec3() * cell + grid_offset
+}
+
+fn block_edge_vertices(
+    field: &Field,
+    b: &BlockSamples,
+    cell: f32,
+    grid_offset: Vec3,
+    active_keys: &HashSet<IVec3>,
+) -> Vec<(u64, Vec3, Vec3)> {
+    let mut out = Vec::new();
+    for z in 0..=BLOCK {
+        for y in 0..=BLOCK {
+            for x in 0..=BLOCK {
+                let l = IVec3::new(x, y, z);
+                let v0 = b.values[sample_index(l)];
+                // Edges starting on the block's upper faces belong to the next block, unless
+                // that block was not sampled.
+                let on_upper = l.cmpeq(IVec3::splat(BLOCK));
+                let owner_missing = on_upper.any()
+                    && !active_keys
+                        .contains(&(b.key + IVec3::select(on_upper, IVec3::ONE, IVec3::ZERO)));
+                if on_upper.any() && !owner_missing {
+                    continue;
+                }
+                for (axis, &e) in AXES.iter().enumerate() {
+                    if l[axis] == BLOCK {
+                        continue;
+                    }
+                    let v1 = b.values[sample_index(l + e)];
+                    if (v0 < 0.0) == (v1 < 0.0) {
+                        continue;
+                    }
+                    let g = b.key * BLOCK + l;
+                    let p0 = lattice_point(g, cell, grid_offset);
+                    let p1 = lattice_point(g + e, cell, grid_offset);
+                    let p = edge_root(field, &b.groups, p0, v0, p1, v1);
+                    let normal = field
+                        .gradient(p, &b.groups, cell * 0.25)
+                        .normalize_or(Vec3::Z);
+                    out.push((edge_key(b.key * BLOCK + l, axis), p, normal));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The zero of the field on the segment `p0`-`p1` (values of opposite sign), by the Illinois
+/// variant of regula falsi: the vertex stays on its grid edge, so the contour's topology is the
+/// sampled one, and lands on the surface to well under a micrometre.
+fn edge_root(field: &Field, groups: &[ActiveGroup], p0: Vec3, v0: f32, p1: Vec3, v1: f32) -> Vec3 {
+    let (mut a, mut fa, mut b, mut fb) = (0.0_f32, v0, 1.0_f32, v1);
+    let mut side = 0;
+    let mut t = fa / (fa - fb);
+    for _ in 0..3 {
+        let ft = field.eval_subset(p0.lerp(p1, t), groups);
+        if ft == 0.0 {
+            break;
+        }
+        if (ft < 0.0) == (fa < 0.0) {
+            a = t;
+            fa = ft;
+            if side == -1 {
+                fb *= 0.5;
+            }
+            side = -1;
+        } else {
+            b = t;
+            fb = ft;
+            if side == 1 {
+                fa *= 0.5;
+            }
+            side = 1;
+        }
+        let d = fa - fb;
+        t = if d != 0.0 {
+            a + (b - a) * (fa / d)
+        } else {
+            0.5 * (a + b)
+        };
+        t = t.clamp(a, b);
+    }
+    p0.lerp(p1, t)
+}
+
+struct BlockFaces {
+    triangles: Vec<[u32; 3]>,
+    /// Centre vertices of loops that use a face twice: position, normal.
+    centres: Vec<(Vec3, Vec3)>,
+    /// Crossings whose vertex was not found (0 for a closed mesh).
+    missing: usize,
+}
+
+fn block_faces(
     field: &Field,
     b: &BlockSamples,
     cell: f32,
     block_size: f32,
     grid_offset: Vec3,
-) -> Vec<(IVec3, Vec3, Vec3)> {
+    edge_index: &HashMap<u64, u32>,
+    vertices: &[Vec3],
+) -> BlockFaces {
     let o = b.key.as_vec3() * block_size + grid_offset;
-    let mut out = Vec::new();
+    let mut out = BlockFaces {
+        triangles: Vec::new(),
+        centres: Vec::new(),
+        missing: 0,
+    };
     for z in 0..BLOCK {
         for y in 0..BLOCK {
             for x in 0..BLOCK {
@@ -225,83 +385,171 @@ fn block_vertices(
                 if inside == 0 || inside == 8 {
                     continue;
                 }
-                let mut sum = Vec3::ZERO;
-                let mut n = 0.0;
-                for &(i, j) in &EDGES {
-                    if (v[i] < 0.0) != (v[j] < 0.0) {
-                        let t = v[i] / (v[i] - v[j]);
-                        sum += CORNERS[i].as_vec3().lerp(CORNERS[j].as_vec3(), t);
-                        n += 1.0;
-                    }
-                }
-                let cell_lo = o + l.as_vec3() * cell;
-                let mut p = cell_lo + sum / n * cell;
-                // One Newton step onto the zero set, kept inside the cell (no fold-overs); the
-                // linear edge interpolation is already close, the step removes the chord error.
-                let g = field.gradient(p, &b.groups, cell * 0.25);
-                let f = field.eval_subset(p, &b.groups);
-                let gg = g.length_squared();
-                if gg > 1e-12 {
-                    p -= g * (f / gg);
-                    p = p.clamp(cell_lo, cell_lo + Vec3::splat(cell));
-                }
-                let normal = g.normalize_or(Vec3::Z);
-                out.push((b.key * BLOCK + l, p, normal));
+                cell_loops(field, b, &v, l, o, cell, edge_index, vertices, &mut out);
             }
         }
     }
     out
 }
 
-fn block_quads(
+/// The contour loops of one cell, triangulated into `out`.
+///
+/// On each face, taken counter-clockwise from outside, every crossing where the boundary
+/// enters the inside (sign + to -) is joined to a crossing where it leaves: the next one, or,
+/// on a face with four crossings whose bilinear saddle is inside, the one after (the insides
+/// join). The two cells sharing a face decide alike from the same four values and traverse it
+/// in opposite directions, so every contour segment is used once in each direction: the mesh
+/// is closed and edge-manifold, and the loops run counter-clockwise about the outward normal.
+#[allow(clippy::too_many_arguments)]
+fn cell_loops(
+    field: &Field,
     b: &BlockSamples,
-    cells: &HashMap<IVec3, u32>,
+    v: &[f32; 8],
+    l: IVec3,
+    o: Vec3,
+    cell: f32,
+    edge_index: &HashMap<u64, u32>,
     vertices: &[Vec3],
-) -> (Vec<[u32; 3]>, usize) {
-    let mut tris = Vec::new();
-    let mut missing = 0;
-    let axes = [IVec3::X, IVec3::Y, IVec3::Z];
-    for z in 0..BLOCK {
-        for y in 0..BLOCK {
-            for x in 0..BLOCK {
-                let l = IVec3::new(x, y, z);
-                let v0 = b.values[sample_index(l)];
-                for a in 0..3 {
-                    let v1 = b.values[sample_index(l + axes[a])];
-                    if (v0 < 0.0) == (v1 < 0.0) {
-                        continue;
-                    }
-                    // The two other axes, cyclic so that eb x ec = ea.
-                    let eb = axes[(a + 1) % 3];
-                    let ec = axes[(a + 2) % 3];
-                    let g = b.key * BLOCK + l;
-                    let q = [g - eb - ec, g - ec, g, g - eb];
-                    let ids: Option<Vec<u32>> = q.iter().map(|c| cells.get(c).copied()).collect();
-                    let Some(ids) = ids else {
-                        missing += 1;
-                        continue;
-                    };
-                    // Counter-clockwise about +ea; flip when the outside is at -ea.
-                    let mut quad = [ids[0], ids[1], ids[2], ids[3]];
-                    if v0 >= 0.0 {
-                        quad.reverse();
-                    }
-                    let d02 =
-                        (vertices[quad[0] as usize] - vertices[quad[2] as usize]).length_squared();
-                    let d13 =
-                        (vertices[quad[1] as usize] - vertices[quad[3] as usize]).length_squared();
-                    if d02 <= d13 {
-                        tris.push([quad[0], quad[1], quad[2]]);
-                        tris.push([quad[0], quad[2], quad[3]]);
-                    } else {
-                        tris.push([quad[1], quad[2], quad[3]]);
-                        tris.push([quad[1], quad[3], quad[0]]);
+    out: &mut BlockFaces,
+) {
+    // Cell edges are named by the lower corner and the axis: slot = corner * 3 + axis.
+    let slot = |a: usize, c: usize| {
+        let (start, axis) = cell_edge(a, c);
+        let corner = (start.x | (start.y << 1) | (start.z << 2)) as usize;
+        corner * 3 + axis
+    };
+    let mut next = [u8::MAX; 24];
+    let mut face_of = [u8::MAX; 24];
+    for (fi, f) in FACES.iter().enumerate() {
+        // Crossings in order round the face: (edge slot, entering the inside).
+        let mut cross = [(0_usize, false); 4];
+        let mut n = 0;
+        for k in 0..4 {
+            let (a, c) = (f[k], f[(k + 1) % 4]);
+            if (v[a] < 0.0) != (v[c] < 0.0) {
+                cross[n] = (slot(a, c), v[c] < 0.0);
+                n += 1;
+            }
+        }
+        let mut link = |from: usize, to: usize| {
+            next[from] = to as u8;
+            face_of[from] = fi as u8;
+        };
+        match n {
+            2 => {
+                let (e, x) = if cross[0].1 {
+                    (cross[0].0, cross[1].0)
+                } else {
+                    (cross[1].0, cross[0].0)
+                };
+                link(e, x);
+            }
+            4 => {
+                // Alternating corners: the bilinear interpolant's saddle value decides whether
+                // the two inside corners connect across the face.
+                let [c0, c1, c2, c3] = f.map(|i| v[i]);
+                let den = c0 + c2 - c1 - c3;
+                let saddle = if den != 0.0 {
+                    (c0 * c2 - c1 * c3) / den
+                } else {
+                    0.25 * (c0 + c1 + c2 + c3)
+                };
+                let join = saddle < 0.0;
+                // Entering crossings are at positions i with cross[i].1; the exit is the next
+                // crossing (separate insides) or the one three steps on (joined insides).
+                for i in 0..4 {
+                    if cross[i].1 {
+                        let j = if join { (i + 3) % 4 } else { (i + 1) % 4 };
+                        link(cross[i].0, cross[j].0);
                     }
                 }
             }
+            _ => {}
         }
     }
-    (tris, missing)
+    let global = |s: usize| -> Option<u32> {
+        let corner = s / 3;
+        let axis = s % 3;
+        let start = CORNERS[corner];
+        edge_index
+            .get(&edge_key(b.key * BLOCK + l + start, axis))
+            .copied()
+    };
+    let mut seen = [false; 24];
+    for s0 in 0..24 {
+        if next[s0] == u8::MAX || seen[s0] {
+            continue;
+        }
+        // Follow the loop.
+        let mut ids = [0_u32; 12];
+        let mut faces_used = 0_u8;
+        let mut repeated = false;
+        let mut n = 0;
+        let mut s = s0;
+        let mut broken = false;
+        while !seen[s] {
+            seen[s] = true;
+            let Some(id) = global(s) else {
+                broken = true;
+                break;
+            };
+            if n < ids.len() {
+                ids[n] = id;
+                n += 1;
+            }
+            let f = face_of[s];
+            if f == u8::MAX {
+                broken = true;
+                break;
+            }
+            if faces_used & (1 << f) != 0 {
+                repeated = true;
+            }
+            faces_used |= 1 << f;
+            s = next[s] as usize;
+            if s >= 24 {
+                broken = true;
+                break;
+            }
+        }
+        if broken || n < 3 {
+            out.missing += 1;
+            continue;
+        }
+        let ids = &ids[..n];
+        if repeated {
+            // A loop that crosses one face twice: a centre vertex keeps every triangle edge
+            // either a contour segment or private to this loop.
+            let mut c = ids.iter().map(|&i| vertices[i as usize]).sum::<Vec3>() / n as f32;
+            let cell_lo = o + l.as_vec3() * cell;
+            let gr = field.gradient(c, &b.groups, cell * 0.25);
+            let fc = field.eval_subset(c, &b.groups);
+            let gg = gr.length_squared();
+            if gg > 1e-12 {
+                c = (c - gr * (fc / gg)).clamp(cell_lo, cell_lo + Vec3::splat(cell));
+            }
+            let ci = CENTRE_FLAG | out.centres.len() as u32;
+            out.centres.push((c, gr.normalize_or(Vec3::Z)));
+            for k in 0..n {
+                out.triangles.push([ci, ids[k], ids[(k + 1) % n]]);
+            }
+        } else if n == 4 {
+            let p = [ids[0], ids[1], ids[2], ids[3]].map(|i| vertices[i as usize]);
+            if p[0].distance_squared(p[2]) <= p[1].distance_squared(p[3]) {
+                out.triangles.push([ids[0], ids[1], ids[2]]);
+                out.triangles.push([ids[0], ids[2], ids[3]]);
+            } else {
+                out.triangles.push([ids[1], ids[2], ids[3]]);
+                out.triangles.push([ids[1], ids[3], ids[0]]);
+            }
+        } else {
+            // Every face differs, so no two loop vertices off the loop's own segments share a
+            // face: the fan's diagonals belong to this cell alone.
+            for k in 1..n - 1 {
+                out.triangles.push([ids[0], ids[k], ids[k + 1]]);
+            }
+        }
+    }
 }
 
 /// Count undirected edges used by other than exactly two triangles with opposite directions;
