@@ -24,13 +24,20 @@ fn thread_cpu_s() -> f64 {
 }
 
 fn main() {
-    let params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
+    let mut params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
+    // CELL_MM overrides the polygonisation cell (default 0.7 mm), to weigh resolution against
+    // build and render time.
+    if let Some(c) = std::env::var("CELL_MM").ok().and_then(|v| v.parse().ok()) {
+        params.cell_mm = c;
+    }
     let t = Instant::now();
     let patient = Patient::build(&params).expect("preset builds");
     println!(
-        "patient build {:?} ({} triangles)",
+        "patient build {:?} ({} triangles, {} defect edges, cell {} mm)",
         t.elapsed(),
-        patient.mesh.triangle_count()
+        patient.mesh.triangle_count(),
+        patient.defect_edges,
+        params.cell_mm
     );
     let mut scene = Scene::room();
     scene
