@@ -554,6 +554,69 @@ mod tests {
     }
 
     #[test]
+    fn cached_drawing_equals_draw_mesh_in_pieces() {
+        // A wavy sheet crossing the near plane, in world coordinates offset from the camera.
+        let (n, mut v, mut t) = (24_u32, Vec::new(), Vec::new());
+        for j in 0..=n {
+            for i in 0..=n {
+                let (x, y) = (i as f32 / n as f32 - 0.5, j as f32 / n as f32 - 0.5);
+                v.push(Vec3::new(x * 1.6, y * 1.2, 0.3 + 0.6 * y + 0.05 * (9.0 * x).sin()));
+            }
+        }
+        for j in 0..n {
+            for i in 0..n {
+                let a = j * (n + 1) + i;
+                t.push([a, a + n + 2, a + 1]);
+                t.push([a, a + n + 1, a + n + 2]);
+            }
+        }
+        let offset = Vec3::new(0.1, -0.2, 0.05);
+        let world: Vec<Vec3> = v.iter().map(|&p| p + offset).collect();
+        let project = pinhole(60.0, 31.5, 23.5);
+        let mut a = Framebuffer::new(64, 48, true);
+        let mut s = Vec::new();
+        let camera: Vec<Vec3> = world.iter().map(|&p| p - offset).collect();
+        let sa = draw_mesh(&mut a, &camera, &t, 7, 0.35, Cull::Back, &project, &mut s);
+        let mut b = Framebuffer::new(64, 48, true);
+        let mut cache = VertexCache::default();
+        cache.begin(world.len());
+        let mut written = 0;
+        // In uneven pieces, as a renderer drawing culled clusters would.
+        for (lo, hi) in [(0, 100), (100, 101), (101, 700), (700, t.len())] {
+            let st = draw_triangles_cached(
+                &mut b,
+                &world,
+                |p| p - offset,
+                &project,
+                &t[lo..hi],
+                7 + lo as u32,
+                0.35,
+                Cull::Back,
+                &mut cache,
+            );
+            written += st.written;
+        }
+        assert!(sa.written > 500, "{sa:?}");
+        assert_eq!(written, sa.written);
+        assert_eq!(a, b);
+        // A new view forgets the cached projections.
+        cache.begin(world.len());
+        let mut c = Framebuffer::new(64, 48, false);
+        let st = draw_triangles_cached(
+            &mut c,
+            &world,
+            |p| p - offset - Vec3::Z * 10.0,
+            &project,
+            &t,
+            0,
+            0.35,
+            Cull::Back,
+            &mut cache,
+        );
+        assert_eq!(st.written, 0);
+    }
+
+    #[test]
     fn nearer_triangle_wins_and_near_plane_clips() {
         let mut fb = Framebuffer::new(32, 32, false);
         let (a, ta) = plate(1.0, 2.0);
