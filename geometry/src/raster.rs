@@ -560,7 +560,11 @@ mod tests {
         for j in 0..=n {
             for i in 0..=n {
                 let (x, y) = (i as f32 / n as f32 - 0.5, j as f32 / n as f32 - 0.5);
-                v.push(Vec3::new(x * 1.6, y * 1.2, 0.3 + 0.6 * y + 0.05 * (9.0 * x).sin()));
+                v.push(Vec3::new(
+                    x * 1.6,
+                    y * 1.2,
+                    0.3 + 0.6 * y + 0.05 * (9.0 * x).sin(),
+                ));
             }
         }
         for j in 0..n {
