@@ -1,4 +1,6 @@
-//! Time the phases of one frameset (single thread): `cargo run -p limbrig-sim --release --example frame_timing`.
+//! Time the phases of one frameset (single thread), CPU time per phase and the median over
+//! `ROUNDS` (default 10) rounds:
+//! `taskset -c 0 cargo run -p limbrig-sim --release --example frame_timing`.
 use std::time::Instant;
 
 use limbrig_geometry::RigidTransform;
@@ -22,13 +24,20 @@ fn thread_cpu_s() -> f64 {
 }
 
 fn main() {
-    let params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
+    let mut params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
+    // CELL_MM overrides the polygonisation cell (default 0.7 mm), to weigh resolution against
+    // build and render time.
+    if let Some(c) = std::env::var("CELL_MM").ok().and_then(|v| v.parse().ok()) {
+        params.cell_mm = c;
+    }
     let t = Instant::now();
     let patient = Patient::build(&params).expect("preset builds");
     println!(
-        "patient build {:?} ({} triangles)",
+        "patient build {:?} ({} triangles, {} defect edges, cell {} mm)",
         t.elapsed(),
-        patient.mesh.triangle_count()
+        patient.mesh.triangle_count(),
+        patient.defect_edges,
+        params.cell_mm
     );
     let mut scene = Scene::room();
     scene
@@ -37,10 +46,16 @@ fn main() {
     let prepared = scene.prepare().expect("scene fits");
     let plan = session::plan(&session::SessionConfig::default(), &params);
     let mounts = limbrig_sim::camera::default_mounts();
-    let info = CameraInfo::d415(0, DepthMode::Hd, 0.001);
+    let units = limbrig_sim::ring::DEFAULT_DEPTH_UNITS;
+    let info = CameraInfo::d415(0, DepthMode::Hd, units);
     let mut scratch = RenderScratch::default();
     let radiance = render::vertex_radiance(&prepared, &Lighting::default());
-    for round in 0..3 {
+    let rounds: usize = std::env::var("ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10);
+    let mut totals = Vec::new();
+    for round in 0..rounds {
         let (mut td, mut tc) = (0.0, 0.0);
         for m in &mounts {
             let wfd = plan[0].world_from_ring * m.ring_from_depth();
@@ -50,7 +65,7 @@ fn main() {
                 &info.depth_intrinsics,
                 &wfd,
                 &DepthErrorModel::default(),
-                0.001,
+                units,
                 Noise::new(1, 2),
                 &mut scratch,
             );
@@ -72,6 +87,13 @@ fn main() {
             td * 1e3,
             tc * 1e3,
             (td + tc) * 1e3
+        );
+        totals.push((td + tc) * 1e3);
+    }
+    totals.sort_by(f64::total_cmp);
+    if let (Some(min), Some(med)) = (totals.first(), totals.get(totals.len() / 2)) {
+        println!(
+            "frameset CPU time over {rounds} rounds: median {med:.1} ms, min {min:.1} ms (goal 150 ms)"
         );
     }
 }
