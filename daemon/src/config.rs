@@ -79,6 +79,8 @@ pub struct Config {
     pub feedback: FeedbackConfig,
     /// The simulated ring (backend = "sim").
     pub sim: SimConfig,
+    /// Hand landmarks (runtime library, models).
+    pub landmarks: crate::landmark_net::LandmarksConfig,
 }
 
 impl Default for Config {
@@ -94,6 +96,7 @@ impl Default for Config {
             triggers: TriggersConfig::default(),
             feedback: FeedbackConfig::default(),
             sim: SimConfig::default(),
+            landmarks: crate::landmark_net::LandmarksConfig::default(),
         }
     }
 }
@@ -296,6 +299,9 @@ impl Config {
                 self.processing.normal_neighbours.to_string(),
                 "outlier_neighbours must be >= 1 and normal_neighbours >= 3",
             ));
+        }
+        if let Err((key, value, why)) = self.landmarks.check() {
+            return Err(invalid(key, value, why));
         }
         Ok(())
     }

@@ -13,6 +13,9 @@ pub struct VerdictThresholds {
     pub min_points: usize,
     /// Smallest fraction of the arm's circumference seen (0..1).
     pub min_coverage: f32,
+    /// Fewest fused hand landmarks (of 21) before the verdict warns that the hand is not in
+    /// view. A warning, not a failure: captures along the upper arm need not see the hand.
+    pub min_landmarks: usize,
 }
 
 impl Default for VerdictThresholds {
@@ -20,6 +23,7 @@ impl Default for VerdictThresholds {
         Self {
             min_points: 5_000,
             min_coverage: 0.6,
+            min_landmarks: 12,
         }
     }
 }
@@ -43,6 +47,12 @@ pub struct Verdict {
     pub good: bool,
     /// Why not, when not good (human-readable).
     pub reasons: Vec<String>,
+    /// Fused hand landmarks found (of 21); see [`Verdict::count_landmarks`].
+    #[serde(default)]
+    pub landmarks_found: usize,
+    /// What the operator should know that does not make the capture poor (human-readable).
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
 
 impl Verdict {
@@ -85,6 +95,32 @@ impl Verdict {
             cameras_expected,
             good: points >= thresholds.min_points && coverage >= thresholds.min_coverage,
             reasons,
+            landmarks_found: 0,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// Count the fused hand landmarks: fewer than `thresholds.min_landmarks` adds a warning
+    /// (with the hook's note, e.g. which camera saw no hand), never a failure.
+    pub fn count_landmarks(
+        &mut self,
+        landmarks: &crate::landmark::Landmarks,
+        thresholds: &VerdictThresholds,
+    ) {
+        self.landmarks_found = landmarks.found();
+        if self.landmarks_found < thresholds.min_landmarks {
+            let mut w = format!(
+                "only {} of {} hand landmarks found (want {}): keep the hand in view",
+                self.landmarks_found,
+                crate::landmark::HAND_LANDMARKS,
+                thresholds.min_landmarks
+            );
+            if let Some(note) = &landmarks.note {
+                w.push_str(" (");
+                w.push_str(note);
+                w.push(')');
+            }
+            self.warnings.push(w);
         }
     }
 }
@@ -122,15 +158,19 @@ impl Indicator for LogIndicator {
                 points = v.points,
                 coverage = v.coverage,
                 skew_us = v.skew_us,
-                "capture good"
+                landmarks = v.landmarks_found,
+                "capture good{}{}",
+                if v.warnings.is_empty() { "" } else { ": " },
+                v.warnings.join("; ")
             ),
             Signal::Judged(v) => tracing::warn!(
                 seq = v.sequence,
                 points = v.points,
                 coverage = v.coverage,
                 skew_us = v.skew_us,
+                landmarks = v.landmarks_found,
                 "capture poor: {}",
-                v.reasons.join("; ")
+                v.reasons.iter().chain(&v.warnings).cloned().collect::<Vec<_>>().join("; ")
             ),
             Signal::Failed(why) => tracing::error!("capture failed: {why}"),
         }
@@ -277,6 +317,43 @@ mod tests {
         assert_eq!(poor.reasons.len(), 3, "{:?}", poor.reasons);
         assert!(poor.reasons[0].contains("800"));
         assert!(poor.reasons[2].contains("2 of 3"));
+    }
+
+    #[test]
+    fn few_landmarks_warn_but_do_not_fail_the_capture() {
+        use crate::landmark::{HAND_LANDMARKS, Landmark, Landmarks};
+        let t = VerdictThresholds::default();
+        let mut fused = [Landmark::MISSING; HAND_LANDMARKS];
+        for l in fused.iter_mut().take(5) {
+            *l = Landmark {
+                position: [0.0, 0.0, 0.3],
+                score: 0.9,
+            };
+        }
+        let few = Landmarks {
+            per_camera: Vec::new(),
+            fused,
+            note: Some("camera B: no hand in view".into()),
+        };
+        let mut v = Verdict::judge(1, 20_000, 0.9, 0, 3, 3, &t);
+        v.count_landmarks(&few, &t);
+        assert!(v.good, "landmarks never fail a capture");
+        assert_eq!(v.landmarks_found, 5);
+        assert_eq!(v.warnings.len(), 1);
+        assert!(v.warnings[0].contains("only 5 of 21"), "{:?}", v.warnings);
+        assert!(v.warnings[0].contains("camera B"), "{:?}", v.warnings);
+        let all = Landmarks {
+            fused: [Landmark {
+                position: [0.0, 0.0, 0.3],
+                score: 0.9,
+            }; HAND_LANDMARKS],
+            note: None,
+            ..few
+        };
+        let mut v = Verdict::judge(2, 20_000, 0.9, 0, 3, 3, &t);
+        v.count_landmarks(&all, &t);
+        assert_eq!(v.landmarks_found, 21);
+        assert!(v.warnings.is_empty());
     }
 
     #[test]

@@ -8,6 +8,7 @@
 //! - [`feedback`]: the verdict of each capture and the LED/buzzer that shows it.
 //! - [`process`]: a frameset to one merged, filtered, thinned cloud with normals and colours.
 //! - [`landmark`]: the hand-landmark hook (`LandmarkHook`) and its all-NaN default.
+//! - [`landmark_net`]: the hook on MediaPipe Hands' networks (`limbrig-landmarks`), `[landmarks]`.
 //! - [`spool`]: acquisitions on disk until the host acknowledges them.
 //! - [`delivery`]: spool first, send, remove on ack, resend on reconnect; transport-agnostic links.
 //! - [`config`]: the TOML configuration.
@@ -18,6 +19,7 @@ pub mod config;
 pub mod delivery;
 pub mod feedback;
 pub mod landmark;
+pub mod landmark_net;
 pub mod process;
 pub mod server;
 pub mod simring;

@@ -75,6 +75,10 @@ fn serve(config: Config) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("starting the async runtime")?;
+    // Load the hand networks before anything else: a missing library or model stops the daemon
+    // here, naming the path, not at the first capture.
+    let landmarks = limbrig_daemon::landmark_net::from_config(&config.landmarks)
+        .context("starting the hand landmarks")?;
     rt.block_on(async move {
         let key = limbrig_protocol::pairing::read_key_file(&config.pairing_key)
             .with_context(|| format!("reading the pairing key {}", config.pairing_key.display()))?;
@@ -105,7 +109,7 @@ fn serve(config: Config) -> anyhow::Result<()> {
                 let sim = limbrig_daemon::simring::SimSession::new(preset, limbrig_sim::Side::Right, config.sim.seed, 6)
                     .context("building the simulated ring")?;
                 sim.pose(0, true).context("posing the simulated ring")?;
-                let running = limbrig_daemon::simring::start_in_process(&sim, listener, spool, key, None, shutdown)
+                let running = limbrig_daemon::simring::start_in_process_with(&sim, landmarks, listener, spool, key, None, shutdown)
                     .context("starting the service")?;
                 // Keep the simulated world alive for the service's lifetime.
                 let _keep = std::sync::Arc::new(sim);

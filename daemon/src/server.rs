@@ -252,7 +252,7 @@ impl CaptureLoop {
                 return;
             }
         };
-        let verdict = Verdict::judge(
+        let mut verdict = Verdict::judge(
             u64::from(id.seq),
             processed.cloud.len(),
             processed.coverage,
@@ -261,6 +261,7 @@ impl CaptureLoop {
             cams.len(),
             &self.thresholds,
         );
+        verdict.count_landmarks(&landmarks, &self.thresholds);
         let parts = crate::wire::AcquisitionParts {
             id,
             trigger: event.source,

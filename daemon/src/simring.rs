@@ -154,6 +154,26 @@ impl SimSession {
         TruthSurface::new(mesh)
     }
 
+    /// The 23 true keypoints (joint centres; 0-20 the hand in MediaPipe order) at acquisition
+    /// `k`, in the ring frame of that acquisition, metres.
+    ///
+    /// # Errors
+    /// [`SimSessionError`].
+    pub fn keypoints_in_ring(
+        &self,
+        k: usize,
+    ) -> Result<[Vec3; limbrig_geometry::keypoints::KEYPOINT_COUNT], SimSessionError> {
+        let acq = self
+            .plan
+            .get(k)
+            .ok_or(SimSessionError::NoSuchAcquisition(k))?;
+        let posed = session::posed_patient(&self.patient, acq)?;
+        let ring_from_patient = (acq.world_from_ring.inverse() * acq.world_from_patient).to_f32();
+        Ok(posed
+            .keypoints
+            .map(|p| ring_from_patient.transform_point(p)))
+    }
+
     /// The ring pose of acquisition `k`.
     ///
     /// # Errors
@@ -297,12 +317,31 @@ pub fn point_triangle(p: Vec3, [a, b, c]: [Vec3; 3]) -> f32 {
 
 /// Start the daemon's service in-process on the simulated ring of `sim` (the demo and the
 /// end-to-end tests): cameras through the sim backend, the ring's true poses as calibration,
-/// the default processing, the all-NaN landmark hook, log feedback.
+/// the default processing, the hand landmarks when ONNX Runtime is installed
+/// ([`crate::landmark_net::default_hook`]), log feedback.
 ///
 /// # Errors
 /// [`crate::capture::CaptureError`] when the rig cannot open; spool errors as strings.
 pub fn start_in_process(
     sim: &SimSession,
+    listener: tokio::net::TcpListener,
+    spool: crate::spool::Spool,
+    key: limbrig_protocol::PairingKey,
+    reports: Option<tokio::sync::mpsc::Sender<crate::server::CaptureReport>>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<crate::server::Running, crate::capture::CaptureError> {
+    let landmarks = crate::landmark_net::default_hook();
+    start_in_process_with(sim, landmarks, listener, spool, key, reports, shutdown)
+}
+
+/// [`start_in_process`] with the given landmark hook (`limbrigd` passes the one its
+/// `[landmarks]` section asks for).
+///
+/// # Errors
+/// As [`start_in_process`].
+pub fn start_in_process_with(
+    sim: &SimSession,
+    landmarks: Arc<dyn crate::landmark::LandmarkHook>,
     listener: tokio::net::TcpListener,
     spool: crate::spool::Spool,
     key: limbrig_protocol::PairingKey,
@@ -340,7 +379,7 @@ pub fn start_in_process(
             sim.cameras.clone(),
             crate::config::ProcessingConfig::default(),
         ),
-        landmarks: Arc::new(crate::landmark::NoLandmarks),
+        landmarks,
         indicator: Box::new(crate::feedback::LogIndicator),
         spool,
         key,

@@ -14,6 +14,8 @@ use limbrig_daemon::simring::{SimSession, start_in_process};
 use limbrig_daemon::spool::Spool;
 use limbrig_daemon::trigger::{Offer, TriggerSource};
 use limbrig_host::capture::{CaptureOptions, capture};
+use limbrig_landmarks::LANDMARK_NAMES;
+use limbrig_protocol::acquisition::HAND_LANDMARKS;
 use limbrig_protocol::session::ArmSide;
 use limbrig_sim::{Preset, Side};
 
@@ -112,6 +114,7 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     let _ = running.task.await;
     // Merge with the truth ring poses (registration comes with a later issue).
     let mut merged: Vec<(Vec3, [u8; 3])> = Vec::new();
+    let mut landmark_errors: Vec<[f64; HAND_LANDMARKS]> = Vec::new();
     for r in &outcome.received {
         let a = &r.acquisition;
         let k = (a.id.seq - 1) as usize;
@@ -131,6 +134,9 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         for (p, c) in pts.iter().zip(colours) {
             merged.push((world_from_ring.transform_point(*p), c));
         }
+        let keypoints = sim.keypoints_in_ring(k)?;
+        let lm = LandmarkScore::new(a, &keypoints);
+        landmark_errors.push(lm.errors_mm);
         let report = reports_seen.iter().find(|x| x.id.seq == a.id.seq);
         let latency_ms =
             report.map(|x| r.received_at.duration_since(x.triggered_at).as_secs_f64() * 1e3);
@@ -147,11 +153,12 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
                     "encoded_bytes": r.bytes,
                     "raw_bytes": report.map(|x| x.raw_bytes),
                     "distance_to_truth_mm": {"mean": d.mean_mm, "p95": d.p95_mm, "max": d.max_mm},
+                    "landmarks": lm.json(),
                 })
             );
         } else {
             println!(
-                "acquisition {}: {} points, coverage {:.0} %, skew {} us, latency {:.0} ms, truth distance mean {:.3} / p95 {:.3} / max {:.3} mm",
+                "acquisition {}: {} points, coverage {:.0} %, skew {} us, latency {:.0} ms, truth distance mean {:.3} / p95 {:.3} / max {:.3} mm; {}",
                 a.id.seq,
                 a.quality.points,
                 a.quality.coverage * 100.0,
@@ -159,12 +166,27 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
                 latency_ms.unwrap_or(f64::NAN),
                 d.mean_mm,
                 d.p95_mm,
-                d.max_mm
+                d.max_mm,
+                lm.line()
             );
         }
     }
     let ply = opts.out.join("scan.ply");
     write_ply(&ply, &merged)?;
+    let summary = landmark_summary(&landmark_errors);
+    if opts.json {
+        println!("{}", serde_json::json!({ "summary": { "landmarks": summary } }));
+    } else {
+        println!(
+            "landmarks: {} of {} found; error vs true joint centres median {} / mean {} / max {} mm, fingertips median {} mm",
+            summary["found"],
+            summary["total"],
+            summary["median_mm"],
+            summary["mean_mm"],
+            summary["max_mm"],
+            summary["fingertips_median_mm"]
+        );
+    }
     if !opts.json {
         println!(
             "session: {}\nmerged scan: {} ({} points)",
@@ -174,6 +196,114 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Fingertip landmarks (thumb, index, middle, ring, pinky).
+const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
+
+fn median(v: &[f64]) -> f64 {
+    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// Round to 0.01 mm; NaN (not found) becomes JSON null.
+fn mm(v: f64) -> serde_json::Value {
+    if v.is_finite() {
+        serde_json::json!((v * 100.0).round() / 100.0)
+    } else {
+        serde_json::Value::Null
+    }
+}
+
+/// One acquisition's landmarks against the true joint centres.
+struct LandmarkScore {
+    /// Per landmark, fused error in millimetres (NaN where not found).
+    errors_mm: [f64; HAND_LANDMARKS],
+    /// Per camera: serial and landmarks found.
+    per_camera: Vec<(String, usize)>,
+}
+
+impl LandmarkScore {
+    fn new(a: &limbrig_protocol::acquisition::Acquisition, truth: &[Vec3]) -> Self {
+        let errors_mm = std::array::from_fn(|i| {
+            let p = &a.fused_landmarks.points[i];
+            if p.is_found() {
+                f64::from(Vec3::new(p.x, p.y, p.z).distance(truth[i])) * 1e3
+            } else {
+                f64::NAN
+            }
+        });
+        Self {
+            errors_mm,
+            per_camera: a
+                .cameras
+                .iter()
+                .map(|c| (c.serial.clone(), c.landmarks.found()))
+                .collect(),
+        }
+    }
+
+    fn found(&self) -> usize {
+        self.errors_mm.iter().filter(|e| e.is_finite()).count()
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let found: Vec<f64> = self.errors_mm.iter().copied().filter(|e| e.is_finite()).collect();
+        serde_json::json!({
+            "found": self.found(),
+            "per_camera_found": self.per_camera.iter().map(|(s, n)| serde_json::json!({"serial": s, "found": n})).collect::<Vec<_>>(),
+            "error_mm": {
+                "mean": mm(if found.is_empty() { f64::NAN } else { found.iter().sum::<f64>() / found.len() as f64 }),
+                "median": mm(median(&found)),
+                "max": mm(found.iter().copied().fold(f64::NAN, f64::max)),
+                "fingertips": TIPS.iter().map(|&t| mm(self.errors_mm[t])).collect::<Vec<_>>(),
+            },
+            "per_landmark_error_mm": LANDMARK_NAMES.iter().zip(&self.errors_mm).map(|(n, e)| (n.to_string(), mm(*e))).collect::<serde_json::Map<_, _>>(),
+        })
+    }
+
+    fn line(&self) -> String {
+        let found: Vec<f64> = self.errors_mm.iter().copied().filter(|e| e.is_finite()).collect();
+        format!(
+            "landmarks {} of {} (cameras {}), error median {:.1} / max {:.1} mm",
+            self.found(),
+            HAND_LANDMARKS,
+            self.per_camera
+                .iter()
+                .map(|(_, n)| n.to_string())
+                .collect::<Vec<_>>()
+                .join("/"),
+            median(&found),
+            found.iter().copied().fold(f64::NAN, f64::max)
+        )
+    }
+}
+
+/// The session's landmark figures: found, median/mean/max error, fingertips, per landmark.
+fn landmark_summary(errors: &[[f64; HAND_LANDMARKS]]) -> serde_json::Value {
+    let all: Vec<f64> = errors.iter().flatten().copied().filter(|e| e.is_finite()).collect();
+    let tips: Vec<f64> = errors.iter().flat_map(|e| TIPS.map(|t| e[t])).collect();
+    let within_10 = all.iter().filter(|&&e| e <= 10.0).count();
+    serde_json::json!({
+        "acquisitions": errors.len(),
+        "found": all.len(),
+        "total": errors.len() * HAND_LANDMARKS,
+        "median_mm": mm(median(&all)),
+        "mean_mm": mm(if all.is_empty() { f64::NAN } else { all.iter().sum::<f64>() / all.len() as f64 }),
+        "max_mm": mm(all.iter().copied().fold(f64::NAN, f64::max)),
+        "fingertips_median_mm": mm(median(&tips)),
+        "found_within_10_mm": within_10,
+        "per_landmark_median_mm": LANDMARK_NAMES
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.to_string(), mm(median(&errors.iter().map(|e| e[i]).collect::<Vec<_>>()))))
+            .collect::<serde_json::Map<_, _>>(),
+    })
 }
 
 /// Binary little-endian PLY of coloured points, written atomically.

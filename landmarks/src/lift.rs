@@ -21,6 +21,14 @@ pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
     0.009, 0.007, 0.006, 0.0055, // pinky
 ];
 
+/// The fingertips (thumb, index, middle, ring, pinky): a tip's landmark is the end of the
+/// finger, where the skin round it is a cap, not a cylinder.
+pub const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
+
+/// Thumb metacarpal over thumb proximal phalanx length, from typical adult bone lengths
+/// (first metacarpal ~46 mm, proximal phalanx ~32 mm, joint centre to joint centre).
+pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
+
 /// Errors from lifting one camera's landmarks.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LiftError {
@@ -86,6 +94,23 @@ pub struct LiftConfig {
     pub depth_range_m: [f64; 2],
     /// Skin-to-joint depth per landmark, metres ([`JOINT_DEPTH_M`]).
     pub joint_depth_m: [f32; NUM_LANDMARKS],
+    /// The landmark's own pixel must have depth on the hand: a sample within this many colour
+    /// pixels of it must belong to the near cluster, else the landmark sits off the hand
+    /// (background, a depth edge, a hole) and is dropped.
+    pub on_hand_px: f64,
+    /// Smallest angle between the view ray and the bone at a joint, degrees: the skin-to-joint
+    /// step along the ray is `r / sin(angle)` (a cylinder of radius `r` seen at that angle);
+    /// a ray closer to the bone than this grazes it and the landmark is dropped.
+    pub min_ray_bone_deg: f64,
+    /// A landmark farther than this (metres) from the network's own 3D hand (its world
+    /// landmarks), fitted to this camera's lifted landmarks by a similarity, is dropped.
+    pub shape_residual_m: f64,
+    /// Fewest landmarks that must agree with the network's 3D hand for any to be kept.
+    pub min_consistent: usize,
+    /// MediaPipe's landmark 1 lies about halfway along the thumb metacarpal, not at the
+    /// trapeziometacarpal joint: move it proximally along the metacarpal to the joint, using
+    /// [`THUMB_METACARPAL_OVER_PROXIMAL`] and the network's own 3D thumb.
+    pub anatomical_thumb_cmc: bool,
 }
 
 impl Default for LiftConfig {
@@ -97,6 +122,11 @@ impl Default for LiftConfig {
             min_samples: 3,
             depth_range_m: [0.1, 3.0],
             joint_depth_m: JOINT_DEPTH_M,
+            on_hand_px: 1.5,
+            min_ray_bone_deg: 25.0,
+            shape_residual_m: f64::INFINITY,
+            min_consistent: 0,
+            anatomical_thumb_cmc: true,
         }
     }
 }
@@ -327,11 +357,15 @@ pub fn lift_with(
             want_h: geometry.colour.height,
         });
     }
-    let px: Vec<DVec2> = hand
+    let mut px: Vec<DVec2> = hand
         .landmarks
         .iter()
         .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
         .collect();
+    let mut world = hand.world;
+    if config.anatomical_thumb_cmc {
+        anatomical_thumb_cmc(&mut px, &mut world);
+    }
     // Hand scale in the image: wrist -> middle MCP is ~90 mm on an adult hand.
     let span_px = (px[9] - px[0]).length().max(1.0);
     let radius = (span_px / 90.0 * config.window_radius_mm).max(config.min_window_px);
@@ -357,17 +391,28 @@ pub fn lift_with(
     ];
     let aligned = align_window(depth, geometry, window, config.depth_range_m);
     let ring_from_colour = geometry.ring_from_depth * geometry.depth_from_colour;
+    let world: Vec<DVec3> = world.iter().map(|w| DVec3::from_array(w.map(f64::from))).collect();
     let mut samples = Vec::new();
     let r2 = radius * radius;
+    let on_hand2 = config.on_hand_px * config.on_hand_px;
+    // Joint centres in the colour camera frame, with their depth support.
+    let mut joints: [Option<(DVec3, f32)>; NUM_LANDMARKS] = [None; NUM_LANDMARKS];
     for (i, p) in px.iter().enumerate() {
+        if !p.is_finite() {
+            continue;
+        }
         samples.clear();
+        let mut centre = Vec::new();
         let (cx, cy) = (p.x.round() as i64, p.y.round() as i64);
         for y in cy - r..=cy + r {
             for x in cx - r..=cx + r {
-                let d = DVec2::new(x as f64, y as f64) - *p;
-                if d.length_squared() <= r2 {
+                let d2 = (DVec2::new(x as f64, y as f64) - *p).length_squared();
+                if d2 <= r2 {
                     if let Some(z) = aligned.get(x, y) {
                         samples.push(z);
+                        if d2 <= on_hand2 {
+                            centre.push(z);
+                        }
                     }
                 }
             }
@@ -378,17 +423,111 @@ pub fn lift_with(
         else {
             continue;
         };
+        // Off the hand: the landmark's own pixel sees background or a farther surface.
+        let half = config.cluster_m as f32 * 0.5;
+        if !centre.iter().any(|&c| (c - z).abs() <= half) {
+            continue;
+        }
         let skin = geometry.colour.deproject(*p, f64::from(z));
         let ray = skin.normalize_or_zero();
-        let joint: DVec3 = skin + ray * f64::from(config.joint_depth_m[i]);
-        let ring = ring_from_colour.transform_point(joint);
-        let support_fraction = support as f32 / total.max(1) as f32;
-        out.landmarks[i] = Landmark3d {
-            position: [ring.x as f32, ring.y as f32, ring.z as f32],
-            score: hand.presence * (0.5 + 0.5 * support_fraction),
+        let step = f64::from(config.joint_depth_m[i]);
+        let step = if TIPS.contains(&i) {
+            step
+        } else {
+            let sin = ray.cross(bone_axis(&world, i)).length();
+            if sin < config.min_ray_bone_deg.to_radians().sin() {
+                continue;
+            }
+            step / sin
         };
+        let support_fraction = support as f32 / total.max(1) as f32;
+        joints[i] = Some((
+            skin + ray * step,
+            hand.presence * (0.5 + 0.5 * support_fraction),
+        ));
+    }
+    consistent_with_shape(&mut joints, &world, config);
+    for (i, j) in joints.iter().enumerate() {
+        if let Some((joint, score)) = j {
+            let ring = ring_from_colour.transform_point(*joint);
+            out.landmarks[i] = Landmark3d {
+                position: [ring.x as f32, ring.y as f32, ring.z as f32],
+                score: *score,
+            };
+        }
     }
     Ok(out)
+}
+
+/// The bone direction at landmark `i` in the network's 3D hand (camera axes): the forearm's
+/// continuation (wrist -> middle MCP) at the wrist, the metacarpal at a CMC/MCP, the bisector of
+/// the two phalanges at a finger joint.
+fn bone_axis(world: &[DVec3], i: usize) -> DVec3 {
+    let dir = |a: usize, b: usize| (world[b] - world[a]).normalize_or_zero();
+    let axis = match i {
+        0 => dir(0, 9),
+        1 => dir(1, 2),
+        5 | 9 | 13 | 17 => dir(0, i),
+        _ => dir(i - 1, i) + dir(i, i + 1),
+    };
+    axis.normalize_or_zero()
+}
+
+/// Move MediaPipe's thumb "CMC" (about halfway along the first metacarpal) proximally along
+/// the metacarpal to the trapeziometacarpal joint: the metacarpal is
+/// [`THUMB_METACARPAL_OVER_PROXIMAL`] times the proximal phalanx, measured in the network's own
+/// 3D thumb; the same factor moves the pixel along the image of the same line.
+fn anatomical_thumb_cmc(px: &mut [DVec2], world: &mut [[f32; 3]; NUM_LANDMARKS]) {
+    let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
+    let proximal = (w(3) - w(2)).length();
+    let shown = (w(1) - w(2)).length();
+    if !(proximal > 1e-4 && shown > 1e-4) {
+        return;
+    }
+    // A thumb the network draws with a metacarpal already longer than anatomy, or a degenerate
+    // one, is left alone.
+    let k = THUMB_METACARPAL_OVER_PROXIMAL * proximal / shown;
+    if !(1.0..=3.0).contains(&k) {
+        return;
+    }
+    px[1] = px[2] + (px[1] - px[2]) * k;
+    let moved = w(2) + (w(1) - w(2)) * k;
+    world[1] = [moved.x as f32, moved.y as f32, moved.z as f32];
+}
+
+/// Drop the joints that do not fit the network's own 3D hand: a similarity (the network's hand
+/// has an average size) fitted to the lifted joints, worst residual removed and the fit redone
+/// until every joint is within `shape_residual_m`; fewer than `min_consistent` left drops all.
+fn consistent_with_shape(
+    joints: &mut [Option<(DVec3, f32)>; NUM_LANDMARKS],
+    world: &[DVec3],
+    config: &LiftConfig,
+) {
+    loop {
+        let idx: Vec<usize> = (0..NUM_LANDMARKS).filter(|&i| joints[i].is_some()).collect();
+        if idx.len() < config.min_consistent.max(4) {
+            *joints = [None; NUM_LANDMARKS];
+            return;
+        }
+        let source: Vec<DVec3> = idx.iter().map(|&i| world[i]).collect();
+        let target: Vec<DVec3> = idx
+            .iter()
+            .filter_map(|&i| joints[i].map(|(p, _)| p))
+            .collect();
+        let Ok(fit) = limbrig_geometry::umeyama(&source, &target, None) else {
+            *joints = [None; NUM_LANDMARKS];
+            return;
+        };
+        let (worst, residual) = idx
+            .iter()
+            .zip(source.iter().zip(&target))
+            .map(|(&i, (s, t))| (i, (fit.similarity.transform_point(*s) - *t).length()))
+            .fold((usize::MAX, 0.0), |acc, x| if x.1 > acc.1 { x } else { acc });
+        if residual <= config.shape_residual_m || worst == usize::MAX {
+            return;
+        }
+        joints[worst] = None;
+    }
 }
 
 #[cfg(test)]

@@ -20,6 +20,11 @@ struct Outcome {
     cameras_with_hand: Vec<usize>,
     /// Wrist error along the true wrist -> middle MCP direction (positive = distal), metres.
     wrist_distal: Vec<f64>,
+    /// Thumb CMC error along the true CMC -> MCP direction (positive = distal), metres.
+    cmc_distal: Vec<f64>,
+    /// Per camera hand, per landmark: (error along the view ray, + = beyond the truth; error
+    /// across it; angle between the ray and the bone to the parent, degrees), metres.
+    per_camera: Vec<[(f64, f64, f64); NUM_LANDMARKS]>,
 }
 
 fn run(preset: Preset, acquisitions: usize) -> Outcome {
@@ -42,6 +47,8 @@ fn run(preset: Preset, acquisitions: usize) -> Outcome {
         errors: Vec::new(),
         cameras_with_hand: Vec::new(),
         wrist_distal: Vec::new(),
+        cmc_distal: Vec::new(),
+        per_camera: Vec::new(),
     };
     for acq in &plan {
         let posed = session::posed_patient(&patient, acq).expect("poses");
@@ -84,6 +91,43 @@ fn run(preset: Preset, acquisitions: usize) -> Outcome {
                 }
             }
         }
+        let truth_ring = |k: usize| {
+            acq.world_from_ring.inverse().transform_point(
+                acq.world_from_patient
+                    .transform_point(posed.keypoints[k].as_dvec3()),
+            )
+        };
+        for (i, h) in hands.iter().enumerate() {
+            if h.found() == 0 {
+                continue;
+            }
+            let eye = (ring_from_depth[i] * infos[i].depth_from_color).transform_point(DVec3::ZERO);
+            let row = std::array::from_fn(|k| {
+                let l = h.landmarks[k];
+                if !l.is_found() {
+                    return (f64::NAN, f64::NAN, f64::NAN);
+                }
+                let t = truth_ring(k);
+                let p = DVec3::new(
+                    f64::from(l.position[0]),
+                    f64::from(l.position[1]),
+                    f64::from(l.position[2]),
+                );
+                let ray = (t - eye).normalize();
+                let e = p - t;
+                let along = e.dot(ray);
+                let across = (e - ray * along).length();
+                let parent = limbrig_landmarks::fuse::PARENT[k];
+                let bone = if k == 0 {
+                    (truth_ring(9) - t).normalize()
+                } else {
+                    (t - truth_ring(parent)).normalize()
+                };
+                let angle = ray.dot(bone).abs().acos().to_degrees();
+                (along, across, angle)
+            });
+            out.per_camera.push(row);
+        }
         let fused = fuse(&hands);
         assert_eq!(fused.landmarks.len(), NUM_LANDMARKS);
         let ring_from_world = acq.world_from_ring.inverse();
@@ -102,6 +146,16 @@ fn run(preset: Preset, acquisitions: usize) -> Outcome {
                 f64::from(w.position[2]),
             );
             out.wrist_distal.push((p - truth_of(0)).dot(axis));
+        }
+        let c = fused.landmarks[1];
+        if c.is_found() {
+            let axis = (truth_of(2) - truth_of(1)).normalize();
+            let p = DVec3::new(
+                f64::from(c.position[0]),
+                f64::from(c.position[1]),
+                f64::from(c.position[2]),
+            );
+            out.cmc_distal.push((p - truth_of(1)).dot(axis));
         }
         let mut e = [f64::NAN; NUM_LANDMARKS];
         for (k, l) in fused.landmarks.iter().enumerate() {
@@ -168,6 +222,27 @@ fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
             .map(|v| (v * 1e4).round() / 10.0)
             .collect::<Vec<_>>()
     );
+    eprintln!(
+        "  thumb CMC error along CMC->MCP (+ = distal), mm: {:?}",
+        o.cmc_distal
+            .iter()
+            .map(|v| (v * 1e4).round() / 10.0)
+            .collect::<Vec<_>>()
+    );
+    eprintln!("  per camera (median): along-ray error (+ = beyond), across-ray error, ray-bone angle");
+    for k in 0..NUM_LANDMARKS {
+        let col = |f: fn(&(f64, f64, f64)) -> f64| {
+            let v: Vec<f64> = o.per_camera.iter().map(|r| f(&r[k])).filter(|v| v.is_finite()).collect();
+            median(&v)
+        };
+        eprintln!(
+            "  {:<11} along {:6.1} mm  across {:5.1} mm  angle {:4.0} deg",
+            LANDMARK_NAMES[k],
+            col(|r| r.0) * 1e3,
+            col(|r| r.1) * 1e3,
+            col(|r| r.2)
+        );
+    }
     for k in 0..NUM_LANDMARKS {
         let v: Vec<String> = o
             .errors
