@@ -12,7 +12,7 @@ pub struct FuseConfig {
 
 impl Default for FuseConfig {
     fn default() -> Self {
-        Self { outlier_m: 0.015 }
+        Self { outlier_m: 0.010 }
     }
 }
 
@@ -110,18 +110,27 @@ pub const PARENT: [usize; NUM_LANDMARKS] = [
 ];
 
 /// Longest plausible distance from a landmark to its parent, metres: a large adult hand's
-/// wrist -> MCP reaches ~110 mm, a phalanx ~60 mm.
+/// wrist -> MCP reaches ~110 mm, its longest phalanx (joint centre to joint centre, or to the
+/// tip) ~55 mm.
 fn max_bone_m(i: usize) -> f32 {
-    if PARENT[i] == 0 { 0.13 } else { 0.07 }
+    if PARENT[i] == 0 { 0.13 } else { 0.06 }
 }
 
-/// A landmark seen by one camera cannot be cross-checked; one whose bone to its parent is far
-/// longer than a hand's is a wrong detection: drop it (its children are then checked against a
-/// missing parent, i.e. kept).
+/// A landmark seen by one camera cannot be cross-checked; one farther from its nearest found
+/// ancestor than the bones between them can reach is a wrong detection: drop it. Landmarks are
+/// checked root first, so a dropped one is not used to judge its children.
 fn reject_implausible_bones(hand: &mut FusedHand) {
-    for (i, &parent) in PARENT.iter().enumerate().skip(1) {
-        let (a, b) = (hand.landmarks[i], hand.landmarks[parent]);
-        if a.is_found() && b.is_found() && distance(a.position, b.position) > max_bone_m(i) {
+    for i in 1..NUM_LANDMARKS {
+        if !hand.landmarks[i].is_found() {
+            continue;
+        }
+        let (mut reach, mut a) = (max_bone_m(i), PARENT[i]);
+        while !hand.landmarks[a].is_found() && a != 0 {
+            reach += max_bone_m(a);
+            a = PARENT[a];
+        }
+        let anc = hand.landmarks[a];
+        if anc.is_found() && distance(hand.landmarks[i].position, anc.position) > reach {
             hand.landmarks[i] = Landmark3d::MISSING;
             hand.cameras[i] = 0;
         }

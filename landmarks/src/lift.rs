@@ -102,11 +102,6 @@ pub struct LiftConfig {
     /// step along the ray is `r / sin(angle)` (a cylinder of radius `r` seen at that angle);
     /// a ray closer to the bone than this grazes it and the landmark is dropped.
     pub min_ray_bone_deg: f64,
-    /// A landmark farther than this (metres) from the network's own 3D hand (its world
-    /// landmarks), fitted to this camera's lifted landmarks by a similarity, is dropped.
-    pub shape_residual_m: f64,
-    /// Fewest landmarks that must agree with the network's 3D hand for any to be kept.
-    pub min_consistent: usize,
     /// MediaPipe's landmark 1 lies about halfway along the thumb metacarpal, not at the
     /// trapeziometacarpal joint: move it proximally along the metacarpal to the joint, using
     /// [`THUMB_METACARPAL_OVER_PROXIMAL`] and the network's own 3D thumb.
@@ -124,8 +119,6 @@ impl Default for LiftConfig {
             joint_depth_m: JOINT_DEPTH_M,
             on_hand_px: 1.5,
             min_ray_bone_deg: 25.0,
-            shape_residual_m: f64::INFINITY,
-            min_consistent: 0,
             anatomical_thumb_cmc: true,
         }
     }
@@ -446,7 +439,6 @@ pub fn lift_with(
             hand.presence * (0.5 + 0.5 * support_fraction),
         ));
     }
-    consistent_with_shape(&mut joints, &world, config);
     for (i, j) in joints.iter().enumerate() {
         if let Some((joint, score)) = j {
             let ring = ring_from_colour.transform_point(*joint);
@@ -493,41 +485,6 @@ fn anatomical_thumb_cmc(px: &mut [DVec2], world: &mut [[f32; 3]; NUM_LANDMARKS])
     px[1] = px[2] + (px[1] - px[2]) * k;
     let moved = w(2) + (w(1) - w(2)) * k;
     world[1] = [moved.x as f32, moved.y as f32, moved.z as f32];
-}
-
-/// Drop the joints that do not fit the network's own 3D hand: a similarity (the network's hand
-/// has an average size) fitted to the lifted joints, worst residual removed and the fit redone
-/// until every joint is within `shape_residual_m`; fewer than `min_consistent` left drops all.
-fn consistent_with_shape(
-    joints: &mut [Option<(DVec3, f32)>; NUM_LANDMARKS],
-    world: &[DVec3],
-    config: &LiftConfig,
-) {
-    loop {
-        let idx: Vec<usize> = (0..NUM_LANDMARKS).filter(|&i| joints[i].is_some()).collect();
-        if idx.len() < config.min_consistent.max(4) {
-            *joints = [None; NUM_LANDMARKS];
-            return;
-        }
-        let source: Vec<DVec3> = idx.iter().map(|&i| world[i]).collect();
-        let target: Vec<DVec3> = idx
-            .iter()
-            .filter_map(|&i| joints[i].map(|(p, _)| p))
-            .collect();
-        let Ok(fit) = limbrig_geometry::umeyama(&source, &target, None) else {
-            *joints = [None; NUM_LANDMARKS];
-            return;
-        };
-        let (worst, residual) = idx
-            .iter()
-            .zip(source.iter().zip(&target))
-            .map(|(&i, (s, t))| (i, (fit.similarity.transform_point(*s) - *t).length()))
-            .fold((usize::MAX, 0.0), |acc, x| if x.1 > acc.1 { x } else { acc });
-        if residual <= config.shape_residual_m || worst == usize::MAX {
-            return;
-        }
-        joints[worst] = None;
-    }
 }
 
 #[cfg(test)]
