@@ -170,7 +170,12 @@ impl Indicator for LogIndicator {
                 skew_us = v.skew_us,
                 landmarks = v.landmarks_found,
                 "capture poor: {}",
-                v.reasons.iter().chain(&v.warnings).cloned().collect::<Vec<_>>().join("; ")
+                v.reasons
+                    .iter()
+                    .chain(&v.warnings)
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join("; ")
             ),
             Signal::Failed(why) => tracing::error!("capture failed: {why}"),
         }

@@ -192,7 +192,8 @@ impl LandmarkHook for NetLandmarks {
     fn landmarks(&self, frames: &[Frame], cameras: &[CameraModel]) -> Landmarks {
         let mut results: Vec<Result<Hand3d, String>> =
             (0..frames.len()).map(|_| Ok(Hand3d::missing())).collect();
-        let run = |worker: &Mutex<HandLandmarker>, jobs: &mut [(usize, &mut Result<Hand3d, String>)]| {
+        let run = |worker: &Mutex<HandLandmarker>,
+                   jobs: &mut [(usize, &mut Result<Hand3d, String>)]| {
             let mut landmarker = worker
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -306,15 +307,17 @@ pub fn from_config(config: &LandmarksConfig) -> Result<Arc<dyn LandmarkHook>, La
 #[must_use]
 pub fn default_hook() -> Arc<dyn LandmarkHook> {
     static HOOK: OnceLock<Arc<dyn LandmarkHook>> = OnceLock::new();
-    Arc::clone(HOOK.get_or_init(|| match NetLandmarks::new(&LandmarksConfig::default()) {
-        Ok(net) => Arc::new(net),
-        Err(e) => {
-            tracing::warn!("{e}; captures carry no landmarks");
-            Arc::new(Unavailable {
-                note: e.to_string(),
-            })
-        }
-    }))
+    Arc::clone(
+        HOOK.get_or_init(|| match NetLandmarks::new(&LandmarksConfig::default()) {
+            Ok(net) => Arc::new(net),
+            Err(e) => {
+                tracing::warn!("{e}; captures carry no landmarks");
+                Arc::new(Unavailable {
+                    note: e.to_string(),
+                })
+            }
+        }),
+    )
 }
 
 #[cfg(test)]

@@ -44,7 +44,10 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
         .map(|(p, t)| glam::Vec3::from_array(p.position).distance(*t) * 1e3)
         .collect();
     errors_mm.sort_by(f32::total_cmp);
-    eprintln!("fused landmarks: {} found, errors mm {errors_mm:?}", l.found());
+    eprintln!(
+        "fused landmarks: {} found, errors mm {errors_mm:?}",
+        l.found()
+    );
     assert!(l.found() >= 15, "only {} fused landmarks", l.found());
     let median = errors_mm[errors_mm.len() / 2];
     assert!(median < 8.0, "median {median:.1} mm");
@@ -89,7 +92,13 @@ fn limbrigd_stops_at_start_when_the_runtime_or_a_model_is_missing() {
     ));
     assert!(!ok, "limbrigd started without its models");
     assert!(
-        stderr.contains(&empty.path().join("palm_detection_full.onnx").display().to_string()),
+        stderr.contains(
+            &empty
+                .path()
+                .join("palm_detection_full.onnx")
+                .display()
+                .to_string()
+        ),
         "{stderr}"
     );
 }

@@ -175,7 +175,10 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     write_ply(&ply, &merged)?;
     let summary = landmark_summary(&landmark_errors);
     if opts.json {
-        println!("{}", serde_json::json!({ "summary": { "landmarks": summary } }));
+        println!(
+            "{}",
+            serde_json::json!({ "summary": { "landmarks": summary } })
+        );
     } else {
         println!(
             "landmarks: {} of {} found; error vs true joint centres median {} / mean {} / max {} mm, fingertips median {} mm",
@@ -253,7 +256,12 @@ impl LandmarkScore {
     }
 
     fn json(&self) -> serde_json::Value {
-        let found: Vec<f64> = self.errors_mm.iter().copied().filter(|e| e.is_finite()).collect();
+        let found: Vec<f64> = self
+            .errors_mm
+            .iter()
+            .copied()
+            .filter(|e| e.is_finite())
+            .collect();
         serde_json::json!({
             "found": self.found(),
             "per_camera_found": self.per_camera.iter().map(|(s, n)| serde_json::json!({"serial": s, "found": n})).collect::<Vec<_>>(),
@@ -268,7 +276,12 @@ impl LandmarkScore {
     }
 
     fn line(&self) -> String {
-        let found: Vec<f64> = self.errors_mm.iter().copied().filter(|e| e.is_finite()).collect();
+        let found: Vec<f64> = self
+            .errors_mm
+            .iter()
+            .copied()
+            .filter(|e| e.is_finite())
+            .collect();
         format!(
             "landmarks {} of {} (cameras {}), error median {:.1} / max {:.1} mm",
             self.found(),
@@ -286,7 +299,12 @@ impl LandmarkScore {
 
 /// The session's landmark figures: found, median/mean/max error, fingertips, per landmark.
 fn landmark_summary(errors: &[[f64; HAND_LANDMARKS]]) -> serde_json::Value {
-    let all: Vec<f64> = errors.iter().flatten().copied().filter(|e| e.is_finite()).collect();
+    let all: Vec<f64> = errors
+        .iter()
+        .flatten()
+        .copied()
+        .filter(|e| e.is_finite())
+        .collect();
     let tips: Vec<f64> = errors.iter().flat_map(|e| TIPS.map(|t| e[t])).collect();
     let within_10 = all.iter().filter(|&&e| e <= 10.0).count();
     serde_json::json!({

@@ -120,11 +120,11 @@ fn max_bone_m(i: usize) -> f32 {
 /// ancestor than the bones between them can reach is a wrong detection: drop it. Landmarks are
 /// checked root first, so a dropped one is not used to judge its children.
 fn reject_implausible_bones(hand: &mut FusedHand) {
-    for i in 1..NUM_LANDMARKS {
+    for (i, &parent) in PARENT.iter().enumerate().skip(1) {
         if !hand.landmarks[i].is_found() {
             continue;
         }
-        let (mut reach, mut a) = (max_bone_m(i), PARENT[i]);
+        let (mut reach, mut a) = (max_bone_m(i), parent);
         while !hand.landmarks[a].is_found() && a != 0 {
             reach += max_bone_m(a);
             a = PARENT[a];

@@ -384,7 +384,10 @@ pub fn lift_with(
     ];
     let aligned = align_window(depth, geometry, window, config.depth_range_m);
     let ring_from_colour = geometry.ring_from_depth * geometry.depth_from_colour;
-    let world: Vec<DVec3> = world.iter().map(|w| DVec3::from_array(w.map(f64::from))).collect();
+    let world: Vec<DVec3> = world
+        .iter()
+        .map(|w| DVec3::from_array(w.map(f64::from)))
+        .collect();
     let mut samples = Vec::new();
     let r2 = radius * radius;
     let on_hand2 = config.on_hand_px * config.on_hand_px;

@@ -229,10 +229,17 @@ fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
             .map(|v| (v * 1e4).round() / 10.0)
             .collect::<Vec<_>>()
     );
-    eprintln!("  per camera (median): along-ray error (+ = beyond), across-ray error, ray-bone angle");
+    eprintln!(
+        "  per camera (median): along-ray error (+ = beyond), across-ray error, ray-bone angle"
+    );
     for k in 0..NUM_LANDMARKS {
         let col = |f: fn(&(f64, f64, f64)) -> f64| {
-            let v: Vec<f64> = o.per_camera.iter().map(|r| f(&r[k])).filter(|v| v.is_finite()).collect();
+            let v: Vec<f64> = o
+                .per_camera
+                .iter()
+                .map(|r| f(&r[k]))
+                .filter(|v| v.is_finite())
+                .collect();
             median(&v)
         };
         eprintln!(
