@@ -268,12 +268,14 @@ fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
 }
 
 /// Issue 7's acceptance asks for a median <= 4 mm, fingertips <= 6 mm and every landmark
-/// within 10 mm or NaN. Measured (sim of 2026-12-14): fingertips median 3.9 mm is met; the
-/// median is 5.4 mm because MediaPipe's wrist and thumb-CMC landmarks sit ~20-25 mm from the
-/// anatomical joint centres the sim's truth uses (a definition offset: the wrist error is
-/// 17-26 mm along the wrist -> middle MCP axis, i.e. MediaPipe's wrist lies distal),
-/// and ~15% of the other landmarks are 10-20 mm off. This test guards the figures reached so
-/// that a regression fails; it prints the acceptance figures.
+/// within 10 mm or NaN. Measured (sim of 2026-12-14, after the off-hand check, the ray-bone
+/// skin step and the anatomical thumb CMC): median 4.43 mm, fingertips 3.52 mm, 90% of
+/// landmarks 2-20 within 10 mm, max 101 mm (a thumb tip both cameras put on the wrong finger).
+/// Still open: MediaPipe places its wrist ~20 mm distal of the sim's wrist joint centre on the
+/// rendered hand (across the view ray, so in 2D), although its own metric hand puts the wrist
+/// 89-90 mm from the middle MCP on real photos, as the sim does (92 mm): the definitions agree
+/// and the sim's rendered wrist is what the network reads differently. This test guards the
+/// figures reached so that a regression fails; it prints the acceptance figures.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let o = run(Preset::Healthy, 6);
@@ -308,12 +310,12 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
         tips * 1e3
     );
     assert!(
-        median <= 0.007,
-        "median error {:.2} mm > 7 mm",
+        median <= 0.0055,
+        "median error {:.2} mm > 5.5 mm",
         median * 1e3
     );
     assert!(
-        within >= 0.75,
+        within >= 0.85,
         "only {:.0}% of landmarks 2-20 within 10 mm",
         within * 100.0
     );
