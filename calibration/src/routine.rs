@@ -696,6 +696,37 @@ pub fn check_serials(calibration: &Calibration, cams: &[CameraInfo]) -> Result<(
     }
 }
 
+/// Check that the cameras connected to a ring (in any order) may be merged with `calibration`:
+/// every connected camera must be in it, and at least one of its cameras must be connected. A
+/// calibrated camera that is not plugged in is allowed (the ring runs degraded and picks it up
+/// when it comes back); a camera the calibration does not know never is (it would be merged
+/// with another camera's pose).
+///
+/// # Errors
+/// [`CalibrateError::SerialMismatch`] naming the calibration's and the connected serials.
+pub fn check_connected(calibration: &Calibration, connected: &[String]) -> Result<(), CalibrateError> {
+    let expected: Vec<&str> = calibration
+        .cameras
+        .iter()
+        .map(|c| c.serial.as_str())
+        .collect();
+    let unknown = connected.iter().any(|s| !expected.contains(&s.as_str()));
+    let present = connected.iter().any(|s| expected.contains(&s.as_str()));
+    if unknown || !present {
+        let mut found: Vec<&str> = connected.iter().map(String::as_str).collect();
+        found.sort_unstable();
+        return Err(CalibrateError::SerialMismatch {
+            expected: expected.join(", "),
+            connected: if found.is_empty() {
+                "none".to_owned()
+            } else {
+                found.join(", ")
+            },
+        });
+    }
+    Ok(())
+}
+
 /// Re-measure the seam on the target with a stored calibration and say whether to recalibrate.
 /// Captures `placements` framesets (1 is enough; more average).
 ///

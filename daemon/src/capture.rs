@@ -177,6 +177,68 @@ impl Rig {
             .collect()
     }
 
+    /// The serials of the rig's slots, in slot (calibration) order.
+    #[must_use]
+    pub fn serials(&self) -> Vec<String> {
+        self.slots.iter().map(|s| s.serial.clone()).collect()
+    }
+
+    /// The serials of the D415s the backend lists now (connected, in its order).
+    ///
+    /// # Errors
+    /// [`CaptureError::Camera`] when the backend cannot list devices.
+    pub fn connected_serials(&self) -> Result<Vec<String>, CaptureError> {
+        Ok(self.factory.list()?.into_iter().map(|d| d.serial).collect())
+    }
+
+    /// Use these cameras, in this order, from now on (a new calibration). Cameras already open
+    /// keep streaming; new serials are opened at the next capture; cameras no longer listed are
+    /// stopped. The caller has checked the serials against the connected cameras.
+    pub fn set_cameras(&mut self, serials: &[String]) {
+        let mut old: Vec<Slot> = std::mem::take(&mut self.slots);
+        for serial in serials {
+            let slot = match old.iter().position(|s| &s.serial == serial) {
+                Some(i) => old.swap_remove(i),
+                None => Slot {
+                    serial: serial.clone(),
+                    camera: None,
+                    link: None,
+                    timeouts: 0,
+                    fault: None,
+                },
+            };
+            self.slots.push(slot);
+        }
+        for mut s in old {
+            if let Some(cam) = s.camera.as_mut() {
+                let _ = cam.stop();
+            }
+        }
+        self.reconnect();
+    }
+
+    /// What the calibration routine needs to know of each slot's camera (serial, intrinsics,
+    /// depth-from-colour), in slot order; `None` for a camera that is not open.
+    #[must_use]
+    pub fn camera_infos(
+        &self,
+    ) -> Vec<Option<(String, limbrig_calibration::Intrinsics, limbrig_calibration::Intrinsics, limbrig_geometry::RigidTransform)>>
+    {
+        self.slots
+            .iter()
+            .map(|s| {
+                s.camera.as_ref().map(|c| {
+                    (
+                        s.serial.clone(),
+                        c.depth_intrinsics(),
+                        c.color_intrinsics(),
+                        c.depth_from_color(),
+                    )
+                })
+            })
+            .collect()
+    }
+
     /// Serials with a slow (USB 2 or 1) link.
     #[must_use]
     pub fn slow_links(&self) -> Vec<String> {

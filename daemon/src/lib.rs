@@ -10,8 +10,11 @@
 //! - [`landmark`]: the hand-landmark hook (`LandmarkHook`) and its all-NaN default.
 //! - [`spool`]: acquisitions on disk until the host acknowledges them.
 //! - [`delivery`]: spool first, send, remove on ack, resend on reconnect; transport-agnostic links.
+//! - [`calib`]: the calibration file in use (load, serial check, store with `.bak`, serve) and
+//!   the capture source of the on-ring calibration routine.
 //! - [`config`]: the TOML configuration.
 
+pub mod calib;
 pub mod camera;
 pub mod capture;
 pub mod config;

@@ -99,35 +99,130 @@ fn serve(config: Config) -> anyhow::Result<()> {
                 _ = tokio::signal::ctrl_c() => tracing::info!("interrupted: finishing the capture in progress"),
             }
         };
-        match config.backend {
+        // The calibration is loaded for every backend. Without a usable one the daemon still
+        // starts (so that it can be calibrated through it) but refuses captures; see `calib`.
+        let calibration = limbrig_daemon::calib::CalibrationState::load(&config.calibration);
+        // The simulated world lives as long as the service.
+        let mut sim_world = None;
+        let running = match config.backend {
             BackendKind::Sim => {
                 let preset: limbrig_sim::Preset = config.sim.patient.parse().unwrap_or(limbrig_sim::Preset::Healthy);
                 let sim = limbrig_daemon::simring::SimSession::new(preset, limbrig_sim::Side::Right, config.sim.seed, 6)
                     .context("building the simulated ring")?;
                 sim.pose(0, true).context("posing the simulated ring")?;
-                let running = limbrig_daemon::simring::start_in_process(&sim, listener, spool, key, None, shutdown)
+                let running = limbrig_daemon::simring::start_in_process(&sim, calibration, listener, spool, key, None, shutdown)
                     .context("starting the service")?;
-                // Keep the simulated world alive for the service's lifetime.
-                let _keep = std::sync::Arc::new(sim);
-                if config.triggers.stdin {
-                    limbrig_daemon::trigger::spawn_stdin_reader(running.triggers.clone())
-                        .context("reading stdin for triggers")?;
-                }
-                if let Some(g) = &config.triggers.gpio {
-                    limbrig_daemon::trigger::spawn_gpio_button(g, running.triggers.clone())
-                        .context("watching the capture button")?;
-                }
+                sim_world = Some(sim);
                 tracing::info!(addr = %running.addr, "limbrigd (simulated ring) ready");
-                running.task.await.context("service task")?;
-                Ok(())
+                running
             }
-            BackendKind::Realsense => {
-                anyhow::bail!(
-                    "backend \"realsense\" needs the calibration file reader (issue 5), not merged into this build yet; use backend = \"sim\""
-                );
-            }
+            BackendKind::Realsense => realsense(&config, calibration, listener, spool, key, shutdown)?,
+        };
+        if config.triggers.stdin {
+            limbrig_daemon::trigger::spawn_stdin_reader(running.triggers.clone())
+                .context("reading stdin for triggers")?;
         }
+        if let Some(g) = &config.triggers.gpio {
+            limbrig_daemon::trigger::spawn_gpio_button(g, running.triggers.clone())
+                .context("watching the capture button")?;
+        }
+        running.task.await.context("service task")?;
+        drop(sim_world);
+        Ok(())
     })
+}
+
+#[cfg(feature = "realsense")]
+fn realsense(
+    config: &Config,
+    calibration: limbrig_daemon::calib::CalibrationState,
+    listener: tokio::net::TcpListener,
+    spool: limbrig_daemon::spool::Spool,
+    key: limbrig_protocol::PairingKey,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<limbrig_daemon::server::Running> {
+    use limbrig_daemon::camera::realsense::RealsenseFactory;
+    use limbrig_protocol::handshake::{CameraIdentity, DeviceIdentity};
+    let factory = RealsenseFactory::new().context("starting librealsense")?;
+    let usb: Option<Box<dyn limbrig_daemon::UsbBus>> = match RusbBus::new() {
+        Ok(b) => Some(Box::new(b)),
+        Err(e) => {
+            tracing::warn!("no USB bus access ({e}); link speeds and USB resets are unavailable");
+            None
+        }
+    };
+    let stream = limbrig_daemon::StreamConfig {
+        hardware_sync: config.capture.hardware_sync,
+        ..limbrig_daemon::StreamConfig::default()
+    };
+    let (rig, calibration) =
+        limbrig_daemon::calib::open_rig(Box::new(factory), usb, calibration, stream)
+            .context("opening the cameras")?;
+    let indicator: Box<dyn limbrig_daemon::Indicator> = match &config.feedback.gpio {
+        Some(g) => Box::new(
+            limbrig_daemon::feedback::GpioIndicator::open(g).context("opening the status LED")?,
+        ),
+        None => Box::new(limbrig_daemon::LogIndicator),
+    };
+    let identity = DeviceIdentity {
+        ring_id: hostname(),
+        software_version: env!("CARGO_PKG_VERSION").into(),
+        cameras: rig
+            .serials()
+            .into_iter()
+            .enumerate()
+            .map(|(i, serial)| CameraIdentity {
+                slot: u8::try_from(i).unwrap_or(u8::MAX),
+                model: "Intel RealSense D415".into(),
+                serial,
+                firmware: String::new(),
+            })
+            .collect(),
+        calibration_id: None,
+    };
+    let parts = limbrig_daemon::server::DaemonParts {
+        rig,
+        calibration,
+        processing: config.processing.clone(),
+        // The ring frame of a calibration made here is camera 0's (no design poses configured).
+        nominal_ring_from_depth: None,
+        landmarks: std::sync::Arc::new(limbrig_daemon::landmark::NoLandmarks),
+        indicator,
+        spool,
+        key,
+        identity,
+        capture: config.capture.clone(),
+        thresholds: config.processing.verdict.clone(),
+        host_triggers: config.triggers.host,
+        reports: None,
+    };
+    let running = limbrig_daemon::server::start(listener, parts, shutdown);
+    tracing::info!(addr = %running.addr, "limbrigd (RealSense) ready");
+    Ok(running)
+}
+
+#[cfg(feature = "realsense")]
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_owned())
+        .ok()
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "limbrig-ring".into())
+}
+
+#[cfg(not(feature = "realsense"))]
+fn realsense(
+    _config: &Config,
+    _calibration: limbrig_daemon::calib::CalibrationState,
+    _listener: tokio::net::TcpListener,
+    _spool: limbrig_daemon::spool::Spool,
+    _key: limbrig_protocol::PairingKey,
+    _shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<limbrig_daemon::server::Running> {
+    anyhow::bail!(
+        "backend \"realsense\" needs a limbrigd built with `--features realsense` (this one was not); \
+         rebuild it, or use backend = \"sim\""
+    )
 }
 
 fn main() -> ExitCode {

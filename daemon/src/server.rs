@@ -11,18 +11,28 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
+use limbrig_calibration::routine::{self, CalibrateOptions, CalibrationOutcome, CheckReport, Event};
+use limbrig_geometry::RigidTransform;
 use limbrig_protocol::Message;
 use limbrig_protocol::PairingKey;
+use limbrig_protocol::calibration::{
+    CalibrationCheck, CalibrationCheckResult, CalibrationData, CalibrationPlacement,
+    CalibrationPrompt, CalibrationResult, CalibrationRun, RingCalibration,
+};
+use limbrig_protocol::capture::ButtonPressed;
 use limbrig_protocol::control::{Ack, ErrorCode, ErrorMessage, Pong};
 use limbrig_protocol::handshake::{DeviceIdentity, DeviceWelcome, HandshakeReply, busy_refusal};
 use limbrig_protocol::message::decode_messages;
-use limbrig_protocol::session::{SessionEnded, SessionStarted};
+use limbrig_protocol::session::{SessionEnded, SessionId, SessionStarted};
+use limbrig_protocol::status::{CameraStatus as WireCameraStatus, Fault, FaultCode, Status, UsbLinkSpeed};
 use limbrig_protocol::transport;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::{broadcast, mpsc, oneshot};
 
+use crate::calib::{self, CalibrationState, RigSource, Stored};
 use crate::capture::Rig;
-use crate::config::CaptureConfig;
+use crate::config::{CaptureConfig, ProcessingConfig};
+use crate::usb::LinkSpeed;
 use crate::delivery::{self, DeliveryHandle, HostEvent, HostLink};
 use crate::feedback::{Indicator, Signal, Verdict, VerdictThresholds};
 use crate::landmark::LandmarkHook;
@@ -52,10 +62,15 @@ pub struct CaptureReport {
 /// Everything the service needs.
 #[derive(Debug)]
 pub struct DaemonParts {
-    /// The opened cameras.
+    /// The opened cameras (in the calibration's order when it is usable).
     pub rig: Rig,
-    /// The frameset processor (built from the calibration).
-    pub processor: Processor,
+    /// The calibration (usable or not; see [`crate::calib`]).
+    pub calibration: CalibrationState,
+    /// Processing settings (the processor is rebuilt from them when the calibration changes).
+    pub processing: ProcessingConfig,
+    /// The cameras' design poses on the ring, in slot order (they define the ring frame of a
+    /// calibration made on the ring; `None`: camera 0's frame).
+    pub nominal_ring_from_depth: Option<Vec<RigidTransform>>,
     /// Hand landmarks.
     pub landmarks: Arc<dyn LandmarkHook>,
     /// LED / buzzer.
@@ -64,10 +79,8 @@ pub struct DaemonParts {
     pub spool: Spool,
     /// The pairing key.
     pub key: PairingKey,
-    /// How the ring introduces itself.
+    /// How the ring introduces itself (its `calibration_id` is filled in from the calibration).
     pub identity: DeviceIdentity,
-    /// Calibration id.
-    pub calibration_id: String,
     /// Capture settings.
     pub capture: CaptureConfig,
     /// Verdict thresholds.
@@ -121,29 +134,52 @@ pub fn start(
         current: Mutex::new((u128::from(now_unix_us().unsigned_abs()) << 64) | 0x5a5a),
     });
     let (accept_stop_tx, accept_stop_rx) = oneshot::channel::<()>();
+    let mut identity = parts.identity;
+    identity.calibration_id = parts.calibration.in_use().map(|c| c.id.clone());
+    if let Some(problem) = parts.calibration.problem() {
+        tracing::error!("{problem}");
+    }
+    let identity = Arc::new(Mutex::new(identity));
+    let (commands_tx, commands_rx) = mpsc::channel::<Command>(8);
+    let (notices, _) = broadcast::channel::<Message>(16);
     let server = tokio::spawn(accept_loop(
         listener,
         parts.key,
-        parts.identity,
+        Arc::clone(&identity),
         handle.clone(),
         session.clone(),
         parts.host_triggers.then(|| triggers.clone()),
+        commands_tx,
+        notices.clone(),
         accept_stop_rx,
     ));
+    let processor = parts
+        .calibration
+        .in_use()
+        .map(|c| Arc::new(Processor::new(c.models(), parts.processing.clone())));
+    let rig_status = parts.rig.status();
     let capture = CaptureLoop {
         rig: Some(parts.rig),
-        processor: Arc::new(parts.processor),
+        rig_status,
+        processor,
+        calibration: parts.calibration,
+        processing: parts.processing,
+        nominal: parts.nominal_ring_from_depth,
+        identity,
+        notices,
+        published: None,
+        started: Instant::now(),
+        job: None,
         landmarks: parts.landmarks,
         indicator: parts.indicator,
         delivery: handle,
         session,
-        calibration_id: parts.calibration_id,
         capture: parts.capture,
         thresholds: parts.thresholds,
         reports: parts.reports,
     };
     let task = tokio::spawn(async move {
-        capture.run(trigger_rx, shutdown).await;
+        capture.run(trigger_rx, commands_rx, shutdown).await;
         let _ = accept_stop_tx.send(());
         let _ = server.await;
         let _ = delivery_stop_tx.send(());
@@ -162,14 +198,61 @@ pub fn start(
     }
 }
 
+/// Requests from a host connection to the capture loop (which owns the cameras and the
+/// calibration, so that a new calibration takes effect between two captures, never during one).
+#[derive(Debug)]
+enum Command {
+    /// `CalibrationGet`.
+    Get(oneshot::Sender<CalibrationData>),
+    /// `CalibrationSet`: the answer, or an error sentence.
+    Set(Box<RingCalibration>, oneshot::Sender<Result<CalibrationData, String>>),
+    /// `CalibrationRun`: prompts, placements and the result go to the host's channel.
+    Run(CalibrationRun, mpsc::Sender<Message>),
+    /// `CalibrationCheck`.
+    Check(CalibrationCheck, mpsc::Sender<Message>),
+    /// `StatusRequest`.
+    Status(oneshot::Sender<Status>),
+}
+
+/// A calibration run or check in progress on a blocking worker (which holds the rig).
+#[derive(Debug)]
+struct Job {
+    /// Presses forwarded to the worker; dropping it cancels the job.
+    presses: std::sync::mpsc::SyncSender<()>,
+    to_host: mpsc::Sender<Message>,
+    apply: bool,
+}
+
+#[derive(Debug)]
+enum JobOutcome {
+    Calibrated(Result<Box<CalibrationOutcome>, String>),
+    Checked(Result<CheckReport, String>, String),
+}
+
+#[derive(Debug)]
+enum JobKind {
+    Run(CalibrationRun),
+    Check(CalibrationCheck),
+}
+
+type JobDone = Result<(Rig, JobOutcome), tokio::task::JoinError>;
+
 struct CaptureLoop {
     rig: Option<Rig>,
-    processor: Arc<Processor>,
+    rig_status: Vec<crate::capture::CameraStatus>,
+    processor: Option<Arc<Processor>>,
+    calibration: CalibrationState,
+    processing: ProcessingConfig,
+    nominal: Option<Vec<RigidTransform>>,
+    identity: Arc<Mutex<DeviceIdentity>>,
+    notices: broadcast::Sender<Message>,
+    published: Option<(Vec<WireCameraStatus>, Vec<Fault>)>,
+    started: Instant,
+    job: Option<Job>,
     landmarks: Arc<dyn LandmarkHook>,
     indicator: Box<dyn Indicator>,
     delivery: DeliveryHandle,
     session: Arc<SessionState>,
-    calibration_id: String,
     capture: CaptureConfig,
     thresholds: VerdictThresholds,
     reports: Option<mpsc::Sender<CaptureReport>>,
@@ -179,18 +262,53 @@ impl CaptureLoop {
     async fn run(
         mut self,
         mut triggers: mpsc::Receiver<TriggerEvent>,
+        mut commands: mpsc::Receiver<Command>,
         shutdown: impl Future<Output = ()>,
     ) {
         tokio::pin!(shutdown);
+        let (done_tx, mut done_rx) = mpsc::channel::<JobDone>(1);
         self.indicator.show(&Signal::Ready);
+        self.publish_status().await;
+        let mut stopping = false;
         loop {
             tokio::select! {
                 biased;
-                () = &mut shutdown => break,
-                event = triggers.recv() => {
+                () = &mut shutdown, if !stopping => {
+                    stopping = true;
+                    match self.job.take() {
+                        // Dropping the press channel cancels the job; wait for the rig back.
+                        Some(job) => {
+                            send(&job.to_host, error(ErrorCode::CALIBRATION_FAILED, "the ring is shutting down; calibration cancelled"));
+                        }
+                        None => break,
+                    }
+                }
+                done = done_rx.recv() => {
+                    if let Some(done) = done {
+                        self.finish_job(done).await;
+                    }
+                    if stopping {
+                        break;
+                    }
+                }
+                command = commands.recv(), if !stopping => {
+                    if let Some(c) = command {
+                        self.command(c, &done_tx).await;
+                    }
+                }
+                event = triggers.recv(), if !stopping => {
                     let Some(event) = event else { break };
-                    // A capture in progress always completes, shutdown or not.
-                    self.one(event).await;
+                    if event.source == TriggerSource::Button {
+                        self.button_pressed(&event);
+                    }
+                    match &self.job {
+                        // During a calibration run a press captures a placement.
+                        Some(job) => {
+                            let _ = job.presses.try_send(());
+                        }
+                        // A capture in progress always completes, shutdown or not.
+                        None => self.one(event).await,
+                    }
                 }
             }
         }
@@ -204,12 +322,331 @@ impl CaptureLoop {
         }
     }
 
+    fn button_pressed(&self, event: &TriggerEvent) {
+        let session = *self
+            .session
+            .current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let _ = self.notices.send(Message::ButtonPressed(ButtonPressed {
+            session: Some(SessionId(session)),
+            monotonic_ns: event.at.elapsed().as_nanos() as u64,
+            wall_time_unix_us: now_unix_us(),
+        }));
+    }
+
+    /// The current status.
+    async fn status(&mut self) -> Status {
+        let delivery = self.delivery.clone();
+        let spool_depth = delivery
+            .pending()
+            .await
+            .map_or(0, |p| u32::try_from(p.len()).unwrap_or(u32::MAX));
+        self.status_now(spool_depth)
+    }
+
+    fn status_now(&self, spool_depth: u32) -> Status {
+        let cameras: Vec<WireCameraStatus> = self
+            .rig_status
+            .iter()
+            .enumerate()
+            .map(|(i, c)| WireCameraStatus {
+                slot: u8::try_from(i).unwrap_or(u8::MAX),
+                serial: c.serial.clone(),
+                connected: c.connected,
+                usb: match c.link {
+                    Some(LinkSpeed::Usb3) => UsbLinkSpeed::Usb3Gen1,
+                    Some(LinkSpeed::Usb2 | LinkSpeed::Usb1) => UsbLinkSpeed::Usb2,
+                    _ => UsbLinkSpeed::Unknown,
+                },
+                streaming: c.connected,
+                temperature_c: None,
+            })
+            .collect();
+        let mut faults = Vec::new();
+        for (i, c) in self.rig_status.iter().enumerate() {
+            let slot = u8::try_from(i).ok();
+            if !c.connected {
+                faults.push(Fault {
+                    code: FaultCode::CAMERA_MISSING,
+                    camera_slot: slot,
+                    message: format!(
+                        "camera {} is not delivering ({}); check its cable; captures go on with the others",
+                        c.serial,
+                        c.fault.as_deref().unwrap_or("not connected")
+                    ),
+                });
+            }
+            if matches!(c.link, Some(LinkSpeed::Usb2 | LinkSpeed::Usb1)) {
+                faults.push(Fault {
+                    code: FaultCode::USB2_LINK,
+                    camera_slot: slot,
+                    message: format!(
+                        "camera {} is on a USB 2 link and streams slowly; plug it into a USB 3 port",
+                        c.serial
+                    ),
+                });
+            }
+        }
+        if let Some(p) = self.calibration.problem() {
+            faults.push(Fault {
+                code: FaultCode::CALIBRATION_MISMATCH,
+                camera_slot: None,
+                message: p.to_owned(),
+            });
+        }
+        let session = *self
+            .session
+            .current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        Status {
+            uptime_s: self.started.elapsed().as_secs(),
+            cameras,
+            spool_depth,
+            spool_bytes: 0,
+            button: limbrig_protocol::status::ButtonState::Unknown,
+            session: Some(SessionId(session)),
+            faults,
+        }
+    }
+
+    /// Send the status to the host when the cameras or the faults changed since the last one.
+    async fn publish_status(&mut self) {
+        if let Some(rig) = &self.rig {
+            self.rig_status = rig.status();
+        }
+        let status = self.status().await;
+        let key = (status.cameras.clone(), status.faults.clone());
+        if self.published.as_ref() != Some(&key) {
+            self.published = Some(key);
+            let _ = self.notices.send(Message::Status(status));
+        }
+    }
+
+    /// Make `stored` the calibration in use (checked against the connected cameras, stored with
+    /// the previous file as `.bak`), and rebuild the processor and the rig's camera order.
+    fn apply(&mut self, stored: Stored) -> Result<(), String> {
+        let Some(rig) = self.rig.as_mut() else {
+            return Err("the cameras are busy (a calibration run is in progress)".into());
+        };
+        let connected = rig.connected_serials().map_err(|e| e.to_string())?;
+        self.calibration
+            .replace(stored, &connected)
+            .map_err(|e| e.to_string())?;
+        if let Some(s) = self.calibration.in_use() {
+            rig.set_cameras(&s.serials());
+            self.processor = Some(Arc::new(Processor::new(s.models(), self.processing.clone())));
+            self.identity
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .calibration_id = Some(s.id.clone());
+            tracing::info!(calibration_id = %s.id, "calibration in use");
+        }
+        Ok(())
+    }
+
+    async fn command(&mut self, command: Command, done: &mpsc::Sender<JobDone>) {
+        match command {
+            Command::Get(reply) => {
+                let _ = reply.send(self.calibration.data());
+            }
+            Command::Status(reply) => {
+                let _ = reply.send(self.status().await);
+            }
+            Command::Set(wire, reply) => {
+                let result = if self.job.is_some() {
+                    Err("a calibration run is in progress; wait for it to end".to_owned())
+                } else {
+                    calib::Stored::from_wire(&wire)
+                        .map_err(|e| e.to_string())
+                        .and_then(|stored| self.apply(stored))
+                        .map(|()| self.calibration.data())
+                };
+                if let Err(e) = &result {
+                    tracing::warn!("calibration refused: {e}");
+                }
+                let _ = reply.send(result);
+                self.publish_status().await;
+            }
+            Command::Run(run, to_host) => self.start_job(JobKind::Run(run), to_host, done),
+            Command::Check(check, to_host) => self.start_job(JobKind::Check(check), to_host, done),
+        }
+    }
+
+    fn start_job(&mut self, kind: JobKind, to_host: mpsc::Sender<Message>, done: &mpsc::Sender<JobDone>) {
+        if self.job.is_some() {
+            send(&to_host, error(ErrorCode::BUSY, "a calibration run is already in progress"));
+            return;
+        }
+        let (target_toml, placements, apply) = match &kind {
+            JobKind::Run(r) => (&r.target_toml, usize::from(r.placements), r.apply),
+            JobKind::Check(c) => (&c.target_toml, usize::from(c.placements), false),
+        };
+        let target = match calib::target_from_wire(target_toml) {
+            Ok(t) => t,
+            Err(e) => {
+                send(&to_host, error(ErrorCode::BAD_REQUEST, &format!("target file: {e}")));
+                return;
+            }
+        };
+        let check_with = match &kind {
+            JobKind::Run(_) => {
+                if !(routine::MIN_PLACEMENTS..=routine::MAX_PLACEMENTS).contains(&placements) {
+                    send(&to_host, error(ErrorCode::BAD_REQUEST, &format!(
+                        "{placements} placements requested; the routine needs {} to {}",
+                        routine::MIN_PLACEMENTS, routine::MAX_PLACEMENTS
+                    )));
+                    return;
+                }
+                None
+            }
+            JobKind::Check(_) => match self.calibration.in_use() {
+                Some(s) => Some(s.clone()),
+                None => {
+                    let why = self.calibration.problem().unwrap_or("no calibration").to_owned();
+                    send(&to_host, error(ErrorCode::NOT_CALIBRATED, &why));
+                    return;
+                }
+            },
+        };
+        let Some(mut rig) = self.rig.take() else {
+            send(&to_host, error(ErrorCode::CAMERA_UNAVAILABLE, "the cameras were lost; restart the ring"));
+            return;
+        };
+        let (presses, presses_rx) = std::sync::mpsc::sync_channel::<()>(1);
+        self.job = Some(Job {
+            presses,
+            to_host: to_host.clone(),
+            apply,
+        });
+        let cfg = self.capture.clone();
+        let nominal = self.nominal.clone();
+        let worker = tokio::task::spawn_blocking(move || {
+            let watch = to_host.clone();
+            let cancelled = move || watch.is_closed();
+            let mut on_event = |e: Event<'_>| match e {
+                Event::Place { index, wanted } => calib::send_blocking(
+                    &to_host,
+                    Message::CalibrationPrompt(CalibrationPrompt {
+                        placement: u16::try_from(index).unwrap_or(u16::MAX),
+                        wanted: u16::try_from(wanted).unwrap_or(u16::MAX),
+                    }),
+                ),
+                Event::Placement(p) => calib::send_blocking(
+                    &to_host,
+                    Message::CalibrationPlacement(CalibrationPlacement {
+                        quality: calib::placement_to_wire(p),
+                    }),
+                ),
+            };
+            let opts = CalibrateOptions {
+                placements,
+                ..CalibrateOptions::default()
+            };
+            let outcome = {
+                let source = RigSource::new(&mut rig, cfg, nominal.as_deref(), presses_rx, &cancelled);
+                match (source, check_with) {
+                    (Err(e), None) => JobOutcome::Calibrated(Err(e)),
+                    (Err(e), Some(s)) => JobOutcome::Checked(Err(e), s.id),
+                    (Ok(mut src), None) => JobOutcome::Calibrated(
+                        routine::calibrate(&mut src, &target, &opts, &mut on_event)
+                            .map(Box::new)
+                            .map_err(|e| e.to_string()),
+                    ),
+                    (Ok(mut src), Some(s)) => JobOutcome::Checked(
+                        routine::check(&mut src, &s.calibration, &target, placements, &opts, &mut on_event)
+                            .map_err(|e| e.to_string()),
+                        s.id,
+                    ),
+                }
+            };
+            (rig, outcome)
+        });
+        let done = done.clone();
+        tokio::spawn(async move {
+            let _ = done.send(worker.await).await;
+        });
+    }
+
+    async fn finish_job(&mut self, done: JobDone) {
+        let job = self.job.take();
+        let (rig, outcome) = match done {
+            Ok(v) => v,
+            Err(e) => {
+                tracing::error!("calibration worker failed: {e}; the cameras are lost until restart");
+                if let Some(j) = &job {
+                    send(&j.to_host, error(ErrorCode::INTERNAL, "the calibration worker failed; restart the ring"));
+                }
+                return;
+            }
+        };
+        self.rig = Some(rig);
+        let Some(job) = job else {
+            // Cancelled by shutdown: nobody waits for the outcome.
+            return;
+        };
+        let reply = match outcome {
+            JobOutcome::Calibrated(Err(e)) | JobOutcome::Checked(Err(e), _) => {
+                tracing::warn!("calibration failed: {e}");
+                error(ErrorCode::CALIBRATION_FAILED, &e)
+            }
+            JobOutcome::Calibrated(Ok(outcome)) => match Stored::from_calibration(outcome.calibration.clone()) {
+                Err(e) => error(ErrorCode::CALIBRATION_FAILED, &e.to_string()),
+                Ok(stored) => {
+                    let wire = stored.to_wire();
+                    let applied = if job.apply {
+                        match self.apply(stored) {
+                            Ok(()) => true,
+                            Err(e) => {
+                                send(&job.to_host, error(ErrorCode::CALIBRATION_FAILED, &format!("the calibration was made but not applied: {e}")));
+                                false
+                            }
+                        }
+                    } else {
+                        false
+                    };
+                    Message::CalibrationResult(CalibrationResult {
+                        calibration: wire,
+                        seam: outcome.seam.as_ref().map(calib::seam_to_wire),
+                        placements: outcome.placements.iter().map(calib::placement_to_wire).collect(),
+                        applied,
+                    })
+                }
+            },
+            JobOutcome::Checked(Ok(report), calibration_id) => {
+                Message::CalibrationCheckResult(CalibrationCheckResult {
+                    calibration_id,
+                    seam: report.seam.as_ref().map(calib::seam_to_wire),
+                    threshold_mm: report.threshold_mm as f32,
+                    recalibrate: report.recalibrate,
+                    verdict: report.verdict.clone(),
+                    placements: report.placements.iter().map(calib::placement_to_wire).collect(),
+                })
+            }
+        };
+        let _ = job.to_host.send(reply).await;
+        self.publish_status().await;
+    }
+
     async fn one(&mut self, event: TriggerEvent) {
+        let Some(processor) = self.processor.clone() else {
+            let why = self
+                .calibration
+                .problem()
+                .unwrap_or("the ring is not calibrated")
+                .to_owned();
+            tracing::warn!(source = %event.source, "capture refused: {why}");
+            self.indicator.show(&Signal::Failed(why.clone()));
+            let _ = self
+                .notices
+                .send(error(ErrorCode::NOT_CALIBRATED, &format!("capture refused: {why}")));
+            return;
+        };
         let Some(mut rig) = self.rig.take() else {
             return;
         };
         self.indicator.show(&Signal::Capturing);
-        let processor = Arc::clone(&self.processor);
         let hook = Arc::clone(&self.landmarks);
         let cfg = self.capture.clone();
         let joined = tokio::task::spawn_blocking(move || {
@@ -233,6 +670,7 @@ impl CaptureLoop {
             }
         };
         self.rig = Some(rig);
+        self.publish_status().await;
         let (fs, processed, landmarks, cams) = match result {
             Ok(v) => v,
             Err(e) => {
@@ -240,6 +678,11 @@ impl CaptureLoop {
                 return;
             }
         };
+        let calibration_id = self
+            .calibration
+            .in_use()
+            .map(|c| c.id.clone())
+            .unwrap_or_default();
         let session = *self
             .session
             .current
@@ -266,7 +709,7 @@ impl CaptureLoop {
             trigger: event.source,
             monotonic_ns: event.at.elapsed().as_nanos() as u64,
             wall_time_unix_us: now_unix_us(),
-            calibration_id: &self.calibration_id,
+            calibration_id: &calibration_id,
             cameras: &cams,
             frameset: &fs,
             processed: &processed,
@@ -313,17 +756,19 @@ impl CaptureLoop {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn accept_loop(
     listener: TcpListener,
     key: PairingKey,
-    identity: DeviceIdentity,
+    identity: Arc<Mutex<DeviceIdentity>>,
     delivery: DeliveryHandle,
     session: Arc<SessionState>,
     triggers: Option<TriggerSender>,
+    commands: mpsc::Sender<Command>,
+    notices: broadcast::Sender<Message>,
     stop: oneshot::Receiver<()>,
 ) {
     let connected = Arc::new(AtomicBool::new(false));
-    let welcome = DeviceWelcome { device: identity };
     let mut connections = tokio::task::JoinSet::new();
     tokio::pin!(stop);
     loop {
@@ -338,21 +783,46 @@ async fn accept_loop(
                         continue;
                     }
                 };
+                // The identity as of now (its calibration id changes with a new calibration).
+                let welcome = DeviceWelcome {
+                    device: identity
+                        .lock()
+                        .unwrap_or_else(std::sync::PoisonError::into_inner)
+                        .clone(),
+                };
                 connections.spawn(connection(
                     stream,
                     peer,
                     key.clone(),
-                    welcome.clone(),
+                    welcome,
                     Arc::clone(&connected),
                     delivery.clone(),
                     Arc::clone(&session),
-                    triggers.clone(),
+                    Links {
+                        triggers: triggers.clone(),
+                        commands: commands.clone(),
+                        notices: notices.subscribe(),
+                    },
                 ));
             }
             Some(_) = connections.join_next(), if !connections.is_empty() => {}
         }
     }
     connections.shutdown().await;
+}
+
+/// A connection's ways into the rest of the daemon.
+struct Links {
+    triggers: Option<TriggerSender>,
+    commands: mpsc::Sender<Command>,
+    notices: broadcast::Receiver<Message>,
+}
+
+/// Ask the capture loop and wait for its answer (`None` when it has stopped).
+async fn ask<T>(commands: &mpsc::Sender<Command>, make: impl FnOnce(oneshot::Sender<T>) -> Command) -> Option<T> {
+    let (tx, rx) = oneshot::channel();
+    commands.send(make(tx)).await.ok()?;
+    rx.await.ok()
 }
 
 async fn connection(
@@ -363,8 +833,13 @@ async fn connection(
     connected: Arc<AtomicBool>,
     delivery: DeliveryHandle,
     session: Arc<SessionState>,
-    triggers: Option<TriggerSender>,
+    links: Links,
 ) {
+    let Links {
+        triggers,
+        commands,
+        notices: mut notices_rx,
+    } = links;
     let _ = stream.set_nodelay(true);
     let claimed = Arc::clone(&connected);
     let welcomed = Arc::new(AtomicBool::new(false));
@@ -412,6 +887,15 @@ async fn connection(
                     let Some(m) = reply else { break };
                     if tx.send(&m).await.is_err() { break; }
                 }
+                notice = notices_rx.recv() => match notice {
+                    Ok(m) => {
+                        if tx.send(&m).await.is_err() { break; }
+                    }
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        tracing::debug!("{n} status notices skipped for a slow host");
+                    }
+                    Err(broadcast::error::RecvError::Closed) => break,
+                },
                 out = outgoing.recv() => {
                     let Some(out) = out else { break };
                     match decode_messages(&out.body) {
@@ -429,6 +913,7 @@ async fn connection(
         }
         let _ = tx.shutdown().await;
     });
+    let stopped = || error(ErrorCode::INTERNAL, "the ring is shutting down");
     loop {
         let message = match rx.recv().await {
             Ok(Some(m)) => m,
@@ -478,6 +963,33 @@ async fn connection(
                     "host triggers are disabled on this ring",
                 )),
             },
+            Message::StatusRequest(_) => Some(
+                ask(&commands, Command::Status)
+                    .await
+                    .map_or_else(stopped, Message::Status),
+            ),
+            Message::CalibrationGet(_) => Some(
+                ask(&commands, Command::Get)
+                    .await
+                    .map_or_else(stopped, Message::CalibrationData),
+            ),
+            Message::CalibrationSet(set) => Some(
+                match ask(&commands, |tx| Command::Set(Box::new(set.calibration), tx)).await {
+                    None => stopped(),
+                    Some(Ok(data)) => Message::CalibrationData(data),
+                    Some(Err(e)) => error(ErrorCode::CALIBRATION_FAILED, &format!("calibration refused: {e}")),
+                },
+            ),
+            Message::CalibrationRun(run) => commands
+                .send(Command::Run(run, replies_tx.clone()))
+                .await
+                .err()
+                .map(|_| stopped()),
+            Message::CalibrationCheck(check) => commands
+                .send(Command::Check(check, replies_tx.clone()))
+                .await
+                .err()
+                .map(|_| stopped()),
             other => Some(error(
                 ErrorCode::UNSUPPORTED_MESSAGE,
                 &format!("{} is not handled by this ring", other.kind().name()),
@@ -490,9 +1002,15 @@ async fn connection(
         }
     }
     drop(events_tx);
+    drop(replies_tx);
     writer.abort();
     connected.store(false, Ordering::SeqCst);
     tracing::info!(%peer, "host disconnected");
+}
+
+/// Queue `m` for the host without waiting (dropped when the host's queue is full or gone).
+fn send(to_host: &mpsc::Sender<Message>, m: Message) {
+    let _ = to_host.try_send(m);
 }
 
 fn error(code: ErrorCode, message: &str) -> Message {

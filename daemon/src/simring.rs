@@ -1,7 +1,9 @@
 //! A simulated scanning session for the in-process demo and the tests: a virtual patient, the
-//! simulated ring, the scripted operator's poses, the "perfect calibration" (the ring's true
-//! camera poses with each camera's factory intrinsics) and distances of captured points to the
-//! true surface.
+//! simulated ring (by default "as built": every camera mount off its design by up to 0.5 deg and
+//! 2 mm, which a calibration must find), the scripted operator's poses, the scripted technician's
+//! calibration-target placements, the "perfect calibration" (the ring's true camera poses with
+//! each camera's factory intrinsics, for tests that need truth) and distances of captured points
+//! to the true surface.
 
 use std::sync::Arc;
 
@@ -47,12 +49,17 @@ pub struct SimSession {
     pub plan: Vec<AcquisitionTruth>,
     /// The ring's true camera models (the calibration a perfect calibration would give).
     pub cameras: Vec<CameraModel>,
+    /// The cameras' design poses (the nominal poses that define the ring frame).
+    pub nominal_ring_from_depth: Vec<RigidTransform>,
+    /// Seed of the ring and the scripted placements.
+    pub seed: u64,
     /// Streams matching the ring's depth mode.
     pub stream: StreamConfig,
 }
 
 impl SimSession {
-    /// A session with a preset patient.
+    /// A session with a preset patient on the as-built ring of `seed`
+    /// ([`limbrig_sim::camera::as_built_mounts`]).
     ///
     /// # Errors
     /// [`SimSessionError`].
@@ -61,6 +68,26 @@ impl SimSession {
         side: Side,
         seed: u64,
         acquisitions: usize,
+    ) -> Result<Self, SimSessionError> {
+        Self::with_mounts(
+            preset,
+            side,
+            seed,
+            acquisitions,
+            limbrig_sim::camera::as_built_mounts(seed),
+        )
+    }
+
+    /// A session with a preset patient on a ring with these camera mounts.
+    ///
+    /// # Errors
+    /// [`SimSessionError`].
+    pub fn with_mounts(
+        preset: Preset,
+        side: Side,
+        seed: u64,
+        acquisitions: usize,
+        mounts: Vec<limbrig_sim::CameraMount>,
     ) -> Result<Self, SimSessionError> {
         let params = PatientParams::preset(preset, BodySize::Medium, side);
         let patient = Patient::build(&params)?;
@@ -74,6 +101,7 @@ impl SimSession {
         );
         let ring_cfg = RingConfig {
             seed,
+            mounts,
             ..RingConfig::default()
         };
         let (w, h) = ring_cfg.mode.size();
@@ -91,11 +119,17 @@ impl SimSession {
                 depth_from_color: info.depth_from_color,
             })
             .collect();
+        let nominal_ring_from_depth = limbrig_sim::camera::default_mounts()
+            .iter()
+            .map(limbrig_sim::CameraMount::ring_from_depth)
+            .collect();
         Ok(Self {
             world: SimWorld::new(ring),
             patient,
             plan,
             cameras,
+            nominal_ring_from_depth,
+            seed,
             stream: StreamConfig {
                 depth_width: w,
                 depth_height: h,
@@ -103,6 +137,75 @@ impl SimSession {
                 ..StreamConfig::default()
             },
         })
+    }
+
+    /// The perfect calibration: the ring's true camera poses (tests of merging and delivery that
+    /// must not depend on the calibration routine use it).
+    ///
+    /// # Errors
+    /// [`crate::calib::CalibError`] (not expected: the truth is a valid calibration).
+    pub fn truth_calibration(&self) -> Result<crate::calib::Stored, crate::calib::CalibError> {
+        use limbrig_calibration::file::{Calibration, CameraCalibration, RingFrame, now_utc_string};
+        crate::calib::Stored::from_calibration(Calibration {
+            created_utc: now_utc_string(),
+            target: "sim-truth".into(),
+            ring_frame: RingFrame::Nominal,
+            seam_rms_mm: 0.0,
+            placements: 0,
+            cameras: self
+                .cameras
+                .iter()
+                .map(|c| CameraCalibration {
+                    serial: c.serial.clone(),
+                    depth_intrinsics: c.depth,
+                    color_intrinsics: c.color,
+                    extrinsics: limbrig_calibration::Extrinsics {
+                        ring_from_depth: c.ring_from_depth,
+                        depth_from_color: c.depth_from_color,
+                    },
+                    residual_rms_mm: 0.0,
+                    spheres_used: 0,
+                    placements_used: 0,
+                })
+                .collect(),
+        })
+    }
+
+    /// The scripted technician: put the calibration target in the ring for placement `index`
+    /// (the room and the target, no patient), the ring still, and the clock before the scan's
+    /// first press (placements are 150 ms apart from 0.2 s; the scan starts at 2 s).
+    ///
+    /// # Errors
+    /// [`SimSessionError`] when the target or scene cannot be built.
+    pub fn place_target(
+        &self,
+        target: &limbrig_calibration::TargetGeometry,
+        index: usize,
+    ) -> Result<RigidTransform, SimSessionError> {
+        use limbrig_sim::scene::{Albedo, ObjectKind, SceneObject};
+        let ring_from_target = scripted_ring_from_target(self.seed, index);
+        let mut mesh = target
+            .mesh(96)
+            .map_err(|e| SimSessionError::Truth(format!("calibration target mesh: {e}")))?;
+        let world_from_ring = limbrig_sim::session::ring_pose(DVec3::ZERO, 0.0);
+        mesh.transform(&(world_from_ring * ring_from_target));
+        let object = SceneObject::new(
+            "calibration target",
+            ObjectKind::Target,
+            mesh,
+            Albedo::Uniform([225, 225, 220]),
+            0.05,
+        )?;
+        let mut scene = Scene::room();
+        scene.add(object);
+        self.world.with_ring(|r| {
+            r.set_scene(&scene)?;
+            r.set_pose(world_from_ring, DVec3::ZERO, DVec3::ZERO);
+            Ok::<(), limbrig_sim::ring::RingError>(())
+        })?;
+        self.world
+            .set_now_us(200_000 + 150_000 * i64::try_from(index.min(10)).unwrap_or(10));
+        Ok(ring_from_target)
     }
 
     /// Calibrated serials, in ring order.
@@ -165,6 +268,28 @@ impl SimSession {
             .ok_or(SimSessionError::NoSuchAcquisition(k))?
             .world_from_ring)
     }
+}
+
+/// Where the scripted technician puts the calibration target for placement `index` of a ring
+/// seeded with `seed`: near the ring's centre, a new spin (about 125 deg apart) and a tilt of up
+/// to 12 deg each time, within 1 cm of the centre.
+#[must_use]
+pub fn scripted_ring_from_target(seed: u64, index: usize) -> RigidTransform {
+    use rand::{Rng, SeedableRng};
+    let mut rng =
+        rand_chacha::ChaCha8Rng::seed_from_u64(seed.wrapping_mul(7_919) ^ (index as u64 + 101));
+    let spin = index as f64 * 2.2 + rng.gen_range(-0.4..0.4);
+    let tilt_axis =
+        DVec3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0).normalize_or_zero();
+    let tilt = rng.gen_range(0.0_f64..12.0).to_radians();
+    let t = DVec3::new(
+        rng.gen_range(-0.01..0.01),
+        rng.gen_range(-0.01..0.01),
+        rng.gen_range(-0.01..0.01),
+    );
+    RigidTransform::from_translation(t)
+        * RigidTransform::from_scaled_axis(tilt_axis * tilt, DVec3::ZERO)
+        * RigidTransform::from_scaled_axis(DVec3::Z * spin, DVec3::ZERO)
 }
 
 /// Distances to a triangle mesh: a k-d tree over triangle centroids finds candidates, exact
@@ -296,13 +421,16 @@ pub fn point_triangle(p: Vec3, [a, b, c]: [Vec3; 3]) -> f32 {
 }
 
 /// Start the daemon's service in-process on the simulated ring of `sim` (the demo and the
-/// end-to-end tests): cameras through the sim backend, the ring's true poses as calibration,
-/// the default processing, the all-NaN landmark hook, log feedback.
+/// end-to-end tests): cameras through the sim backend, the given calibration (an estimated one
+/// from the routine, [`SimSession::truth_calibration`] where a test needs truth, or
+/// [`CalibrationState::uncalibrated`] to calibrate through the daemon), the design mounts as
+/// nominal poses, the default processing, the all-NaN landmark hook, log feedback.
 ///
 /// # Errors
-/// [`crate::capture::CaptureError`] when the rig cannot open; spool errors as strings.
+/// [`crate::capture::CaptureError`] when the rig cannot open.
 pub fn start_in_process(
     sim: &SimSession,
+    calibration: crate::calib::CalibrationState,
     listener: tokio::net::TcpListener,
     spool: crate::spool::Spool,
     key: limbrig_protocol::PairingKey,
@@ -310,12 +438,12 @@ pub fn start_in_process(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<crate::server::Running, crate::capture::CaptureError> {
     use limbrig_protocol::handshake::{CameraIdentity, DeviceIdentity};
-    let rig = crate::capture::Rig::open(
+    let (rig, calibration) = crate::calib::open_rig(
         Box::new(crate::camera::sim::SimFactory::new(sim.world.clone())),
         Some(Box::new(crate::camera::sim::SimUsbBus::new(
             sim.world.clone(),
         ))),
-        &sim.serials(),
+        calibration,
         sim.stream,
     )?;
     let identity = DeviceIdentity {
@@ -332,20 +460,18 @@ pub fn start_in_process(
                 firmware: "sim".into(),
             })
             .collect(),
-        calibration_id: Some("sim-truth".into()),
+        calibration_id: None,
     };
     let parts = crate::server::DaemonParts {
         rig,
-        processor: crate::process::Processor::new(
-            sim.cameras.clone(),
-            crate::config::ProcessingConfig::default(),
-        ),
+        calibration,
+        processing: crate::config::ProcessingConfig::default(),
+        nominal_ring_from_depth: Some(sim.nominal_ring_from_depth.clone()),
         landmarks: Arc::new(crate::landmark::NoLandmarks),
         indicator: Box::new(crate::feedback::LogIndicator),
         spool,
         key,
         identity,
-        calibration_id: "sim-truth".into(),
         capture: crate::config::CaptureConfig::default(),
         thresholds: crate::feedback::VerdictThresholds::default(),
         host_triggers: true,

@@ -12,12 +12,10 @@ use limbrig_calibration::TargetGeometry;
 use limbrig_calibration::routine::{CameraInfo, CaptureError, CaptureSource, Frameset};
 use limbrig_geometry::{RigidTransform, TriangleMesh};
 use limbrig_host::calibrate::SimulatedRing;
-use limbrig_sim::camera::default_mounts;
+use limbrig_sim::camera::{as_built_mounts, default_mounts};
 use limbrig_sim::ring::CameraHandle;
 use limbrig_sim::scene::{Albedo, ObjectKind, Scene, SceneObject};
 use limbrig_sim::{RingConfig, SimRing, StreamConfig, session};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
 /// The simulated ring with the target in it.
 struct SimCalibrationRing {
@@ -31,20 +29,8 @@ struct SimCalibrationRing {
 
 /// Build the simulated ring for `seed` (a [`limbrig_host::calibrate::SimFactory`]).
 pub fn ring(seed: u64, target: &TargetGeometry) -> anyhow::Result<Box<dyn SimulatedRing>> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xCA11_B8A7);
     let design = default_mounts();
-    let mut u = |x: f64| rng.gen_range(-x..x);
-    let mounts = design
-        .iter()
-        .map(|m| limbrig_sim::CameraMount {
-            angle_deg: m.angle_deg + u(0.5),
-            radius_m: m.radius_m + u(0.002),
-            axial_m: m.axial_m + u(0.002),
-            axial_tilt_deg: m.axial_tilt_deg + u(0.5),
-            tangential_tilt_deg: m.tangential_tilt_deg + u(0.5),
-            roll_deg: m.roll_deg + u(0.5),
-        })
-        .collect();
+    let mounts = as_built_mounts(seed);
     let config = RingConfig {
         mounts,
         seed,
@@ -92,20 +78,7 @@ pub fn ring(seed: u64, target: &TargetGeometry) -> anyhow::Result<Box<dyn Simula
 impl SimCalibrationRing {
     /// Where the scripted technician puts the target for placement `index`.
     fn ring_from_target(&self, index: usize) -> RigidTransform {
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(7_919) ^ (index as u64 + 101));
-        let spin = index as f64 * 2.2 + rng.gen_range(-0.4..0.4);
-        let tilt_axis =
-            DVec3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0).normalize_or_zero();
-        let tilt = rng.gen_range(0.0_f64..12.0).to_radians();
-        let t = DVec3::new(
-            rng.gen_range(-0.01..0.01),
-            rng.gen_range(-0.01..0.01),
-            rng.gen_range(-0.01..0.01),
-        );
-        RigidTransform::from_translation(t)
-            * RigidTransform::from_scaled_axis(tilt_axis * tilt, DVec3::ZERO)
-            * RigidTransform::from_scaled_axis(DVec3::Z * spin, DVec3::ZERO)
+        limbrig_daemon::simring::scripted_ring_from_target(self.seed, index)
     }
 }
 

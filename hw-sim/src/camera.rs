@@ -332,3 +332,24 @@ pub fn default_mounts() -> [CameraMount; 3] {
         m(330.0, 0.0, 10.0, 8.0),
     ]
 }
+
+/// The default ring "as built": every mount differs from the design ([`default_mounts`]) by up
+/// to 0.5 degrees in each angle and 2 mm in each position, drawn from `seed`. This is the ring
+/// a calibration must find; the design mounts are its nominal poses (they define the ring frame).
+#[must_use]
+pub fn as_built_mounts(seed: u64) -> Vec<CameraMount> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xCA11_B8A7);
+    let mut u = |x: f64| rng.gen_range(-x..x);
+    default_mounts()
+        .iter()
+        .map(|m| CameraMount {
+            angle_deg: m.angle_deg + u(0.5),
+            radius_m: m.radius_m + u(0.002),
+            axial_m: m.axial_m + u(0.002),
+            axial_tilt_deg: m.axial_tilt_deg + u(0.5),
+            tangential_tilt_deg: m.tangential_tilt_deg + u(0.5),
+            roll_deg: m.roll_deg + u(0.5),
+        })
+        .collect()
+}

@@ -1,9 +1,24 @@
-//! Calibration: the ring's camera models on the wire (get, set, run, results with residuals),
-//! plus the intrinsics and pose types that acquisitions reuse.
+//! Calibration on the wire: get, set, run (prompted placement by placement, with each
+//! placement's quality), check; plus the intrinsics and pose types that acquisitions reuse.
 //!
-//! These mirror `limbrig_calibration::Intrinsics` and `limbrig_geometry::RigidTransform` field by
-//! field but are separate types: the wire layout is frozen per major version while the domain
-//! types may evolve. Convert at the boundary (daemon and host).
+//! A calibration travels as the versioned calibration file itself ([`RingCalibration::file_toml`],
+//! the TOML of `limbrig_calibration::file`), with a display summary next to it. The file is the one
+//! format with one validator (the calibration crate's loader: version, rigid rotations, intrinsics,
+//! unique serials, and the content id); mirroring its fields in wire structs would make a second
+//! format that can drift from it. A receiver validates the file and merges only with what the
+//! file says; the summary is for showing the technician.
+//!
+//! The routine runs on the ring (the daemon owns the cameras, and a frameset of three depth
+//! images is megabytes while a placement's analysis is a few hundred bytes): the host sends
+//! [`CalibrationRun`], the ring answers each placement with a [`CalibrationPrompt`] ("place the
+//! target, press capture"), the technician presses the ring's button or the host sends a
+//! `CaptureTrigger`, and the ring replies with the [`CalibrationPlacement`] quality. A bad
+//! placement is followed by another prompt (bounded by the routine's extra captures). The run ends
+//! with [`CalibrationResult`] or an `Error`; a host that disconnects cancels the run.
+//!
+//! `StreamIntrinsics` and `Pose` mirror `limbrig_calibration::Intrinsics` and
+//! `limbrig_geometry::RigidTransform` field by field but are separate types: the wire layout is
+//! frozen per major version while the domain types may evolve. Convert at the boundary.
 
 use serde::{Deserialize, Serialize};
 
@@ -57,97 +72,153 @@ impl Pose {
     };
 }
 
-/// One camera's calibration.
+/// A calibration file on the wire: the file verbatim plus a summary for display.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CameraCalibration {
-    /// Camera serial number.
-    pub serial: String,
-    /// Position on the ring (0, 1, 2).
-    pub slot: u8,
-    /// Depth stream intrinsics.
-    pub depth_intrinsics: StreamIntrinsics,
-    /// Colour stream intrinsics.
-    pub colour_intrinsics: StreamIntrinsics,
-    /// Depth camera frame -> colour camera frame (factory extrinsics).
-    pub colour_from_depth: Pose,
-    /// Depth camera frame -> ring frame (found by the calibration routine).
-    pub ring_from_depth: Pose,
+pub struct RingCalibration {
+    /// The file's `calibration_id` (acquisitions name the calibration they were merged with).
+    pub calibration_id: String,
+    /// The calibration file, TOML, exactly as stored (at most 1 MiB; validate before use).
+    pub file_toml: String,
+    /// What the file says, for display only.
+    pub summary: CalibrationSummary,
 }
 
-/// Residuals of one camera after a calibration run.
+/// A calibration's summary for display.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationSummary {
+    /// When it was made, ISO-8601 UTC (`YYYY-MM-DDTHH:MM:SSZ`).
+    pub created_utc: String,
+    /// The calibration target's name.
+    pub target: String,
+    /// Target placements in the solve.
+    pub placements: u16,
+    /// Seam between the cameras on the target after the solve, RMS millimetres.
+    pub seam_rms_mm: f32,
+    /// Per camera, in slot order.
+    pub cameras: Vec<CameraResidual>,
+}
+
+/// One camera's fit in the joint solve.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraResidual {
     /// Camera slot.
     pub slot: u8,
-    /// RMS reprojection error of the target corners, pixels.
-    pub reprojection_rms_px: f32,
-    /// Target views used.
-    pub views_used: u16,
+    /// Serial number.
+    pub serial: String,
+    /// RMS of its sphere-centre residuals, millimetres.
+    pub residual_rms_mm: f32,
+    /// Sphere observations used.
+    pub spheres_used: u16,
+    /// Placements in which it saw the target.
+    pub placements_used: u16,
 }
 
-/// Residual between two cameras that saw the target at once.
+/// The seam between two cameras: how far apart they put the same target surface.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PairResidual {
+pub struct PairSeam {
     /// First camera slot.
     pub a: u8,
     /// Second camera slot.
     pub b: u8,
-    /// RMS distance between the target corners as placed by each camera, metres.
-    pub rms_m: f32,
+    /// Spheres both saw.
+    pub spheres: u16,
+    /// RMS seam, millimetres.
+    pub rms_mm: f32,
+    /// Largest per-sphere RMS seam, millimetres.
+    pub worst_sphere_mm: f32,
 }
 
-/// How well a calibration fits its data.
+/// The seam over the whole ring.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CalibrationResiduals {
+pub struct SeamResidual {
+    /// RMS over all pairs, millimetres.
+    pub rms_mm: f32,
+    /// Spheres seen by two or more cameras.
+    pub shared_spheres: u16,
+    /// Per camera pair that shared a sphere.
+    pub pairs: Vec<PairSeam>,
+}
+
+/// How one camera saw one placement.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewQuality {
+    /// Camera slot.
+    pub slot: u8,
+    /// Sphere-like objects found.
+    pub spheres_found: u16,
+    /// Target sphere ids identified.
+    pub spheres_identified: Vec<u8>,
+    /// Whether the view is used in the solve.
+    pub used: bool,
+    /// RMS of the identified centres against the placed target, millimetres.
+    pub fit_rms_mm: Option<f32>,
+    /// Mean RMS of the sphere surface fits, millimetres (about the sensor's noise).
+    pub surface_rms_mm: Option<f32>,
+    /// What the technician should know (partly out of view, clutter, sees too little, ...).
+    pub messages: Vec<String>,
+}
+
+/// How one placement went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlacementQuality {
+    /// Placement index (capture count from 0).
+    pub index: u16,
+    /// Cameras whose view is used.
+    pub cameras_used: u8,
+    /// One-line verdict.
+    pub summary: String,
     /// Per camera.
-    pub cameras: Vec<CameraResidual>,
-    /// Per camera pair.
-    pub pairs: Vec<PairResidual>,
-    /// Largest corner error over all views, metres.
-    pub max_error_m: f32,
-}
-
-/// The calibration of the whole ring.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RingCalibration {
-    /// Stable id (acquisitions name the calibration they used).
-    pub calibration_id: String,
-    /// When it was made, seconds since the Unix epoch.
-    pub created_unix_s: i64,
-    /// One entry per camera.
-    pub cameras: Vec<CameraCalibration>,
-    /// Residuals of the run that made it, if known.
-    pub residuals: Option<CalibrationResiduals>,
+    pub views: Vec<ViewQuality>,
 }
 
 /// Host -> ring: send the calibration in use.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationGet {}
 
-/// Ring -> host: the calibration in use (`None` when the ring is not calibrated).
+/// Ring -> host: the calibration in use, or why there is none.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationData {
-    /// The calibration.
+    /// The calibration stored on the ring (`None` when it has none).
     pub calibration: Option<RingCalibration>,
+    /// Why the ring does not merge with it (no file, unreadable file, cameras that differ from
+    /// the file's serials); `None` when it is in use.
+    pub problem: Option<String>,
 }
 
-/// Host -> ring: use this calibration from now on (answered by `CalibrationData`
-/// echoing it, or an error).
+/// Host -> ring: validate this calibration, store it (the previous file is kept as `.bak`) and
+/// merge with it from now on. Answered by [`CalibrationData`] echoing it, or an `Error` naming
+/// what is wrong (for cameras that differ, the expected and connected serials).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationSet {
     /// The new calibration.
     pub calibration: RingCalibration,
 }
 
-/// Host -> ring: run the calibration routine with the named target.
+/// Host -> ring: run the calibration routine on the ring's cameras.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationRun {
-    /// Target description id as the calibration crate names it (for example a board layout).
-    pub target: String,
-    /// Synchronised views to collect.
-    pub views: u16,
-    /// Whether the ring should start using the result if it passes its checks.
+    /// The target geometry file (TOML, millimetres) describing the target the technician holds.
+    pub target_toml: String,
+    /// Good placements wanted (3 to 50).
+    pub placements: u16,
+    /// Whether the ring stores and uses the result (as [`CalibrationSet`] would).
     pub apply: bool,
+}
+
+/// Ring -> host: place the target and press capture (the ring's button or a `CaptureTrigger`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationPrompt {
+    /// Placement index (capture count from 0).
+    pub placement: u16,
+    /// Good placements wanted in total.
+    pub wanted: u16,
+}
+
+/// Ring -> host: the quality of the placement just captured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationPlacement {
+    /// The analysis.
+    pub quality: PlacementQuality,
 }
 
 /// Ring -> host: the outcome of a [`CalibrationRun`].
@@ -155,8 +226,36 @@ pub struct CalibrationRun {
 pub struct CalibrationResult {
     /// The calibration found.
     pub calibration: RingCalibration,
-    /// Its residuals.
-    pub residuals: CalibrationResiduals,
+    /// Seam on the target after the solve (`None` when no sphere was seen by two cameras).
+    pub seam: Option<SeamResidual>,
+    /// Every placement captured.
+    pub placements: Vec<PlacementQuality>,
     /// Whether the ring now uses it.
     pub applied: bool,
+}
+
+/// Host -> ring: re-measure the seam on the target with the stored calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationCheck {
+    /// The target geometry file (TOML, millimetres).
+    pub target_toml: String,
+    /// Placements to capture (1 is enough; more average).
+    pub placements: u16,
+}
+
+/// Ring -> host: the outcome of a [`CalibrationCheck`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationCheckResult {
+    /// The calibration checked.
+    pub calibration_id: String,
+    /// Seam on the target (`None` when no sphere was seen by two cameras).
+    pub seam: Option<SeamResidual>,
+    /// Recalibrate above this seam RMS, millimetres.
+    pub threshold_mm: f32,
+    /// Whether recalibration is needed.
+    pub recalibrate: bool,
+    /// One-line verdict for the technician.
+    pub verdict: String,
+    /// Every placement captured.
+    pub placements: Vec<PlacementQuality>,
 }

@@ -10,7 +10,8 @@ use serde::de::DeserializeOwned;
 use crate::acquisition::Acquisition;
 use crate::bytes_flavor::AppendVec;
 use crate::calibration::{
-    CalibrationData, CalibrationGet, CalibrationResult, CalibrationRun, CalibrationSet,
+    CalibrationCheck, CalibrationCheckResult, CalibrationData, CalibrationGet,
+    CalibrationPlacement, CalibrationPrompt, CalibrationResult, CalibrationRun, CalibrationSet,
 };
 use crate::capture::{ButtonPressed, CaptureTrigger};
 use crate::control::{Ack, ErrorMessage, Ping, Pong};
@@ -217,6 +218,14 @@ messages! {
     CalibrationRun(CalibrationRun) = 0x0404,
     /// Ring -> host: the calibration run's outcome.
     CalibrationResult(CalibrationResult) = 0x0405,
+    /// Ring -> host: place the target, press capture.
+    CalibrationPrompt(CalibrationPrompt) = 0x0406,
+    /// Ring -> host: the placement's quality.
+    CalibrationPlacement(CalibrationPlacement) = 0x0407,
+    /// Host -> ring: re-measure the seam with the stored calibration.
+    CalibrationCheck(CalibrationCheck) = 0x0408,
+    /// Ring -> host: the check's outcome.
+    CalibrationCheckResult(CalibrationCheckResult) = 0x0409,
     /// Host -> ring: send the status.
     StatusRequest(StatusRequest) = 0x0501,
     /// Ring -> host: the status.

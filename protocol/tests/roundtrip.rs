@@ -8,9 +8,10 @@ use limbrig_protocol::acquisition::{
     QualitySummary, QualityWarning, Thumbnail,
 };
 use limbrig_protocol::calibration::{
-    CalibrationData, CalibrationGet, CalibrationResiduals, CalibrationResult, CalibrationRun,
-    CalibrationSet, CameraCalibration, CameraResidual, DistortionModel, PairResidual, Pose,
-    RingCalibration, StreamIntrinsics,
+    CalibrationCheck, CalibrationCheckResult, CalibrationData, CalibrationGet,
+    CalibrationPlacement, CalibrationPrompt, CalibrationResult, CalibrationRun, CalibrationSet,
+    CalibrationSummary, CameraResidual, DistortionModel, PairSeam, PlacementQuality, Pose,
+    RingCalibration, SeamResidual, StreamIntrinsics, ViewQuality,
 };
 use limbrig_protocol::capture::{ButtonPressed, CaptureTrigger, TriggerSource};
 use limbrig_protocol::control::{Ack, ErrorCode, ErrorMessage, Ping, Pong};
@@ -240,75 +241,91 @@ fn acquisition() -> impl Strategy<Value = Acquisition> {
         )
 }
 
-fn residuals() -> impl Strategy<Value = CalibrationResiduals> {
+fn seam() -> impl Strategy<Value = SeamResidual> {
     (
-        vec(
-            (any::<u8>(), float(), any::<u16>()).prop_map(|(slot, r, views_used)| CameraResidual {
-                slot,
-                reprojection_rms_px: r,
-                views_used,
-            }),
-            0..4,
-        ),
-        vec(
-            (any::<u8>(), any::<u8>(), float()).prop_map(|(a, b, rms_m)| PairResidual {
-                a,
-                b,
-                rms_m,
-            }),
-            0..4,
-        ),
         float(),
+        any::<u16>(),
+        vec(
+            (any::<(u8, u8, u16)>(), float(), float()).prop_map(
+                |((a, b, spheres), rms_mm, worst_sphere_mm)| PairSeam {
+                    a,
+                    b,
+                    spheres,
+                    rms_mm,
+                    worst_sphere_mm,
+                },
+            ),
+            0..4,
+        ),
     )
-        .prop_map(|(cameras, pairs, max_error_m)| CalibrationResiduals {
-            cameras,
+        .prop_map(|(rms_mm, shared_spheres, pairs)| SeamResidual {
+            rms_mm,
+            shared_spheres,
             pairs,
-            max_error_m,
         })
 }
 
-fn ring_calibration() -> impl Strategy<Value = RingCalibration> {
-    (
-        text(),
-        any::<i64>(),
-        vec(
-            (
-                text(),
-                any::<u8>(),
-                intrinsics(),
-                intrinsics(),
-                pose(),
-                pose(),
-            )
-                .prop_map(
-                    |(
-                        serial,
-                        slot,
-                        depth_intrinsics,
-                        colour_intrinsics,
-                        colour_from_depth,
-                        ring_from_depth,
-                    )| {
-                        CameraCalibration {
-                            serial,
-                            slot,
-                            depth_intrinsics,
-                            colour_intrinsics,
-                            colour_from_depth,
-                            ring_from_depth,
-                        }
-                    },
-                ),
-            0..4,
-        ),
-        option::of(residuals()),
+fn placement() -> impl Strategy<Value = PlacementQuality> {
+    let view = (
+        any::<(u8, u16, bool)>(),
+        vec(any::<u8>(), 0..8),
+        option::of(float()),
+        option::of(float()),
+        vec(text(), 0..3),
     )
         .prop_map(
-            |(calibration_id, created_unix_s, cameras, residuals)| RingCalibration {
-                calibration_id,
-                created_unix_s,
-                cameras,
-                residuals,
+            |((slot, spheres_found, used), spheres_identified, fit_rms_mm, surface_rms_mm, messages)| {
+                ViewQuality {
+                    slot,
+                    spheres_found,
+                    spheres_identified,
+                    used,
+                    fit_rms_mm,
+                    surface_rms_mm,
+                    messages,
+                }
+            },
+        );
+    (any::<(u16, u8)>(), text(), vec(view, 0..4)).prop_map(
+        |((index, cameras_used), summary, views)| PlacementQuality {
+            index,
+            cameras_used,
+            summary,
+            views,
+        },
+    )
+}
+
+fn ring_calibration() -> impl Strategy<Value = RingCalibration> {
+    let camera = (text(), any::<(u8, u16, u16)>(), float()).prop_map(
+        |(serial, (slot, spheres_used, placements_used), residual_rms_mm)| CameraResidual {
+            slot,
+            serial,
+            residual_rms_mm,
+            spheres_used,
+            placements_used,
+        },
+    );
+    (
+        (text(), text()),
+        (text(), text()),
+        any::<u16>(),
+        float(),
+        vec(camera, 0..4),
+    )
+        .prop_map(
+            |((calibration_id, file_toml), (created_utc, target), placements, seam_rms_mm, cameras)| {
+                RingCalibration {
+                    calibration_id,
+                    file_toml,
+                    summary: CalibrationSummary {
+                        created_utc,
+                        target,
+                        placements,
+                        seam_rms_mm,
+                        cameras,
+                    },
+                }
             },
         )
 }
@@ -435,10 +452,14 @@ round_trip! {
     button_pressed: (option::of(session_id()), any::<(u64, i64)>()).prop_map(|(session, (monotonic_ns, wall_time_unix_us))| ButtonPressed { session, monotonic_ns, wall_time_unix_us }) => ButtonPressed;
     acquisition_message: acquisition() => Acquisition;
     calibration_get: Just(CalibrationGet {}) => CalibrationGet;
-    calibration_data: option::of(ring_calibration()).prop_map(|calibration| CalibrationData { calibration }) => CalibrationData;
+    calibration_data: (option::of(ring_calibration()), option::of(text())).prop_map(|(calibration, problem)| CalibrationData { calibration, problem }) => CalibrationData;
     calibration_set: ring_calibration().prop_map(|calibration| CalibrationSet { calibration }) => CalibrationSet;
-    calibration_run: (text(), any::<u16>(), any::<bool>()).prop_map(|(target, views, apply)| CalibrationRun { target, views, apply }) => CalibrationRun;
-    calibration_result: (ring_calibration(), residuals(), any::<bool>()).prop_map(|(calibration, residuals, applied)| CalibrationResult { calibration, residuals, applied }) => CalibrationResult;
+    calibration_run: (text(), any::<u16>(), any::<bool>()).prop_map(|(target_toml, placements, apply)| CalibrationRun { target_toml, placements, apply }) => CalibrationRun;
+    calibration_result: (ring_calibration(), option::of(seam()), vec(placement(), 0..3), any::<bool>()).prop_map(|(calibration, seam, placements, applied)| CalibrationResult { calibration, seam, placements, applied }) => CalibrationResult;
+    calibration_prompt: any::<(u16, u16)>().prop_map(|(placement, wanted)| CalibrationPrompt { placement, wanted }) => CalibrationPrompt;
+    calibration_placement: placement().prop_map(|quality| CalibrationPlacement { quality }) => CalibrationPlacement;
+    calibration_check: (text(), any::<u16>()).prop_map(|(target_toml, placements)| CalibrationCheck { target_toml, placements }) => CalibrationCheck;
+    calibration_check_result: (text(), option::of(seam()), float(), any::<bool>(), text(), vec(placement(), 0..3)).prop_map(|(calibration_id, seam, threshold_mm, recalibrate, verdict, placements)| CalibrationCheckResult { calibration_id, seam, threshold_mm, recalibrate, verdict, placements }) => CalibrationCheckResult;
     status_request: Just(StatusRequest {}) => StatusRequest;
     status_message: status() => Status;
 }
@@ -446,8 +467,8 @@ round_trip! {
 #[test]
 fn every_kind_has_a_round_trip_property() {
     // The macro above lists one property per type; this catches a type added without one.
-    assert_eq!(limbrig_protocol::MessageKind::ALL.len(), 21);
-    assert_eq!(common::every_message().len(), 21);
+    assert_eq!(limbrig_protocol::MessageKind::ALL.len(), 25);
+    assert_eq!(common::every_message().len(), 25);
 }
 
 proptest! {

@@ -9,9 +9,10 @@ use limbrig_protocol::acquisition::{
     QualityWarning, Thumbnail,
 };
 use limbrig_protocol::calibration::{
-    CalibrationData, CalibrationGet, CalibrationResiduals, CalibrationResult, CalibrationRun,
-    CalibrationSet, CameraCalibration, CameraResidual, DistortionModel, PairResidual, Pose,
-    RingCalibration, StreamIntrinsics,
+    CalibrationCheck, CalibrationCheckResult, CalibrationData, CalibrationGet,
+    CalibrationPlacement, CalibrationPrompt, CalibrationResult, CalibrationRun, CalibrationSet,
+    CalibrationSummary, CameraResidual, DistortionModel, PairSeam, PlacementQuality, Pose,
+    RingCalibration, SeamResidual, StreamIntrinsics, ViewQuality,
 };
 use limbrig_protocol::capture::{ButtonPressed, CaptureTrigger, TriggerSource};
 use limbrig_protocol::control::{Ack, ErrorCode, ErrorMessage, Ping, Pong};
@@ -162,44 +163,69 @@ pub fn small_cloud() -> CompactCloud {
 
 pub fn calibration() -> RingCalibration {
     RingCalibration {
-        calibration_id: "cal-2026-12-01-a".into(),
-        created_unix_s: 1_796_000_000,
-        cameras: (0..3)
-            .map(|s| CameraCalibration {
-                serial: format!("82312207{s}"),
-                slot: s,
-                depth_intrinsics: depth_intrinsics(),
-                colour_intrinsics: colour_intrinsics(),
-                colour_from_depth: Pose::IDENTITY,
-                ring_from_depth: ring_from_depth(s),
-            })
-            .collect(),
-        residuals: Some(residuals()),
+        calibration_id: "9c1f0e2ab3d4c5e6".into(),
+        file_toml: "version = 1\ncalibration_id = \"9c1f0e2ab3d4c5e6\"\n".into(),
+        summary: CalibrationSummary {
+            created_utc: "2026-12-14T18:00:00Z".into(),
+            target: "limbrig-sphere-tree-7".into(),
+            placements: 3,
+            seam_rms_mm: 0.04,
+            cameras: (0..3)
+                .map(|s| CameraResidual {
+                    slot: s,
+                    serial: format!("82312207{s}"),
+                    residual_rms_mm: 0.03,
+                    spheres_used: 15,
+                    placements_used: 3,
+                })
+                .collect(),
+        },
     }
 }
 
-pub fn residuals() -> CalibrationResiduals {
-    CalibrationResiduals {
-        cameras: (0..3)
-            .map(|s| CameraResidual {
-                slot: s,
-                reprojection_rms_px: 0.21,
-                views_used: 24,
-            })
-            .collect(),
+pub fn seam() -> SeamResidual {
+    SeamResidual {
+        rms_mm: 0.045,
+        shared_spheres: 9,
         pairs: vec![
-            PairResidual {
+            PairSeam {
                 a: 0,
                 b: 1,
-                rms_m: 0.0004,
+                spheres: 5,
+                rms_mm: 0.04,
+                worst_sphere_mm: 0.07,
             },
-            PairResidual {
+            PairSeam {
                 a: 1,
                 b: 2,
-                rms_m: 0.0005,
+                spheres: 4,
+                rms_mm: 0.05,
+                worst_sphere_mm: 0.08,
             },
         ],
-        max_error_m: 0.0012,
+    }
+}
+
+pub fn placement() -> PlacementQuality {
+    PlacementQuality {
+        index: 1,
+        cameras_used: 2,
+        summary: "placement 2: partly usable, 2 of 3 cameras see the target".into(),
+        views: (0..3)
+            .map(|s| ViewQuality {
+                slot: s,
+                spheres_found: if s == 2 { 1 } else { 6 },
+                spheres_identified: if s == 2 { vec![] } else { vec![0, 1, 2, 4, 5] },
+                used: s != 2,
+                fit_rms_mm: (s != 2).then_some(0.05),
+                surface_rms_mm: (s != 2).then_some(0.21),
+                messages: if s == 2 {
+                    vec!["camera 2 sees too little".into()]
+                } else {
+                    vec![]
+                },
+            })
+            .collect(),
     }
 }
 
@@ -263,19 +289,40 @@ pub fn every_message() -> Vec<Message> {
         Message::CalibrationGet(CalibrationGet {}),
         Message::CalibrationData(CalibrationData {
             calibration: Some(calibration()),
+            problem: None,
         }),
         Message::CalibrationSet(CalibrationSet {
             calibration: calibration(),
         }),
         Message::CalibrationRun(CalibrationRun {
-            target: "charuco-7x5-30mm".into(),
-            views: 24,
-            apply: false,
+            target_toml: "name = \"limbrig-sphere-tree-7\"\n".into(),
+            placements: 3,
+            apply: true,
         }),
         Message::CalibrationResult(CalibrationResult {
             calibration: calibration(),
-            residuals: residuals(),
-            applied: false,
+            seam: Some(seam()),
+            placements: vec![placement()],
+            applied: true,
+        }),
+        Message::CalibrationPrompt(CalibrationPrompt {
+            placement: 1,
+            wanted: 3,
+        }),
+        Message::CalibrationPlacement(CalibrationPlacement {
+            quality: placement(),
+        }),
+        Message::CalibrationCheck(CalibrationCheck {
+            target_toml: "name = \"limbrig-sphere-tree-7\"\n".into(),
+            placements: 1,
+        }),
+        Message::CalibrationCheckResult(CalibrationCheckResult {
+            calibration_id: "9c1f0e2ab3d4c5e6".into(),
+            seam: Some(seam()),
+            threshold_mm: 0.3,
+            recalibrate: false,
+            verdict: "seam 0.045 mm RMS is within 0.3 mm: the calibration is good".into(),
+            placements: vec![placement()],
         }),
         Message::StatusRequest(StatusRequest {}),
         Message::Status(Status {
