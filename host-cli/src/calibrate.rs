@@ -1,10 +1,12 @@
-//! `limbrig calibrate`: run the calibration routine (simulated ring or, with issue 6, the
-//! daemon), check a stored calibration, or write the target's STL for printing.
+//! `limbrig calibrate`: run the calibration routine (in-process on the simulated ring, or on the
+//! ring through its daemon), check a stored calibration, or write the target's STL for printing.
 //!
-//! The logic is `limbrig_calibration::routine`; this module turns flags into a capture source,
-//! prints the technician's prompts and per-placement quality, and writes the file. The
-//! simulated ring is supplied by the binary through [`SimFactory`], because the host library
-//! never depends on the simulator itself.
+//! The logic is `limbrig_calibration::routine`. With `--sim` this module turns flags into a
+//! capture source in-process; with `--daemon` the routine runs on the ring (it owns the
+//! cameras) and this module only drives it over the link ([`crate::ring_calibration`]): it
+//! prints the prompts and per-placement quality and writes the file. The simulated ring is
+//! supplied by the binary through [`SimFactory`], because the host library never depends on the
+//! simulator itself.
 
 use std::path::{Path, PathBuf};
 
@@ -32,6 +34,9 @@ pub struct CalibrateArgs {
     /// Where to write the calibration (TOML; replaced atomically).
     #[arg(long, default_value = "calibration.toml")]
     pub out: PathBuf,
+    /// With --daemon: only write the file; do not have the ring store and use it.
+    #[arg(long)]
+    pub no_apply: bool,
 }
 
 /// Capture source and target flags shared by `calibrate` and `calibrate check`.
@@ -52,6 +57,9 @@ pub struct SourceArgs {
     /// Print a JSON report (with errors against the simulator's truth under --sim).
     #[arg(long)]
     pub json: bool,
+    /// The pairing key shared with the ring (with --daemon).
+    #[arg(long, default_value = "pairing.key")]
+    pub key: PathBuf,
 }
 
 /// Sub-actions of `limbrig calibrate`.
@@ -125,13 +133,6 @@ fn load_target(path: Option<&Path>) -> anyhow::Result<TargetGeometry> {
             .with_context(|| format!("loading calibration target {}", p.display())),
         None => TargetGeometry::default_tree().context("loading the built-in calibration target"),
     }
-}
-
-fn no_daemon(addr: &str) -> anyhow::Error {
-    anyhow::anyhow!(
-        "calibrating through the daemon at {addr} is not available yet: the daemon capture path \
-         arrives with issue 6 (limbrigd); use --sim to run on the simulated ring"
-    )
 }
 
 fn print_placement(p: &PlacementReport) {
@@ -213,17 +214,139 @@ fn open_source(
     target: &TargetGeometry,
     sim: SimFactory<'_>,
 ) -> anyhow::Result<Box<dyn SimulatedRing>> {
-    if let Some(addr) = &s.daemon {
-        return Err(no_daemon(addr));
-    }
     if !s.sim {
         bail!("say where the framesets come from: --sim (simulated ring) or --daemon ADDR");
     }
     sim(s.seed, target)
 }
 
+fn target_text(path: Option<&Path>) -> anyhow::Result<String> {
+    // Validate here first, so a bad file is reported with its path before anything is sent.
+    let target = load_target(path)?;
+    match path {
+        Some(p) => std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display())),
+        None => {
+            drop(target);
+            Ok(limbrig_calibration::target::DEFAULT_TARGET_TOML.to_owned())
+        }
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+fn run_calibrate_daemon(args: &CalibrateArgs, addr: &str) -> anyhow::Result<()> {
+    use crate::ring_calibration::{RingLink, TerminalTechnician};
+    let s = &args.source;
+    let target = target_text(s.target.as_deref())?;
+    let key = limbrig_protocol::pairing::read_key_file(&s.key)
+        .with_context(|| format!("reading the pairing key {}", s.key.display()))?;
+    let placements = u16::try_from(args.placements).unwrap_or(u16::MAX);
+    let result = runtime()?.block_on(async {
+        let mut link = RingLink::connect(addr, &key).await?;
+        if !s.json {
+            println!(
+                "calibrating ring {} ({} cameras) through its daemon at {addr}",
+                link.device.ring_id,
+                link.device.cameras.len()
+            );
+        }
+        let mut technician = TerminalTechnician { quiet: s.json };
+        link.calibrate(&target, placements, !args.no_apply, &mut technician)
+            .await
+    });
+    let result = result.context("calibration through the ring failed")?;
+    // Validate what arrived exactly as the ring will read it, then write it atomically.
+    let cal = Calibration::from_toml(&result.calibration.file_toml, &args.out)
+        .context("the ring sent a calibration this build cannot read")?;
+    limbrig_calibration::file::write_atomic(&args.out, result.calibration.file_toml.as_bytes())
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    if s.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "calibration_id": result.calibration.calibration_id,
+                "out": args.out.display().to_string(),
+                "applied": result.applied,
+                "summary": format!("{:?}", result.calibration.summary),
+                "seam_rms_mm": result.seam.as_ref().map(|x| x.rms_mm),
+                "placements": result.placements.len(),
+            }))?
+        );
+    } else {
+        println!(
+            "calibration {} written to {}{}",
+            result.calibration.calibration_id,
+            args.out.display(),
+            if result.applied {
+                "; the ring stored it and uses it now"
+            } else {
+                "; the ring does not use it (--no-apply)"
+            }
+        );
+        for c in &result.calibration.summary.cameras {
+            println!(
+                "  camera {} ({}): residual {:.3} mm RMS over {} spheres in {} placements",
+                c.slot, c.serial, c.residual_rms_mm, c.spheres_used, c.placements_used
+            );
+        }
+        match &result.seam {
+            Some(sm) => {
+                println!("  seam between cameras on the target: {:.3} mm RMS", sm.rms_mm);
+                for p in &sm.pairs {
+                    println!(
+                        "    cameras {}-{}: {:.3} mm RMS over {} spheres",
+                        p.a, p.b, p.rms_mm, p.spheres
+                    );
+                }
+            }
+            None => println!("  seam: no sphere was seen by two cameras"),
+        }
+    }
+    drop(cal);
+    Ok(())
+}
+
+fn run_check_daemon(s: &SourceArgs, addr: &str, placements: usize) -> anyhow::Result<()> {
+    use crate::ring_calibration::{RingLink, TerminalTechnician};
+    let target = target_text(s.target.as_deref())?;
+    let key = limbrig_protocol::pairing::read_key_file(&s.key)
+        .with_context(|| format!("reading the pairing key {}", s.key.display()))?;
+    let placements = u16::try_from(placements.max(1)).unwrap_or(u16::MAX);
+    let report = runtime()?
+        .block_on(async {
+            let mut link = RingLink::connect(addr, &key).await?;
+            let mut technician = TerminalTechnician { quiet: s.json };
+            link.check(&target, placements, &mut technician).await
+        })
+        .context("calibration check through the ring failed")?;
+    if s.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "calibration_id": report.calibration_id,
+                "seam_rms_mm": report.seam.as_ref().map(|x| x.rms_mm),
+                "threshold_mm": report.threshold_mm,
+                "recalibrate": report.recalibrate,
+                "verdict": report.verdict,
+            }))?
+        );
+    } else {
+        println!("calibration {}: {}", report.calibration_id, report.verdict);
+    }
+    Ok(())
+}
+
 fn run_calibrate(args: &CalibrateArgs, sim: SimFactory<'_>) -> anyhow::Result<()> {
     let s = &args.source;
+    if let Some(addr) = &s.daemon {
+        return run_calibrate_daemon(args, addr);
+    }
     let target = load_target(s.target.as_deref())?;
     let mut ring = open_source(s, &target, sim)?;
     let opts = CalibrateOptions {
@@ -326,6 +449,9 @@ fn run_check(
     placements: usize,
     sim: SimFactory<'_>,
 ) -> anyhow::Result<()> {
+    if let Some(addr) = &s.daemon {
+        return run_check_daemon(s, addr, placements);
+    }
     let target = load_target(s.target.as_deref())?;
     let cal = Calibration::load(calibration)?;
     let mut ring = open_source(s, &target, sim)?;

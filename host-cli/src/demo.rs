@@ -1,7 +1,17 @@
-//! `limbrig demo`: the daemon in-process on the simulated ring, a scripted operator pressing the
+//! `limbrig demo`: the daemon in-process on the simulated ring (as built: every camera mount off
+//! its design), first calibrated through the daemon exactly as `limbrig calibrate --daemon` does
+//! (a scripted technician places the sphere-tree target), then a scripted operator pressing the
 //! button for each planned acquisition, the host capturing the session over 127.0.0.1, and the
-//! merged scan written as PLY. Lives in the binary (not the host library) because it pulls in the
-//! daemon and the simulator.
+//! merged scan written as PLY. The scan is merged with the ESTIMATED calibration; the JSON
+//! reports that calibration's seam and its pose error against the simulator's truth.
+//!
+//! Distances to the truth surface: the ring frame is a convention (the calibration fits the
+//! design frame to the solved cameras), so the estimated ring frame differs from the simulator's
+//! by a small rigid "gauge" that no scan can see (registration places every acquisition anyway).
+//! Points are mapped through that gauge (the best rigid fit of the estimated rig onto the true
+//! one) before measuring, and the gauge itself is reported.
+//!
+//! Lives in the binary (not the host library) because it pulls in the daemon and the simulator.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -10,7 +20,12 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use glam::Vec3;
+use limbrig_calibration::routine;
+use limbrig_calibration::{Calibration, TargetGeometry};
+use limbrig_daemon::calib::CalibrationState;
 use limbrig_daemon::simring::{SimSession, start_in_process};
+use limbrig_host::ring_calibration::{RingLink, Technician};
+use limbrig_protocol::calibration::PlacementQuality;
 use limbrig_daemon::spool::Spool;
 use limbrig_daemon::trigger::{Offer, TriggerSource};
 use limbrig_host::capture::{CaptureOptions, capture};
@@ -71,8 +86,10 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         .context("binding 127.0.0.1")?;
     let (reports_tx, mut reports) = tokio::sync::mpsc::channel(16);
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    // The ring starts uncalibrated and is calibrated through the daemon first.
     let running = start_in_process(
         &sim,
+        CalibrationState::uncalibrated(Some(opts.out.join("ring-calibration.toml"))),
         listener,
         Spool::open(&spool_dir).context("opening the ring's spool")?,
         key.clone(),
@@ -82,6 +99,42 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         },
     )
     .context("starting the daemon")?;
+    let calibration = calibrate(&sim, &running.addr.to_string(), &key, opts).await?;
+    let truth: Vec<limbrig_geometry::RigidTransform> =
+        sim.cameras.iter().map(|c| c.ring_from_depth).collect();
+    let estimated = calibration.ring_from_depth();
+    let errors = routine::pose_errors(&estimated, &truth);
+    // The truth ring frame from the estimated one (see the module docs).
+    let gauge = routine::best_fit_rig(&estimated, &truth);
+    let (gauge_rad, gauge_m) = gauge.difference(&limbrig_geometry::RigidTransform::IDENTITY);
+    let calibration_json = serde_json::json!({
+        "calibration_id": calibration.id()?,
+        "placements": calibration.placements,
+        "seam_rms_mm": calibration.seam_rms_mm,
+        "cameras": calibration.cameras.iter().zip(&errors).map(|(c, e)| serde_json::json!({
+            "serial": c.serial,
+            "residual_rms_mm": c.residual_rms_mm,
+            "rotation_error_deg": e.rotation_deg,
+            "translation_error_mm": e.translation_mm,
+            "relative_rotation_error_deg": e.relative_rotation_deg,
+            "relative_translation_error_mm": e.relative_translation_mm,
+        })).collect::<Vec<_>>(),
+        "worst_rotation_error_deg": errors.iter().map(|e| e.rotation_deg.max(e.relative_rotation_deg)).fold(0.0, f64::max),
+        "worst_translation_error_mm": errors.iter().map(|e| e.translation_mm.max(e.relative_translation_mm)).fold(0.0, f64::max),
+        "ring_frame_gauge": {"rotation_deg": gauge_rad.to_degrees(), "translation_mm": gauge_m * 1e3},
+    });
+    if opts.json {
+        println!("{}", serde_json::json!({ "calibration": calibration_json }));
+    } else {
+        println!(
+            "calibration {}: seam {:.3} mm RMS on the target; worst pose error vs truth {:.4} deg / {:.3} mm",
+            calibration_json["calibration_id"].as_str().unwrap_or("?"),
+            calibration.seam_rms_mm,
+            calibration_json["worst_rotation_error_deg"].as_f64().unwrap_or(f64::NAN),
+            calibration_json["worst_translation_error_mm"].as_f64().unwrap_or(f64::NAN),
+        );
+    }
+    let gauge = gauge.to_f32();
     let session_dir = opts.out.join("session");
     let copts = CaptureOptions {
         daemon: running.addr.to_string(),
@@ -110,7 +163,8 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     let outcome = host.await.context("host task")?.context("capture")?;
     let _ = stop_tx.send(());
     let _ = running.task.await;
-    // Merge with the truth ring poses (registration comes with a later issue).
+    // Place the acquisitions with the truth ring poses (registration comes with a later issue);
+    // each acquisition itself was merged on the ring with the estimated calibration.
     let mut merged: Vec<(Vec3, [u8; 3])> = Vec::new();
     for r in &outcome.received {
         let a = &r.acquisition;
@@ -123,13 +177,14 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             .iter()
             .map(|p| Vec3::from_array(*p))
             .collect();
-        let d = truth.stats(&pts);
+        let in_true_ring: Vec<Vec3> = pts.iter().map(|p| gauge.transform_point(*p)).collect();
+        let d = truth.stats(&in_true_ring);
         let colours = cloud
             .colours
             .clone()
             .unwrap_or_else(|| vec![[200, 200, 200]; pts.len()]);
         for (p, c) in pts.iter().zip(colours) {
-            merged.push((world_from_ring.transform_point(*p), c));
+            merged.push((world_from_ring.transform_point(gauge.transform_point(*p)), c));
         }
         let report = reports_seen.iter().find(|x| x.id.seq == a.id.seq);
         let latency_ms =
@@ -174,6 +229,72 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The scripted technician: places the target in the simulated ring at each prompt and has the
+/// host trigger the capture.
+struct SimTechnician {
+    sim: Arc<SimSession>,
+    target: TargetGeometry,
+    quiet: bool,
+}
+
+impl Technician for SimTechnician {
+    fn place(&mut self, placement: u16, wanted: u16) -> Result<bool, String> {
+        if !self.quiet {
+            println!(
+                "place the target (placement {} of at least {wanted}) [the scripted technician places it]",
+                placement + 1
+            );
+        }
+        self.sim
+            .place_target(&self.target, usize::from(placement))
+            .map(|_| true)
+            .map_err(|e| e.to_string())
+    }
+
+    fn placement(&mut self, quality: &PlacementQuality) {
+        if !self.quiet {
+            limbrig_host::ring_calibration::print_quality(quality);
+        }
+    }
+}
+
+/// Calibrate the in-process ring through its daemon (as `limbrig calibrate --daemon` does) and
+/// return the calibration it now uses.
+async fn calibrate(
+    sim: &Arc<SimSession>,
+    addr: &str,
+    key: &limbrig_protocol::PairingKey,
+    opts: &DemoOptions,
+) -> anyhow::Result<Calibration> {
+    let target = TargetGeometry::default_tree().context("the built-in calibration target")?;
+    let mut technician = SimTechnician {
+        sim: Arc::clone(sim),
+        target,
+        quiet: opts.json,
+    };
+    let mut link = RingLink::connect(addr, key)
+        .await
+        .context("connecting to the ring to calibrate it")?;
+    let result = link
+        .calibrate(
+            limbrig_calibration::target::DEFAULT_TARGET_TOML,
+            3,
+            true,
+            &mut technician,
+        )
+        .await
+        .context("calibrating the simulated ring")?;
+    if !result.applied {
+        bail!("the ring did not apply its new calibration");
+    }
+    drop(link);
+    Calibration::from_toml(
+        &result.calibration.file_toml,
+        std::path::Path::new("<calibration from the ring>"),
+    )
+    .context("reading the ring's calibration")
 }
 
 /// Binary little-endian PLY of coloured points, written atomically.

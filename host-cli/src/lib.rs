@@ -8,5 +8,6 @@ pub mod bench;
 pub mod calibrate;
 pub mod capture;
 pub mod landmarks;
+pub mod ring_calibration;
 pub mod session;
 pub mod template;

@@ -1,0 +1,323 @@
+//! Calibrating through the ring: the host side of `limbrig calibrate --daemon ADDR` and
+//! `limbrig calibrate check --daemon ADDR`.
+//!
+//! The routine runs on the ring (see `limbrig_daemon::calib` for why): the host sends the target
+//! file and the number of placements, then for each prompt lets the technician place the target
+//! and press capture (the ring's button, or Enter here, which sends a `CaptureTrigger`), shows
+//! each placement's quality as it arrives, and receives the result. A bad placement is simply
+//! followed by another prompt. Acquisitions the ring still holds from earlier sessions are left
+//! unacknowledged (they stay in its spool for `limbrig capture`).
+
+use limbrig_protocol::calibration::{
+    CalibrationCheck, CalibrationCheckResult, CalibrationData, CalibrationGet, CalibrationResult,
+    CalibrationRun, CalibrationSet, PlacementQuality, RingCalibration,
+};
+use limbrig_protocol::capture::CaptureTrigger;
+use limbrig_protocol::handshake::{DeviceIdentity, HostHello, HostIdentity};
+use limbrig_protocol::session::SessionId;
+use limbrig_protocol::transport::{self, Connection};
+use limbrig_protocol::{Message, PairingKey};
+use tokio::net::TcpStream;
+
+/// Errors talking calibration with a ring.
+#[derive(Debug, thiserror::Error)]
+pub enum RingCalibrationError {
+    /// Could not reach the ring.
+    #[error(
+        "cannot connect to the ring at {addr}: {source} (is limbrigd running and the address right?)"
+    )]
+    Connect {
+        /// Address.
+        addr: String,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// The encrypted link failed.
+    #[error("link to the ring: {0}")]
+    Transport(#[from] transport::TransportError),
+    /// The ring closed the link before answering.
+    #[error("the ring closed the link before the calibration finished")]
+    Closed,
+    /// The ring refused or failed (its sentence).
+    #[error("the ring reported: {0}")]
+    Ring(String),
+    /// The technician's side failed (placing the target, reading the keyboard).
+    #[error("{0}")]
+    Technician(String),
+}
+
+/// A paired link to a ring.
+#[derive(Debug)]
+pub struct RingLink {
+    conn: Connection<TcpStream>,
+    /// How the ring introduced itself.
+    pub device: DeviceIdentity,
+}
+
+/// The technician at the host: told to place the target, shown each placement's quality.
+pub trait Technician: Send {
+    /// Placement `placement` (from 0) of at least `wanted`: have the target placed. Return `true`
+    /// to have the host trigger the capture now, `false` to wait for a press (the ring's button,
+    /// or [`Technician::press`]).
+    ///
+    /// # Errors
+    /// A message when the technician cannot go on.
+    fn place(&mut self, placement: u16, wanted: u16) -> Result<bool, String>;
+    /// Wait for a press at the host (Enter); `None`: this technician only uses the ring's button.
+    fn press(&mut self) -> Option<tokio::sync::mpsc::Receiver<()>> {
+        None
+    }
+    /// A placement was captured and analysed.
+    fn placement(&mut self, quality: &PlacementQuality);
+}
+
+impl RingLink {
+    /// Connect and pair.
+    ///
+    /// # Errors
+    /// [`RingCalibrationError::Connect`], [`RingCalibrationError::Transport`].
+    pub async fn connect(addr: &str, key: &PairingKey) -> Result<Self, RingCalibrationError> {
+        let stream =
+            TcpStream::connect(addr)
+                .await
+                .map_err(|source| RingCalibrationError::Connect {
+                    addr: addr.to_owned(),
+                    source,
+                })?;
+        let _ = stream.set_nodelay(true);
+        let hello = HostHello {
+            host: HostIdentity {
+                host_name: "limbrig calibrate".into(),
+                software_version: env!("CARGO_PKG_VERSION").into(),
+            },
+        };
+        let (conn, welcome) = transport::connect(stream, key, &hello).await?;
+        Ok(Self {
+            conn,
+            device: welcome.device,
+        })
+    }
+
+    /// The next message that is not an acquisition or a notice (status, button).
+    async fn next(&mut self) -> Result<Message, RingCalibrationError> {
+        loop {
+            match self.conn.recv().await? {
+                None => return Err(RingCalibrationError::Closed),
+                Some(Message::Error(e)) => return Err(RingCalibrationError::Ring(e.message)),
+                Some(
+                    Message::Acquisition(_) | Message::Status(_) | Message::ButtonPressed(_),
+                ) => {}
+                Some(m) => return Ok(m),
+            }
+        }
+    }
+
+    /// The calibration the ring stores, and why it does not use it if it does not.
+    ///
+    /// # Errors
+    /// [`RingCalibrationError`].
+    pub async fn get(&mut self) -> Result<CalibrationData, RingCalibrationError> {
+        self.conn
+            .send(&Message::CalibrationGet(CalibrationGet {}))
+            .await?;
+        match self.next().await? {
+            Message::CalibrationData(d) => Ok(d),
+            other => Err(unexpected(&other)),
+        }
+    }
+
+    /// Have the ring validate, store and use `calibration`.
+    ///
+    /// # Errors
+    /// [`RingCalibrationError::Ring`] with the ring's reason (e.g. the serials that differ).
+    pub async fn set(
+        &mut self,
+        calibration: RingCalibration,
+    ) -> Result<CalibrationData, RingCalibrationError> {
+        self.conn
+            .send(&Message::CalibrationSet(CalibrationSet { calibration }))
+            .await?;
+        match self.next().await? {
+            Message::CalibrationData(d) => Ok(d),
+            other => Err(unexpected(&other)),
+        }
+    }
+
+    /// Drive prompts until `done` matches a final message.
+    async fn drive<T>(
+        &mut self,
+        technician: &mut dyn Technician,
+        mut done: impl FnMut(Message) -> Result<Option<T>, RingCalibrationError>,
+    ) -> Result<T, RingCalibrationError> {
+        let mut presses = technician.press();
+        let mut waiting = false;
+        loop {
+            let m = match presses.as_mut() {
+                Some(p) if waiting => tokio::select! {
+                    m = self.next() => m?,
+                    press = p.recv() => {
+                        if press.is_some() {
+                            self.trigger().await?;
+                            waiting = false;
+                        } else {
+                            presses = None;
+                        }
+                        continue;
+                    }
+                },
+                _ => self.next().await?,
+            };
+            match m {
+                Message::CalibrationPrompt(p) => {
+                    let now = technician
+                        .place(p.placement, p.wanted)
+                        .map_err(RingCalibrationError::Technician)?;
+                    if now {
+                        self.trigger().await?;
+                    } else {
+                        waiting = true;
+                    }
+                }
+                Message::CalibrationPlacement(p) => {
+                    waiting = false;
+                    technician.placement(&p.quality);
+                }
+                other => {
+                    if let Some(t) = done(other)? {
+                        return Ok(t);
+                    }
+                }
+            }
+        }
+    }
+
+    async fn trigger(&mut self) -> Result<(), RingCalibrationError> {
+        self.conn
+            .send(&Message::CaptureTrigger(CaptureTrigger {
+                session: SessionId(0),
+                request_id: 0,
+            }))
+            .await?;
+        Ok(())
+    }
+
+    /// Run the calibration routine on the ring with `target_toml` (the target geometry file),
+    /// collecting `placements` good placements; `apply` has the ring store and use the result.
+    ///
+    /// # Errors
+    /// [`RingCalibrationError`] (the ring's reason when the routine fails).
+    pub async fn calibrate(
+        &mut self,
+        target_toml: &str,
+        placements: u16,
+        apply: bool,
+        technician: &mut dyn Technician,
+    ) -> Result<CalibrationResult, RingCalibrationError> {
+        self.conn
+            .send(&Message::CalibrationRun(CalibrationRun {
+                target_toml: target_toml.to_owned(),
+                placements,
+                apply,
+            }))
+            .await?;
+        self.drive(technician, |m| match m {
+            Message::CalibrationResult(r) => Ok(Some(r)),
+            other => Err(unexpected(&other)),
+        })
+        .await
+    }
+
+    /// Re-measure the seam on the target with the ring's stored calibration.
+    ///
+    /// # Errors
+    /// [`RingCalibrationError`].
+    pub async fn check(
+        &mut self,
+        target_toml: &str,
+        placements: u16,
+        technician: &mut dyn Technician,
+    ) -> Result<CalibrationCheckResult, RingCalibrationError> {
+        self.conn
+            .send(&Message::CalibrationCheck(CalibrationCheck {
+                target_toml: target_toml.to_owned(),
+                placements,
+            }))
+            .await?;
+        self.drive(technician, |m| match m {
+            Message::CalibrationCheckResult(r) => Ok(Some(r)),
+            other => Err(unexpected(&other)),
+        })
+        .await
+    }
+}
+
+fn unexpected(m: &Message) -> RingCalibrationError {
+    RingCalibrationError::Ring(format!(
+        "unexpected {} during calibration",
+        m.kind().name()
+    ))
+}
+
+/// Print a placement's quality the way `limbrig calibrate` does.
+pub fn print_quality(q: &PlacementQuality) {
+    println!("  {}", q.summary);
+    for v in &q.views {
+        let ids = if v.spheres_identified.is_empty() {
+            "-".to_owned()
+        } else {
+            format!("{:?}", v.spheres_identified)
+        };
+        println!(
+            "    camera {}: {} sphere(s) found, identified {ids}{}",
+            v.slot,
+            v.spheres_found,
+            v.fit_rms_mm
+                .map_or(String::new(), |r| format!(", fit {r:.3} mm RMS"))
+        );
+        for m in &v.messages {
+            println!("      ! {m}");
+        }
+    }
+}
+
+/// The technician at a terminal: prompts on stdout, Enter on stdin (or the ring's button)
+/// captures.
+#[derive(Debug, Default)]
+pub struct TerminalTechnician {
+    /// Print nothing (JSON output).
+    pub quiet: bool,
+}
+
+impl Technician for TerminalTechnician {
+    fn place(&mut self, placement: u16, wanted: u16) -> Result<bool, String> {
+        if !self.quiet {
+            println!(
+                "place the target at the ring's centre (placement {} of at least {wanted}), then press capture on the ring or Enter here",
+                placement + 1
+            );
+        }
+        Ok(false)
+    }
+
+    fn press(&mut self) -> Option<tokio::sync::mpsc::Receiver<()>> {
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        // A plain thread: stdin has no async reader worth a runtime thread, and it ends with
+        // the process.
+        std::thread::spawn(move || {
+            let mut line = String::new();
+            while std::io::stdin().read_line(&mut line).is_ok_and(|n| n > 0) {
+                line.clear();
+                if tx.blocking_send(()).is_err() {
+                    break;
+                }
+            }
+        });
+        Some(rx)
+    }
+
+    fn placement(&mut self, quality: &PlacementQuality) {
+        if !self.quiet {
+            print_quality(quality);
+        }
+    }
+}
