@@ -704,7 +704,10 @@ pub fn check_serials(calibration: &Calibration, cams: &[CameraInfo]) -> Result<(
 ///
 /// # Errors
 /// [`CalibrateError::SerialMismatch`] naming the calibration's and the connected serials.
-pub fn check_connected(calibration: &Calibration, connected: &[String]) -> Result<(), CalibrateError> {
+pub fn check_connected(
+    calibration: &Calibration,
+    connected: &[String],
+) -> Result<(), CalibrateError> {
     let expected: Vec<&str> = calibration
         .cameras
         .iter()

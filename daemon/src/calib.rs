@@ -207,10 +207,11 @@ impl CalibrationState {
             Calibration::load(path)
                 .map_err(CalibError::from)
                 .and_then(|c| {
-                    let toml = std::fs::read_to_string(path).map_err(|source| CalibError::Store {
-                        path: path.to_owned(),
-                        source,
-                    })?;
+                    let toml =
+                        std::fs::read_to_string(path).map_err(|source| CalibError::Store {
+                            path: path.to_owned(),
+                            source,
+                        })?;
                     let id = c.id()?;
                     Ok(Stored {
                         calibration: c,
@@ -408,7 +409,8 @@ pub fn seam_to_wire(s: &SeamReport) -> SeamResidual {
 /// # Errors
 /// The target loader's message.
 pub fn target_from_wire(text: &str) -> Result<TargetGeometry, String> {
-    TargetGeometry::from_toml(text, Path::new("<target file from the host>")).map_err(|e| e.to_string())
+    TargetGeometry::from_toml(text, Path::new("<target file from the host>"))
+        .map_err(|e| e.to_string())
 }
 
 /// The calibration routine's capture source on the ring's own cameras: each capture waits for

@@ -222,8 +222,14 @@ impl Rig {
     #[must_use]
     pub fn camera_infos(
         &self,
-    ) -> Vec<Option<(String, limbrig_calibration::Intrinsics, limbrig_calibration::Intrinsics, limbrig_geometry::RigidTransform)>>
-    {
+    ) -> Vec<
+        Option<(
+            String,
+            limbrig_calibration::Intrinsics,
+            limbrig_calibration::Intrinsics,
+            limbrig_geometry::RigidTransform,
+        )>,
+    > {
         self.slots
             .iter()
             .map(|s| {

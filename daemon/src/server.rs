@@ -11,7 +11,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
-use limbrig_calibration::routine::{self, CalibrateOptions, CalibrationOutcome, CheckReport, Event};
+use limbrig_calibration::routine::{
+    self, CalibrateOptions, CalibrationOutcome, CheckReport, Event,
+};
 use limbrig_geometry::RigidTransform;
 use limbrig_protocol::Message;
 use limbrig_protocol::PairingKey;
@@ -24,7 +26,9 @@ use limbrig_protocol::control::{Ack, ErrorCode, ErrorMessage, Pong};
 use limbrig_protocol::handshake::{DeviceIdentity, DeviceWelcome, HandshakeReply, busy_refusal};
 use limbrig_protocol::message::decode_messages;
 use limbrig_protocol::session::{SessionEnded, SessionId, SessionStarted};
-use limbrig_protocol::status::{CameraStatus as WireCameraStatus, Fault, FaultCode, Status, UsbLinkSpeed};
+use limbrig_protocol::status::{
+    CameraStatus as WireCameraStatus, Fault, FaultCode, Status, UsbLinkSpeed,
+};
 use limbrig_protocol::transport;
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{broadcast, mpsc, oneshot};
@@ -32,13 +36,13 @@ use tokio::sync::{broadcast, mpsc, oneshot};
 use crate::calib::{self, CalibrationState, RigSource, Stored};
 use crate::capture::Rig;
 use crate::config::{CaptureConfig, ProcessingConfig};
-use crate::usb::LinkSpeed;
 use crate::delivery::{self, DeliveryHandle, HostEvent, HostLink};
 use crate::feedback::{Indicator, Signal, Verdict, VerdictThresholds};
 use crate::landmark::LandmarkHook;
 use crate::process::Processor;
 use crate::spool::{EntryId, Spool};
 use crate::trigger::{self, TriggerEvent, TriggerSender, TriggerSource};
+use crate::usb::LinkSpeed;
 
 /// What one capture produced, for operator displays, the demo and benchmarks.
 #[derive(Debug, Clone)]
@@ -205,7 +209,10 @@ enum Command {
     /// `CalibrationGet`.
     Get(oneshot::Sender<CalibrationData>),
     /// `CalibrationSet`: the answer, or an error sentence.
-    Set(Box<RingCalibration>, oneshot::Sender<Result<CalibrationData, String>>),
+    Set(
+        Box<RingCalibration>,
+        oneshot::Sender<Result<CalibrationData, String>>,
+    ),
     /// `CalibrationRun`: prompts, placements and the result go to the host's channel.
     Run(CalibrationRun, mpsc::Sender<Message>),
     /// `CalibrationCheck`.
@@ -436,7 +443,10 @@ impl CaptureLoop {
             .map_err(|e| e.to_string())?;
         if let Some(s) = self.calibration.in_use() {
             rig.set_cameras(&s.serials());
-            self.processor = Some(Arc::new(Processor::new(s.models(), self.processing.clone())));
+            self.processor = Some(Arc::new(Processor::new(
+                s.models(),
+                self.processing.clone(),
+            )));
             self.identity
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -474,9 +484,17 @@ impl CaptureLoop {
         }
     }
 
-    fn start_job(&mut self, kind: JobKind, to_host: mpsc::Sender<Message>, done: &mpsc::Sender<JobDone>) {
+    fn start_job(
+        &mut self,
+        kind: JobKind,
+        to_host: mpsc::Sender<Message>,
+        done: &mpsc::Sender<JobDone>,
+    ) {
         if self.job.is_some() {
-            send(&to_host, error(ErrorCode::BUSY, "a calibration run is already in progress"));
+            send(
+                &to_host,
+                error(ErrorCode::BUSY, "a calibration run is already in progress"),
+            );
             return;
         }
         let (target_toml, placements, apply) = match &kind {
@@ -486,17 +504,27 @@ impl CaptureLoop {
         let target = match calib::target_from_wire(target_toml) {
             Ok(t) => t,
             Err(e) => {
-                send(&to_host, error(ErrorCode::BAD_REQUEST, &format!("target file: {e}")));
+                send(
+                    &to_host,
+                    error(ErrorCode::BAD_REQUEST, &format!("target file: {e}")),
+                );
                 return;
             }
         };
         let check_with = match &kind {
             JobKind::Run(_) => {
                 if !(routine::MIN_PLACEMENTS..=routine::MAX_PLACEMENTS).contains(&placements) {
-                    send(&to_host, error(ErrorCode::BAD_REQUEST, &format!(
-                        "{placements} placements requested; the routine needs {} to {}",
-                        routine::MIN_PLACEMENTS, routine::MAX_PLACEMENTS
-                    )));
+                    send(
+                        &to_host,
+                        error(
+                            ErrorCode::BAD_REQUEST,
+                            &format!(
+                                "{placements} placements requested; the routine needs {} to {}",
+                                routine::MIN_PLACEMENTS,
+                                routine::MAX_PLACEMENTS
+                            ),
+                        ),
+                    );
                     return;
                 }
                 None
@@ -504,14 +532,24 @@ impl CaptureLoop {
             JobKind::Check(_) => match self.calibration.in_use() {
                 Some(s) => Some(s.clone()),
                 None => {
-                    let why = self.calibration.problem().unwrap_or("no calibration").to_owned();
+                    let why = self
+                        .calibration
+                        .problem()
+                        .unwrap_or("no calibration")
+                        .to_owned();
                     send(&to_host, error(ErrorCode::NOT_CALIBRATED, &why));
                     return;
                 }
             },
         };
         let Some(mut rig) = self.rig.take() else {
-            send(&to_host, error(ErrorCode::CAMERA_UNAVAILABLE, "the cameras were lost; restart the ring"));
+            send(
+                &to_host,
+                error(
+                    ErrorCode::CAMERA_UNAVAILABLE,
+                    "the cameras were lost; restart the ring",
+                ),
+            );
             return;
         };
         let (presses, presses_rx) = std::sync::mpsc::sync_channel::<()>(1);
@@ -545,7 +583,8 @@ impl CaptureLoop {
                 ..CalibrateOptions::default()
             };
             let outcome = {
-                let source = RigSource::new(&mut rig, cfg, nominal.as_deref(), presses_rx, &cancelled);
+                let source =
+                    RigSource::new(&mut rig, cfg, nominal.as_deref(), presses_rx, &cancelled);
                 match (source, check_with) {
                     (Err(e), None) => JobOutcome::Calibrated(Err(e)),
                     (Err(e), Some(s)) => JobOutcome::Checked(Err(e), s.id),
@@ -555,8 +594,15 @@ impl CaptureLoop {
                             .map_err(|e| e.to_string()),
                     ),
                     (Ok(mut src), Some(s)) => JobOutcome::Checked(
-                        routine::check(&mut src, &s.calibration, &target, placements, &opts, &mut on_event)
-                            .map_err(|e| e.to_string()),
+                        routine::check(
+                            &mut src,
+                            &s.calibration,
+                            &target,
+                            placements,
+                            &opts,
+                            &mut on_event,
+                        )
+                        .map_err(|e| e.to_string()),
                         s.id,
                     ),
                 }
@@ -574,9 +620,17 @@ impl CaptureLoop {
         let (rig, outcome) = match done {
             Ok(v) => v,
             Err(e) => {
-                tracing::error!("calibration worker failed: {e}; the cameras are lost until restart");
+                tracing::error!(
+                    "calibration worker failed: {e}; the cameras are lost until restart"
+                );
                 if let Some(j) = &job {
-                    send(&j.to_host, error(ErrorCode::INTERNAL, "the calibration worker failed; restart the ring"));
+                    send(
+                        &j.to_host,
+                        error(
+                            ErrorCode::INTERNAL,
+                            "the calibration worker failed; restart the ring",
+                        ),
+                    );
                 }
                 return;
             }
@@ -591,29 +645,43 @@ impl CaptureLoop {
                 tracing::warn!("calibration failed: {e}");
                 error(ErrorCode::CALIBRATION_FAILED, &e)
             }
-            JobOutcome::Calibrated(Ok(outcome)) => match Stored::from_calibration(outcome.calibration.clone()) {
-                Err(e) => error(ErrorCode::CALIBRATION_FAILED, &e.to_string()),
-                Ok(stored) => {
-                    let wire = stored.to_wire();
-                    let applied = if job.apply {
-                        match self.apply(stored) {
-                            Ok(()) => true,
-                            Err(e) => {
-                                send(&job.to_host, error(ErrorCode::CALIBRATION_FAILED, &format!("the calibration was made but not applied: {e}")));
-                                false
+            JobOutcome::Calibrated(Ok(outcome)) => {
+                match Stored::from_calibration(outcome.calibration.clone()) {
+                    Err(e) => error(ErrorCode::CALIBRATION_FAILED, &e.to_string()),
+                    Ok(stored) => {
+                        let wire = stored.to_wire();
+                        let applied = if job.apply {
+                            match self.apply(stored) {
+                                Ok(()) => true,
+                                Err(e) => {
+                                    send(
+                                        &job.to_host,
+                                        error(
+                                            ErrorCode::CALIBRATION_FAILED,
+                                            &format!(
+                                                "the calibration was made but not applied: {e}"
+                                            ),
+                                        ),
+                                    );
+                                    false
+                                }
                             }
-                        }
-                    } else {
-                        false
-                    };
-                    Message::CalibrationResult(CalibrationResult {
-                        calibration: wire,
-                        seam: outcome.seam.as_ref().map(calib::seam_to_wire),
-                        placements: outcome.placements.iter().map(calib::placement_to_wire).collect(),
-                        applied,
-                    })
+                        } else {
+                            false
+                        };
+                        Message::CalibrationResult(CalibrationResult {
+                            calibration: wire,
+                            seam: outcome.seam.as_ref().map(calib::seam_to_wire),
+                            placements: outcome
+                                .placements
+                                .iter()
+                                .map(calib::placement_to_wire)
+                                .collect(),
+                            applied,
+                        })
+                    }
                 }
-            },
+            }
             JobOutcome::Checked(Ok(report), calibration_id) => {
                 Message::CalibrationCheckResult(CalibrationCheckResult {
                     calibration_id,
@@ -621,7 +689,11 @@ impl CaptureLoop {
                     threshold_mm: report.threshold_mm as f32,
                     recalibrate: report.recalibrate,
                     verdict: report.verdict.clone(),
-                    placements: report.placements.iter().map(calib::placement_to_wire).collect(),
+                    placements: report
+                        .placements
+                        .iter()
+                        .map(calib::placement_to_wire)
+                        .collect(),
                 })
             }
         };
@@ -638,9 +710,10 @@ impl CaptureLoop {
                 .to_owned();
             tracing::warn!(source = %event.source, "capture refused: {why}");
             self.indicator.show(&Signal::Failed(why.clone()));
-            let _ = self
-                .notices
-                .send(error(ErrorCode::NOT_CALIBRATED, &format!("capture refused: {why}")));
+            let _ = self.notices.send(error(
+                ErrorCode::NOT_CALIBRATED,
+                &format!("capture refused: {why}"),
+            ));
             return;
         };
         let Some(mut rig) = self.rig.take() else {
@@ -819,7 +892,10 @@ struct Links {
 }
 
 /// Ask the capture loop and wait for its answer (`None` when it has stopped).
-async fn ask<T>(commands: &mpsc::Sender<Command>, make: impl FnOnce(oneshot::Sender<T>) -> Command) -> Option<T> {
+async fn ask<T>(
+    commands: &mpsc::Sender<Command>,
+    make: impl FnOnce(oneshot::Sender<T>) -> Command,
+) -> Option<T> {
     let (tx, rx) = oneshot::channel();
     commands.send(make(tx)).await.ok()?;
     rx.await.ok()
@@ -977,7 +1053,10 @@ async fn connection(
                 match ask(&commands, |tx| Command::Set(Box::new(set.calibration), tx)).await {
                     None => stopped(),
                     Some(Ok(data)) => Message::CalibrationData(data),
-                    Some(Err(e)) => error(ErrorCode::CALIBRATION_FAILED, &format!("calibration refused: {e}")),
+                    Some(Err(e)) => error(
+                        ErrorCode::CALIBRATION_FAILED,
+                        &format!("calibration refused: {e}"),
+                    ),
                 },
             ),
             Message::CalibrationRun(run) => commands

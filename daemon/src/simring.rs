@@ -145,7 +145,9 @@ impl SimSession {
     /// # Errors
     /// [`crate::calib::CalibError`] (not expected: the truth is a valid calibration).
     pub fn truth_calibration(&self) -> Result<crate::calib::Stored, crate::calib::CalibError> {
-        use limbrig_calibration::file::{Calibration, CameraCalibration, RingFrame, now_utc_string};
+        use limbrig_calibration::file::{
+            Calibration, CameraCalibration, RingFrame, now_utc_string,
+        };
         crate::calib::Stored::from_calibration(Calibration {
             created_utc: now_utc_string(),
             target: "sim-truth".into(),

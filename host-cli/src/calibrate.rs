@@ -297,7 +297,10 @@ fn run_calibrate_daemon(args: &CalibrateArgs, addr: &str) -> anyhow::Result<()> 
         }
         match &result.seam {
             Some(sm) => {
-                println!("  seam between cameras on the target: {:.3} mm RMS", sm.rms_mm);
+                println!(
+                    "  seam between cameras on the target: {:.3} mm RMS",
+                    sm.rms_mm
+                );
                 for p in &sm.pairs {
                     println!(
                         "    cameras {}-{}: {:.3} mm RMS over {} spheres",

@@ -24,11 +24,11 @@ use limbrig_calibration::routine;
 use limbrig_calibration::{Calibration, TargetGeometry};
 use limbrig_daemon::calib::CalibrationState;
 use limbrig_daemon::simring::{SimSession, start_in_process};
-use limbrig_host::ring_calibration::{RingLink, Technician};
-use limbrig_protocol::calibration::PlacementQuality;
 use limbrig_daemon::spool::Spool;
 use limbrig_daemon::trigger::{Offer, TriggerSource};
 use limbrig_host::capture::{CaptureOptions, capture};
+use limbrig_host::ring_calibration::{RingLink, Technician};
+use limbrig_protocol::calibration::PlacementQuality;
 use limbrig_protocol::session::ArmSide;
 use limbrig_sim::{Preset, Side};
 
@@ -130,8 +130,12 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             "calibration {}: seam {:.3} mm RMS on the target; worst pose error vs truth {:.4} deg / {:.3} mm",
             calibration_json["calibration_id"].as_str().unwrap_or("?"),
             calibration.seam_rms_mm,
-            calibration_json["worst_rotation_error_deg"].as_f64().unwrap_or(f64::NAN),
-            calibration_json["worst_translation_error_mm"].as_f64().unwrap_or(f64::NAN),
+            calibration_json["worst_rotation_error_deg"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            calibration_json["worst_translation_error_mm"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
         );
     }
     let gauge = gauge.to_f32();
@@ -184,7 +188,10 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             .clone()
             .unwrap_or_else(|| vec![[200, 200, 200]; pts.len()]);
         for (p, c) in pts.iter().zip(colours) {
-            merged.push((world_from_ring.transform_point(gauge.transform_point(*p)), c));
+            merged.push((
+                world_from_ring.transform_point(gauge.transform_point(*p)),
+                c,
+            ));
         }
         let report = reports_seen.iter().find(|x| x.id.seq == a.id.seq);
         let latency_ms =

@@ -104,9 +104,7 @@ impl RingLink {
             match self.conn.recv().await? {
                 None => return Err(RingCalibrationError::Closed),
                 Some(Message::Error(e)) => return Err(RingCalibrationError::Ring(e.message)),
-                Some(
-                    Message::Acquisition(_) | Message::Status(_) | Message::ButtonPressed(_),
-                ) => {}
+                Some(Message::Acquisition(_) | Message::Status(_) | Message::ButtonPressed(_)) => {}
                 Some(m) => return Ok(m),
             }
         }
@@ -252,10 +250,7 @@ impl RingLink {
 }
 
 fn unexpected(m: &Message) -> RingCalibrationError {
-    RingCalibrationError::Ring(format!(
-        "unexpected {} during calibration",
-        m.kind().name()
-    ))
+    RingCalibrationError::Ring(format!("unexpected {} during calibration", m.kind().name()))
 }
 
 /// Print a placement's quality the way `limbrig calibrate` does.

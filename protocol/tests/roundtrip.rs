@@ -274,7 +274,13 @@ fn placement() -> impl Strategy<Value = PlacementQuality> {
         vec(text(), 0..3),
     )
         .prop_map(
-            |((slot, spheres_found, used), spheres_identified, fit_rms_mm, surface_rms_mm, messages)| {
+            |(
+                (slot, spheres_found, used),
+                spheres_identified,
+                fit_rms_mm,
+                surface_rms_mm,
+                messages,
+            )| {
                 ViewQuality {
                     slot,
                     spheres_found,
@@ -314,7 +320,13 @@ fn ring_calibration() -> impl Strategy<Value = RingCalibration> {
         vec(camera, 0..4),
     )
         .prop_map(
-            |((calibration_id, file_toml), (created_utc, target), placements, seam_rms_mm, cameras)| {
+            |(
+                (calibration_id, file_toml),
+                (created_utc, target),
+                placements,
+                seam_rms_mm,
+                cameras,
+            )| {
                 RingCalibration {
                     calibration_id,
                     file_toml,

@@ -131,8 +131,14 @@ async fn uncalibrated_ring_is_calibrated_through_the_daemon_and_refuses_foreign_
     let truth: Vec<_> = sim.cameras.iter().map(|c| c.ring_from_depth).collect();
     for e in routine::pose_errors(&estimated.ring_from_depth(), &truth) {
         eprintln!("{e:?}");
-        assert!(e.relative_rotation_deg <= 0.05 && e.rotation_deg <= 0.05, "{e:?}");
-        assert!(e.relative_translation_mm <= 0.2 && e.translation_mm <= 0.2, "{e:?}");
+        assert!(
+            e.relative_rotation_deg <= 0.05 && e.rotation_deg <= 0.05,
+            "{e:?}"
+        );
+        assert!(
+            e.relative_translation_mm <= 0.2 && e.translation_mm <= 0.2,
+            "{e:?}"
+        );
     }
     // Stored at the configured path, and served back.
     let on_disk = Calibration::load(&path).expect("stored file loads");
@@ -146,7 +152,10 @@ async fn uncalibrated_ring_is_calibrated_through_the_daemon_and_refuses_foreign_
 
     // Captures now work and name the new calibration.
     d.sim.pose(0, false).expect("pose");
-    assert_eq!(d.running.triggers.fire(TriggerSource::Script), Offer::Queued);
+    assert_eq!(
+        d.running.triggers.fire(TriggerSource::Script),
+        Offer::Queued
+    );
     let report = tokio::time::timeout(Duration::from_secs(120), d.reports.recv())
         .await
         .expect("capture")
@@ -155,7 +164,11 @@ async fn uncalibrated_ring_is_calibrated_through_the_daemon_and_refuses_foreign_
 
     // The check re-measures the seam with the stored calibration.
     let check = link
-        .check(limbrig_calibration::target::DEFAULT_TARGET_TOML, 1, &mut tech)
+        .check(
+            limbrig_calibration::target::DEFAULT_TARGET_TOML,
+            1,
+            &mut tech,
+        )
         .await
         .expect("check");
     eprintln!("check: {}", check.verdict);
@@ -171,7 +184,10 @@ async fn uncalibrated_ring_is_calibrated_through_the_daemon_and_refuses_foreign_
     );
     let bak = dir.path().join("etc").join("calibration.toml.bak");
     assert_eq!(
-        Calibration::load(&bak).expect("bak loads").id().expect("id"),
+        Calibration::load(&bak)
+            .expect("bak loads")
+            .id()
+            .expect("id"),
         result.calibration.calibration_id
     );
     assert_eq!(
@@ -225,7 +241,10 @@ async fn a_file_for_other_cameras_is_refused_at_start_and_status_and_button_reac
     }
     assert_eq!(st.cameras.len(), 3);
     // The ring's button: the host hears of the press, and the capture is refused.
-    assert_eq!(d.running.triggers.fire(TriggerSource::Button), Offer::Queued);
+    assert_eq!(
+        d.running.triggers.fire(TriggerSource::Button),
+        Offer::Queued
+    );
     let mut pressed = false;
     let e = wait_for(&mut conn, |m| match m {
         Message::ButtonPressed(_) => {
@@ -258,14 +277,12 @@ async fn a_file_for_other_cameras_is_refused_at_start_and_status_and_button_reac
     .await;
     sim.world.with_ring(|r| r.unplug(1));
     sim.pose(0, false).expect("pose");
-    assert_eq!(d.running.triggers.fire(TriggerSource::Script), Offer::Queued);
+    assert_eq!(
+        d.running.triggers.fire(TriggerSource::Script),
+        Offer::Queued
+    );
     let unasked = wait_for(&mut link_conn, |m| match m {
-        Message::Status(s)
-            if s
-                .faults
-                .iter()
-                .any(|f| f.code == FaultCode::CAMERA_MISSING) =>
-        {
+        Message::Status(s) if s.faults.iter().any(|f| f.code == FaultCode::CAMERA_MISSING) => {
             Some(s)
         }
         _ => None,
