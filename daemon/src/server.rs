@@ -131,6 +131,7 @@ pub fn start(
         .unwrap_or_else(|_| SocketAddr::from(([127, 0, 0, 1], 0)));
     let (triggers, trigger_rx) = trigger::channel(parts.capture.trigger_queue);
     let (delivery_stop_tx, delivery_stop_rx) = oneshot::channel::<()>();
+    let spool_dir = parts.spool.dir().to_owned();
     let (handle, delivery_task) = delivery::spawn(parts.spool, parts.capture.send_queue, async {
         let _ = delivery_stop_rx.await;
     });
@@ -190,8 +191,17 @@ pub fn start(
         match delivery_task.await {
             Ok(spool) => spool,
             Err(e) => {
-                tracing::error!("delivery task failed: {e}");
-                std::process::abort()
+                // The delivery task panicked or was cancelled (the runtime is shutting down).
+                // Every spool file is complete at any moment, so reopening the directory gives
+                // the spool as it is.
+                tracing::error!("delivery task failed: {e}; reopening the spool");
+                match Spool::open(&spool_dir) {
+                    Ok(spool) => spool,
+                    Err(e) => {
+                        tracing::error!("cannot reopen the spool {}: {e}", spool_dir.display());
+                        std::process::abort()
+                    }
+                }
             }
         }
     });

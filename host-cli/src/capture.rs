@@ -277,3 +277,24 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
         connections,
     })
 }
+
+/// The ring's verdict on one acquisition, as one line for the operator.
+#[must_use]
+pub fn verdict_line(a: &Acquisition) -> String {
+    let q = &a.quality;
+    let warnings: Vec<String> = q.warnings.iter().map(|w| format!("{:#06x}", w.0)).collect();
+    format!(
+        "acquisition {}: {} - {} points, coverage {:.0} %, {} cameras, skew {} us{}",
+        a.id.seq,
+        if q.good { "good" } else { "RETAKE" },
+        q.points,
+        q.coverage * 100.0,
+        q.cameras_used,
+        a.skew_us,
+        if warnings.is_empty() {
+            String::new()
+        } else {
+            format!(", warnings {}", warnings.join(" "))
+        }
+    )
+}

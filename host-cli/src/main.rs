@@ -209,6 +209,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
             let outcome = rt.block_on(limbrig_host::capture::capture(&opts))?;
+            for r in &outcome.received {
+                println!("{}", limbrig_host::capture::verdict_line(&r.acquisition));
+            }
             println!(
                 "stored {} acquisitions in {}",
                 outcome.received.len(),
