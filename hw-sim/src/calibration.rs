@@ -22,7 +22,7 @@ use limbrig_geometry::{MeshError, RigidTransform, TriangleMesh};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::camera::default_mounts;
+use crate::camera::{as_built_mounts, default_mounts};
 use crate::ring::{CameraHandle, DeviceError, RingError};
 use crate::scene::{Albedo, ObjectKind, Scene, SceneError, SceneObject};
 use crate::{RingConfig, SimRing, StreamConfig, session};
@@ -152,20 +152,8 @@ impl CalibrationRing {
         target: &TargetGeometry,
         scenario: CalibrationScenario,
     ) -> Result<Self, CalibrationSceneError> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xCA11_B8A7);
         let design = default_mounts();
-        let mut u = |x: f64| rng.gen_range(-x..x);
-        let mounts = design
-            .iter()
-            .map(|m| crate::CameraMount {
-                angle_deg: m.angle_deg + u(0.5),
-                radius_m: m.radius_m + u(0.002),
-                axial_m: m.axial_m + u(0.002),
-                axial_tilt_deg: m.axial_tilt_deg + u(0.5),
-                tangential_tilt_deg: m.tangential_tilt_deg + u(0.5),
-                roll_deg: m.roll_deg + u(0.5),
-            })
-            .collect();
+        let mounts = as_built_mounts(seed);
         let config = RingConfig {
             mounts,
             seed,
