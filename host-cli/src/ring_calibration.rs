@@ -1,7 +1,7 @@
 //! Calibrating through the ring: the host side of `limbrig calibrate --daemon ADDR` and
 //! `limbrig calibrate check --daemon ADDR`.
 //!
-//! The routine runs on the ring (see `limbrig_daemon::calib` for why): the host sends the target
+//! The routine runs on the ring (see the daemon's `calib` module for why): the host sends the target
 //! file and the number of placements, then for each prompt lets the technician place the target
 //! and press capture (the ring's button, or Enter here, which sends a `CaptureTrigger`), shows
 //! each placement's quality as it arrives, and receives the result. A bad placement is simply

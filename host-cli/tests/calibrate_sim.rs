@@ -130,7 +130,12 @@ fn daemon_path_and_missing_source_are_refused_clearly() {
         "/nonexistent/x.toml",
     ]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("issue 6"));
+    // No ring listens and no pairing key is given: the first thing missing is named.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("pairing key") || err.contains("127.0.0.1:7878"),
+        "{err}"
+    );
     let o = limbrig(&["calibrate", "--out", "/nonexistent/x.toml"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--sim"));
