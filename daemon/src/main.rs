@@ -197,7 +197,7 @@ fn realsense(
         key,
         identity,
         capture: config.capture.clone(),
-        thresholds: config.processing.verdict.clone(),
+        thresholds: config.processing.verdict,
         host_triggers: config.triggers.host,
         reports: None,
     };
