@@ -257,7 +257,21 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
                         asked += 1;
                     }
                 }
-                Message::Error(e) => tracing::warn!("ring: {} ({})", e.message, e.code.name()),
+                Message::Error(e) => {
+                    use limbrig_protocol::control::ErrorCode;
+                    // A ring that cannot capture at all will not get better by waiting: stop
+                    // with its words (what is stored so far stays stored).
+                    if e.code == ErrorCode::NOT_CALIBRATED
+                        || e.code == ErrorCode::CAMERA_UNAVAILABLE
+                    {
+                        return Err(CaptureError::Ring(format!(
+                            "{} ({})",
+                            e.message,
+                            e.code.name()
+                        )));
+                    }
+                    tracing::warn!("ring: {} ({})", e.message, e.code.name());
+                }
                 _ => {}
             }
         }
