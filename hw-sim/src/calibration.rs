@@ -256,20 +256,7 @@ impl CalibrationRing {
     /// [`PlacementFault::HalfOutOfView`] shift).
     #[must_use]
     pub fn ring_from_target(&self, index: usize) -> RigidTransform {
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(7_919) ^ (index as u64 + 101));
-        let spin = index as f64 * 2.2 + rng.gen_range(-0.4..0.4);
-        let tilt_axis =
-            DVec3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0).normalize_or_zero();
-        let tilt = rng.gen_range(0.0_f64..12.0).to_radians();
-        let t = DVec3::new(
-            rng.gen_range(-0.01..0.01),
-            rng.gen_range(-0.01..0.01),
-            rng.gen_range(-0.01..0.01),
-        );
-        let placed = RigidTransform::from_translation(t)
-            * RigidTransform::from_scaled_axis(tilt_axis * tilt, DVec3::ZERO)
-            * RigidTransform::from_scaled_axis(DVec3::Z * spin, DVec3::ZERO);
+        let placed = scripted_ring_from_target(self.seed, index);
         let mut shift = DVec3::ZERO;
         for f in self.scenario.faults_at(index) {
             if let PlacementFault::HalfOutOfView { camera } = f {
@@ -699,6 +686,26 @@ fn grid_quad(origin: Vec3, u: Vec3, v: Vec3, cell: f32) -> Result<TriangleMesh, 
         }
     }
     TriangleMesh::new(verts, tris)
+}
+
+/// Where the scripted technician puts the calibration target for placement `index` of a ring
+/// seeded with `seed`: near the ring's centre, a new spin (about 125 deg apart) and a tilt of up
+/// to 12 deg each time, within 1 cm of the centre.
+#[must_use]
+pub fn scripted_ring_from_target(seed: u64, index: usize) -> RigidTransform {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(7_919) ^ (index as u64 + 101));
+    let spin = index as f64 * 2.2 + rng.gen_range(-0.4..0.4);
+    let tilt_axis =
+        DVec3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 0.0).normalize_or_zero();
+    let tilt = rng.gen_range(0.0_f64..12.0).to_radians();
+    let t = DVec3::new(
+        rng.gen_range(-0.01..0.01),
+        rng.gen_range(-0.01..0.01),
+        rng.gen_range(-0.01..0.01),
+    );
+    RigidTransform::from_translation(t)
+        * RigidTransform::from_scaled_axis(tilt_axis * tilt, DVec3::ZERO)
+        * RigidTransform::from_scaled_axis(DVec3::Z * spin, DVec3::ZERO)
 }
 
 #[cfg(test)]
