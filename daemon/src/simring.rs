@@ -8,7 +8,7 @@
 use std::sync::Arc;
 
 use glam::{DVec3, Vec3};
-use limbrig_geometry::{KdTree, RigidTransform, TriangleMesh};
+use limbrig_geometry::{Bvh, RigidTransform, TriangleMesh};
 use limbrig_sim::session::{self, AcquisitionTruth};
 use limbrig_sim::{
     BodySize, Patient, PatientParams, Preset, RingConfig, Scene, SessionConfig, Side, SimRing,
@@ -299,14 +299,10 @@ pub fn scripted_ring_from_target(seed: u64, index: usize) -> RigidTransform {
     limbrig_sim::calibration::scripted_ring_from_target(seed, index)
 }
 
-/// Distances to a triangle mesh: a k-d tree over triangle centroids finds candidates, exact
-/// point-triangle distances decide.
+/// Exact unsigned distances to a triangle mesh (the geometry crate's BVH closest point).
 #[derive(Debug)]
 pub struct TruthSurface {
-    mesh: TriangleMesh,
-    tree: KdTree,
-    /// Half the longest triangle edge: a centroid search radius that cannot miss the closest one.
-    max_edge: f32,
+    bvh: Bvh,
 }
 
 /// Summary of distances, millimetres.
@@ -328,39 +324,21 @@ impl TruthSurface {
     /// # Errors
     /// [`SimSessionError::Truth`] for an empty mesh.
     pub fn new(mesh: TriangleMesh) -> Result<Self, SimSessionError> {
-        let centroids: Vec<Vec3> = (0..mesh.triangle_count())
-            .map(|t| {
-                let [a, b, c] = mesh.triangle(t);
-                (a + b + c) / 3.0
-            })
-            .collect();
-        let max_edge = (0..mesh.triangle_count())
-            .map(|t| {
-                let [a, b, c] = mesh.triangle(t);
-                a.distance(b).max(b.distance(c)).max(c.distance(a))
-            })
-            .fold(0.0_f32, f32::max);
-        let tree = KdTree::build(&centroids).map_err(|e| SimSessionError::Truth(e.to_string()))?;
-        Ok(Self {
-            mesh,
-            tree,
-            max_edge,
-        })
+        if mesh.triangle_count() == 0 {
+            return Err(SimSessionError::Truth(
+                "the truth mesh has no triangles".into(),
+            ));
+        }
+        let bvh = Bvh::build(&mesh).map_err(|e| SimSessionError::Truth(e.to_string()))?;
+        Ok(Self { bvh })
     }
 
     /// Unsigned distance from `p` to the surface, metres.
     #[must_use]
     pub fn distance(&self, p: Vec3) -> f32 {
-        let Some(first) = self.tree.nearest(p) else {
-            return f32::INFINITY;
-        };
-        let mut best = point_triangle(p, self.mesh.triangle(first.index as usize));
-        // Any triangle closer than `best` has its centroid within best + max_edge.
-        let radius = best + self.max_edge;
-        for n in self.tree.within_radius(p, radius) {
-            best = best.min(point_triangle(p, self.mesh.triangle(n.index as usize)));
-        }
-        best
+        self.bvh
+            .closest_point(p)
+            .map_or(f32::INFINITY, |c| c.point.distance(p))
     }
 
     /// Distance statistics of many points.
@@ -387,44 +365,6 @@ impl TruthSurface {
             max_mm: d.last().copied().unwrap_or(0.0),
         }
     }
-}
-
-/// Exact distance from a point to a triangle (Ericson's region test).
-#[must_use]
-pub fn point_triangle(p: Vec3, [a, b, c]: [Vec3; 3]) -> f32 {
-    let (ab, ac, ap) = (b - a, c - a, p - a);
-    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
-    if d1 <= 0.0 && d2 <= 0.0 {
-        return p.distance(a);
-    }
-    let bp = p - b;
-    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
-    if d3 >= 0.0 && d4 <= d3 {
-        return p.distance(b);
-    }
-    let vc = d1 * d4 - d3 * d2;
-    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
-        let v = d1 / (d1 - d3);
-        return p.distance(a + ab * v);
-    }
-    let cp = p - c;
-    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
-    if d6 >= 0.0 && d5 <= d6 {
-        return p.distance(c);
-    }
-    let vb = d5 * d2 - d1 * d6;
-    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
-        let w = d2 / (d2 - d6);
-        return p.distance(a + ac * w);
-    }
-    let va = d3 * d6 - d5 * d4;
-    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
-        let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
-        return p.distance(b + (c - b) * w);
-    }
-    let denom = 1.0 / (va + vb + vc);
-    let (v, w) = (vb * denom, vc * denom);
-    p.distance(a + ab * v + ac * w)
 }
 
 /// Start the daemon's service in-process on the simulated ring of `sim` (the demo and the
@@ -522,11 +462,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn point_triangle_regions() {
-        let t = [Vec3::ZERO, Vec3::X, Vec3::Y];
-        assert!((point_triangle(Vec3::new(0.2, 0.2, 0.5), t) - 0.5).abs() < 1e-6);
-        assert!((point_triangle(Vec3::new(-1.0, 0.0, 0.0), t) - 1.0).abs() < 1e-6);
-        assert!((point_triangle(Vec3::new(1.0, 1.0, 0.0), t) - 0.5_f32.sqrt()).abs() < 1e-6);
-        assert!((point_triangle(Vec3::new(0.5, -2.0, 0.0), t) - 2.0).abs() < 1e-6);
+    fn distance_in_every_triangle_region() {
+        let mesh = TriangleMesh::new(vec![Vec3::ZERO, Vec3::X, Vec3::Y], vec![[0, 1, 2]])
+            .expect("one triangle");
+        let s = TruthSurface::new(mesh).expect("surface");
+        assert!((s.distance(Vec3::new(0.2, 0.2, 0.5)) - 0.5).abs() < 1e-6);
+        assert!((s.distance(Vec3::new(-1.0, 0.0, 0.0)) - 1.0).abs() < 1e-6);
+        assert!((s.distance(Vec3::new(1.0, 1.0, 0.0)) - 0.5_f32.sqrt()).abs() < 1e-6);
+        assert!((s.distance(Vec3::new(0.5, -2.0, 0.0)) - 2.0).abs() < 1e-6);
     }
 }
