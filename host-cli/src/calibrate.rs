@@ -135,25 +135,9 @@ fn load_target(path: Option<&Path>) -> anyhow::Result<TargetGeometry> {
     }
 }
 
+/// One placement's quality, printed the same way as a placement analysed on the ring.
 fn print_placement(p: &PlacementReport) {
-    println!("  {}", p.summary);
-    for v in &p.views {
-        let ids = if v.spheres_identified.is_empty() {
-            "-".to_owned()
-        } else {
-            format!("{:?}", v.spheres_identified)
-        };
-        println!(
-            "    camera {}: {} sphere(s) found, identified {ids}{}",
-            v.camera,
-            v.spheres_found,
-            v.fit_rms_mm
-                .map_or(String::new(), |r| format!(", fit {r:.3} mm RMS"))
-        );
-        for m in &v.messages {
-            println!("      ! {m}");
-        }
-    }
+    crate::ring_calibration::print_quality(&limbrig_daemon::calib::placement_to_wire(p));
 }
 
 #[derive(Debug, Serialize)]
