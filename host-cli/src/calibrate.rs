@@ -137,7 +137,16 @@ fn load_target(path: Option<&Path>) -> anyhow::Result<TargetGeometry> {
 
 /// One placement's quality, printed the same way as a placement analysed on the ring.
 fn print_placement(p: &PlacementReport) {
-    crate::ring_calibration::print_quality(&limbrig_daemon::calib::placement_to_wire(p));
+    crate::ring_calibration::print_placement_lines(
+        &p.summary,
+        p.views.iter().map(|v| crate::ring_calibration::ViewLine {
+            camera: v.camera,
+            spheres_found: v.spheres_found,
+            identified: v.spheres_identified.clone(),
+            fit_rms_mm: v.fit_rms_mm,
+            messages: &v.messages,
+        }),
+    );
 }
 
 #[derive(Debug, Serialize)]

@@ -255,21 +255,52 @@ fn unexpected(m: &Message) -> RingCalibrationError {
 
 /// Print a placement's quality the way `limbrig calibrate` does.
 pub fn print_quality(q: &PlacementQuality) {
-    println!("  {}", q.summary);
-    for v in &q.views {
-        let ids = if v.spheres_identified.is_empty() {
+    print_placement_lines(
+        &q.summary,
+        q.views.iter().map(|v| ViewLine {
+            camera: usize::from(v.slot),
+            spheres_found: usize::from(v.spheres_found),
+            identified: v
+                .spheres_identified
+                .iter()
+                .map(|&s| usize::from(s))
+                .collect(),
+            fit_rms_mm: v.fit_rms_mm.map(f64::from),
+            messages: &v.messages,
+        }),
+    );
+}
+
+/// One camera's line of a placement's quality, whether it was analysed on the ring (wire) or
+/// in-process (`limbrig calibrate --sim`).
+pub(crate) struct ViewLine<'a> {
+    pub camera: usize,
+    pub spheres_found: usize,
+    pub identified: Vec<usize>,
+    pub fit_rms_mm: Option<f64>,
+    pub messages: &'a [String],
+}
+
+/// Print a placement's summary and one line per camera, with its messages.
+pub(crate) fn print_placement_lines<'a>(
+    summary: &str,
+    views: impl IntoIterator<Item = ViewLine<'a>>,
+) {
+    println!("  {summary}");
+    for v in views {
+        let ids = if v.identified.is_empty() {
             "-".to_owned()
         } else {
-            format!("{:?}", v.spheres_identified)
+            format!("{:?}", v.identified)
         };
         println!(
             "    camera {}: {} sphere(s) found, identified {ids}{}",
-            v.slot,
+            v.camera,
             v.spheres_found,
             v.fit_rms_mm
                 .map_or(String::new(), |r| format!(", fit {r:.3} mm RMS"))
         );
-        for m in &v.messages {
+        for m in v.messages {
             println!("      ! {m}");
         }
     }
