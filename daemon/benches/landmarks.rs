@@ -31,7 +31,7 @@ fn bench(c: &mut Criterion) {
         .landmarks(&fs.frames, &cams)
         .per_camera
         .iter()
-        .map(|(_, l)| l.iter().filter(|p| p.is_found()).count())
+        .map(|c| c.landmarks.iter().filter(|p| p.is_found()).count())
         .collect();
     eprintln!("landmarks found per camera on the benchmark frameset: {per_camera:?}");
     assert!(

@@ -32,11 +32,61 @@ impl Landmark {
     }
 }
 
+/// One landmark in a camera's colour image: pixels (pixel centres at integers) and a
+/// confidence in `[0, 1]`; NaN when not found.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PixelLandmark {
+    /// Column, pixels.
+    pub u: f32,
+    /// Row, pixels.
+    pub v: f32,
+    /// Confidence, 0..1 (NaN when not found).
+    pub score: f32,
+}
+
+impl PixelLandmark {
+    /// A landmark that was not found.
+    pub const MISSING: Self = Self {
+        u: f32::NAN,
+        v: f32::NAN,
+        score: f32::NAN,
+    };
+
+    /// Whether it was found.
+    #[must_use]
+    pub fn is_found(&self) -> bool {
+        self.u.is_finite() && self.v.is_finite()
+    }
+}
+
+/// One camera's landmarks.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraLandmarks {
+    /// The camera's serial.
+    pub serial: String,
+    /// Lifted to 3D with this camera alone, ring frame.
+    pub landmarks: [Landmark; HAND_LANDMARKS],
+    /// Found in this camera's colour image, pixels (found even where the lift to 3D failed).
+    pub pixels: [PixelLandmark; HAND_LANDMARKS],
+}
+
+impl CameraLandmarks {
+    /// A camera that found nothing.
+    #[must_use]
+    pub fn missing(serial: &str) -> Self {
+        Self {
+            serial: serial.to_owned(),
+            landmarks: [Landmark::MISSING; HAND_LANDMARKS],
+            pixels: [PixelLandmark::MISSING; HAND_LANDMARKS],
+        }
+    }
+}
+
 /// Landmarks of one acquisition.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Landmarks {
-    /// Per camera that delivered a frame: its serial and 21 landmarks.
-    pub per_camera: Vec<(String, [Landmark; HAND_LANDMARKS])>,
+    /// Per camera that delivered a frame, in frame order.
+    pub per_camera: Vec<CameraLandmarks>,
     /// Fused across cameras.
     pub fused: [Landmark; HAND_LANDMARKS],
     /// Why landmarks are missing, when they are (shown on the host).
@@ -68,7 +118,7 @@ impl LandmarkHook for NoLandmarks {
         Landmarks {
             per_camera: frames
                 .iter()
-                .map(|f| (f.serial.clone(), [Landmark::MISSING; HAND_LANDMARKS]))
+                .map(|f| CameraLandmarks::missing(&f.serial))
                 .collect(),
             fused: [Landmark::MISSING; HAND_LANDMARKS],
             note: Some(
@@ -107,7 +157,8 @@ mod tests {
             &[],
         );
         assert_eq!(l.per_camera.len(), 2);
-        assert_eq!(l.per_camera[1].0, "S2");
+        assert_eq!(l.per_camera[1].serial, "S2");
+        assert!(l.per_camera[1].pixels.iter().all(|p| !p.is_found()));
         assert_eq!(l.found(), 0);
         assert!(
             l.fused

@@ -16,7 +16,9 @@ use limbrig_landmarks::{
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Frame;
-use crate::landmark::{HAND_LANDMARKS, Landmark, LandmarkHook, Landmarks};
+use crate::landmark::{
+    CameraLandmarks, HAND_LANDMARKS, Landmark, LandmarkHook, Landmarks, PixelLandmark,
+};
 use crate::process::CameraModel;
 
 /// Most inference workers (each holds its own copy of both networks).
@@ -148,29 +150,57 @@ impl NetLandmarks {
         }
     }
 
-    /// One camera's hand in the ring frame, or why there is none.
+    /// One camera's hand: the colour-image pixels when the 2D pipeline found a hand (missing
+    /// otherwise), and the hand in the ring frame, or why there is none.
     fn one_camera(
         &self,
         landmarker: &mut HandLandmarker,
         frame: &Frame,
         cameras: &[CameraModel],
-    ) -> Result<Hand3d, String> {
-        let camera = cameras
-            .iter()
-            .find(|c| c.serial == frame.serial)
-            .ok_or_else(|| format!("camera {} is not in the calibration", frame.serial))?;
-        let geometry = CameraGeometry {
-            depth: camera.depth,
-            colour: camera.color,
-            depth_from_colour: camera.depth_from_color,
-            ring_from_depth: camera.ring_from_depth,
-        };
-        let hand = landmarker
-            .detect_2d(&frame.color)
-            .map_err(|e| format!("camera {}: {e}", frame.serial))?
-            .ok_or_else(|| format!("camera {}: no hand in view", frame.serial))?;
-        lift_with(&hand, &frame.depth, &geometry, &self.lift)
-            .map_err(|e| format!("camera {}: {e}", frame.serial))
+    ) -> CameraResult {
+        let mut pixels = [PixelLandmark::MISSING; HAND_LANDMARKS];
+        let hand = (|| {
+            let camera = cameras
+                .iter()
+                .find(|c| c.serial == frame.serial)
+                .ok_or_else(|| format!("camera {} is not in the calibration", frame.serial))?;
+            let geometry = CameraGeometry {
+                depth: camera.depth,
+                colour: camera.color,
+                depth_from_colour: camera.depth_from_color,
+                ring_from_depth: camera.ring_from_depth,
+            };
+            let hand = landmarker
+                .detect_2d(&frame.color)
+                .map_err(|e| format!("camera {}: {e}", frame.serial))?
+                .ok_or_else(|| format!("camera {}: no hand in view", frame.serial))?;
+            pixels = std::array::from_fn(|i| {
+                let l = hand.landmarks[i];
+                PixelLandmark {
+                    u: l.x,
+                    v: l.y,
+                    score: hand.presence,
+                }
+            });
+            lift_with(&hand, &frame.depth, &geometry, &self.lift)
+                .map_err(|e| format!("camera {}: {e}", frame.serial))
+        })();
+        CameraResult { pixels, hand }
+    }
+}
+
+/// What one camera gave: pixels (missing without a 2D hand) and the lifted hand or why not.
+struct CameraResult {
+    pixels: [PixelLandmark; HAND_LANDMARKS],
+    hand: Result<Hand3d, String>,
+}
+
+impl Default for CameraResult {
+    fn default() -> Self {
+        Self {
+            pixels: [PixelLandmark::MISSING; HAND_LANDMARKS],
+            hand: Ok(Hand3d::missing()),
+        }
     }
 }
 
@@ -190,10 +220,9 @@ fn to_daemon(hand: &Hand3d) -> [Landmark; HAND_LANDMARKS] {
 
 impl LandmarkHook for NetLandmarks {
     fn landmarks(&self, frames: &[Frame], cameras: &[CameraModel]) -> Landmarks {
-        let mut results: Vec<Result<Hand3d, String>> =
-            (0..frames.len()).map(|_| Ok(Hand3d::missing())).collect();
-        let run = |worker: &Mutex<HandLandmarker>,
-                   jobs: &mut [(usize, &mut Result<Hand3d, String>)]| {
+        let mut results: Vec<CameraResult> =
+            (0..frames.len()).map(|_| CameraResult::default()).collect();
+        let run = |worker: &Mutex<HandLandmarker>, jobs: &mut [(usize, &mut CameraResult)]| {
             let mut landmarker = worker
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -205,7 +234,7 @@ impl LandmarkHook for NetLandmarks {
             return Landmarks {
                 per_camera: frames
                     .iter()
-                    .map(|f| (f.serial.clone(), [Landmark::MISSING; HAND_LANDMARKS]))
+                    .map(|f| CameraLandmarks::missing(&f.serial))
                     .collect(),
                 fused: [Landmark::MISSING; HAND_LANDMARKS],
                 note: Some("no landmark worker configured".into()),
@@ -213,7 +242,7 @@ impl LandmarkHook for NetLandmarks {
         }
         // Frame i goes to worker i % workers; one worker runs on this thread.
         let n = self.workers.len().min(frames.len().max(1));
-        let mut buckets: Vec<Vec<(usize, &mut Result<Hand3d, String>)>> =
+        let mut buckets: Vec<Vec<(usize, &mut CameraResult)>> =
             (0..n).map(|_| Vec::new()).collect();
         for (i, slot) in results.iter_mut().enumerate() {
             buckets[i % n].push((i, slot));
@@ -229,10 +258,12 @@ impl LandmarkHook for NetLandmarks {
             }
         });
         let mut notes = Vec::new();
+        let mut pixels = Vec::with_capacity(results.len());
         let hands: Vec<Hand3d> = results
             .into_iter()
             .map(|r| {
-                r.unwrap_or_else(|why| {
+                pixels.push(r.pixels);
+                r.hand.unwrap_or_else(|why| {
                     notes.push(why);
                     Hand3d::missing()
                 })
@@ -243,7 +274,12 @@ impl LandmarkHook for NetLandmarks {
             per_camera: frames
                 .iter()
                 .zip(&hands)
-                .map(|(f, h)| (f.serial.clone(), to_daemon(h)))
+                .zip(pixels)
+                .map(|((f, h), pixels)| CameraLandmarks {
+                    serial: f.serial.clone(),
+                    landmarks: to_daemon(h),
+                    pixels,
+                })
                 .collect(),
             fused: std::array::from_fn(|i| {
                 let l = fused.landmarks[i];
@@ -279,7 +315,7 @@ impl LandmarkHook for Unavailable {
         Landmarks {
             per_camera: frames
                 .iter()
-                .map(|f| (f.serial.clone(), [Landmark::MISSING; HAND_LANDMARKS]))
+                .map(|f| CameraLandmarks::missing(&f.serial))
                 .collect(),
             fused: [Landmark::MISSING; HAND_LANDMARKS],
             note: Some(self.note.clone()),

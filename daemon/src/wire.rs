@@ -124,12 +124,12 @@ pub fn acquisition(parts: &AcquisitionParts<'_>) -> Result<Acquisition, WireErro
                 .iter()
                 .enumerate()
                 .find(|(_, c)| c.serial == f.serial)?;
-            let lm = parts
+            let seen = parts
                 .landmarks
                 .per_camera
                 .iter()
-                .find(|(s, _)| *s == f.serial)
-                .map_or_else(HandLandmarks::not_found, |(_, l)| hand(l));
+                .find(|c| c.serial == f.serial);
+            let lm = seen.map_or_else(HandLandmarks::not_found, |c| hand(&c.landmarks));
             Some(CameraFrameMeta {
                 slot: slot as u8,
                 serial: f.serial.clone(),
@@ -150,10 +150,17 @@ pub fn acquisition(parts: &AcquisitionParts<'_>) -> Result<Acquisition, WireErro
                     .iter()
                     .find(|(s, _)| *s == f.serial)
                     .map_or(0, |(_, n)| *n as u32),
-                landmarks_px: std::array::from_fn(|_| PixelLandmark {
-                    u: f32::NAN,
-                    v: f32::NAN,
-                    score: 0.0,
+                landmarks_px: std::array::from_fn(|i| match seen.map(|c| c.pixels[i]) {
+                    Some(p) if p.is_found() => PixelLandmark {
+                        u: p.u,
+                        v: p.v,
+                        score: p.score,
+                    },
+                    _ => PixelLandmark {
+                        u: f32::NAN,
+                        v: f32::NAN,
+                        score: 0.0,
+                    },
                 }),
                 landmarks: lm,
                 thumbnail: None,

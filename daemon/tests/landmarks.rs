@@ -32,9 +32,52 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
     let fs = rig.capture(&CaptureConfig::default()).expect("frameset");
     let l = hook.landmarks(&fs.frames, &s.cameras);
     assert_eq!(l.per_camera.len(), fs.frames.len());
-    for ((serial, _), frame) in l.per_camera.iter().zip(&fs.frames) {
-        assert_eq!(*serial, frame.serial);
+    for (cam, frame) in l.per_camera.iter().zip(&fs.frames) {
+        assert_eq!(cam.serial, frame.serial);
     }
+    // Each camera's colour-image pixels carry the hand it lifted: a lifted landmark projects
+    // back onto its pixel (the skin-to-joint step runs along the view ray). The thumb CMC (1)
+    // is moved along the metacarpal before the lift, so its pixel is the network's.
+    let mut checked = 0;
+    for cam in &l.per_camera {
+        let model = s
+            .cameras
+            .iter()
+            .find(|c| c.serial == cam.serial)
+            .expect("calibrated");
+        let colour_from_ring = (model.ring_from_depth * model.depth_from_color).inverse();
+        for (k, (p3, px)) in cam.landmarks.iter().zip(&cam.pixels).enumerate() {
+            if p3.is_found() {
+                assert!(px.is_found(), "camera {} landmark {k}: 3D without pixel", cam.serial);
+            }
+            if !px.is_found() {
+                continue;
+            }
+            assert!(
+                px.u >= -0.5
+                    && px.v >= -0.5
+                    && px.u < model.color.width as f32
+                    && px.v < model.color.height as f32
+                    && px.score > 0.0
+                    && px.score <= 1.0,
+                "camera {} landmark {k}: pixel {px:?} outside the {}x{} image",
+                cam.serial,
+                model.color.width,
+                model.color.height
+            );
+            if k == 1 || !p3.is_found() {
+                continue;
+            }
+            let q = model
+                .color
+                .project(colour_from_ring.transform_point(glam::Vec3::from_array(p3.position).as_dvec3()))
+                .expect("in front of the camera");
+            let d = ((q.x - f64::from(px.u)).powi(2) + (q.y - f64::from(px.v)).powi(2)).sqrt();
+            assert!(d < 1.5, "camera {} landmark {k}: 3D projects {d:.2} px from its pixel", cam.serial);
+            checked += 1;
+        }
+    }
+    assert!(checked >= 15, "only {checked} per-camera landmarks checked against their pixels");
     let truth = s.keypoints_in_ring(k).expect("truth");
     let mut errors_mm: Vec<f32> = l
         .fused
@@ -51,8 +94,8 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
     assert!(l.found() >= 15, "only {} fused landmarks", l.found());
     let median = errors_mm[errors_mm.len() / 2];
     assert!(median < 8.0, "median {median:.1} mm");
-    for (_, cam) in &l.per_camera {
-        for p in cam.iter().filter(|p| p.is_found()) {
+    for cam in &l.per_camera {
+        for p in cam.landmarks.iter().filter(|p| p.is_found()) {
             assert!(p.score > 0.0 && p.score <= 1.0, "score {}", p.score);
         }
     }

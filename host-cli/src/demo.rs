@@ -289,8 +289,8 @@ fn mm(v: f64) -> serde_json::Value {
 struct LandmarkScore {
     /// Per landmark, fused error in millimetres (NaN where not found).
     errors_mm: [f64; HAND_LANDMARKS],
-    /// Per camera: serial and landmarks found.
-    per_camera: Vec<(String, usize)>,
+    /// Per camera: serial, landmarks lifted to 3D and landmarks found in its colour image.
+    per_camera: Vec<(String, usize, usize)>,
 }
 
 impl LandmarkScore {
@@ -315,7 +315,14 @@ impl LandmarkScore {
             per_camera: a
                 .cameras
                 .iter()
-                .map(|c| (c.serial.clone(), c.landmarks.found()))
+                .map(|c| {
+                    let pixels = c
+                        .landmarks_px
+                        .iter()
+                        .filter(|p| p.u.is_finite() && p.v.is_finite())
+                        .count();
+                    (c.serial.clone(), c.landmarks.found(), pixels)
+                })
                 .collect(),
         }
     }
@@ -333,7 +340,7 @@ impl LandmarkScore {
             .collect();
         serde_json::json!({
             "found": self.found(),
-            "per_camera_found": self.per_camera.iter().map(|(s, n)| serde_json::json!({"serial": s, "found": n})).collect::<Vec<_>>(),
+            "per_camera_found": self.per_camera.iter().map(|(s, n, px)| serde_json::json!({"serial": s, "found": n, "pixels_found": px})).collect::<Vec<_>>(),
             "error_mm": {
                 "mean": mm(if found.is_empty() { f64::NAN } else { found.iter().sum::<f64>() / found.len() as f64 }),
                 "median": mm(median(&found)),
@@ -357,7 +364,7 @@ impl LandmarkScore {
             HAND_LANDMARKS,
             self.per_camera
                 .iter()
-                .map(|(_, n)| n.to_string())
+                .map(|(_, n, _)| n.to_string())
                 .collect::<Vec<_>>()
                 .join("/"),
             median(&found),

@@ -8,11 +8,22 @@ use crate::lift::{Hand3d, Landmark3d};
 pub struct FuseConfig {
     /// A camera's landmark farther than this (metres) from the cameras' median is an outlier.
     pub outlier_m: f32,
+    /// Fewest cameras that must agree on a landmark (within `outlier_m` of their median) for it
+    /// to count. A landmark only one camera saw cannot be cross-checked; on the simulated ring
+    /// such landmarks are wrong by more than 10 mm about half the time (a finger the network
+    /// put on the wrong digit, a hidden joint guessed), so by default they are NaN.
+    pub min_cameras: usize,
+    /// Check the fused hand against anatomy ([`check_anatomy`]) and drop what does not fit.
+    pub anatomy: bool,
 }
 
 impl Default for FuseConfig {
     fn default() -> Self {
-        Self { outlier_m: 0.010 }
+        Self {
+            outlier_m: 0.008,
+            min_cameras: 2,
+            anatomy: true,
+        }
     }
 }
 
@@ -54,9 +65,10 @@ pub fn fuse(hands: &[Hand3d]) -> FusedHand {
 }
 
 /// Fuse the cameras' landmarks: per landmark, the score-weighted mean of the cameras within
-/// `outlier_m` of the component-wise median; NaN when the cameras disagree with no majority
-/// (two views farther apart than `2 * outlier_m`, or three all apart), and NaN for a landmark
-/// implausibly far from its parent joint (a bone longer than a hand's).
+/// `outlier_m` of the component-wise median; NaN when fewer than `min_cameras` agree (one view
+/// alone, two views farther apart than `2 * outlier_m`, three all apart), NaN for a landmark
+/// implausibly far from its parent joint (a bone longer than a hand's), and NaN for landmarks
+/// the anatomy check rejects.
 #[must_use]
 pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
     let mut out = FusedHand {
@@ -82,9 +94,9 @@ pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
             .copied()
             .filter(|l| distance(l.position, med) <= config.outlier_m)
             .collect();
-        if kept.is_empty() {
-            // The cameras disagree and no majority says which is right: better unknown than
-            // wrong by centimetres.
+        if kept.is_empty() || kept.len() < config.min_cameras {
+            // The cameras disagree and no majority says which is right, or no second camera
+            // confirms it: better unknown than wrong by centimetres.
             continue;
         }
         let total: f32 = kept.iter().map(|l| l.score).sum();
@@ -101,6 +113,9 @@ pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
         out.cameras[i] = kept.len() as u8;
     }
     reject_implausible_bones(&mut out);
+    if config.anatomy {
+        check_anatomy(&mut out);
+    }
     out
 }
 
@@ -137,6 +152,91 @@ fn reject_implausible_bones(hand: &mut FusedHand) {
     }
 }
 
+/// Typical adult bone lengths, joint centre to joint centre (to the tip for a distal phalanx),
+/// millimetres, for the bone from [`PARENT`]`[i]` to `i`: wrist to the thumb CMC, the finger
+/// MCPs (carpus + metacarpal); thumb metacarpal, proximal and distal phalanges; each finger's
+/// proximal, middle and distal phalanges. Only the proportions are used.
+const TYPICAL_BONE_MM: [f32; NUM_LANDMARKS] = [
+    0.0, // wrist (root)
+    30.0, 46.0, 32.0, 27.0, // thumb: wrist-CMC, metacarpal, proximal, distal
+    88.0, 40.0, 23.0, 20.0, // index: wrist-MCP, proximal, middle, distal
+    88.0, 45.0, 28.0, 21.0, // middle
+    85.0, 42.0, 26.0, 20.0, // ring
+    78.0, 33.0, 19.0, 18.0, // pinky
+];
+
+/// A bone this much shorter or longer than typical (after scaling to the hand) is wrong:
+/// individual proportions vary by ~10-15%, a misplaced landmark by far more.
+const BONE_RATIO_RANGE: [f32; 2] = [0.6, 1.6];
+
+/// Largest bend at a finger joint between one bone and the next, degrees: anatomical flexion
+/// reaches ~90 deg at the MCP, ~110 at the PIP and ~90 at the DIP; a landmark that folds the
+/// chain back on itself is out of order.
+const MAX_BEND_DEG: f32 = 120.0;
+
+fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// The pose-consistency check on a fused hand: bones must have anatomical proportions (each
+/// bone's length over its typical length within [`BONE_RATIO_RANGE`] of the hand's median
+/// ratio) and each digit's joints must follow one another along the chain (no bend beyond
+/// [`MAX_BEND_DEG`]). While any bone fails, the landmark touching the most failing bones
+/// (the distal one on a tie) is dropped to NaN, and the hand is checked again. Needs at least
+/// four found bones to know the hand's scale; with fewer it leaves the hand as it is.
+pub fn check_anatomy(hand: &mut FusedHand) {
+    loop {
+        let found = |i: usize| hand.landmarks[i].is_found();
+        let pos = |i: usize| hand.landmarks[i].position;
+        let bones: Vec<(usize, f32)> = (1..NUM_LANDMARKS)
+            .filter(|&i| found(i) && found(PARENT[i]))
+            .map(|i| (i, distance(pos(i), pos(PARENT[i])) * 1e3 / TYPICAL_BONE_MM[i]))
+            .collect();
+        if bones.len() < 4 {
+            return;
+        }
+        let mut ratios: Vec<f32> = bones.iter().map(|b| b.1).collect();
+        let scale = median(&mut ratios);
+        if !(scale.is_finite() && scale > 0.0) {
+            return;
+        }
+        let mut bad = [0u32; NUM_LANDMARKS];
+        for &(i, r) in &bones {
+            let r = r / scale;
+            if r < BONE_RATIO_RANGE[0] || r > BONE_RATIO_RANGE[1] {
+                bad[i] += 1;
+                bad[PARENT[i]] += 1;
+            }
+        }
+        // Joint order along each digit: parent -> joint -> child must not fold back.
+        let cos_max = MAX_BEND_DEG.to_radians().cos();
+        for digit in 0..5 {
+            let base = 1 + digit * 4;
+            for j in base + 1..base + 3 {
+                let (a, b, c) = (PARENT[j], j, j + 1);
+                if !(found(a) && found(b) && found(c)) {
+                    continue;
+                }
+                let (u, v) = (sub(pos(b), pos(a)), sub(pos(c), pos(b)));
+                let dot = u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
+                let norms = distance(pos(b), pos(a)) * distance(pos(c), pos(b));
+                if norms > 0.0 && dot / norms < cos_max {
+                    bad[c] += 1;
+                    bad[b] += 1;
+                }
+            }
+        }
+        let worst = (0..NUM_LANDMARKS)
+            .filter(|&i| bad[i] > 0)
+            .max_by_key(|&i| (bad[i], i));
+        let Some(worst) = worst else {
+            return;
+        };
+        hand.landmarks[worst] = Landmark3d::MISSING;
+        hand.cameras[worst] = 0;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,15 +260,90 @@ mod tests {
         // Landmark 3: a is missing; b and c disagree by 10 cm with no majority: unknown.
         assert!(!f.landmarks[3].is_found());
         assert_eq!(f.cameras[3], 0);
+        // By default a landmark needs two cameras: one camera alone gives nothing.
+        assert_eq!(fuse(&[hand([0.1, 0.0, 0.0], 1.0)]).found(), 0);
         // One camera's landmark 8 lands 30 cm from its parent 7: not a hand, dropped.
         let mut e = hand([0.1, 0.0, 0.0], 1.0);
         e.landmarks[8].position = [0.4, 0.0, 0.0];
-        let f = fuse(&[e]);
+        let single = FuseConfig {
+            min_cameras: 1,
+            anatomy: false,
+            ..FuseConfig::default()
+        };
+        let f = fuse_with(&[e], &single);
         assert!(!f.landmarks[8].is_found());
         assert_eq!(f.found(), NUM_LANDMARKS - 1);
         let none = fuse(&[Hand3d::missing(), Hand3d::missing()]);
+        assert_eq!(fuse_with(&[Hand3d::missing()], &single).found(), 0);
         assert_eq!(none.found(), 0);
         assert!(none.landmarks.iter().all(|l| l.position[0].is_nan()));
         assert_eq!(none.landmarks.len(), NUM_LANDMARKS);
+    }
+
+    /// A flat open hand (palm in the x-y plane, fingers along +x) with the typical bone
+    /// lengths scaled by `scale`, as a fused hand.
+    fn open_hand(scale: f32) -> FusedHand {
+        let mut p = [[0.0f32; 3]; NUM_LANDMARKS];
+        let spread = [0.5f32, 0.15, 0.0, -0.15, -0.3]; // radians from +x, thumb first
+        for digit in 0..5 {
+            let dir = [spread[digit].cos(), spread[digit].sin(), 0.0];
+            let mut at = [0.0f32; 3];
+            for j in 0..4 {
+                let i = 1 + digit * 4 + j;
+                let len = TYPICAL_BONE_MM[i] * 1e-3 * scale;
+                at = [at[0] + dir[0] * len, at[1] + dir[1] * len, at[2]];
+                p[i] = at;
+            }
+        }
+        FusedHand {
+            landmarks: p.map(|position| Landmark3d {
+                position,
+                score: 0.9,
+            }),
+            cameras: [2; NUM_LANDMARKS],
+        }
+    }
+
+    #[test]
+    fn anatomy_keeps_plausible_hands_of_any_size_and_drops_what_does_not_fit() {
+        for scale in [0.75, 1.0, 1.25] {
+            let mut h = open_hand(scale);
+            check_anatomy(&mut h);
+            assert_eq!(h.found(), NUM_LANDMARKS, "scale {scale}");
+        }
+        // The ring DIP put 40 mm beyond its PIP (a middle phalanx of 26 mm): dropped, the
+        // rest kept (the ring tip then hangs 26+20 mm from the PIP, within range).
+        let mut h = open_hand(1.0);
+        h.landmarks[15].position[0] += 0.040;
+        check_anatomy(&mut h);
+        assert!(!h.landmarks[15].is_found());
+        assert_eq!(h.cameras[15], 0);
+        assert_eq!(h.found(), NUM_LANDMARKS - 1);
+        // The index tip folded back onto the middle phalanx (the chain out of order): dropped.
+        let mut h = open_hand(1.0);
+        let (dip, pip) = (h.landmarks[7].position, h.landmarks[6].position);
+        h.landmarks[8].position = [
+            dip[0] - 0.8 * (dip[0] - pip[0]),
+            dip[1] - 0.8 * (dip[1] - pip[1]) + 0.004,
+            0.0,
+        ];
+        check_anatomy(&mut h);
+        assert!(!h.landmarks[8].is_found());
+        assert_eq!(h.found(), NUM_LANDMARKS - 1);
+        // A thumb tip 5 mm from its IP (a 27 mm phalanx): dropped.
+        let mut h = open_hand(1.0);
+        let ip = h.landmarks[3].position;
+        h.landmarks[4].position = [ip[0] + 0.005, ip[1], ip[2]];
+        check_anatomy(&mut h);
+        assert!(!h.landmarks[4].is_found());
+        assert_eq!(h.found(), NUM_LANDMARKS - 1);
+        // Too few bones to know the scale: left alone.
+        let mut h = open_hand(1.0);
+        for l in &mut h.landmarks[4..] {
+            *l = Landmark3d::MISSING;
+        }
+        h.landmarks[3].position[0] += 0.1;
+        check_anatomy(&mut h);
+        assert_eq!(h.found(), 4);
     }
 }

@@ -27,7 +27,7 @@ pub mod palm;
 pub use backend::{BackendError, HandNet, NUM_LANDMARKS, OrtConfig, OrtHandNet};
 pub use crop::RotatedRect;
 pub use draw::draw_hand;
-pub use fuse::{FuseConfig, FusedHand, fuse, fuse_with};
+pub use fuse::{FuseConfig, FusedHand, check_anatomy, fuse, fuse_with};
 pub use landmarker::{
     Hand2d, HandLandmarker, Handedness, Landmark2d, LandmarkError, LandmarkerConfig,
 };

@@ -27,7 +27,7 @@ struct Outcome {
     per_camera: Vec<[(f64, f64, f64); NUM_LANDMARKS]>,
 }
 
-fn run(preset: Preset, acquisitions: usize) -> Outcome {
+fn run(preset: Preset, acquisitions: usize, seed: u64) -> Outcome {
     let mut landmarker = HandLandmarker::new(LandmarkerConfig::default()).unwrap_or_else(|e| {
         panic!("cannot start the hand landmarker: {e}\nrun scripts/setup (it fetches ONNX Runtime)")
     });
@@ -36,6 +36,7 @@ fn run(preset: Preset, acquisitions: usize) -> Outcome {
     let plan = session::plan(
         &session::SessionConfig {
             acquisitions,
+            seed,
             ..session::SessionConfig::default()
         },
         &params,
@@ -73,9 +74,55 @@ fn run(preset: Preset, acquisitions: usize) -> Outcome {
                 depth_from_colour: infos[i].depth_from_color,
                 ring_from_depth: ring_from_depth[i],
             };
-            match landmarker.detect_2d(colour).expect("pipeline runs") {
+            let detected = landmarker.detect_2d(colour).expect("pipeline runs");
+            if let Some(dir) = std::env::var_os("LIMBRIG_LANDMARKS_DUMP") {
+                dump(
+                    std::path::Path::new(&dir),
+                    preset,
+                    seed,
+                    acq.index,
+                    i,
+                    colour,
+                    detected.as_ref(),
+                    &geometry,
+                    &std::array::from_fn(|k| {
+                        acq.world_from_ring.inverse().transform_point(
+                            acq.world_from_patient
+                                .transform_point(posed.keypoints[k].as_dvec3()),
+                        )
+                    }),
+                );
+            }
+            match detected {
                 Some(hand) => {
                     let h3 = lift(&hand, &frame.depth, &geometry).expect("sizes match");
+                    if let Some(path) = std::env::var_os("LIMBRIG_LANDMARKS_JSON") {
+                        use std::io::Write as _;
+                        let truth: Vec<[f64; 3]> = (0..NUM_LANDMARKS)
+                            .map(|k| {
+                                acq.world_from_ring
+                                    .inverse()
+                                    .transform_point(
+                                        acq.world_from_patient
+                                            .transform_point(posed.keypoints[k].as_dvec3()),
+                                    )
+                                    .to_array()
+                            })
+                            .collect();
+                        let eye = (ring_from_depth[i] * infos[i].depth_from_color)
+                            .transform_point(DVec3::ZERO);
+                        let line = serde_json::json!({
+                            "preset": format!("{preset:?}"), "seed": seed, "acq": acq.index,
+                            "cam": i, "hand2d": hand, "lifted": h3, "truth": truth,
+                            "eye": eye.to_array(),
+                        });
+                        let mut f = std::fs::OpenOptions::new()
+                            .create(true)
+                            .append(true)
+                            .open(path)
+                            .expect("json dump");
+                        writeln!(f, "{line}").expect("json dump");
+                    }
                     eprintln!(
                         "  acq {} cam {i}: hand (palm {:.2}, presence {:.2}), {} landmarks lifted",
                         acq.index,
@@ -180,6 +227,68 @@ fn run(preset: Preset, acquisitions: usize) -> Outcome {
     out
 }
 
+/// [`run`] over several seeds, the outcomes appended.
+fn run_seeds(preset: Preset, acquisitions: usize, seeds: &[u64]) -> Outcome {
+    let mut all = Outcome {
+        errors: Vec::new(),
+        cameras_with_hand: Vec::new(),
+        wrist_distal: Vec::new(),
+        cmc_distal: Vec::new(),
+        per_camera: Vec::new(),
+    };
+    for &seed in seeds {
+        let o = run(preset, acquisitions, seed);
+        all.errors.extend(o.errors);
+        all.cameras_with_hand.extend(o.cameras_with_hand);
+        all.wrist_distal.extend(o.wrist_distal);
+        all.cmc_distal.extend(o.cmc_distal);
+        all.per_camera.extend(o.per_camera);
+    }
+    all
+}
+
+/// Diagnostics (`LIMBRIG_LANDMARKS_DUMP=DIR`): the colour image with the detected hand drawn
+/// (red, wrist blue) and the true joint centres projected (yellow, wrist cyan).
+#[allow(clippy::too_many_arguments)]
+fn dump(
+    dir: &std::path::Path,
+    preset: Preset,
+    seed: u64,
+    acq: usize,
+    cam: usize,
+    colour: &limbrig_geometry::RgbImage,
+    hand: Option<&limbrig_landmarks::Hand2d>,
+    geometry: &CameraGeometry,
+    truth_ring: &[DVec3; NUM_LANDMARKS],
+) {
+    let mut img = colour.clone();
+    if let Some(h) = hand {
+        limbrig_landmarks::draw_hand(&mut img, h);
+    }
+    let colour_from_ring = (geometry.ring_from_depth * geometry.depth_from_colour).inverse();
+    for (k, t) in truth_ring.iter().enumerate() {
+        if let Some(px) = geometry.colour.project(colour_from_ring.transform_point(*t)) {
+            let rgb = if k == 0 { [0, 255, 255] } else { [255, 255, 0] };
+            for dy in -4i64..=4 {
+                for dx in -4i64..=4 {
+                    if dx.abs() <= 1 || dy.abs() <= 1 {
+                        let (x, y) = (px.x.round() as i64 + dx, px.y.round() as i64 + dy);
+                        if x >= 0 && y >= 0 {
+                            img.put(x as u32, y as u32, rgb);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    std::fs::create_dir_all(dir).expect("dump directory");
+    let path = dir.join(format!("{preset:?}_seed{seed}_acq{acq}_cam{cam}.png"));
+    image::RgbImage::from_raw(img.width(), img.height(), img.data().to_vec())
+        .expect("sizes match")
+        .save(&path)
+        .expect("write dump");
+}
+
 fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
     let all: Vec<f64> = o
         .errors
@@ -250,6 +359,24 @@ fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
             col(|r| r.2)
         );
     }
+    eprintln!("  per landmark over all acquisitions: found, median / max error (mm)");
+    for k in 0..NUM_LANDMARKS {
+        let v: Vec<f64> = o
+            .errors
+            .iter()
+            .map(|e| e[k])
+            .filter(|e| e.is_finite())
+            .collect();
+        eprintln!(
+            "  {:<11} found {:2}/{:2}  median {:6.1}  max {:6.1}",
+            LANDMARK_NAMES[k],
+            v.len(),
+            o.errors.len(),
+            median(&v) * 1e3,
+            v.iter().copied().fold(f64::NAN, f64::max) * 1e3
+        );
+    }
+    eprintln!("  per acquisition, per landmark: error (mm)");
     for k in 0..NUM_LANDMARKS {
         let v: Vec<String> = o
             .errors
@@ -267,18 +394,38 @@ fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
     (median(&all), median(&tips), max, all.len(), total)
 }
 
-/// Issue 7's acceptance asks for a median <= 4 mm, fingertips <= 6 mm and every landmark
-/// within 10 mm or NaN. Measured (sim of 2026-12-14, after the off-hand check, the ray-bone
-/// skin step and the anatomical thumb CMC): median 4.43 mm, fingertips 3.52 mm, 90% of
-/// landmarks 2-20 within 10 mm, max 101 mm (a thumb tip both cameras put on the wrong finger).
-/// Still open: MediaPipe places its wrist ~20 mm distal of the sim's wrist joint centre on the
-/// rendered hand (across the view ray, so in 2D), although its own metric hand puts the wrist
-/// 89-90 mm from the middle MCP on real photos, as the sim does (92 mm): the definitions agree
-/// and the sim's rendered wrist is what the network reads differently. This test guards the
-/// figures reached so that a regression fails; it prints the acceptance figures.
+/// Seeds of the scripted sessions: `LIMBRIG_SIM_SEEDS=1,2,3`, else the test's default.
+fn seeds(default: &[u64]) -> Vec<u64> {
+    std::env::var("LIMBRIG_SIM_SEEDS").map_or_else(
+        |_| default.to_vec(),
+        |v| {
+            v.split(',')
+                .map(|s| {
+                    s.trim()
+                        .parse()
+                        .expect("LIMBRIG_SIM_SEEDS: comma-separated integers")
+                })
+                .collect()
+        },
+    )
+}
+
+/// Issue 7's acceptance asks, on the healthy preset with 6 acquisitions, for a median <= 4 mm,
+/// fingertips <= 6 mm and every landmark within 10 mm or NaN; measured over several seeds
+/// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
+///
+/// Measured (sim of 2026-12-15, fusion needing two agreeing cameras within 8 mm and the
+/// anatomy check): see the report printed with `--nocapture`. Not met: the wrist. MediaPipe
+/// reads the sim's wrist 15-27 mm distal of its joint centre in every view (MediaPipe's own
+/// Python package gives the same pixels on the rendered images, so it is the network's reading
+/// of the rendered hand, not the pipeline), and the cameras agree on it, so no cross-check
+/// can reject it; the thumb CMC and some MCPs are 10-17 mm off the same way. This test guards
+/// the figures reached so that a regression fails: every landmark but the wrist and the
+/// thumb CMC within 10 mm in at least 90% of cases, and the gross errors (a finger put on the
+/// wrong digit, 30-100 mm) gone.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
-    let o = run(Preset::Healthy, 6);
+    let o = run_seeds(Preset::Healthy, 6, &seeds(&[1, 2, 3]));
     let (median, tips, max, found, total) = report("healthy", &o);
     let others: Vec<f64> = o
         .errors
@@ -292,42 +439,48 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
         .filter(|v| v.is_finite())
         .collect();
     let within = others.iter().filter(|&&v| v <= 0.010).count() as f64 / others.len().max(1) as f64;
+    let others_max = others.iter().copied().fold(0.0, f64::max);
     eprintln!(
         "healthy acceptance figures: median {:.2} mm (goal 4), fingertips {:.2} mm (goal 6), \
-         max {:.2} mm (goal 10 or NaN); landmarks 2-20 within 10 mm: {:.0}%",
+         max {:.2} mm (goal 10 or NaN); landmarks 2-20: {:.0}% within 10 mm, max {:.1} mm; \
+         {found} of {total} found",
         median * 1e3,
         tips * 1e3,
         max * 1e3,
-        within * 100.0
+        within * 100.0,
+        others_max * 1e3
     );
+    assert!(found * 3 >= total, "only {found} of {total} landmarks found");
+    assert!(median <= 0.004, "median error {:.2} mm > 4 mm", median * 1e3);
+    assert!(tips <= 0.006, "fingertip median {:.2} mm > 6 mm", tips * 1e3);
     assert!(
-        found * 2 >= total,
-        "only {found} of {total} landmarks found"
-    );
-    assert!(
-        tips <= 0.006,
-        "fingertip median {:.2} mm > 6 mm",
-        tips * 1e3
-    );
-    assert!(
-        median <= 0.0055,
-        "median error {:.2} mm > 5.5 mm",
-        median * 1e3
-    );
-    assert!(
-        within >= 0.85,
+        within >= 0.90,
         "only {:.0}% of landmarks 2-20 within 10 mm",
         within * 100.0
     );
+    assert!(
+        others_max <= 0.025,
+        "a landmark 2-20 is {:.1} mm off: a gross error got through",
+        others_max * 1e3
+    );
 }
 
+/// The stroke preset's flexed, spastic hand: the fingers curl into the palm and hide their
+/// joints, and the thumb lies across them. The network's guesses there are mostly wrong by
+/// centimetres and rarely confirmed by a second camera, so nearly everything is NaN; the
+/// table is printed for the report, and the test fails if anything found is grossly wrong.
 #[test]
-#[ignore = "slow (~5 min): renders 6 more acquisitions; run with --ignored for the report"]
+#[ignore = "slow: renders 6 more acquisitions per seed; run with --include-ignored for the report"]
 fn stroke_hand_landmarks_are_reported() {
-    // The flexed, spastic hand is harder (fingers curled into the palm hide joints); the
-    // figures are printed for the report and only gross failures fail the test.
-    let o = run(Preset::Stroke, 6);
-    let (_, _, max, found, _) = report("stroke", &o);
-    assert!(found > 0, "no landmark found on the stroke hand");
-    assert!(max.is_finite());
+    let o = run_seeds(Preset::Stroke, 6, &seeds(&[1, 2, 3]));
+    let (_, _, max, found, total) = report("stroke", &o);
+    eprintln!(
+        "stroke: {found} of {total} found, max {:.1} mm",
+        max * 1e3
+    );
+    assert!(
+        found == 0 || max <= 0.030,
+        "a stroke landmark {:.1} mm off got through",
+        max * 1e3
+    );
 }
