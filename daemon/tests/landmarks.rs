@@ -48,7 +48,11 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
         let colour_from_ring = (model.ring_from_depth * model.depth_from_color).inverse();
         for (k, (p3, px)) in cam.landmarks.iter().zip(&cam.pixels).enumerate() {
             if p3.is_found() {
-                assert!(px.is_found(), "camera {} landmark {k}: 3D without pixel", cam.serial);
+                assert!(
+                    px.is_found(),
+                    "camera {} landmark {k}: 3D without pixel",
+                    cam.serial
+                );
             }
             if !px.is_found() {
                 continue;
@@ -70,14 +74,24 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
             }
             let q = model
                 .color
-                .project(colour_from_ring.transform_point(glam::Vec3::from_array(p3.position).as_dvec3()))
+                .project(
+                    colour_from_ring
+                        .transform_point(glam::Vec3::from_array(p3.position).as_dvec3()),
+                )
                 .expect("in front of the camera");
             let d = ((q.x - f64::from(px.u)).powi(2) + (q.y - f64::from(px.v)).powi(2)).sqrt();
-            assert!(d < 1.5, "camera {} landmark {k}: 3D projects {d:.2} px from its pixel", cam.serial);
+            assert!(
+                d < 1.5,
+                "camera {} landmark {k}: 3D projects {d:.2} px from its pixel",
+                cam.serial
+            );
             checked += 1;
         }
     }
-    assert!(checked >= 15, "only {checked} per-camera landmarks checked against their pixels");
+    assert!(
+        checked >= 15,
+        "only {checked} per-camera landmarks checked against their pixels"
+    );
     let truth = s.keypoints_in_ring(k).expect("truth");
     let mut errors_mm: Vec<f32> = l
         .fused

@@ -190,7 +190,12 @@ pub fn check_anatomy(hand: &mut FusedHand) {
         let pos = |i: usize| hand.landmarks[i].position;
         let bones: Vec<(usize, f32)> = (1..NUM_LANDMARKS)
             .filter(|&i| found(i) && found(PARENT[i]))
-            .map(|i| (i, distance(pos(i), pos(PARENT[i])) * 1e3 / TYPICAL_BONE_MM[i]))
+            .map(|i| {
+                (
+                    i,
+                    distance(pos(i), pos(PARENT[i])) * 1e3 / TYPICAL_BONE_MM[i],
+                )
+            })
             .collect();
         if bones.len() < 4 {
             return;
@@ -203,7 +208,7 @@ pub fn check_anatomy(hand: &mut FusedHand) {
         let mut bad = [0u32; NUM_LANDMARKS];
         for &(i, r) in &bones {
             let r = r / scale;
-            if r < BONE_RATIO_RANGE[0] || r > BONE_RATIO_RANGE[1] {
+            if !(BONE_RATIO_RANGE[0]..=BONE_RATIO_RANGE[1]).contains(&r) {
                 bad[i] += 1;
                 bad[PARENT[i]] += 1;
             }
@@ -212,8 +217,8 @@ pub fn check_anatomy(hand: &mut FusedHand) {
         let cos_max = MAX_BEND_DEG.to_radians().cos();
         for digit in 0..5 {
             let base = 1 + digit * 4;
-            for j in base + 1..base + 3 {
-                let (a, b, c) = (PARENT[j], j, j + 1);
+            for b in base + 1..base + 3 {
+                let (a, c) = (b - 1, b + 1);
                 if !(found(a) && found(b) && found(c)) {
                     continue;
                 }
@@ -285,8 +290,8 @@ mod tests {
     fn open_hand(scale: f32) -> FusedHand {
         let mut p = [[0.0f32; 3]; NUM_LANDMARKS];
         let spread = [0.5f32, 0.15, 0.0, -0.15, -0.3]; // radians from +x, thumb first
-        for digit in 0..5 {
-            let dir = [spread[digit].cos(), spread[digit].sin(), 0.0];
+        for (digit, angle) in spread.iter().enumerate() {
+            let dir = [angle.cos(), angle.sin(), 0.0];
             let mut at = [0.0f32; 3];
             for j in 0..4 {
                 let i = 1 + digit * 4 + j;

@@ -267,7 +267,10 @@ fn dump(
     }
     let colour_from_ring = (geometry.ring_from_depth * geometry.depth_from_colour).inverse();
     for (k, t) in truth_ring.iter().enumerate() {
-        if let Some(px) = geometry.colour.project(colour_from_ring.transform_point(*t)) {
+        if let Some(px) = geometry
+            .colour
+            .project(colour_from_ring.transform_point(*t))
+        {
             let rgb = if k == 0 { [0, 255, 255] } else { [255, 255, 0] };
             for dy in -4i64..=4 {
                 for dx in -4i64..=4 {
@@ -450,9 +453,20 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
         within * 100.0,
         others_max * 1e3
     );
-    assert!(found * 3 >= total, "only {found} of {total} landmarks found");
-    assert!(median <= 0.004, "median error {:.2} mm > 4 mm", median * 1e3);
-    assert!(tips <= 0.006, "fingertip median {:.2} mm > 6 mm", tips * 1e3);
+    assert!(
+        found * 3 >= total,
+        "only {found} of {total} landmarks found"
+    );
+    assert!(
+        median <= 0.004,
+        "median error {:.2} mm > 4 mm",
+        median * 1e3
+    );
+    assert!(
+        tips <= 0.006,
+        "fingertip median {:.2} mm > 6 mm",
+        tips * 1e3
+    );
     assert!(
         within >= 0.90,
         "only {:.0}% of landmarks 2-20 within 10 mm",
@@ -474,10 +488,7 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
 fn stroke_hand_landmarks_are_reported() {
     let o = run_seeds(Preset::Stroke, 6, &seeds(&[1, 2, 3]));
     let (_, _, max, found, total) = report("stroke", &o);
-    eprintln!(
-        "stroke: {found} of {total} found, max {:.1} mm",
-        max * 1e3
-    );
+    eprintln!("stroke: {found} of {total} found, max {:.1} mm", max * 1e3);
     assert!(
         found == 0 || max <= 0.030,
         "a stroke landmark {:.1} mm off got through",
