@@ -783,8 +783,9 @@ impl Skeleton {
             b: Vec3::ZERO,
             dorsal: Vec3::Z,
         }; 3]; 5];
-        // Thumb: CMC on the radial-palmar side of the carpus.
-        let cmc = hand(0.24 * d.palm_mm, 0.36 * half_b, -0.12 * d.palm_thickness_mm);
+        // Thumb: CMC (the trapezium's saddle) on the radial-palmar edge of the carpus, radial of
+        // the index metacarpal's base, so the first web space reaches back towards the wrist.
+        let cmc = hand(0.24 * d.palm_mm, 0.52 * half_b, -0.12 * d.palm_thickness_mm);
         let t = &pose.thumb;
         let tdir = rot(hy, t.palmar_deg, rot(hz, t.abduction_deg + 12.0, hx));
         // The thumb's nail faces radially-dorsally: roll the dorsal normal towards +y.
