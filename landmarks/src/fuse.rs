@@ -7,6 +7,9 @@ use crate::lift::{Hand3d, Landmark3d};
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FuseConfig {
     /// A camera's landmark farther than this (metres) from the cameras' median is an outlier.
+    /// Two views of a landmark both within 6 mm of the truth lie 5 mm apart (median) and
+    /// 8.5 mm (95th percentile), never beyond 12 mm, on the simulated ring; pairs farther apart
+    /// hold a misplaced landmark three times in four. So two views must be within 12 mm.
     pub outlier_m: f32,
     /// Fewest cameras that must agree on a landmark (within `outlier_m` of their median) for it
     /// to count. A landmark only one camera saw cannot be cross-checked; on the simulated ring
@@ -20,7 +23,7 @@ pub struct FuseConfig {
 impl Default for FuseConfig {
     fn default() -> Self {
         Self {
-            outlier_m: 0.008,
+            outlier_m: 0.006,
             min_cameras: 2,
             anatomy: true,
         }

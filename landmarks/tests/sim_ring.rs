@@ -417,7 +417,7 @@ fn seeds(default: &[u64]) -> Vec<u64> {
 /// fingertips <= 6 mm and every landmark within 10 mm or NaN; measured over several seeds
 /// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
 ///
-/// Measured (sim of 2026-12-15, fusion needing two agreeing cameras within 8 mm and the
+/// Measured (sim of 2026-12-15, fusion needing two cameras within 12 mm of each other and the
 /// anatomy check): see the report printed with `--nocapture`. Not met: the wrist. MediaPipe
 /// reads the sim's wrist 15-27 mm distal of its joint centre in every view (MediaPipe's own
 /// Python package gives the same pixels on the rendered images, so it is the network's reading
