@@ -417,15 +417,16 @@ fn seeds(default: &[u64]) -> Vec<u64> {
 /// fingertips <= 6 mm and every landmark within 10 mm or NaN; measured over several seeds
 /// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
 ///
-/// Measured (sim of 2026-12-15, fusion needing two cameras within 12 mm of each other and the
-/// anatomy check): see the report printed with `--nocapture`. Not met: the wrist. MediaPipe
-/// reads the sim's wrist 15-27 mm distal of its joint centre in every view (MediaPipe's own
-/// Python package gives the same pixels on the rendered images, so it is the network's reading
-/// of the rendered hand, not the pipeline), and the cameras agree on it, so no cross-check
-/// can reject it; the thumb CMC and some MCPs are 10-17 mm off the same way. This test guards
-/// the figures reached so that a regression fails: every landmark but the wrist and the
-/// thumb CMC within 10 mm in at least 90% of cases, and the gross errors (a finger put on the
-/// wrong digit, 30-100 mm) gone.
+/// Measured (sim of 2026-12-15, fusion needing two cameras within 12 mm of each other, the
+/// anatomy check, seeds 1-3): 148 of 378 found, median 3.14 mm, fingertips 3.23 mm, 95% of the
+/// found landmarks within 10 mm, max 16.0 mm. Not met: every landmark within 10 mm or NaN; the
+/// thumb MCP, pinky MCP and PIP and a thumb tip are 12-16 mm off in 7 of 148 cases, where two
+/// cameras agree on the same misreading. The wrist and the thumb CMC are NaN throughout:
+/// MediaPipe reads the sim's wrist 15-27 mm distal of its joint centre in every view
+/// (MediaPipe's own Python package gives the same pixels on the rendered images, so it is the
+/// network's reading of the rendered hand, not the pipeline, while its metric 3D head puts the
+/// wrist 92 mm from the middle MCP like the sim), and the views do not agree closely enough to
+/// fuse it. This test guards the figures reached so that a regression fails.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let o = run_seeds(Preset::Healthy, 6, &seeds(&[1, 2, 3]));
@@ -433,19 +434,15 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let others: Vec<f64> = o
         .errors
         .iter()
-        .flat_map(|e| {
-            e.iter()
-                .enumerate()
-                .filter(|(k, _)| *k > 1)
-                .map(|(_, v)| *v)
-        })
+        .flatten()
+        .copied()
         .filter(|v| v.is_finite())
         .collect();
     let within = others.iter().filter(|&&v| v <= 0.010).count() as f64 / others.len().max(1) as f64;
     let others_max = others.iter().copied().fold(0.0, f64::max);
     eprintln!(
         "healthy acceptance figures: median {:.2} mm (goal 4), fingertips {:.2} mm (goal 6), \
-         max {:.2} mm (goal 10 or NaN); landmarks 2-20: {:.0}% within 10 mm, max {:.1} mm; \
+         max {:.2} mm (goal 10 or NaN); {:.0}% within 10 mm, max {:.1} mm; \
          {found} of {total} found",
         median * 1e3,
         tips * 1e3,
@@ -469,12 +466,12 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
     );
     assert!(
         within >= 0.90,
-        "only {:.0}% of landmarks 2-20 within 10 mm",
+        "only {:.0}% of the found landmarks within 10 mm",
         within * 100.0
     );
     assert!(
         others_max <= 0.025,
-        "a landmark 2-20 is {:.1} mm off: a gross error got through",
+        "a landmark is {:.1} mm off: a gross error got through",
         others_max * 1e3
     );
 }
