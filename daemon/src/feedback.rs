@@ -15,6 +15,9 @@ pub struct VerdictThresholds {
     pub min_coverage: f32,
     /// Fewest fused hand landmarks (of 21) before the verdict warns that the hand is not in
     /// view. A warning, not a failure: captures along the upper arm need not see the hand.
+    /// The default, 6, is what seeding a registration needs, with margin (3 non-collinear
+    /// points fix a pose); fused landmarks need two agreeing cameras, so a ring that sees the
+    /// hand well fuses about 8-13 of 21 on the simulated ring.
     pub min_landmarks: usize,
 }
 
@@ -23,7 +26,7 @@ impl Default for VerdictThresholds {
         Self {
             min_points: 5_000,
             min_coverage: 0.6,
-            min_landmarks: 12,
+            min_landmarks: 6,
         }
     }
 }
