@@ -22,7 +22,7 @@ use nalgebra::{Matrix6, SymmetricEigen, Vector6};
 use rayon::prelude::*;
 
 use crate::cloud::PointCloud;
-use crate::kdtree::{KdTree, KdTreeError, morton_order};
+use crate::kdtree::{KdTree, KdTreeError, NO_NODE, morton_order};
 use crate::transform::RigidTransform;
 
 /// Errors from ICP.
@@ -250,9 +250,11 @@ impl IcpResult {
 /// A target cloud prepared for point-to-plane ICP (its k-d tree built once).
 #[derive(Debug)]
 pub struct PointToPlane<'a> {
-    points: &'a [Vec3],
-    normals: &'a [Vec3],
+    /// The target's normals in the tree's leaf order (beside the tree's own copy of the
+    /// points), so a pass reads both near where the search just was.
+    normals: Vec<Vec3>,
     tree: KdTree,
+    target: std::marker::PhantomData<&'a PointCloud>,
 }
 
 /// Per-pass sums: upper triangle of J^T W J (21), J^T W r (6), sum of d^2, sum of points,
@@ -316,10 +318,15 @@ impl<'a> PointToPlane<'a> {
             return Err(IcpError::BadTargetNormal(i));
         }
         let tree = KdTree::build(target.positions())?;
+        let normals = tree
+            .leaf_order()
+            .iter()
+            .map(|&i| normals[i as usize])
+            .collect();
         Ok(Self {
-            points: target.positions(),
             normals,
             tree,
+            target: std::marker::PhantomData,
         })
     }
 
@@ -369,7 +376,7 @@ impl<'a> PointToPlane<'a> {
             .into_iter()
             .map(|i| source[i as usize])
             .collect();
-        let mut prev = vec![u32::MAX; sorted.len()];
+        let mut prev = vec![NO_NODE; sorted.len()];
         let check = |acc: &Acc, iteration: usize| {
             if acc.count < needed {
                 Err(IcpError::TooFewCorrespondences {
@@ -447,10 +454,12 @@ impl<'a> PointToPlane<'a> {
 
     /// One correspondence pass at transform `t`: the normal equations and statistics.
     ///
-    /// `prev` holds each source point's previous correspondence (`u32::MAX` for none): its
-    /// distance bounds the new nearest-neighbour search, which then prunes almost the whole
-    /// tree once the alignment settles. The bound is an upper bound on the true nearest
-    /// distance (that point is still a candidate), so the answer stays exact.
+    /// `prev` holds the leaf of each source point's last search ([`NO_NODE`] before the first):
+    /// the new search starts there, or for a first search at the previous source point's leaf
+    /// (the source is spatially sorted), and climbs only as far as the ball through the best
+    /// point needs ([`KdTree::nearest_from`]). Once the alignment settles that is a leaf and a
+    /// few box tests rather than a descent from the root. Exact: the same nearest distance as a
+    /// full search.
     fn pass(
         &self,
         source: &[Vec3],
@@ -461,25 +470,24 @@ impl<'a> PointToPlane<'a> {
     ) -> Acc {
         let r = t.rotation_matrix();
         let tr = t.translation();
+        let points = self.tree.leaf_points();
         const CHUNK: usize = 4096;
         source
             .par_chunks(CHUNK)
             .zip(prev.par_chunks_mut(CHUNK))
             .map(|(chunk, prev)| {
                 let mut acc = Acc::ZERO;
+                let mut carry = NO_NODE;
                 for (p, last) in chunk.iter().zip(prev.iter_mut()) {
                     let pt = r * p.as_dvec3() + tr;
                     let p32 = pt.as_vec3();
-                    let bound = match self.points.get(*last as usize) {
-                        Some(q) => ((*q - p32).length() * (1.0 + 1e-6)).min(max_d),
-                        None => max_d,
-                    };
-                    let Some(nb) = self.tree.nearest_within(p32, bound) else {
-                        *last = u32::MAX;
+                    let start = if *last == NO_NODE { carry } else { *last };
+                    let (found, leaf) = self.tree.nearest_from(p32, start, max_d);
+                    (*last, carry) = (leaf, leaf);
+                    let Some(nb) = found else {
                         continue;
                     };
-                    *last = nb.index;
-                    let q = self.points[nb.index as usize].as_dvec3();
+                    let q = points[nb.index as usize].as_dvec3();
                     let n = self.normals[nb.index as usize].as_dvec3();
                     let d = pt - q;
                     let res = d.dot(n);

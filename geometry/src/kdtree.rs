@@ -86,7 +86,31 @@ pub struct KdTree {
     ids: Vec<u32>,
     /// Node index of each leaf, in leaf order.
     leaves: Vec<u32>,
+    /// Each node's k-d cell (the region its splits assign to it, unbounded at the outside) and
+    /// parent, for searches that start at a leaf and climb ([`Self::nearest_from`]).
+    cells: Vec<Cell>,
 }
+
+/// A node's k-d cell and its parent ([`NO_NODE`] for the root). Every indexed point outside
+/// the node's subtree lies outside the cell (on the far side of an ancestor's split plane), so
+/// a query ball inside the cell meets only the subtree's points.
+#[derive(Debug, Clone, Copy)]
+struct Cell {
+    min: Vec3,
+    parent: u32,
+    max: Vec3,
+}
+
+impl Cell {
+    /// Whether the ball of radius `r` about `q` lies strictly inside the cell.
+    #[inline]
+    fn contains_ball(&self, q: Vec3, r: f32) -> bool {
+        (q - r).cmpgt(self.min).all() && (q + r).cmplt(self.max).all()
+    }
+}
+
+/// No node (a root's parent, an absent hint).
+pub(crate) const NO_NODE: u32 = u32::MAX;
 
 /// Reusable buffers for [`KdTree::self_knn_in_leaf`].
 #[derive(Debug, Default, Clone)]
@@ -144,6 +168,37 @@ impl Best<'_> {
     }
 }
 
+/// The best point of a nearest-point search so far: squared distance, slot, leaf node.
+struct Nearest {
+    d2: f32,
+    slot: u32,
+    leaf: u32,
+}
+
+impl Nearest {
+    /// Nothing found yet, searching within `max_distance` (pushes need `d < d2`; one ulp up
+    /// keeps a point exactly at the bound).
+    fn within(max_distance: f32) -> Self {
+        let bound = max_distance * max_distance;
+        Self {
+            d2: if bound.is_finite() {
+                bound.next_up_()
+            } else {
+                bound
+            },
+            slot: NO_NODE,
+            leaf: NO_NODE,
+        }
+    }
+
+    fn found(&self) -> Option<Neighbour> {
+        (self.slot != NO_NODE).then_some(Neighbour {
+            index: self.slot,
+            distance_squared: self.d2,
+        })
+    }
+}
+
 impl KdTree {
     /// Build over the points.
     ///
@@ -162,8 +217,14 @@ impl KdTree {
             .map(|(i, p)| (*p, i as u32))
             .collect();
         let mut nodes = Vec::with_capacity(2 * points.len() / LEAF + 2);
+        let mut cells = Vec::with_capacity(2 * points.len() / LEAF + 2);
         if !items.is_empty() {
-            build_rec(&mut items, 0, &mut nodes);
+            let all = Cell {
+                min: Vec3::NEG_INFINITY,
+                parent: NO_NODE,
+                max: Vec3::INFINITY,
+            };
+            build_rec(&mut items, 0, all, &mut nodes, &mut cells);
         }
         let (points, ids) = items.into_iter().unzip();
         let leaves = (0..nodes.len() as u32)
@@ -174,6 +235,7 @@ impl KdTree {
             points,
             ids,
             leaves,
+            cells,
         })
     }
 
@@ -484,35 +546,102 @@ impl KdTree {
     /// prunes the search, so far queries are cheap.
     #[must_use]
     pub fn nearest_within(&self, q: Vec3, max_distance: f32) -> Option<Neighbour> {
-        if self.points.is_empty() || !q.is_finite() {
+        if self.points.is_empty() || !q.is_finite() || max_distance.is_nan() {
             return None;
         }
-        let bound = max_distance * max_distance;
-        // Strictly-less comparisons below; nudge so a point exactly at the bound is found.
-        let mut best = (
-            if bound.is_finite() {
-                bound.next_up_()
-            } else {
-                bound
-            },
-            u32::MAX,
-        );
-        if self.nodes[0].dist2(q) < best.0 {
+        let mut best = Nearest::within(max_distance);
+        if self.nodes[0].dist2(q) < best.d2 {
             self.nn_rec(0, q, &mut best);
         }
-        (best.1 != u32::MAX).then(|| Neighbour {
-            index: self.ids[best.1 as usize],
-            distance_squared: best.0,
+        best.found().map(|n| Neighbour {
+            index: self.ids[n.index as usize],
+            distance_squared: n.distance_squared,
         })
     }
 
-    fn nn_rec(&self, ni: usize, q: Vec3, best: &mut (f32, u32)) {
+    /// [`Self::nearest_within`] for a query near an earlier one, starting from the leaf node
+    /// `hint` that answered it (ICP's previous iteration, or the previous query of a spatially
+    /// sorted batch). Returns the nearest point within `max_distance` with its index as a slot
+    /// in leaf order ([`Self::leaf_points`]), and the leaf to start from next time (the
+    /// answer's leaf, or `hint` when nothing is that close).
+    ///
+    /// The hint's leaf is scanned first, then the search climbs, visiting each ancestor's other
+    /// subtree only if its box is nearer than the best so far, until the ball through the best
+    /// point (or of radius `max_distance`) lies inside an ancestor's k-d cell, outside which
+    /// every point is farther. Once a query sits where it was, that is one leaf and a few box
+    /// tests instead of a descent from the root. Exact: the same distance as
+    /// [`Self::nearest_within`] for any hint (an invalid one, such as [`NO_NODE`], searches
+    /// from the root).
+    pub(crate) fn nearest_from(
+        &self,
+        q: Vec3,
+        hint: u32,
+        max_distance: f32,
+    ) -> (Option<Neighbour>, u32) {
+        let mut best = Nearest::within(max_distance);
+        if self.points.is_empty() || !q.is_finite() || max_distance.is_nan() {
+            return (None, hint);
+        }
+        let leaf = hint as usize;
+        let Some(range) = self.nodes.get(leaf).and_then(Node::leaf) else {
+            if self.nodes[0].dist2(q) < best.d2 {
+                self.nn_rec(0, q, &mut best);
+            }
+            return (best.found(), best.leaf);
+        };
+        for s in range {
+            let d = (self.points[s] - q).length_squared();
+            if d < best.d2 {
+                best = Nearest {
+                    d2: d,
+                    slot: s as u32,
+                    leaf: hint,
+                };
+            }
+        }
+        // The radius is inflated against rounding: a larger ball only climbs further.
+        let radius = |d2: f32| d2.sqrt() * (1.0 + 1e-5) + 1e-9;
+        let mut r = radius(best.d2);
+        let mut child = leaf;
+        loop {
+            let cell = &self.cells[child];
+            if cell.parent == NO_NODE || cell.contains_ball(q, r) {
+                break;
+            }
+            let parent = cell.parent as usize;
+            let sibling = if child == parent + 1 {
+                self.nodes[parent].b as usize
+            } else {
+                parent + 1
+            };
+            if self.nodes[sibling].dist2(q) < best.d2 {
+                let before = best.d2;
+                self.nn_rec(sibling, q, &mut best);
+                if best.d2 < before {
+                    r = radius(best.d2);
+                }
+            }
+            child = parent;
+        }
+        let next = if best.slot == NO_NODE {
+            hint
+        } else {
+            best.leaf
+        };
+        (best.found(), next)
+    }
+
+    fn nn_rec(&self, ni: usize, q: Vec3, best: &mut Nearest) {
         let n = &self.nodes[ni];
         if let Some(range) = n.leaf() {
             for s in range {
                 let d = (self.points[s] - q).length_squared();
-                if d < best.0 {
-                    *best = (d, s as u32);
+                if d < best.d2 {
+                    *best = Nearest {
+                        d2: d,
+                        slot: s as u32,
+                        leaf: ni as u32,
+                    };
                 }
             }
             return;
@@ -524,12 +653,17 @@ impl KdTree {
         } else {
             (r, dr, l, dl)
         };
-        if dn < best.0 {
+        if dn < best.d2 {
             self.nn_rec(near, q, best);
         }
-        if df < best.0 {
+        if df < best.d2 {
             self.nn_rec(far, q, best);
         }
+    }
+
+    /// The indexed points in leaf order (the slots [`Self::nearest_from`] returns).
+    pub(crate) fn leaf_points(&self) -> &[Vec3] {
+        &self.points
     }
 
     /// The nearest point of each query (answered in Morton order for cache locality; the result
@@ -716,8 +850,15 @@ impl NextUp for f32 {
     }
 }
 
-/// Build the subtree over `items` (all of them are at offset `base` in leaf order).
-fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
+/// Build the subtree over `items` (all of them are at offset `base` in leaf order), whose k-d
+/// cell is `cell` (with its parent).
+fn build_rec(
+    items: &mut [(Vec3, u32)],
+    base: usize,
+    cell: Cell,
+    nodes: &mut Vec<Node>,
+    cells: &mut Vec<Cell>,
+) {
     let n = items.len();
     let me = nodes.len();
     let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
@@ -725,6 +866,7 @@ fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
         lo = lo.min(*p);
         hi = hi.max(*p);
     }
+    cells.push(cell);
     if n <= LEAF {
         nodes.push(Node {
             min: lo,
@@ -749,16 +891,23 @@ fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
         1 => items.select_nth_unstable_by(mid, |a, b| a.0.y.total_cmp(&b.0.y)),
         _ => items.select_nth_unstable_by(mid, |a, b| a.0.z.total_cmp(&b.0.z)),
     };
+    // Left points are at most the split value along the axis, right points at least it.
+    let split = items[mid].0[axis];
     nodes.push(Node {
         min: lo,
         a: 0,
         max: hi,
         b: 0,
     });
+    let (mut left_cell, mut right_cell) = (cell, cell);
+    left_cell.parent = me as u32;
+    right_cell.parent = me as u32;
+    left_cell.max[axis] = split;
+    right_cell.min[axis] = split;
     let (left, right) = items.split_at_mut(mid);
-    build_rec(left, base, nodes);
+    build_rec(left, base, left_cell, nodes, cells);
     nodes[me].b = nodes.len() as u32;
-    build_rec(right, base + mid, nodes);
+    build_rec(right, base + mid, right_cell, nodes, cells);
 }
 
 #[cfg(test)]
@@ -841,6 +990,50 @@ mod tests {
                 tree.nearest_within(q, d * 1.001).unwrap().distance_squared,
                 b[0].0
             );
+        }
+    }
+
+    #[test]
+    fn nearest_from_any_hint_equals_brute_force() {
+        // Uniform points and a noisy sheet (thin leaves, where climbing matters); hints from
+        // every leaf, a previous query, nowhere, an interior node and past the end.
+        let mut rng = SplitMix64::new(77);
+        let sheet: Vec<Vec3> = (0..4000)
+            .map(|_| {
+                let (u, v) = (rng.uniform() as f32, rng.uniform() as f32);
+                Vec3::new(u, v, 0.05 * (u * 9.0).sin()) + rng.gaussian_vec(0.003).as_vec3()
+            })
+            .collect();
+        for pts in [random_points(3000, 51), sheet] {
+            let tree = KdTree::build(&pts).unwrap();
+            let slots = tree.leaf_points();
+            let mut last = NO_NODE;
+            for (i, q) in random_points(400, 52).into_iter().enumerate() {
+                let q = q * Vec3::new(1.0, 1.0, 0.1);
+                let want = brute(&pts, q)[0].0;
+                let leaf = tree.leaves[i % tree.leaves.len()];
+                let hints = [leaf, last, NO_NODE, 0, tree.nodes.len() as u32 + 5];
+                for max_d in [
+                    f32::INFINITY,
+                    0.02,
+                    want.sqrt() * 1.0001,
+                    want.sqrt() * 0.9999,
+                ] {
+                    for hint in hints {
+                        let (got, next) = tree.nearest_from(q, hint, max_d);
+                        if want <= max_d * max_d {
+                            let got = got.unwrap();
+                            assert_eq!(got.distance_squared, want, "hint {hint}");
+                            assert_eq!((slots[got.index as usize] - q).length_squared(), want);
+                            let range = tree.nodes[next as usize].leaf().unwrap();
+                            assert!(range.contains(&(got.index as usize)));
+                            last = next;
+                        } else {
+                            assert!(got.is_none(), "hint {hint}, max {max_d}");
+                        }
+                    }
+                }
+            }
         }
     }
 
