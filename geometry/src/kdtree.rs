@@ -31,6 +31,10 @@ pub const LEAF: usize = 12;
 /// a single query.
 const PREDICT_MARGIN: f32 = 1.21;
 
+/// The same for [`KdTree::self_knn_distances_in_leaf`], whose selection is cheap enough that
+/// fewer misses (each a full query) pay for the wider gather: 1.2 in distance, squared.
+const DISTANCES_MARGIN: f32 = 1.44;
+
 /// Errors from building a tree.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum KdTreeError {
@@ -102,6 +106,12 @@ struct Cell {
 }
 
 impl Cell {
+    /// Whether the box `lo..=hi` lies strictly inside the cell.
+    #[inline]
+    fn contains_box(&self, lo: Vec3, hi: Vec3) -> bool {
+        lo.cmpgt(self.min).all() && hi.cmplt(self.max).all()
+    }
+
     /// Whether the ball of radius `r` about `q` lies strictly inside the cell.
     #[inline]
     fn contains_ball(&self, q: Vec3, r: f32) -> bool {
@@ -122,6 +132,17 @@ pub struct SelfKnnScratch {
     stack: Vec<usize>,
     /// Predicted squared k-th distance for the next leaf (0: none), from the last leaf.
     predict: f32,
+    /// The gathered leaves' points, one coordinate per array, for
+    /// [`KdTree::self_knn_distances_in_leaf`]'s vectorised scan.
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    gz: Vec<f32>,
+    /// One point's squared distances to the gathered points.
+    d2: Vec<f32>,
+    /// Those within the bound.
+    within: Vec<f32>,
+    /// The k squared distances handed to the caller.
+    kd: Vec<f32>,
 }
 
 impl std::fmt::Debug for KdTree {
@@ -306,6 +327,88 @@ impl KdTree {
         self.self_knn_core(leaf, k, scratch, |i, nb| f(i, nb));
     }
 
+    /// The squared distances from every point of leaf `leaf` to its `k` nearest indexed
+    /// points (itself included), in no particular order: `f(point_index, distances)` per point.
+    /// For jobs that need only the distances (statistical outlier removal).
+    ///
+    /// The same distances as [`Self::self_knn_in_leaf_unordered`], faster: on the predicted
+    /// path the gathered leaves' points are copied once per leaf into one array per
+    /// coordinate, so each point's distances are a branch-free loop the compiler vectorises,
+    /// and the k-th is selected among plain `u32` keys.
+    pub fn self_knn_distances_in_leaf(
+        &self,
+        leaf: usize,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        mut f: impl FnMut(u32, &[f32]),
+    ) {
+        let Some(node) = self.leaves.get(leaf).map(|&n| self.nodes[n as usize]) else {
+            return;
+        };
+        let Some(range) = node.leaf() else {
+            return;
+        };
+        let k = k.min(self.points.len());
+        if k == 0 {
+            return;
+        }
+        let r2 = scratch.predict;
+        if r2 > 0.0 && r2.is_finite() {
+            if self.gather_near(leaf, &node, r2, k, scratch).is_some() {
+                self.load_gathered(scratch);
+                let (mut kth_max, mut failed) = (0.0f32, 0usize);
+                let len = range.len();
+                for s in range {
+                    let p = self.points[s];
+                    if let Some(kth) = scan_soa(p, r2, k, scratch) {
+                        kth_max = kth_max.max(kth);
+                    } else {
+                        failed += 1;
+                        self.knn_into(p, k, &mut scratch.distances);
+                        scratch.kd.clear();
+                        scratch
+                            .kd
+                            .extend(scratch.distances.iter().map(|n| n.distance_squared));
+                    }
+                    f(self.ids[s], &scratch.kd);
+                }
+                // As in `self_knn_predicted`.
+                scratch.predict = if 2 * failed > len {
+                    0.0
+                } else {
+                    kth_max * DISTANCES_MARGIN
+                };
+                return;
+            }
+            scratch.predict = 0.0;
+        }
+        // No usable prediction: the general path (which finds none either and starts from the
+        // leaf's centre), handing on only the distances.
+        let mut kd = std::mem::take(&mut scratch.kd);
+        self.self_knn_core(leaf, k, scratch, |i, nb| {
+            kd.clear();
+            kd.extend(nb.iter().map(|n| n.distance_squared));
+            f(i, &kd);
+        });
+        scratch.kd = kd;
+    }
+
+    /// Copy the points of the leaves in `scratch.near` into `scratch.gx/gy/gz`.
+    fn load_gathered(&self, scratch: &mut SelfKnnScratch) {
+        scratch.gx.clear();
+        scratch.gy.clear();
+        scratch.gz.clear();
+        for &ni in &scratch.near {
+            if let Some(r) = self.nodes[ni as usize].leaf() {
+                for p in &self.points[r] {
+                    scratch.gx.push(p.x);
+                    scratch.gy.push(p.y);
+                    scratch.gz.push(p.z);
+                }
+            }
+        }
+    }
+
     fn self_knn_core(
         &self,
         leaf: usize,
@@ -323,7 +426,7 @@ impl KdTree {
         if k == 0 {
             return;
         }
-        if self.self_knn_predicted(&node, k, scratch, &mut f) {
+        if self.self_knn_predicted(leaf, &node, k, scratch, &mut f) {
             return;
         }
         let centre = (node.min + node.max) * 0.5;
@@ -360,7 +463,7 @@ impl KdTree {
             .iter()
             .filter(|&&o| o <= lone)
             .fold(0.0f32, |a, &b| a.max(b));
-        let Some(gathered) = self.gather_near(&node, widest, k, scratch) else {
+        let Some(gathered) = self.gather_near(leaf, &node, widest, k, scratch) else {
             for (s, own2) in range.zip(own) {
                 self.knn_bounded_into(self.points[s], k, own2, &mut scratch.distances);
                 f(self.ids[s], &mut scratch.distances);
@@ -399,6 +502,7 @@ impl KdTree {
     /// answered nothing, if there is no prediction or it gathers too much.
     fn self_knn_predicted(
         &self,
+        leaf: usize,
         node: &Node,
         k: usize,
         scratch: &mut SelfKnnScratch,
@@ -411,7 +515,7 @@ impl KdTree {
         if !(r2 > 0.0 && r2.is_finite()) {
             return false;
         }
-        let Some(gathered) = self.gather_near(node, r2, k, scratch) else {
+        let Some(gathered) = self.gather_near(leaf, node, r2, k, scratch) else {
             scratch.predict = 0.0;
             return false;
         };
@@ -443,6 +547,7 @@ impl KdTree {
     /// cap (a sparse leaf, whose bound would gather half the cloud).
     fn gather_near(
         &self,
+        leaf: usize,
         node: &Node,
         r2: f32,
         k: usize,
@@ -458,7 +563,15 @@ impl KdTree {
         let mut gathered = 0usize;
         scratch.near.clear();
         scratch.stack.clear();
-        scratch.stack.push(0);
+        // Start from the lowest ancestor whose k-d cell holds the node's box grown by the
+        // bound: every point within the bound of the box is inside that cell, hence in that
+        // subtree, so the leaves gathered are those a search from the root would find.
+        let me = self.leaves[leaf] as usize;
+        let mut top = me;
+        while top != 0 && !self.cells[top].contains_box(node.min - bound, node.max + bound) {
+            top = self.cells[top].parent as usize;
+        }
+        scratch.stack.push(top);
         while let Some(ni) = scratch.stack.pop() {
             let n = &self.nodes[ni];
             if box_dist2(n) > bound2 {
@@ -803,6 +916,107 @@ impl KdTree {
     }
 }
 
+/// The k smallest squared distances from `p` to the gathered points (`scratch.gx/gy/gz`) that
+/// are within `r2`, into `scratch.kd` (unordered); the k-th of them, or `None` if fewer than
+/// `k` are that close. The distance is the same f32 expression as everywhere in this tree
+/// (`(q - p).length_squared()`), so results agree bit for bit.
+fn scan_soa(p: Vec3, r2: f32, k: usize, scratch: &mut SelfKnnScratch) -> Option<f32> {
+    let m = scratch.gx.len();
+    scratch.d2.resize(m, 0.0);
+    for (((d, &x), &y), &z) in scratch
+        .d2
+        .iter_mut()
+        .zip(&scratch.gx)
+        .zip(&scratch.gy)
+        .zip(&scratch.gz)
+    {
+        let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
+        *d = dx * dx + dy * dy + dz * dz;
+    }
+    // Keep those within the bound, eight at a time: a block with none (most of them: the
+    // gathered points come leaf by leaf, so near and far ones cluster) costs one compare mask;
+    // the others are compacted branch-free.
+    let within = &mut scratch.within;
+    within.resize(m + 8, 0.0);
+    let mut n = 0usize;
+    let blocks = scratch.d2.chunks_exact(8);
+    let rest = blocks.remainder();
+    for block in blocks {
+        let mut mask = 0u32;
+        for (i, &d) in block.iter().enumerate() {
+            mask |= u32::from(d <= r2) << i;
+        }
+        if mask != 0 {
+            for (i, &d) in block.iter().enumerate() {
+                within[n] = d;
+                n += ((mask >> i) & 1) as usize;
+            }
+        }
+    }
+    for &d in rest {
+        within[n] = d;
+        n += usize::from(d <= r2);
+    }
+    if n < k {
+        return None;
+    }
+    Some(k_smallest(&within[..n], k, &mut scratch.kd))
+}
+
+/// The `k` smallest of `values` (squared distances, `k <= values.len()`) into `out`,
+/// unordered; returns the k-th smallest.
+///
+/// Finds a threshold `t` with exactly `k` values at most `t` by interpolating on the counts
+/// (each count is a compare-and-add loop the compiler vectorises; a few rounds suffice, since
+/// the values are spread), then takes those `k`: the k smallest, exactly. Many equal values
+/// (no such threshold) fall back to a general selection.
+fn k_smallest(values: &[f32], k: usize, out: &mut Vec<f32>) -> f32 {
+    let n = values.len();
+    let count = |t: f32| values.iter().map(|&d| u32::from(d <= t)).sum::<u32>() as usize;
+    let mut found = None;
+    if n == k {
+        found = Some(f32::INFINITY);
+    } else {
+        let hi0 = values.iter().fold(0.0f32, |a, &b| a.max(b));
+        let (mut lo, mut c_lo, mut hi, mut c_hi) = (-f32::MIN_POSITIVE, 0usize, hi0, n);
+        for _ in 0..24 {
+            let frac = ((k - c_lo) as f32 - 0.5) / (c_hi - c_lo) as f32;
+            let mut t = lo + (hi - lo) * frac;
+            if !(t > lo && t < hi) {
+                t = 0.5 * (lo + hi);
+                if !(t > lo && t < hi) {
+                    break;
+                }
+            }
+            let c = count(t);
+            match c.cmp(&k) {
+                std::cmp::Ordering::Equal => {
+                    found = Some(t);
+                    break;
+                }
+                std::cmp::Ordering::Greater => (hi, c_hi) = (t, c),
+                std::cmp::Ordering::Less => (lo, c_lo) = (t, c),
+            }
+        }
+    }
+    out.clear();
+    if let Some(t) = found {
+        out.resize(n + 1, 0.0);
+        let mut j = 0usize;
+        for &d in values {
+            out[j] = d;
+            j += usize::from(d <= t);
+        }
+        out.truncate(k);
+        return out.iter().fold(0.0f32, |a, &b| a.max(b));
+    }
+    out.extend_from_slice(values);
+    out.select_nth_unstable_by(k - 1, f32::total_cmp);
+    let kth = out[k - 1];
+    out.truncate(k);
+    kth
+}
+
 /// The indices of `points` sorted along a Morton (Z-order) curve over their bounding box (10
 /// bits per axis): spatially close points come close in the order. Answering batch queries in
 /// this order keeps the tree's working set in cache. Non-finite points sort last.
@@ -1100,6 +1314,61 @@ mod tests {
                 });
             }
             assert!(seen.iter().all(|&s| s));
+        }
+    }
+
+    #[test]
+    fn distances_in_leaves_equal_brute_force() {
+        // A dense noisy sheet (the predicted path), sparse outliers (misses and the centre
+        // path), and exact duplicates (ties), with one scratch across two trees.
+        let mut rng = SplitMix64::new(61);
+        let mut sheet: Vec<Vec3> = (0..5000)
+            .map(|_| {
+                let (u, v) = (rng.range(0.0, 0.06) as f32, rng.range(0.0, 0.04) as f32);
+                Vec3::new(u, v, 0.004 * (u * 80.0).sin()) + rng.gaussian_vec(0.0003).as_vec3()
+            })
+            .collect();
+        sheet.extend(random_points(80, 62).iter().map(|p| *p * 0.08));
+        sheet.extend(vec![Vec3::new(0.03, 0.02, 0.0); 30]);
+        let sparse = random_points(1500, 63);
+        let mut scratch = SelfKnnScratch::default();
+        for (pts, k) in [(&sheet, 20), (&sparse, 7), (&sheet, 20)] {
+            let tree = KdTree::build(pts).unwrap();
+            let mut seen = vec![0u32; pts.len()];
+            for leaf in 0..tree.leaf_count() {
+                tree.self_knn_distances_in_leaf(leaf, k, &mut scratch, |i, d2| {
+                    seen[i as usize] += 1;
+                    let mut got = d2.to_vec();
+                    got.sort_by(f32::total_cmp);
+                    let want: Vec<f32> = brute(pts, pts[i as usize])[..k]
+                        .iter()
+                        .map(|b| b.0)
+                        .collect();
+                    assert_eq!(got, want, "point {i}");
+                });
+            }
+            assert!(seen.iter().all(|&s| s == 1));
+        }
+    }
+
+    #[test]
+    fn k_smallest_selects_exactly_with_ties() {
+        let mut rng = SplitMix64::new(64);
+        let mut out = Vec::new();
+        for n in [1usize, 2, 5, 21, 40, 200] {
+            for k in [1, n / 2 + 1, n] {
+                let spread: Vec<f32> = (0..n).map(|_| rng.uniform() as f32).collect();
+                // Few distinct values: no threshold holds exactly k, the fallback answers.
+                let tied: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
+                for v in [spread, tied] {
+                    let kth = k_smallest(&v, k, &mut out);
+                    let mut want = v.clone();
+                    want.sort_by(f32::total_cmp);
+                    out.sort_by(f32::total_cmp);
+                    assert_eq!(out, want[..k], "n {n} k {k}");
+                    assert_eq!(kth, want[k - 1]);
+                }
+            }
         }
     }
 

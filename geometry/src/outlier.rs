@@ -75,9 +75,9 @@ pub fn statistical_outlier_removal(
         .with_min_len(64)
         .map_init(SelfKnnScratch::default, |scratch, leaf| {
             let mut out = Vec::with_capacity(LEAF);
-            tree.self_knn_in_leaf_unordered(leaf, k, scratch, |i, nb| {
-                let s: f32 = nb.iter().map(|n| n.distance_squared.sqrt()).sum();
-                out.push((i, s / nb.len() as f32));
+            tree.self_knn_distances_in_leaf(leaf, k, scratch, |i, d2| {
+                let s: f32 = d2.iter().map(|d| d.sqrt()).sum();
+                out.push((i, s / d2.len() as f32));
             });
             out
         })
