@@ -960,25 +960,25 @@ fn scan_soa(p: Vec3, r2: f32, k: usize, scratch: &mut SelfKnnScratch) -> Option<
     if n < k {
         return None;
     }
-    Some(k_smallest(&within[..n], k, &mut scratch.kd))
+    Some(k_smallest(&within[..n], k, r2, &mut scratch.kd))
 }
 
-/// The `k` smallest of `values` (squared distances, `k <= values.len()`) into `out`,
-/// unordered; returns the k-th smallest.
+/// The `k` smallest of `values` (squared distances in `0..=max`, `k <= values.len()`) into
+/// `out`, unordered; returns a bound between the k-th smallest (inclusive) and the next value
+/// (exclusive), at most `max`.
 ///
 /// Finds a threshold `t` with exactly `k` values at most `t` by interpolating on the counts
 /// (each count is a compare-and-add loop the compiler vectorises; a few rounds suffice, since
 /// the values are spread), then takes those `k`: the k smallest, exactly. Many equal values
 /// (no such threshold) fall back to a general selection.
-fn k_smallest(values: &[f32], k: usize, out: &mut Vec<f32>) -> f32 {
+fn k_smallest(values: &[f32], k: usize, max: f32, out: &mut Vec<f32>) -> f32 {
     let n = values.len();
     let count = |t: f32| values.iter().map(|&d| u32::from(d <= t)).sum::<u32>() as usize;
     let mut found = None;
     if n == k {
-        found = Some(f32::INFINITY);
+        found = Some(max);
     } else {
-        let hi0 = values.iter().fold(0.0f32, |a, &b| a.max(b));
-        let (mut lo, mut c_lo, mut hi, mut c_hi) = (-f32::MIN_POSITIVE, 0usize, hi0, n);
+        let (mut lo, mut c_lo, mut hi, mut c_hi) = (-f32::MIN_POSITIVE, 0usize, max, n);
         for _ in 0..24 {
             let frac = ((k - c_lo) as f32 - 0.5) / (c_hi - c_lo) as f32;
             let mut t = lo + (hi - lo) * frac;
@@ -1008,7 +1008,7 @@ fn k_smallest(values: &[f32], k: usize, out: &mut Vec<f32>) -> f32 {
             j += usize::from(d <= t);
         }
         out.truncate(k);
-        return out.iter().fold(0.0f32, |a, &b| a.max(b));
+        return t;
     }
     out.extend_from_slice(values);
     out.select_nth_unstable_by(k - 1, f32::total_cmp);
@@ -1361,12 +1361,14 @@ mod tests {
                 // Few distinct values: no threshold holds exactly k, the fallback answers.
                 let tied: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
                 for v in [spread, tied] {
-                    let kth = k_smallest(&v, k, &mut out);
+                    let max = v.iter().fold(0.0f32, |a, &b| a.max(b));
+                    let bound = k_smallest(&v, k, max, &mut out);
                     let mut want = v.clone();
                     want.sort_by(f32::total_cmp);
                     out.sort_by(f32::total_cmp);
                     assert_eq!(out, want[..k], "n {n} k {k}");
-                    assert_eq!(kth, want[k - 1]);
+                    assert!(want[k - 1] <= bound && bound <= max);
+                    assert!(want.get(k).is_none_or(|&next| bound < next || next == want[k - 1]));
                 }
             }
         }
