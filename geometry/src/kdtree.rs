@@ -93,7 +93,17 @@ pub struct KdTree {
     /// Each node's k-d cell (the region its splits assign to it, unbounded at the outside) and
     /// parent, for searches that start at a leaf and climb ([`Self::nearest_from`]).
     cells: Vec<Cell>,
+    /// The points in leaf order again, one coordinate per array, for vectorised scans
+    /// ([`Self::self_knn_distances_in_leaf`]).
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Distinguishes trees, so a scratch reused across trees never reuses another's gather.
+    id: u64,
 }
+
+/// Source of [`KdTree`] ids.
+static NEXT_TREE_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// A node's k-d cell and its parent ([`NO_NODE`] for the root). Every indexed point outside
 /// the node's subtree lies outside the cell (on the far side of an ancestor's split plane), so
@@ -132,11 +142,13 @@ pub struct SelfKnnScratch {
     stack: Vec<usize>,
     /// Predicted squared k-th distance for the next leaf (0: none), from the last leaf.
     predict: f32,
-    /// The gathered leaves' points, one coordinate per array, for
+    /// The gathered points as ranges of leaf-order slots (adjacent leaves merged), for
     /// [`KdTree::self_knn_distances_in_leaf`]'s vectorised scan.
-    gx: Vec<f32>,
-    gy: Vec<f32>,
-    gz: Vec<f32>,
+    ranges: Vec<(u32, u32)>,
+    /// The leaves gathered for a pair of sibling leaves (`pair`: tree id, parent node, squared
+    /// radius), shared by both.
+    pair_near: Vec<u32>,
+    pair: (u64, u32, f32),
     /// One point's squared distances to the gathered points.
     d2: Vec<f32>,
     /// Those within the bound.
@@ -247,11 +259,16 @@ impl KdTree {
             };
             build_rec(&mut items, 0, all, &mut nodes, &mut cells);
         }
-        let (points, ids) = items.into_iter().unzip();
+        let (points, ids): (Vec<Vec3>, Vec<u32>) = items.into_iter().unzip();
         let leaves = (0..nodes.len() as u32)
             .filter(|&i| nodes[i as usize].leaf().is_some())
             .collect();
+        let points: Vec<Vec3> = points;
         Ok(Self {
+            xs: points.iter().map(|p| p.x).collect(),
+            ys: points.iter().map(|p| p.y).collect(),
+            zs: points.iter().map(|p| p.z).collect(),
+            id: NEXT_TREE_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             nodes,
             points,
             ids,
@@ -352,15 +369,22 @@ impl KdTree {
         if k == 0 {
             return;
         }
-        let r2 = scratch.predict;
+        // The second of two sibling leaves keeps the radius its sibling gathered with (the
+        // gather is shared, see `gather_ranges`).
+        let me = self.leaves[leaf];
+        let r2 = match scratch.pair {
+            (id, parent, pair_r2) if id == self.id && parent == self.cells[me as usize].parent => {
+                pair_r2
+            }
+            _ => scratch.predict,
+        };
         if r2 > 0.0 && r2.is_finite() {
-            if self.gather_near(leaf, &node, r2, k, scratch).is_some() {
-                self.load_gathered(scratch);
+            if self.gather_ranges(leaf, &node, r2, k, scratch).is_some() {
                 let (mut kth_max, mut failed) = (0.0f32, 0usize);
                 let len = range.len();
                 for s in range {
                     let p = self.points[s];
-                    if let Some(kth) = scan_soa(p, r2, k, scratch) {
+                    if let Some(kth) = self.scan_ranges(p, r2, k, scratch) {
                         kth_max = kth_max.max(kth);
                     } else {
                         failed += 1;
@@ -393,20 +417,117 @@ impl KdTree {
         scratch.kd = kd;
     }
 
-    /// Copy the points of the leaves in `scratch.near` into `scratch.gx/gy/gz`.
-    fn load_gathered(&self, scratch: &mut SelfKnnScratch) {
-        scratch.gx.clear();
-        scratch.gy.clear();
-        scratch.gz.clear();
-        for &ni in &scratch.near {
-            if let Some(r) = self.nodes[ni as usize].leaf() {
-                for p in &self.points[r] {
-                    scratch.gx.push(p.x);
-                    scratch.gy.push(p.y);
-                    scratch.gz.push(p.z);
+    /// Gather into `scratch.ranges` the points of the leaves within squared distance `r2` of
+    /// leaf `leaf`'s box (as [`Self::gather_near`] does); their count, or `None` past the cap.
+    ///
+    /// Two sibling leaves share one tree walk: the first gathers for their parent's box and
+    /// keeps the list; the second (if its radius is no larger) only keeps the listed leaves
+    /// within its own radius of its own box, which are all the leaves that are (a leaf near
+    /// the child's box is as near the parent's box, which holds it).
+    fn gather_ranges(
+        &self,
+        leaf: usize,
+        node: &Node,
+        r2: f32,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<usize> {
+        let me = self.leaves[leaf] as usize;
+        let parent = self.cells[me].parent;
+        let pair = self.nodes.get(parent as usize).filter(|p| {
+            let right = p.b as usize;
+            self.nodes[parent as usize + 1].leaf().is_some() && self.nodes[right].leaf().is_some()
+        });
+        let cap = 64 * k + 8 * LEAF;
+        let bound2 = inflate(r2);
+        let list = match pair {
+            Some(pnode) => {
+                let (id, node_id, pair_r2) = scratch.pair;
+                if !(id == self.id && node_id == parent && r2 <= pair_r2) {
+                    scratch.pair = (self.id, NO_NODE, 0.0);
+                    let mut near = std::mem::take(&mut scratch.pair_near);
+                    let got =
+                        self.gather_into(parent as usize, pnode, r2, 2 * cap, &mut near, scratch);
+                    scratch.pair_near = near;
+                    got?;
+                    scratch.pair = (self.id, parent, r2);
+                }
+                &scratch.pair_near
+            }
+            None => {
+                self.gather_near(leaf, node, r2, k, scratch)?;
+                &scratch.near
+            }
+        };
+        let ranges = &mut scratch.ranges;
+        ranges.clear();
+        let mut gathered = 0usize;
+        for &ni in list {
+            let n = &self.nodes[ni as usize];
+            let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
+            if d.length_squared() > bound2 {
+                continue;
+            }
+            let Some(r) = n.leaf() else { continue };
+            gathered += r.len();
+            match ranges.last_mut() {
+                Some(last) if last.1 as usize == r.start => last.1 = r.end as u32,
+                _ => ranges.push((r.start as u32, r.end as u32)),
+            }
+        }
+        (gathered <= cap).then_some(gathered)
+    }
+
+    /// The k smallest squared distances from `p` to the points of `scratch.ranges` that are
+    /// within `r2`, into `scratch.kd` (unordered); a bound from the k-th up to (excluding) the
+    /// next, or `None` if fewer than `k` are that close. The distance is the same f32
+    /// expression as everywhere in this tree (`(q - p).length_squared()`), so results agree
+    /// bit for bit.
+    fn scan_ranges(&self, p: Vec3, r2: f32, k: usize, scratch: &mut SelfKnnScratch) -> Option<f32> {
+        let d2 = &mut scratch.d2;
+        d2.clear();
+        for &(a, b) in &scratch.ranges {
+            let (a, b) = (a as usize, b as usize);
+            d2.extend(
+                self.xs[a..b]
+                    .iter()
+                    .zip(&self.ys[a..b])
+                    .zip(&self.zs[a..b])
+                    .map(|((&x, &y), &z)| {
+                        let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
+                        dx * dx + dy * dy + dz * dz
+                    }),
+            );
+        }
+        // Keep those within the bound, eight at a time: a block with none (most of them: the
+        // gathered points come leaf by leaf, so near and far ones cluster) costs one compare
+        // mask; the others are compacted branch-free.
+        let m = d2.len();
+        let within = &mut scratch.within;
+        within.resize(m + 8, 0.0);
+        let mut n = 0usize;
+        let blocks = d2.chunks_exact(8);
+        let rest = blocks.remainder();
+        for block in blocks {
+            let mut mask = 0u32;
+            for (i, &d) in block.iter().enumerate() {
+                mask |= u32::from(d <= r2) << i;
+            }
+            if mask != 0 {
+                for (i, &d) in block.iter().enumerate() {
+                    within[n] = d;
+                    n += ((mask >> i) & 1) as usize;
                 }
             }
         }
+        for &d in rest {
+            within[n] = d;
+            n += usize::from(d <= r2);
+        }
+        if n < k {
+            return None;
+        }
+        Some(k_smallest(&within[..n], k, r2, &mut scratch.kd))
     }
 
     fn self_knn_core(
@@ -553,20 +674,43 @@ impl KdTree {
         k: usize,
         scratch: &mut SelfKnnScratch,
     ) -> Option<usize> {
-        let bound = r2.sqrt() * (1.0 + 1e-5) + 1e-12;
-        let bound2 = bound * bound;
+        let mut near = std::mem::take(&mut scratch.near);
+        let cap = 64 * k + 8 * LEAF;
+        let got = self.gather_into(
+            self.leaves[leaf] as usize,
+            node,
+            r2,
+            cap,
+            &mut near,
+            scratch,
+        );
+        scratch.near = near;
+        got
+    }
+
+    /// The leaves within squared distance `r2` (inflated against rounding) of the box of node
+    /// `me` (`node`), into `near`; their point count, or `None` past `cap`.
+    fn gather_into(
+        &self,
+        me: usize,
+        node: &Node,
+        r2: f32,
+        cap: usize,
+        near: &mut Vec<u32>,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<usize> {
+        let bound2 = inflate(r2);
+        let bound = bound2.sqrt();
         let box_dist2 = |n: &Node| {
             let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
             d.length_squared()
         };
-        let cap = 64 * k + 8 * LEAF;
         let mut gathered = 0usize;
-        scratch.near.clear();
+        near.clear();
         scratch.stack.clear();
         // Start from the lowest ancestor whose k-d cell holds the node's box grown by the
         // bound: every point within the bound of the box is inside that cell, hence in that
         // subtree, so the leaves gathered are those a search from the root would find.
-        let me = self.leaves[leaf] as usize;
         let mut top = me;
         while top != 0 && !self.cells[top].contains_box(node.min - bound, node.max + bound) {
             top = self.cells[top].parent as usize;
@@ -578,7 +722,7 @@ impl KdTree {
                 continue;
             }
             if let Some(r) = n.leaf() {
-                scratch.near.push(ni as u32);
+                near.push(ni as u32);
                 gathered += r.len();
                 if gathered > cap {
                     return None;
@@ -916,51 +1060,11 @@ impl KdTree {
     }
 }
 
-/// The k smallest squared distances from `p` to the gathered points (`scratch.gx/gy/gz`) that
-/// are within `r2`, into `scratch.kd` (unordered); the k-th of them, or `None` if fewer than
-/// `k` are that close. The distance is the same f32 expression as everywhere in this tree
-/// (`(q - p).length_squared()`), so results agree bit for bit.
-fn scan_soa(p: Vec3, r2: f32, k: usize, scratch: &mut SelfKnnScratch) -> Option<f32> {
-    let m = scratch.gx.len();
-    scratch.d2.resize(m, 0.0);
-    for (((d, &x), &y), &z) in scratch
-        .d2
-        .iter_mut()
-        .zip(&scratch.gx)
-        .zip(&scratch.gy)
-        .zip(&scratch.gz)
-    {
-        let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
-        *d = dx * dx + dy * dy + dz * dz;
-    }
-    // Keep those within the bound, eight at a time: a block with none (most of them: the
-    // gathered points come leaf by leaf, so near and far ones cluster) costs one compare mask;
-    // the others are compacted branch-free.
-    let within = &mut scratch.within;
-    within.resize(m + 8, 0.0);
-    let mut n = 0usize;
-    let blocks = scratch.d2.chunks_exact(8);
-    let rest = blocks.remainder();
-    for block in blocks {
-        let mut mask = 0u32;
-        for (i, &d) in block.iter().enumerate() {
-            mask |= u32::from(d <= r2) << i;
-        }
-        if mask != 0 {
-            for (i, &d) in block.iter().enumerate() {
-                within[n] = d;
-                n += ((mask >> i) & 1) as usize;
-            }
-        }
-    }
-    for &d in rest {
-        within[n] = d;
-        n += usize::from(d <= r2);
-    }
-    if n < k {
-        return None;
-    }
-    Some(k_smallest(&within[..n], k, r2, &mut scratch.kd))
+/// A squared radius grown slightly against rounding, so that gathering by it never misses a
+/// leaf that a point within the radius is in (exactness needs it only not to be too small).
+fn inflate(r2: f32) -> f32 {
+    let bound = r2.sqrt() * (1.0 + 1e-5) + 1e-12;
+    bound * bound
 }
 
 /// The `k` smallest of `values` (squared distances in `0..=max`, `k <= values.len()`) into
@@ -1368,7 +1472,10 @@ mod tests {
                     out.sort_by(f32::total_cmp);
                     assert_eq!(out, want[..k], "n {n} k {k}");
                     assert!(want[k - 1] <= bound && bound <= max);
-                    assert!(want.get(k).is_none_or(|&next| bound < next || next == want[k - 1]));
+                    assert!(
+                        want.get(k)
+                            .is_none_or(|&next| bound < next || next == want[k - 1])
+                    );
                 }
             }
         }
