@@ -13,13 +13,20 @@
 //!   tight box of their points: pruning by the distance to that box, rather than to the
 //!   (unbounded) k-d cell, is what makes queries off the surface cheap (ICP's first iterations,
 //!   closest-point queries near a scan);
-//! - keeps the k best in a small sorted array, with no allocation per query.
+//! - keeps the k best in a small sorted array, with no allocation per query;
+//! - records each node's k-d cell and parent, so a query near an earlier one can start at the
+//!   earlier answer's leaf and climb only until its ball fits inside a cell
+//!   (`nearest_from`, ICP's correspondence search: once the alignment settles that is a leaf
+//!   and a few box tests, not a descent from the root).
 //!
 //! "k-NN of every point" jobs (normals, outlier removal) go leaf by leaf through
 //! [`KdTree::self_knn_in_leaf_unordered`]: one k-NN query from the leaf's centre (seeded with
 //! the previous leaf's answer) bounds every leaf point's k-th distance, the leaves near the leaf
 //! are gathered once, and each point scans only those within its own bound. Exact (tested
 //! against brute force), and several times faster than one query per point.
+//! [`KdTree::self_knn_distances_in_leaf`] is the distances-only form for outlier removal: it
+//! scans the gathered leaves from per-coordinate copies of the points in a vectorised loop and
+//! picks the k-th by interpolated counting instead of a general selection.
 
 use glam::Vec3;
 

@@ -11,7 +11,7 @@
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::kdtree::{KdTree, KdTreeError, LEAF, SelfKnnScratch};
+use crate::kdtree::{KdTree, KdTreeError, SelfKnnScratch};
 
 /// Errors from outlier removal.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -70,17 +70,21 @@ pub fn statistical_outlier_removal(
     }
     let tree = KdTree::build(points)?;
     let k = k.min(points.len());
+    // One result vector per rayon job (not per leaf: a million points are some 100k leaves).
     let chunks: Vec<Vec<(u32, f32)>> = (0..tree.leaf_count())
         .into_par_iter()
         .with_min_len(64)
-        .map_init(SelfKnnScratch::default, |scratch, leaf| {
-            let mut out = Vec::with_capacity(LEAF);
-            tree.self_knn_distances_in_leaf(leaf, k, scratch, |i, d2| {
-                let s: f32 = d2.iter().map(|d| d.sqrt()).sum();
-                out.push((i, s / d2.len() as f32));
-            });
-            out
-        })
+        .fold(
+            || (SelfKnnScratch::default(), Vec::new()),
+            |(mut scratch, mut out), leaf| {
+                tree.self_knn_distances_in_leaf(leaf, k, &mut scratch, |i, d2| {
+                    let s: f32 = d2.iter().map(|d| d.sqrt()).sum();
+                    out.push((i, s / d2.len() as f32));
+                });
+                (scratch, out)
+            },
+        )
+        .map(|(_, out)| out)
         .collect();
     let mut mean_distances = vec![0.0f32; points.len()];
     for (i, d) in chunks.into_iter().flatten() {
