@@ -13,13 +13,20 @@
 //!   tight box of their points: pruning by the distance to that box, rather than to the
 //!   (unbounded) k-d cell, is what makes queries off the surface cheap (ICP's first iterations,
 //!   closest-point queries near a scan);
-//! - keeps the k best in a small sorted array, with no allocation per query.
+//! - keeps the k best in a small sorted array, with no allocation per query;
+//! - records each node's k-d cell and parent, so a query near an earlier one can start at the
+//!   earlier answer's leaf and climb only until its ball fits inside a cell
+//!   (`nearest_from`, ICP's correspondence search: once the alignment settles that is a leaf
+//!   and a few box tests, not a descent from the root).
 //!
 //! "k-NN of every point" jobs (normals, outlier removal) go leaf by leaf through
 //! [`KdTree::self_knn_in_leaf_unordered`]: one k-NN query from the leaf's centre (seeded with
 //! the previous leaf's answer) bounds every leaf point's k-th distance, the leaves near the leaf
 //! are gathered once, and each point scans only those within its own bound. Exact (tested
 //! against brute force), and several times faster than one query per point.
+//! [`KdTree::self_knn_distances_in_leaf`] is the distances-only form for outlier removal: it
+//! scans the gathered leaves from per-coordinate copies of the points in a vectorised loop and
+//! picks the k-th by interpolated counting instead of a general selection.
 
 use glam::Vec3;
 
@@ -30,6 +37,10 @@ pub const LEAF: usize = 12;
 /// here): neighbouring leaves of a scan have similar density, and a miss only costs that point
 /// a single query.
 const PREDICT_MARGIN: f32 = 1.21;
+
+/// The same for [`KdTree::self_knn_distances_in_leaf`], whose selection is cheap enough that
+/// fewer misses (each a full query) pay for the wider gather: 1.2 in distance, squared.
+const DISTANCES_MARGIN: f32 = 1.44;
 
 /// Errors from building a tree.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -86,7 +97,47 @@ pub struct KdTree {
     ids: Vec<u32>,
     /// Node index of each leaf, in leaf order.
     leaves: Vec<u32>,
+    /// Each node's k-d cell (the region its splits assign to it, unbounded at the outside) and
+    /// parent, for searches that start at a leaf and climb ([`Self::nearest_from`]).
+    cells: Vec<Cell>,
+    /// The points in leaf order again, one coordinate per array, for vectorised scans
+    /// ([`Self::self_knn_distances_in_leaf`]).
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Distinguishes trees, so a scratch reused across trees never reuses another's gather.
+    id: u64,
 }
+
+/// Source of [`KdTree`] ids.
+static NEXT_TREE_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// A node's k-d cell and its parent ([`NO_NODE`] for the root). Every indexed point outside
+/// the node's subtree lies outside the cell (on the far side of an ancestor's split plane), so
+/// a query ball inside the cell meets only the subtree's points.
+#[derive(Debug, Clone, Copy)]
+struct Cell {
+    min: Vec3,
+    parent: u32,
+    max: Vec3,
+}
+
+impl Cell {
+    /// Whether the box `lo..=hi` lies strictly inside the cell.
+    #[inline]
+    fn contains_box(&self, lo: Vec3, hi: Vec3) -> bool {
+        lo.cmpgt(self.min).all() && hi.cmplt(self.max).all()
+    }
+
+    /// Whether the ball of radius `r` about `q` lies strictly inside the cell.
+    #[inline]
+    fn contains_ball(&self, q: Vec3, r: f32) -> bool {
+        (q - r).cmpgt(self.min).all() && (q + r).cmplt(self.max).all()
+    }
+}
+
+/// No node (a root's parent, an absent hint).
+pub(crate) const NO_NODE: u32 = u32::MAX;
 
 /// Reusable buffers for [`KdTree::self_knn_in_leaf`].
 #[derive(Debug, Default, Clone)]
@@ -98,6 +149,19 @@ pub struct SelfKnnScratch {
     stack: Vec<usize>,
     /// Predicted squared k-th distance for the next leaf (0: none), from the last leaf.
     predict: f32,
+    /// The gathered points as ranges of leaf-order slots (adjacent leaves merged), for
+    /// [`KdTree::self_knn_distances_in_leaf`]'s vectorised scan.
+    ranges: Vec<(u32, u32)>,
+    /// The leaves gathered for a pair of sibling leaves (`pair`: tree id, parent node, squared
+    /// radius), shared by both.
+    pair_near: Vec<u32>,
+    pair: (u64, u32, f32),
+    /// One point's squared distances to the gathered points.
+    d2: Vec<f32>,
+    /// Those within the bound.
+    within: Vec<f32>,
+    /// The k squared distances handed to the caller.
+    kd: Vec<f32>,
 }
 
 impl std::fmt::Debug for KdTree {
@@ -144,6 +208,37 @@ impl Best<'_> {
     }
 }
 
+/// The best point of a nearest-point search so far: squared distance, slot, leaf node.
+struct Nearest {
+    d2: f32,
+    slot: u32,
+    leaf: u32,
+}
+
+impl Nearest {
+    /// Nothing found yet, searching within `max_distance` (pushes need `d < d2`; one ulp up
+    /// keeps a point exactly at the bound).
+    fn within(max_distance: f32) -> Self {
+        let bound = max_distance * max_distance;
+        Self {
+            d2: if bound.is_finite() {
+                bound.next_up_()
+            } else {
+                bound
+            },
+            slot: NO_NODE,
+            leaf: NO_NODE,
+        }
+    }
+
+    fn found(&self) -> Option<Neighbour> {
+        (self.slot != NO_NODE).then_some(Neighbour {
+            index: self.slot,
+            distance_squared: self.d2,
+        })
+    }
+}
+
 impl KdTree {
     /// Build over the points.
     ///
@@ -162,18 +257,30 @@ impl KdTree {
             .map(|(i, p)| (*p, i as u32))
             .collect();
         let mut nodes = Vec::with_capacity(2 * points.len() / LEAF + 2);
+        let mut cells = Vec::with_capacity(2 * points.len() / LEAF + 2);
         if !items.is_empty() {
-            build_rec(&mut items, 0, &mut nodes);
+            let all = Cell {
+                min: Vec3::NEG_INFINITY,
+                parent: NO_NODE,
+                max: Vec3::INFINITY,
+            };
+            build_rec(&mut items, 0, all, &mut nodes, &mut cells);
         }
-        let (points, ids) = items.into_iter().unzip();
+        let (points, ids): (Vec<Vec3>, Vec<u32>) = items.into_iter().unzip();
         let leaves = (0..nodes.len() as u32)
             .filter(|&i| nodes[i as usize].leaf().is_some())
             .collect();
+        let points: Vec<Vec3> = points;
         Ok(Self {
+            xs: points.iter().map(|p| p.x).collect(),
+            ys: points.iter().map(|p| p.y).collect(),
+            zs: points.iter().map(|p| p.z).collect(),
+            id: NEXT_TREE_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             nodes,
             points,
             ids,
             leaves,
+            cells,
         })
     }
 
@@ -244,6 +351,192 @@ impl KdTree {
         self.self_knn_core(leaf, k, scratch, |i, nb| f(i, nb));
     }
 
+    /// The squared distances from every point of leaf `leaf` to its `k` nearest indexed
+    /// points (itself included), in no particular order: `f(point_index, distances)` per point.
+    /// For jobs that need only the distances (statistical outlier removal).
+    ///
+    /// The same distances as [`Self::self_knn_in_leaf_unordered`], faster: on the predicted
+    /// path the gathered leaves' points are copied once per leaf into one array per
+    /// coordinate, so each point's distances are a branch-free loop the compiler vectorises,
+    /// and the k-th is selected among plain `u32` keys.
+    pub fn self_knn_distances_in_leaf(
+        &self,
+        leaf: usize,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+        mut f: impl FnMut(u32, &[f32]),
+    ) {
+        let Some(node) = self.leaves.get(leaf).map(|&n| self.nodes[n as usize]) else {
+            return;
+        };
+        let Some(range) = node.leaf() else {
+            return;
+        };
+        let k = k.min(self.points.len());
+        if k == 0 {
+            return;
+        }
+        // The second of two sibling leaves keeps the radius its sibling gathered with (the
+        // gather is shared, see `gather_ranges`).
+        let me = self.leaves[leaf];
+        let r2 = match scratch.pair {
+            (id, parent, pair_r2) if id == self.id && parent == self.cells[me as usize].parent => {
+                pair_r2
+            }
+            _ => scratch.predict,
+        };
+        if r2 > 0.0 && r2.is_finite() {
+            if self.gather_ranges(leaf, &node, r2, k, scratch).is_some() {
+                let (mut kth_max, mut failed) = (0.0f32, 0usize);
+                let len = range.len();
+                for s in range {
+                    let p = self.points[s];
+                    if let Some(kth) = self.scan_ranges(p, r2, k, scratch) {
+                        kth_max = kth_max.max(kth);
+                    } else {
+                        failed += 1;
+                        self.knn_into(p, k, &mut scratch.distances);
+                        scratch.kd.clear();
+                        scratch
+                            .kd
+                            .extend(scratch.distances.iter().map(|n| n.distance_squared));
+                    }
+                    f(self.ids[s], &scratch.kd);
+                }
+                // As in `self_knn_predicted`.
+                scratch.predict = if 2 * failed > len {
+                    0.0
+                } else {
+                    kth_max * DISTANCES_MARGIN
+                };
+                return;
+            }
+            scratch.predict = 0.0;
+        }
+        // No usable prediction: the general path (which finds none either and starts from the
+        // leaf's centre), handing on only the distances.
+        let mut kd = std::mem::take(&mut scratch.kd);
+        self.self_knn_core(leaf, k, scratch, |i, nb| {
+            kd.clear();
+            kd.extend(nb.iter().map(|n| n.distance_squared));
+            f(i, &kd);
+        });
+        scratch.kd = kd;
+    }
+
+    /// Gather into `scratch.ranges` the points of the leaves within squared distance `r2` of
+    /// leaf `leaf`'s box (as [`Self::gather_near`] does); their count, or `None` past the cap.
+    ///
+    /// Two sibling leaves share one tree walk: the first gathers for their parent's box and
+    /// keeps the list; the second (if its radius is no larger) only keeps the listed leaves
+    /// within its own radius of its own box, which are all the leaves that are (a leaf near
+    /// the child's box is as near the parent's box, which holds it).
+    fn gather_ranges(
+        &self,
+        leaf: usize,
+        node: &Node,
+        r2: f32,
+        k: usize,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<usize> {
+        let me = self.leaves[leaf] as usize;
+        let parent = self.cells[me].parent;
+        let pair = self.nodes.get(parent as usize).filter(|p| {
+            let right = p.b as usize;
+            self.nodes[parent as usize + 1].leaf().is_some() && self.nodes[right].leaf().is_some()
+        });
+        let cap = 64 * k + 8 * LEAF;
+        let bound2 = inflate(r2);
+        let list = match pair {
+            Some(pnode) => {
+                let (id, node_id, pair_r2) = scratch.pair;
+                if !(id == self.id && node_id == parent && r2 <= pair_r2) {
+                    scratch.pair = (self.id, NO_NODE, 0.0);
+                    let mut near = std::mem::take(&mut scratch.pair_near);
+                    let got =
+                        self.gather_into(parent as usize, pnode, r2, 2 * cap, &mut near, scratch);
+                    scratch.pair_near = near;
+                    got?;
+                    scratch.pair = (self.id, parent, r2);
+                }
+                &scratch.pair_near
+            }
+            None => {
+                self.gather_near(leaf, node, r2, k, scratch)?;
+                &scratch.near
+            }
+        };
+        let ranges = &mut scratch.ranges;
+        ranges.clear();
+        let mut gathered = 0usize;
+        for &ni in list {
+            let n = &self.nodes[ni as usize];
+            let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
+            if d.length_squared() > bound2 {
+                continue;
+            }
+            let Some(r) = n.leaf() else { continue };
+            gathered += r.len();
+            match ranges.last_mut() {
+                Some(last) if last.1 as usize == r.start => last.1 = r.end as u32,
+                _ => ranges.push((r.start as u32, r.end as u32)),
+            }
+        }
+        (gathered <= cap).then_some(gathered)
+    }
+
+    /// The k smallest squared distances from `p` to the points of `scratch.ranges` that are
+    /// within `r2`, into `scratch.kd` (unordered); a bound from the k-th up to (excluding) the
+    /// next, or `None` if fewer than `k` are that close. The distance is the same f32
+    /// expression as everywhere in this tree (`(q - p).length_squared()`), so results agree
+    /// bit for bit.
+    fn scan_ranges(&self, p: Vec3, r2: f32, k: usize, scratch: &mut SelfKnnScratch) -> Option<f32> {
+        let d2 = &mut scratch.d2;
+        d2.clear();
+        for &(a, b) in &scratch.ranges {
+            let (a, b) = (a as usize, b as usize);
+            d2.extend(
+                self.xs[a..b]
+                    .iter()
+                    .zip(&self.ys[a..b])
+                    .zip(&self.zs[a..b])
+                    .map(|((&x, &y), &z)| {
+                        let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
+                        dx * dx + dy * dy + dz * dz
+                    }),
+            );
+        }
+        // Keep those within the bound, eight at a time: a block with none (most of them: the
+        // gathered points come leaf by leaf, so near and far ones cluster) costs one compare
+        // mask; the others are compacted branch-free.
+        let m = d2.len();
+        let within = &mut scratch.within;
+        within.resize(m + 8, 0.0);
+        let mut n = 0usize;
+        let blocks = d2.chunks_exact(8);
+        let rest = blocks.remainder();
+        for block in blocks {
+            let mut mask = 0u32;
+            for (i, &d) in block.iter().enumerate() {
+                mask |= u32::from(d <= r2) << i;
+            }
+            if mask != 0 {
+                for (i, &d) in block.iter().enumerate() {
+                    within[n] = d;
+                    n += ((mask >> i) & 1) as usize;
+                }
+            }
+        }
+        for &d in rest {
+            within[n] = d;
+            n += usize::from(d <= r2);
+        }
+        if n < k {
+            return None;
+        }
+        Some(k_smallest(&within[..n], k, r2, &mut scratch.kd))
+    }
+
     fn self_knn_core(
         &self,
         leaf: usize,
@@ -261,7 +554,7 @@ impl KdTree {
         if k == 0 {
             return;
         }
-        if self.self_knn_predicted(&node, k, scratch, &mut f) {
+        if self.self_knn_predicted(leaf, &node, k, scratch, &mut f) {
             return;
         }
         let centre = (node.min + node.max) * 0.5;
@@ -298,7 +591,7 @@ impl KdTree {
             .iter()
             .filter(|&&o| o <= lone)
             .fold(0.0f32, |a, &b| a.max(b));
-        let Some(gathered) = self.gather_near(&node, widest, k, scratch) else {
+        let Some(gathered) = self.gather_near(leaf, &node, widest, k, scratch) else {
             for (s, own2) in range.zip(own) {
                 self.knn_bounded_into(self.points[s], k, own2, &mut scratch.distances);
                 f(self.ids[s], &mut scratch.distances);
@@ -337,6 +630,7 @@ impl KdTree {
     /// answered nothing, if there is no prediction or it gathers too much.
     fn self_knn_predicted(
         &self,
+        leaf: usize,
         node: &Node,
         k: usize,
         scratch: &mut SelfKnnScratch,
@@ -349,7 +643,7 @@ impl KdTree {
         if !(r2 > 0.0 && r2.is_finite()) {
             return false;
         }
-        let Some(gathered) = self.gather_near(node, r2, k, scratch) else {
+        let Some(gathered) = self.gather_near(leaf, node, r2, k, scratch) else {
             scratch.predict = 0.0;
             return false;
         };
@@ -381,29 +675,61 @@ impl KdTree {
     /// cap (a sparse leaf, whose bound would gather half the cloud).
     fn gather_near(
         &self,
+        leaf: usize,
         node: &Node,
         r2: f32,
         k: usize,
         scratch: &mut SelfKnnScratch,
     ) -> Option<usize> {
-        let bound = r2.sqrt() * (1.0 + 1e-5) + 1e-12;
-        let bound2 = bound * bound;
+        let mut near = std::mem::take(&mut scratch.near);
+        let cap = 64 * k + 8 * LEAF;
+        let got = self.gather_into(
+            self.leaves[leaf] as usize,
+            node,
+            r2,
+            cap,
+            &mut near,
+            scratch,
+        );
+        scratch.near = near;
+        got
+    }
+
+    /// The leaves within squared distance `r2` (inflated against rounding) of the box of node
+    /// `me` (`node`), into `near`; their point count, or `None` past `cap`.
+    fn gather_into(
+        &self,
+        me: usize,
+        node: &Node,
+        r2: f32,
+        cap: usize,
+        near: &mut Vec<u32>,
+        scratch: &mut SelfKnnScratch,
+    ) -> Option<usize> {
+        let bound2 = inflate(r2);
+        let bound = bound2.sqrt();
         let box_dist2 = |n: &Node| {
             let d = (n.min - node.max).max(node.min - n.max).max(Vec3::ZERO);
             d.length_squared()
         };
-        let cap = 64 * k + 8 * LEAF;
         let mut gathered = 0usize;
-        scratch.near.clear();
+        near.clear();
         scratch.stack.clear();
-        scratch.stack.push(0);
+        // Start from the lowest ancestor whose k-d cell holds the node's box grown by the
+        // bound: every point within the bound of the box is inside that cell, hence in that
+        // subtree, so the leaves gathered are those a search from the root would find.
+        let mut top = me;
+        while top != 0 && !self.cells[top].contains_box(node.min - bound, node.max + bound) {
+            top = self.cells[top].parent as usize;
+        }
+        scratch.stack.push(top);
         while let Some(ni) = scratch.stack.pop() {
             let n = &self.nodes[ni];
             if box_dist2(n) > bound2 {
                 continue;
             }
             if let Some(r) = n.leaf() {
-                scratch.near.push(ni as u32);
+                near.push(ni as u32);
                 gathered += r.len();
                 if gathered > cap {
                     return None;
@@ -484,35 +810,102 @@ impl KdTree {
     /// prunes the search, so far queries are cheap.
     #[must_use]
     pub fn nearest_within(&self, q: Vec3, max_distance: f32) -> Option<Neighbour> {
-        if self.points.is_empty() || !q.is_finite() {
+        if self.points.is_empty() || !q.is_finite() || max_distance.is_nan() {
             return None;
         }
-        let bound = max_distance * max_distance;
-        // Strictly-less comparisons below; nudge so a point exactly at the bound is found.
-        let mut best = (
-            if bound.is_finite() {
-                bound.next_up_()
-            } else {
-                bound
-            },
-            u32::MAX,
-        );
-        if self.nodes[0].dist2(q) < best.0 {
+        let mut best = Nearest::within(max_distance);
+        if self.nodes[0].dist2(q) < best.d2 {
             self.nn_rec(0, q, &mut best);
         }
-        (best.1 != u32::MAX).then(|| Neighbour {
-            index: self.ids[best.1 as usize],
-            distance_squared: best.0,
+        best.found().map(|n| Neighbour {
+            index: self.ids[n.index as usize],
+            distance_squared: n.distance_squared,
         })
     }
 
-    fn nn_rec(&self, ni: usize, q: Vec3, best: &mut (f32, u32)) {
+    /// [`Self::nearest_within`] for a query near an earlier one, starting from the leaf node
+    /// `hint` that answered it (ICP's previous iteration, or the previous query of a spatially
+    /// sorted batch). Returns the nearest point within `max_distance` with its index as a slot
+    /// in leaf order ([`Self::leaf_points`]), and the leaf to start from next time (the
+    /// answer's leaf, or `hint` when nothing is that close).
+    ///
+    /// The hint's leaf is scanned first, then the search climbs, visiting each ancestor's other
+    /// subtree only if its box is nearer than the best so far, until the ball through the best
+    /// point (or of radius `max_distance`) lies inside an ancestor's k-d cell, outside which
+    /// every point is farther. Once a query sits where it was, that is one leaf and a few box
+    /// tests instead of a descent from the root. Exact: the same distance as
+    /// [`Self::nearest_within`] for any hint (an invalid one, such as [`NO_NODE`], searches
+    /// from the root).
+    pub(crate) fn nearest_from(
+        &self,
+        q: Vec3,
+        hint: u32,
+        max_distance: f32,
+    ) -> (Option<Neighbour>, u32) {
+        let mut best = Nearest::within(max_distance);
+        if self.points.is_empty() || !q.is_finite() || max_distance.is_nan() {
+            return (None, hint);
+        }
+        let leaf = hint as usize;
+        let Some(range) = self.nodes.get(leaf).and_then(Node::leaf) else {
+            if self.nodes[0].dist2(q) < best.d2 {
+                self.nn_rec(0, q, &mut best);
+            }
+            return (best.found(), best.leaf);
+        };
+        for s in range {
+            let d = (self.points[s] - q).length_squared();
+            if d < best.d2 {
+                best = Nearest {
+                    d2: d,
+                    slot: s as u32,
+                    leaf: hint,
+                };
+            }
+        }
+        // The radius is inflated against rounding: a larger ball only climbs further.
+        let radius = |d2: f32| d2.sqrt() * (1.0 + 1e-5) + 1e-9;
+        let mut r = radius(best.d2);
+        let mut child = leaf;
+        loop {
+            let cell = &self.cells[child];
+            if cell.parent == NO_NODE || cell.contains_ball(q, r) {
+                break;
+            }
+            let parent = cell.parent as usize;
+            let sibling = if child == parent + 1 {
+                self.nodes[parent].b as usize
+            } else {
+                parent + 1
+            };
+            if self.nodes[sibling].dist2(q) < best.d2 {
+                let before = best.d2;
+                self.nn_rec(sibling, q, &mut best);
+                if best.d2 < before {
+                    r = radius(best.d2);
+                }
+            }
+            child = parent;
+        }
+        let next = if best.slot == NO_NODE {
+            hint
+        } else {
+            best.leaf
+        };
+        (best.found(), next)
+    }
+
+    fn nn_rec(&self, ni: usize, q: Vec3, best: &mut Nearest) {
         let n = &self.nodes[ni];
         if let Some(range) = n.leaf() {
             for s in range {
                 let d = (self.points[s] - q).length_squared();
-                if d < best.0 {
-                    *best = (d, s as u32);
+                if d < best.d2 {
+                    *best = Nearest {
+                        d2: d,
+                        slot: s as u32,
+                        leaf: ni as u32,
+                    };
                 }
             }
             return;
@@ -524,12 +917,17 @@ impl KdTree {
         } else {
             (r, dr, l, dl)
         };
-        if dn < best.0 {
+        if dn < best.d2 {
             self.nn_rec(near, q, best);
         }
-        if df < best.0 {
+        if df < best.d2 {
             self.nn_rec(far, q, best);
         }
+    }
+
+    /// The indexed points in leaf order (the slots [`Self::nearest_from`] returns).
+    pub(crate) fn leaf_points(&self) -> &[Vec3] {
+        &self.points
     }
 
     /// The nearest point of each query (answered in Morton order for cache locality; the result
@@ -669,6 +1067,67 @@ impl KdTree {
     }
 }
 
+/// A squared radius grown slightly against rounding, so that gathering by it never misses a
+/// leaf that a point within the radius is in (exactness needs it only not to be too small).
+fn inflate(r2: f32) -> f32 {
+    let bound = r2.sqrt() * (1.0 + 1e-5) + 1e-12;
+    bound * bound
+}
+
+/// The `k` smallest of `values` (squared distances in `0..=max`, `k <= values.len()`) into
+/// `out`, unordered; returns a bound between the k-th smallest (inclusive) and the next value
+/// (exclusive), at most `max`.
+///
+/// Finds a threshold `t` with exactly `k` values at most `t` by interpolating on the counts
+/// (each count is a compare-and-add loop the compiler vectorises; a few rounds suffice, since
+/// the values are spread), then takes those `k`: the k smallest, exactly. Many equal values
+/// (no such threshold) fall back to a general selection.
+fn k_smallest(values: &[f32], k: usize, max: f32, out: &mut Vec<f32>) -> f32 {
+    let n = values.len();
+    let count = |t: f32| values.iter().map(|&d| u32::from(d <= t)).sum::<u32>() as usize;
+    let mut found = None;
+    if n == k {
+        found = Some(max);
+    } else {
+        let (mut lo, mut c_lo, mut hi, mut c_hi) = (-f32::MIN_POSITIVE, 0usize, max, n);
+        for _ in 0..24 {
+            let frac = ((k - c_lo) as f32 - 0.5) / (c_hi - c_lo) as f32;
+            let mut t = lo + (hi - lo) * frac;
+            if !(t > lo && t < hi) {
+                t = 0.5 * (lo + hi);
+                if !(t > lo && t < hi) {
+                    break;
+                }
+            }
+            let c = count(t);
+            match c.cmp(&k) {
+                std::cmp::Ordering::Equal => {
+                    found = Some(t);
+                    break;
+                }
+                std::cmp::Ordering::Greater => (hi, c_hi) = (t, c),
+                std::cmp::Ordering::Less => (lo, c_lo) = (t, c),
+            }
+        }
+    }
+    out.clear();
+    if let Some(t) = found {
+        out.resize(n + 1, 0.0);
+        let mut j = 0usize;
+        for &d in values {
+            out[j] = d;
+            j += usize::from(d <= t);
+        }
+        out.truncate(k);
+        return t;
+    }
+    out.extend_from_slice(values);
+    out.select_nth_unstable_by(k - 1, f32::total_cmp);
+    let kth = out[k - 1];
+    out.truncate(k);
+    kth
+}
+
 /// The indices of `points` sorted along a Morton (Z-order) curve over their bounding box (10
 /// bits per axis): spatially close points come close in the order. Answering batch queries in
 /// this order keeps the tree's working set in cache. Non-finite points sort last.
@@ -716,8 +1175,15 @@ impl NextUp for f32 {
     }
 }
 
-/// Build the subtree over `items` (all of them are at offset `base` in leaf order).
-fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
+/// Build the subtree over `items` (all of them are at offset `base` in leaf order), whose k-d
+/// cell is `cell` (with its parent).
+fn build_rec(
+    items: &mut [(Vec3, u32)],
+    base: usize,
+    cell: Cell,
+    nodes: &mut Vec<Node>,
+    cells: &mut Vec<Cell>,
+) {
     let n = items.len();
     let me = nodes.len();
     let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
@@ -725,6 +1191,7 @@ fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
         lo = lo.min(*p);
         hi = hi.max(*p);
     }
+    cells.push(cell);
     if n <= LEAF {
         nodes.push(Node {
             min: lo,
@@ -749,16 +1216,23 @@ fn build_rec(items: &mut [(Vec3, u32)], base: usize, nodes: &mut Vec<Node>) {
         1 => items.select_nth_unstable_by(mid, |a, b| a.0.y.total_cmp(&b.0.y)),
         _ => items.select_nth_unstable_by(mid, |a, b| a.0.z.total_cmp(&b.0.z)),
     };
+    // Left points are at most the split value along the axis, right points at least it.
+    let split = items[mid].0[axis];
     nodes.push(Node {
         min: lo,
         a: 0,
         max: hi,
         b: 0,
     });
+    let (mut left_cell, mut right_cell) = (cell, cell);
+    left_cell.parent = me as u32;
+    right_cell.parent = me as u32;
+    left_cell.max[axis] = split;
+    right_cell.min[axis] = split;
     let (left, right) = items.split_at_mut(mid);
-    build_rec(left, base, nodes);
+    build_rec(left, base, left_cell, nodes, cells);
     nodes[me].b = nodes.len() as u32;
-    build_rec(right, base + mid, nodes);
+    build_rec(right, base + mid, right_cell, nodes, cells);
 }
 
 #[cfg(test)]
@@ -845,6 +1319,50 @@ mod tests {
     }
 
     #[test]
+    fn nearest_from_any_hint_equals_brute_force() {
+        // Uniform points and a noisy sheet (thin leaves, where climbing matters); hints from
+        // every leaf, a previous query, nowhere, an interior node and past the end.
+        let mut rng = SplitMix64::new(77);
+        let sheet: Vec<Vec3> = (0..4000)
+            .map(|_| {
+                let (u, v) = (rng.uniform() as f32, rng.uniform() as f32);
+                Vec3::new(u, v, 0.05 * (u * 9.0).sin()) + rng.gaussian_vec(0.003).as_vec3()
+            })
+            .collect();
+        for pts in [random_points(3000, 51), sheet] {
+            let tree = KdTree::build(&pts).unwrap();
+            let slots = tree.leaf_points();
+            let mut last = NO_NODE;
+            for (i, q) in random_points(400, 52).into_iter().enumerate() {
+                let q = q * Vec3::new(1.0, 1.0, 0.1);
+                let want = brute(&pts, q)[0].0;
+                let leaf = tree.leaves[i % tree.leaves.len()];
+                let hints = [leaf, last, NO_NODE, 0, tree.nodes.len() as u32 + 5];
+                for max_d in [
+                    f32::INFINITY,
+                    0.02,
+                    want.sqrt() * 1.0001,
+                    want.sqrt() * 0.9999,
+                ] {
+                    for hint in hints {
+                        let (got, next) = tree.nearest_from(q, hint, max_d);
+                        if want <= max_d * max_d {
+                            let got = got.unwrap();
+                            assert_eq!(got.distance_squared, want, "hint {hint}");
+                            assert_eq!((slots[got.index as usize] - q).length_squared(), want);
+                            let range = tree.nodes[next as usize].leaf().unwrap();
+                            assert!(range.contains(&(got.index as usize)));
+                            last = next;
+                        } else {
+                            assert!(got.is_none(), "hint {hint}, max {max_d}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn batch_and_morton_order() {
         let pts = random_points(2000, 12);
         let tree = KdTree::build(&pts).unwrap();
@@ -907,6 +1425,66 @@ mod tests {
                 });
             }
             assert!(seen.iter().all(|&s| s));
+        }
+    }
+
+    #[test]
+    fn distances_in_leaves_equal_brute_force() {
+        // A dense noisy sheet (the predicted path), sparse outliers (misses and the centre
+        // path), and exact duplicates (ties), with one scratch across two trees.
+        let mut rng = SplitMix64::new(61);
+        let mut sheet: Vec<Vec3> = (0..5000)
+            .map(|_| {
+                let (u, v) = (rng.range(0.0, 0.06) as f32, rng.range(0.0, 0.04) as f32);
+                Vec3::new(u, v, 0.004 * (u * 80.0).sin()) + rng.gaussian_vec(0.0003).as_vec3()
+            })
+            .collect();
+        sheet.extend(random_points(80, 62).iter().map(|p| *p * 0.08));
+        sheet.extend(vec![Vec3::new(0.03, 0.02, 0.0); 30]);
+        let sparse = random_points(1500, 63);
+        let mut scratch = SelfKnnScratch::default();
+        for (pts, k) in [(&sheet, 20), (&sparse, 7), (&sheet, 20)] {
+            let tree = KdTree::build(pts).unwrap();
+            let mut seen = vec![0u32; pts.len()];
+            for leaf in 0..tree.leaf_count() {
+                tree.self_knn_distances_in_leaf(leaf, k, &mut scratch, |i, d2| {
+                    seen[i as usize] += 1;
+                    let mut got = d2.to_vec();
+                    got.sort_by(f32::total_cmp);
+                    let want: Vec<f32> = brute(pts, pts[i as usize])[..k]
+                        .iter()
+                        .map(|b| b.0)
+                        .collect();
+                    assert_eq!(got, want, "point {i}");
+                });
+            }
+            assert!(seen.iter().all(|&s| s == 1));
+        }
+    }
+
+    #[test]
+    fn k_smallest_selects_exactly_with_ties() {
+        let mut rng = SplitMix64::new(64);
+        let mut out = Vec::new();
+        for n in [1usize, 2, 5, 21, 40, 200] {
+            for k in [1, n / 2 + 1, n] {
+                let spread: Vec<f32> = (0..n).map(|_| rng.uniform() as f32).collect();
+                // Few distinct values: no threshold holds exactly k, the fallback answers.
+                let tied: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
+                for v in [spread, tied] {
+                    let max = v.iter().fold(0.0f32, |a, &b| a.max(b));
+                    let bound = k_smallest(&v, k, max, &mut out);
+                    let mut want = v.clone();
+                    want.sort_by(f32::total_cmp);
+                    out.sort_by(f32::total_cmp);
+                    assert_eq!(out, want[..k], "n {n} k {k}");
+                    assert!(want[k - 1] <= bound && bound <= max);
+                    assert!(
+                        want.get(k)
+                            .is_none_or(|&next| bound < next || next == want[k - 1])
+                    );
+                }
+            }
         }
     }
 
