@@ -8,12 +8,22 @@
 //! the bound after the configured retries, it is used and flagged. With hardware sync the first
 //! frames already agree.
 //!
+//! Phase alignment: retrying cannot beat the phases themselves (three free-running cameras at
+//! 30 fps spread their best frameset over `period - largest phase gap`, 13 ms on average). A
+//! D415's frame clock starts with its stream, so [`Rig::align`] measures every camera's frame
+//! phase while the ring is idle and, while the phases cannot meet the bound (with a margin for
+//! jitter and crystal drift), restarts the stream of the camera whose phase is furthest from the
+//! others', which gives it a new random phase, a bounded number of times. It runs when the rig
+//! opens, after a camera is reopened, and after a capture missed the bound (the phases drifted);
+//! if it cannot align it says so once and captures go on, flagged by their skew.
+//!
 //! Faults: a camera that times out is retried; after `reset_after_timeouts` consecutive timeouts
 //! it is reset (through the camera, or the USB bus). A disconnected camera is dropped from the
 //! frameset (the capture goes on with the others, and the verdict says so); before every capture
 //! the rig tries to reopen missing cameras, so a replugged camera comes back by itself.
 
 use std::collections::BTreeSet;
+use std::sync::Arc;
 use std::time::Duration;
 
 use crate::camera::{Camera, CameraError, DeviceFactory, Frame, HardwareSync, StreamConfig};
@@ -67,6 +77,22 @@ struct Slot {
     link: Option<LinkSpeed>,
     timeouts: u32,
     fault: Option<String>,
+    /// The streams the camera was started with (its rate, its sync role).
+    stream: Option<StreamConfig>,
+}
+
+/// The outcome of [`Rig::align`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Alignment {
+    /// The spread of the cameras' frame phases at the end, microseconds (the smallest skew a
+    /// frameset can have).
+    pub spread_us: u64,
+    /// Stream restarts it took.
+    pub restarts: u32,
+    /// Whether the phases meet the alignment target (the skew bound less a margin).
+    pub aligned: bool,
+    /// Cameras whose phase was measured.
+    pub cameras: usize,
 }
 
 /// One synchronised frameset.
@@ -91,10 +117,59 @@ pub struct Rig {
     usb: Option<Box<dyn UsbBus>>,
     slots: Vec<Slot>,
     stream: StreamConfig,
+    /// The frame phases must be (re)measured before the next capture.
+    needs_alignment: bool,
+    /// The last alignment gave up: do not retry it until a camera is reopened.
+    alignment_failed: bool,
 }
 
-fn skew(frames: &[Option<Frame>]) -> u64 {
-    let ts: Vec<u64> = frames.iter().flatten().map(Frame::timestamp_us).collect();
+/// The circular spread of phases in `[0, period)`: `period - largest gap` (0 for one phase).
+fn phase_spread(phases: &[f64], period: f64) -> f64 {
+    if phases.len() < 2 {
+        return 0.0;
+    }
+    let mut p: Vec<f64> = phases.iter().map(|x| x.rem_euclid(period)).collect();
+    p.sort_by(f64::total_cmp);
+    let mut largest_gap = p[0] + period - p[p.len() - 1];
+    for w in p.windows(2) {
+        largest_gap = largest_gap.max(w[1] - w[0]);
+    }
+    period - largest_gap
+}
+
+/// Which camera to restart so that the phases have the best chance to meet `target`: the one
+/// whose removal leaves the others closest together (its new random phase then only has to land
+/// near theirs); if even the others are too far apart, one of them. Ties keep the lower slots
+/// (camera 0 is the reference).
+fn restart_victim(phases: &[(usize, f64)], period: f64, target: f64, restarts: u32) -> usize {
+    let spread_without = |j: usize| {
+        let others: Vec<f64> = phases
+            .iter()
+            .enumerate()
+            .filter(|&(k, _)| k != j)
+            .map(|(_, &(_, p))| p)
+            .collect();
+        phase_spread(&others, period)
+    };
+    let mut best = phases.len() - 1;
+    let mut best_spread = spread_without(best);
+    for j in (0..phases.len() - 1).rev() {
+        let s = spread_without(j);
+        if s < best_spread {
+            best = j;
+            best_spread = s;
+        }
+    }
+    if best_spread <= target || phases.len() < 3 {
+        return phases[best].0;
+    }
+    // The rest is spread too: move one of them (alternating, so both get new phases).
+    let others: Vec<usize> = (0..phases.len()).filter(|&k| k != best).collect();
+    phases[others[others.len() - 1 - (restarts as usize % others.len())]].0
+}
+
+fn skew(frames: &[Option<Arc<Frame>>]) -> u64 {
+    let ts: Vec<u64> = frames.iter().flatten().map(|f| f.timestamp_us()).collect();
     match (ts.iter().min(), ts.iter().max()) {
         (Some(a), Some(b)) => b - a,
         _ => 0,
@@ -154,9 +229,12 @@ impl Rig {
                     link: devices.iter().find(|d| &d.serial == s).and_then(|d| d.link),
                     timeouts: 0,
                     fault: None,
+                    stream: None,
                 })
                 .collect(),
             stream,
+            needs_alignment: true,
+            alignment_failed: false,
         };
         rig.reconnect();
         Ok(rig)
@@ -205,6 +283,7 @@ impl Rig {
                     link: None,
                     timeouts: 0,
                     fault: None,
+                    stream: None,
                 },
             };
             self.slots.push(slot);
@@ -299,6 +378,10 @@ impl Rig {
                     slot.camera = Some(cam);
                     slot.timeouts = 0;
                     slot.fault = None;
+                    slot.stream = Some(stream);
+                    // A started stream has a new frame phase.
+                    self.needs_alignment = true;
+                    self.alignment_failed = false;
                 }
                 Err(e) => {
                     tracing::warn!(serial = %slot.serial, "cannot open camera: {e}");
@@ -359,18 +442,139 @@ impl Rig {
         Err(format!("no frame within {} ms twice", cfg.frame_timeout_ms))
     }
 
-    /// Capture one synchronised frameset (blocking; run it off the async runtime).
+    /// Whether the cameras' frame phases should be measured (and aligned) before the next
+    /// capture: a camera was (re)started, or a capture missed the skew bound.
+    #[must_use]
+    pub fn needs_alignment(&self) -> bool {
+        self.needs_alignment && !self.alignment_failed
+    }
+
+    /// Each streaming camera's next frame time, microseconds, with its frame period (cameras
+    /// that do not answer are left out of this measurement).
+    fn frame_times(&mut self, cfg: &CaptureConfig) -> Vec<(usize, u64, f64)> {
+        let timeout = Duration::from_millis(cfg.frame_timeout_ms);
+        let mut times = Vec::new();
+        for (i, slot) in self.slots.iter_mut().enumerate() {
+            let (Some(cam), Some(stream)) = (slot.camera.as_mut(), slot.stream) else {
+                continue;
+            };
+            match cam.next_frame_time_us(timeout) {
+                Ok(t) => times.push((i, t, 1e6 / f64::from(stream.fps.max(1)))),
+                Err(e) => tracing::debug!(serial = %slot.serial, "no frame time: {e}"),
+            }
+        }
+        times
+    }
+
+    /// Measure the streaming cameras' frame phases and, while they cannot meet the skew bound
+    /// (less a fifth for timestamp jitter and crystal drift), restart the stream of the camera
+    /// furthest from the others' phases, at most `cfg.align_max_restarts` times. Blocking (run
+    /// it off the async runtime, while the ring is idle). With hardware sync there is nothing to
+    /// do.
+    pub fn align(&mut self, cfg: &CaptureConfig) -> Alignment {
+        self.needs_alignment = false;
+        let target = cfg.skew_bound_us as f64 * 0.8;
+        let mut restarts = 0;
+        loop {
+            let times = self.frame_times(cfg);
+            let cameras = times.len();
+            if self.stream.hardware_sync != HardwareSync::Off || cameras < 2 {
+                return Alignment {
+                    spread_us: 0,
+                    restarts,
+                    aligned: true,
+                    cameras,
+                };
+            }
+            let period = times[0].2;
+            if times.iter().any(|t| (t.2 - period).abs() > 1.0) {
+                // Mixed rates (a camera on USB 2 at 6 fps): no fixed phases to align.
+                tracing::warn!(
+                    "cameras stream at different rates; their frame phases cannot be aligned"
+                );
+                self.alignment_failed = true;
+                return Alignment {
+                    spread_us: (period * 1e6).round() as u64,
+                    restarts,
+                    aligned: false,
+                    cameras,
+                };
+            }
+            let phases: Vec<(usize, f64)> = times
+                .iter()
+                .map(|&(i, t, _)| (i, (t as f64).rem_euclid(period)))
+                .collect();
+            let spread = phase_spread(&phases.iter().map(|p| p.1).collect::<Vec<_>>(), period);
+            let spread_us = spread.round() as u64;
+            if spread <= target {
+                if restarts > 0 {
+                    tracing::info!(
+                        spread_us,
+                        restarts,
+                        "camera frame phases aligned by restarting streams"
+                    );
+                }
+                self.alignment_failed = false;
+                return Alignment {
+                    spread_us,
+                    restarts,
+                    aligned: true,
+                    cameras,
+                };
+            }
+            if restarts >= cfg.align_max_restarts {
+                tracing::warn!(
+                    spread_us,
+                    bound_us = cfg.skew_bound_us,
+                    restarts,
+                    "the cameras' frame phases cannot be brought within the skew bound by \
+                     restarting their streams; captures go on and report their skew (wire the \
+                     inter-camera sync cable and set capture.hardware_sync = \"master\" if this \
+                     persists)"
+                );
+                self.alignment_failed = true;
+                return Alignment {
+                    spread_us,
+                    restarts,
+                    aligned: false,
+                    cameras,
+                };
+            }
+            let victim = restart_victim(&phases, period, target, restarts);
+            restarts += 1;
+            let slot = &mut self.slots[victim];
+            tracing::info!(
+                serial = %slot.serial, spread_us, restarts,
+                "frame phases too far apart for the skew bound; restarting this camera's stream \
+                 for a new phase"
+            );
+            let (Some(cam), Some(stream)) = (slot.camera.as_mut(), slot.stream) else {
+                continue;
+            };
+            if let Err(e) = cam.stop().and_then(|()| cam.start(&stream)) {
+                tracing::warn!(serial = %slot.serial, "restarting the stream failed: {e}");
+                slot.camera = None;
+                slot.fault = Some(format!("stream restart failed: {e}"));
+            }
+        }
+    }
+
+    /// Capture one synchronised frameset (blocking; run it off the async runtime). It does not
+    /// align the frame phases itself: the service calls [`Rig::align`] while idle when
+    /// [`Rig::needs_alignment`] says so.
     ///
     /// # Errors
     /// [`CaptureError::NoFrames`] when no camera delivers.
     pub fn capture(&mut self, cfg: &CaptureConfig) -> Result<Frameset, CaptureError> {
         self.reconnect();
         let n = self.slots.len();
-        let mut current: Vec<Option<Frame>> = vec![None; n];
+        // Frames are shared between the current and the best frameset (a frameset is tens of
+        // megabytes: never copy one); a frame in neither is dropped at once.
+        let mut current: Vec<Option<Arc<Frame>>> = vec![None; n];
         let mut missing: Vec<(String, String)> = Vec::new();
         for (i, slot_frame) in current.iter_mut().enumerate() {
             match self.read(i, cfg) {
-                Ok(f) => *slot_frame = Some(f),
+                Ok(f) => *slot_frame = Some(Arc::new(f)),
                 Err(why) => missing.push((self.slots[i].serial.clone(), why)),
             }
         }
@@ -398,7 +602,7 @@ impl Rig {
             };
             attempts += 1;
             match self.read(oldest, cfg) {
-                Ok(f) => current[oldest] = Some(f),
+                Ok(f) => current[oldest] = Some(Arc::new(f)),
                 Err(why) => {
                     current[oldest] = None;
                     missing.push((self.slots[oldest].serial.clone(), why));
@@ -412,6 +616,8 @@ impl Rig {
             }
         }
         if best_skew > cfg.skew_bound_us {
+            // The phases drifted apart (or a camera came back): measure them again when idle.
+            self.needs_alignment = true;
             tracing::warn!(
                 skew_us = best_skew,
                 bound_us = cfg.skew_bound_us,
@@ -419,8 +625,14 @@ impl Rig {
                 "frameset skew above the bound after retries; using the best one"
             );
         }
+        drop(current);
         Ok(Frameset {
-            frames: best.into_iter().flatten().collect(),
+            // The best frames are the only references left: unwrapping them copies nothing.
+            frames: best
+                .into_iter()
+                .flatten()
+                .map(|f| Arc::try_unwrap(f).unwrap_or_else(|f| (*f).clone()))
+                .collect(),
             skew_us: best_skew,
             attempts,
             within_bound: best_skew <= cfg.skew_bound_us,

@@ -44,6 +44,9 @@ pub enum ConfigError {
     },
 }
 
+/// Most neighbours the outlier filter may look at (its cost grows with them).
+pub const MAX_OUTLIER_NEIGHBOURS: usize = 64;
+
 /// Which cameras to drive.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -111,6 +114,9 @@ pub struct CaptureConfig {
     /// Framesets tried before giving up on a bound-respecting one (the best is then used and
     /// flagged).
     pub max_retries: u32,
+    /// Stream restarts allowed to bring the free-running cameras' frame phases within the skew
+    /// bound (each gives the restarted camera a new random phase; 0 disables the alignment).
+    pub align_max_restarts: u32,
     /// Wait for one camera's frame, milliseconds.
     pub frame_timeout_ms: u64,
     /// Consecutive timeouts after which a camera is reset over USB.
@@ -128,6 +134,7 @@ impl Default for CaptureConfig {
         Self {
             skew_bound_us: 5_000,
             max_retries: 4,
+            align_max_restarts: 24,
             frame_timeout_ms: 500,
             reset_after_timeouts: 3,
             hardware_sync: HardwareSync::Off,
@@ -149,12 +156,11 @@ pub struct ProcessingConfig {
     pub crop_max_m: [f32; 3],
     /// Depth step to a 4-neighbour beyond which a pixel is a flying pixel, as a fraction of its depth.
     pub flying_pixel_ratio: f32,
-    /// Neighbours looked at by the statistical outlier filter.
+    /// Neighbours looked at by the statistical outlier filter on the merged cloud (0 turns it
+    /// off). Normals need no such setting: they come from the depth image's pixel grid.
     pub outlier_neighbours: usize,
     /// Points whose mean neighbour distance exceeds mean + this many standard deviations are dropped.
     pub outlier_sigma: f32,
-    /// Neighbours for normal estimation.
-    pub normal_neighbours: usize,
     /// Acceptance thresholds of the verdict.
     pub verdict: VerdictThresholds,
 }
@@ -168,7 +174,6 @@ impl Default for ProcessingConfig {
             flying_pixel_ratio: 0.02,
             outlier_neighbours: 8,
             outlier_sigma: 2.5,
-            normal_neighbours: 12,
             verdict: VerdictThresholds::default(),
         }
     }
@@ -293,11 +298,20 @@ impl Config {
                 "must be in 1..=64",
             ));
         }
-        if self.processing.outlier_neighbours == 0 || self.processing.normal_neighbours < 3 {
+        let k = self.processing.outlier_neighbours;
+        if k == 1 || k > MAX_OUTLIER_NEIGHBOURS {
             return Err(invalid(
-                "processing.normal_neighbours",
-                self.processing.normal_neighbours.to_string(),
-                "outlier_neighbours must be >= 1 and normal_neighbours >= 3",
+                "processing.outlier_neighbours",
+                k.to_string(),
+                "must be 0 (no outlier filter) or 2..=64 (default 8)",
+            ));
+        }
+        let sigma = self.processing.outlier_sigma;
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(invalid(
+                "processing.outlier_sigma",
+                sigma.to_string(),
+                "must be a positive number of standard deviations (default 2.5)",
             ));
         }
         if let Err((key, value, why)) = self.landmarks.check() {
@@ -340,5 +354,17 @@ mod tests {
         assert!(e.to_string().contains("thinning_spacing_m"), "{e}");
         let e = Config::from_toml("backend = \"kinect\"", Path::new("c.toml")).expect_err("bad");
         assert!(e.to_string().contains("kinect"), "{e}");
+        let e = Config::from_toml("[processing]\nnormal_neighbours = 12", Path::new("c.toml"))
+            .expect_err("a removed key");
+        assert!(e.to_string().contains("normal_neighbours"), "{e}");
+        for bad in ["outlier_neighbours = 1", "outlier_neighbours = 65", "outlier_sigma = -1.0"] {
+            let e = Config::from_toml(&format!("[processing]\n{bad}"), Path::new("c.toml"))
+                .expect_err(bad);
+            let key = bad.split(' ').next().unwrap_or_default();
+            assert!(e.to_string().contains(key), "{bad}: {e}");
+        }
+        let c = Config::from_toml("[processing]\noutlier_neighbours = 0", Path::new("c.toml"))
+            .expect("0 turns the filter off");
+        assert_eq!(c.processing.outlier_neighbours, 0);
     }
 }

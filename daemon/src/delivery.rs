@@ -71,7 +71,17 @@ pub struct DeliveryStats {
 enum Request {
     Allocate(u128, oneshot::Sender<Result<EntryId, String>>),
     Pending(oneshot::Sender<Vec<EntryId>>),
+    Backlog(oneshot::Sender<Backlog>),
     Stats(oneshot::Sender<DeliveryStats>),
+}
+
+/// What waits in the spool for the host's acknowledgement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Backlog {
+    /// Acquisitions.
+    pub entries: usize,
+    /// Bytes their files take on disk.
+    pub disk_bytes: u64,
 }
 
 /// A handle to the running delivery task.
@@ -148,6 +158,19 @@ impl DeliveryHandle {
         let (tx, rx) = oneshot::channel();
         self.requests
             .send(Request::Pending(tx))
+            .await
+            .map_err(|_| DeliveryError::Stopped)?;
+        rx.await.map_err(|_| DeliveryError::Stopped)
+    }
+
+    /// The spool's backlog: acquisitions and their bytes on disk.
+    ///
+    /// # Errors
+    /// [`DeliveryError::Stopped`].
+    pub async fn backlog(&self) -> Result<Backlog, DeliveryError> {
+        let (tx, rx) = oneshot::channel();
+        self.requests
+            .send(Request::Backlog(tx))
             .await
             .map_err(|_| DeliveryError::Stopped)?;
         rx.await.map_err(|_| DeliveryError::Stopped)
@@ -275,6 +298,12 @@ async fn run(
                 }
                 Some(Request::Pending(reply)) => {
                     let _ = reply.send(state.spool.pending());
+                }
+                Some(Request::Backlog(reply)) => {
+                    let _ = reply.send(Backlog {
+                        entries: state.spool.len(),
+                        disk_bytes: state.spool.disk_bytes(),
+                    });
                 }
                 Some(Request::Stats(reply)) => {
                     let _ = reply.send(state.stats);

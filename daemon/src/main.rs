@@ -32,6 +32,10 @@ struct Cli {
     /// Also fire a capture for each Enter on stdin (bench use).
     #[arg(long)]
     stdin_trigger: bool,
+    /// Internal: be the simulated ring's process (limbrigd starts it itself for backend = "sim"
+    /// and talks to it over stdin/stdout).
+    #[arg(long, hide = true)]
+    sim_ring_child: bool,
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -40,6 +44,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     } else {
         Config::default()
     };
+    if cli.sim_ring_child {
+        let preset = sim_preset(&config.sim.patient)?;
+        limbrig_daemon::camera::simproc::child_main(preset, config.sim.seed)
+            .context("simulated ring process")?;
+        return Ok(());
+    }
     if cli.stdin_trigger {
         config.triggers.stdin = true;
     }
@@ -65,10 +75,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         warn_slow_links(&cameras);
         return Ok(());
     }
-    serve(config)
+    serve(config, &cli.config)
 }
 
-fn serve(config: Config) -> anyhow::Result<()> {
+/// The `[sim] patient` preset ("default" is the healthy arm).
+fn sim_preset(name: &str) -> anyhow::Result<limbrig_sim::Preset> {
+    if name == "default" {
+        return Ok(limbrig_sim::Preset::Healthy);
+    }
+    name.parse()
+        .map_err(|e| anyhow::anyhow!("config `sim.patient` = {name:?}: {e}"))
+}
+
+fn serve(config: Config, config_path: &std::path::Path) -> anyhow::Result<()> {
     use limbrig_daemon::config::BackendKind;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -106,17 +125,40 @@ fn serve(config: Config) -> anyhow::Result<()> {
         // The calibration is loaded for every backend. Without a usable one the daemon still
         // starts (so that it can be calibrated through it) but refuses captures; see `calib`.
         let calibration = limbrig_daemon::calib::CalibrationState::load(&config.calibration);
-        // The simulated world lives as long as the service.
-        let mut sim_world = None;
+        // The simulated ring lives as long as the service.
+        let mut sim_ring = None;
         let running = match config.backend {
             BackendKind::Sim => {
-                let preset: limbrig_sim::Preset = config.sim.patient.parse().unwrap_or(limbrig_sim::Preset::Healthy);
-                let sim = limbrig_daemon::simring::SimSession::new(preset, limbrig_sim::Side::Right, config.sim.seed, 6)
-                    .context("building the simulated ring")?;
-                sim.pose(0, true).context("posing the simulated ring")?;
-                let running = limbrig_daemon::simring::start_in_process_with(&sim, calibration, landmarks, listener, spool, key, None, shutdown)
-                    .context("starting the service")?;
-                sim_world = Some(sim);
+                sim_preset(&config.sim.patient)?;
+                // The simulated ring runs in a process of its own, as the real cameras are
+                // devices of their own: the daemon's memory and CPU stay its own.
+                let program = std::env::current_exe().context("finding limbrigd's own executable")?;
+                let args = [
+                    std::ffi::OsString::from("--config"),
+                    config_path.as_os_str().to_owned(),
+                    std::ffi::OsString::from("--sim-ring-child"),
+                ];
+                let ring = limbrig_daemon::camera::simproc::SimRingProcess::spawn(&program, &args)
+                    .context("starting the simulated ring")?;
+                tracing::info!(
+                    pid = ring.pid().unwrap_or(0), world = %ring.description().world,
+                    "simulated ring running in its own process"
+                );
+                let running = limbrig_daemon::simring::start_on_sim_cameras(
+                    Box::new(ring.factory()),
+                    Box::new(ring.usb()),
+                    &ring.description().clone(),
+                    config.clone(),
+                    calibration,
+                    landmarks,
+                    listener,
+                    spool,
+                    key,
+                    None,
+                    shutdown,
+                )
+                .context("starting the service")?;
+                sim_ring = Some(ring);
                 tracing::info!(addr = %running.addr, "limbrigd (simulated ring) ready");
                 running
             }
@@ -127,11 +169,11 @@ fn serve(config: Config) -> anyhow::Result<()> {
                 .context("reading stdin for triggers")?;
         }
         if let Some(g) = &config.triggers.gpio {
-            limbrig_daemon::trigger::spawn_gpio_button(g, running.triggers.clone())
+            limbrig_daemon::trigger::spawn_gpio_button(g, running.triggers.clone(), running.button.clone())
                 .context("watching the capture button")?;
         }
         running.task.await.context("service task")?;
-        drop(sim_world);
+        drop(sim_ring);
         Ok(())
     })
 }

@@ -8,9 +8,12 @@
 //! ring frame with `ring_from_depth`, crop to the working volume, and thin on a voxel grid. Only
 //! the surviving points are coloured, through `color_from_depth` and the colour intrinsics. The
 //! three clouds are then merged and thinned again across cameras (positions, normals and colours
-//! averaged per cell), so overlap between cameras does not double the density.
+//! averaged per cell), so overlap between cameras does not double the density. Last, a
+//! statistical outlier filter on the merged cloud (`outlier_neighbours`, `outlier_sigma`; the
+//! geometry crate's k-d tree) drops what survived the per-pixel tests: small floating clusters
+//! of mismatched stereo, and points that two cameras' misregistered edges left between surfaces.
 //!
-//! Everything works on the image grid or a hash grid: no k-d tree. Each depth pixel is visited
+//! Everything up to the outlier filter works on the image grid or a hash grid. Each depth pixel is visited
 //! once and accumulated straight into its camera's voxel cell (no per-pixel point list); the
 //! voxel cells are keyed by one `u64` (indices from the crop box's lower corner) in a hash map
 //! with a cheap multiplicative hash, and kept in first-seen order, so no sort is needed for a
@@ -56,6 +59,9 @@ pub enum ProcessError {
     /// The geometry crate refused the result (a bug).
     #[error("building the cloud: {0}")]
     Cloud(#[from] limbrig_geometry::CloudError),
+    /// The outlier filter refused its settings (check `outlier_neighbours` and `outlier_sigma`).
+    #[error("outlier filter: {0}")]
+    Outliers(#[from] limbrig_geometry::outlier::OutlierError),
 }
 
 /// What processing needs to know about one camera (from the calibration file).
@@ -163,6 +169,8 @@ pub struct Processed {
     pub coverage: f32,
     /// Points after deprojection before any filtering (for the compact-vs-raw report).
     pub raw_points: usize,
+    /// Merged points the statistical outlier filter dropped.
+    pub outliers: usize,
 }
 
 /// Angular sectors used for coverage (10 degrees each).
@@ -240,6 +248,7 @@ impl Processor {
             sources.push(a.source as usize);
         }
         drop(merged);
+        let outliers = self.remove_outliers(&mut positions, &mut normals, &mut sources)?;
         let colors = self.colour(&positions, &sources, frames);
         let coverage = coverage(&positions);
         let cloud = PointCloud::new(positions)
@@ -250,7 +259,41 @@ impl Processor {
             points_per_camera,
             coverage,
             raw_points,
+            outliers,
         })
+    }
+
+    /// The statistical outlier filter over the merged points (off with `outlier_neighbours` 0):
+    /// keeps the inliers in place, in order; returns how many it dropped.
+    fn remove_outliers(
+        &self,
+        positions: &mut Vec<Vec3>,
+        normals: &mut Vec<Vec3>,
+        sources: &mut Vec<usize>,
+    ) -> Result<usize, ProcessError> {
+        let k = self.config.outlier_neighbours;
+        if k == 0 || positions.len() <= k {
+            return Ok(0);
+        }
+        // The geometry crate's neighbourhood counts the point itself.
+        let result = limbrig_geometry::outlier::statistical_outlier_removal(
+            positions,
+            k + 1,
+            f64::from(self.config.outlier_sigma),
+        )?;
+        let removed = result.removed();
+        if removed > 0 {
+            for (to, &from) in result.inliers.iter().enumerate() {
+                positions[to] = positions[from];
+                normals[to] = normals[from];
+                sources[to] = sources[from];
+            }
+            let kept = result.inliers.len();
+            positions.truncate(kept);
+            normals.truncate(kept);
+            sources.truncate(kept);
+        }
+        Ok(removed)
     }
 
     /// Deproject, filter, estimate normals and crop one camera's depth image, accumulating the
@@ -658,6 +701,47 @@ mod tests {
             skin as f64 > 0.9 * colors.len() as f64,
             "{skin} of {}",
             colors.len()
+        );
+    }
+
+    #[test]
+    fn isolated_points_are_dropped_by_the_outlier_filter() {
+        let m = model("A", RigidTransform::IDENTITY);
+        let mut f = plane_frame(&m, 0.3);
+        // Two 3x3 blobs at 0.15 m: their centre pixels pass every per-pixel test (all their
+        // neighbours agree), the rest of each blob is a depth edge.
+        let w = m.depth.width as usize;
+        let units = f.depth.depth_units();
+        for (cx, cy) in [(40usize, 30usize), (120, 90)] {
+            for y in cy - 1..=cy + 1 {
+                for x in cx - 1..=cx + 1 {
+                    f.depth.data_mut()[y * w + x] = (0.15 / units) as u16;
+                }
+            }
+        }
+        let floating = |out: &Processed| out.cloud.positions().iter().filter(|q| q.z < 0.2).count();
+        let off = Processor::new(
+            vec![m.clone()],
+            ProcessingConfig {
+                outlier_neighbours: 0,
+                ..config()
+            },
+        )
+        .process(std::slice::from_ref(&f))
+        .expect("process");
+        assert_eq!(floating(&off), 2, "without the filter both blob centres stay");
+        assert_eq!(off.outliers, 0);
+        let on = Processor::new(vec![m], config())
+            .process(&[f])
+            .expect("process");
+        assert_eq!(floating(&on), 0, "the filter drops both");
+        assert!(on.outliers >= 2);
+        assert_eq!(on.cloud.len() + on.outliers, off.cloud.len());
+        assert!(
+            on.outliers * 20 < off.cloud.len(),
+            "the plane stays: {} of {} dropped",
+            on.outliers,
+            off.cloud.len()
         );
     }
 

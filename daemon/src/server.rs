@@ -41,7 +41,7 @@ use crate::feedback::{Indicator, Signal, Verdict, VerdictThresholds};
 use crate::landmark::LandmarkHook;
 use crate::process::Processor;
 use crate::spool::{EntryId, Spool};
-use crate::trigger::{self, TriggerEvent, TriggerSender, TriggerSource};
+use crate::trigger::{self, ButtonWatch, TriggerEvent, TriggerSender, TriggerSource};
 use crate::usb::LinkSpeed;
 
 /// What one capture produced, for operator displays, the demo and benchmarks.
@@ -102,6 +102,9 @@ pub struct Running {
     pub addr: SocketAddr,
     /// Fire triggers (button, stdin, scripted operator).
     pub triggers: TriggerSender,
+    /// The capture button's state for the status report: hand it to the button's watcher
+    /// ([`trigger::spawn_gpio_button`]); unknown without one.
+    pub button: ButtonWatch,
     /// Ends with the spool when the service has stopped.
     pub task: tokio::task::JoinHandle<Spool>,
 }
@@ -163,7 +166,9 @@ pub fn start(
         .in_use()
         .map(|c| Arc::new(Processor::new(c.models(), parts.processing.clone())));
     let rig_status = parts.rig.status();
+    let button = ButtonWatch::default();
     let capture = CaptureLoop {
+        button: button.clone(),
         rig: Some(parts.rig),
         rig_status,
         processor,
@@ -208,6 +213,7 @@ pub fn start(
     Running {
         addr,
         triggers,
+        button,
         task,
     }
 }
@@ -255,6 +261,7 @@ enum JobKind {
 type JobDone = Result<(Rig, JobOutcome), tokio::task::JoinError>;
 
 struct CaptureLoop {
+    button: ButtonWatch,
     rig: Option<Rig>,
     rig_status: Vec<crate::capture::CameraStatus>,
     processor: Option<Arc<Processor>>,
@@ -286,6 +293,7 @@ impl CaptureLoop {
         let (done_tx, mut done_rx) = mpsc::channel::<JobDone>(1);
         self.indicator.show(&Signal::Ready);
         self.publish_status().await;
+        self.align_if_needed().await;
         let mut stopping = false;
         loop {
             tokio::select! {
@@ -307,6 +315,7 @@ impl CaptureLoop {
                     if stopping {
                         break;
                     }
+                    self.align_if_needed().await;
                 }
                 command = commands.recv(), if !stopping => {
                     if let Some(c) = command {
@@ -324,7 +333,10 @@ impl CaptureLoop {
                             let _ = job.presses.try_send(());
                         }
                         // A capture in progress always completes, shutdown or not.
-                        None => self.one(event).await,
+                        None => {
+                            self.one(event).await;
+                            self.align_if_needed().await;
+                        }
                     }
                 }
             }
@@ -337,6 +349,33 @@ impl CaptureLoop {
         if let Some(rig) = self.rig.as_mut() {
             rig.stop();
         }
+    }
+
+    /// While idle, align the cameras' frame phases when the rig asks for it (at start, after a
+    /// camera came back, after a capture missed the skew bound); see [`Rig::align`].
+    async fn align_if_needed(&mut self) {
+        if !self.rig.as_ref().is_some_and(Rig::needs_alignment) {
+            return;
+        }
+        let Some(mut rig) = self.rig.take() else {
+            return;
+        };
+        let cfg = self.capture.clone();
+        match tokio::task::spawn_blocking(move || {
+            let alignment = rig.align(&cfg);
+            (rig, alignment)
+        })
+        .await
+        {
+            Ok((rig, alignment)) => {
+                self.rig = Some(rig);
+                tracing::debug!(?alignment, "camera frame phases");
+            }
+            Err(e) => {
+                tracing::error!("alignment worker failed: {e}; the cameras are lost until restart");
+            }
+        }
+        self.publish_status().await;
     }
 
     fn button_pressed(&self, event: &TriggerEvent) {
@@ -354,15 +393,11 @@ impl CaptureLoop {
 
     /// The current status.
     async fn status(&mut self) -> Status {
-        let delivery = self.delivery.clone();
-        let spool_depth = delivery
-            .pending()
-            .await
-            .map_or(0, |p| u32::try_from(p.len()).unwrap_or(u32::MAX));
-        self.status_now(spool_depth)
+        let backlog = self.delivery.backlog().await.unwrap_or_default();
+        self.status_now(backlog)
     }
 
-    fn status_now(&self, spool_depth: u32) -> Status {
+    fn status_now(&self, backlog: delivery::Backlog) -> Status {
         let cameras: Vec<WireCameraStatus> = self
             .rig_status
             .iter()
@@ -420,9 +455,9 @@ impl CaptureLoop {
         Status {
             uptime_s: self.started.elapsed().as_secs(),
             cameras,
-            spool_depth,
-            spool_bytes: 0,
-            button: limbrig_protocol::status::ButtonState::Unknown,
+            spool_depth: u32::try_from(backlog.entries).unwrap_or(u32::MAX),
+            spool_bytes: backlog.disk_bytes,
+            button: self.button.state(),
             session: Some(SessionId(session)),
             faults,
         }

@@ -210,6 +210,18 @@ impl SimSession {
         Ok(ring_from_target)
     }
 
+    /// What the ring's process says about itself ([`crate::camera::simproc`]); `world` names
+    /// the patient and seed for the logs.
+    #[must_use]
+    pub fn description(&self, world: &str) -> crate::camera::simproc::RingDescription {
+        crate::camera::simproc::RingDescription {
+            serials: self.serials(),
+            stream: self.stream,
+            nominal_ring_from_depth: self.nominal_ring_from_depth.clone(),
+            world: world.to_owned(),
+        }
+    }
+
     /// Calibrated serials, in ring order.
     #[must_use]
     pub fn serials(&self) -> Vec<String> {
@@ -414,26 +426,55 @@ pub fn start_in_process_with(
     reports: Option<tokio::sync::mpsc::Sender<crate::server::CaptureReport>>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<crate::server::Running, crate::capture::CaptureError> {
-    use limbrig_protocol::handshake::{CameraIdentity, DeviceIdentity};
-    let (rig, calibration) = crate::calib::open_rig(
+    start_on_sim_cameras(
         Box::new(crate::camera::sim::SimFactory::new(sim.world.clone())),
-        Some(Box::new(crate::camera::sim::SimUsbBus::new(
-            sim.world.clone(),
-        ))),
+        Box::new(crate::camera::sim::SimUsbBus::new(sim.world.clone())),
+        &sim.description("in-process"),
+        crate::config::Config::default(),
         calibration,
-        sim.stream,
-    )?;
+        landmarks,
+        listener,
+        spool,
+        key,
+        reports,
+        shutdown,
+    )
+}
+
+/// The daemon's service on the cameras of a simulated ring, wherever it runs (in this process,
+/// or in its own through [`crate::camera::simproc`], as `limbrigd` does), with the capture,
+/// processing and host-trigger settings of `config`.
+///
+/// # Errors
+/// As [`start_in_process`].
+#[allow(clippy::too_many_arguments)]
+pub fn start_on_sim_cameras(
+    factory: Box<dyn crate::camera::DeviceFactory>,
+    usb: Box<dyn crate::usb::UsbBus>,
+    description: &crate::camera::simproc::RingDescription,
+    config: crate::config::Config,
+    calibration: crate::calib::CalibrationState,
+    landmarks: Arc<dyn crate::landmark::LandmarkHook>,
+    listener: tokio::net::TcpListener,
+    spool: crate::spool::Spool,
+    key: limbrig_protocol::PairingKey,
+    reports: Option<tokio::sync::mpsc::Sender<crate::server::CaptureReport>>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<crate::server::Running, crate::capture::CaptureError> {
+    use limbrig_protocol::handshake::{CameraIdentity, DeviceIdentity};
+    let (rig, calibration) =
+        crate::calib::open_rig(factory, Some(usb), calibration, description.stream)?;
     let identity = DeviceIdentity {
         ring_id: "sim-ring".into(),
         software_version: env!("CARGO_PKG_VERSION").into(),
-        cameras: sim
-            .cameras
+        cameras: description
+            .serials
             .iter()
             .enumerate()
-            .map(|(i, c)| CameraIdentity {
-                slot: i as u8,
+            .map(|(i, serial)| CameraIdentity {
+                slot: u8::try_from(i).unwrap_or(u8::MAX),
                 model: "Intel RealSense D415 (simulated)".into(),
-                serial: c.serial.clone(),
+                serial: serial.clone(),
                 firmware: "sim".into(),
             })
             .collect(),
@@ -442,16 +483,16 @@ pub fn start_in_process_with(
     let parts = crate::server::DaemonParts {
         rig,
         calibration,
-        processing: crate::config::ProcessingConfig::default(),
-        nominal_ring_from_depth: Some(sim.nominal_ring_from_depth.clone()),
+        thresholds: config.processing.verdict,
+        processing: config.processing,
+        nominal_ring_from_depth: Some(description.nominal_ring_from_depth.clone()),
         landmarks,
         indicator: Box::new(crate::feedback::LogIndicator),
         spool,
         key,
         identity,
-        capture: crate::config::CaptureConfig::default(),
-        thresholds: crate::feedback::VerdictThresholds::default(),
-        host_triggers: true,
+        capture: config.capture,
+        host_triggers: config.triggers.host,
         reports,
     };
     Ok(crate::server::start(listener, parts, shutdown))

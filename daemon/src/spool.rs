@@ -258,6 +258,12 @@ impl Spool {
     pub fn bytes(&self) -> u64 {
         self.entries.values().sum()
     }
+
+    /// Bytes the waiting acquisitions' files take on disk (headers and bodies).
+    #[must_use]
+    pub fn disk_bytes(&self) -> u64 {
+        self.entries.values().map(|b| b + HEADER as u64).sum()
+    }
 }
 
 fn entry_name(id: EntryId) -> String {

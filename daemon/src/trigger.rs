@@ -3,7 +3,11 @@
 //! into one bounded channel; a press that arrives while the queue is full (a capture still
 //! running) is dropped with a log line rather than queued without bound.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::{Duration, Instant};
+
+use limbrig_protocol::status::ButtonState;
 
 use tokio::io::{AsyncBufRead, AsyncBufReadExt as _};
 use tokio::sync::mpsc;
@@ -150,6 +154,76 @@ pub fn spawn_stdin_reader(triggers: TriggerSender) -> std::io::Result<std::threa
         })
 }
 
+/// The capture button's state as its watcher last saw it, shared with the status report:
+/// unknown until a watcher reads the line (no GPIO button configured, the simulated ring).
+#[derive(Debug, Clone, Default)]
+pub struct ButtonWatch(Arc<AtomicU8>);
+
+// 0 (the default) is unknown.
+const BUTTON_RELEASED: u8 = 1;
+const BUTTON_PRESSED: u8 = 2;
+
+impl ButtonWatch {
+    /// Record the line's logical level (true = held down).
+    pub fn set(&self, pressed: bool) {
+        self.0.store(
+            if pressed {
+                BUTTON_PRESSED
+            } else {
+                BUTTON_RELEASED
+            },
+            Ordering::Relaxed,
+        );
+    }
+
+    /// The state for the status report.
+    #[must_use]
+    pub fn state(&self) -> ButtonState {
+        match self.0.load(Ordering::Relaxed) {
+            BUTTON_PRESSED => ButtonState::Pressed,
+            BUTTON_RELEASED => ButtonState::Released,
+            _ => ButtonState::Unknown,
+        }
+    }
+}
+
+/// The button's edges to presses: every edge updates the state, a press edge fires unless it
+/// comes within the debounce time of the last press that fired (contact bounce).
+#[derive(Debug)]
+pub struct ButtonEdges {
+    debounce: Duration,
+    last_press: Option<Instant>,
+    watch: ButtonWatch,
+}
+
+impl ButtonEdges {
+    /// Edges debounced by `debounce`, reported to `watch`.
+    #[must_use]
+    pub fn new(debounce: Duration, watch: ButtonWatch) -> Self {
+        Self {
+            debounce,
+            last_press: None,
+            watch,
+        }
+    }
+
+    /// One edge at `at`: `pressed` is the new logical level. Returns whether to fire a capture.
+    pub fn edge(&mut self, pressed: bool, at: Instant) -> bool {
+        self.watch.set(pressed);
+        if !pressed {
+            return false;
+        }
+        if self
+            .last_press
+            .is_some_and(|t| at.saturating_duration_since(t) < self.debounce)
+        {
+            return false;
+        }
+        self.last_press = Some(at);
+        true
+    }
+}
+
 /// Settings of the GPIO capture button.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -174,16 +248,18 @@ fn default_debounce_ms() -> u64 {
     50
 }
 
-/// Watch the button on a GPIO line in a thread of its own; each press (debounced) fires a trigger.
-/// The thread ends when the trigger channel closes (checked at the next edge).
+/// Watch the button on a GPIO line in a thread of its own; each press (debounced) fires a trigger,
+/// and every edge updates `watch` (the level is read once at the start). The thread ends when the
+/// trigger channel closes (checked at the next edge).
 ///
 /// # Errors
 /// [`TriggerError::Gpio`] when the chip or line cannot be opened.
 pub fn spawn_gpio_button(
     config: &GpioButtonConfig,
     triggers: TriggerSender,
+    watch: ButtonWatch,
 ) -> Result<std::thread::JoinHandle<()>, TriggerError> {
-    use gpio_cdev::{Chip, EventRequestFlags, LineRequestFlags};
+    use gpio_cdev::{Chip, EventRequestFlags, EventType, LineRequestFlags};
     let err = |reason: String| TriggerError::Gpio {
         chip: config.chip.clone(),
         line: config.line,
@@ -197,27 +273,26 @@ pub fn spawn_gpio_button(
     }
     // With ACTIVE_LOW the kernel reports the press as a rising edge of the logical value.
     let events = line
-        .events(flags, EventRequestFlags::RISING_EDGE, "limbrigd-button")
+        .events(flags, EventRequestFlags::BOTH_EDGES, "limbrigd-button")
         .map_err(|e| err(e.to_string()))?;
-    let debounce = Duration::from_millis(config.debounce_ms);
+    let level = events.get_value().map_err(|e| err(e.to_string()))?;
+    watch.set(level != 0);
+    let mut edges = ButtonEdges::new(Duration::from_millis(config.debounce_ms), watch);
     let chip_name = config.chip.clone();
     let offset = config.line;
     std::thread::Builder::new()
         .name("gpio-button".into())
         .spawn(move || {
-            let mut last: Option<Instant> = None;
             for event in events {
                 if triggers.is_closed() {
                     break;
                 }
                 match event {
-                    Ok(_) => {
-                        let now = Instant::now();
-                        if last.is_some_and(|t| now.duration_since(t) < debounce) {
-                            continue;
-                        }
-                        last = Some(now);
-                        if triggers.fire(TriggerSource::Button) == Offer::Closed {
+                    Ok(e) => {
+                        let pressed = e.event_type() == EventType::RisingEdge;
+                        if edges.edge(pressed, Instant::now())
+                            && triggers.fire(TriggerSource::Button) == Offer::Closed
+                        {
                             break;
                         }
                     }
@@ -252,6 +327,25 @@ mod tests {
     }
 
     #[test]
+    fn edges_give_the_state_and_debounced_presses() {
+        let watch = ButtonWatch::default();
+        assert_eq!(watch.state(), ButtonState::Unknown);
+        let mut edges = ButtonEdges::new(Duration::from_millis(50), watch.clone());
+        let t0 = Instant::now();
+        let ms = |m| t0 + Duration::from_millis(m);
+        assert!(edges.edge(true, ms(0)), "a press fires");
+        assert_eq!(watch.state(), ButtonState::Pressed);
+        assert!(!edges.edge(false, ms(5)));
+        assert_eq!(watch.state(), ButtonState::Released);
+        assert!(!edges.edge(true, ms(10)), "bounce 10 ms after the press");
+        assert_eq!(watch.state(), ButtonState::Pressed, "the level still follows the line");
+        assert!(!edges.edge(false, ms(300)));
+        assert!(edges.edge(true, ms(400)), "a second press after the debounce time");
+        assert!(!edges.edge(false, ms(420)));
+        assert_eq!(watch.state(), ButtonState::Released);
+    }
+
+    #[test]
     fn missing_gpio_chip_is_a_clear_error() {
         let (tx, _rx) = channel(1);
         let cfg = GpioButtonConfig {
@@ -260,7 +354,9 @@ mod tests {
             active_low: true,
             debounce_ms: 50,
         };
-        let e = spawn_gpio_button(&cfg, tx).expect_err("no such chip");
+        let watch = ButtonWatch::default();
+        let e = spawn_gpio_button(&cfg, tx, watch.clone()).expect_err("no such chip");
+        assert_eq!(watch.state(), ButtonState::Unknown, "nothing was read");
         let msg = e.to_string();
         assert!(
             msg.contains("/dev/gpiochip-does-not-exist") && msg.contains("line 17"),

@@ -88,7 +88,7 @@ impl From<rusb::Speed> for LinkSpeed {
 }
 
 /// One D415 on the bus.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct UsbCamera {
     /// Serial number from the string descriptor (empty if it could not be read).
     pub serial: String,

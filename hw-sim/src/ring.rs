@@ -293,6 +293,10 @@ struct SimCamera {
     sync_role: SyncRole,
     frame_counter: u64,
     generation: u64,
+    /// Stream starts so far: every start after the first gives the sensor a new phase.
+    starts: u64,
+    /// Fault: the phase survives stream restarts.
+    phase_pinned: bool,
 }
 
 /// The simulated ring with its scene.
@@ -371,6 +375,8 @@ impl SimRing {
                 sync_role: SyncRole::FreeRun,
                 frame_counter: 0,
                 generation: 0,
+                starts: 0,
+                phase_pinned: false,
             })
             .collect();
         let prepared = scene.prepare()?;
@@ -560,7 +566,16 @@ impl SimRing {
                 available_mbps: c.link.usable_mbps(),
             });
         }
-        self.cameras[h.camera].streaming = Some(streams);
+        // A free-running D415 sensor starts its frame clock when the stream starts, so every
+        // restart (stop + start, or a replug) lands on a new, random phase.
+        let seed = self.config.seed;
+        let c = &mut self.cameras[h.camera];
+        if c.starts > 0 && !c.phase_pinned {
+            let noise = Noise::new(seed, 0x5747_0000 + h.camera as u64);
+            c.phase_us = f64::from(noise.uniform(c.starts)) * 1e6 / f64::from(streams.fps);
+        }
+        c.starts += 1;
+        c.streaming = Some(streams);
         Ok(())
     }
 
@@ -602,6 +617,14 @@ impl SimRing {
         }
     }
 
+    /// Fault: this camera keeps its frame phase across stream restarts (so restarting it cannot
+    /// bring it into step with the others); `false` clears it.
+    pub fn pin_phase(&mut self, camera: usize, pinned: bool) {
+        if let Some(c) = self.cameras.get_mut(camera) {
+            c.phase_pinned = pinned;
+        }
+    }
+
     /// Fault: the next `count` frame waits of this camera time out.
     pub fn inject_timeouts(&mut self, camera: usize, count: u32) {
         if let Some(c) = self.cameras.get_mut(camera) {
@@ -631,6 +654,78 @@ impl SimRing {
             });
         }
         self.render_camera(h.camera, trigger_us, streams.color, f64::from(streams.fps))
+    }
+
+    /// Host time of the first exposure at or after `trigger_us` from one camera, without
+    /// rendering it: what the frame's timestamp would say (for measuring frame phases; it takes
+    /// the frame's place in the camera's sequence, and injected timeouts apply).
+    ///
+    /// # Errors
+    /// [`DeviceError`] for a disconnected or idle camera, a timeout.
+    pub fn next_exposure_us(
+        &mut self,
+        h: &CameraHandle,
+        trigger_us: i64,
+        timeout_ms: u32,
+    ) -> Result<i64, DeviceError> {
+        let c = self.check_handle(h)?;
+        let Some(streams) = c.streaming else {
+            return Err(DeviceError::NotStreaming(h.serial.clone()));
+        };
+        if c.pending_timeouts > 0 {
+            self.cameras[h.camera].pending_timeouts -= 1;
+            return Err(DeviceError::Timeout {
+                serial: h.serial.clone(),
+                timeout_ms,
+            });
+        }
+        let frame_noise = self.frame_noise(h.camera);
+        let (n, host_time) =
+            self.exposure(h.camera, trigger_us, f64::from(streams.fps), &frame_noise);
+        let c = &mut self.cameras[h.camera];
+        c.frame_counter = c.frame_counter.max(n.max(0.0) as u64);
+        Ok(host_time as i64)
+    }
+
+    /// The noise of the next frame of camera `i` (each frame, rendered or probed, gets its own).
+    fn frame_noise(&mut self, i: usize) -> Noise {
+        let noise = Noise::new(
+            self.config.seed,
+            0x7100 + i as u64 * 0x1_0000 + self.frames_rendered,
+        );
+        self.frames_rendered += 1;
+        noise
+    }
+
+    /// Camera `i`'s first exposure at or after `trigger_us` (maybe dropped): its frame number
+    /// and host time, microseconds. A free-running sensor follows its own phase and (slightly
+    /// wrong) rate; a slave follows the streaming master's pulses after its fixed delay.
+    fn exposure(&self, i: usize, trigger_us: i64, fps: f64, frame_noise: &Noise) -> (f64, f64) {
+        let timing = self.config.timing;
+        let period = 1e6 / fps;
+        let cam = &self.cameras[i];
+        let master = self
+            .cameras
+            .iter()
+            .find(|c| c.sync_role == SyncRole::Master && c.attached && c.streaming.is_some());
+        let (phase, cam_period, pulse_jitter) = match (cam.sync_role, master) {
+            (SyncRole::Slave, Some(m)) => (
+                m.phase_us + cam.sync_delay_us,
+                period * (1.0 + m.rate_error),
+                // Exposure start jitter behind the pulse, a few microseconds.
+                f64::from(frame_noise.normal(30)) * 3.0,
+            ),
+            _ => (cam.phase_us, period * (1.0 + cam.rate_error), 0.0),
+        };
+        let since = trigger_us as f64 - phase;
+        let mut n = (since / cam_period).ceil();
+        let mut dropped = 0;
+        while f64::from(frame_noise.uniform(10 + dropped)) < timing.drop_probability && dropped < 5
+        {
+            n += 1.0;
+            dropped += 1;
+        }
+        (n, phase + n * cam_period + pulse_jitter)
     }
 
     /// Open, start (1280x720 or 848x480 depth + colour at 30 fps) and read one frame from every
@@ -667,38 +762,10 @@ impl SimRing {
         fps: f64,
     ) -> Result<CameraFrame, DeviceError> {
         let timing = self.config.timing;
-        let period = 1e6 / fps;
-        let frame_noise = Noise::new(
-            self.config.seed,
-            0x7100 + i as u64 * 0x1_0000 + self.frames_rendered,
-        );
-        self.frames_rendered += 1;
-        let cam = &self.cameras[i];
-        // Exposure schedule: a free-running sensor follows its own phase and (slightly wrong)
-        // rate; a slave follows the streaming master's pulses after its fixed trigger delay.
-        let master = self
-            .cameras
-            .iter()
-            .find(|c| c.sync_role == SyncRole::Master && c.attached && c.streaming.is_some());
-        let (phase, cam_period, pulse_jitter) = match (cam.sync_role, master) {
-            (SyncRole::Slave, Some(m)) => (
-                m.phase_us + cam.sync_delay_us,
-                period * (1.0 + m.rate_error),
-                // Exposure start jitter behind the pulse, a few microseconds.
-                f64::from(frame_noise.normal(30)) * 3.0,
-            ),
-            _ => (cam.phase_us, period * (1.0 + cam.rate_error), 0.0),
-        };
+        let frame_noise = self.frame_noise(i);
         // The first exposure at or after the trigger, maybe dropped.
-        let since = trigger_us as f64 - phase;
-        let mut n = (since / cam_period).ceil();
-        let mut dropped = 0;
-        while f64::from(frame_noise.uniform(10 + dropped)) < timing.drop_probability && dropped < 5
-        {
-            n += 1.0;
-            dropped += 1;
-        }
-        let host_time = phase + n * cam_period + pulse_jitter;
+        let (n, host_time) = self.exposure(i, trigger_us, fps, &frame_noise);
+        let cam = &self.cameras[i];
         let jitter = f64::from(frame_noise.normal(20)) * timing.jitter_us;
         let device_time = (host_time + jitter) as i64 + cam.clock_offset_us;
         // Ring pose at the exposure: the operator keeps moving.

@@ -11,6 +11,7 @@ use limbrig_geometry::{DepthImage, RgbImage, RigidTransform};
 #[cfg(feature = "realsense")]
 pub mod realsense;
 pub mod sim;
+pub mod simproc;
 
 /// Errors from a camera backend. Each says what went wrong and, where it can, how to fix it.
 #[derive(Debug, thiserror::Error)]
@@ -73,7 +74,7 @@ pub enum CameraError {
 }
 
 /// What a factory knows about a device before opening it.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct DeviceInfo {
     /// Serial number (the key the calibration file uses).
     pub serial: String,
@@ -86,7 +87,7 @@ pub struct DeviceInfo {
 }
 
 /// Stream configuration asked of every camera.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StreamConfig {
     /// Depth width, pixels.
     pub depth_width: u32,
@@ -194,6 +195,16 @@ pub trait Camera: Send + std::fmt::Debug {
     /// # Errors
     /// [`CameraError::Timeout`], [`CameraError::Disconnected`], ...
     fn wait_for_frames(&mut self, timeout: Duration) -> Result<Frame, CameraError>;
+
+    /// Wait for the next frame and give only its timestamp ([`Frame::timestamp_us`]), for
+    /// measuring the camera's frame phase while idle. The default reads a whole frame (cheap on
+    /// a streaming D415); a simulated camera answers without rendering one.
+    ///
+    /// # Errors
+    /// As [`Camera::wait_for_frames`].
+    fn next_frame_time_us(&mut self, timeout: Duration) -> Result<u64, CameraError> {
+        self.wait_for_frames(timeout).map(|f| f.timestamp_us())
+    }
 
     /// Whether this camera can use the hardware sync line.
     fn supports_hardware_sync(&self) -> bool {

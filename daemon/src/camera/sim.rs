@@ -253,6 +253,18 @@ impl Camera for SimCamera {
         })
     }
 
+    fn next_frame_time_us(&mut self, timeout: Duration) -> Result<u64, CameraError> {
+        let at = self.cursor_us.max(self.world.now_us());
+        let timeout_ms = u32::try_from(timeout.as_millis()).unwrap_or(u32::MAX);
+        let t = self
+            .world
+            .lock()
+            .next_exposure_us(&self.handle, at, timeout_ms)
+            .map_err(map_err)?;
+        self.cursor_us = t + 1;
+        Ok(t.max(0) as u64)
+    }
+
     fn supports_hardware_sync(&self) -> bool {
         true
     }
