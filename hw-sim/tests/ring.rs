@@ -250,3 +250,57 @@ fn free_run_phases_differ_and_hardware_sync_aligns_exposures() {
         assert!(spread < 1_000, "seed {seed}: {fs:?}");
     }
 }
+
+#[test]
+fn a_stream_restart_gives_a_new_phase_unless_pinned() {
+    let mut r = ring(RingConfig {
+        seed: 5,
+        ..RingConfig::default()
+    });
+    let serial = r.enumerate()[1].serial.clone();
+    let h = r.open(&serial).expect("attached");
+    let streams = StreamConfig {
+        depth_width: 1280,
+        depth_height: 720,
+        color: false,
+        fps: 30,
+    };
+    let period = 1e6 / 30.0;
+    let phase = |r: &mut SimRing| {
+        let t = r.next_exposure_us(&h, 3_000_000, 500).expect("streaming");
+        assert!(t >= 3_000_000, "at or after the trigger: {t}");
+        (t as f64).rem_euclid(period)
+    };
+    r.start(&h, streams).expect("start");
+    let first = phase(&mut r);
+    // The exposure time probed without rendering is the one a rendered frame reports.
+    let frame = r.wait_for_frame(&h, 3_000_000, 500).expect("frame");
+    assert!(((frame.truth_host_time_us as f64).rem_euclid(period) - first).abs() < 1.0);
+    // Restarts re-roll the phase: over 12 restarts the phases cover the period.
+    let mut phases = vec![first];
+    for _ in 0..12 {
+        r.stop(&h).expect("stop");
+        r.start(&h, streams).expect("start");
+        phases.push(phase(&mut r));
+    }
+    let distinct = phases
+        .windows(2)
+        .filter(|w| (w[1] - w[0]).abs() > 100.0)
+        .count();
+    assert!(distinct >= 11, "{phases:?}");
+    let lo = phases.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = phases.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    assert!(hi - lo > 0.5 * period, "{phases:?}");
+    // Pinned: restarts keep it.
+    r.pin_phase(1, true);
+    let before = phase(&mut r);
+    r.stop(&h).expect("stop");
+    r.start(&h, streams).expect("start");
+    assert!((phase(&mut r) - before).abs() < 1.0);
+    // Injected timeouts apply to the probe as to a frame.
+    r.inject_timeouts(1, 1);
+    assert!(matches!(
+        r.next_exposure_us(&h, 3_000_000, 500),
+        Err(DeviceError::Timeout { .. })
+    ));
+}

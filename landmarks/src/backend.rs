@@ -327,15 +327,6 @@ fn load_session(
         .map_err(|e| err(e.to_string()))?
         .with_inter_threads(1)
         .map_err(|e| err(e.to_string()))?
-        // No CPU arena and no memory pattern: on the ring's board the arena keeps the peak of
-        // every inference reserved, and the pattern pre-plans one more block per input shape;
-        // the per-node allocations they save cost little beside the convolutions.
-        .with_execution_providers([ort::ep::CPU::default()
-            .with_arena_allocator(false)
-            .build()])
-        .map_err(|e| err(e.to_string()))?
-        .with_memory_pattern(false)
-        .map_err(|e| err(e.to_string()))?
         .commit_from_file(path)
         .map_err(|e| err(e.to_string()))
 }

@@ -78,6 +78,9 @@ pub enum SimProcError {
         /// The reply.
         got: &'static str,
     },
+    /// An earlier call broke the link; nothing more goes over it.
+    #[error("the simulated ring link broke earlier ({0}); restart limbrigd")]
+    Broken(String),
     /// Setting up the simulated world in the child failed.
     #[error("building the simulated ring: {0}")]
     World(String),
@@ -532,7 +535,7 @@ impl Link {
     /// One round trip; a frame reply also reads its images.
     fn call(&mut self, request: &Request) -> Result<(Reply, Option<Frame>), SimProcError> {
         if let Some(why) = &self.broken {
-            return Err(SimProcError::World(why.clone()));
+            return Err(SimProcError::Broken(why.clone()));
         }
         let result = self.send(request).and_then(|()| {
             let reply = read_message::<_, Reply>(&mut self.from_ring)?.ok_or(SimProcError::Closed)?;
@@ -977,6 +980,44 @@ mod tests {
         let e = read_frame_images(&mut Cursor::new(vec![0u8; 10]), header(4, 3, 0.001))
             .expect_err("short");
         assert!(matches!(e, SimProcError::Io(_)), "{e}");
+    }
+
+    #[test]
+    fn a_broken_link_stays_broken_and_says_why() {
+        use std::os::unix::net::UnixStream;
+        let (daemon_end, ring_end) = UnixStream::pair().expect("socket pair");
+        let ring = std::thread::spawn(move || {
+            let mut r = ring_end.try_clone().expect("clone");
+            let mut w = ring_end;
+            let first: Option<Request> = read_message(&mut r).expect("describe");
+            assert_eq!(first, Some(Request::Describe));
+            let description = RingDescription {
+                serials: vec!["1".into()],
+                stream: StreamConfig::default(),
+                nominal_ring_from_depth: vec![RigidTransform::IDENTITY],
+                world: "test".into(),
+            };
+            write_message(&mut w, &Reply::Described(description)).expect("reply");
+            let second: Option<Request> = read_message(&mut r).expect("list");
+            assert_eq!(second, Some(Request::List));
+            // An oversized length where the reply should be.
+            w.write_all(&u32::MAX.to_le_bytes()).expect("write");
+        });
+        let link = SimRingProcess::over_pipe(
+            Box::new(daemon_end.try_clone().expect("clone")),
+            Box::new(daemon_end),
+        )
+        .expect("described");
+        assert_eq!(link.description().serials, ["1"]);
+        assert!(link.pid().is_none());
+        let factory = link.factory();
+        let e = factory.list().expect_err("oversized reply");
+        assert!(e.to_string().contains("limit"), "{e}");
+        ring.join().expect("ring thread");
+        let e = factory.list().expect_err("still broken");
+        assert!(e.to_string().contains("limit"), "the first reason is kept: {e}");
+        let e = link.usb().cameras().expect_err("the USB side shares the link");
+        assert!(e.to_string().contains("limit"), "{e}");
     }
 
     #[test]
