@@ -357,7 +357,11 @@ mod tests {
         let e = Config::from_toml("[processing]\nnormal_neighbours = 12", Path::new("c.toml"))
             .expect_err("a removed key");
         assert!(e.to_string().contains("normal_neighbours"), "{e}");
-        for bad in ["outlier_neighbours = 1", "outlier_neighbours = 65", "outlier_sigma = -1.0"] {
+        for bad in [
+            "outlier_neighbours = 1",
+            "outlier_neighbours = 65",
+            "outlier_sigma = -1.0",
+        ] {
             let e = Config::from_toml(&format!("[processing]\n{bad}"), Path::new("c.toml"))
                 .expect_err(bad);
             let key = bad.split(' ').next().unwrap_or_default();

@@ -729,7 +729,11 @@ mod tests {
         )
         .process(std::slice::from_ref(&f))
         .expect("process");
-        assert_eq!(floating(&off), 2, "without the filter both blob centres stay");
+        assert_eq!(
+            floating(&off),
+            2,
+            "without the filter both blob centres stay"
+        );
         assert_eq!(off.outliers, 0);
         let on = Processor::new(vec![m], config())
             .process(&[f])

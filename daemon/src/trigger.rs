@@ -338,9 +338,16 @@ mod tests {
         assert!(!edges.edge(false, ms(5)));
         assert_eq!(watch.state(), ButtonState::Released);
         assert!(!edges.edge(true, ms(10)), "bounce 10 ms after the press");
-        assert_eq!(watch.state(), ButtonState::Pressed, "the level still follows the line");
+        assert_eq!(
+            watch.state(),
+            ButtonState::Pressed,
+            "the level still follows the line"
+        );
         assert!(!edges.edge(false, ms(300)));
-        assert!(edges.edge(true, ms(400)), "a second press after the debounce time");
+        assert!(
+            edges.edge(true, ms(400)),
+            "a second press after the debounce time"
+        );
         assert!(!edges.edge(false, ms(420)));
         assert_eq!(watch.state(), ButtonState::Released);
     }

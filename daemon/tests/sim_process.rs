@@ -6,8 +6,8 @@ use std::ffi::OsString;
 use std::path::Path;
 use std::time::Duration;
 
-use limbrig_daemon::camera::simproc::SimRingProcess;
 use limbrig_daemon::camera::sim::SimFactory;
+use limbrig_daemon::camera::simproc::SimRingProcess;
 use limbrig_daemon::capture::Rig;
 use limbrig_daemon::config::CaptureConfig;
 use limbrig_daemon::simring::SimSession;
@@ -57,18 +57,27 @@ fn the_child_delivers_the_in_process_frames_and_exits_with_the_daemon() {
         assert_eq!(remote.depth_from_color(), here.depth_from_color());
         remote.start(&d.stream).expect("start");
         here.start(&d.stream).expect("start");
-        let a = remote.wait_for_frames(Duration::from_millis(500)).expect("frame");
-        let b = here.wait_for_frames(Duration::from_millis(500)).expect("frame");
+        let a = remote
+            .wait_for_frames(Duration::from_millis(500))
+            .expect("frame");
+        let b = here
+            .wait_for_frames(Duration::from_millis(500))
+            .expect("frame");
         assert_eq!(a.serial, b.serial);
         assert_eq!(a.depth_timestamp_us, b.depth_timestamp_us);
         assert_eq!(a.depth, b.depth, "camera {serial}: depth differs");
         assert_eq!(a.color, b.color, "camera {serial}: colour differs");
         assert_eq!(
-            remote.next_frame_time_us(Duration::from_millis(500)).expect("time"),
-            here.next_frame_time_us(Duration::from_millis(500)).expect("time")
+            remote
+                .next_frame_time_us(Duration::from_millis(500))
+                .expect("time"),
+            here.next_frame_time_us(Duration::from_millis(500))
+                .expect("time")
         );
     }
-    let e = remote_factory.open("no-such-serial").expect_err("unknown serial");
+    let e = remote_factory
+        .open("no-such-serial")
+        .expect_err("unknown serial");
     assert!(e.to_string().contains("no-such-serial"), "{e}");
 
     let pid = ring.pid().expect("a child");
@@ -100,5 +109,9 @@ fn the_rig_captures_and_aligns_through_the_process() {
     let fs = rig.capture(&cfg).expect("frameset");
     assert_eq!(fs.frames.len(), 3);
     assert!(fs.within_bound, "skew {} us", fs.skew_us);
-    assert!(fs.frames.iter().all(|f| f.depth.data().iter().any(|&z| z > 0)));
+    assert!(
+        fs.frames
+            .iter()
+            .all(|f| f.depth.data().iter().any(|&z| z > 0))
+    );
 }

@@ -132,22 +132,41 @@ fn restarting_streams_aligns_the_frame_phases_within_the_bound() {
         before.skew_us
     );
     assert!(!before.within_bound);
-    assert!(rig.needs_alignment(), "a capture over the bound asks for alignment");
+    assert!(
+        rig.needs_alignment(),
+        "a capture over the bound asks for alignment"
+    );
     let a = rig.align(&cfg);
     eprintln!("alignment: {a:?}; skew before {} us", before.skew_us);
     assert!(a.aligned, "{a:?}");
     assert!(a.restarts >= 1, "the phases had to move: {a:?}");
     assert!(a.restarts <= cfg.align_max_restarts);
     assert_eq!(a.cameras, 3);
-    assert!(a.spread_us as f64 <= cfg.skew_bound_us as f64 * 0.8, "{a:?}");
+    assert!(
+        a.spread_us as f64 <= cfg.skew_bound_us as f64 * 0.8,
+        "{a:?}"
+    );
     assert!(!rig.needs_alignment());
     for k in 0..2 {
         s.pose(k, false).expect("pose");
         let fs = rig.capture(&cfg).expect("frameset");
         assert_eq!(fs.frames.len(), 3);
-        assert!(fs.within_bound, "acq {k}: skew {} us after alignment", fs.skew_us);
-        assert!(fs.skew_us <= cfg.skew_bound_us, "acq {k}: skew {} us", fs.skew_us);
-        assert!(fs.skew_us <= a.spread_us + 1_000, "skew {} us vs phase spread {} us", fs.skew_us, a.spread_us);
+        assert!(
+            fs.within_bound,
+            "acq {k}: skew {} us after alignment",
+            fs.skew_us
+        );
+        assert!(
+            fs.skew_us <= cfg.skew_bound_us,
+            "acq {k}: skew {} us",
+            fs.skew_us
+        );
+        assert!(
+            fs.skew_us <= a.spread_us + 1_000,
+            "skew {} us vs phase spread {} us",
+            fs.skew_us,
+            a.spread_us
+        );
     }
 }
 
@@ -155,7 +174,8 @@ fn restarting_streams_aligns_the_frame_phases_within_the_bound() {
 fn alignment_gives_up_cleanly_when_the_cameras_keep_their_phases() {
     let s = misaligned_session();
     let mut rig = rig(&s);
-    s.world.with_ring(|r| (0..3).for_each(|i| r.pin_phase(i, true)));
+    s.world
+        .with_ring(|r| (0..3).for_each(|i| r.pin_phase(i, true)));
     let cfg = CaptureConfig {
         align_max_restarts: 5,
         ..CaptureConfig::default()
@@ -164,7 +184,10 @@ fn alignment_gives_up_cleanly_when_the_cameras_keep_their_phases() {
     assert!(!a.aligned, "{a:?}");
     assert_eq!(a.restarts, 5, "bounded: {a:?}");
     assert!(a.spread_us > cfg.skew_bound_us, "{a:?}");
-    assert!(!rig.needs_alignment(), "no retry until a camera is reopened");
+    assert!(
+        !rig.needs_alignment(),
+        "no retry until a camera is reopened"
+    );
     // Captures go on with all cameras, flagged by their skew.
     s.pose(0, false).expect("pose");
     let fs = rig.capture(&cfg).expect("frameset");
@@ -176,6 +199,13 @@ fn alignment_gives_up_cleanly_when_the_cameras_keep_their_phases() {
         fs.skew_us,
         a.spread_us
     );
-    assert!(rig.status().iter().all(|c| c.connected), "{:?}", rig.status());
-    assert!(!rig.needs_alignment(), "a known misalignment is not retried at every capture");
+    assert!(
+        rig.status().iter().all(|c| c.connected),
+        "{:?}",
+        rig.status()
+    );
+    assert!(
+        !rig.needs_alignment(),
+        "a known misalignment is not retried at every capture"
+    );
 }

@@ -108,7 +108,11 @@ async fn full_session_is_stored_and_lies_on_the_truth_surface() {
         assert!(pts.len() > 5_000);
         // The daemon aligned the free-running cameras' frame phases before the first press.
         let bound = limbrig_daemon::config::CaptureConfig::default().skew_bound_us;
-        assert!(a.skew_us <= bound, "skew {} us over the {bound} us bound", a.skew_us);
+        assert!(
+            u64::from(a.skew_us) <= bound,
+            "skew {} us over the {bound} us bound",
+            a.skew_us
+        );
         // The 0.1 mm wire quantisation adds at most 0.087 mm.
         assert!(
             stats.p95_mm <= 3.0 * sigma_mm + 0.087,

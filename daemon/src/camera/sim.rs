@@ -253,6 +253,10 @@ impl Camera for SimCamera {
         })
     }
 
+    /// The next frame's time without rendering it, and without taking it: the virtual clock
+    /// only moves when the operator sets it or frames are read, so a probe that consumed frames
+    /// would walk this camera's cursor ahead of the others' at every phase measurement (on a
+    /// streaming D415 real time moves every camera on together).
     fn next_frame_time_us(&mut self, timeout: Duration) -> Result<u64, CameraError> {
         let at = self.cursor_us.max(self.world.now_us());
         let timeout_ms = u32::try_from(timeout.as_millis()).unwrap_or(u32::MAX);
@@ -261,7 +265,6 @@ impl Camera for SimCamera {
             .lock()
             .next_exposure_us(&self.handle, at, timeout_ms)
             .map_err(map_err)?;
-        self.cursor_us = t + 1;
         Ok(t.max(0) as u64)
     }
 

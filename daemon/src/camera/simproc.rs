@@ -538,7 +538,8 @@ impl Link {
             return Err(SimProcError::Broken(why.clone()));
         }
         let result = self.send(request).and_then(|()| {
-            let reply = read_message::<_, Reply>(&mut self.from_ring)?.ok_or(SimProcError::Closed)?;
+            let reply =
+                read_message::<_, Reply>(&mut self.from_ring)?.ok_or(SimProcError::Closed)?;
             match reply {
                 Reply::Frame(h) => {
                     let frame = read_frame_images(&mut self.from_ring, h)?;
@@ -578,7 +579,8 @@ impl Drop for Link {
 
 fn lock(link: &Mutex<Link>) -> MutexGuard<'_, Link> {
     // A panic while holding the lock leaves at worst a broken link, which says so.
-    link.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    link.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 fn camera_error(e: SimProcError) -> CameraError {
@@ -924,7 +926,11 @@ mod tests {
         assert_eq!(back.depth_timestamp_us, f.depth_timestamp_us);
         assert_eq!(back.color_timestamp_us, f.color_timestamp_us);
         assert_eq!(back.exposure_us, f.exposure_us);
-        assert_eq!(r.position() as usize, r.get_ref().len(), "nothing left over");
+        assert_eq!(
+            r.position() as usize,
+            r.get_ref().len(),
+            "nothing left over"
+        );
     }
 
     #[test]
@@ -1015,8 +1021,14 @@ mod tests {
         assert!(e.to_string().contains("limit"), "{e}");
         ring.join().expect("ring thread");
         let e = factory.list().expect_err("still broken");
-        assert!(e.to_string().contains("limit"), "the first reason is kept: {e}");
-        let e = link.usb().cameras().expect_err("the USB side shares the link");
+        assert!(
+            e.to_string().contains("limit"),
+            "the first reason is kept: {e}"
+        );
+        let e = link
+            .usb()
+            .cameras()
+            .expect_err("the USB side shares the link");
         assert!(e.to_string().contains("limit"), "{e}");
     }
 
@@ -1027,7 +1039,13 @@ mod tests {
             timeout_ms: 500,
         })
         .into();
-        assert!(matches!(e, CameraError::Timeout { timeout_ms: 500, .. }));
+        assert!(matches!(
+            e,
+            CameraError::Timeout {
+                timeout_ms: 500,
+                ..
+            }
+        ));
         let e: CameraError =
             WireCameraError::from(CameraError::Disconnected { serial: "7".into() }).into();
         assert!(matches!(e, CameraError::Disconnected { serial } if serial == "7"));
