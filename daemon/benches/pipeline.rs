@@ -3,7 +3,8 @@
 //! outside the measurement) to the encoded acquisition durably in the spool and handed to the
 //! delivery queue, i.e. what `server::CaptureLoop` does between `frames_done` and `spooled`:
 //! deproject, flying-pixel and isolated-pixel removal, grid normals, ring frame, crop, per-camera
-//! and merged voxel thinning, colour, coverage, verdict, protocol encoding, spool write (temp
+//! and merged voxel thinning, statistical outlier filter, colour, coverage, verdict, protocol
+//! encoding, spool write (temp
 //! file, fsync, rename, directory fsync) and the `Arc` the delivery task sends.
 //!
 //! Run on one core: `taskset -c 0 cargo bench -p limbrig-daemon --bench pipeline`. The

@@ -89,7 +89,8 @@ pub struct Alignment {
     pub spread_us: u64,
     /// Stream restarts it took.
     pub restarts: u32,
-    /// Whether the phases meet the alignment target (the skew bound less a margin).
+    /// Whether the phases are aligned: within [`ALIGN_TIGHT`] of the skew bound, or within
+    /// [`ALIGN_LOOSE`] of it after [`ALIGN_TIGHT_RESTARTS`] restarts.
     pub aligned: bool,
     /// Cameras whose phase was measured.
     pub cameras: usize,
@@ -122,6 +123,20 @@ pub struct Rig {
     /// The last alignment gave up: do not retry it until a camera is reopened.
     alignment_failed: bool,
 }
+
+/// Alignment aims for phases within this fraction of the skew bound, so that the crystals'
+/// drift (tens of ppm: ~0.2 ms between presses 8 s apart) takes many presses to use the margin.
+pub const ALIGN_TIGHT: f64 = 0.5;
+/// Phases within this fraction of the bound are accepted after [`ALIGN_TIGHT_RESTARTS`]
+/// restarts, and a capture whose skew exceeds it asks for a new alignment before the bound is
+/// reached.
+pub const ALIGN_LOOSE: f64 = 0.9;
+/// Restarts spent aiming for [`ALIGN_TIGHT`] before [`ALIGN_LOOSE`] is enough. Each restart
+/// gives one camera a uniformly random phase, so with a 5 ms bound at 30 fps (33 ms period) a
+/// restart lands in the window with a probability of roughly 10 to 25 %; simulated over random
+/// phases this rule needs a median of 6 restarts and fails to align within 32 about once in
+/// 2000 rings.
+pub const ALIGN_TIGHT_RESTARTS: u32 = 4;
 
 /// The circular spread of phases in `[0, period)`: `period - largest gap` (0 for one phase).
 fn phase_spread(phases: &[f64], period: f64) -> f64 {
@@ -466,16 +481,22 @@ impl Rig {
         times
     }
 
-    /// Measure the streaming cameras' frame phases and, while they cannot meet the skew bound
-    /// (less a fifth for timestamp jitter and crystal drift), restart the stream of the camera
-    /// furthest from the others' phases, at most `cfg.align_max_restarts` times. Blocking (run
-    /// it off the async runtime, while the ring is idle). With hardware sync there is nothing to
-    /// do.
+    /// Measure the streaming cameras' frame phases and, until they are aligned (their spread
+    /// within [`ALIGN_TIGHT`] of the skew bound, or within [`ALIGN_LOOSE`] of it after
+    /// [`ALIGN_TIGHT_RESTARTS`] restarts), restart the stream of the camera furthest from the others' phases,
+    /// at most `cfg.align_max_restarts` times. Blocking (run it off the async runtime, while the
+    /// ring is idle). With hardware sync there is nothing to do.
     pub fn align(&mut self, cfg: &CaptureConfig) -> Alignment {
         self.needs_alignment = false;
-        let target = cfg.skew_bound_us as f64 * 0.8;
+        let bound = cfg.skew_bound_us as f64;
         let mut restarts = 0;
         loop {
+            let target = bound
+                * if restarts < ALIGN_TIGHT_RESTARTS {
+                    ALIGN_TIGHT
+                } else {
+                    ALIGN_LOOSE
+                };
             let times = self.frame_times(cfg);
             let cameras = times.len();
             if self.stream.hardware_sync != HardwareSync::Off || cameras < 2 {
@@ -540,7 +561,7 @@ impl Rig {
                     cameras,
                 };
             }
-            let victim = restart_victim(&phases, period, target, restarts);
+            let victim = restart_victim(&phases, period, bound * ALIGN_TIGHT, restarts);
             restarts += 1;
             let slot = &mut self.slots[victim];
             tracing::info!(
@@ -615,9 +636,11 @@ impl Rig {
                 best_skew = s;
             }
         }
-        if best_skew > cfg.skew_bound_us {
-            // The phases drifted apart (or a camera came back): measure them again when idle.
+        if best_skew as f64 > cfg.skew_bound_us as f64 * ALIGN_LOOSE {
+            // The phases drifted (nearly) apart: measure them again while idle.
             self.needs_alignment = true;
+        }
+        if best_skew > cfg.skew_bound_us {
             tracing::warn!(
                 skew_us = best_skew,
                 bound_us = cfg.skew_bound_us,

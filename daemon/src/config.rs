@@ -134,7 +134,7 @@ impl Default for CaptureConfig {
         Self {
             skew_bound_us: 5_000,
             max_retries: 4,
-            align_max_restarts: 24,
+            align_max_restarts: 32,
             frame_timeout_ms: 500,
             reset_after_timeouts: 3,
             hardware_sync: HardwareSync::Off,

@@ -369,6 +369,31 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn backlog_is_what_the_spool_files_take_on_disk() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (h, _task) = spawn(
+            Spool::open(dir.path()).expect("spool"),
+            4,
+            std::future::pending(),
+        );
+        assert_eq!(h.backlog().await.expect("backlog"), Backlog::default());
+        for size in [1_000usize, 25_000] {
+            let id = h.allocate(S).await.expect("id");
+            h.submit(id, vec![7; size]).await.expect("submit");
+        }
+        let on_disk: u64 = std::fs::read_dir(dir.path())
+            .expect("list")
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().starts_with("acq-"))
+            .map(|e| e.metadata().expect("metadata").len())
+            .sum();
+        let b = h.backlog().await.expect("backlog");
+        assert_eq!(b.entries, 2);
+        assert_eq!(b.disk_bytes, on_disk, "the acquisition files' sizes");
+        assert!(b.disk_bytes > 26_000);
+    }
+
+    #[tokio::test]
     async fn host_drop_and_reconnect_loses_nothing_and_sends_each_once_per_link() {
         let dir = tempfile::tempdir().expect("tempdir");
         let (h, _task) = spawn(

@@ -143,7 +143,7 @@ fn restarting_streams_aligns_the_frame_phases_within_the_bound() {
     assert!(a.restarts <= cfg.align_max_restarts);
     assert_eq!(a.cameras, 3);
     assert!(
-        a.spread_us as f64 <= cfg.skew_bound_us as f64 * 0.8,
+        a.spread_us as f64 <= cfg.skew_bound_us as f64 * limbrig_daemon::capture::ALIGN_LOOSE,
         "{a:?}"
     );
     assert!(!rig.needs_alignment());
@@ -183,6 +183,7 @@ fn alignment_gives_up_cleanly_when_the_cameras_keep_their_phases() {
     let a = rig.align(&cfg);
     assert!(!a.aligned, "{a:?}");
     assert_eq!(a.restarts, 5, "bounded: {a:?}");
+    assert_eq!(a.cameras, 3, "every camera still streams");
     assert!(a.spread_us > cfg.skew_bound_us, "{a:?}");
     assert!(
         !rig.needs_alignment(),
@@ -208,4 +209,30 @@ fn alignment_gives_up_cleanly_when_the_cameras_keep_their_phases() {
         !rig.needs_alignment(),
         "a known misalignment is not retried at every capture"
     );
+}
+
+#[test]
+fn alignment_holds_over_a_session_as_the_crystals_drift() {
+    // Six presses 8 s apart: the sensors' rate errors (tens of ppm) drift the phases; a capture
+    // that misses the bound asks for a new alignment, done before the next press.
+    let _ = tracing_subscriber::fmt().with_test_writer().try_init();
+    let s = SimSession::new(Preset::Healthy, Side::Right, 1, 6).expect("sim session");
+    let mut rig = rig(&s);
+    let cfg = CaptureConfig::default();
+    let a = rig.align(&cfg);
+    eprintln!("start: {a:?}");
+    assert!(a.aligned, "{a:?}");
+    let mut over = 0;
+    for k in 0..s.plan.len() {
+        s.pose(k, true).expect("pose");
+        let fs = rig.capture(&cfg).expect("frameset");
+        eprintln!("acq {k}: skew {} us, attempts {}", fs.skew_us, fs.attempts);
+        over += usize::from(!fs.within_bound);
+        if rig.needs_alignment() {
+            let a = rig.align(&cfg);
+            eprintln!("  realigned: {a:?}");
+            assert!(a.aligned, "{a:?}");
+        }
+    }
+    assert!(over <= 1, "{over} captures over the bound");
 }

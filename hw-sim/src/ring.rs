@@ -567,11 +567,13 @@ impl SimRing {
             });
         }
         // A free-running D415 sensor starts its frame clock when the stream starts, so every
-        // restart (stop + start, or a replug) lands on a new, random phase.
+        // restart (stop + start, or a replug) lands on a new, random phase, which depends on
+        // when the restart happens: the ring's frame count so far stands for that moment.
         let seed = self.config.seed;
+        let moment = self.frames_rendered;
         let c = &mut self.cameras[h.camera];
         if c.starts > 0 && !c.phase_pinned {
-            let noise = Noise::new(seed, 0x5747_0000 + h.camera as u64);
+            let noise = Noise::new(seed, 0x5747_0000 + h.camera as u64 + (moment << 8));
             c.phase_us = f64::from(noise.uniform(c.starts)) * 1e6 / f64::from(streams.fps);
         }
         c.starts += 1;
