@@ -88,6 +88,14 @@ fn bench(c: &mut Criterion) {
     let fs = rig.capture(&CaptureConfig::default()).expect("frameset");
     let with_frames = status_mib("VmHWM");
     let processor = Processor::new(sim.cameras.clone(), ProcessingConfig::default());
+    // The same without the statistical outlier filter, to show what the filter costs.
+    let no_filter = Processor::new(
+        sim.cameras.clone(),
+        ProcessingConfig {
+            outlier_neighbours: 0,
+            ..ProcessingConfig::default()
+        },
+    );
     let cams = sim.cameras.clone();
     let dir = tempfile::tempdir().expect("spool dir");
     let mut sp = Spool::open(dir.path()).expect("spool");
@@ -129,6 +137,17 @@ fn bench(c: &mut Criterion) {
         stats.p95_mm,
         stats.max_mm
     );
+    let unfiltered = no_filter.process(&fs.frames).expect("process");
+    let u = truth.stats(unfiltered.cloud.positions());
+    eprintln!(
+        "without the outlier filter: {} points, distance to truth mean {:.4} p95 {:.4} max {:.3} mm \
+         (the filter dropped {})",
+        unfiltered.cloud.len(),
+        u.mean_mm,
+        u.p95_mm,
+        u.max_mm,
+        first.outliers
+    );
 
     let mut seq = 0u32;
     let mut timed = |iters: u64, what: &str, sp: &mut Spool| {
@@ -140,6 +159,9 @@ fn bench(c: &mut Criterion) {
             match what {
                 "process" => {
                     std::hint::black_box(processor.process(&fs.frames).expect("process"));
+                }
+                "process_without_outlier_filter" => {
+                    std::hint::black_box(no_filter.process(&fs.frames).expect("process"));
                 }
                 "encode_and_spool" => {
                     let body = encode(&cams, &fs, &first, id);
@@ -163,6 +185,9 @@ fn bench(c: &mut Criterion) {
     });
     c.bench_function("process", |b| {
         b.iter_custom(|iters| timed(iters, "process", &mut sp));
+    });
+    c.bench_function("process_without_outlier_filter", |b| {
+        b.iter_custom(|iters| timed(iters, "process_without_outlier_filter", &mut sp));
     });
     c.bench_function("encode_and_spool", |b| {
         b.iter_custom(|iters| timed(iters, "encode_and_spool", &mut sp));

@@ -133,9 +133,9 @@ pub const ALIGN_TIGHT: f64 = 0.5;
 pub const ALIGN_LOOSE: f64 = 0.9;
 /// Restarts spent aiming for [`ALIGN_TIGHT`] before [`ALIGN_LOOSE`] is enough. Each restart
 /// gives one camera a uniformly random phase, so with a 5 ms bound at 30 fps (33 ms period) a
-/// restart lands in the window with a probability of roughly 10 to 25 %; simulated over random
-/// phases this rule needs a median of 6 restarts and fails to align within 32 about once in
-/// 2000 rings.
+/// restart lands in the window with a probability of roughly 10 to 25 %; over random phases
+/// this rule needs a median of about 6 restarts and fails to align within 32 on about one ring
+/// in a thousand (`the_restart_policy_aligns_random_rings_within_its_budget`).
 pub const ALIGN_TIGHT_RESTARTS: u32 = 4;
 
 /// The circular spread of phases in `[0, period)`: `period - largest gap` (0 for one phase).
@@ -920,6 +920,61 @@ mod tests {
         let fs = rig.capture(&cfg).expect("three again");
         assert_eq!(fs.frames.len(), 3);
         assert!(rig.status().iter().all(|s| s.connected));
+    }
+
+    #[test]
+    fn phase_spread_is_the_shortest_arc_holding_every_phase() {
+        let p = 33_333.0;
+        assert_eq!(phase_spread(&[5.0], p), 0.0);
+        assert!((phase_spread(&[1_000.0, 3_000.0, 2_000.0], p) - 2_000.0).abs() < 1e-6);
+        // Across the wrap: 33 000 and 500 are 833 apart.
+        assert!((phase_spread(&[33_000.0, 500.0], p) - 833.0).abs() < 1e-6);
+        // Evenly spread thirds: two thirds of the period.
+        assert!((phase_spread(&[0.0, p / 3.0, 2.0 * p / 3.0], p) - 2.0 * p / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_restart_policy_aligns_random_rings_within_its_budget() {
+        // The policy of `Rig::align` on rings whose every restart draws a uniform phase (the
+        // D415's behaviour): 5 ms bound, 30 fps, three cameras, the default budget.
+        use rand::{Rng as _, SeedableRng as _};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let period = 1e6 / 30.0;
+        let bound = 5_000.0;
+        let budget = CaptureConfig::default().align_max_restarts;
+        let rings = 2_000;
+        let mut failures = 0;
+        let mut used = Vec::new();
+        for _ in 0..rings {
+            let mut phases: Vec<(usize, f64)> =
+                (0..3).map(|i| (i, rng.gen_range(0.0..period))).collect();
+            let mut restarts = 0;
+            loop {
+                let target = bound
+                    * if restarts < ALIGN_TIGHT_RESTARTS {
+                        ALIGN_TIGHT
+                    } else {
+                        ALIGN_LOOSE
+                    };
+                let p: Vec<f64> = phases.iter().map(|x| x.1).collect();
+                if phase_spread(&p, period) <= target {
+                    used.push(restarts);
+                    break;
+                }
+                if restarts >= budget {
+                    failures += 1;
+                    break;
+                }
+                let victim = restart_victim(&phases, period, bound * ALIGN_TIGHT, restarts);
+                restarts += 1;
+                phases[victim].1 = rng.gen_range(0.0..period);
+            }
+        }
+        used.sort_unstable();
+        let median = used[used.len() / 2];
+        eprintln!("{failures} of {rings} rings not aligned; median {median} restarts");
+        assert!(failures * 200 <= rings, "{failures} of {rings} failed");
+        assert!(median <= 8, "median {median} restarts");
     }
 
     #[test]
