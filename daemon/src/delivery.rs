@@ -71,7 +71,17 @@ pub struct DeliveryStats {
 enum Request {
     Allocate(u128, oneshot::Sender<Result<EntryId, String>>),
     Pending(oneshot::Sender<Vec<EntryId>>),
+    Backlog(oneshot::Sender<Backlog>),
     Stats(oneshot::Sender<DeliveryStats>),
+}
+
+/// What waits in the spool for the host's acknowledgement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Backlog {
+    /// Acquisitions.
+    pub entries: usize,
+    /// Bytes their files take on disk.
+    pub disk_bytes: u64,
 }
 
 /// A handle to the running delivery task.
@@ -148,6 +158,19 @@ impl DeliveryHandle {
         let (tx, rx) = oneshot::channel();
         self.requests
             .send(Request::Pending(tx))
+            .await
+            .map_err(|_| DeliveryError::Stopped)?;
+        rx.await.map_err(|_| DeliveryError::Stopped)
+    }
+
+    /// The spool's backlog: acquisitions and their bytes on disk.
+    ///
+    /// # Errors
+    /// [`DeliveryError::Stopped`].
+    pub async fn backlog(&self) -> Result<Backlog, DeliveryError> {
+        let (tx, rx) = oneshot::channel();
+        self.requests
+            .send(Request::Backlog(tx))
             .await
             .map_err(|_| DeliveryError::Stopped)?;
         rx.await.map_err(|_| DeliveryError::Stopped)
@@ -276,6 +299,12 @@ async fn run(
                 Some(Request::Pending(reply)) => {
                     let _ = reply.send(state.spool.pending());
                 }
+                Some(Request::Backlog(reply)) => {
+                    let _ = reply.send(Backlog {
+                        entries: state.spool.len(),
+                        disk_bytes: state.spool.disk_bytes(),
+                    });
+                }
                 Some(Request::Stats(reply)) => {
                     let _ = reply.send(state.stats);
                 }
@@ -337,6 +366,31 @@ mod tests {
         let _ = stop_tx.send(());
         let spool = task.await.expect("join");
         assert!(spool.is_empty());
+    }
+
+    #[tokio::test]
+    async fn backlog_is_what_the_spool_files_take_on_disk() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (h, _task) = spawn(
+            Spool::open(dir.path()).expect("spool"),
+            4,
+            std::future::pending(),
+        );
+        assert_eq!(h.backlog().await.expect("backlog"), Backlog::default());
+        for size in [1_000usize, 25_000] {
+            let id = h.allocate(S).await.expect("id");
+            h.submit(id, vec![7; size]).await.expect("submit");
+        }
+        let on_disk: u64 = std::fs::read_dir(dir.path())
+            .expect("list")
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().starts_with("acq-"))
+            .map(|e| e.metadata().expect("metadata").len())
+            .sum();
+        let b = h.backlog().await.expect("backlog");
+        assert_eq!(b.entries, 2);
+        assert_eq!(b.disk_bytes, on_disk, "the acquisition files' sizes");
+        assert!(b.disk_bytes > 26_000);
     }
 
     #[tokio::test]

@@ -113,3 +113,126 @@ fn frame_timeout_is_retried() {
     );
     assert_eq!(rig.status()[0].timeouts, 0);
 }
+
+/// Seed 1's as-built ring: its free-running cameras' phases put the best frameset ~14 ms apart.
+fn misaligned_session() -> SimSession {
+    SimSession::new(Preset::Healthy, Side::Right, 1, 2).expect("sim session")
+}
+
+#[test]
+fn restarting_streams_aligns_the_frame_phases_within_the_bound() {
+    let s = misaligned_session();
+    let mut rig = rig(&s);
+    let cfg = CaptureConfig::default();
+    s.pose(0, false).expect("pose");
+    let before = rig.capture(&cfg).expect("frameset");
+    assert!(
+        before.skew_us > cfg.skew_bound_us,
+        "seed 1 starts misaligned: skew {} us",
+        before.skew_us
+    );
+    assert!(!before.within_bound);
+    assert!(
+        rig.needs_alignment(),
+        "a capture over the bound asks for alignment"
+    );
+    let a = rig.align(&cfg);
+    eprintln!("alignment: {a:?}; skew before {} us", before.skew_us);
+    assert!(a.aligned, "{a:?}");
+    assert!(a.restarts >= 1, "the phases had to move: {a:?}");
+    assert!(a.restarts <= cfg.align_max_restarts);
+    assert_eq!(a.cameras, 3);
+    assert!(
+        a.spread_us as f64 <= cfg.skew_bound_us as f64 * limbrig_daemon::capture::ALIGN_LOOSE,
+        "{a:?}"
+    );
+    assert!(!rig.needs_alignment());
+    for k in 0..2 {
+        s.pose(k, false).expect("pose");
+        let fs = rig.capture(&cfg).expect("frameset");
+        assert_eq!(fs.frames.len(), 3);
+        assert!(
+            fs.within_bound,
+            "acq {k}: skew {} us after alignment",
+            fs.skew_us
+        );
+        assert!(
+            fs.skew_us <= cfg.skew_bound_us,
+            "acq {k}: skew {} us",
+            fs.skew_us
+        );
+        assert!(
+            fs.skew_us <= a.spread_us + 1_000,
+            "skew {} us vs phase spread {} us",
+            fs.skew_us,
+            a.spread_us
+        );
+    }
+}
+
+#[test]
+fn alignment_gives_up_cleanly_when_the_cameras_keep_their_phases() {
+    let s = misaligned_session();
+    let mut rig = rig(&s);
+    s.world
+        .with_ring(|r| (0..3).for_each(|i| r.pin_phase(i, true)));
+    let cfg = CaptureConfig {
+        align_max_restarts: 5,
+        ..CaptureConfig::default()
+    };
+    let a = rig.align(&cfg);
+    assert!(!a.aligned, "{a:?}");
+    assert_eq!(a.restarts, 5, "bounded: {a:?}");
+    assert_eq!(a.cameras, 3, "every camera still streams");
+    assert!(a.spread_us > cfg.skew_bound_us, "{a:?}");
+    assert!(
+        !rig.needs_alignment(),
+        "no retry until a camera is reopened"
+    );
+    // Captures go on with all cameras, flagged by their skew.
+    s.pose(0, false).expect("pose");
+    let fs = rig.capture(&cfg).expect("frameset");
+    assert_eq!(fs.frames.len(), 3);
+    assert!(!fs.within_bound);
+    assert!(
+        fs.skew_us + 50 >= a.spread_us,
+        "no frameset beats the phases: skew {} us, spread {} us",
+        fs.skew_us,
+        a.spread_us
+    );
+    assert!(
+        rig.status().iter().all(|c| c.connected),
+        "{:?}",
+        rig.status()
+    );
+    assert!(
+        !rig.needs_alignment(),
+        "a known misalignment is not retried at every capture"
+    );
+}
+
+#[test]
+fn alignment_holds_over_a_session_as_the_crystals_drift() {
+    // Six presses 8 s apart: the sensors' rate errors (tens of ppm) drift the phases; a capture
+    // that misses the bound asks for a new alignment, done before the next press.
+    let _ = tracing_subscriber::fmt().with_test_writer().try_init();
+    let s = SimSession::new(Preset::Healthy, Side::Right, 1, 6).expect("sim session");
+    let mut rig = rig(&s);
+    let cfg = CaptureConfig::default();
+    let a = rig.align(&cfg);
+    eprintln!("start: {a:?}");
+    assert!(a.aligned, "{a:?}");
+    let mut over = 0;
+    for k in 0..s.plan.len() {
+        s.pose(k, true).expect("pose");
+        let fs = rig.capture(&cfg).expect("frameset");
+        eprintln!("acq {k}: skew {} us, attempts {}", fs.skew_us, fs.attempts);
+        over += usize::from(!fs.within_bound);
+        if rig.needs_alignment() {
+            let a = rig.align(&cfg);
+            eprintln!("  realigned: {a:?}");
+            assert!(a.aligned, "{a:?}");
+        }
+    }
+    assert!(over <= 1, "{over} captures over the bound");
+}
