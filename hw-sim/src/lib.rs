@@ -11,6 +11,7 @@ pub mod camera;
 pub mod implicit;
 pub mod output;
 pub mod patient;
+mod raster;
 pub mod render;
 pub mod ring;
 pub mod scene;

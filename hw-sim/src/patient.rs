@@ -315,14 +315,16 @@ pub struct PatientParams {
     pub pose: Pose,
     /// Condition.
     pub condition: Condition,
-    /// Polygonisation cell size, mm (the mesh resolves the surface finer than this).
+    /// Polygonisation cell size, mm: the render mesh's; the truth mesh is refined once more
+    /// (a `cell_mm / 2` resolution).
     pub cell_mm: f32,
 }
 
-/// Default polygonisation cell, mm. Vertices are projected onto the implicit surface, so the
-/// mesh lies within a few micrometres of it (chord error ~ cell^2 / (8 r) = 0.01 mm on a 4 mm
-/// fingertip radius); features down to ~1 mm are resolved.
-pub const DEFAULT_CELL_MM: f32 = 0.7;
+/// Default polygonisation cell, mm (the render mesh); the truth mesh splits each triangle in
+/// four with the new vertices moved onto the surface, so it resolves the surface as a 0.5 mm
+/// polygonisation would. Vertices lie on the implicit surface (a few micrometres), chords
+/// within cell^2 / (32 r) = 0.008 mm of it on a 4 mm fingertip radius.
+pub const DEFAULT_CELL_MM: f32 = 1.0;
 
 fn medium_dims() -> Dimensions {
     let finger = |p: [f32; 3], r: f32| FingerDims {
@@ -1064,10 +1066,17 @@ pub struct Measurements {
 pub struct Patient {
     /// Its parameters.
     pub params: PatientParams,
-    /// The true surface in the patient frame (closed, outward-facing).
+    /// The true surface in the patient frame (closed, outward-facing): the render mesh refined
+    /// once onto the implicit surface, edges half as long (a `cell_mm / 2` resolution).
     pub mesh: TriangleMesh,
-    /// Per-vertex albedo, sRGB.
+    /// Per-vertex albedo of `mesh`, sRGB.
     pub vertex_rgb: Vec<[u8; 3]>,
+    /// The surface the simulated cameras draw: the polygonisation at `cell_mm` (its triangles
+    /// are already smaller than a depth or colour pixel's footprint at the ring's distances;
+    /// within ~0.02 mm of the truth).
+    pub render_mesh: TriangleMesh,
+    /// Per-vertex albedo of `render_mesh`, sRGB.
+    pub render_rgb: Vec<[u8; 3]>,
     /// The 23 true keypoints (joint centres) in the patient frame.
     pub keypoints: [Vec3; KEYPOINT_COUNT],
     /// Figures measured on the mesh.
@@ -1123,18 +1132,10 @@ impl Patient {
         params.validate()?;
         let skeleton = Skeleton::new(params);
         let (field, regions) = build_field(params, &skeleton);
+        // The render mesh is the polygonisation; the truth is that refined once onto the
+        // surface (half the edge lengths; see `DEFAULT_CELL_MM`).
         let poly = surface::polygonise(&field, mm(params.cell_mm))?;
-        let defect_edges = surface::open_or_nonmanifold_edges(&poly.triangles) + poly.missing_quads;
-        let max_surface_error_m = poly
-            .triangles
-            .iter()
-            .step_by(7)
-            .map(|t| {
-                let c = t.iter().map(|&i| poly.vertices[i as usize]).sum::<Vec3>() / 3.0;
-                field.eval(c).abs()
-            })
-            .fold(0.0, f32::max);
-        let vertex_rgb = colour_vertices(
+        let render_rgb = colour_vertices(
             params,
             &skeleton,
             &field,
@@ -1142,21 +1143,64 @@ impl Patient {
             &poly.vertices,
             &poly.normals,
         );
-        let mut vertices = poly.vertices;
-        let mut normals = poly.normals;
-        let mut triangles = poly.triangles;
+        let fine = surface::subdivide(&field, &poly);
+        let defect_edges =
+            surface::open_or_nonmanifold_edges(&fine.surface.triangles) + poly.missing_quads;
+        let max_surface_error_m = fine
+            .surface
+            .triangles
+            .iter()
+            .step_by(7)
+            .map(|t| {
+                let c = t
+                    .iter()
+                    .map(|&i| fine.surface.vertices[i as usize])
+                    .sum::<Vec3>()
+                    / 3.0;
+                field.eval(c).abs()
+            })
+            .fold(0.0, f32::max);
+        // New vertices take the mean colour of the edge they split.
+        let mut vertex_rgb = render_rgb.clone();
+        vertex_rgb.extend(fine.parents.iter().map(|&[a, b]| {
+            let (ca, cb) = (render_rgb[a as usize], render_rgb[b as usize]);
+            std::array::from_fn(|i| (u16::from(ca[i]) + u16::from(cb[i])).div_ceil(2) as u8)
+        }));
         let mut keypoints = skeleton.keypoints;
+        let surface::Polygonised {
+            vertices: mut render_vertices,
+            normals: mut render_normals,
+            triangles: mut render_triangles,
+            ..
+        } = poly;
+        let surface::Polygonised {
+            mut vertices,
+            mut normals,
+            mut triangles,
+            ..
+        } = fine.surface;
         let measurements = measure(params, &skeleton, &vertices, &triangles);
         if params.side == Side::Left {
             let m = |v: &mut Vec3| v.y = -v.y;
-            vertices.iter_mut().for_each(m);
-            normals.iter_mut().for_each(m);
-            keypoints.iter_mut().for_each(m);
-            for t in &mut triangles {
-                t.swap(1, 2);
+            for (vs, ns, ts) in [
+                (&mut vertices, &mut normals, &mut triangles),
+                (
+                    &mut render_vertices,
+                    &mut render_normals,
+                    &mut render_triangles,
+                ),
+            ] {
+                vs.iter_mut().for_each(m);
+                ns.iter_mut().for_each(m);
+                for t in ts.iter_mut() {
+                    t.swap(1, 2);
+                }
             }
+            keypoints.iter_mut().for_each(m);
         }
         let mesh = TriangleMesh::new(vertices, triangles)?.with_normals(normals)?;
+        let render_mesh =
+            TriangleMesh::new(render_vertices, render_triangles)?.with_normals(render_normals)?;
         let mut measurements = measurements;
         measurements.area_cm2 = mesh.area() * 1e4;
         measurements.volume_cm3 = mesh.signed_volume() * 1e6;
@@ -1164,6 +1208,8 @@ impl Patient {
             params: params.clone(),
             mesh,
             vertex_rgb,
+            render_mesh,
+            render_rgb,
             keypoints,
             measurements,
             defect_edges,

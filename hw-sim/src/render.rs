@@ -17,13 +17,12 @@
 
 use glam::{DVec2, Vec2, Vec3};
 use limbrig_calibration::{DistortionModel, Intrinsics};
-use limbrig_geometry::raster::{
-    Cull, Framebuffer, NO_TRIANGLE, VertexCache, draw_triangles_cached,
-};
+use limbrig_geometry::raster::{Cull, Framebuffer, VertexCache, draw_triangles_cached};
 use limbrig_geometry::{DepthImage, RgbImage, RigidTransform};
 
 use crate::camera::DepthErrorModel;
-use crate::scene::{ObjectKind, PreparedScene};
+use crate::raster;
+use crate::scene::{Cluster, ObjectKind, PreparedScene};
 
 /// Near clipping distance, metres.
 const NEAR: f32 = 0.02;
@@ -93,13 +92,21 @@ fn mix64(mut z: u64) -> u64 {
 /// Reusable buffers for rendering (avoids reallocating per frame).
 #[derive(Debug, Default)]
 pub struct RenderScratch {
+    /// For [`render_ideal_depth`] (the general rasteriser, with triangle ids).
     cache: VertexCache,
     depth_fb: Option<Framebuffer>,
-    color_fb: Option<Framebuffer>,
+    /// Depth camera: `1/z` and the cosine of the view angle.
+    depth_buf: raster::Buffer<1>,
+    depth_stage: raster::VertexStage<1>,
+    /// Colour camera: `1/z` and linear radiance of the objects (full resolution) and of the
+    /// room (half resolution).
+    color_buf: raster::Buffer<3>,
+    color_stage: raster::VertexStage<3>,
+    room_buf: raster::Buffer<3>,
+    room_stage: raster::VertexStage<3>,
+    ranges: Vec<(u32, u32)>,
     depth_z: Vec<f32>,
-    depth_out: Vec<f32>,
-    rows: [Vec<Vec3>; 3],
-    shaded: Vec<Vec3>,
+    rows: ColorRows,
 }
 
 /// What a depth render produced besides the image.
@@ -129,15 +136,7 @@ pub fn render_ideal_depth(
     scratch: &mut RenderScratch,
 ) -> Result<(Vec<f32>, Vec<u32>), RenderError> {
     k.validate()?;
-    raster_view(
-        scene,
-        k,
-        world_from_depth,
-        false,
-        f32::INFINITY,
-        scratch,
-        |_| true,
-    );
+    raster_view(scene, k, world_from_depth, scratch);
     let Some(fb) = scratch.depth_fb.as_ref() else {
         return Ok((Vec::new(), Vec::new()));
     };
@@ -149,51 +148,19 @@ pub fn render_ideal_depth(
     Ok((z, fb.triangle_ids().to_vec()))
 }
 
-/// Rasterise the scene from `world_from_cam` into the depth (`bary = false`) or colour buffer.
-///
-/// Whole clusters are skipped when their bounding sphere is outside the (slightly widened) view
-/// frustum, behind the near plane, entirely beyond `far` (nothing there can be measured, and it
-/// hides only what is even farther), or when every face in them faces away from the camera (the
-/// rasteriser would cull each of them); the vertices of the rest are transformed and projected
-/// once, on first use.
-fn raster_view<F: Fn(ObjectKind) -> bool>(
-    scene: &PreparedScene,
-    k: &Intrinsics,
-    world_from_cam: &RigidTransform,
-    bary: bool,
-    far: f32,
-    scratch: &mut RenderScratch,
-    include: F,
-) {
-    let cam_from_world = world_from_cam.inverse().to_f32();
-    let camera_centre = world_from_cam.translation().as_vec3();
-    let slot = if bary {
-        &mut scratch.color_fb
-    } else {
-        &mut scratch.depth_fb
-    };
-    let reusable = slot.as_ref().is_some_and(|fb| {
-        fb.width() == k.width && fb.height() == k.height && fb.barycentrics().is_some() == bary
-    });
-    if !reusable {
-        *slot = Some(Framebuffer::new(k.width, k.height, bary));
-    }
-    let Some(fb) = slot.as_mut() else {
-        return;
-    };
-    if reusable {
-        fb.clear();
-    }
+/// The lens of `k` as a projection from the camera frame to pixels: pinhole, plus the
+/// Brown-Conrady polynomial where the intrinsics carry it (`None` beyond ~56 degrees off axis,
+/// where the polynomial is not a lens model any more).
+fn lens(k: &Intrinsics) -> impl Fn(Vec3) -> Option<Vec2> + Copy {
     let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.ppx as f32, k.ppy as f32);
     let distort = k.model == DistortionModel::BrownConrady;
     let [k1, k2, p1, p2, k3] = k.coeffs.map(|c| c as f32);
-    let project = move |v: Vec3| -> Option<Vec2> {
+    move |v: Vec3| -> Option<Vec2> {
         let (x, y) = (v.x / v.z, v.y / v.z);
         if !distort {
             return Some(Vec2::new(fx * x + cx, fy * y + cy));
         }
         let r2 = x * x + y * y;
-        // Beyond ~56 degrees off axis the polynomial is not a lens model any more.
         if r2 > 2.25 {
             return None;
         }
@@ -201,11 +168,44 @@ fn raster_view<F: Fn(ObjectKind) -> bool>(
         let xd = x * f + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
         let yd = y * f + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y);
         Some(Vec2::new(fx * xd + cx, fy * yd + cy))
-    };
+    }
+}
+
+/// The triangle ranges of `scene` worth drawing from `world_from_cam`, foreground first (so
+/// that the room behind the patient mostly fails the depth test), into `out`.
+///
+/// Whole clusters are skipped when their bounding sphere is outside the (slightly widened) view
+/// frustum, behind the near plane, entirely beyond `far` (nothing there can be measured, and it
+/// hides only what is even farther), or when every face in them faces away from the camera (the
+/// rasteriser would cull each of them). A scene assembled by hand, without clusters, is drawn
+/// object by object.
+fn visible_ranges<F: Fn(ObjectKind) -> bool>(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_cam: &RigidTransform,
+    far: f32,
+    include: F,
+    out: &mut Vec<(u32, u32)>,
+) {
+    out.clear();
+    if scene.clusters.is_empty() {
+        out.extend(
+            scene
+                .object_ranges
+                .iter()
+                .zip(&scene.kinds)
+                .filter(|&(_, &kind)| include(kind))
+                .map(|(&r, _)| r),
+        );
+        return;
+    }
+    let cam_from_world = world_from_cam.inverse().to_f32();
+    let camera_centre = world_from_cam.translation().as_vec3();
+    let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.ppx as f32, k.ppy as f32);
     // Frustum side planes through the optical centre (inward unit normals), widened by a few
     // pixels, and by a tenth of the image where lens distortion moves the edges.
     let (w, h) = (k.width as f32, k.height as f32);
-    let (mx, my) = if distort {
+    let (mx, my) = if k.model == DistortionModel::BrownConrady {
         (0.1 * w, 0.1 * h)
     } else {
         (2.0, 2.0)
@@ -218,45 +218,11 @@ fn raster_view<F: Fn(ObjectKind) -> bool>(
         Vec3::new(0.0, 1.0, -y_lo).normalize(),
         Vec3::new(0.0, -1.0, y_hi).normalize(),
     ];
-    let cache = &mut scratch.cache;
-    cache.begin(scene.positions.len());
-    let to_camera = |p: Vec3| cam_from_world.transform_point(p);
-    if scene.clusters.is_empty() {
-        // A scene assembled by hand, without clusters: draw every object whole.
-        for (oi, &(a, b)) in scene.object_ranges.iter().enumerate() {
-            if include(scene.kinds[oi]) {
-                draw_triangles_cached(
-                    fb,
-                    &scene.positions,
-                    to_camera,
-                    project,
-                    &scene.triangles[a as usize..b as usize],
-                    a,
-                    NEAR,
-                    Cull::Back,
-                    cache,
-                );
-            }
-        }
-        return;
-    }
-    // Foreground first, so that the room behind the patient mostly fails the depth test.
-    let foreground = scene
-        .clusters
-        .iter()
-        .filter(|cl| scene.kinds[cl.object as usize] != ObjectKind::Background);
-    let background = scene
-        .clusters
-        .iter()
-        .filter(|cl| scene.kinds[cl.object as usize] == ObjectKind::Background);
-    for cl in foreground.chain(background) {
-        if !include(scene.kinds[cl.object as usize]) {
-            continue;
-        }
-        let c = to_camera(cl.centre);
+    let visible = |cl: &Cluster| {
+        let c = cam_from_world.transform_point(cl.centre);
         let r = cl.radius;
         if c.z + r < NEAR || c.z - r > far || planes.iter().any(|n| n.dot(c) < -r) {
-            continue;
+            return false;
         }
         if cl.cos_half > 0.0 {
             // Back-facing throughout: n . (p - camera) > 0 for every face normal n in the cone
@@ -268,17 +234,78 @@ fn raster_view<F: Fn(ObjectKind) -> bool>(
                 let sb = (1.0 - cb * cb).max(0.0).sqrt();
                 let cos_sum = cb * cl.cos_half - sb * cl.sin_half;
                 if cos_sum > 0.0 && dd * cos_sum > r + 1e-5 {
-                    continue;
+                    return false;
                 }
             }
         }
+        true
+    };
+    let is_background = |cl: &Cluster| scene.kinds[cl.object as usize] == ObjectKind::Background;
+    let mut push = |cl: &Cluster| match out.last_mut() {
+        // Neighbouring clusters merge into one range.
+        Some(last) if last.1 == cl.first => last.1 = cl.end,
+        _ => out.push((cl.first, cl.end)),
+    };
+    for cl in &scene.clusters {
+        if !is_background(cl) && include(scene.kinds[cl.object as usize]) && visible(cl) {
+            push(cl);
+        }
+    }
+    // The room near to far (the table before the floor under it), so that little of it is
+    // shaded twice.
+    let mut room: Vec<(f32, &Cluster)> = scene
+        .clusters
+        .iter()
+        .filter(|cl| is_background(cl) && include(scene.kinds[cl.object as usize]) && visible(cl))
+        .map(|cl| (cl.centre.distance(camera_centre) - cl.radius, cl))
+        .collect();
+    room.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for (_, cl) in room {
+        push(cl);
+    }
+}
+
+/// Rasterise the scene from `world_from_cam` into the depth buffer with triangle ids (the
+/// general rasteriser, for truth).
+fn raster_view(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_cam: &RigidTransform,
+    scratch: &mut RenderScratch,
+) {
+    let cam_from_world = world_from_cam.inverse().to_f32();
+    let reusable = scratch
+        .depth_fb
+        .as_ref()
+        .is_some_and(|fb| fb.width() == k.width && fb.height() == k.height);
+    if !reusable {
+        scratch.depth_fb = Some(Framebuffer::new(k.width, k.height, false));
+    }
+    let Some(fb) = scratch.depth_fb.as_mut() else {
+        return;
+    };
+    if reusable {
+        fb.clear();
+    }
+    visible_ranges(
+        scene,
+        k,
+        world_from_cam,
+        f32::INFINITY,
+        |_| true,
+        &mut scratch.ranges,
+    );
+    let cache = &mut scratch.cache;
+    cache.begin(scene.positions.len());
+    let project = lens(k);
+    for &(a, b) in &scratch.ranges {
         draw_triangles_cached(
             fb,
             &scene.positions,
-            to_camera,
+            |p| cam_from_world.transform_point(p),
             project,
-            &scene.triangles[cl.first as usize..cl.end as usize],
-            cl.first,
+            &scene.triangles[a as usize..b as usize],
+            a,
             NEAR,
             Cull::Back,
             cache,
@@ -307,72 +334,89 @@ pub fn render_depth(
     // Nothing beyond the far end of the disparity window can be measured (a little margin for
     // the disparity noise is not needed: noise is added to in-range pixels only).
     let far = model.max_z(k.fx) as f32 * 1.001;
-    raster_view(scene, k, world_from_depth, false, far, scratch, |_| true);
+    let cam_from_world = world_from_depth.inverse().to_f32();
+    let cam_from_world_rot = world_from_depth.rotation_matrix().as_mat3().transpose();
+    let normals = &scene.normals;
+    // Per vertex: the cosine between its normal and the view ray (smooth vertex normals, so the
+    // drop-out follows the surface rather than its facets).
+    let view = raster::View {
+        to_camera: |p: Vec3| cam_from_world.transform_point(p),
+        project: lens(k),
+        attributes: |v: usize, cam: Vec3| {
+            let n = normals
+                .get(v)
+                .map_or(Vec3::ZERO, |&n| cam_from_world_rot * n);
+            let nr = n.length_squared() * cam.length_squared();
+            [if nr > 0.0 {
+                n.dot(cam).abs() / nr.sqrt()
+            } else {
+                0.0
+            }]
+        },
+        near: NEAR,
+    };
+    visible_ranges(
+        scene,
+        k,
+        world_from_depth,
+        far,
+        |_| true,
+        &mut scratch.ranges,
+    );
     let RenderScratch {
-        depth_fb,
+        depth_buf,
+        depth_stage,
+        ranges,
         depth_z,
-        depth_out,
         ..
     } = scratch;
-    let Some(fb) = depth_fb.as_ref() else {
-        return Ok((image, DepthStats::default()));
-    };
+    depth_buf.reset(k.width, k.height, false);
+    depth_stage.begin(scene.positions.len());
+    for &(a, b) in ranges.iter() {
+        raster::draw(
+            depth_buf,
+            &scene.positions,
+            &view,
+            &scene.triangles[a as usize..b as usize],
+            depth_stage,
+        );
+    }
     let (w, h) = (k.width as usize, k.height as usize);
-    let fx = k.fx as f32;
     let fb_baseline = (k.fx * model.baseline_m) as f32;
     let d_min = model.disparity_shift as f32;
     let d_max = (model.disparity_shift + model.disparity_range) as f32;
     let cos_max = (model.grazing_max_deg.to_radians().cos()) as f32;
     let cos_start = (model.grazing_start_deg.to_radians().cos()) as f32;
-    // Face normals are taken in the world frame; view rays are turned into it.
-    let world_rot = world_from_depth.rotation_matrix().as_mat3();
-    let positions = &scene.positions;
     let mut stats = DepthStats::default();
     // Metres per pixel, 0 = invalid.
     let z = depth_z;
     z.clear();
     z.resize(w * h, 0.0);
-    let inv = fb.inv_depth();
-    let ids = fb.triangle_ids();
-    let (cx, cy) = (k.ppx as f32, k.ppy as f32);
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            if inv[i] <= 0.0 {
-                continue;
-            }
-            let zi = 1.0 / inv[i];
-            let disparity = fb_baseline / zi;
-            if disparity < d_min || disparity > d_max {
-                continue;
-            }
-            stats.in_range += 1;
-            let t = ids[i];
-            if t == NO_TRIANGLE {
-                continue;
-            }
-            let [a, b, c] = scene.triangles[t as usize].map(|j| positions[j as usize]);
-            let n = (b - a).cross(c - a);
-            let ray = world_rot * Vec3::new((x as f32 - cx) / fx, (y as f32 - cy) / fx, 1.0);
-            let nr = n.length_squared() * ray.length_squared();
-            let cos = if nr > 0.0 {
-                n.dot(ray).abs() / nr.sqrt()
-            } else {
-                0.0
-            };
-            if cos < cos_max {
+    let inv = depth_buf.inv_depth();
+    let cosines = depth_buf.attributes();
+    for (i, ((zo, &iz), &[c16])) in z.iter_mut().zip(inv).zip(cosines).enumerate() {
+        if iz <= 0.0 {
+            continue;
+        }
+        // Disparity is fx B / z = fx B iz.
+        let disparity = fb_baseline * iz;
+        if disparity < d_min || disparity > d_max {
+            continue;
+        }
+        stats.in_range += 1;
+        let cos = f32::from(c16) * (1.0 / 65535.0);
+        if cos < cos_max {
+            stats.grazing += 1;
+            continue;
+        }
+        if cos < cos_start {
+            let p = (cos_start - cos) / (cos_start - cos_max);
+            if noise.uniform(i as u64 * 4 + 1) < p {
                 stats.grazing += 1;
                 continue;
             }
-            if cos < cos_start {
-                let p = (cos_start - cos) / (cos_start - cos_max);
-                if noise.uniform(i as u64 * 4 + 1) < p {
-                    stats.grazing += 1;
-                    continue;
-                }
-            }
-            z[i] = zi;
         }
+        *zo = 1.0 / iz;
     }
     // Stereo occlusion shadow: the right imager sits `baseline` along +x, so a point at column u
     // with disparity d appears at u - d there; it is hidden when a point to its right lands at
@@ -396,29 +440,43 @@ pub fn render_depth(
             }
         }
     }
-    // Flying pixels: at a depth edge the matcher mixes the two sides.
+    // Flying pixels (at a depth edge the matcher mixes the two sides), then disparity noise
+    // and quantisation, in one pass.
     let step = model.edge_step_m as f32;
-    let out = depth_out;
-    out.clear();
-    out.extend_from_slice(z);
-    for y in 1..h - 1 {
-        for x in 1..w - 1 {
+    let flying_p = model.flying_probability as f32;
+    let sigma = model.subpixel as f32;
+    let units = depth_units;
+    let data = image.data_mut();
+    for y in 0..h {
+        let interior_row = y > 0 && y + 1 < h;
+        for x in 0..w {
             let i = y * w + x;
             let zi = z[i];
             if zi <= 0.0 {
                 continue;
             }
-            let mut far = 0.0_f32;
-            for j in [i - 1, i + 1, i - w, i + w] {
-                let zj = z[j];
-                if zj > zi + step && zj > far {
-                    far = zj;
+            let mut zo = zi;
+            if interior_row && x > 0 && x + 1 < w {
+                let mut far = 0.0_f32;
+                for zj in [z[i - 1], z[i + 1], z[i - w], z[i + w]] {
+                    if zj > zi + step && zj > far {
+                        far = zj;
+                    }
+                }
+                if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < flying_p {
+                    let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
+                    zo = zi + (far - zi) * t;
+                    stats.flying += 1;
                 }
             }
-            if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < model.flying_probability as f32 {
-                let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
-                out[i] = zi + (far - zi) * t;
-                stats.flying += 1;
+            let d = fb_baseline / zo + sigma * noise.normal(i as u64 * 4);
+            if d <= 0.0 {
+                continue;
+            }
+            // Round to the nearest unit (values are positive; no libm call).
+            let q = fb_baseline / (d * units) + 0.5;
+            if (1.0..65536.0).contains(&q) {
+                data[i] = q as u16;
             }
         }
     }
@@ -448,29 +506,11 @@ pub fn render_depth(
             for x in xa..=xb {
                 let (dx, dy) = ((x as f32 - hx) / rx, (y as f32 - hy) / ry);
                 let i = y * w + x;
-                if dx * dx + dy * dy <= 1.0 && out[i] > 0.0 {
-                    out[i] = 0.0;
+                if dx * dx + dy * dy <= 1.0 && data[i] > 0 {
+                    data[i] = 0;
                     stats.holes += 1;
                 }
             }
-        }
-    }
-    // Disparity noise and quantisation.
-    let sigma = model.subpixel as f32;
-    let units = depth_units;
-    let data = image.data_mut();
-    for (i, &zi) in out.iter().enumerate() {
-        if zi <= 0.0 {
-            continue;
-        }
-        let d = fb_baseline / zi + sigma * noise.normal(i as u64 * 4);
-        if d <= 0.0 {
-            continue;
-        }
-        let zn = fb_baseline / d;
-        let q = (zn / units).round();
-        if q >= 1.0 && q <= f32::from(u16::MAX) {
-            data[i] = q as u16;
         }
     }
     Ok((image, stats))
@@ -539,9 +579,10 @@ fn sensor_noise_table() -> &'static [u8; 65536] {
 
 /// Per-vertex diffuse radiance (albedo times the view-independent lighting), linear light.
 ///
-/// Triangles are far smaller than a colour pixel's footprint on the patient's 0.7 mm mesh, so
-/// Gouraud shading of the diffuse term is indistinguishable from per-pixel shading there; the
-/// room's planes have constant normals. The view-dependent specular term is added per pixel.
+/// Triangles are smaller than a colour pixel's footprint on the patient's render mesh, so
+/// Gouraud shading is indistinguishable from per-pixel shading there; the room's planes have
+/// constant normals. The view-dependent specular term is added per view and vertex by
+/// [`render_color`].
 #[must_use]
 pub fn vertex_radiance(scene: &PreparedScene, lighting: &Lighting) -> Vec<Vec3> {
     let mut skin_vertex = vec![false; scene.positions.len()];
@@ -574,6 +615,12 @@ pub fn vertex_radiance(scene: &PreparedScene, lighting: &Lighting) -> Vec<Vec3> 
 
 /// Render a colour frame. `radiance` is [`vertex_radiance`] of the same scene and lighting.
 ///
+/// Per visible vertex, the diffuse radiance plus the view-dependent specular term (Blinn-Phong
+/// towards the key light, per vertex: the patient's triangles are smaller than a colour pixel's
+/// footprint, and the room's highlights are broad) is interpolated while rasterising; then a
+/// 3x3 binomial blur (lens and demosaicing softness, which also removes stair-step aliasing) in
+/// linear light, sensor noise and sRGB encoding, row by row.
+///
 /// # Errors
 /// [`RenderError::Intrinsics`].
 pub fn render_color(
@@ -586,120 +633,298 @@ pub fn render_color(
     scratch: &mut RenderScratch,
 ) -> Result<RgbImage, RenderError> {
     k.validate()?;
-    let camera_centre = world_from_color.translation().as_vec3();
     let (w, h) = (k.width as usize, k.height as usize);
-    // Rasterise (fills scratch.color_fb), then shade row by row into a three-row window of the
-    // horizontally blurred image, and finish each row (vertical blur, noise, sRGB) as soon as
-    // the row below it is shaded.
-    raster_view(
+    let mut img = RgbImage::black(k.width, k.height);
+    if radiance.len() != scene.positions.len() || w == 0 || h == 0 {
+        return Ok(img);
+    }
+    let camera_centre = world_from_color.translation().as_vec3();
+    let cam_from_world = world_from_color.inverse().to_f32();
+    let (key_dir, key) = (lighting.key_dir, lighting.key);
+    let view = raster::View {
+        to_camera: |p: Vec3| cam_from_world.transform_point(p),
+        project: lens(k),
+        attributes: |v: usize, _cam: Vec3| {
+            let mut col = radiance[v];
+            let spec_k = scene.vertex_specular.get(v).copied().unwrap_or(0.0);
+            if spec_k > 0.0 {
+                let n = scene.normals[v];
+                let view_dir = (camera_centre - scene.positions[v]).normalize_or_zero();
+                // cos of the normal to the half vector, one square root for both norms.
+                let hv = view_dir + key_dir;
+                let nh = n.dot(hv);
+                if nh > 0.0 {
+                    let cos2 = nh * nh / (n.length_squared() * hv.length_squared()).max(1e-12);
+                    if cos2 > 0.25 {
+                        let s4 = cos2 * cos2;
+                        let s8 = s4 * s4;
+                        col += key * (spec_k * s8 * s8 * s8);
+                    }
+                }
+            }
+            col.to_array()
+        },
+        near: NEAR,
+    };
+    let RenderScratch {
+        color_buf,
+        color_stage,
+        room_buf,
+        room_stage,
+        ranges,
+        rows,
+        ..
+    } = scratch;
+    // The patient and any objects at full resolution.
+    visible_ranges(
         scene,
         k,
         world_from_color,
-        true,
         f32::INFINITY,
-        scratch,
-        |_| true,
+        |kind| kind != ObjectKind::Background,
+        ranges,
     );
-    let RenderScratch {
-        color_fb,
-        rows,
-        shaded,
-        ..
-    } = scratch;
-    let Some(fb) = color_fb.as_ref() else {
-        return Ok(RgbImage::black(k.width, k.height));
-    };
-    let ids = fb.triangle_ids();
-    let Some(bary) = fb.barycentrics() else {
-        return Ok(RgbImage::black(k.width, k.height));
-    };
-    if radiance.len() != scene.positions.len() || w == 0 || h == 0 {
-        return Ok(RgbImage::black(k.width, k.height));
-    }
-    let key_dir = lighting.key_dir;
-    let key = lighting.key;
-    let shade_row = |y: usize, out: &mut Vec<Vec3>| {
-        out.clear();
-        out.extend(
-            ids[y * w..(y + 1) * w]
-                .iter()
-                .zip(&bary[y * w..(y + 1) * w])
-                .map(|(&t, &[b1, b2])| {
-                    if t == NO_TRIANGLE {
-                        return Vec3::ZERO;
-                    }
-                    let [a, b, c] = scene.triangles[t as usize].map(|j| j as usize);
-                    let b0 = 1.0 - b1 - b2;
-                    let mut col = radiance[a] * b0 + radiance[b] * b1 + radiance[c] * b2;
-                    let spec_k = scene.specular[scene.triangle_object[t as usize] as usize];
-                    if spec_k > 0.0 {
-                        let n =
-                            scene.normals[a] * b0 + scene.normals[b] * b1 + scene.normals[c] * b2;
-                        let p = scene.positions[a] * b0
-                            + scene.positions[b] * b1
-                            + scene.positions[c] * b2;
-                        let v = (camera_centre - p).normalize_or_zero();
-                        // cos of the normal to the half vector, one square root for both norms.
-                        let hv = v + key_dir;
-                        let nh = n.dot(hv);
-                        if nh > 0.0 {
-                            let cos2 =
-                                nh * nh / (n.length_squared() * hv.length_squared()).max(1e-12);
-                            if cos2 > 0.25 {
-                                let s4 = cos2 * cos2;
-                                let s8 = s4 * s4;
-                                col += key * (spec_k * s8 * s8 * s8);
-                            }
-                        }
-                    }
-                    col
-                }),
+    color_buf.reset(k.width, k.height, false);
+    color_stage.begin(scene.positions.len());
+    for &(a, b) in ranges.iter() {
+        raster::draw(
+            color_buf,
+            &scene.positions,
+            &view,
+            &scene.triangles[a as usize..b as usize],
+            color_stage,
         );
+    }
+    // The room at half resolution: it is smooth at that scale (colours vary over centimetres
+    // and its edges are out of focus), always behind the objects in it, and most of the image.
+    // Half-resolution pixel (i, j) is centred on full-resolution (2i + 0.5, 2j + 0.5).
+    let (hw, hh) = (k.width.div_ceil(2), k.height.div_ceil(2));
+    visible_ranges(
+        scene,
+        k,
+        world_from_color,
+        f32::INFINITY,
+        |kind| kind == ObjectKind::Background,
+        ranges,
+    );
+    let full = lens(k);
+    let room_view = raster::View {
+        to_camera: view.to_camera,
+        project: move |v: Vec3| full(v).map(|p| (p - 0.5) * 0.5),
+        attributes: view.attributes,
+        near: NEAR,
     };
-    let hblur = |src: &[Vec3], dst: &mut Vec<Vec3>| {
-        dst.clear();
-        dst.extend((0..w).map(|x| {
-            let l = src[x.saturating_sub(1)];
-            let r = src[(x + 1).min(w - 1)];
-            (l + r + src[x] * 2.0) * 0.25
-        }));
-    };
-    // 3x3 binomial blur (lens and demosaicing softness) in linear light, then sensor noise and
-    // sRGB encoding.
-    let table = sensor_noise_table();
-    let mut img = RgbImage::black(k.width, k.height);
-    let data = img.data_mut();
-    shade_row(0, shaded);
-    hblur(shaded, &mut rows[1]);
-    let [r0, r1, _] = &mut *rows;
-    r0.clone_from(r1);
-    for y in 0..h {
-        let next = (y + 1).min(h - 1);
-        if next != y {
-            shade_row(next, shaded);
-            hblur(shaded, &mut rows[2]);
-        } else {
-            let [_, r1, r2] = &mut *rows;
-            r2.clone_from(r1);
-        }
-        let row = y * w;
-        let out = &mut data[row * 3..(row + w) * 3];
-        for (x, (px, ((&above, &here), &below))) in out
-            .chunks_exact_mut(3)
-            .zip(rows[0].iter().zip(&rows[1]).zip(&rows[2]))
-            .enumerate()
-        {
-            let c = (above + below + here * 2.0) * 0.25;
-            let b = noise.bits((row + x) as u64);
-            for (ch, (v, o)) in [c.x, c.y, c.z].into_iter().zip(px).enumerate() {
-                let idx = (v.clamp(0.0, 1.0) * 4095.0) as usize & 4095;
-                let u = ((b >> (ch * 4)) & 15) as usize;
-                *o = table[(idx << 4) | u];
+    room_buf.reset(hw, hh, true);
+    room_stage.begin(scene.positions.len());
+    for &(a, b) in ranges.iter() {
+        raster::draw(
+            room_buf,
+            &scene.positions,
+            &room_view,
+            &scene.triangles[a as usize..b as usize],
+            room_stage,
+        );
+    }
+    compose_and_finish(color_buf, room_buf, noise, rows, img.data_mut());
+    Ok(img)
+}
+
+/// Row buffers for [`compose_and_finish`] (interleaved RGB, 16-bit linear).
+#[derive(Debug, Default)]
+struct ColorRows {
+    /// Horizontally upsampled room rows, and the half-resolution row each holds.
+    up: [Vec<u16>; 2],
+    up_rows: [usize; 2],
+    /// Composed row (objects over the room).
+    composed: Vec<u16>,
+    /// Horizontally blurred composed rows y - 1, y, y + 1.
+    blurred: [Vec<u16>; 3],
+}
+
+/// `(3 a + b) / 4`, rounded: bilinear weight of the nearer and farther sample.
+#[inline]
+fn mix31(a: u16, b: u16) -> u16 {
+    ((3 * u32::from(a) + u32::from(b) + 2) >> 2) as u16
+}
+
+/// `(l + 2 c + r) / 4`, rounded: the binomial filter.
+#[inline]
+fn blur121(l: u16, c: u16, r: u16) -> u16 {
+    ((u32::from(l) + 2 * u32::from(c) + u32::from(r) + 2) >> 2) as u16
+}
+
+/// Half-resolution RGB row `src` (`rw` pixels) upsampled to `w` pixels: full-resolution pixel
+/// `x` is centred a quarter of a half-resolution pixel from `x / 2`, towards its left neighbour
+/// for even `x` and its right neighbour for odd `x` (edges repeat).
+fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
+    let rw = src.len() / 3;
+    dst.clear();
+    dst.resize(w * 3, 0);
+    if rw == 0 {
+        return;
+    }
+    let at = |i: usize, ch: usize| src[i.min(rw - 1) * 3 + ch];
+    if w == 2 * rw && rw >= 3 {
+        // Interior pixels pairwise, without index arithmetic; the two ends apart.
+        for (out, ((l, c), r)) in dst[6..w * 3 - 6].chunks_exact_mut(6).zip(
+            src.chunks_exact(3)
+                .zip(src[3..].chunks_exact(3))
+                .zip(src[6..].chunks_exact(3)),
+        ) {
+            for ch in 0..3 {
+                out[ch] = mix31(c[ch], l[ch]);
+                out[ch + 3] = mix31(c[ch], r[ch]);
             }
         }
-        rows.rotate_left(1);
+        for i in [0, rw - 1] {
+            for ch in 0..3 {
+                dst[i * 6 + ch] = mix31(at(i, ch), at(i.saturating_sub(1), ch));
+                dst[i * 6 + 3 + ch] = mix31(at(i, ch), at(i + 1, ch));
+            }
+        }
+    } else {
+        for x in 0..w {
+            let i = x / 2;
+            let n = if x % 2 == 0 {
+                i.saturating_sub(1)
+            } else {
+                i + 1
+            };
+            for ch in 0..3 {
+                dst[x * 3 + ch] = mix31(at(i, ch), at(n, ch));
+            }
+        }
     }
-    Ok(img)
+}
+
+/// Compose the objects (full resolution) over the room (half resolution, upsampled
+/// bilinearly), blur by the 3x3 binomial filter (lens and demosaicing softness, which also
+/// removes stair-step aliasing) in linear light, add sensor noise and encode sRGB into `out`.
+fn compose_and_finish(
+    objects: &raster::Buffer<3>,
+    room: &raster::Buffer<3>,
+    noise: Noise,
+    rows: &mut ColorRows,
+    out: &mut [u8],
+) {
+    let (w, h) = (objects.width(), objects.height());
+    let (rw, rh) = (room.width(), room.height());
+    if w == 0 || h == 0 || rw == 0 || rh == 0 || out.len() != w * h * 3 {
+        return;
+    }
+    let room_px = room.attributes().as_flattened();
+    let obj_z = objects.inv_depth();
+    let obj_px = objects.attributes();
+    // Row y composed and blurred horizontally into `rows.blurred[dst]`: objects where drawn,
+    // else the room, bilinear (3:1 with the nearer half-resolution row).
+    let compose = |y: usize, rows: &mut ColorRows, dst: usize| {
+        let j = (y / 2).min(rh - 1);
+        let n = if y % 2 == 0 {
+            j.saturating_sub(1)
+        } else {
+            (j + 1).min(rh - 1)
+        };
+        // The two upsampled rows needed, kept between calls (each serves up to four rows).
+        let mut slot_of = [0_usize; 2];
+        for (k, row) in [j, n].into_iter().enumerate() {
+            slot_of[k] = match rows.up_rows.iter().position(|&r| r == row) {
+                Some(s) => s,
+                None => {
+                    // Overwrite the slot the other needed row does not occupy.
+                    let other = if k == 0 { n } else { j };
+                    let s = usize::from(rows.up_rows[0] == other && other != row);
+                    upsample_row(
+                        &room_px[row * rw * 3..(row + 1) * rw * 3],
+                        w,
+                        &mut rows.up[s],
+                    );
+                    rows.up_rows[s] = row;
+                    s
+                }
+            };
+        }
+        let (near, far) = (&rows.up[slot_of[0]], &rows.up[slot_of[1]]);
+        let composed = &mut rows.composed;
+        composed.clear();
+        composed.extend(near.iter().zip(far).map(|(&a, &b)| mix31(a, b)));
+        for ((&z, px), c) in obj_z[y * w..(y + 1) * w]
+            .iter()
+            .zip(&obj_px[y * w..(y + 1) * w])
+            .zip(composed.chunks_exact_mut(3))
+        {
+            if z > 0.0 {
+                c.copy_from_slice(px);
+            }
+        }
+        // Horizontal [1 2 1] / 4 (edge pixels repeat).
+        let src = &rows.composed;
+        let out = &mut rows.blurred[dst];
+        out.clear();
+        out.resize(w * 3, 0);
+        let n3 = w * 3;
+        if w == 1 {
+            out.copy_from_slice(src);
+        } else {
+            for ch in 0..3 {
+                out[ch] = blur121(src[ch], src[ch], src[ch + 3]);
+                out[n3 - 3 + ch] = blur121(src[n3 - 6 + ch], src[n3 - 3 + ch], src[n3 - 3 + ch]);
+            }
+            for (o, ((&l, &c), &r)) in out[3..n3 - 3]
+                .iter_mut()
+                .zip(src.iter().zip(&src[3..]).zip(&src[6..]))
+            {
+                *o = blur121(l, c, r);
+            }
+        }
+    };
+    rows.up_rows = [usize::MAX; 2];
+    compose(0, rows, 1);
+    let [b0, b1, _] = &mut rows.blurred;
+    b0.clone_from(b1);
+    let table = sensor_noise_table();
+    for y in 0..h {
+        if y + 1 < h {
+            compose(y + 1, rows, 2);
+        } else {
+            let [_, b1, b2] = &mut rows.blurred;
+            b2.clone_from(b1);
+        }
+        // Vertical [1 2 1] / 4, then the top 12 bits of the 16-bit value and 4 bits of noise
+        // index the noise table; one 64-bit draw serves 5 pixels of a row.
+        let [above, here, below] = &rows.blurred;
+        let row = y * w;
+        let dst = &mut out[row * 3..(row + w) * 3];
+        let row_key = (y as u64) << 32;
+        let pixel = |o: &mut u8, a: u16, m: u16, b: u16, u: u64| {
+            let v = (u32::from(a) + 2 * u32::from(m) + u32::from(b)) >> 6;
+            *o = table[(((v as usize) << 4) | (u as usize & 15)) & 0xffff];
+        };
+        let full = w * 3 / 15 * 15;
+        for (q, start) in (0..full).step_by(15).enumerate() {
+            let mut bits = noise.bits(row_key | q as u64);
+            let span = start..start + 15;
+            let (Some(o), Some(a), Some(m), Some(b)) = (
+                dst.get_mut(span.clone()),
+                above.get(span.clone()),
+                here.get(span.clone()),
+                below.get(span),
+            ) else {
+                continue;
+            };
+            for c in 0..15 {
+                pixel(&mut o[c], a[c], m[c], b[c], bits);
+                bits >>= 4;
+            }
+        }
+        if full < w * 3 {
+            let mut bits = noise.bits(row_key | (full / 15) as u64);
+            for c in full..w * 3 {
+                pixel(&mut dst[c], above[c], here[c], below[c], bits);
+                bits >>= 4;
+            }
+        }
+        rows.blurred.rotate_left(1);
+    }
 }
 
 /// Deproject a depth image to camera-frame points (metres), skipping invalid pixels.

@@ -124,7 +124,7 @@ impl Scene {
         self.objects.push(object);
     }
 
-    /// Add a patient placed by `world_from_patient`.
+    /// Add a patient (its render mesh) placed by `world_from_patient`.
     ///
     /// # Errors
     /// [`SceneError::ColourCount`] (cannot happen for a built patient).
@@ -133,13 +133,13 @@ impl Scene {
         patient: &Patient,
         world_from_patient: &RigidTransform,
     ) -> Result<(), SceneError> {
-        let mut mesh = patient.mesh.clone();
+        let mut mesh = patient.render_mesh.clone();
         mesh.transform(world_from_patient);
         self.add(SceneObject::new(
             &patient.params.name,
             ObjectKind::Patient,
             mesh,
-            Albedo::PerVertex(patient.vertex_rgb.clone()),
+            Albedo::PerVertex(patient.render_rgb.clone()),
             0.06,
         )?);
         Ok(())
@@ -158,6 +158,8 @@ impl Scene {
                 None => o.mesh.compute_vertex_normals(),
             };
             p.positions.extend_from_slice(o.mesh.vertices());
+            p.vertex_specular
+                .extend(std::iter::repeat_n(o.specular, o.mesh.vertex_count()));
             p.normals.extend(normals);
             match &o.albedo {
                 Albedo::Uniform(c) => p.albedo.extend(std::iter::repeat_n(
@@ -215,6 +217,8 @@ pub struct PreparedScene {
     pub kinds: Vec<ObjectKind>,
     /// Specular strength per object.
     pub specular: Vec<f32>,
+    /// Specular strength per vertex (that of its object).
+    pub vertex_specular: Vec<f32>,
     /// Runs of consecutive triangles with bounds, for culling whole runs per view.
     pub clusters: Vec<Cluster>,
 }

@@ -214,6 +214,119 @@ pub fn polygonise(field: &Field, cell: f32) -> Result<Polygonised, SurfaceError>
     })
 }
 
+/// Side of the cubes over which [`subdivide`] shares one list of active groups, metres.
+const GROUP_CELL: f32 = 0.004;
+
+/// A polygonised surface refined once onto the field (see [`subdivide`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Subdivided {
+    /// The refined surface: the original vertices first, then one per original edge.
+    pub surface: Polygonised,
+    /// For each new vertex (index `n + i`, `n` original vertices), the edge it splits.
+    pub parents: Vec<[u32; 2]>,
+}
+
+/// Split every triangle of `poly` into four at its edge midpoints and move each midpoint onto
+/// the zero set of `field` (two Newton steps along the interpolated normal), halving the edge
+/// lengths: a closed, manifold input stays closed and manifold, with the same genus.
+///
+/// This is how a fine truth mesh is made at a fraction of the cost of polygonising at half
+/// the cell: one field evaluation pair per new vertex, against a whole narrow band of samples
+/// plus root finding and gradients. Evaluations use the groups active within a few millimetres
+/// ([`Field::active_groups`], shared per 4 mm cube), so they are exact.
+#[must_use]
+pub fn subdivide(field: &Field, poly: &Polygonised) -> Subdivided {
+    let n = poly.vertices.len() as u32;
+    // Unique edges, by sorting the triangles' half-edges.
+    let key = |a: u32, b: u32| (u64::from(a.min(b)) << 32) | u64::from(a.max(b));
+    let mut half: Vec<(u64, u32)> = poly
+        .triangles
+        .iter()
+        .enumerate()
+        .flat_map(|(t, &[a, b, c])| {
+            let t = t as u32 * 3;
+            [(key(a, b), t), (key(b, c), t + 1), (key(c, a), t + 2)]
+        })
+        .collect();
+    half.par_sort_unstable();
+    // Midpoint index per half-edge slot (triangle * 3 + corner), and the parents per midpoint.
+    let mut slot_mid = vec![0_u32; half.len()];
+    let mut parents: Vec<[u32; 2]> = Vec::with_capacity(half.len() / 2 + 1);
+    let mut last = u64::MAX;
+    for &(k, slot) in &half {
+        if k != last {
+            last = k;
+            parents.push([(k >> 32) as u32, k as u32]);
+        }
+        slot_mid[slot as usize] = n + parents.len() as u32 - 1;
+    }
+    drop(half);
+    // Start points and normals.
+    let starts: Vec<(Vec3, Vec3)> = parents
+        .iter()
+        .map(|&[a, b]| {
+            let (pa, pb) = (poly.vertices[a as usize], poly.vertices[b as usize]);
+            let (na, nb) = (poly.normals[a as usize], poly.normals[b as usize]);
+            ((pa + pb) * 0.5, (na + nb).normalize_or(Vec3::Z))
+        })
+        .collect();
+    // Active groups per 4 mm cube holding a midpoint (radius: the cube's half-diagonal plus
+    // room for the Newton steps).
+    let cube = |p: Vec3| (p / GROUP_CELL).floor().as_ivec3();
+    let mut cubes: Vec<IVec3> = starts.iter().map(|&(p, _)| cube(p)).collect();
+    cubes.par_sort_unstable_by_key(|c| (c.z, c.y, c.x));
+    cubes.dedup();
+    let radius = GROUP_CELL * 0.5 * 3.0_f32.sqrt() + 0.001;
+    let groups: Vec<Vec<ActiveGroup>> = cubes
+        .par_iter()
+        .map(|c| {
+            let centre = (c.as_vec3() + Vec3::splat(0.5)) * GROUP_CELL;
+            field.active_groups(centre, radius).0
+        })
+        .collect();
+    let moved: Vec<(Vec3, Vec3)> = starts
+        .par_iter()
+        .map(|&(p, nrm)| {
+            let c = cube(p);
+            let Ok(i) = cubes.binary_search_by_key(&(c.z, c.y, c.x), |c| (c.z, c.y, c.x)) else {
+                return (p, nrm);
+            };
+            let g = &groups[i];
+            let mut q = p;
+            for _ in 0..2 {
+                let f = field.eval_subset(q, g);
+                // Steps are tiny (the chord's sagitta); a wild value (never seen) is ignored.
+                if f.abs() < 0.001 {
+                    q -= nrm * f;
+                }
+            }
+            (q, nrm)
+        })
+        .collect();
+    let mut vertices = poly.vertices.clone();
+    let mut normals = poly.normals.clone();
+    vertices.extend(moved.iter().map(|m| m.0));
+    normals.extend(moved.iter().map(|m| m.1));
+    let triangles: Vec<[u32; 3]> = poly
+        .triangles
+        .iter()
+        .enumerate()
+        .flat_map(|(t, &[a, b, c])| {
+            let [ab, bc, ca] = [slot_mid[t * 3], slot_mid[t * 3 + 1], slot_mid[t * 3 + 2]];
+            [[a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca]]
+        })
+        .collect();
+    Subdivided {
+        surface: Polygonised {
+            vertices,
+            normals,
+            triangles,
+            missing_quads: poly.missing_quads,
+        },
+        parents,
+    }
+}
+
 /// Corner offsets of a cell: corner `i` is `(i & 1, (i >> 1) & 1, (i >> 2) & 1)`.
 const CORNERS: [IVec3; 8] = [
     IVec3::new(0, 0, 0),
@@ -624,5 +737,46 @@ mod tests {
         let exact = 4.0 / 3.0 * std::f64::consts::PI * 0.02f64.powi(3);
         assert!((vol / exact - 1.0).abs() < 0.01, "{vol} vs {exact}");
         assert!(polygonise(&field, 0.0).is_err());
+    }
+
+    #[test]
+    fn subdivision_halves_edges_on_the_surface_and_stays_closed() {
+        let centre = Vec3::new(0.001, 0.002, 0.0);
+        let field = Field {
+            groups: vec![Group {
+                name: "ball",
+                prims: vec![Primitive::sphere(centre, 0.02)],
+                k_inner: 0.0,
+                k_outer: 0.0,
+                inflations: vec![],
+            }],
+        };
+        let coarse = polygonise(&field, 0.002).unwrap();
+        let fine = subdivide(&field, &coarse);
+        let m = &fine.surface;
+        assert_eq!(m.triangles.len(), 4 * coarse.triangles.len());
+        assert_eq!(m.vertices.len(), coarse.vertices.len() + fine.parents.len());
+        assert_eq!(open_or_nonmanifold_edges(&m.triangles), 0);
+        // Euler characteristic 2 (V - E + F with E = 3F / 2): still one sphere.
+        let (v, f) = (m.vertices.len() as i64, m.triangles.len() as i64);
+        assert_eq!(v - 3 * f / 2 + f, 2);
+        for p in &m.vertices {
+            let r = (*p - centre).length();
+            assert!((r - 0.02).abs() < 1e-5, "{r}");
+        }
+        let longest = |m: &Polygonised| {
+            m.triangles
+                .iter()
+                .flat_map(|t| (0..3).map(move |i| (t[i], t[(i + 1) % 3])))
+                .map(|(a, b)| m.vertices[a as usize].distance(m.vertices[b as usize]))
+                .fold(0.0_f32, f32::max)
+        };
+        let (lc, lf) = (longest(&coarse), longest(m));
+        assert!(lf < 0.55 * lc, "longest edge {lf} vs {lc}");
+        // Each new vertex splits an edge of the coarse mesh.
+        for (i, &[a, b]) in fine.parents.iter().enumerate() {
+            let mid = (coarse.vertices[a as usize] + coarse.vertices[b as usize]) * 0.5;
+            assert!(m.vertices[coarse.vertices.len() + i].distance(mid) < 1e-4);
+        }
     }
 }

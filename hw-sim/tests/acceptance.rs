@@ -11,13 +11,12 @@ use limbrig_sim::render::{self, Noise, RenderScratch};
 use limbrig_sim::scene::{self, ObjectKind, Scene};
 use limbrig_sim::{BodySize, Patient, PatientParams, Preset, RingConfig, Side, SimRing, session};
 
-/// A medium healthy patient at a 1 mm cell (the default 0.7 mm changes nothing tested here but
-/// costs twice the time).
+/// The default medium healthy patient (rendered from its 1 mm render mesh; the truth mesh is
+/// refined to a 0.5 mm resolution).
 fn patient() -> &'static Patient {
     static P: OnceLock<Patient> = OnceLock::new();
     P.get_or_init(|| {
-        let mut params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
-        params.cell_mm = 1.0;
+        let params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
         Patient::build(&params).expect("preset builds")
     })
 }

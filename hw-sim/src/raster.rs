@@ -1,0 +1,583 @@
+//! The simulated cameras' own rasteriser: depth plus `N` shaded attributes per pixel in one pass.
+//!
+//! `limbrig_geometry::raster` keeps a triangle id and barycentrics per pixel for deferred
+//! shading, which is general but costs 16 bytes a pixel written, cleared and read back, and a
+//! random gather of triangle, vertex and material data per pixel afterwards. The simulated D415
+//! needs only a few smooth per-vertex quantities (the colour camera: radiance; the depth camera:
+//! the cosine of the view angle for the grazing test), so they are computed once per visible
+//! vertex and interpolated perspective-correctly while rasterising, as planes in screen space
+//! (`a w` and `w = 1/z` are affine in pixel coordinates). Stored attributes are 16-bit fixed
+//! point over [0, 1].
+//!
+//! Conventions match `limbrig_geometry::raster`: pixel `(i, j)` is sampled at `(i, j)`; a
+//! triangle facing the camera (counter-clockwise seen from it) has negative signed area with y
+//! down, and back faces are dropped; edge functions are normalised so that a sample on an edge
+//! shared by two triangles is covered by at least one of them (no cracks); triangles crossing the
+//! near plane are clipped in camera space.
+
+use glam::{Vec2, Vec3};
+
+/// Samples this far outside an edge (in normalised edge-function units) still count as inside,
+/// so that shared edges never crack.
+const EDGE_EPS: f32 = -1e-6;
+
+/// Depth (`1/z`, 0 = empty) and `N` attributes (16-bit fixed point over [0, 1]) per pixel.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Buffer<const N: usize> {
+    width: usize,
+    height: usize,
+    inv_z: Vec<f32>,
+    attr: Vec<[u16; N]>,
+}
+
+impl<const N: usize> Buffer<N> {
+    /// Size the buffer to `width x height` and clear the depth; the attributes are cleared to
+    /// 0 only with `clear_attributes` (otherwise those of empty pixels are stale: read them
+    /// only where `1/z > 0`).
+    pub(crate) fn reset(&mut self, width: u32, height: u32, clear_attributes: bool) {
+        self.width = width as usize;
+        self.height = height as usize;
+        let n = self.width * self.height;
+        self.inv_z.clear();
+        self.inv_z.resize(n, 0.0);
+        if clear_attributes {
+            self.attr.clear();
+        }
+        self.attr.resize(n, [0; N]);
+    }
+
+    /// Width, pixels.
+    pub(crate) fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Height, pixels.
+    pub(crate) fn height(&self) -> usize {
+        self.height
+    }
+
+    /// `1/z` per pixel, row-major (0 = nothing drawn).
+    pub(crate) fn inv_depth(&self) -> &[f32] {
+        &self.inv_z
+    }
+
+    /// Attributes per pixel, row-major, `65535` = 1.0.
+    pub(crate) fn attributes(&self) -> &[[u16; N]] {
+        &self.attr
+    }
+}
+
+/// Camera-frame position, projection and attributes of each vertex used in the current view,
+/// computed on first use and reused by every later triangle sharing the vertex (one record per
+/// vertex, so that a triangle touches one cache line per corner).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct VertexStage<const N: usize> {
+    generation: u32,
+    verts: Vec<StagedVertex<N>>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct StagedVertex<const N: usize> {
+    /// The view this record belongs to.
+    stamp: u32,
+    /// Whether `screen` holds a projection (in front of the near plane, inside the lens model).
+    valid: bool,
+    camera: Vec3,
+    screen: Vec2,
+    attr: [f32; N],
+}
+
+impl<const N: usize> Default for StagedVertex<N> {
+    fn default() -> Self {
+        Self {
+            stamp: 0,
+            valid: false,
+            camera: Vec3::ZERO,
+            screen: Vec2::ZERO,
+            attr: [0.0; N],
+        }
+    }
+}
+
+impl<const N: usize> VertexStage<N> {
+    /// Start a new view over a vertex array of `n` vertices: every cached value is forgotten.
+    pub(crate) fn begin(&mut self, n: usize) {
+        if self.verts.len() != n || self.generation == u32::MAX {
+            self.verts.clear();
+            self.verts.resize(n, StagedVertex::default());
+            self.generation = 0;
+        }
+        self.generation += 1;
+    }
+}
+
+/// One view's vertex pipeline: world to camera, camera to pixels (`None` where the lens model
+/// is not valid), and the per-vertex attributes (vertex index, camera-frame position).
+#[derive(Clone, Copy)]
+pub(crate) struct View<T, P, A> {
+    /// World to camera frame.
+    pub to_camera: T,
+    /// Camera frame to pixel position.
+    pub project: P,
+    /// Attributes of a vertex.
+    pub attributes: A,
+    /// Near clipping distance, metres.
+    pub near: f32,
+}
+
+/// A projected corner: pixel position, `1/z`, attributes.
+#[derive(Debug, Clone, Copy)]
+struct Corner<const N: usize> {
+    p: Vec2,
+    w: f32,
+    a: [f32; N],
+}
+
+/// Draw `triangles` (indices into `positions`, world frame) into `buf` through `stage` (call
+/// [`VertexStage::begin`] once per view first). Out-of-range indices are skipped.
+pub(crate) fn draw<const N: usize, T, P, A>(
+    buf: &mut Buffer<N>,
+    positions: &[Vec3],
+    view: &View<T, P, A>,
+    triangles: &[[u32; 3]],
+    stage: &mut VertexStage<N>,
+) where
+    T: Fn(Vec3) -> Vec3,
+    P: Fn(Vec3) -> Option<Vec2>,
+    A: Fn(usize, Vec3) -> [f32; N],
+{
+    if stage.verts.len() != positions.len() {
+        stage.begin(positions.len());
+    }
+    let generation = stage.generation;
+    let verts = &mut stage.verts;
+    for tri in triangles {
+        let [a, b, c] = tri.map(|i| i as usize);
+        if a >= positions.len() || b >= positions.len() || c >= positions.len() {
+            continue;
+        }
+        for v in [a, b, c] {
+            let s = &mut verts[v];
+            if s.stamp != generation {
+                s.stamp = generation;
+                let cam = (view.to_camera)(positions[v]);
+                s.camera = cam;
+                let screen = if cam.z >= view.near {
+                    (view.project)(cam)
+                } else {
+                    None
+                };
+                s.valid = screen.is_some();
+                s.screen = screen.unwrap_or(Vec2::ZERO);
+                s.attr = (view.attributes)(v, cam);
+            }
+        }
+        let (sa, sb, sc) = (&verts[a], &verts[b], &verts[c]);
+        if sa.valid && sb.valid && sc.valid {
+            // Cheap rejection before any per-triangle set-up: back faces and triangles that
+            // cover no pixel centre (most of a finely tessellated patient at sensor scale).
+            let area = (sb.screen - sa.screen).perp_dot(sc.screen - sa.screen);
+            if area >= 0.0 || area.is_nan() {
+                continue;
+            }
+            let corner = |s: &StagedVertex<N>| {
+                let w = 1.0 / s.camera.z;
+                Corner {
+                    p: s.screen,
+                    w,
+                    a: s.attr,
+                }
+            };
+            triangle(buf, [corner(sa), corner(sb), corner(sc)], area);
+        } else {
+            let corner = |s: &StagedVertex<N>| (s.camera, s.attr);
+            clipped(buf, [corner(sa), corner(sb), corner(sc)], view);
+        }
+    }
+}
+
+/// Clip a camera-frame triangle (with its attributes) by the near plane, project and draw the
+/// rest as a fan; drops it if a corner cannot be projected.
+fn clipped<const N: usize, T, P, A>(
+    buf: &mut Buffer<N>,
+    corners: [(Vec3, [f32; N]); 3],
+    view: &View<T, P, A>,
+) where
+    P: Fn(Vec3) -> Option<Vec2>,
+{
+    let near = view.near;
+    if corners.iter().all(|(v, _)| v.z < near) {
+        return;
+    }
+    // At most four corners after clipping a triangle by one plane.
+    let mut poly = [(Vec3::ZERO, [0.0; N]); 4];
+    let mut n = 0;
+    for i in 0..3 {
+        let ((p, pa), (q, qa)) = (corners[i], corners[(i + 1) % 3]);
+        if p.z >= near {
+            poly[n] = (p, pa);
+            n += 1;
+        }
+        if (p.z >= near) != (q.z >= near) {
+            let s = (near - p.z) / (q.z - p.z);
+            poly[n] = (
+                p.lerp(q, s),
+                std::array::from_fn(|k| pa[k] + (qa[k] - pa[k]) * s),
+            );
+            n += 1;
+        }
+    }
+    let mut projected = [Corner {
+        p: Vec2::ZERO,
+        w: 0.0,
+        a: [0.0; N],
+    }; 4];
+    for k in 0..n {
+        let (v, a) = poly[k];
+        let Some(p) = (view.project)(v) else {
+            return;
+        };
+        let w = 1.0 / v.z.max(near);
+        projected[k] = Corner { p, w, a };
+    }
+    for k in 1..n.saturating_sub(1) {
+        let s = [projected[0], projected[k], projected[k + 1]];
+        let area = (s[1].p - s[0].p).perp_dot(s[2].p - s[0].p);
+        if area < 0.0 {
+            triangle(buf, s, area);
+        }
+    }
+}
+
+/// `ceil` for finite values well inside the `i32` range, without a libm call.
+#[inline]
+fn ceil_i(x: f32) -> i32 {
+    let t = x as i32;
+    t + i32::from(x > t as f32)
+}
+
+/// `floor` for finite values well inside the `i32` range, without a libm call.
+#[inline]
+fn floor_i(x: f32) -> i32 {
+    let t = x as i32;
+    t - i32::from(x < t as f32)
+}
+
+/// Rasterise one front-facing projected triangle (`area` < 0 is its doubled signed area).
+///
+/// A triangle whose bounding box holds at most 3 x 3 pixel centres gets its mean attributes
+/// (flat): across a few pixels of a smooth surface they differ by less than the 16-bit step
+/// matters after the camera's blur, and it saves the attribute planes and a division per pixel.
+#[inline]
+fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
+    let [p0, p1, p2] = [s[0].p, s[1].p, s[2].p];
+    let (w, h) = (buf.width as f32, buf.height as f32);
+    let min = p0.min(p1).min(p2);
+    let max = p0.max(p1).max(p2);
+    // Also rejects NaN positions (every comparison with NaN is false).
+    if !(max.x >= 0.0 && max.y >= 0.0 && min.x <= w - 1.0 && min.y <= h - 1.0) {
+        return;
+    }
+    let x0 = ceil_i(min.x.max(0.0));
+    let y0 = ceil_i(min.y.max(0.0));
+    let x1 = floor_i(max.x.min(w - 1.0));
+    let y1 = floor_i(max.y.min(h - 1.0));
+    if x0 > x1 || y0 > y1 {
+        return;
+    }
+    // Edge functions normalised so that l0 + l1 + l2 = 1 inside: li is the weight of corner i,
+    // li(x, y) = ex * x + ey * y + e0.
+    let inv_area = 1.0 / area;
+    let edge = |a: Vec2, b: Vec2| {
+        let d = b - a;
+        (-d.y * inv_area, d.x * inv_area, d.perp_dot(-a) * inv_area)
+    };
+    let e = [edge(p1, p2), edge(p2, p0), edge(p0, p1)];
+    // Planes of w and of each attribute times w.
+    let plane = |q: [f32; 3]| {
+        (
+            e[0].0 * q[0] + e[1].0 * q[1] + e[2].0 * q[2],
+            e[0].1 * q[0] + e[1].1 * q[1] + e[2].1 * q[2],
+            e[0].2 * q[0] + e[1].2 * q[1] + e[2].2 * q[2],
+        )
+    };
+    let wz = plane([s[0].w, s[1].w, s[2].w]);
+    if x1 - x0 < 3 && y1 - y0 < 3 {
+        let flat: [u16; N] =
+            std::array::from_fn(|k| to_u16((s[0].a[k] + s[1].a[k] + s[2].a[k]) * (65535.0 / 3.0)));
+        small_triangle(buf, &e, wz, flat, [x0, x1, y0, y1]);
+        return;
+    }
+    let attr: [(f32, f32, f32); N] = std::array::from_fn(|k| {
+        plane([s[0].a[k] * s[0].w, s[1].a[k] * s[1].w, s[2].a[k] * s[2].w])
+    });
+    let width = buf.width;
+    // Wide triangles: per row, only the span where all three edge functions can be inside is
+    // visited (bounds solved per edge, widened by a pixel; the per-pixel test stays exact).
+    let wide = x1 - x0 >= 8;
+    for y in y0..=y1 {
+        let fy = y as f32;
+        let r = [
+            e[0].1 * fy + e[0].2,
+            e[1].1 * fy + e[1].2,
+            e[2].1 * fy + e[2].2,
+        ];
+        let (xs, xe) = if wide {
+            let (mut lo, mut hi) = (x0 as f32, x1 as f32);
+            let mut empty = false;
+            for (k, rk) in r.iter().enumerate() {
+                let a = e[k].0;
+                if a > 0.0 {
+                    lo = lo.max((EDGE_EPS - rk) / a);
+                } else if a < 0.0 {
+                    hi = hi.min((EDGE_EPS - rk) / a);
+                } else if *rk < EDGE_EPS {
+                    empty = true;
+                }
+            }
+            if empty || lo > hi + 2.0 || lo.is_nan() || hi.is_nan() {
+                continue;
+            }
+            ((floor_i(lo) - 1).max(x0), (ceil_i(hi) + 1).min(x1))
+        } else {
+            (x0, x1)
+        };
+        if xs > xe {
+            continue;
+        }
+        let wr = wz.1 * fy + wz.2;
+        let ar: [f32; N] = std::array::from_fn(|k| attr[k].1 * fy + attr[k].2);
+        let row = y as usize * width;
+        let (Some(zs), Some(as_)) = (
+            buf.inv_z.get_mut(row + xs as usize..=row + xe as usize),
+            buf.attr.get_mut(row + xs as usize..=row + xe as usize),
+        ) else {
+            continue;
+        };
+        for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
+            let fx = (xs + j as i32) as f32;
+            let l0 = e[0].0 * fx + r[0];
+            let l1 = e[1].0 * fx + r[1];
+            let l2 = e[2].0 * fx + r[2];
+            let iz = wz.0 * fx + wr;
+            // Branch-free: on a finely tessellated surface, whether a sample is inside its
+            // small triangle is a coin toss for the branch predictor.
+            let keep = (min3(l0, l1, l2) >= EDGE_EPS) & (iz > *zp);
+            let scale = 65535.0 / iz;
+            *zp = if keep { iz } else { *zp };
+            for k in 0..N {
+                let v = to_u16((attr[k].0 * fx + ar[k]) * scale);
+                ap[k] = if keep { v } else { ap[k] };
+            }
+        }
+    }
+}
+
+/// The smallest of three values (one `minss` each; no NaN special case, a NaN sample is
+/// simply not inside).
+#[inline]
+fn min3(a: f32, b: f32, c: f32) -> f32 {
+    let m = if a < b { a } else { b };
+    if m < c { m } else { c }
+}
+
+/// `x` rounded to the nearest integer and clamped to `0..=65535`, without the checks of a
+/// saturating `as` cast: adding 2^23 puts the integer in the low mantissa bits.
+#[inline]
+fn to_u16(x: f32) -> u16 {
+    let c = if x > 0.0 { x } else { 0.0 };
+    let c = if c < 65535.0 { c } else { 65535.0 };
+    ((c + 8_388_608.0).to_bits() & 0xffff) as u16
+}
+
+/// The pixels of a small triangle (`bounds` = `[x0, x1, y0, y1]`, inclusive, inside the
+/// image) with edge functions `e`, the plane of `1/z` and flat attributes.
+#[inline]
+fn small_triangle<const N: usize>(
+    buf: &mut Buffer<N>,
+    e: &[(f32, f32, f32); 3],
+    wz: (f32, f32, f32),
+    flat: [u16; N],
+    [x0, x1, y0, y1]: [i32; 4],
+) {
+    let width = buf.width;
+    for y in y0..=y1 {
+        let fy = y as f32;
+        let r = [
+            e[0].1 * fy + e[0].2,
+            e[1].1 * fy + e[1].2,
+            e[2].1 * fy + e[2].2,
+        ];
+        let wr = wz.1 * fy + wz.2;
+        let row = y as usize * width;
+        let span = row + x0 as usize..=row + x1 as usize;
+        let (Some(zs), Some(as_)) = (buf.inv_z.get_mut(span.clone()), buf.attr.get_mut(span))
+        else {
+            continue;
+        };
+        for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
+            let fx = (x0 + j as i32) as f32;
+            let l0 = e[0].0 * fx + r[0];
+            let l1 = e[1].0 * fx + r[1];
+            let l2 = e[2].0 * fx + r[2];
+            let iz = wz.0 * fx + wr;
+            let keep = (min3(l0, l1, l2) >= EDGE_EPS) & (iz > *zp);
+            *zp = if keep { iz } else { *zp };
+            *ap = if keep { flat } else { *ap };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pinhole(f: f32, cx: f32, cy: f32) -> impl Fn(Vec3) -> Option<Vec2> {
+        move |v: Vec3| Some(Vec2::new(f * v.x / v.z + cx, f * v.y / v.z + cy))
+    }
+
+    /// A grid sheet `z = depth(x, y)` over [-s, s]^2, facing the camera (-z side).
+    fn sheet(n: u32, s: f32, depth: impl Fn(f32, f32) -> f32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+        let mut v = Vec::new();
+        for j in 0..=n {
+            for i in 0..=n {
+                let (x, y) = (
+                    (i as f32 / n as f32 * 2.0 - 1.0) * s,
+                    (j as f32 / n as f32 * 2.0 - 1.0) * s,
+                );
+                v.push(Vec3::new(x, y, depth(x, y)));
+            }
+        }
+        let mut t = Vec::new();
+        for j in 0..n {
+            for i in 0..n {
+                let a = j * (n + 1) + i;
+                // Counter-clockwise seen from -z with y down: a, a+n+1, a+n+2 then a, a+n+2, a+1.
+                t.push([a, a + n + 1, a + n + 2]);
+                t.push([a, a + n + 2, a + 1]);
+            }
+        }
+        (v, t)
+    }
+
+    #[test]
+    fn tilted_sheet_depth_and_attributes_are_perspective_correct() {
+        // The plane z = 0.5 + 0.4 x, with the attribute a = x + 0.5 (linear on the surface).
+        let (v, t) = sheet(7, 0.4, |x, _| 0.5 + 0.4 * x);
+        let f = 60.0;
+        let view = View {
+            to_camera: |p: Vec3| p,
+            project: pinhole(f, 39.5, 29.5),
+            attributes: |_: usize, p: Vec3| [p.x + 0.5],
+            near: 0.01,
+        };
+        let mut buf = Buffer::<1>::default();
+        buf.reset(80, 60, true);
+        let mut stage = VertexStage::default();
+        stage.begin(v.len());
+        draw(&mut buf, &v, &view, &t, &mut stage);
+        let mut checked = 0;
+        for y in 0..60 {
+            for x in 0..80 {
+                let i = y * 80 + x;
+                let iz = buf.inv_depth()[i];
+                let rx = (x as f32 - 39.5) / f;
+                let exact_z = 0.5 / (1.0 - 0.4 * rx);
+                let px = rx * exact_z;
+                let ry = (y as f32 - 29.5) / f * exact_z;
+                if px.abs() > 0.399 || ry.abs() > 0.399 {
+                    continue;
+                }
+                // Inside the sheet: covered, depth and attribute exact.
+                assert!(iz > 0.0, "crack at ({x}, {y})");
+                assert!((1.0 / iz - exact_z).abs() < 1e-5, "depth at ({x}, {y})");
+                let a = f32::from(buf.attributes()[i][0]) / 65535.0;
+                assert!(
+                    (a - (px + 0.5)).abs() < 2e-4,
+                    "attribute {a} vs {}",
+                    px + 0.5
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 2000, "{checked}");
+        // Reversed winding: back faces draw nothing.
+        let back: Vec<[u32; 3]> = t.iter().map(|&[a, b, c]| [a, c, b]).collect();
+        buf.reset(80, 60, true);
+        stage.begin(v.len());
+        draw(&mut buf, &v, &view, &back, &mut stage);
+        assert!(buf.inv_depth().iter().all(|&w| w == 0.0));
+    }
+
+    #[test]
+    fn nearer_surface_wins_and_the_near_plane_clips() {
+        let project = pinhole(20.0, 15.5, 15.5);
+        let mut buf = Buffer::<1>::default();
+        buf.reset(32, 32, true);
+        let mut stage = VertexStage::default();
+        // A floor from behind the camera to far ahead (attribute 0.25), and a small plate in
+        // front of the camera at 0.5 m (attribute 0.75).
+        let (mut v, mut t) = (
+            vec![
+                Vec3::new(-1.0, 0.2, -1.0),
+                Vec3::new(1.0, 0.2, -1.0),
+                Vec3::new(1.0, 0.2, 3.0),
+                Vec3::new(-1.0, 0.2, 3.0),
+            ],
+            // Both windings: whichever faces the camera is drawn.
+            vec![[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]],
+        );
+        let (pv, pt) = sheet(2, 0.05, |_, _| 0.5);
+        let base = v.len() as u32;
+        v.extend(pv);
+        t.extend(pt.iter().map(|tri| tri.map(|i| i + base)));
+        let view = View {
+            to_camera: |p: Vec3| p,
+            project,
+            attributes: |i: usize, _: Vec3| [if i < 4 { 0.25 } else { 0.75 }],
+            near: 0.05,
+        };
+        stage.begin(v.len());
+        // Floor first, then the plate: the plate must win where it is.
+        draw(&mut buf, &v, &view, &t, &mut stage);
+        let at = |x: usize, y: usize| {
+            let i = y * 32 + x;
+            (buf.inv_depth()[i], buf.attributes()[i][0])
+        };
+        let (w, a) = at(15, 15);
+        assert!((1.0 / w - 0.5).abs() < 1e-5);
+        assert_eq!(a, (0.75_f32 * 65535.0 + 0.5) as u16);
+        // The floor is seen in the lower rows, clipped at the near plane rather than dropped.
+        let (w, a) = at(15, 31);
+        assert!(w > 0.0 && 1.0 / w < 0.5, "{w}");
+        assert_eq!(a, (0.25_f32 * 65535.0 + 0.5) as u16);
+        assert_eq!(at(15, 0).0, 0.0, "nothing above the horizon");
+    }
+
+    #[test]
+    fn fast_conversion_rounds_and_clamps() {
+        for (x, v) in [
+            (-3.0, 0),
+            (0.0, 0),
+            (0.49, 0),
+            (0.51, 1),
+            (1234.4, 1234),
+            (65534.6, 65535),
+        ] {
+            assert_eq!(to_u16(x), v, "{x}");
+        }
+        assert_eq!(to_u16(1e9), 65535);
+        assert_eq!(to_u16(f32::INFINITY), 65535);
+        assert_eq!(min3(3.0, -1.0, 2.0), -1.0);
+    }
+
+    #[test]
+    fn integer_rounding_helpers_match_libm() {
+        for x in [
+            -2.5_f32, -2.0, -0.7, -0.0, 0.0, 0.3, 1.0, 1.5, 1919.9, -1e-7, 1e-7,
+        ] {
+            assert_eq!(ceil_i(x), x.ceil() as i32, "ceil {x}");
+            assert_eq!(floor_i(x), x.floor() as i32, "floor {x}");
+        }
+    }
+}
