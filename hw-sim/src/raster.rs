@@ -123,6 +123,9 @@ pub(crate) struct View<T, P, A> {
     pub attributes: A,
     /// Near clipping distance, metres.
     pub near: f32,
+    /// Triangles entirely beyond this distance (metres; infinity: none) are not drawn: where
+    /// nothing that far can be measured, neither can what they hide.
+    pub far: f32,
 }
 
 /// A projected corner: pixel position, `1/z`, attributes.
@@ -173,6 +176,9 @@ pub(crate) fn draw<const N: usize, T, P, A>(
             }
         }
         let (sa, sb, sc) = (&verts[a], &verts[b], &verts[c]);
+        if sa.camera.z > view.far && sb.camera.z > view.far && sc.camera.z > view.far {
+            continue;
+        }
         if sa.valid && sb.valid && sc.valid {
             // Cheap rejection before any per-triangle set-up: back faces and triangles that
             // cover no pixel centre (most of a finely tessellated patient at sensor scale).
@@ -272,8 +278,10 @@ fn floor_i(x: f32) -> i32 {
 fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
     let [p0, p1, p2] = [s[0].p, s[1].p, s[2].p];
     let (w, h) = (buf.width as f32, buf.height as f32);
-    let min = p0.min(p1).min(p2);
-    let max = p0.max(p1).max(p2);
+    let lo = |a: f32, b: f32| if a < b { a } else { b };
+    let hi = |a: f32, b: f32| if a > b { a } else { b };
+    let min = Vec2::new(lo(lo(p0.x, p1.x), p2.x), lo(lo(p0.y, p1.y), p2.y));
+    let max = Vec2::new(hi(hi(p0.x, p1.x), p2.x), hi(hi(p0.y, p1.y), p2.y));
     // Also rejects NaN positions (every comparison with NaN is false).
     if !(max.x >= 0.0 && max.y >= 0.0 && min.x <= w - 1.0 && min.y <= h - 1.0) {
         return;
@@ -308,9 +316,34 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
         small_triangle(buf, &e, wz, flat, [x0, x1, y0, y1]);
         return;
     }
-    let attr: [(f32, f32, f32); N] = std::array::from_fn(|k| {
-        plane([s[0].a[k] * s[0].w, s[1].a[k] * s[1].w, s[2].a[k] * s[2].w])
-    });
+    // Up to a couple of dozen pixels across (all of a patient's triangles at sensor scale), the
+    // attributes are interpolated affinely in screen space: the depth varies by under 2 % over
+    // such a triangle, and so would the perspective correction (no division per pixel).
+    if x1 - x0 < 24 && y1 - y0 < 24 {
+        let attr: [(f32, f32, f32); N] = std::array::from_fn(|k| {
+            let (a, b, c) = plane([s[0].a[k], s[1].a[k], s[2].a[k]]);
+            (a * 65535.0, b * 65535.0, c * 65535.0)
+        });
+        spans::<N, false>(buf, &e, wz, &attr, [x0, x1, y0, y1]);
+    } else {
+        let attr: [(f32, f32, f32); N] = std::array::from_fn(|k| {
+            plane([s[0].a[k] * s[0].w, s[1].a[k] * s[1].w, s[2].a[k] * s[2].w])
+        });
+        spans::<N, true>(buf, &e, wz, &attr, [x0, x1, y0, y1]);
+    }
+}
+
+/// The pixels of a triangle (`bounds` = `[x0, x1, y0, y1]`, inclusive, inside the image) with
+/// edge functions `e`, the plane of `1/z` and attribute planes: of `a w` when `PERSPECTIVE`
+/// (divided by `1/z` per pixel and scaled to 16 bits), else of `65535 a`.
+#[inline]
+fn spans<const N: usize, const PERSPECTIVE: bool>(
+    buf: &mut Buffer<N>,
+    e: &[(f32, f32, f32); 3],
+    wz: (f32, f32, f32),
+    attr: &[(f32, f32, f32); N],
+    [x0, x1, y0, y1]: [i32; 4],
+) {
     let width = buf.width;
     // Wide triangles: per row, only the span where all three edge functions can be inside is
     // visited (bounds solved per edge, widened by a pixel; the per-pixel test stays exact).
@@ -348,10 +381,9 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
         let wr = wz.1 * fy + wz.2;
         let ar: [f32; N] = std::array::from_fn(|k| attr[k].1 * fy + attr[k].2);
         let row = y as usize * width;
-        let (Some(zs), Some(as_)) = (
-            buf.inv_z.get_mut(row + xs as usize..=row + xe as usize),
-            buf.attr.get_mut(row + xs as usize..=row + xe as usize),
-        ) else {
+        let span = row + xs as usize..row + xe as usize + 1;
+        let (Some(zs), Some(as_)) = (buf.inv_z.get_mut(span.clone()), buf.attr.get_mut(span))
+        else {
             continue;
         };
         for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
@@ -360,14 +392,25 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
             let l1 = e[1].0 * fx + r[1];
             let l2 = e[2].0 * fx + r[2];
             let iz = wz.0 * fx + wr;
-            // Branch-free: on a finely tessellated surface, whether a sample is inside its
-            // small triangle is a coin toss for the branch predictor.
             let keep = (min3(l0, l1, l2) >= EDGE_EPS) & (iz > *zp);
-            let scale = 65535.0 / iz;
-            *zp = if keep { iz } else { *zp };
-            for k in 0..N {
-                let v = to_u16((attr[k].0 * fx + ar[k]) * scale);
-                ap[k] = if keep { v } else { ap[k] };
+            if PERSPECTIVE {
+                // Big triangles (the room): whether a sample is inside is predictable.
+                if !keep {
+                    continue;
+                }
+                *zp = iz;
+                let scale = 65535.0 / iz;
+                for k in 0..N {
+                    ap[k] = to_u16((attr[k].0 * fx + ar[k]) * scale);
+                }
+            } else {
+                // Branch-free: on a finely tessellated surface, whether a sample is inside its
+                // small triangle is a coin toss for the branch predictor.
+                *zp = if keep { iz } else { *zp };
+                for k in 0..N {
+                    let v = to_u16(attr[k].0 * fx + ar[k]);
+                    ap[k] = if keep { v } else { ap[k] };
+                }
             }
         }
     }
@@ -410,7 +453,7 @@ fn small_triangle<const N: usize>(
         ];
         let wr = wz.1 * fy + wz.2;
         let row = y as usize * width;
-        let span = row + x0 as usize..=row + x1 as usize;
+        let span = row + x0 as usize..row + x1 as usize + 1;
         let (Some(zs), Some(as_)) = (buf.inv_z.get_mut(span.clone()), buf.attr.get_mut(span))
         else {
             continue;
@@ -460,23 +503,28 @@ mod tests {
         (v, t)
     }
 
-    #[test]
-    fn tilted_sheet_depth_and_attributes_are_perspective_correct() {
-        // The plane z = 0.5 + 0.4 x, with the attribute a = x + 0.5 (linear on the surface).
-        let (v, t) = sheet(7, 0.4, |x, _| 0.5 + 0.4 * x);
+    /// Draw the plane z = 0.5 + 0.4 x as an `n x n` sheet with the attribute a = x + 0.5
+    /// (linear on the surface); return the largest depth and attribute errors over the pixels
+    /// inside it, and how many there were. Panics on a crack.
+    fn tilted_sheet_errors(n: u32, cull_back: bool) -> (f32, f32, usize) {
+        let (v, mut t) = sheet(n, 0.4, |x, _| 0.5 + 0.4 * x);
+        if cull_back {
+            t = t.iter().map(|&[a, b, c]| [a, c, b]).collect();
+        }
         let f = 60.0;
         let view = View {
             to_camera: |p: Vec3| p,
             project: pinhole(f, 39.5, 29.5),
             attributes: |_: usize, p: Vec3| [p.x + 0.5],
             near: 0.01,
+            far: f32::INFINITY,
         };
         let mut buf = Buffer::<1>::default();
         buf.reset(80, 60, true);
         let mut stage = VertexStage::default();
         stage.begin(v.len());
         draw(&mut buf, &v, &view, &t, &mut stage);
-        let mut checked = 0;
+        let (mut dz, mut da, mut checked) = (0.0_f32, 0.0_f32, 0);
         for y in 0..60 {
             for x in 0..80 {
                 let i = y * 80 + x;
@@ -488,25 +536,33 @@ mod tests {
                 if px.abs() > 0.399 || ry.abs() > 0.399 {
                     continue;
                 }
-                // Inside the sheet: covered, depth and attribute exact.
+                if cull_back {
+                    assert_eq!(iz, 0.0, "back face drawn at ({x}, {y})");
+                    continue;
+                }
                 assert!(iz > 0.0, "crack at ({x}, {y})");
-                assert!((1.0 / iz - exact_z).abs() < 1e-5, "depth at ({x}, {y})");
+                dz = dz.max((1.0 / iz - exact_z).abs());
                 let a = f32::from(buf.attributes()[i][0]) / 65535.0;
-                assert!(
-                    (a - (px + 0.5)).abs() < 2e-4,
-                    "attribute {a} vs {}",
-                    px + 0.5
-                );
+                da = da.max((a - (px + 0.5)).abs());
                 checked += 1;
             }
         }
+        (dz, da, checked)
+    }
+
+    #[test]
+    fn tilted_sheet_depth_and_attributes_are_perspective_correct() {
+        // Two big triangles per row (~50 px): perspective-correct attributes.
+        let (dz, da, checked) = tilted_sheet_errors(2, false);
         assert!(checked > 2000, "{checked}");
+        assert!(dz < 1e-5, "depth error {dz}");
+        assert!(da < 2e-4, "attribute error {da}");
+        // Small triangles (~14 px): depth still exact, attributes affine within 0.5 %.
+        let (dz, da, _) = tilted_sheet_errors(7, false);
+        assert!(dz < 1e-5, "depth error {dz}");
+        assert!(da < 5e-3, "attribute error {da}");
         // Reversed winding: back faces draw nothing.
-        let back: Vec<[u32; 3]> = t.iter().map(|&[a, b, c]| [a, c, b]).collect();
-        buf.reset(80, 60, true);
-        stage.begin(v.len());
-        draw(&mut buf, &v, &view, &back, &mut stage);
-        assert!(buf.inv_depth().iter().all(|&w| w == 0.0));
+        tilted_sheet_errors(7, true);
     }
 
     #[test]
@@ -536,6 +592,7 @@ mod tests {
             project,
             attributes: |i: usize, _: Vec3| [if i < 4 { 0.25 } else { 0.75 }],
             near: 0.05,
+            far: f32::INFINITY,
         };
         stage.begin(v.len());
         // Floor first, then the plate: the plate must win where it is.

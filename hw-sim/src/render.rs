@@ -354,6 +354,7 @@ pub fn render_depth(
             }]
         },
         near: NEAR,
+        far,
     };
     visible_ranges(
         scene,
@@ -665,6 +666,7 @@ pub fn render_color(
             col.to_array()
         },
         near: NEAR,
+        far: f32::INFINITY,
     };
     let RenderScratch {
         color_buf,
@@ -713,6 +715,7 @@ pub fn render_color(
         project: move |v: Vec3| full(v).map(|p| (p - 0.5) * 0.5),
         attributes: view.attributes,
         near: NEAR,
+        far: f32::INFINITY,
     };
     room_buf.reset(hw, hh, true);
     room_stage.begin(scene.positions.len());
@@ -739,18 +742,26 @@ struct ColorRows {
     composed: Vec<u16>,
     /// Horizontally blurred composed rows y - 1, y, y + 1.
     blurred: [Vec<u16>; 3],
+    /// Noise table indices of the output row.
+    index: Vec<u16>,
 }
 
-/// `(3 a + b) / 4`, rounded: bilinear weight of the nearer and farther sample.
+/// `(a + b + 1) / 2`: one SSE2 `pavgw` per eight lanes when vectorised.
+#[inline]
+fn avg(a: u16, b: u16) -> u16 {
+    ((u32::from(a) + u32::from(b) + 1) >> 1) as u16
+}
+
+/// `(3 a + b) / 4` (as two averages): bilinear weight of the nearer and farther sample.
 #[inline]
 fn mix31(a: u16, b: u16) -> u16 {
-    ((3 * u32::from(a) + u32::from(b) + 2) >> 2) as u16
+    avg(a, avg(a, b))
 }
 
-/// `(l + 2 c + r) / 4`, rounded: the binomial filter.
+/// `(l + 2 c + r) / 4` (as two averages): the binomial filter.
 #[inline]
 fn blur121(l: u16, c: u16, r: u16) -> u16 {
-    ((u32::from(l) + 2 * u32::from(c) + u32::from(r) + 2) >> 2) as u16
+    avg(avg(l, r), c)
 }
 
 /// Half-resolution RGB row `src` (`rw` pixels) upsampled to `w` pixels: full-resolution pixel
@@ -758,7 +769,7 @@ fn blur121(l: u16, c: u16, r: u16) -> u16 {
 /// for even `x` and its right neighbour for odd `x` (edges repeat).
 fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
     let rw = src.len() / 3;
-    dst.clear();
+    // Every element is written below.
     dst.resize(w * 3, 0);
     if rw == 0 {
         return;
@@ -859,7 +870,7 @@ fn compose_and_finish(
         // Horizontal [1 2 1] / 4 (edge pixels repeat).
         let src = &rows.composed;
         let out = &mut rows.blurred[dst];
-        out.clear();
+        // Every element is written below.
         out.resize(w * 3, 0);
         let n3 = w * 3;
         if w == 1 {
@@ -895,33 +906,31 @@ fn compose_and_finish(
         let row = y * w;
         let dst = &mut out[row * 3..(row + w) * 3];
         let row_key = (y as u64) << 32;
-        let pixel = |o: &mut u8, a: u16, m: u16, b: u16, u: u64| {
-            let v = (u32::from(a) + 2 * u32::from(m) + u32::from(b)) >> 6;
-            *o = table[(((v as usize) << 4) | (u as usize & 15)) & 0xffff];
-        };
+        // Vertical pass (vectorised): 12-bit table row indices, shifted left by 4.
+        rows.index.clear();
+        rows.index.extend(
+            above
+                .iter()
+                .zip(here)
+                .zip(below)
+                .map(|((&a, &m), &b)| (blur121(a, m, b) >> 4) << 4),
+        );
         let full = w * 3 / 15 * 15;
-        for (q, start) in (0..full).step_by(15).enumerate() {
+        for (q, (o, i)) in dst[..full]
+            .chunks_exact_mut(15)
+            .zip(rows.index[..full].chunks_exact(15))
+            .enumerate()
+        {
             let mut bits = noise.bits(row_key | q as u64);
-            let span = start..start + 15;
-            let (Some(o), Some(a), Some(m), Some(b)) = (
-                dst.get_mut(span.clone()),
-                above.get(span.clone()),
-                here.get(span.clone()),
-                below.get(span),
-            ) else {
-                continue;
-            };
-            for c in 0..15 {
-                pixel(&mut o[c], a[c], m[c], b[c], bits);
+            for (o, &i) in o.iter_mut().zip(i) {
+                *o = table[usize::from(i | (bits as u16 & 15))];
                 bits >>= 4;
             }
         }
-        if full < w * 3 {
-            let mut bits = noise.bits(row_key | (full / 15) as u64);
-            for c in full..w * 3 {
-                pixel(&mut dst[c], above[c], here[c], below[c], bits);
-                bits >>= 4;
-            }
+        let mut bits = noise.bits(row_key | (full / 15) as u64);
+        for (o, &i) in dst[full..].iter_mut().zip(&rows.index[full..]) {
+            *o = table[usize::from(i | (bits as u16 & 15))];
+            bits >>= 4;
         }
         rows.blurred.rotate_left(1);
     }
