@@ -61,6 +61,33 @@ impl<const N: usize> Buffer<N> {
         &self.inv_z
     }
 
+    /// Give every pixel nothing was drawn at the attributes of the nearest drawn pixel before
+    /// it in its row (after it, for the first), leaving its depth empty: for a backdrop that
+    /// encloses the camera, where an empty pixel is a crack along a seam between two meshes
+    /// (the room's walls meet the floor in T-junctions).
+    pub(crate) fn fill_holes(&mut self) {
+        if self.width == 0 {
+            return;
+        }
+        for (zs, ats) in self
+            .inv_z
+            .chunks_exact(self.width)
+            .zip(self.attr.chunks_exact_mut(self.width))
+        {
+            let Some(first) = zs.iter().position(|&z| z > 0.0) else {
+                continue;
+            };
+            let mut last = ats[first];
+            for (&z, a) in zs.iter().zip(ats.iter_mut()) {
+                if z > 0.0 {
+                    last = *a;
+                } else {
+                    *a = last;
+                }
+            }
+        }
+    }
+
     /// Attributes per pixel, row-major, `65535` = 1.0.
     pub(crate) fn attributes(&self) -> &[[u16; N]] {
         &self.attr
@@ -609,6 +636,21 @@ mod tests {
         assert!(w > 0.0 && 1.0 / w < 0.5, "{w}");
         assert_eq!(a, (0.25_f32 * 65535.0 + 0.5) as u16);
         assert_eq!(at(15, 0).0, 0.0, "nothing above the horizon");
+    }
+
+    #[test]
+    fn holes_take_the_nearest_drawn_value_in_their_row() {
+        let mut buf = Buffer::<1>::default();
+        buf.reset(4, 2, true);
+        buf.inv_z[1] = 1.0;
+        buf.attr[1] = [7];
+        buf.inv_z[3] = 1.0;
+        buf.attr[3] = [9];
+        buf.fill_holes();
+        assert_eq!(buf.attr[..4], [[7], [7], [7], [9]]);
+        // A row with nothing drawn stays as it was; depths are untouched.
+        assert_eq!(buf.attr[4..], [[0]; 4]);
+        assert_eq!(buf.inv_z[0], 0.0);
     }
 
     #[test]

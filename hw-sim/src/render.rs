@@ -728,6 +728,7 @@ pub fn render_color(
             room_stage,
         );
     }
+    room_buf.fill_holes();
     compose_and_finish(color_buf, room_buf, noise, rows, img.data_mut());
     Ok(img)
 }
