@@ -1,5 +1,5 @@
 //! One frameset of the simulated ring: 3 depth 1280x720 + 3 colour 1920x1080 of a medium
-//! healthy patient (~0.8 M triangles) in the room, on one thread. Goal: <= 150 ms.
+//! healthy patient (render mesh ~0.4 M triangles) in the room, on one thread. Goal: <= 150 ms.
 //!
 //! Run: `cargo bench -p limbrig-sim --bench frameset`
 

@@ -25,18 +25,19 @@ fn thread_cpu_s() -> f64 {
 
 fn main() {
     let mut params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
-    // CELL_MM overrides the polygonisation cell (default 0.7 mm), to weigh resolution against
-    // build and render time.
+    // CELL_MM overrides the polygonisation cell of the render mesh (default 1 mm; the truth mesh
+    // is refined to half of it), to weigh resolution against build and render time.
     if let Some(c) = std::env::var("CELL_MM").ok().and_then(|v| v.parse().ok()) {
         params.cell_mm = c;
     }
     let t = Instant::now();
     let patient = Patient::build(&params).expect("preset builds");
     println!(
-        "patient build {:?} ({} triangles, {} defect edges, cell {} mm)",
+        "patient build {:?} (truth {} triangles, {} defect edges; render mesh {} triangles, cell {} mm)",
         t.elapsed(),
         patient.mesh.triangle_count(),
         patient.defect_edges,
+        patient.render_mesh.triangle_count(),
         params.cell_mm
     );
     let mut scene = Scene::room();

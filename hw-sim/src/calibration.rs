@@ -2,7 +2,7 @@
 //! technician, optional clutter, and per-placement faults (the target half out of a camera's
 //! view, a camera's lens blocked, a camera seeing only one or two spheres, a loose sphere of the
 //! target's own diameter next to the tree). It is a
-//! [`CaptureSource`](limbrig_calibration::routine::CaptureSource) for the calibration routine
+//! [`limbrig_calibration::routine::CaptureSource`] for the calibration routine
 //! and knows the truth (the cameras' true `ring_from_depth`, where the target was).
 //!
 //! Per seed the ring is "as built": every camera mount differs from the design by up to 0.5 deg

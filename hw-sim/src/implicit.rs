@@ -3,7 +3,8 @@
 //! minimum, grouped so that a polygoniser can cull whole groups exactly.
 //!
 //! Every primitive returns a *lower bound* of the Euclidean signed distance scaled so that the
-//! field is 1-Lipschitz (at most [`LIPSCHITZ`] once swelling terms are added). Negative inside.
+//! field is 1-Lipschitz (at most [`Field::lipschitz`] once swelling terms are added). Negative
+//! inside.
 
 use glam::Vec3;
 

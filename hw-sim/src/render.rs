@@ -9,11 +9,12 @@
 //! to the depth units.
 //!
 //! Colour: the lens distortion is applied to the vertices (triangles are small, and the room is
-//! tessellated finely, so straight edges between distorted vertices are accurate), the scene is
-//! rasterised with barycentrics, then shaded per pixel in linear light (Lambert with a wrapped
-//! term for skin, a sky/ground ambient, a little Blinn-Phong specular), softened by a 3x3
-//! binomial filter (lens and demosaicing blur, which also removes stair-step aliasing) and given
-//! sensor noise.
+//! tessellated finely, so straight edges between distorted vertices are accurate); per visible
+//! vertex the linear-light radiance (Lambert with a wrapped term for skin, a sky/ground
+//! ambient, a little Blinn-Phong specular) is computed once and interpolated while
+//! rasterising (`crate::raster`); the patient and objects are drawn at full resolution, the
+//! room at half; then composition, a 3x3 binomial filter (lens and demosaicing blur, which
+//! also removes stair-step aliasing) and sensor noise.
 
 use glam::{DVec2, Vec2, Vec3};
 use limbrig_calibration::{DistortionModel, Intrinsics};
