@@ -247,7 +247,7 @@ pub struct Cluster {
 
 /// Triangles per cluster: small enough to cull tightly on a finely tessellated arm, large enough
 /// that the per-view cluster tests cost nothing.
-const CLUSTER_TRIANGLES: u32 = 128;
+const CLUSTER_TRIANGLES: u32 = 64;
 
 fn clusters(p: &PreparedScene) -> Vec<Cluster> {
     let mut out = Vec::new();
