@@ -152,6 +152,17 @@ fn phase_spread(phases: &[f64], period: f64) -> f64 {
     period - largest_gap
 }
 
+/// The phase spread that counts as aligned after `restarts` restarts: [`ALIGN_TIGHT`] of the
+/// skew bound at first, [`ALIGN_LOOSE`] of it after [`ALIGN_TIGHT_RESTARTS`].
+fn alignment_target(bound_us: f64, restarts: u32) -> f64 {
+    bound_us
+        * if restarts < ALIGN_TIGHT_RESTARTS {
+            ALIGN_TIGHT
+        } else {
+            ALIGN_LOOSE
+        }
+}
+
 /// Which camera to restart so that the phases have the best chance to meet `target`: the one
 /// whose removal leaves the others closest together (its new random phase then only has to land
 /// near theirs); if even the others are too far apart, one of them. Ties keep the lower slots
@@ -491,12 +502,7 @@ impl Rig {
         let bound = cfg.skew_bound_us as f64;
         let mut restarts = 0;
         loop {
-            let target = bound
-                * if restarts < ALIGN_TIGHT_RESTARTS {
-                    ALIGN_TIGHT
-                } else {
-                    ALIGN_LOOSE
-                };
+            let target = alignment_target(bound, restarts);
             let times = self.frame_times(cfg);
             let cameras = times.len();
             if self.stream.hardware_sync != HardwareSync::Off || cameras < 2 {
@@ -950,12 +956,7 @@ mod tests {
                 (0..3).map(|i| (i, rng.gen_range(0.0..period))).collect();
             let mut restarts = 0;
             loop {
-                let target = bound
-                    * if restarts < ALIGN_TIGHT_RESTARTS {
-                        ALIGN_TIGHT
-                    } else {
-                        ALIGN_LOOSE
-                    };
+                let target = alignment_target(bound, restarts);
                 let p: Vec<f64> = phases.iter().map(|x| x.1).collect();
                 if phase_spread(&p, period) <= target {
                     used.push(restarts);

@@ -476,6 +476,27 @@ impl SimRing {
         Ok(c)
     }
 
+    /// The streams of a camera about to deliver its next frame, or why it cannot: detached,
+    /// not streaming, or an injected timeout (which this call uses up).
+    fn take_next_frame_slot(
+        &mut self,
+        h: &CameraHandle,
+        timeout_ms: u32,
+    ) -> Result<StreamConfig, DeviceError> {
+        let c = self.check_handle(h)?;
+        let Some(streams) = c.streaming else {
+            return Err(DeviceError::NotStreaming(h.serial.clone()));
+        };
+        if c.pending_timeouts > 0 {
+            self.cameras[h.camera].pending_timeouts -= 1;
+            return Err(DeviceError::Timeout {
+                serial: h.serial.clone(),
+                timeout_ms,
+            });
+        }
+        Ok(streams)
+    }
+
     /// Open a camera by serial.
     ///
     /// # Errors
@@ -644,17 +665,7 @@ impl SimRing {
         trigger_us: i64,
         timeout_ms: u32,
     ) -> Result<CameraFrame, DeviceError> {
-        let c = self.check_handle(h)?;
-        let Some(streams) = c.streaming else {
-            return Err(DeviceError::NotStreaming(h.serial.clone()));
-        };
-        if c.pending_timeouts > 0 {
-            self.cameras[h.camera].pending_timeouts -= 1;
-            return Err(DeviceError::Timeout {
-                serial: h.serial.clone(),
-                timeout_ms,
-            });
-        }
+        let streams = self.take_next_frame_slot(h, timeout_ms)?;
         self.render_camera(h.camera, trigger_us, streams.color, f64::from(streams.fps))
     }
 
@@ -670,17 +681,7 @@ impl SimRing {
         trigger_us: i64,
         timeout_ms: u32,
     ) -> Result<i64, DeviceError> {
-        let c = self.check_handle(h)?;
-        let Some(streams) = c.streaming else {
-            return Err(DeviceError::NotStreaming(h.serial.clone()));
-        };
-        if c.pending_timeouts > 0 {
-            self.cameras[h.camera].pending_timeouts -= 1;
-            return Err(DeviceError::Timeout {
-                serial: h.serial.clone(),
-                timeout_ms,
-            });
-        }
+        let streams = self.take_next_frame_slot(h, timeout_ms)?;
         let frame_noise = self.frame_noise(h.camera);
         let (n, host_time) =
             self.exposure(h.camera, trigger_us, f64::from(streams.fps), &frame_noise);
