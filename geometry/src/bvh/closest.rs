@@ -113,19 +113,42 @@ impl Bvh {
     /// A finite bound prunes the search and makes far queries cheap.
     #[must_use]
     pub fn closest_point_within(&self, q: Vec3, max_distance: f32) -> Option<ClosestPoint> {
-        if self.tris.is_empty() || !q.is_finite() {
+        self.closest_seeded(q, max_distance * max_distance, None)
+            .map(|(_, c)| c)
+    }
+
+    /// The search behind every closest-point query: the nearest triangle to `q` within squared
+    /// distance `bound`, returned with its leaf slot.
+    ///
+    /// `seed` is a leaf slot to try first (a neighbouring query's answer): its exact distance to
+    /// `q` bounds the answer from above, so the traversal starts with a tight bound and prunes
+    /// most nodes at once. The answer's distance is the same with or without a seed (it is the
+    /// minimum over all triangles either way); only which of several equally near triangles is
+    /// reported may differ.
+    fn closest_seeded(
+        &self,
+        q: Vec3,
+        bound: f32,
+        seed: Option<u32>,
+    ) -> Option<(u32, ClosestPoint)> {
+        if self.tris.is_empty() || !q.is_finite() || bound.is_nan() {
             return None;
         }
-        let mut best = max_distance * max_distance;
-        if best.is_nan() {
-            return None;
-        }
+        let mut best = bound;
         let mut found: Option<(usize, Vec3, [f32; 3], Feature)> = None;
+        if let Some(s) = seed.map(|s| s as usize).filter(|&s| s < self.tris.len()) {
+            let (p, bary, feature) = closest_on_triangle(q, self.tris[s]);
+            let d2 = (p - q).length_squared();
+            if d2 <= best {
+                best = d2;
+                found = Some((s, p, bary, feature));
+            }
+        }
         let mut stack = [(0u32, 0.0f32); STACK];
         let mut sp = 0usize;
         let root_d = self.nodes[0].distance_squared(q);
         if root_d > best {
-            return None;
+            return found.map(|f| self.answer(f, best));
         }
         stack[0] = (0, root_d);
         sp += 1;
@@ -167,26 +190,62 @@ impl Bvh {
                 sp += 1;
             }
         }
-        found.map(|(s, point, barycentric, feature)| ClosestPoint {
-            point,
-            triangle: self.ids[s],
-            barycentric,
-            distance_squared: best,
-            feature,
-        })
+        found.map(|f| self.answer(f, best))
     }
 
-    /// Closest points for many queries, in query order (answered in Morton order for cache
-    /// locality, in parallel on the current rayon pool).
+    /// Package a search result found at leaf slot `s`.
+    #[inline]
+    fn answer(
+        &self,
+        (s, point, barycentric, feature): (usize, Vec3, [f32; 3], Feature),
+        distance_squared: f32,
+    ) -> (u32, ClosestPoint) {
+        (
+            s as u32,
+            ClosestPoint {
+                point,
+                triangle: self.ids[s],
+                barycentric,
+                distance_squared,
+                feature,
+            },
+        )
+    }
+
+    /// Closest points for many queries, in query order.
+    ///
+    /// Queries are answered in Morton order, in parallel on the current rayon pool, in chunks
+    /// of 512; within a chunk each query is seeded with the previous query's
+    /// triangle (see [`Bvh::closest_point`] for the answer; distances are identical to it).
     #[must_use]
     pub fn closest_points(&self, queries: &[Vec3]) -> Vec<Option<ClosestPoint>> {
+        self.batch(queries, |_, c| c)
+    }
+
+    /// Answer every query in Morton order with warm starts, map each answer with `f(query,
+    /// answer)`, and return the results in query order.
+    pub(crate) fn batch<T, F>(&self, queries: &[Vec3], f: F) -> Vec<Option<T>>
+    where
+        T: Send + Clone,
+        F: Fn(Vec3, ClosestPoint) -> T + Sync,
+    {
         use rayon::prelude::*;
         let order = crate::kdtree::morton_order(queries);
-        let answers: Vec<Option<ClosestPoint>> = order
-            .par_iter()
-            .with_min_len(256)
-            .map(|&i| self.closest_point(queries[i as usize]))
-            .collect();
+        let mut answers: Vec<Option<T>> = vec![None; order.len()];
+        answers
+            .par_chunks_mut(BATCH_CHUNK)
+            .zip(order.par_chunks(BATCH_CHUNK))
+            .for_each(|(out, idx)| {
+                let mut seed = None;
+                for (o, &i) in out.iter_mut().zip(idx) {
+                    let q = queries[i as usize];
+                    let hit = self.closest_seeded(q, f32::INFINITY, seed);
+                    if let Some((s, _)) = hit {
+                        seed = Some(s);
+                    }
+                    *o = hit.map(|(_, c)| f(q, c));
+                }
+            });
         let mut out = vec![None; queries.len()];
         for (&i, a) in order.iter().zip(answers) {
             out[i as usize] = a;
@@ -194,6 +253,10 @@ impl Bvh {
         out
     }
 }
+
+/// Queries per parallel work item in [`Bvh::closest_points`]: each item starts cold and then
+/// warm-starts every query from its Morton predecessor.
+const BATCH_CHUNK: usize = 512;
 
 #[cfg(test)]
 mod tests {
@@ -239,6 +302,60 @@ mod tests {
                 assert!((u + v + w - 1.0).abs() < 1e-5);
             }
         }
+    }
+
+    #[test]
+    fn warm_started_batch_equals_brute_force() {
+        // Dense queries near the surface (the warm start's case) and scattered far ones, with
+        // non-finite queries mixed in; more than one chunk so chunk boundaries are crossed.
+        let mesh = random_mesh(4000, 21);
+        let bvh = Bvh::build(&mesh).unwrap();
+        let mut rng = SplitMix64::new(7);
+        let mut qs: Vec<Vec3> = (0..1500)
+            .map(|i| {
+                let [a, b, c] = mesh.triangle(i % mesh.triangle_count());
+                let (u, v) = (rng.uniform() as f32, rng.uniform() as f32);
+                let (u, v) = if u + v > 1.0 {
+                    (1.0 - u, 1.0 - v)
+                } else {
+                    (u, v)
+                };
+                let jitter = Vec3::new(
+                    rng.range(-0.01, 0.01) as f32,
+                    rng.range(-0.01, 0.01) as f32,
+                    rng.range(-0.01, 0.01) as f32,
+                );
+                a + (b - a) * u + (c - a) * v + jitter
+            })
+            .collect();
+        qs.extend((0..300).map(|_| {
+            Vec3::new(
+                rng.range(-2.0, 3.0) as f32,
+                rng.range(-2.0, 3.0) as f32,
+                rng.range(-2.0, 3.0) as f32,
+            )
+        }));
+        qs[17] = Vec3::NAN;
+        qs[900] = Vec3::new(f32::INFINITY, 0.0, 0.0);
+        let batch = bvh.closest_points(&qs);
+        assert_eq!(batch.len(), qs.len());
+        for (i, (q, got)) in qs.iter().zip(&batch).enumerate() {
+            if !q.is_finite() {
+                assert!(got.is_none(), "query {i}");
+                continue;
+            }
+            let got = got.unwrap();
+            let (d2, _) = brute(&mesh, *q);
+            assert_eq!(got.distance_squared, d2, "query {i} at {q}");
+            let (p, _, _) = closest_on_triangle(*q, mesh.triangle(got.triangle as usize));
+            assert_eq!(
+                (p - *q).length_squared(),
+                d2,
+                "query {i}: reported triangle"
+            );
+            assert_eq!(got.point, p);
+        }
+        assert!(bvh.closest_points(&[]).is_empty());
     }
 
     #[test]
