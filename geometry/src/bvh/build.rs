@@ -136,16 +136,19 @@ pub(crate) fn build(tris: Vec<[Vec3; 3]>) -> Bvh {
             nodes,
             tris,
             ids: Vec::new(),
+            wide: Vec::new(),
         };
     }
     let (codes, mut prims) = morton_sort(prims, clo, chi);
     morton_rec(&mut prims, &codes, 0, n, 0, 0, &mut nodes);
     let sorted: Vec<[Vec3; 3]> = prims.iter().map(|p| tris[p.id as usize]).collect();
     let ids = prims.iter().map(|p| p.id).collect();
+    let wide = super::wide::collapse(&nodes, n);
     Bvh {
         nodes,
         tris: sorted,
         ids,
+        wide,
     }
 }
 

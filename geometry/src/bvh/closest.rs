@@ -1,9 +1,13 @@
 //! Closest-point queries: the nearest point of the mesh to a query point, with its triangle,
 //! barycentric coordinates and the feature (face, edge or vertex) it lies on.
 
-use glam::Vec3;
+use glam::{Vec3, Vec4};
 
+use super::wide::EMPTY;
 use super::{Bvh, STACK};
+
+/// Deepest stack the wide traversal can need: each level pops one entry and pushes up to four.
+const WIDE_STACK: usize = 3 * STACK + 1;
 
 /// Which part of a triangle a closest point lies on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -144,24 +148,24 @@ impl Bvh {
                 found = Some((s, p, bary, feature));
             }
         }
-        let mut stack = [(0u32, 0.0f32); STACK];
-        let mut sp = 0usize;
         let root_d = self.nodes[0].distance_squared(q);
-        if root_d > best {
+        if root_d > best || self.wide.is_empty() {
             return found.map(|f| self.answer(f, best));
         }
-        stack[0] = (0, root_d);
-        sp += 1;
+        let (qx, qy, qz) = (Vec4::splat(q.x), Vec4::splat(q.y), Vec4::splat(q.z));
+        // (first, count, squared box distance): a wide node when count == 0, else a leaf.
+        let mut stack = [(0u32, 0u32, 0.0f32); WIDE_STACK];
+        stack[0] = (0, 0, root_d);
+        let mut sp = 1usize;
         while sp > 0 {
             sp -= 1;
-            let (ni, d) = stack[sp];
+            let (first, count, d) = stack[sp];
             if d > best {
                 continue;
             }
-            let node = &self.nodes[ni as usize];
-            if node.count > 0 {
-                let first = node.first as usize;
-                for s in first..first + node.count as usize {
+            if count > 0 {
+                let first = first as usize;
+                for s in first..first + count as usize {
                     let (p, bary, feature) = closest_on_triangle(q, self.tris[s]);
                     let d2 = (p - q).length_squared();
                     if d2 < best || (found.is_none() && d2 <= best) {
@@ -171,22 +175,25 @@ impl Bvh {
                 }
                 continue;
             }
-            let l = node.first;
-            let r = l + 1;
-            let dl = self.nodes[l as usize].distance_squared(q);
-            let dr = self.nodes[r as usize].distance_squared(q);
-            // Push the farther child first so the nearer one is searched first.
-            let (near, dn, far, df) = if dl <= dr {
-                (l, dl, r, dr)
-            } else {
-                (r, dr, l, dl)
-            };
-            if df <= best {
-                stack[sp] = (far, df);
-                sp += 1;
+            let node = &self.wide[first as usize];
+            let dist = node.distances_squared(qx, qy, qz);
+            // Push the surviving lanes farthest first, so the nearest is searched first.
+            let mut lanes = [(0.0f32, 0usize); 4];
+            let mut n = 0;
+            for (lane, &dl) in dist.iter().enumerate() {
+                if node.count[lane] != EMPTY && dl <= best {
+                    // Insertion sort, descending by distance.
+                    let mut k = n;
+                    while k > 0 && lanes[k - 1].0 < dl {
+                        lanes[k] = lanes[k - 1];
+                        k -= 1;
+                    }
+                    lanes[k] = (dl, lane);
+                    n += 1;
+                }
             }
-            if dn <= best {
-                stack[sp] = (near, dn);
+            for &(dl, lane) in &lanes[..n] {
+                stack[sp] = (node.first[lane], node.count[lane], dl);
                 sp += 1;
             }
         }

@@ -12,6 +12,7 @@ pub mod build;
 pub mod closest;
 pub mod ray;
 pub mod signed;
+mod wide;
 
 use glam::Vec3;
 
@@ -60,6 +61,8 @@ pub struct Bvh {
     pub(crate) tris: Vec<[Vec3; 3]>,
     /// Original mesh triangle index of each slot.
     pub(crate) ids: Vec<u32>,
+    /// The same tree collapsed to 4-wide nodes, for closest-point queries.
+    pub(crate) wide: Vec<wide::Wide>,
 }
 
 impl std::fmt::Debug for Bvh {
