@@ -141,10 +141,11 @@ mod tests {
                     work.push((node.first[lane] as usize, min, max));
                     continue;
                 }
-                let first = node.first[lane] as usize;
-                for s in first..first + node.count[lane] as usize {
-                    seen[s] += 1;
-                    for c in bvh.tris[s] {
+                let slots =
+                    node.first[lane] as usize..(node.first[lane] + node.count[lane]) as usize;
+                for (k, tri) in seen[slots.clone()].iter_mut().zip(&bvh.tris[slots]) {
+                    *k += 1;
+                    for &c in tri {
                         assert!(c.cmpge(min).all() && c.cmple(max).all(), "triangle in box");
                     }
                 }
