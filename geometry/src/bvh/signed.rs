@@ -125,7 +125,22 @@ impl SignedDistance {
     /// non-finite query).
     #[must_use]
     pub fn signed_distance(&self, q: Vec3) -> Option<SignedPoint> {
-        let c = self.bvh.closest_point(q)?;
+        Some(self.sign(q, self.bvh.closest_point(q)?))
+    }
+
+    /// Signed distances for many queries, in query order (`None` for non-finite queries).
+    ///
+    /// Answered like [`Bvh::closest_points`]: in Morton order, in parallel, each query's
+    /// search seeded with its predecessor's triangle. Distances equal [`Self::signed_distance`]'s;
+    /// where several triangles are equally near, either may be reported, and each gives the
+    /// right sign.
+    #[must_use]
+    pub fn signed_distances(&self, queries: &[Vec3]) -> Vec<Option<SignedPoint>> {
+        self.bvh.batch(queries, |q, c| self.sign(q, c))
+    }
+
+    /// Sign the closest point `c` of query `q` by its feature's pseudo-normal.
+    fn sign(&self, q: Vec3, c: ClosestPoint) -> SignedPoint {
         let t = c.triangle as usize;
         let n = match c.feature {
             Feature::Face => self.face_normals[t],
@@ -134,10 +149,10 @@ impl SignedDistance {
         };
         let d = c.distance();
         let side = (q - c.point).dot(n);
-        Some(SignedPoint {
+        SignedPoint {
             closest: c,
             distance: if side < 0.0 { -d } else { d },
-        })
+        }
     }
 
     /// Whether `q` is strictly inside the closed surface.
@@ -194,6 +209,53 @@ mod tests {
             }
             assert!((got - truth).abs() < 1e-5, "q {q} got {got} truth {truth}");
         }
+    }
+
+    #[test]
+    fn batch_signs_match_the_cube_truth_and_single_queries() {
+        let sd = SignedDistance::new(&cube()).unwrap();
+        let mut rng = SplitMix64::new(17);
+        // Dense in a thin shell around the surface, so warm starts are exercised near edges
+        // and corners where several triangles tie.
+        let mut qs: Vec<Vec3> = (0..5000)
+            .map(|_| {
+                Vec3::new(
+                    rng.range(-0.1, 1.1) as f32,
+                    rng.range(-0.1, 1.1) as f32,
+                    rng.range(-0.1, 1.1) as f32,
+                )
+            })
+            .collect();
+        qs[123] = Vec3::NAN;
+        let batch = sd.signed_distances(&qs);
+        for (q, got) in qs.iter().zip(&batch) {
+            let Some(got) = got else {
+                assert!(!q.is_finite());
+                continue;
+            };
+            let single = sd.signed_distance(*q).unwrap();
+            assert_eq!(
+                got.closest.distance_squared,
+                single.closest.distance_squared
+            );
+            let inside = q.cmpgt(Vec3::ZERO).all() && q.cmplt(Vec3::ONE).all();
+            let d_out = (Vec3::ZERO - *q)
+                .max(*q - Vec3::ONE)
+                .max(Vec3::ZERO)
+                .length();
+            let d_in = q.min(Vec3::ONE - *q).min_element();
+            let truth = if inside { -d_in } else { d_out };
+            if truth.abs() > 1e-5 {
+                assert_eq!(
+                    got.distance < 0.0,
+                    inside,
+                    "q {q} got {} truth {truth}",
+                    got.distance
+                );
+            }
+            assert!((got.distance - truth).abs() < 1e-5);
+        }
+        assert!(batch[123].is_none());
     }
 
     #[test]
