@@ -3,6 +3,7 @@
 //! Split by phase, like parry: [`build`] makes the tree (Morton splits, then binned SAH),
 //! [`closest`] answers closest-point queries, [`ray`] first-hit and any-hit ray casts, and
 //! [`signed`] signs distances with angle-weighted pseudo-normals (exact for closed meshes).
+//! Closest-point queries walk a 4-wide copy of the tree (`wide`, lane-wise box tests).
 //!
 //! The tree keeps its own copy of the triangles, reordered to leaf order, so queries touch
 //! contiguous memory and the tree does not borrow the mesh. Triangle ids in answers are the
