@@ -125,8 +125,10 @@ impl Bvh {
     /// distance `bound`, returned with its leaf slot.
     ///
     /// `seed` is a leaf slot to try first (a neighbouring query's answer): its exact distance to
-    /// `q` bounds the answer from above, so the traversal starts with a tight bound and prunes
-    /// most nodes at once. The answer's distance is the same with or without a seed (it is the
+    /// `q` bounds the answer from above, so the traversal starts with that bound and drops far
+    /// children as soon as it meets them. The gain depends on query density: on the peer inputs
+    /// (queries ~2 mm apart over 0.5 mm triangles) it saves ~5 % of node visits; queries denser
+    /// than the triangles (many points per triangle) gain more. The answer's distance is the same with or without a seed (it is the
     /// minimum over all triangles either way); only which of several equally near triangles is
     /// reported may differ.
     fn closest_seeded(
