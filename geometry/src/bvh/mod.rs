@@ -3,6 +3,7 @@
 //! Split by phase, like parry: [`build`] makes the tree (Morton splits, then binned SAH),
 //! [`closest`] answers closest-point queries, [`ray`] first-hit and any-hit ray casts, and
 //! [`signed`] signs distances with angle-weighted pseudo-normals (exact for closed meshes).
+//! Closest-point queries walk a 4-wide copy of the tree (`wide`, lane-wise box tests).
 //!
 //! The tree keeps its own copy of the triangles, reordered to leaf order, so queries touch
 //! contiguous memory and the tree does not borrow the mesh. Triangle ids in answers are the
@@ -12,6 +13,7 @@ pub mod build;
 pub mod closest;
 pub mod ray;
 pub mod signed;
+mod wide;
 
 use glam::Vec3;
 
@@ -60,6 +62,8 @@ pub struct Bvh {
     pub(crate) tris: Vec<[Vec3; 3]>,
     /// Original mesh triangle index of each slot.
     pub(crate) ids: Vec<u32>,
+    /// The same tree collapsed to 4-wide nodes, for closest-point queries.
+    pub(crate) wide: Vec<wide::Wide>,
 }
 
 impl std::fmt::Debug for Bvh {
