@@ -88,11 +88,11 @@ fn bench(c: &mut Criterion) {
     let fs = rig.capture(&CaptureConfig::default()).expect("frameset");
     let with_frames = status_mib("VmHWM");
     let processor = Processor::new(sim.cameras.clone(), ProcessingConfig::default());
-    // The same without the statistical outlier filter, to show what the filter costs.
-    let no_filter = Processor::new(
+    // The same with the statistical outlier filter on (off by default), to show what it costs.
+    let with_filter = Processor::new(
         sim.cameras.clone(),
         ProcessingConfig {
-            outlier_neighbours: 0,
+            outlier_neighbours: 8,
             ..ProcessingConfig::default()
         },
     );
@@ -137,16 +137,16 @@ fn bench(c: &mut Criterion) {
         stats.p95_mm,
         stats.max_mm
     );
-    let unfiltered = no_filter.process(&fs.frames).expect("process");
-    let u = truth.stats(unfiltered.cloud.positions());
+    let filtered = with_filter.process(&fs.frames).expect("process");
+    let u = truth.stats(filtered.cloud.positions());
     eprintln!(
-        "without the outlier filter: {} points, distance to truth mean {:.4} p95 {:.4} max {:.3} mm \
-         (the filter dropped {})",
-        unfiltered.cloud.len(),
+        "with the outlier filter (outlier_neighbours = 8): {} points, distance to truth mean {:.4} \
+         p95 {:.4} max {:.3} mm (the filter dropped {})",
+        filtered.cloud.len(),
         u.mean_mm,
         u.p95_mm,
         u.max_mm,
-        first.outliers
+        filtered.outliers
     );
 
     let mut seq = 0u32;
@@ -160,8 +160,8 @@ fn bench(c: &mut Criterion) {
                 "process" => {
                     std::hint::black_box(processor.process(&fs.frames).expect("process"));
                 }
-                "process_without_outlier_filter" => {
-                    std::hint::black_box(no_filter.process(&fs.frames).expect("process"));
+                "process_with_outlier_filter" => {
+                    std::hint::black_box(with_filter.process(&fs.frames).expect("process"));
                 }
                 "encode_and_spool" => {
                     let body = encode(&cams, &fs, &first, id);
@@ -186,8 +186,8 @@ fn bench(c: &mut Criterion) {
     c.bench_function("process", |b| {
         b.iter_custom(|iters| timed(iters, "process", &mut sp));
     });
-    c.bench_function("process_without_outlier_filter", |b| {
-        b.iter_custom(|iters| timed(iters, "process_without_outlier_filter", &mut sp));
+    c.bench_function("process_with_outlier_filter", |b| {
+        b.iter_custom(|iters| timed(iters, "process_with_outlier_filter", &mut sp));
     });
     c.bench_function("encode_and_spool", |b| {
         b.iter_custom(|iters| timed(iters, "encode_and_spool", &mut sp));

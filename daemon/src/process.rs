@@ -9,7 +9,8 @@
 //! the surviving points are coloured, through `color_from_depth` and the colour intrinsics. The
 //! three clouds are then merged and thinned again across cameras (positions, normals and colours
 //! averaged per cell), so overlap between cameras does not double the density. Last, a
-//! statistical outlier filter on the merged cloud (`outlier_neighbours`, `outlier_sigma`; the
+//! statistical outlier filter on the merged cloud, off by default for its cost on one core
+//! (`outlier_neighbours`, `outlier_sigma`; see `ProcessingConfig`; the
 //! geometry crate's k-d tree) drops what survived the per-pixel tests: small floating clusters
 //! of mismatched stereo, and points that two cameras' misregistered edges left between surfaces.
 //!
@@ -735,9 +736,15 @@ mod tests {
             "without the filter both blob centres stay"
         );
         assert_eq!(off.outliers, 0);
-        let on = Processor::new(vec![m], config())
-            .process(&[f])
-            .expect("process");
+        let on = Processor::new(
+            vec![m],
+            ProcessingConfig {
+                outlier_neighbours: 8,
+                ..config()
+            },
+        )
+        .process(&[f])
+        .expect("process");
         assert_eq!(floating(&on), 0, "the filter drops both");
         assert!(on.outliers >= 2);
         assert_eq!(on.cloud.len() + on.outliers, off.cloud.len());
