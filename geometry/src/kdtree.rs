@@ -351,6 +351,19 @@ impl KdTree {
         self.self_knn_core(leaf, k, scratch, |i, nb| f(i, nb));
     }
 
+    /// Leaf `leaf`'s node, point range and the k a self k-NN over it can return (None: no such
+    /// leaf, or nothing to find).
+    fn self_knn_leaf(
+        &self,
+        leaf: usize,
+        k: usize,
+    ) -> Option<(Node, std::ops::Range<usize>, usize)> {
+        let node = self.leaves.get(leaf).map(|&n| self.nodes[n as usize])?;
+        let range = node.leaf()?;
+        let k = k.min(self.points.len());
+        (k > 0).then_some((node, range, k))
+    }
+
     /// The squared distances from every point of leaf `leaf` to its `k` nearest indexed
     /// points (itself included), in no particular order: `f(point_index, distances)` per point.
     /// For jobs that need only the distances (statistical outlier removal).
@@ -366,16 +379,9 @@ impl KdTree {
         scratch: &mut SelfKnnScratch,
         mut f: impl FnMut(u32, &[f32]),
     ) {
-        let Some(node) = self.leaves.get(leaf).map(|&n| self.nodes[n as usize]) else {
+        let Some((node, range, k)) = self.self_knn_leaf(leaf, k) else {
             return;
         };
-        let Some(range) = node.leaf() else {
-            return;
-        };
-        let k = k.min(self.points.len());
-        if k == 0 {
-            return;
-        }
         // The second of two sibling leaves keeps the radius its sibling gathered with (the
         // gather is shared, see `gather_ranges`).
         let me = self.leaves[leaf];
@@ -544,16 +550,9 @@ impl KdTree {
         scratch: &mut SelfKnnScratch,
         mut f: impl FnMut(u32, &mut [Neighbour]),
     ) {
-        let Some(node) = self.leaves.get(leaf).map(|&n| self.nodes[n as usize]) else {
+        let Some((node, range, k)) = self.self_knn_leaf(leaf, k) else {
             return;
         };
-        let Some(range) = node.leaf() else {
-            return;
-        };
-        let k = k.min(self.points.len());
-        if k == 0 {
-            return;
-        }
         if self.self_knn_predicted(leaf, &node, k, scratch, &mut f) {
             return;
         }
