@@ -94,6 +94,19 @@ pub struct Landmarks {
 }
 
 impl Landmarks {
+    /// No landmarks for these frames (every one NaN), with the reason.
+    #[must_use]
+    pub fn missing(frames: &[Frame], note: String) -> Self {
+        Self {
+            per_camera: frames
+                .iter()
+                .map(|f| CameraLandmarks::missing(&f.serial))
+                .collect(),
+            fused: [Landmark::MISSING; HAND_LANDMARKS],
+            note: Some(note),
+        }
+    }
+
     /// How many fused landmarks were found.
     #[must_use]
     pub fn found(&self) -> usize {
@@ -115,17 +128,10 @@ pub struct NoLandmarks;
 
 impl LandmarkHook for NoLandmarks {
     fn landmarks(&self, frames: &[Frame], _cameras: &[CameraModel]) -> Landmarks {
-        Landmarks {
-            per_camera: frames
-                .iter()
-                .map(|f| CameraLandmarks::missing(&f.serial))
-                .collect(),
-            fused: [Landmark::MISSING; HAND_LANDMARKS],
-            note: Some(
-                "hand landmarks are not enabled in this daemon (no landmark model configured)"
-                    .into(),
-            ),
-        }
+        Landmarks::missing(
+            frames,
+            "hand landmarks are not enabled in this daemon (no landmark model configured)".into(),
+        )
     }
 }
 

@@ -10,8 +10,8 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex, OnceLock};
 
 use limbrig_landmarks::{
-    CameraGeometry, FuseConfig, Hand3d, HandLandmarker, LandmarkError, LandmarkerConfig,
-    LiftConfig, OrtConfig, fuse_with, lift_with,
+    CameraGeometry, FuseConfig, Hand3d, HandLandmarker, Landmark3d, LandmarkError,
+    LandmarkerConfig, LiftConfig, OrtConfig, fuse_with, lift_with,
 };
 use serde::{Deserialize, Serialize};
 
@@ -204,9 +204,9 @@ impl Default for CameraResult {
     }
 }
 
-fn to_daemon(hand: &Hand3d) -> [Landmark; HAND_LANDMARKS] {
+fn to_daemon(landmarks: &[Landmark3d; HAND_LANDMARKS]) -> [Landmark; HAND_LANDMARKS] {
     std::array::from_fn(|i| {
-        let l = hand.landmarks[i];
+        let l = landmarks[i];
         if l.is_found() {
             Landmark {
                 position: l.position,
@@ -277,21 +277,11 @@ impl LandmarkHook for NetLandmarks {
                 .zip(pixels)
                 .map(|((f, h), pixels)| CameraLandmarks {
                     serial: f.serial.clone(),
-                    landmarks: to_daemon(h),
+                    landmarks: to_daemon(&h.landmarks),
                     pixels,
                 })
                 .collect(),
-            fused: std::array::from_fn(|i| {
-                let l = fused.landmarks[i];
-                if l.is_found() {
-                    Landmark {
-                        position: l.position,
-                        score: l.score,
-                    }
-                } else {
-                    Landmark::MISSING
-                }
-            }),
+            fused: to_daemon(&fused.landmarks),
             note: (!notes.is_empty()).then(|| notes.join("; ")),
         };
         tracing::debug!(
@@ -312,14 +302,7 @@ pub struct Unavailable {
 
 impl LandmarkHook for Unavailable {
     fn landmarks(&self, frames: &[Frame], _cameras: &[CameraModel]) -> Landmarks {
-        Landmarks {
-            per_camera: frames
-                .iter()
-                .map(|f| CameraLandmarks::missing(&f.serial))
-                .collect(),
-            fused: [Landmark::MISSING; HAND_LANDMARKS],
-            note: Some(self.note.clone()),
-        }
+        Landmarks::missing(frames, self.note.clone())
     }
 }
 

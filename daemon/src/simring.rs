@@ -356,9 +356,13 @@ impl TruthSurface {
     /// Distance statistics of many points.
     #[must_use]
     pub fn stats(&self, points: &[Vec3]) -> DistanceStats {
-        let mut d: Vec<f64> = points
+        // One batch query: sorted and warm-started inside the BVH.
+        let mut d: Vec<f64> = self
+            .bvh
+            .closest_points(points)
             .iter()
-            .map(|p| f64::from(self.distance(*p)) * 1e3)
+            .zip(points)
+            .map(|(c, p)| f64::from(c.map_or(f32::INFINITY, |c| c.point.distance(*p))) * 1e3)
             .collect();
         d.sort_by(f64::total_cmp);
         let n = d.len();

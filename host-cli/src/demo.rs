@@ -266,6 +266,15 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
 /// Fingertip landmarks (thumb, index, middle, ring, pinky).
 const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
 
+/// Mean of `v` (NaN when empty).
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
 fn median(v: &[f64]) -> f64 {
     let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     v.sort_by(f64::total_cmp);
@@ -331,18 +340,22 @@ impl LandmarkScore {
         self.errors_mm.iter().filter(|e| e.is_finite()).count()
     }
 
-    fn json(&self) -> serde_json::Value {
-        let found: Vec<f64> = self
-            .errors_mm
+    /// The errors of the landmarks found (NaN marks one not found).
+    fn found_errors_mm(&self) -> Vec<f64> {
+        self.errors_mm
             .iter()
             .copied()
             .filter(|e| e.is_finite())
-            .collect();
+            .collect()
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let found = self.found_errors_mm();
         serde_json::json!({
             "found": self.found(),
             "per_camera_found": self.per_camera.iter().map(|(s, n, px)| serde_json::json!({"serial": s, "found": n, "pixels_found": px})).collect::<Vec<_>>(),
             "error_mm": {
-                "mean": mm(if found.is_empty() { f64::NAN } else { found.iter().sum::<f64>() / found.len() as f64 }),
+                "mean": mm(mean(&found)),
                 "median": mm(median(&found)),
                 "max": mm(found.iter().copied().fold(f64::NAN, f64::max)),
                 "fingertips": TIPS.iter().map(|&t| mm(self.errors_mm[t])).collect::<Vec<_>>(),
@@ -352,12 +365,7 @@ impl LandmarkScore {
     }
 
     fn line(&self) -> String {
-        let found: Vec<f64> = self
-            .errors_mm
-            .iter()
-            .copied()
-            .filter(|e| e.is_finite())
-            .collect();
+        let found = self.found_errors_mm();
         format!(
             "landmarks {} of {} (cameras {}), error median {:.1} / max {:.1} mm",
             self.found(),
@@ -388,7 +396,7 @@ fn landmark_summary(errors: &[[f64; HAND_LANDMARKS]]) -> serde_json::Value {
         "found": all.len(),
         "total": errors.len() * HAND_LANDMARKS,
         "median_mm": mm(median(&all)),
-        "mean_mm": mm(if all.is_empty() { f64::NAN } else { all.iter().sum::<f64>() / all.len() as f64 }),
+        "mean_mm": mm(mean(&all)),
         "max_mm": mm(all.iter().copied().fold(f64::NAN, f64::max)),
         "fingertips_median_mm": mm(median(&tips)),
         "found_within_10_mm": within_10,
