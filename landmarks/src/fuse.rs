@@ -6,25 +6,37 @@ use crate::lift::{Hand3d, Landmark3d};
 /// Fusion settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FuseConfig {
-    /// A camera's landmark farther than this (metres) from the cameras' median is an outlier.
-    /// Two views of a landmark both within 6 mm of the truth lie 5 mm apart (median) and
-    /// 8.5 mm (95th percentile), never beyond 12 mm, on the simulated ring; pairs farther apart
-    /// hold a misplaced landmark three times in four. So two views must be within 12 mm.
+    /// A camera's landmark farther than this (metres) from the cameras' median is an outlier,
+    /// so two views must lie within twice this of each other. On the simulated ring (healthy
+    /// preset, seeds 1-6), two views of a landmark both within 6 mm of the truth lie 5 mm apart
+    /// (median) and 8.5 mm (95th percentile); pairs farther apart hold a misplaced landmark
+    /// three times in four. With 12 mm allowed, a few pairs that were both wrong by 11-18 mm
+    /// got through; 10 mm keeps 85 % as many landmarks and lets none of them through.
     pub outlier_m: f32,
     /// Fewest cameras that must agree on a landmark (within `outlier_m` of their median) for it
     /// to count. A landmark only one camera saw cannot be cross-checked; on the simulated ring
     /// such landmarks are wrong by more than 10 mm about half the time (a finger the network
     /// put on the wrong digit, a hidden joint guessed), so by default they are NaN.
     pub min_cameras: usize,
-    /// Check the fused hand against anatomy ([`check_anatomy`]) and drop what does not fit.
+    /// Fewest cameras that must agree on the wrist and the thumb CMC. MediaPipe reads both
+    /// distal of the joint centres by an amount that depends on the view (on the simulated
+    /// ring the wrist by 15 mm from the back and 18 mm from the palm, the thumb CMC by 2 and
+    /// 12 mm after [`crate::LiftConfig::anatomical_thumb_cmc`]), so two views that agree can
+    /// both be wrong by more than 10 mm: by default all three cameras must agree.
+    pub min_cameras_wrist_cmc: usize,
+    /// Check each camera's hand and the fused hand against anatomy ([`check_anatomy`]) and
+    /// drop what does not fit. Checking each camera first matters: a camera that read the hand
+    /// wrongly can agree with another by chance on one landmark that its own skeleton shows to
+    /// be out of place (a pinky PIP 52 mm from its MCP).
     pub anatomy: bool,
 }
 
 impl Default for FuseConfig {
     fn default() -> Self {
         Self {
-            outlier_m: 0.006,
+            outlier_m: 0.005,
             min_cameras: 2,
+            min_cameras_wrist_cmc: 3,
             anatomy: true,
         }
     }
@@ -78,10 +90,21 @@ pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
         landmarks: [Landmark3d::MISSING; NUM_LANDMARKS],
         cameras: [0; NUM_LANDMARKS],
     };
+    let checked: Vec<[Landmark3d; NUM_LANDMARKS]> = hands
+        .iter()
+        .map(|h| {
+            let mut l = h.landmarks;
+            reject_implausible_bones(&mut l);
+            if config.anatomy {
+                check_anatomy(&mut l);
+            }
+            l
+        })
+        .collect();
     for i in 0..NUM_LANDMARKS {
-        let seen: Vec<Landmark3d> = hands
+        let seen: Vec<Landmark3d> = checked
             .iter()
-            .map(|h| h.landmarks[i])
+            .map(|h| h[i])
             .filter(|l| l.is_found() && l.score > 0.0)
             .collect();
         if seen.is_empty() {
@@ -97,7 +120,12 @@ pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
             .copied()
             .filter(|l| distance(l.position, med) <= config.outlier_m)
             .collect();
-        if kept.is_empty() || kept.len() < config.min_cameras {
+        let need = if i <= 1 {
+            config.min_cameras_wrist_cmc
+        } else {
+            config.min_cameras
+        };
+        if kept.is_empty() || kept.len() < need {
             // The cameras disagree and no majority says which is right, or no second camera
             // confirms it: better unknown than wrong by centimetres.
             continue;
@@ -115,9 +143,14 @@ pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
         };
         out.cameras[i] = kept.len() as u8;
     }
-    reject_implausible_bones(&mut out);
+    reject_implausible_bones(&mut out.landmarks);
     if config.anatomy {
-        check_anatomy(&mut out);
+        check_anatomy(&mut out.landmarks);
+    }
+    for (l, c) in out.landmarks.iter().zip(&mut out.cameras) {
+        if !l.is_found() {
+            *c = 0;
+        }
     }
     out
 }
@@ -137,20 +170,19 @@ fn max_bone_m(i: usize) -> f32 {
 /// A landmark seen by one camera cannot be cross-checked; one farther from its nearest found
 /// ancestor than the bones between them can reach is a wrong detection: drop it. Landmarks are
 /// checked root first, so a dropped one is not used to judge its children.
-fn reject_implausible_bones(hand: &mut FusedHand) {
+fn reject_implausible_bones(hand: &mut [Landmark3d; NUM_LANDMARKS]) {
     for (i, &parent) in PARENT.iter().enumerate().skip(1) {
-        if !hand.landmarks[i].is_found() {
+        if !hand[i].is_found() {
             continue;
         }
         let (mut reach, mut a) = (max_bone_m(i), parent);
-        while !hand.landmarks[a].is_found() && a != 0 {
+        while !hand[a].is_found() && a != 0 {
             reach += max_bone_m(a);
             a = PARENT[a];
         }
-        let anc = hand.landmarks[a];
-        if anc.is_found() && distance(hand.landmarks[i].position, anc.position) > reach {
-            hand.landmarks[i] = Landmark3d::MISSING;
-            hand.cameras[i] = 0;
+        let anc = hand[a];
+        if anc.is_found() && distance(hand[i].position, anc.position) > reach {
+            hand[i] = Landmark3d::MISSING;
         }
     }
 }
@@ -181,16 +213,16 @@ fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
-/// The pose-consistency check on a fused hand: bones must have anatomical proportions (each
+/// The pose-consistency check on one hand (a camera's or the fused one): bones must have anatomical proportions (each
 /// bone's length over its typical length within [`BONE_RATIO_RANGE`] of the hand's median
 /// ratio) and each digit's joints must follow one another along the chain (no bend beyond
 /// [`MAX_BEND_DEG`]). While any bone fails, the landmark touching the most failing bones
 /// (the distal one on a tie) is dropped to NaN, and the hand is checked again. Needs at least
 /// four found bones to know the hand's scale; with fewer it leaves the hand as it is.
-pub fn check_anatomy(hand: &mut FusedHand) {
+pub fn check_anatomy(hand: &mut [Landmark3d; NUM_LANDMARKS]) {
     loop {
-        let found = |i: usize| hand.landmarks[i].is_found();
-        let pos = |i: usize| hand.landmarks[i].position;
+        let found = |i: usize| hand[i].is_found();
+        let pos = |i: usize| hand[i].position;
         let bones: Vec<(usize, f32)> = (1..NUM_LANDMARKS)
             .filter(|&i| found(i) && found(PARENT[i]))
             .map(|i| {
@@ -240,8 +272,7 @@ pub fn check_anatomy(hand: &mut FusedHand) {
         let Some(worst) = worst else {
             return;
         };
-        hand.landmarks[worst] = Landmark3d::MISSING;
-        hand.cameras[worst] = 0;
+        hand[worst] = Landmark3d::MISSING;
     }
 }
 
@@ -261,10 +292,14 @@ mod tests {
         let b = hand([0.104, 0.0, 0.0], 0.5);
         let c = hand([0.200, 0.0, 0.0], 1.0); // 10 cm off
         a.landmarks[3] = Landmark3d::MISSING;
-        let f = fuse(&[a, b, c]);
-        let x = f.landmarks[0].position[0];
+        let f = fuse(&[a.clone(), b.clone(), c]);
+        let x = f.landmarks[5].position[0];
         assert!((x - (0.100 + 0.104 * 0.5) / 1.5).abs() < 1e-6, "{x}");
-        assert_eq!(f.cameras[0], 2);
+        assert_eq!(f.cameras[5], 2);
+        // The wrist and thumb CMC need all three cameras to agree: two are not enough.
+        assert!(!f.landmarks[0].is_found() && !f.landmarks[1].is_found());
+        let all = fuse(&[a, b.clone(), b]);
+        assert_eq!(all.cameras[0], 3);
         // Landmark 3: a is missing; b and c disagree by 10 cm with no majority: unknown.
         assert!(!f.landmarks[3].is_found());
         assert_eq!(f.cameras[3], 0);
@@ -275,6 +310,7 @@ mod tests {
         e.landmarks[8].position = [0.4, 0.0, 0.0];
         let single = FuseConfig {
             min_cameras: 1,
+            min_cameras_wrist_cmc: 1,
             anatomy: false,
             ..FuseConfig::default()
         };
@@ -316,16 +352,15 @@ mod tests {
     fn anatomy_keeps_plausible_hands_of_any_size_and_drops_what_does_not_fit() {
         for scale in [0.75, 1.0, 1.25] {
             let mut h = open_hand(scale);
-            check_anatomy(&mut h);
+            check_anatomy(&mut h.landmarks);
             assert_eq!(h.found(), NUM_LANDMARKS, "scale {scale}");
         }
         // The ring DIP put 40 mm beyond its PIP (a middle phalanx of 26 mm): dropped, the
         // rest kept (the ring tip then hangs 26+20 mm from the PIP, within range).
         let mut h = open_hand(1.0);
         h.landmarks[15].position[0] += 0.040;
-        check_anatomy(&mut h);
+        check_anatomy(&mut h.landmarks);
         assert!(!h.landmarks[15].is_found());
-        assert_eq!(h.cameras[15], 0);
         assert_eq!(h.found(), NUM_LANDMARKS - 1);
         // The index tip folded back onto the middle phalanx (the chain out of order): dropped.
         let mut h = open_hand(1.0);
@@ -335,14 +370,14 @@ mod tests {
             dip[1] - 0.8 * (dip[1] - pip[1]) + 0.004,
             0.0,
         ];
-        check_anatomy(&mut h);
+        check_anatomy(&mut h.landmarks);
         assert!(!h.landmarks[8].is_found());
         assert_eq!(h.found(), NUM_LANDMARKS - 1);
         // A thumb tip 5 mm from its IP (a 27 mm phalanx): dropped.
         let mut h = open_hand(1.0);
         let ip = h.landmarks[3].position;
         h.landmarks[4].position = [ip[0] + 0.005, ip[1], ip[2]];
-        check_anatomy(&mut h);
+        check_anatomy(&mut h.landmarks);
         assert!(!h.landmarks[4].is_found());
         assert_eq!(h.found(), NUM_LANDMARKS - 1);
         // Too few bones to know the scale: left alone.
@@ -351,7 +386,52 @@ mod tests {
             *l = Landmark3d::MISSING;
         }
         h.landmarks[3].position[0] += 0.1;
-        check_anatomy(&mut h);
+        check_anatomy(&mut h.landmarks);
         assert_eq!(h.found(), 4);
+    }
+
+    #[test]
+    fn each_camera_is_checked_before_two_cameras_confirm_a_landmark() {
+        // Camera A put the pinky PIP 25 mm too far along the finger (its proximal phalanx
+        // 58 mm long); camera B agrees on that spot but did not see the pinky MCP, so its own
+        // skeleton cannot tell (it saw neither the MCP nor the DIP). A's check drops it, B
+        // alone cannot confirm it: NaN.
+        let mut a = open_hand(1.0);
+        let mcp = a.landmarks[17].position;
+        let pip = a.landmarks[18].position;
+        let far = [
+            pip[0] + (pip[0] - mcp[0]) * 25.0 / 33.0,
+            pip[1] + (pip[1] - mcp[1]) * 25.0 / 33.0,
+            pip[2],
+        ];
+        a.landmarks[18].position = far;
+        let mut b = open_hand(1.0);
+        b.landmarks[17] = Landmark3d::MISSING;
+        b.landmarks[19] = Landmark3d::MISSING;
+        b.landmarks[18].position = [far[0] + 0.001, far[1], far[2]];
+        let cams = [
+            Hand3d {
+                landmarks: a.landmarks,
+            },
+            Hand3d {
+                landmarks: b.landmarks,
+            },
+        ];
+        let f = fuse(&cams);
+        assert!(!f.landmarks[18].is_found(), "{:?}", f.landmarks[18]);
+        assert_eq!(f.cameras[18], 0);
+        // The pinky MCP and DIP only A saw, the wrist and CMC need a third camera; everything
+        // else both confirm.
+        assert!(!f.landmarks[17].is_found() && !f.landmarks[19].is_found());
+        assert_eq!(f.found(), NUM_LANDMARKS - 5);
+        // Without the anatomy check the wrong PIP is confirmed.
+        let unchecked = fuse_with(
+            &cams,
+            &FuseConfig {
+                anatomy: false,
+                ..FuseConfig::default()
+            },
+        );
+        assert!(unchecked.landmarks[18].is_found());
     }
 }

@@ -7,7 +7,7 @@ use limbrig_calibration::Intrinsics;
 use limbrig_geometry::{DepthImage, RigidTransform};
 
 use crate::backend::NUM_LANDMARKS;
-use crate::landmarker::Hand2d;
+use crate::landmarker::{Hand2d, Handedness};
 
 /// How far (metres) the joint centre lies behind the skin the camera sees, per landmark:
 /// about half the thickness of an adult hand at that point (wrist ~35 mm thick, thumb base
@@ -28,6 +28,18 @@ pub const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
 /// Thumb metacarpal over thumb proximal phalanx length, from typical adult bone lengths
 /// (first metacarpal ~46 mm, proximal phalanx ~32 mm, joint centre to joint centre).
 pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
+
+/// How far (metres) MediaPipe's finger-base landmarks (the thumb MCP and the four finger MCPs)
+/// lie distal of the MCP joint centres along the metacarpal, seen from the palm and from the
+/// back of the hand. The network marks where the finger leaves the palm in the image: from the
+/// palm that is the finger's base crease, well distal of the joint; from the back it is the
+/// knuckle, nearer the joint. Measured on the simulated ring against the true joint centres
+/// (healthy preset, seeds 1-6, per camera, errors below 20 mm): the medians along the
+/// metacarpal were 4.4-9.8 mm from the palm and 2.0-4.6 mm from the back.
+pub const MCP_DISTAL_M: [f64; 2] = [0.007, 0.003];
+
+/// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
+pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
 
 /// Errors from lifting one camera's landmarks.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -106,6 +118,10 @@ pub struct LiftConfig {
     /// trapeziometacarpal joint: move it proximally along the metacarpal to the joint, using
     /// [`THUMB_METACARPAL_OVER_PROXIMAL`] and the network's own 3D thumb.
     pub anatomical_thumb_cmc: bool,
+    /// Move the finger-base landmarks proximally along their metacarpals by this much (metres)
+    /// when the camera sees the palm (first) or the back of the hand (second), to the joint
+    /// centre ([`MCP_DISTAL_M`]); zeros turn it off.
+    pub mcp_distal_m: [f64; 2],
 }
 
 impl Default for LiftConfig {
@@ -120,6 +136,7 @@ impl Default for LiftConfig {
             on_hand_px: 1.5,
             min_ray_bone_deg: 25.0,
             anatomical_thumb_cmc: true,
+            mcp_distal_m: MCP_DISTAL_M,
         }
     }
 }
@@ -359,6 +376,15 @@ pub fn lift_with(
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
     }
+    if config.mcp_distal_m != [0.0, 0.0] {
+        let facing = back_facing_camera(hand, &geometry.colour);
+        let shift = if facing.is_some_and(|c| c < 0.0) {
+            config.mcp_distal_m[0]
+        } else {
+            config.mcp_distal_m[1]
+        };
+        mcps_to_joint_centres(&mut px, &world, shift);
+    }
     // Hand scale in the image: wrist -> middle MCP is ~90 mm on an adult hand.
     let span_px = (px[9] - px[0]).length().max(1.0);
     let radius = (span_px / 90.0 * config.window_radius_mm).max(config.min_window_px);
@@ -468,6 +494,44 @@ fn bone_axis(world: &[DVec3], i: usize) -> DVec3 {
     axis.normalize_or_zero()
 }
 
+/// Which side of the hand faces the camera, from the network's own 3D hand: the cosine between
+/// the back of the hand's normal and the direction to the camera (positive: the camera sees
+/// the back of the hand, negative: the palm; near zero: edge on). `None` for a degenerate hand.
+/// MediaPipe's handedness label assumes a mirrored image, so on the ring's unmirrored images
+/// "Left" is the patient's right hand.
+#[must_use]
+pub fn back_facing_camera(hand: &Hand2d, colour: &Intrinsics) -> Option<f64> {
+    let w = |k: usize| DVec3::from_array(hand.world[k].map(f64::from));
+    let l = &hand.landmarks[9];
+    // x distal, y radial: x cross y points out of the back of a right hand.
+    let mut back = (w(9) - w(0)).cross(w(5) - w(17));
+    if hand.handedness == Handedness::Right {
+        back = -back;
+    }
+    let to_camera = -colour
+        .deproject(DVec2::new(f64::from(l.x), f64::from(l.y)), 1.0)
+        .normalize_or_zero();
+    let back = back.try_normalize()?;
+    let c = back.dot(to_camera);
+    c.is_finite().then_some(c)
+}
+
+/// Move the finger-base landmarks ([`MCPS`]) `shift` metres proximally along their metacarpals
+/// (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves along the
+/// image of the metacarpal by `shift` over the metacarpal's length in the network's 3D hand,
+/// so a metacarpal seen end on barely moves.
+fn mcps_to_joint_centres(px: &mut [DVec2], world: &[[f32; 3]; NUM_LANDMARKS], shift: f64) {
+    let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
+    for &i in &MCPS {
+        let base = if i == 2 { 1 } else { 0 };
+        let length = (w(i) - w(base)).length();
+        if !(length > 0.01 && px[i].is_finite() && px[base].is_finite()) {
+            continue;
+        }
+        px[i] += (px[base] - px[i]) * (shift / length).min(0.5);
+    }
+}
+
 /// Move MediaPipe's thumb "CMC" (about halfway along the first metacarpal) proximally along
 /// the metacarpal to the trapeziometacarpal joint: the metacarpal is
 /// [`THUMB_METACARPAL_OVER_PROXIMAL`] times the proximal phalanx, measured in the network's own
@@ -503,5 +567,81 @@ mod tests {
         assert!((z - 0.301).abs() < 0.0015, "{z}");
         assert_eq!(n, 6);
         assert!(near_cluster_depth(&mut [0.3, 0.31], 0.012, 3).is_none());
+    }
+
+    /// A right hand seen from the back, fingers up the image, thumb to the left, as MediaPipe
+    /// labels it on an unmirrored image ("Left").
+    fn back_of_right_hand() -> Hand2d {
+        use crate::landmarker::Landmark2d;
+        let mut world = [[0.0f32; 3]; NUM_LANDMARKS];
+        world[5] = [-0.02, -0.085, 0.0];
+        world[9] = [0.0, -0.09, 0.0];
+        world[13] = [0.015, -0.087, 0.0];
+        world[17] = [0.03, -0.075, 0.0];
+        world[1] = [-0.03, -0.02, 0.0];
+        world[2] = [-0.05, -0.05, 0.0];
+        // 2000 px per metre, wrist at the image centre.
+        let landmarks = world.map(|w| Landmark2d {
+            x: 959.5 + w[0] * 2000.0,
+            y: 539.5 + w[1] * 2000.0,
+            z: 0.0,
+        });
+        Hand2d {
+            landmarks,
+            presence: 0.9,
+            palm_score: 0.9,
+            handedness: Handedness::Left,
+            handedness_score: 0.95,
+            roi: crate::crop::RotatedRect {
+                cx: 960.0,
+                cy: 500.0,
+                width: 400.0,
+                height: 400.0,
+                rotation: 0.0,
+            },
+            world,
+            image_size: [1920, 1080],
+        }
+    }
+
+    #[test]
+    fn the_side_facing_the_camera_follows_the_palm_and_the_handedness() {
+        let colour = Intrinsics::pinhole(1920, 1080, 1380.0, 1380.0);
+        let mut hand = back_of_right_hand();
+        let c = back_facing_camera(&hand, &colour).unwrap();
+        assert!(c > 0.9, "{c}");
+        // The same pixels and 3D labelled as the other hand: a left hand showing its palm.
+        hand.handedness = Handedness::Right;
+        assert!(back_facing_camera(&hand, &colour).unwrap() < -0.9);
+        // Mirrored in depth (the palm toward the camera) flips it back.
+        for w in &mut hand.world {
+            w[2] = -w[2];
+        }
+        hand.world[9][2] = 0.01;
+        assert!(back_facing_camera(&hand, &colour).unwrap() < -0.0);
+        hand.world = [[0.0; 3]; NUM_LANDMARKS];
+        assert!(back_facing_camera(&hand, &colour).is_none());
+    }
+
+    #[test]
+    fn mcps_move_toward_their_metacarpal_base_by_the_shift() {
+        let hand = back_of_right_hand();
+        let mut px: Vec<DVec2> = hand
+            .landmarks
+            .iter()
+            .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
+            .collect();
+        let before = px.clone();
+        mcps_to_joint_centres(&mut px, &hand.world, 0.007);
+        // 2000 px/m: 7 mm is 14 px toward the wrist (the thumb's: toward its CMC).
+        for (i, base) in [(5, 0), (9, 0), (13, 0), (17, 0), (2, 1)] {
+            let moved = px[i] - before[i];
+            let toward = (before[base] - before[i]).normalize();
+            assert!((moved.length() - 14.0).abs() < 0.05, "{i}: {moved}");
+            assert!(moved.normalize().dot(toward) > 0.9999, "{i}");
+        }
+        for i in [0, 1, 3, 4, 6, 8, 20] {
+            assert_eq!(px[i], before[i]);
+        }
     }
 }

@@ -27,11 +27,11 @@ struct Outcome {
     per_camera: Vec<[(f64, f64, f64); NUM_LANDMARKS]>,
 }
 
-fn run(preset: Preset, acquisitions: usize, seed: u64) -> Outcome {
+fn run(preset: Preset, side: Side, acquisitions: usize, seed: u64) -> Outcome {
     let mut landmarker = HandLandmarker::new(LandmarkerConfig::default()).unwrap_or_else(|e| {
         panic!("cannot start the hand landmarker: {e}\nrun scripts/setup (it fetches ONNX Runtime)")
     });
-    let params = PatientParams::preset(preset, BodySize::Medium, Side::Right);
+    let params = PatientParams::preset(preset, BodySize::Medium, side);
     let patient = Patient::build(&params).expect("preset builds");
     let plan = session::plan(
         &session::SessionConfig {
@@ -228,7 +228,7 @@ fn run(preset: Preset, acquisitions: usize, seed: u64) -> Outcome {
 }
 
 /// [`run`] over several seeds, the outcomes appended.
-fn run_seeds(preset: Preset, acquisitions: usize, seeds: &[u64]) -> Outcome {
+fn run_seeds(preset: Preset, side: Side, acquisitions: usize, seeds: &[u64]) -> Outcome {
     let mut all = Outcome {
         errors: Vec::new(),
         cameras_with_hand: Vec::new(),
@@ -237,7 +237,7 @@ fn run_seeds(preset: Preset, acquisitions: usize, seeds: &[u64]) -> Outcome {
         per_camera: Vec::new(),
     };
     for &seed in seeds {
-        let o = run(preset, acquisitions, seed);
+        let o = run(preset, side, acquisitions, seed);
         all.errors.extend(o.errors);
         all.cameras_with_hand.extend(o.cameras_with_hand);
         all.wrist_distal.extend(o.wrist_distal);
@@ -413,45 +413,33 @@ fn seeds(default: &[u64]) -> Vec<u64> {
     )
 }
 
-/// Issue 7's acceptance asks, on the healthy preset with 6 acquisitions, for a median <= 4 mm,
-/// fingertips <= 6 mm and every landmark within 10 mm or NaN; measured over several seeds
-/// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
-///
-/// Measured (sim of 2026-12-15, fusion needing two cameras within 12 mm of each other, the
-/// anatomy check, seeds 1-3): 148 of 378 found, median 3.14 mm, fingertips 3.23 mm, 95% of the
-/// found landmarks within 10 mm, max 16.0 mm. Not met: every landmark within 10 mm or NaN; the
-/// thumb MCP, pinky MCP and PIP and a thumb tip are 12-16 mm off in 7 of 148 cases, where two
-/// cameras agree on the same misreading. The wrist and the thumb CMC are NaN throughout:
-/// MediaPipe reads the sim's wrist 15-27 mm distal of its joint centre in every view
-/// (MediaPipe's own Python package gives the same pixels on the rendered images, so it is the
-/// network's reading of the rendered hand, not the pipeline, while its metric 3D head puts the
-/// wrist 92 mm from the middle MCP like the sim), and the views do not agree closely enough to
-/// fuse it. This test guards the figures reached so that a regression fails.
-#[test]
-fn healthy_hand_landmarks_match_the_true_joint_centres() {
-    let o = run_seeds(Preset::Healthy, 6, &seeds(&[1, 2, 3]));
-    let (median, tips, max, found, total) = report("healthy", &o);
-    let others: Vec<f64> = o
-        .errors
-        .iter()
-        .flatten()
-        .copied()
-        .filter(|v| v.is_finite())
-        .collect();
-    let within = others.iter().filter(|&&v| v <= 0.010).count() as f64 / others.len().max(1) as f64;
-    let others_max = others.iter().copied().fold(0.0, f64::max);
+/// How many of the 21 landmarks each session (`acquisitions` in a row) found at least once.
+fn session_coverage(o: &Outcome, acquisitions: usize) -> Vec<usize> {
+    o.errors
+        .chunks(acquisitions)
+        .map(|session| {
+            (0..NUM_LANDMARKS)
+                .filter(|&k| session.iter().any(|e| e[k].is_finite()))
+                .count()
+        })
+        .collect()
+}
+
+/// The acceptance checks shared by the healthy sessions: median, fingertips, every found
+/// landmark within 10 mm; `min_found` guards the fraction found against a regression.
+fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
+    let (median, tips, max, found, total) = report(name, o);
     eprintln!(
-        "healthy acceptance figures: median {:.2} mm (goal 4), fingertips {:.2} mm (goal 6), \
-         max {:.2} mm (goal 10 or NaN); {:.0}% within 10 mm, max {:.1} mm; \
-         {found} of {total} found",
+        "{name} acceptance figures: median {:.2} mm (goal 4), fingertips {:.2} mm (goal 6), \
+         max {:.2} mm (goal: every landmark within 10 mm or NaN); {found} of {total} found; \
+         landmarks found at least once per session of 6: {:?}",
         median * 1e3,
         tips * 1e3,
         max * 1e3,
-        within * 100.0,
-        others_max * 1e3
+        session_coverage(o, 6),
     );
     assert!(
-        found * 3 >= total,
+        found as f64 >= min_found * total as f64,
         "only {found} of {total} landmarks found"
     );
     assert!(
@@ -465,29 +453,52 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
         tips * 1e3
     );
     assert!(
-        within >= 0.90,
-        "only {:.0}% of the found landmarks within 10 mm",
-        within * 100.0
-    );
-    assert!(
-        others_max <= 0.025,
-        "a landmark is {:.1} mm off: a gross error got through",
-        others_max * 1e3
+        max <= 0.010,
+        "a fused landmark is {:.1} mm from its joint centre (every landmark must be within \
+         10 mm or NaN)",
+        max * 1e3
     );
 }
 
+/// Issue 7's acceptance asks, on the healthy preset with 6 acquisitions, for a median <= 4 mm,
+/// fingertips <= 6 mm and every landmark within 10 mm or NaN; measured over several seeds
+/// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
+///
+/// Measured (sim of 2026-12-15; MCPs moved to the joint centre by `MCP_DISTAL_M`, each
+/// camera's hand checked against anatomy, two views within 10 mm, the wrist and thumb CMC
+/// needing all three cameras): seeds 1-3: 114 of 378 found, median 2.86 mm, fingertips
+/// 3.13 mm, max 8.05 mm. Held-out seeds 7-9 were not used to choose any setting; their figures
+/// are in the issue's closing note. The wrist and thumb CMC are NaN nearly always: MediaPipe
+/// reads the sim's wrist 15-18 mm distal of its joint centre in every view (MediaPipe's own
+/// Python package gives the same pixels on the rendered images), and the views do not agree
+/// on it closely enough.
+#[test]
+fn healthy_hand_landmarks_match_the_true_joint_centres() {
+    let o = run_seeds(Preset::Healthy, Side::Right, 6, &seeds(&[1, 2, 3]));
+    assert_acceptance("healthy", &o, 0.25);
+}
+
+/// The same on a left arm: the network labels the hands the other way round, and which side of
+/// the hand faces a camera (for the MCP step) follows the label.
+#[test]
+fn healthy_left_hand_landmarks_match_the_true_joint_centres() {
+    let o = run_seeds(Preset::Healthy, Side::Left, 6, &seeds(&[1]));
+    assert_acceptance("healthy left", &o, 0.2);
+}
+
 /// The stroke preset's flexed, spastic hand: the fingers curl into the palm and hide their
-/// joints, and the thumb lies across them. The network's guesses there are mostly wrong by
-/// centimetres and rarely confirmed by a second camera, so nearly everything is NaN; the
-/// table is printed for the report, and the test fails if anything found is grossly wrong.
+/// joints, and the thumb lies across them. The palm detector finds the hand in few views and
+/// the network's guesses there are mostly wrong by centimetres and rarely confirmed by a second
+/// camera, so nearly everything is NaN; the table is printed for the report, and the test fails
+/// if anything found is farther than 10 mm from its joint centre.
 #[test]
 #[ignore = "slow: renders 6 more acquisitions per seed; run with --include-ignored for the report"]
 fn stroke_hand_landmarks_are_reported() {
-    let o = run_seeds(Preset::Stroke, 6, &seeds(&[1, 2, 3]));
+    let o = run_seeds(Preset::Stroke, Side::Right, 6, &seeds(&[1, 2, 3]));
     let (_, _, max, found, total) = report("stroke", &o);
     eprintln!("stroke: {found} of {total} found, max {:.1} mm", max * 1e3);
     assert!(
-        found == 0 || max <= 0.030,
+        found == 0 || max <= 0.010,
         "a stroke landmark {:.1} mm off got through",
         max * 1e3
     );
