@@ -15,9 +15,10 @@ pub struct VerdictThresholds {
     pub min_coverage: f32,
     /// Fewest fused hand landmarks (of 21) before the verdict warns that the hand is not in
     /// view. A warning, not a failure: captures along the upper arm need not see the hand.
-    /// The default, 6, is what seeding a registration needs, with margin (3 non-collinear
-    /// points fix a pose); fused landmarks need two agreeing cameras, so a ring that sees the
-    /// hand well fuses about 8-13 of 21 on the simulated ring.
+    /// The default, 4, is what seeding a registration needs with one to spare (3 non-collinear
+    /// points fix a pose); fused landmarks need two cameras agreeing within 10 mm, so on the
+    /// simulated ring's scripted sessions an acquisition fuses a median of 6 of 21 (quartiles
+    /// 4 and 10; none in 6 of 54, healthy preset, seeds 1-9).
     pub min_landmarks: usize,
 }
 
@@ -26,7 +27,7 @@ impl Default for VerdictThresholds {
         Self {
             min_points: 5_000,
             min_coverage: 0.6,
-            min_landmarks: 6,
+            min_landmarks: 4,
         }
     }
 }
@@ -332,7 +333,7 @@ mod tests {
         use crate::landmark::{HAND_LANDMARKS, Landmark, Landmarks};
         let t = VerdictThresholds::default();
         let mut fused = [Landmark::MISSING; HAND_LANDMARKS];
-        for l in fused.iter_mut().take(5) {
+        for l in fused.iter_mut().take(3) {
             *l = Landmark {
                 position: [0.0, 0.0, 0.3],
                 score: 0.9,
@@ -346,9 +347,9 @@ mod tests {
         let mut v = Verdict::judge(1, 20_000, 0.9, 0, 3, 3, &t);
         v.count_landmarks(&few, &t);
         assert!(v.good, "landmarks never fail a capture");
-        assert_eq!(v.landmarks_found, 5);
+        assert_eq!(v.landmarks_found, 3);
         assert_eq!(v.warnings.len(), 1);
-        assert!(v.warnings[0].contains("only 5 of 21"), "{:?}", v.warnings);
+        assert!(v.warnings[0].contains("only 3 of 21"), "{:?}", v.warnings);
         assert!(v.warnings[0].contains("camera B"), "{:?}", v.warnings);
         let all = Landmarks {
             fused: [Landmark {

@@ -37,7 +37,8 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
     }
     // Each camera's colour-image pixels carry the hand it lifted: a lifted landmark projects
     // back onto its pixel (the skin-to-joint step runs along the view ray). The thumb CMC (1)
-    // is moved along the metacarpal before the lift, so its pixel is the network's.
+    // and the MCPs are moved along their metacarpals before the lift, so their pixels are the
+    // network's.
     let mut checked = 0;
     for cam in &l.per_camera {
         let model = s
@@ -66,7 +67,7 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
                 cam.serial
             );
             assert!(px.score > 0.0 && px.score <= 1.0, "score {}", px.score);
-            if k == 1 || !p3.is_found() {
+            if k == 1 || limbrig_landmarks::MCPS.contains(&k) || !p3.is_found() {
                 continue;
             }
             let q = model
@@ -103,7 +104,7 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
         l.found()
     );
     // A fused landmark needs two cameras that agree, so fingers only one camera sees are NaN:
-    // the capture verdict's threshold (12 of 21) must still be met on this view.
+    // this view, with all three cameras on the hand, must still fuse 12 of 21.
     assert!(l.found() >= 12, "only {} fused landmarks", l.found());
     let median = errors_mm[errors_mm.len() / 2];
     assert!(median < 8.0, "median {median:.1} mm");

@@ -32,7 +32,8 @@ pub use landmarker::{
     Hand2d, HandLandmarker, Handedness, Landmark2d, LandmarkError, LandmarkerConfig,
 };
 pub use lift::{
-    CameraGeometry, Hand3d, JOINT_DEPTH_M, Landmark3d, LiftConfig, LiftError, lift, lift_with,
+    CameraGeometry, Hand3d, JOINT_DEPTH_M, Landmark3d, LiftConfig, LiftError, MCP_DISTAL_M, MCPS,
+    back_facing_camera, lift, lift_with,
 };
 pub use palm::PalmDetection;
 
