@@ -56,8 +56,12 @@ fn main() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(10);
     let mut totals = Vec::new();
+    // Wall-clock time per stage and round, milliseconds: depth raster, depth model, colour
+    // objects, colour room, colour finish.
+    let mut stages: [Vec<f64>; 5] = Default::default();
     for round in 0..rounds {
         let (mut td, mut tc) = (0.0, 0.0);
+        let mut st = [0.0_f64; 5];
         for m in &mounts {
             let wfd = plan[0].world_from_ring * m.ring_from_depth();
             let t = thread_cpu_s();
@@ -82,6 +86,19 @@ fn main() {
                 &mut scratch,
             );
             tc += thread_cpu_s() - t;
+            let times = scratch.stage_times();
+            for (acc, d) in st.iter_mut().zip([
+                times.depth_raster,
+                times.depth_model,
+                times.color_objects,
+                times.color_room,
+                times.color_finish,
+            ]) {
+                *acc += d.as_secs_f64() * 1e3;
+            }
+        }
+        for (s, v) in stages.iter_mut().zip(st) {
+            s.push(v);
         }
         println!(
             "round {round}: CPU time depth x3 {:.1} ms, colour x3 {:.1} ms, total {:.1} ms",
@@ -91,6 +108,26 @@ fn main() {
         );
         totals.push((td + tc) * 1e3);
     }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    let names = [
+        "depth raster",
+        "depth model",
+        "colour objects",
+        "colour room",
+        "colour finish",
+    ];
+    let medians: Vec<String> = names
+        .iter()
+        .zip(stages.iter_mut())
+        .map(|(n, v)| format!("{n} {:.1}", median(v)))
+        .collect();
+    println!(
+        "stage wall-clock medians x3 cameras, ms: {}",
+        medians.join(", ")
+    );
     totals.sort_by(f64::total_cmp);
     if let (Some(min), Some(med)) = (totals.first(), totals.get(totals.len() / 2)) {
         println!(

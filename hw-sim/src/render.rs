@@ -16,6 +16,8 @@
 //! room at half; then composition, a 3x3 binomial filter (lens and demosaicing blur, which
 //! also removes stair-step aliasing) and sensor noise.
 
+use std::time::{Duration, Instant};
+
 use glam::{DVec2, Vec2, Vec3};
 use limbrig_calibration::{DistortionModel, Intrinsics};
 use limbrig_geometry::raster::{Cull, Framebuffer, VertexCache, draw_triangles_cached};
@@ -106,8 +108,34 @@ pub struct RenderScratch {
     room_buf: raster::Buffer<3>,
     room_stage: raster::VertexStage<3>,
     ranges: Vec<(u32, u32)>,
-    depth_z: Vec<f32>,
+    /// Depth post-processing: three rows of metric depth.
+    depth_rows: [Vec<f32>; 3],
     rows: ColorRows,
+    times: StageTimes,
+}
+
+impl RenderScratch {
+    /// Wall-clock time of the stages of the last [`render_depth`] and [`render_color`] with
+    /// this scratch (for profiling).
+    #[must_use]
+    pub fn stage_times(&self) -> StageTimes {
+        self.times
+    }
+}
+
+/// Wall-clock time of the stages of one depth and one colour render.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StageTimes {
+    /// Depth: culling, vertex stage and rasterisation.
+    pub depth_raster: Duration,
+    /// Depth: the error model (range, grazing, shadow, flying pixels, noise, holes).
+    pub depth_model: Duration,
+    /// Colour: the patient and objects at full resolution.
+    pub color_objects: Duration,
+    /// Colour: the room at half resolution.
+    pub color_room: Duration,
+    /// Colour: composition, blur, sensor noise and sRGB encoding.
+    pub color_finish: Duration,
 }
 
 /// What a depth render produced besides the image.
@@ -331,10 +359,74 @@ pub fn render_depth(
 ) -> Result<(DepthImage, DepthStats), RenderError> {
     k.validate()?;
     model.validate()?;
-    let mut image = DepthImage::zeros(k.width, k.height, depth_units)?;
+    // The units are checked before any work (an empty image costs nothing).
+    DepthImage::new(0, 0, depth_units, Vec::new())?;
     // Nothing beyond the far end of the disparity window can be measured (a little margin for
     // the disparity noise is not needed: noise is added to in-range pixels only).
     let far = model.max_z(k.fx) as f32 * 1.001;
+    let t0 = Instant::now();
+    depth_raster(scene, k, world_from_depth, far, scratch);
+    let t1 = Instant::now();
+    let post = DepthPost::new(k, model, depth_units);
+    let (w, h) = (k.width as usize, k.height as usize);
+    let mut stats = DepthStats::default();
+    let mut data = Vec::with_capacity(w * h);
+    post.run(
+        &scratch.depth_buf,
+        noise,
+        &mut scratch.depth_rows,
+        &mut data,
+        &mut stats,
+    );
+    // Random small holes.
+    let n_holes = {
+        // Poisson by inversion (means are small).
+        let mean = model.holes_per_image;
+        let u = f64::from(noise.uniform(u64::MAX - 1));
+        let (mut kk, mut p, mut cdf) = (0u32, (-mean).exp(), (-mean).exp());
+        while u > cdf && kk < 200 {
+            kk += 1;
+            p *= mean / f64::from(kk);
+            cdf += p;
+        }
+        kk
+    };
+    for hole in 0..n_holes {
+        let base = u64::MAX / 2 + u64::from(hole) * 8;
+        let hx = noise.uniform(base) * w as f32;
+        let hy = noise.uniform(base + 1) * h as f32;
+        let [r0, r1] = model.hole_radius_px.map(|v| v as f32);
+        let rx = r0 + (r1 - r0) * noise.uniform(base + 2);
+        let ry = rx * (0.5 + noise.uniform(base + 3));
+        let (xa, xb) = ((hx - rx).max(0.0) as usize, ((hx + rx) as usize).min(w - 1));
+        let (ya, yb) = ((hy - ry).max(0.0) as usize, ((hy + ry) as usize).min(h - 1));
+        for y in ya..=yb {
+            for x in xa..=xb {
+                let (dx, dy) = ((x as f32 - hx) / rx, (y as f32 - hy) / ry);
+                let i = y * w + x;
+                if dx * dx + dy * dy <= 1.0 && data[i] > 0 {
+                    data[i] = 0;
+                    stats.holes += 1;
+                }
+            }
+        }
+    }
+    let image = DepthImage::new(k.width, k.height, depth_units, data)?;
+    scratch.times.depth_raster = t1 - t0;
+    scratch.times.depth_model = t1.elapsed();
+    Ok((image, stats))
+}
+
+/// The depth camera's rasterisation: `1/z` and the cosine of the view angle per pixel into
+/// `scratch.depth_buf`, for what lies nearer than `far`.
+#[inline(never)]
+fn depth_raster(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_depth: &RigidTransform,
+    far: f32,
+    scratch: &mut RenderScratch,
+) {
     let cam_from_world = world_from_depth.inverse().to_f32();
     let cam_from_world_rot = world_from_depth.rotation_matrix().as_mat3().transpose();
     let normals = &scene.normals;
@@ -369,7 +461,6 @@ pub fn render_depth(
         depth_buf,
         depth_stage,
         ranges,
-        depth_z,
         ..
     } = scratch;
     depth_buf.reset(k.width, k.height, false);
@@ -383,139 +474,160 @@ pub fn render_depth(
             depth_stage,
         );
     }
-    let (w, h) = (k.width as usize, k.height as usize);
-    let fb_baseline = (k.fx * model.baseline_m) as f32;
-    let d_min = model.disparity_shift as f32;
-    let d_max = (model.disparity_shift + model.disparity_range) as f32;
-    let cos_max = (model.grazing_max_deg.to_radians().cos()) as f32;
-    let cos_start = (model.grazing_start_deg.to_radians().cos()) as f32;
-    let mut stats = DepthStats::default();
-    // Metres per pixel, 0 = invalid.
-    let z = depth_z;
-    z.clear();
-    z.resize(w * h, 0.0);
-    let inv = depth_buf.inv_depth();
-    let cosines = depth_buf.attributes();
-    for (i, ((zo, &iz), &[c16])) in z.iter_mut().zip(inv).zip(cosines).enumerate() {
-        if iz <= 0.0 {
-            continue;
+}
+
+/// The D415 error model after rasterisation, per pixel, in one pass over the image with three
+/// rows of metric depth in flight: working range, grazing drop-out and the stereo shadow for
+/// row `y + 1` (right to left, as the shadow is cast), then flying pixels (which look at the
+/// four neighbours), disparity noise and quantisation for row `y`.
+struct DepthPost {
+    /// `fx * baseline`: disparity (pixels) times depth (metres).
+    fb_baseline: f32,
+    /// Disparity window, pixels.
+    d_min: f32,
+    d_max: f32,
+    /// Cosine of the view angle below which nothing is measured, and where drop-out starts.
+    cos_max: f32,
+    cos_start: f32,
+    shadow: bool,
+    /// Depth step that makes an edge, metres.
+    step: f32,
+    flying_p: f32,
+    /// Disparity noise RMS, pixels.
+    sigma: f32,
+    units: f32,
+}
+
+impl DepthPost {
+    fn new(k: &Intrinsics, model: &DepthErrorModel, depth_units: f32) -> Self {
+        Self {
+            fb_baseline: (k.fx * model.baseline_m) as f32,
+            d_min: model.disparity_shift as f32,
+            d_max: (model.disparity_shift + model.disparity_range) as f32,
+            cos_max: (model.grazing_max_deg.to_radians().cos()) as f32,
+            cos_start: (model.grazing_start_deg.to_radians().cos()) as f32,
+            shadow: model.occlusion_shadow,
+            step: model.edge_step_m as f32,
+            flying_p: model.flying_probability as f32,
+            sigma: model.subpixel as f32,
+            units: depth_units,
         }
-        // Disparity is fx B / z = fx B iz.
-        let disparity = fb_baseline * iz;
-        if disparity < d_min || disparity > d_max {
-            continue;
-        }
-        stats.in_range += 1;
-        let cos = f32::from(c16) * (1.0 / 65535.0);
-        if cos < cos_max {
-            stats.grazing += 1;
-            continue;
-        }
-        if cos < cos_start {
-            let p = (cos_start - cos) / (cos_start - cos_max);
-            if noise.uniform(i as u64 * 4 + 1) < p {
+    }
+
+    /// Row `y` of metric depth (0 = invalid) after the range, grazing and shadow tests.
+    fn measurable_row(
+        &self,
+        buf: &raster::Buffer<1>,
+        y: usize,
+        noise: Noise,
+        row: &mut Vec<f32>,
+        stats: &mut DepthStats,
+    ) {
+        let w = buf.width();
+        let span = y * w..(y + 1) * w;
+        let (inv, cosines) = (&buf.inv_depth()[span.clone()], &buf.attributes()[span]);
+        row.clear();
+        row.resize(w, 0.0);
+        // Stereo occlusion shadow: the right imager sits `baseline` along +x, so a point at
+        // column u with disparity d appears at u - d there; it is hidden when a point to its
+        // right lands at or left of that position (closer, by construction).
+        let mut min_r = f32::INFINITY;
+        for x in (0..w).rev() {
+            let iz = inv[x];
+            if iz <= 0.0 {
+                continue;
+            }
+            // Disparity is fx B / z = fx B iz.
+            let disparity = self.fb_baseline * iz;
+            if disparity < self.d_min || disparity > self.d_max {
+                continue;
+            }
+            stats.in_range += 1;
+            let cos = f32::from(cosines[x][0]) * (1.0 / 65535.0);
+            if cos < self.cos_max {
                 stats.grazing += 1;
                 continue;
             }
-        }
-        *zo = 1.0 / iz;
-    }
-    // Stereo occlusion shadow: the right imager sits `baseline` along +x, so a point at column u
-    // with disparity d appears at u - d there; it is hidden when a point to its right lands at
-    // or left of that position (closer, by construction).
-    if model.occlusion_shadow {
-        for y in 0..h {
-            let row = &mut z[y * w..(y + 1) * w];
-            let mut min_r = f32::INFINITY;
-            for x in (0..w).rev() {
-                let zi = row[x];
-                if zi <= 0.0 {
+            if cos < self.cos_start {
+                let p = (self.cos_start - cos) / (self.cos_start - self.cos_max);
+                if noise.uniform((y * w + x) as u64 * 4 + 1) < p {
+                    stats.grazing += 1;
                     continue;
                 }
-                let r = x as f32 - fb_baseline / zi;
-                if r > min_r + 0.5 {
-                    row[x] = 0.0;
-                    stats.shadow += 1;
-                } else {
-                    min_r = min_r.min(r);
-                }
             }
+            if self.shadow {
+                let r = x as f32 - disparity;
+                if r > min_r + 0.5 {
+                    stats.shadow += 1;
+                    continue;
+                }
+                min_r = min_r.min(r);
+            }
+            row[x] = 1.0 / iz;
         }
     }
-    // Flying pixels (at a depth edge the matcher mixes the two sides), then disparity noise
-    // and quantisation, in one pass.
-    let step = model.edge_step_m as f32;
-    let flying_p = model.flying_probability as f32;
-    let sigma = model.subpixel as f32;
-    let units = depth_units;
-    let data = image.data_mut();
-    for y in 0..h {
-        let interior_row = y > 0 && y + 1 < h;
-        for x in 0..w {
-            let i = y * w + x;
-            let zi = z[i];
-            if zi <= 0.0 {
-                continue;
-            }
-            let mut zo = zi;
-            if interior_row && x > 0 && x + 1 < w {
-                let mut far = 0.0_f32;
-                for zj in [z[i - 1], z[i + 1], z[i - w], z[i + w]] {
-                    if zj > zi + step && zj > far {
-                        far = zj;
+
+    /// Every pixel of `buf` through the model into `out` (Z16, row-major).
+    fn run(
+        &self,
+        buf: &raster::Buffer<1>,
+        noise: Noise,
+        rows: &mut [Vec<f32>; 3],
+        out: &mut Vec<u16>,
+        stats: &mut DepthStats,
+    ) {
+        let (w, h) = (buf.width(), buf.height());
+        out.clear();
+        if w == 0 || h == 0 {
+            return;
+        }
+        // rows[0], rows[1], rows[2]: rows y - 1, y, y + 1.
+        self.measurable_row(buf, 0, noise, &mut rows[1], stats);
+        if h > 1 {
+            self.measurable_row(buf, 1, noise, &mut rows[2], stats);
+        }
+        for y in 0..h {
+            let interior_row = y > 0 && y + 1 < h;
+            let [above, here, below] = &*rows;
+            let base = y * w;
+            out.extend(here.iter().enumerate().map(|(x, &zi)| {
+                if zi <= 0.0 {
+                    return 0;
+                }
+                let i = base + x;
+                let mut zo = zi;
+                // Flying pixels: at a depth edge the matcher mixes the two sides.
+                if interior_row && x > 0 && x + 1 < w {
+                    let mut far = 0.0_f32;
+                    for zj in [here[x - 1], here[x + 1], above[x], below[x]] {
+                        if zj > zi + self.step && zj > far {
+                            far = zj;
+                        }
+                    }
+                    if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < self.flying_p {
+                        let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
+                        zo = zi + (far - zi) * t;
+                        stats.flying += 1;
                     }
                 }
-                if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < flying_p {
-                    let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
-                    zo = zi + (far - zi) * t;
-                    stats.flying += 1;
+                let d = self.fb_baseline / zo + self.sigma * noise.normal(i as u64 * 4);
+                if d <= 0.0 {
+                    return 0;
                 }
-            }
-            let d = fb_baseline / zo + sigma * noise.normal(i as u64 * 4);
-            if d <= 0.0 {
-                continue;
-            }
-            // Round to the nearest unit (values are positive; no libm call).
-            let q = fb_baseline / (d * units) + 0.5;
-            if (1.0..65536.0).contains(&q) {
-                data[i] = q as u16;
+                // Round to the nearest unit (values are positive; no libm call).
+                let q = self.fb_baseline / (d * self.units) + 0.5;
+                if (1.0..65536.0).contains(&q) {
+                    q as u16
+                } else {
+                    0
+                }
+            }));
+            rows.rotate_left(1);
+            if y + 2 < h {
+                self.measurable_row(buf, y + 2, noise, &mut rows[2], stats);
             }
         }
     }
-    // Random small holes.
-    let n_holes = {
-        // Poisson by inversion (means are small).
-        let mean = model.holes_per_image;
-        let u = f64::from(noise.uniform(u64::MAX - 1));
-        let (mut kk, mut p, mut cdf) = (0u32, (-mean).exp(), (-mean).exp());
-        while u > cdf && kk < 200 {
-            kk += 1;
-            p *= mean / f64::from(kk);
-            cdf += p;
-        }
-        kk
-    };
-    for hole in 0..n_holes {
-        let base = u64::MAX / 2 + u64::from(hole) * 8;
-        let hx = noise.uniform(base) * w as f32;
-        let hy = noise.uniform(base + 1) * h as f32;
-        let [r0, r1] = model.hole_radius_px.map(|v| v as f32);
-        let rx = r0 + (r1 - r0) * noise.uniform(base + 2);
-        let ry = rx * (0.5 + noise.uniform(base + 3));
-        let (xa, xb) = ((hx - rx).max(0.0) as usize, ((hx + rx) as usize).min(w - 1));
-        let (ya, yb) = ((hy - ry).max(0.0) as usize, ((hy + ry) as usize).min(h - 1));
-        for y in ya..=yb {
-            for x in xa..=xb {
-                let (dx, dy) = ((x as f32 - hx) / rx, (y as f32 - hy) / ry);
-                let i = y * w + x;
-                if dx * dx + dy * dy <= 1.0 && data[i] > 0 {
-                    data[i] = 0;
-                    stats.holes += 1;
-                }
-            }
-        }
-    }
-    Ok((image, stats))
 }
 
 /// Lights of the room, in the world frame (z up).
@@ -636,9 +748,8 @@ pub fn render_color(
 ) -> Result<RgbImage, RenderError> {
     k.validate()?;
     let (w, h) = (k.width as usize, k.height as usize);
-    let mut img = RgbImage::black(k.width, k.height);
     if radiance.len() != scene.positions.len() || w == 0 || h == 0 {
-        return Ok(img);
+        return Ok(RgbImage::black(k.width, k.height));
     }
     let camera_centre = world_from_color.translation().as_vec3();
     let cam_from_world = world_from_color.inverse().to_f32();
@@ -669,16 +780,42 @@ pub fn render_color(
         near: NEAR,
         far: f32::INFINITY,
     };
+    let t0 = Instant::now();
+    color_objects(scene, k, world_from_color, &view, scratch);
+    let t1 = Instant::now();
+    color_room(scene, k, world_from_color, &view, scratch);
+    let t2 = Instant::now();
+    let data = compose_and_finish(
+        &scratch.color_buf,
+        &scratch.room_buf,
+        noise,
+        &mut scratch.rows,
+    );
+    scratch.times.color_objects = t1 - t0;
+    scratch.times.color_room = t2 - t1;
+    scratch.times.color_finish = t2.elapsed();
+    Ok(RgbImage::new(k.width, k.height, data)?)
+}
+
+/// The patient and any objects at full resolution into `scratch.color_buf`.
+#[inline(never)]
+fn color_objects<T, P, A>(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_color: &RigidTransform,
+    view: &raster::View<T, P, A>,
+    scratch: &mut RenderScratch,
+) where
+    T: Fn(Vec3) -> Vec3,
+    P: Fn(Vec3) -> Option<Vec2>,
+    A: Fn(usize, Vec3) -> [f32; 3],
+{
     let RenderScratch {
         color_buf,
         color_stage,
-        room_buf,
-        room_stage,
         ranges,
-        rows,
         ..
     } = scratch;
-    // The patient and any objects at full resolution.
     visible_ranges(
         scene,
         k,
@@ -693,14 +830,35 @@ pub fn render_color(
         raster::draw(
             color_buf,
             &scene.positions,
-            &view,
+            view,
             &scene.triangles[a as usize..b as usize],
             color_stage,
         );
     }
-    // The room at half resolution: it is smooth at that scale (colours vary over centimetres
-    // and its edges are out of focus), always behind the objects in it, and most of the image.
-    // Half-resolution pixel (i, j) is centred on full-resolution (2i + 0.5, 2j + 0.5).
+}
+
+/// The room at half resolution into `scratch.room_buf`: it is smooth at that scale (colours
+/// vary over centimetres and its edges are out of focus), always behind the objects in it, and
+/// most of the image. Half-resolution pixel (i, j) is centred on full-resolution
+/// (2i + 0.5, 2j + 0.5).
+#[inline(never)]
+fn color_room<T, P, A>(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_color: &RigidTransform,
+    view: &raster::View<T, P, A>,
+    scratch: &mut RenderScratch,
+) where
+    T: Fn(Vec3) -> Vec3 + Copy,
+    P: Fn(Vec3) -> Option<Vec2>,
+    A: Fn(usize, Vec3) -> [f32; 3] + Copy,
+{
+    let RenderScratch {
+        room_buf,
+        room_stage,
+        ranges,
+        ..
+    } = scratch;
     let (hw, hh) = (k.width.div_ceil(2), k.height.div_ceil(2));
     visible_ranges(
         scene,
@@ -730,8 +888,6 @@ pub fn render_color(
         );
     }
     room_buf.fill_holes();
-    compose_and_finish(color_buf, room_buf, noise, rows, img.data_mut());
-    Ok(img)
 }
 
 /// Row buffers for [`compose_and_finish`] (interleaved RGB, 16-bit linear).
@@ -746,6 +902,8 @@ struct ColorRows {
     blurred: [Vec<u16>; 3],
     /// Noise table indices of the output row.
     index: Vec<u16>,
+    /// Random bytes for the output row's noise.
+    random: Vec<u8>,
 }
 
 /// `(a + b + 1) / 2`: one SSE2 `pavgw` per eight lanes when vectorised.
@@ -812,19 +970,22 @@ fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
 
 /// Compose the objects (full resolution) over the room (half resolution, upsampled
 /// bilinearly), blur by the 3x3 binomial filter (lens and demosaicing softness, which also
-/// removes stair-step aliasing) in linear light, add sensor noise and encode sRGB into `out`.
+/// removes stair-step aliasing) in linear light, add sensor noise and encode sRGB: the RGB8
+/// image, row-major (empty if a buffer is empty).
+#[inline(never)]
 fn compose_and_finish(
     objects: &raster::Buffer<3>,
     room: &raster::Buffer<3>,
     noise: Noise,
     rows: &mut ColorRows,
-    out: &mut [u8],
-) {
+) -> Vec<u8> {
     let (w, h) = (objects.width(), objects.height());
     let (rw, rh) = (room.width(), room.height());
-    if w == 0 || h == 0 || rw == 0 || rh == 0 || out.len() != w * h * 3 {
-        return;
+    let mut out = Vec::new();
+    if w == 0 || h == 0 || rw == 0 || rh == 0 {
+        return out;
     }
+    out.reserve_exact(w * h * 3);
     let room_px = room.attributes().as_flattened();
     let obj_z = objects.inv_depth();
     let obj_px = objects.attributes();
@@ -902,40 +1063,45 @@ fn compose_and_finish(
             let [_, b1, b2] = &mut rows.blurred;
             b2.clone_from(b1);
         }
-        // Vertical [1 2 1] / 4, then the top 12 bits of the 16-bit value and 4 bits of noise
-        // index the noise table; one 64-bit draw serves 5 pixels of a row.
+        // Vertical [1 2 1] / 4; the top 12 bits of the 16-bit value and 4 random bits index
+        // the noise table. The random bits: one 64-bit draw per 8 bytes, the low nibble of
+        // byte j for channel j of the row's first half, its high nibble for channel
+        // j + half (so that both passes vectorise).
         let [above, here, below] = &rows.blurred;
-        let row = y * w;
-        let dst = &mut out[row * 3..(row + w) * 3];
+        let n = w * 3;
+        let half = n.div_ceil(2);
         let row_key = (y as u64) << 32;
-        // Vertical pass (vectorised): 12-bit table row indices, shifted left by 4.
-        rows.index.clear();
-        rows.index.extend(
-            above
-                .iter()
-                .zip(here)
-                .zip(below)
-                .map(|((&a, &m), &b)| (blur121(a, m, b) >> 4) << 4),
+        let random = &mut rows.random;
+        random.resize(half.div_ceil(8) * 8, 0);
+        for (q, bytes) in random.chunks_exact_mut(8).enumerate() {
+            bytes.copy_from_slice(&noise.bits(row_key | q as u64).to_le_bytes());
+        }
+        let index = &mut rows.index;
+        index.clear();
+        let blur = |((&a, &m), &b): ((&u16, &u16), &u16)| (blur121(a, m, b) >> 4) << 4;
+        let (a0, a1) = above.split_at(half);
+        let (m0, m1) = here.split_at(half);
+        let (b0, b1) = below.split_at(half);
+        index.extend(
+            a0.iter()
+                .zip(m0)
+                .zip(b0)
+                .map(blur)
+                .zip(&random[..half])
+                .map(|(v, &r)| v | u16::from(r & 15)),
         );
-        let full = w * 3 / 15 * 15;
-        for (q, (o, i)) in dst[..full]
-            .chunks_exact_mut(15)
-            .zip(rows.index[..full].chunks_exact(15))
-            .enumerate()
-        {
-            let mut bits = noise.bits(row_key | q as u64);
-            for (o, &i) in o.iter_mut().zip(i) {
-                *o = table[usize::from(i | (bits as u16 & 15))];
-                bits >>= 4;
-            }
-        }
-        let mut bits = noise.bits(row_key | (full / 15) as u64);
-        for (o, &i) in dst[full..].iter_mut().zip(&rows.index[full..]) {
-            *o = table[usize::from(i | (bits as u16 & 15))];
-            bits >>= 4;
-        }
+        index.extend(
+            a1.iter()
+                .zip(m1)
+                .zip(b1)
+                .map(blur)
+                .zip(&random[..half])
+                .map(|(v, &r)| v | u16::from(r >> 4)),
+        );
+        out.extend(index.iter().map(|&i| table[usize::from(i)]));
         rows.blurred.rotate_left(1);
     }
+    out
 }
 
 /// Deproject a depth image to camera-frame points (metres), skipping invalid pixels.
