@@ -28,22 +28,49 @@ pub(crate) struct Buffer<const N: usize> {
     height: usize,
     inv_z: Vec<f32>,
     attr: Vec<[u16; N]>,
+    /// Inclusive bounds `[x0, x1, y0, y1]` of every pixel drawn since the last reset (empty
+    /// when `x0 > x1`).
+    drawn: [i32; 4],
 }
+
+/// No pixel drawn.
+const NOTHING_DRAWN: [i32; 4] = [i32::MAX, i32::MIN, i32::MAX, i32::MIN];
 
 impl<const N: usize> Buffer<N> {
     /// Size the buffer to `width x height` and clear the depth; the attributes are cleared to
     /// 0 only with `clear_attributes` (otherwise those of empty pixels are stale: read them
     /// only where `1/z > 0`).
     pub(crate) fn reset(&mut self, width: u32, height: u32, clear_attributes: bool) {
-        self.width = width as usize;
-        self.height = height as usize;
-        let n = self.width * self.height;
-        self.inv_z.clear();
-        self.inv_z.resize(n, 0.0);
-        if clear_attributes {
-            self.attr.clear();
+        let (w, h) = (width as usize, height as usize);
+        let n = w * h;
+        let same_size = self.width == w && self.height == h && self.inv_z.len() == n;
+        self.width = w;
+        self.height = h;
+        if same_size && !clear_attributes {
+            // Only what the last view drew (a patient covers a fraction of the image).
+            if let Some([x0, x1, y0, y1]) = self.drawn_rect() {
+                for row in self.inv_z.chunks_exact_mut(w).take(y1 + 1).skip(y0) {
+                    row[x0..=x1].fill(0.0);
+                }
+            }
+        } else {
+            self.inv_z.clear();
+            self.inv_z.resize(n, 0.0);
+            if clear_attributes {
+                self.attr.clear();
+            }
+            self.attr.resize(n, [0; N]);
         }
-        self.attr.resize(n, [0; N]);
+        self.drawn = NOTHING_DRAWN;
+    }
+
+    /// Inclusive bounds `[x0, x1, y0, y1]` of what was drawn since the last reset (`None`:
+    /// nothing); every pixel outside them is empty.
+    pub(crate) fn drawn_rect(&self) -> Option<[usize; 4]> {
+        let [x0, x1, y0, y1] = self.drawn;
+        (x0 <= x1 && y0 <= y1 && x0 >= 0 && y0 >= 0)
+            .then(|| [x0, x1, y0, y1].map(|v| v as usize))
+            .filter(|&[_, x1, _, y1]| x1 < self.width && y1 < self.height)
     }
 
     /// Width, pixels.
@@ -320,6 +347,8 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
     if x0 > x1 || y0 > y1 {
         return;
     }
+    let d = &mut buf.drawn;
+    *d = [d[0].min(x0), d[1].max(x1), d[2].min(y0), d[3].max(y1)];
     // Edge functions normalised so that l0 + l1 + l2 = 1 inside: li is the weight of corner i,
     // li(x, y) = ex * x + ey * y + e0.
     let inv_area = 1.0 / area;
@@ -372,9 +401,11 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
     [x0, x1, y0, y1]: [i32; 4],
 ) {
     let width = buf.width;
-    // Wide triangles: per row, only the span where all three edge functions can be inside is
-    // visited (bounds solved per edge, widened by a pixel; the per-pixel test stays exact).
-    let wide = x1 - x0 >= 8;
+    // Per row, only the span where all three edge functions can be inside is visited: bounds
+    // solved per edge (with the reciprocal slopes of the triangle), widened by a hundredth of
+    // a pixel, far more than their rounding error (~1e-4 px); the per-pixel test stays exact.
+    let inv_slope = [e[0].0, e[1].0, e[2].0].map(|a| if a != 0.0 { 1.0 / a } else { 0.0 });
+    let (bx0, bx1) = (x0 as f32, x1 as f32);
     for y in y0..=y1 {
         let fy = y as f32;
         let r = [
@@ -382,26 +413,24 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
             e[1].1 * fy + e[1].2,
             e[2].1 * fy + e[2].2,
         ];
-        let (xs, xe) = if wide {
-            let (mut lo, mut hi) = (x0 as f32, x1 as f32);
-            let mut empty = false;
-            for (k, rk) in r.iter().enumerate() {
-                let a = e[k].0;
-                if a > 0.0 {
-                    lo = lo.max((EDGE_EPS - rk) / a);
-                } else if a < 0.0 {
-                    hi = hi.min((EDGE_EPS - rk) / a);
-                } else if *rk < EDGE_EPS {
-                    empty = true;
-                }
+        let (mut lo, mut hi) = (bx0, bx1);
+        let mut empty = false;
+        for (k, rk) in r.iter().enumerate() {
+            let a = e[k].0;
+            let x = (EDGE_EPS - rk) * inv_slope[k];
+            if a > 0.0 {
+                lo = lo.max(x - 0.01);
+            } else if a < 0.0 {
+                hi = hi.min(x + 0.01);
+            } else if *rk < EDGE_EPS {
+                empty = true;
             }
-            if empty || lo > hi + 2.0 || lo.is_nan() || hi.is_nan() {
-                continue;
-            }
-            ((floor_i(lo) - 1).max(x0), (ceil_i(hi) + 1).min(x1))
-        } else {
-            (x0, x1)
-        };
+        }
+        // Also skips NaN bounds (comparisons with NaN are false).
+        if empty || !(lo <= hi) {
+            continue;
+        }
+        let (xs, xe) = (ceil_i(lo), floor_i(hi));
         if xs > xe {
             continue;
         }
@@ -413,30 +442,33 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
         else {
             continue;
         };
+        // A pixel strictly between the ends of the span lies at least 0.99 px inside every
+        // edge's bound, so only the two ends need the exact edge test (a sample within a
+        // hundredth of a pixel of an edge).
+        let last = zs.len() - 1;
         for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
             let fx = (xs + j as i32) as f32;
-            let l0 = e[0].0 * fx + r[0];
-            let l1 = e[1].0 * fx + r[1];
-            let l2 = e[2].0 * fx + r[2];
             let iz = wz.0 * fx + wr;
-            let keep = (min3(l0, l1, l2) >= EDGE_EPS) & (iz > *zp);
-            if PERSPECTIVE {
-                // Big triangles (the room): whether a sample is inside is predictable.
-                if !keep {
+            if !(iz > *zp) {
+                continue;
+            }
+            if j == 0 || j == last {
+                let l0 = e[0].0 * fx + r[0];
+                let l1 = e[1].0 * fx + r[1];
+                let l2 = e[2].0 * fx + r[2];
+                if !(min3(l0, l1, l2) >= EDGE_EPS) {
                     continue;
                 }
-                *zp = iz;
+            }
+            *zp = iz;
+            if PERSPECTIVE {
                 let scale = 65535.0 / iz;
                 for k in 0..N {
                     ap[k] = to_u16((attr[k].0 * fx + ar[k]) * scale);
                 }
             } else {
-                // Branch-free: on a finely tessellated surface, whether a sample is inside its
-                // small triangle is a coin toss for the branch predictor.
-                *zp = if keep { iz } else { *zp };
                 for k in 0..N {
-                    let v = to_u16(attr[k].0 * fx + ar[k]);
-                    ap[k] = if keep { v } else { ap[k] };
+                    ap[k] = to_u16(attr[k].0 * fx + ar[k]);
                 }
             }
         }
@@ -590,6 +622,62 @@ mod tests {
         assert!(da < 5e-3, "attribute error {da}");
         // Reversed winding: back faces draw nothing.
         tilted_sheet_errors(7, true);
+    }
+
+    #[test]
+    fn jittered_sheets_have_no_cracks_at_any_triangle_size() {
+        // Sheets of 3..120 px triangles with interior vertices moved off the grid (so that
+        // edges run at every slope): every pixel centre inside the sheet is covered, at the
+        // depth of its plane, through the flat, affine and perspective paths alike.
+        for n in [2_u32, 5, 11, 23, 47, 90] {
+            let s = 0.4;
+            let (mut v, t) = sheet(n, s, |_, _| 0.0);
+            let cell = 2.0 * s / n as f32;
+            for (idx, p) in v.iter_mut().enumerate() {
+                let (i, j) = (idx as u32 % (n + 1), idx as u32 / (n + 1));
+                if i > 0 && i < n && j > 0 && j < n {
+                    let h = (idx as u32).wrapping_mul(2_654_435_761);
+                    let jx = ((h & 0xff) as f32 / 255.0 - 0.5) * 0.6;
+                    let jy = (((h >> 8) & 0xff) as f32 / 255.0 - 0.5) * 0.6;
+                    p.x += jx * cell;
+                    p.y += jy * cell;
+                }
+                p.z = 0.5 + 0.3 * p.x;
+            }
+            let view = View {
+                to_camera: |p: Vec3| p,
+                project: pinhole(230.0, 149.7, 119.3),
+                attributes: |_: usize, p: Vec3| [p.y + 0.5],
+                near: 0.01,
+                far: f32::INFINITY,
+            };
+            let mut buf = Buffer::<1>::default();
+            buf.reset(300, 240, true);
+            let mut stage = VertexStage::default();
+            stage.begin(v.len());
+            draw(&mut buf, &v, &view, &t, &mut stage);
+            let mut checked = 0;
+            for y in 0..240 {
+                for x in 0..300 {
+                    let rx = (x as f32 - 149.7) / 230.0;
+                    let ry = (y as f32 - 119.3) / 230.0;
+                    let z = 0.5 / (1.0 - 0.3 * rx);
+                    if (rx * z).abs() > s * 0.999 || (ry * z).abs() > s * 0.999 {
+                        continue;
+                    }
+                    let iz = buf.inv_depth()[y * 300 + x];
+                    assert!(iz > 0.0, "crack at ({x}, {y}) with {n} x {n} cells");
+                    // Slivers' planes carry a few 1e-5 of rounding (old and new paths alike).
+                    assert!(
+                        (1.0 / iz - z).abs() < 1e-4 * z,
+                        "depth at ({x}, {y}), {n} cells: {} vs {z}",
+                        1.0 / iz
+                    );
+                    checked += 1;
+                }
+            }
+            assert!(checked > 20_000, "{checked}");
+        }
     }
 
     #[test]

@@ -989,6 +989,7 @@ fn compose_and_finish(
     let room_px = room.attributes().as_flattened();
     let obj_z = objects.inv_depth();
     let obj_px = objects.attributes();
+    let drawn = objects.drawn_rect();
     // Row y composed and blurred horizontally into `rows.blurred[dst]`: objects where drawn,
     // else the room, bilinear (3:1 with the nearer half-resolution row).
     let compose = |y: usize, rows: &mut ColorRows, dst: usize| {
@@ -1021,13 +1022,19 @@ fn compose_and_finish(
         let composed = &mut rows.composed;
         composed.clear();
         composed.extend(near.iter().zip(far).map(|(&a, &b)| mix31(a, b)));
-        for ((&z, px), c) in obj_z[y * w..(y + 1) * w]
-            .iter()
-            .zip(&obj_px[y * w..(y + 1) * w])
-            .zip(composed.chunks_exact_mut(3))
-        {
-            if z > 0.0 {
-                c.copy_from_slice(px);
+        // Objects only where they were drawn.
+        if let Some([x0, x1, y0, y1]) = drawn {
+            if (y0..=y1).contains(&y) {
+                let span = y * w + x0..=y * w + x1;
+                for ((&z, px), c) in obj_z[span.clone()]
+                    .iter()
+                    .zip(&obj_px[span])
+                    .zip(composed[x0 * 3..].chunks_exact_mut(3))
+                {
+                    if z > 0.0 {
+                        c.copy_from_slice(px);
+                    }
+                }
             }
         }
         // Horizontal [1 2 1] / 4 (edge pixels repeat).
