@@ -91,7 +91,8 @@ impl<const N: usize> Buffer<N> {
     /// Give every pixel nothing was drawn at the attributes of the nearest drawn pixel before
     /// it in its row (after it, for the first), leaving its depth empty: for a backdrop that
     /// encloses the camera, where an empty pixel is a crack along a seam between two meshes
-    /// (the room's walls meet the floor in T-junctions).
+    /// (the room's walls meet the floor in T-junctions). A row where nothing was drawn gets
+    /// zero attributes.
     pub(crate) fn fill_holes(&mut self) {
         if self.width == 0 {
             return;
@@ -102,6 +103,7 @@ impl<const N: usize> Buffer<N> {
             .zip(self.attr.chunks_exact_mut(self.width))
         {
             let Some(first) = zs.iter().position(|&z| z > 0.0) else {
+                ats.fill([0; N]);
                 continue;
             };
             let mut last = ats[first];
@@ -389,9 +391,20 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
     }
 }
 
+/// Pixel centres this far (pixels, Euclidean) outside a triangle's edges are drawn by
+/// [`spans`] as inside: hundreds of times the rounding of its span bounds (~1e-4 px at 2000 px
+/// from the origin), so that an edge shared by two triangles never cracks, and far too little
+/// to see (the samples concerned are on the other triangle's surface, a hair away).
+const SPAN_MARGIN_PX: f32 = 0.01;
+
 /// The pixels of a triangle (`bounds` = `[x0, x1, y0, y1]`, inclusive, inside the image) with
 /// edge functions `e`, the plane of `1/z` and attribute planes: of `a w` when `PERSPECTIVE`
 /// (divided by `1/z` per pixel and scaled to 16 bits), else of `65535 a`.
+///
+/// Each row is one span, solved from the edges, so no pixel outside the triangle is visited
+/// and none inside is tested: an edge `l = a x + b y + c >= EDGE_EPS` bounds the row as
+/// `x >= p - q y` (`a > 0`) or `x <= p - q y` (`a < 0`), with the margin applied in the edge's
+/// own distance units; an edge (almost) parallel to the rows bounds the rows instead.
 #[inline]
 fn spans<const N: usize, const PERSPECTIVE: bool>(
     buf: &mut Buffer<N>,
@@ -401,35 +414,43 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
     [x0, x1, y0, y1]: [i32; 4],
 ) {
     let width = buf.width;
-    // Per row, only the span where all three edge functions can be inside is visited: bounds
-    // solved per edge (with the reciprocal slopes of the triangle), widened by a hundredth of
-    // a pixel, far more than their rounding error (~1e-4 px); the per-pixel test stays exact.
-    let inv_slope = [e[0].0, e[1].0, e[2].0].map(|a| if a != 0.0 { 1.0 / a } else { 0.0 });
-    let (bx0, bx1) = (x0 as f32, x1 as f32);
-    for y in y0..=y1 {
-        let fy = y as f32;
-        let r = [
-            e[0].1 * fy + e[0].2,
-            e[1].1 * fy + e[1].2,
-            e[2].1 * fy + e[2].2,
-        ];
-        let (mut lo, mut hi) = (bx0, bx1);
-        let mut empty = false;
-        for (k, rk) in r.iter().enumerate() {
-            let a = e[k].0;
-            let x = (EDGE_EPS - rk) * inv_slope[k];
+    // Left and right bounds `(p, q)` per edge; an edge that does not bound that side gets
+    // `(-inf, 0)` / `(inf, 0)`.
+    let mut left = [(f32::NEG_INFINITY, 0.0_f32); 3];
+    let mut right = [(f32::INFINITY, 0.0_f32); 3];
+    let (mut ya, mut yb) = (y0, y1);
+    let (fy0, fy1) = ((y0 - 1) as f32, (y1 + 1) as f32);
+    for (k, &(a, b, c)) in e.iter().enumerate() {
+        // l >= EDGE_EPS - margin  <=>  a x + b y >= t.
+        let t = EDGE_EPS - SPAN_MARGIN_PX * (a * a + b * b).sqrt() - c;
+        if a.abs() > 1e-6 * b.abs() {
+            let bound = (t / a, b / a);
             if a > 0.0 {
-                lo = lo.max(x - 0.01);
-            } else if a < 0.0 {
-                hi = hi.min(x + 0.01);
-            } else if *rk < EDGE_EPS {
-                empty = true;
+                left[k] = bound;
+            } else {
+                right[k] = bound;
             }
+        } else if b > 0.0 {
+            // Within 1e-6 of parallel to the rows: over the image's width the edge moves
+            // less than the margin, so it bounds rows: y >= t / b.
+            ya = ya.max(ceil_i((t / b).max(fy0).min(fy1)));
+        } else if b < 0.0 {
+            yb = yb.min(floor_i((t / b).max(fy0).min(fy1)));
+        } else if t > 0.0 {
+            // No gradient (a degenerate edge) and outside: nothing is inside.
+            return;
         }
-        // Also skips NaN bounds (comparisons with NaN are false).
-        if empty || !(lo <= hi) {
-            continue;
+    }
+    let (bx0, bx1) = (x0 as f32, x1 as f32);
+    for y in ya..=yb {
+        let fy = y as f32;
+        let mut lo = bx0;
+        let mut hi = bx1;
+        for k in 0..3 {
+            lo = lo.max(left[k].0 - left[k].1 * fy);
+            hi = hi.min(right[k].0 - right[k].1 * fy);
         }
+        // `lo` and `hi` stay inside the bounding box (`max` and `min` ignore NaN).
         let (xs, xe) = (ceil_i(lo), floor_i(hi));
         if xs > xe {
             continue;
@@ -442,23 +463,11 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
         else {
             continue;
         };
-        // A pixel strictly between the ends of the span lies at least 0.99 px inside every
-        // edge's bound, so only the two ends need the exact edge test (a sample within a
-        // hundredth of a pixel of an edge).
-        let last = zs.len() - 1;
         for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
             let fx = (xs + j as i32) as f32;
             let iz = wz.0 * fx + wr;
             if !(iz > *zp) {
                 continue;
-            }
-            if j == 0 || j == last {
-                let l0 = e[0].0 * fx + r[0];
-                let l1 = e[1].0 * fx + r[1];
-                let l2 = e[2].0 * fx + r[2];
-                if !(min3(l0, l1, l2) >= EDGE_EPS) {
-                    continue;
-                }
             }
             *zp = iz;
             if PERSPECTIVE {
@@ -681,6 +690,35 @@ mod tests {
     }
 
     #[test]
+    fn edges_through_pixel_centres_do_not_crack() {
+        // A fronto-parallel grid whose vertices and edges (horizontal, vertical, diagonal) run
+        // exactly through pixel centres: every centre in the square is drawn.
+        for n in [4_u32, 8, 40] {
+            let (v, t) = sheet(n, 0.4, |_, _| 0.5);
+            let view = View {
+                to_camera: |p: Vec3| p,
+                project: pinhole(100.0, 100.0, 100.0),
+                attributes: |_: usize, _: Vec3| [0.5],
+                near: 0.01,
+                far: f32::INFINITY,
+            };
+            let mut buf = Buffer::<1>::default();
+            buf.reset(201, 201, true);
+            let mut stage = VertexStage::default();
+            stage.begin(v.len());
+            draw(&mut buf, &v, &view, &t, &mut stage);
+            for y in 20..=180 {
+                for x in 20..=180 {
+                    assert!(
+                        buf.inv_depth()[y * 201 + x] > 0.0,
+                        "crack at ({x}, {y}) with {n} x {n} cells"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn nearer_surface_wins_and_the_near_plane_clips() {
         let project = pinhole(20.0, 15.5, 15.5);
         let mut buf = Buffer::<1>::default();
@@ -734,9 +772,10 @@ mod tests {
         buf.attr[1] = [7];
         buf.inv_z[3] = 1.0;
         buf.attr[3] = [9];
+        buf.attr[5] = [4];
         buf.fill_holes();
         assert_eq!(buf.attr[..4], [[7], [7], [7], [9]]);
-        // A row with nothing drawn stays as it was; depths are untouched.
+        // A row with nothing drawn is black; depths are untouched.
         assert_eq!(buf.attr[4..], [[0]; 4]);
         assert_eq!(buf.inv_z[0], 0.0);
     }

@@ -495,7 +495,8 @@ struct DepthPost {
     flying_p: f32,
     /// Disparity noise RMS, pixels.
     sigma: f32,
-    units: f32,
+    /// `fx * baseline / depth units`: disparity times depth in units.
+    fb_units: f32,
 }
 
 impl DepthPost {
@@ -510,7 +511,7 @@ impl DepthPost {
             step: model.edge_step_m as f32,
             flying_p: model.flying_probability as f32,
             sigma: model.subpixel as f32,
-            units: depth_units,
+            fb_units: (k.fx * model.baseline_m / f64::from(depth_units)) as f32,
         }
     }
 
@@ -567,6 +568,32 @@ impl DepthPost {
         }
     }
 
+    /// The Z16 value of pixel `i` at depth `zi` (0 = invalid): a flying pixel towards `far` (if
+    /// > 0) by chance, then disparity noise and quantisation.
+    #[inline(always)]
+    fn measure(&self, zi: f32, far: f32, i: usize, noise: Noise, stats: &mut DepthStats) -> u16 {
+        if zi <= 0.0 {
+            return 0;
+        }
+        let mut zo = zi;
+        if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < self.flying_p {
+            let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
+            zo = zi + (far - zi) * t;
+            stats.flying += 1;
+        }
+        let d = self.fb_baseline / zo + self.sigma * noise.normal(i as u64 * 4);
+        if d <= 0.0 {
+            return 0;
+        }
+        // Round to the nearest unit (values are positive; no libm call).
+        let q = self.fb_units / d + 0.5;
+        if (1.0..65536.0).contains(&q) {
+            q as u16
+        } else {
+            0
+        }
+    }
+
     /// Every pixel of `buf` through the model into `out` (Z16, row-major).
     fn run(
         &self,
@@ -587,41 +614,36 @@ impl DepthPost {
             self.measurable_row(buf, 1, noise, &mut rows[2], stats);
         }
         for y in 0..h {
-            let interior_row = y > 0 && y + 1 < h;
             let [above, here, below] = &*rows;
             let base = y * w;
-            out.extend(here.iter().enumerate().map(|(x, &zi)| {
-                if zi <= 0.0 {
-                    return 0;
-                }
-                let i = base + x;
-                let mut zo = zi;
-                // Flying pixels: at a depth edge the matcher mixes the two sides.
-                if interior_row && x > 0 && x + 1 < w {
-                    let mut far = 0.0_f32;
-                    for zj in [here[x - 1], here[x + 1], above[x], below[x]] {
-                        if zj > zi + self.step && zj > far {
-                            far = zj;
-                        }
-                    }
-                    if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < self.flying_p {
-                        let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
-                        zo = zi + (far - zi) * t;
-                        stats.flying += 1;
-                    }
-                }
-                let d = self.fb_baseline / zo + self.sigma * noise.normal(i as u64 * 4);
-                if d <= 0.0 {
-                    return 0;
-                }
-                // Round to the nearest unit (values are positive; no libm call).
-                let q = self.fb_baseline / (d * self.units) + 0.5;
-                if (1.0..65536.0).contains(&q) {
-                    q as u16
-                } else {
-                    0
-                }
-            }));
+            if y == 0 || y + 1 == h || w < 3 {
+                // No four neighbours: no flying pixels.
+                out.extend(
+                    here.iter()
+                        .enumerate()
+                        .map(|(x, &zi)| self.measure(zi, 0.0, base + x, noise, stats)),
+                );
+            } else {
+                out.push(self.measure(here[0], 0.0, base, noise, stats));
+                // Flying pixels: at a depth edge the matcher mixes the two sides; the farther
+                // side is the farthest neighbour more than a step behind.
+                out.extend(
+                    here.windows(3)
+                        .zip(above[1..].iter().zip(&below[1..]))
+                        .enumerate()
+                        .map(|(x, (lmr, (&up, &down)))| {
+                            let zi = lmr[1];
+                            let t = zi + self.step;
+                            let behind = |zj: f32| if zj > t { zj } else { 0.0 };
+                            let far = behind(lmr[0])
+                                .max(behind(lmr[2]))
+                                .max(behind(up))
+                                .max(behind(down));
+                            self.measure(zi, far, base + x + 1, noise, stats)
+                        }),
+                );
+                out.push(self.measure(here[w - 1], 0.0, base + w - 1, noise, stats));
+            }
             rows.rotate_left(1);
             if y + 2 < h {
                 self.measurable_row(buf, y + 2, noise, &mut rows[2], stats);
@@ -876,7 +898,8 @@ fn color_room<T, P, A>(
         near: NEAR,
         far: f32::INFINITY,
     };
-    room_buf.reset(hw, hh, true);
+    // Every pixel's attributes are written by `fill_holes` below.
+    room_buf.reset(hw, hh, false);
     room_stage.begin(scene.positions.len());
     for &(a, b) in ranges.iter() {
         raster::draw(
