@@ -414,21 +414,27 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
     [x0, x1, y0, y1]: [i32; 4],
 ) {
     let width = buf.width;
-    // Left and right bounds `(p, q)` per edge; an edge that does not bound that side gets
-    // `(-inf, 0)` / `(inf, 0)`.
-    let mut left = [(f32::NEG_INFINITY, 0.0_f32); 3];
-    let mut right = [(f32::INFINITY, 0.0_f32); 3];
+    // Left and right bounds `(p, q)`: the barycentric gradients sum to zero, so at most two
+    // edges bound each side (a third, possible only for a degenerate sliver, is dropped,
+    // which only widens its spans); unused slots are `(-inf, 0)` / `(inf, 0)`.
+    let mut left = [(f32::NEG_INFINITY, 0.0_f32); 2];
+    let mut right = [(f32::INFINITY, 0.0_f32); 2];
+    let (mut n_left, mut n_right) = (0, 0);
     let (mut ya, mut yb) = (y0, y1);
     let (fy0, fy1) = ((y0 - 1) as f32, (y1 + 1) as f32);
-    for (k, &(a, b, c)) in e.iter().enumerate() {
+    for &(a, b, c) in e {
         // l >= EDGE_EPS - margin  <=>  a x + b y >= t.
         let t = EDGE_EPS - SPAN_MARGIN_PX * (a * a + b * b).sqrt() - c;
         if a.abs() > 1e-6 * b.abs() {
             let bound = (t / a, b / a);
             if a > 0.0 {
-                left[k] = bound;
-            } else {
-                right[k] = bound;
+                if let Some(slot) = left.get_mut(n_left) {
+                    *slot = bound;
+                    n_left += 1;
+                }
+            } else if let Some(slot) = right.get_mut(n_right) {
+                *slot = bound;
+                n_right += 1;
             }
         } else if b > 0.0 {
             // Within 1e-6 of parallel to the rows: over the image's width the edge moves
@@ -444,40 +450,55 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
     let (bx0, bx1) = (x0 as f32, x1 as f32);
     for y in ya..=yb {
         let fy = y as f32;
-        let mut lo = bx0;
-        let mut hi = bx1;
-        for k in 0..3 {
-            lo = lo.max(left[k].0 - left[k].1 * fy);
-            hi = hi.min(right[k].0 - right[k].1 * fy);
-        }
-        // `lo` and `hi` stay inside the bounding box (`max` and `min` ignore NaN).
+        // Plain comparisons (`maxss`/`minss`): a NaN bound is ignored, so `lo` and `hi` stay
+        // inside the bounding box.
+        let (l0, l1) = (left[0].0 - left[0].1 * fy, left[1].0 - left[1].1 * fy);
+        let (r0, r1) = (right[0].0 - right[0].1 * fy, right[1].0 - right[1].1 * fy);
+        let lo = if l0 > bx0 { l0 } else { bx0 };
+        let lo = if l1 > lo { l1 } else { lo };
+        let hi = if r0 < bx1 { r0 } else { bx1 };
+        let hi = if r1 < hi { r1 } else { hi };
         let (xs, xe) = (ceil_i(lo), floor_i(hi));
         if xs > xe {
             continue;
         }
-        let wr = wz.1 * fy + wz.2;
-        let ar: [f32; N] = std::array::from_fn(|k| attr[k].1 * fy + attr[k].2);
         let row = y as usize * width;
         let span = row + xs as usize..row + xe as usize + 1;
         let (Some(zs), Some(as_)) = (buf.inv_z.get_mut(span.clone()), buf.attr.get_mut(span))
         else {
             continue;
         };
-        for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
-            let fx = (xs + j as i32) as f32;
-            let iz = wz.0 * fx + wr;
-            if !(iz > *zp) {
-                continue;
-            }
-            *zp = iz;
-            if PERSPECTIVE {
-                let scale = 65535.0 / iz;
-                for k in 0..N {
-                    ap[k] = to_u16((attr[k].0 * fx + ar[k]) * scale);
+        let fxs = xs as f32;
+        if PERSPECTIVE {
+            // Spans up to the image's width: every pixel evaluated from the planes.
+            let wr = wz.1 * fy + wz.2;
+            let ar: [f32; N] = std::array::from_fn(|k| attr[k].1 * fy + attr[k].2);
+            for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
+                let fx = fxs + j as f32;
+                let iz = wz.0 * fx + wr;
+                if iz > *zp {
+                    *zp = iz;
+                    let scale = 65535.0 / iz;
+                    for k in 0..N {
+                        ap[k] = to_u16((attr[k].0 * fx + ar[k]) * scale);
+                    }
                 }
-            } else {
+            }
+        } else {
+            // Under 24 pixels: stepped along the row (24 additions round off ~1e-6 of 1/z).
+            let mut iz = wz.0 * fxs + wz.1 * fy + wz.2;
+            let mut av: [f32; N] =
+                std::array::from_fn(|k| attr[k].0 * fxs + attr[k].1 * fy + attr[k].2);
+            for (zp, ap) in zs.iter_mut().zip(as_.iter_mut()) {
+                if iz > *zp {
+                    *zp = iz;
+                    for k in 0..N {
+                        ap[k] = to_u16(av[k]);
+                    }
+                }
+                iz += wz.0;
                 for k in 0..N {
-                    ap[k] = to_u16(attr[k].0 * fx + ar[k]);
+                    av[k] += attr[k].0;
                 }
             }
         }

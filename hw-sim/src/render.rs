@@ -918,6 +918,8 @@ fn color_room<T, P, A>(
 struct ColorRows {
     /// Horizontally upsampled room rows, and the half-resolution row each holds.
     up: [Vec<u16>; 2],
+    /// Scratch for the upsampling: even and odd output pixels.
+    halves: [Vec<u16>; 2],
     up_rows: [usize; 2],
     /// Composed row (objects over the room).
     composed: Vec<u16>,
@@ -949,8 +951,8 @@ fn blur121(l: u16, c: u16, r: u16) -> u16 {
 
 /// Half-resolution RGB row `src` (`rw` pixels) upsampled to `w` pixels: full-resolution pixel
 /// `x` is centred a quarter of a half-resolution pixel from `x / 2`, towards its left neighbour
-/// for even `x` and its right neighbour for odd `x` (edges repeat).
-fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
+/// for even `x` and its right neighbour for odd `x` (edges repeat). `halves` is scratch.
+fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>, halves: &mut [Vec<u16>; 2]) {
     let rw = src.len() / 3;
     // Every element is written below.
     dst.resize(w * 3, 0);
@@ -958,23 +960,24 @@ fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
         return;
     }
     let at = |i: usize, ch: usize| src[i.min(rw - 1) * 3 + ch];
-    if w == 2 * rw && rw >= 3 {
-        // Interior pixels pairwise, without index arithmetic; the two ends apart.
-        for (out, ((l, c), r)) in dst[6..w * 3 - 6].chunks_exact_mut(6).zip(
-            src.chunks_exact(3)
-                .zip(src[3..].chunks_exact(3))
-                .zip(src[6..].chunks_exact(3)),
-        ) {
-            for ch in 0..3 {
-                out[ch] = mix31(c[ch], l[ch]);
-                out[ch + 3] = mix31(c[ch], r[ch]);
-            }
-        }
-        for i in [0, rw - 1] {
-            for ch in 0..3 {
-                dst[i * 6 + ch] = mix31(at(i, ch), at(i.saturating_sub(1), ch));
-                dst[i * 6 + 3 + ch] = mix31(at(i, ch), at(i + 1, ch));
-            }
+    if w == 2 * rw {
+        // The even and the odd output pixels as two rows (channel j against j -+ 3, which
+        // vectorises), then interleaved pixel by pixel.
+        let n = rw * 3;
+        let [even, odd] = halves;
+        even.clear();
+        even.extend_from_slice(&src[..3]);
+        even.extend(src[3..n].iter().zip(src).map(|(&c, &l)| mix31(c, l)));
+        odd.clear();
+        odd.extend(src[..n].iter().zip(&src[3..n]).map(|(&c, &r)| mix31(c, r)));
+        odd.extend_from_slice(&src[n - 3..n]);
+        for ((d, e), o) in dst
+            .chunks_exact_mut(6)
+            .zip(even.chunks_exact(3))
+            .zip(odd.chunks_exact(3))
+        {
+            d[..3].copy_from_slice(e);
+            d[3..].copy_from_slice(o);
         }
     } else {
         for x in 0..w {
@@ -1035,6 +1038,7 @@ fn compose_and_finish(
                         &room_px[row * rw * 3..(row + 1) * rw * 3],
                         w,
                         &mut rows.up[s],
+                        &mut rows.halves,
                     );
                     rows.up_rows[s] = row;
                     s
@@ -1147,4 +1151,38 @@ pub fn deproject(depth: &DepthImage, k: &Intrinsics) -> Vec<Vec3> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upsampled_rows_match_the_bilinear_weights() {
+        for rw in [1_usize, 2, 3, 7, 960] {
+            let src: Vec<u16> = (0..rw * 3)
+                .map(|j| ((j as u32).wrapping_mul(2_654_435_761) >> 16) as u16)
+                .collect();
+            let w = 2 * rw;
+            let (mut dst, mut halves) = (Vec::new(), Default::default());
+            upsample_row(&src, w, &mut dst, &mut halves);
+            assert_eq!(dst.len(), w * 3);
+            for x in 0..w {
+                let i = x / 2;
+                let n = if x % 2 == 0 {
+                    i.saturating_sub(1)
+                } else {
+                    (i + 1).min(rw - 1)
+                };
+                for ch in 0..3 {
+                    let (c, o) = (u32::from(src[i * 3 + ch]), u32::from(src[n * 3 + ch]));
+                    // (3 c + o) / 4 within the two roundings of the averages.
+                    let exact = (3 * c + o) as f32 / 4.0;
+                    let got = f32::from(dst[x * 3 + ch]);
+                    assert!((got - exact).abs() <= 1.0, "rw {rw} x {x} ch {ch}");
+                    assert_eq!(dst[x * 3 + ch], mix31(src[i * 3 + ch], src[n * 3 + ch]));
+                }
+            }
+        }
+    }
 }
