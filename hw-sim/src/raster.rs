@@ -28,22 +28,49 @@ pub(crate) struct Buffer<const N: usize> {
     height: usize,
     inv_z: Vec<f32>,
     attr: Vec<[u16; N]>,
+    /// Inclusive bounds `[x0, x1, y0, y1]` of every pixel drawn since the last reset (empty
+    /// when `x0 > x1`).
+    drawn: [i32; 4],
 }
+
+/// No pixel drawn.
+const NOTHING_DRAWN: [i32; 4] = [i32::MAX, i32::MIN, i32::MAX, i32::MIN];
 
 impl<const N: usize> Buffer<N> {
     /// Size the buffer to `width x height` and clear the depth; the attributes are cleared to
     /// 0 only with `clear_attributes` (otherwise those of empty pixels are stale: read them
     /// only where `1/z > 0`).
     pub(crate) fn reset(&mut self, width: u32, height: u32, clear_attributes: bool) {
-        self.width = width as usize;
-        self.height = height as usize;
-        let n = self.width * self.height;
-        self.inv_z.clear();
-        self.inv_z.resize(n, 0.0);
-        if clear_attributes {
-            self.attr.clear();
+        let (w, h) = (width as usize, height as usize);
+        let n = w * h;
+        let same_size = self.width == w && self.height == h && self.inv_z.len() == n;
+        self.width = w;
+        self.height = h;
+        if same_size && !clear_attributes {
+            // Only what the last view drew (a patient covers a fraction of the image).
+            if let Some([x0, x1, y0, y1]) = self.drawn_rect() {
+                for row in self.inv_z.chunks_exact_mut(w).take(y1 + 1).skip(y0) {
+                    row[x0..=x1].fill(0.0);
+                }
+            }
+        } else {
+            self.inv_z.clear();
+            self.inv_z.resize(n, 0.0);
+            if clear_attributes {
+                self.attr.clear();
+            }
+            self.attr.resize(n, [0; N]);
         }
-        self.attr.resize(n, [0; N]);
+        self.drawn = NOTHING_DRAWN;
+    }
+
+    /// Inclusive bounds `[x0, x1, y0, y1]` of what was drawn since the last reset (`None`:
+    /// nothing); every pixel outside them is empty.
+    pub(crate) fn drawn_rect(&self) -> Option<[usize; 4]> {
+        let [x0, x1, y0, y1] = self.drawn;
+        (x0 <= x1 && y0 <= y1 && x0 >= 0 && y0 >= 0)
+            .then(|| [x0, x1, y0, y1].map(|v| v as usize))
+            .filter(|&[_, x1, _, y1]| x1 < self.width && y1 < self.height)
     }
 
     /// Width, pixels.
@@ -64,7 +91,8 @@ impl<const N: usize> Buffer<N> {
     /// Give every pixel nothing was drawn at the attributes of the nearest drawn pixel before
     /// it in its row (after it, for the first), leaving its depth empty: for a backdrop that
     /// encloses the camera, where an empty pixel is a crack along a seam between two meshes
-    /// (the room's walls meet the floor in T-junctions).
+    /// (the room's walls meet the floor in T-junctions). A row where nothing was drawn gets
+    /// zero attributes.
     pub(crate) fn fill_holes(&mut self) {
         if self.width == 0 {
             return;
@@ -75,6 +103,7 @@ impl<const N: usize> Buffer<N> {
             .zip(self.attr.chunks_exact_mut(self.width))
         {
             let Some(first) = zs.iter().position(|&z| z > 0.0) else {
+                ats.fill([0; N]);
                 continue;
             };
             let mut last = ats[first];
@@ -320,6 +349,8 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
     if x0 > x1 || y0 > y1 {
         return;
     }
+    let d = &mut buf.drawn;
+    *d = [d[0].min(x0), d[1].max(x1), d[2].min(y0), d[3].max(y1)];
     // Edge functions normalised so that l0 + l1 + l2 = 1 inside: li is the weight of corner i,
     // li(x, y) = ex * x + ey * y + e0.
     let inv_area = 1.0 / area;
@@ -360,9 +391,20 @@ fn triangle<const N: usize>(buf: &mut Buffer<N>, s: [Corner<N>; 3], area: f32) {
     }
 }
 
+/// Pixel centres this far (pixels, Euclidean) outside a triangle's edges are drawn by
+/// [`spans`] as inside: hundreds of times the rounding of its span bounds (~1e-4 px at 2000 px
+/// from the origin), so that an edge shared by two triangles never cracks, and far too little
+/// to see (the samples concerned are on the other triangle's surface, a hair away).
+const SPAN_MARGIN_PX: f32 = 0.01;
+
 /// The pixels of a triangle (`bounds` = `[x0, x1, y0, y1]`, inclusive, inside the image) with
 /// edge functions `e`, the plane of `1/z` and attribute planes: of `a w` when `PERSPECTIVE`
 /// (divided by `1/z` per pixel and scaled to 16 bits), else of `65535 a`.
+///
+/// Each row is one span, solved from the edges, so no pixel outside the triangle is visited
+/// and none inside is tested: an edge `l = a x + b y + c >= EDGE_EPS` bounds the row as
+/// `x >= p - q y` (`a > 0`) or `x <= p - q y` (`a < 0`), with the margin applied in the edge's
+/// own distance units; an edge (almost) parallel to the rows bounds the rows instead.
 #[inline]
 fn spans<const N: usize, const PERSPECTIVE: bool>(
     buf: &mut Buffer<N>,
@@ -372,71 +414,91 @@ fn spans<const N: usize, const PERSPECTIVE: bool>(
     [x0, x1, y0, y1]: [i32; 4],
 ) {
     let width = buf.width;
-    // Wide triangles: per row, only the span where all three edge functions can be inside is
-    // visited (bounds solved per edge, widened by a pixel; the per-pixel test stays exact).
-    let wide = x1 - x0 >= 8;
-    for y in y0..=y1 {
-        let fy = y as f32;
-        let r = [
-            e[0].1 * fy + e[0].2,
-            e[1].1 * fy + e[1].2,
-            e[2].1 * fy + e[2].2,
-        ];
-        let (xs, xe) = if wide {
-            let (mut lo, mut hi) = (x0 as f32, x1 as f32);
-            let mut empty = false;
-            for (k, rk) in r.iter().enumerate() {
-                let a = e[k].0;
-                if a > 0.0 {
-                    lo = lo.max((EDGE_EPS - rk) / a);
-                } else if a < 0.0 {
-                    hi = hi.min((EDGE_EPS - rk) / a);
-                } else if *rk < EDGE_EPS {
-                    empty = true;
+    // Left and right bounds `(p, q)`: the barycentric gradients sum to zero, so at most two
+    // edges bound each side (a third, possible only for a degenerate sliver, is dropped,
+    // which only widens its spans); unused slots are `(-inf, 0)` / `(inf, 0)`.
+    let mut left = [(f32::NEG_INFINITY, 0.0_f32); 2];
+    let mut right = [(f32::INFINITY, 0.0_f32); 2];
+    let (mut n_left, mut n_right) = (0, 0);
+    let (mut ya, mut yb) = (y0, y1);
+    let (fy0, fy1) = ((y0 - 1) as f32, (y1 + 1) as f32);
+    for &(a, b, c) in e {
+        // l >= EDGE_EPS - margin  <=>  a x + b y >= t.
+        let t = EDGE_EPS - SPAN_MARGIN_PX * (a * a + b * b).sqrt() - c;
+        if a.abs() > 1e-6 * b.abs() {
+            let bound = (t / a, b / a);
+            if a > 0.0 {
+                if let Some(slot) = left.get_mut(n_left) {
+                    *slot = bound;
+                    n_left += 1;
                 }
+            } else if let Some(slot) = right.get_mut(n_right) {
+                *slot = bound;
+                n_right += 1;
             }
-            if empty || lo > hi + 2.0 || lo.is_nan() || hi.is_nan() {
-                continue;
-            }
-            ((floor_i(lo) - 1).max(x0), (ceil_i(hi) + 1).min(x1))
-        } else {
-            (x0, x1)
-        };
+        } else if b > 0.0 {
+            // Within 1e-6 of parallel to the rows: over the image's width the edge moves
+            // less than the margin, so it bounds rows: y >= t / b.
+            ya = ya.max(ceil_i((t / b).max(fy0).min(fy1)));
+        } else if b < 0.0 {
+            yb = yb.min(floor_i((t / b).max(fy0).min(fy1)));
+        } else if t > 0.0 {
+            // No gradient (a degenerate edge) and outside: nothing is inside.
+            return;
+        }
+    }
+    let (bx0, bx1) = (x0 as f32, x1 as f32);
+    for y in ya..=yb {
+        let fy = y as f32;
+        // Plain comparisons (`maxss`/`minss`): a NaN bound is ignored, so `lo` and `hi` stay
+        // inside the bounding box.
+        let (l0, l1) = (left[0].0 - left[0].1 * fy, left[1].0 - left[1].1 * fy);
+        let (r0, r1) = (right[0].0 - right[0].1 * fy, right[1].0 - right[1].1 * fy);
+        let lo = if l0 > bx0 { l0 } else { bx0 };
+        let lo = if l1 > lo { l1 } else { lo };
+        let hi = if r0 < bx1 { r0 } else { bx1 };
+        let hi = if r1 < hi { r1 } else { hi };
+        let (xs, xe) = (ceil_i(lo), floor_i(hi));
         if xs > xe {
             continue;
         }
-        let wr = wz.1 * fy + wz.2;
-        let ar: [f32; N] = std::array::from_fn(|k| attr[k].1 * fy + attr[k].2);
         let row = y as usize * width;
         let span = row + xs as usize..row + xe as usize + 1;
         let (Some(zs), Some(as_)) = (buf.inv_z.get_mut(span.clone()), buf.attr.get_mut(span))
         else {
             continue;
         };
-        for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
-            let fx = (xs + j as i32) as f32;
-            let l0 = e[0].0 * fx + r[0];
-            let l1 = e[1].0 * fx + r[1];
-            let l2 = e[2].0 * fx + r[2];
-            let iz = wz.0 * fx + wr;
-            let keep = (min3(l0, l1, l2) >= EDGE_EPS) & (iz > *zp);
-            if PERSPECTIVE {
-                // Big triangles (the room): whether a sample is inside is predictable.
-                if !keep {
-                    continue;
+        let fxs = xs as f32;
+        if PERSPECTIVE {
+            // Spans up to the image's width: every pixel evaluated from the planes.
+            let wr = wz.1 * fy + wz.2;
+            let ar: [f32; N] = std::array::from_fn(|k| attr[k].1 * fy + attr[k].2);
+            for (j, (zp, ap)) in zs.iter_mut().zip(as_.iter_mut()).enumerate() {
+                let fx = fxs + j as f32;
+                let iz = wz.0 * fx + wr;
+                if iz > *zp {
+                    *zp = iz;
+                    let scale = 65535.0 / iz;
+                    for k in 0..N {
+                        ap[k] = to_u16((attr[k].0 * fx + ar[k]) * scale);
+                    }
                 }
-                *zp = iz;
-                let scale = 65535.0 / iz;
-                for k in 0..N {
-                    ap[k] = to_u16((attr[k].0 * fx + ar[k]) * scale);
+            }
+        } else {
+            // Under 24 pixels: stepped along the row (24 additions round off ~1e-6 of 1/z).
+            let mut iz = wz.0 * fxs + wz.1 * fy + wz.2;
+            let mut av: [f32; N] =
+                std::array::from_fn(|k| attr[k].0 * fxs + attr[k].1 * fy + attr[k].2);
+            for (zp, ap) in zs.iter_mut().zip(as_.iter_mut()) {
+                if iz > *zp {
+                    *zp = iz;
+                    for k in 0..N {
+                        ap[k] = to_u16(av[k]);
+                    }
                 }
-            } else {
-                // Branch-free: on a finely tessellated surface, whether a sample is inside its
-                // small triangle is a coin toss for the branch predictor.
-                *zp = if keep { iz } else { *zp };
+                iz += wz.0;
                 for k in 0..N {
-                    let v = to_u16(attr[k].0 * fx + ar[k]);
-                    ap[k] = if keep { v } else { ap[k] };
+                    av[k] += attr[k].0;
                 }
             }
         }
@@ -593,6 +655,91 @@ mod tests {
     }
 
     #[test]
+    fn jittered_sheets_have_no_cracks_at_any_triangle_size() {
+        // Sheets of 3..120 px triangles with interior vertices moved off the grid (so that
+        // edges run at every slope): every pixel centre inside the sheet is covered, at the
+        // depth of its plane, through the flat, affine and perspective paths alike.
+        for n in [2_u32, 5, 11, 23, 47, 90] {
+            let s = 0.4;
+            let (mut v, t) = sheet(n, s, |_, _| 0.0);
+            let cell = 2.0 * s / n as f32;
+            for (idx, p) in v.iter_mut().enumerate() {
+                let (i, j) = (idx as u32 % (n + 1), idx as u32 / (n + 1));
+                if i > 0 && i < n && j > 0 && j < n {
+                    let h = (idx as u32).wrapping_mul(2_654_435_761);
+                    let jx = ((h & 0xff) as f32 / 255.0 - 0.5) * 0.6;
+                    let jy = (((h >> 8) & 0xff) as f32 / 255.0 - 0.5) * 0.6;
+                    p.x += jx * cell;
+                    p.y += jy * cell;
+                }
+                p.z = 0.5 + 0.3 * p.x;
+            }
+            let view = View {
+                to_camera: |p: Vec3| p,
+                project: pinhole(230.0, 149.7, 119.3),
+                attributes: |_: usize, p: Vec3| [p.y + 0.5],
+                near: 0.01,
+                far: f32::INFINITY,
+            };
+            let mut buf = Buffer::<1>::default();
+            buf.reset(300, 240, true);
+            let mut stage = VertexStage::default();
+            stage.begin(v.len());
+            draw(&mut buf, &v, &view, &t, &mut stage);
+            let mut checked = 0;
+            for y in 0..240 {
+                for x in 0..300 {
+                    let rx = (x as f32 - 149.7) / 230.0;
+                    let ry = (y as f32 - 119.3) / 230.0;
+                    let z = 0.5 / (1.0 - 0.3 * rx);
+                    if (rx * z).abs() > s * 0.999 || (ry * z).abs() > s * 0.999 {
+                        continue;
+                    }
+                    let iz = buf.inv_depth()[y * 300 + x];
+                    assert!(iz > 0.0, "crack at ({x}, {y}) with {n} x {n} cells");
+                    // Slivers' planes carry a few 1e-5 of rounding (old and new paths alike).
+                    assert!(
+                        (1.0 / iz - z).abs() < 1e-4 * z,
+                        "depth at ({x}, {y}), {n} cells: {} vs {z}",
+                        1.0 / iz
+                    );
+                    checked += 1;
+                }
+            }
+            assert!(checked > 20_000, "{checked}");
+        }
+    }
+
+    #[test]
+    fn edges_through_pixel_centres_do_not_crack() {
+        // A fronto-parallel grid whose vertices and edges (horizontal, vertical, diagonal) run
+        // exactly through pixel centres: every centre in the square is drawn.
+        for n in [4_u32, 8, 40] {
+            let (v, t) = sheet(n, 0.4, |_, _| 0.5);
+            let view = View {
+                to_camera: |p: Vec3| p,
+                project: pinhole(100.0, 100.0, 100.0),
+                attributes: |_: usize, _: Vec3| [0.5],
+                near: 0.01,
+                far: f32::INFINITY,
+            };
+            let mut buf = Buffer::<1>::default();
+            buf.reset(201, 201, true);
+            let mut stage = VertexStage::default();
+            stage.begin(v.len());
+            draw(&mut buf, &v, &view, &t, &mut stage);
+            for y in 20..=180 {
+                for x in 20..=180 {
+                    assert!(
+                        buf.inv_depth()[y * 201 + x] > 0.0,
+                        "crack at ({x}, {y}) with {n} x {n} cells"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn nearer_surface_wins_and_the_near_plane_clips() {
         let project = pinhole(20.0, 15.5, 15.5);
         let mut buf = Buffer::<1>::default();
@@ -646,9 +793,10 @@ mod tests {
         buf.attr[1] = [7];
         buf.inv_z[3] = 1.0;
         buf.attr[3] = [9];
+        buf.attr[5] = [4];
         buf.fill_holes();
         assert_eq!(buf.attr[..4], [[7], [7], [7], [9]]);
-        // A row with nothing drawn stays as it was; depths are untouched.
+        // A row with nothing drawn is black; depths are untouched.
         assert_eq!(buf.attr[4..], [[0]; 4]);
         assert_eq!(buf.inv_z[0], 0.0);
     }

@@ -16,6 +16,8 @@
 //! room at half; then composition, a 3x3 binomial filter (lens and demosaicing blur, which
 //! also removes stair-step aliasing) and sensor noise.
 
+use std::time::{Duration, Instant};
+
 use glam::{DVec2, Vec2, Vec3};
 use limbrig_calibration::{DistortionModel, Intrinsics};
 use limbrig_geometry::raster::{Cull, Framebuffer, VertexCache, draw_triangles_cached};
@@ -106,8 +108,34 @@ pub struct RenderScratch {
     room_buf: raster::Buffer<3>,
     room_stage: raster::VertexStage<3>,
     ranges: Vec<(u32, u32)>,
-    depth_z: Vec<f32>,
+    /// Depth post-processing: three rows of metric depth.
+    depth_rows: [Vec<f32>; 3],
     rows: ColorRows,
+    times: StageTimes,
+}
+
+impl RenderScratch {
+    /// Wall-clock time of the stages of the last [`render_depth`] and [`render_color`] with
+    /// this scratch (for profiling).
+    #[must_use]
+    pub fn stage_times(&self) -> StageTimes {
+        self.times
+    }
+}
+
+/// Wall-clock time of the stages of one depth and one colour render.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StageTimes {
+    /// Depth: culling, vertex stage and rasterisation.
+    pub depth_raster: Duration,
+    /// Depth: the error model (range, grazing, shadow, flying pixels, noise, holes).
+    pub depth_model: Duration,
+    /// Colour: the patient and objects at full resolution.
+    pub color_objects: Duration,
+    /// Colour: the room at half resolution.
+    pub color_room: Duration,
+    /// Colour: composition, blur, sensor noise and sRGB encoding.
+    pub color_finish: Duration,
 }
 
 /// What a depth render produced besides the image.
@@ -331,10 +359,74 @@ pub fn render_depth(
 ) -> Result<(DepthImage, DepthStats), RenderError> {
     k.validate()?;
     model.validate()?;
-    let mut image = DepthImage::zeros(k.width, k.height, depth_units)?;
+    // The units are checked before any work (an empty image costs nothing).
+    DepthImage::new(0, 0, depth_units, Vec::new())?;
     // Nothing beyond the far end of the disparity window can be measured (a little margin for
     // the disparity noise is not needed: noise is added to in-range pixels only).
     let far = model.max_z(k.fx) as f32 * 1.001;
+    let t0 = Instant::now();
+    depth_raster(scene, k, world_from_depth, far, scratch);
+    let t1 = Instant::now();
+    let post = DepthPost::new(k, model, depth_units);
+    let (w, h) = (k.width as usize, k.height as usize);
+    let mut stats = DepthStats::default();
+    let mut data = Vec::with_capacity(w * h);
+    post.run(
+        &scratch.depth_buf,
+        noise,
+        &mut scratch.depth_rows,
+        &mut data,
+        &mut stats,
+    );
+    // Random small holes.
+    let n_holes = {
+        // Poisson by inversion (means are small).
+        let mean = model.holes_per_image;
+        let u = f64::from(noise.uniform(u64::MAX - 1));
+        let (mut kk, mut p, mut cdf) = (0u32, (-mean).exp(), (-mean).exp());
+        while u > cdf && kk < 200 {
+            kk += 1;
+            p *= mean / f64::from(kk);
+            cdf += p;
+        }
+        kk
+    };
+    for hole in 0..n_holes {
+        let base = u64::MAX / 2 + u64::from(hole) * 8;
+        let hx = noise.uniform(base) * w as f32;
+        let hy = noise.uniform(base + 1) * h as f32;
+        let [r0, r1] = model.hole_radius_px.map(|v| v as f32);
+        let rx = r0 + (r1 - r0) * noise.uniform(base + 2);
+        let ry = rx * (0.5 + noise.uniform(base + 3));
+        let (xa, xb) = ((hx - rx).max(0.0) as usize, ((hx + rx) as usize).min(w - 1));
+        let (ya, yb) = ((hy - ry).max(0.0) as usize, ((hy + ry) as usize).min(h - 1));
+        for y in ya..=yb {
+            for x in xa..=xb {
+                let (dx, dy) = ((x as f32 - hx) / rx, (y as f32 - hy) / ry);
+                let i = y * w + x;
+                if dx * dx + dy * dy <= 1.0 && data[i] > 0 {
+                    data[i] = 0;
+                    stats.holes += 1;
+                }
+            }
+        }
+    }
+    let image = DepthImage::new(k.width, k.height, depth_units, data)?;
+    scratch.times.depth_raster = t1 - t0;
+    scratch.times.depth_model = t1.elapsed();
+    Ok((image, stats))
+}
+
+/// The depth camera's rasterisation: `1/z` and the cosine of the view angle per pixel into
+/// `scratch.depth_buf`, for what lies nearer than `far`.
+#[inline(never)]
+fn depth_raster(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_depth: &RigidTransform,
+    far: f32,
+    scratch: &mut RenderScratch,
+) {
     let cam_from_world = world_from_depth.inverse().to_f32();
     let cam_from_world_rot = world_from_depth.rotation_matrix().as_mat3().transpose();
     let normals = &scene.normals;
@@ -369,7 +461,6 @@ pub fn render_depth(
         depth_buf,
         depth_stage,
         ranges,
-        depth_z,
         ..
     } = scratch;
     depth_buf.reset(k.width, k.height, false);
@@ -383,139 +474,182 @@ pub fn render_depth(
             depth_stage,
         );
     }
-    let (w, h) = (k.width as usize, k.height as usize);
-    let fb_baseline = (k.fx * model.baseline_m) as f32;
-    let d_min = model.disparity_shift as f32;
-    let d_max = (model.disparity_shift + model.disparity_range) as f32;
-    let cos_max = (model.grazing_max_deg.to_radians().cos()) as f32;
-    let cos_start = (model.grazing_start_deg.to_radians().cos()) as f32;
-    let mut stats = DepthStats::default();
-    // Metres per pixel, 0 = invalid.
-    let z = depth_z;
-    z.clear();
-    z.resize(w * h, 0.0);
-    let inv = depth_buf.inv_depth();
-    let cosines = depth_buf.attributes();
-    for (i, ((zo, &iz), &[c16])) in z.iter_mut().zip(inv).zip(cosines).enumerate() {
-        if iz <= 0.0 {
-            continue;
+}
+
+/// The D415 error model after rasterisation, per pixel, in one pass over the image with three
+/// rows of metric depth in flight: working range, grazing drop-out and the stereo shadow for
+/// row `y + 1` (right to left, as the shadow is cast), then flying pixels (which look at the
+/// four neighbours), disparity noise and quantisation for row `y`.
+struct DepthPost {
+    /// `fx * baseline`: disparity (pixels) times depth (metres).
+    fb_baseline: f32,
+    /// Disparity window, pixels.
+    d_min: f32,
+    d_max: f32,
+    /// Cosine of the view angle below which nothing is measured, and where drop-out starts.
+    cos_max: f32,
+    cos_start: f32,
+    shadow: bool,
+    /// Depth step that makes an edge, metres.
+    step: f32,
+    flying_p: f32,
+    /// Disparity noise RMS, pixels.
+    sigma: f32,
+    /// `fx * baseline / depth units`: disparity times depth in units.
+    fb_units: f32,
+}
+
+impl DepthPost {
+    fn new(k: &Intrinsics, model: &DepthErrorModel, depth_units: f32) -> Self {
+        Self {
+            fb_baseline: (k.fx * model.baseline_m) as f32,
+            d_min: model.disparity_shift as f32,
+            d_max: (model.disparity_shift + model.disparity_range) as f32,
+            cos_max: (model.grazing_max_deg.to_radians().cos()) as f32,
+            cos_start: (model.grazing_start_deg.to_radians().cos()) as f32,
+            shadow: model.occlusion_shadow,
+            step: model.edge_step_m as f32,
+            flying_p: model.flying_probability as f32,
+            sigma: model.subpixel as f32,
+            fb_units: (k.fx * model.baseline_m / f64::from(depth_units)) as f32,
         }
-        // Disparity is fx B / z = fx B iz.
-        let disparity = fb_baseline * iz;
-        if disparity < d_min || disparity > d_max {
-            continue;
-        }
-        stats.in_range += 1;
-        let cos = f32::from(c16) * (1.0 / 65535.0);
-        if cos < cos_max {
-            stats.grazing += 1;
-            continue;
-        }
-        if cos < cos_start {
-            let p = (cos_start - cos) / (cos_start - cos_max);
-            if noise.uniform(i as u64 * 4 + 1) < p {
+    }
+
+    /// Row `y` of metric depth (0 = invalid) after the range, grazing and shadow tests.
+    fn measurable_row(
+        &self,
+        buf: &raster::Buffer<1>,
+        y: usize,
+        noise: Noise,
+        row: &mut Vec<f32>,
+        stats: &mut DepthStats,
+    ) {
+        let w = buf.width();
+        let span = y * w..(y + 1) * w;
+        let (inv, cosines) = (&buf.inv_depth()[span.clone()], &buf.attributes()[span]);
+        row.clear();
+        row.resize(w, 0.0);
+        // Stereo occlusion shadow: the right imager sits `baseline` along +x, so a point at
+        // column u with disparity d appears at u - d there; it is hidden when a point to its
+        // right lands at or left of that position (closer, by construction).
+        let mut min_r = f32::INFINITY;
+        for x in (0..w).rev() {
+            let iz = inv[x];
+            if iz <= 0.0 {
+                continue;
+            }
+            // Disparity is fx B / z = fx B iz.
+            let disparity = self.fb_baseline * iz;
+            if disparity < self.d_min || disparity > self.d_max {
+                continue;
+            }
+            stats.in_range += 1;
+            let cos = f32::from(cosines[x][0]) * (1.0 / 65535.0);
+            if cos < self.cos_max {
                 stats.grazing += 1;
                 continue;
             }
-        }
-        *zo = 1.0 / iz;
-    }
-    // Stereo occlusion shadow: the right imager sits `baseline` along +x, so a point at column u
-    // with disparity d appears at u - d there; it is hidden when a point to its right lands at
-    // or left of that position (closer, by construction).
-    if model.occlusion_shadow {
-        for y in 0..h {
-            let row = &mut z[y * w..(y + 1) * w];
-            let mut min_r = f32::INFINITY;
-            for x in (0..w).rev() {
-                let zi = row[x];
-                if zi <= 0.0 {
+            if cos < self.cos_start {
+                let p = (self.cos_start - cos) / (self.cos_start - self.cos_max);
+                if noise.uniform((y * w + x) as u64 * 4 + 1) < p {
+                    stats.grazing += 1;
                     continue;
                 }
-                let r = x as f32 - fb_baseline / zi;
+            }
+            if self.shadow {
+                let r = x as f32 - disparity;
                 if r > min_r + 0.5 {
-                    row[x] = 0.0;
                     stats.shadow += 1;
-                } else {
-                    min_r = min_r.min(r);
+                    continue;
                 }
+                min_r = min_r.min(r);
+            }
+            row[x] = 1.0 / iz;
+        }
+    }
+
+    /// The Z16 value of pixel `i` at depth `zi` (0 = invalid): a flying pixel towards `far` (if
+    /// > 0) by chance, then disparity noise and quantisation.
+    #[inline(always)]
+    fn measure(&self, zi: f32, far: f32, i: usize, noise: Noise, stats: &mut DepthStats) -> u16 {
+        if zi <= 0.0 {
+            return 0;
+        }
+        let mut zo = zi;
+        if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < self.flying_p {
+            let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
+            zo = zi + (far - zi) * t;
+            stats.flying += 1;
+        }
+        let d = self.fb_baseline / zo + self.sigma * noise.normal(i as u64 * 4);
+        if d <= 0.0 {
+            return 0;
+        }
+        // Round to the nearest unit (values are positive; no libm call).
+        let q = self.fb_units / d + 0.5;
+        if (1.0..65536.0).contains(&q) {
+            q as u16
+        } else {
+            0
+        }
+    }
+
+    /// Every pixel of `buf` through the model into `out` (Z16, row-major).
+    fn run(
+        &self,
+        buf: &raster::Buffer<1>,
+        noise: Noise,
+        rows: &mut [Vec<f32>; 3],
+        out: &mut Vec<u16>,
+        stats: &mut DepthStats,
+    ) {
+        let (w, h) = (buf.width(), buf.height());
+        out.clear();
+        if w == 0 || h == 0 {
+            return;
+        }
+        // rows[0], rows[1], rows[2]: rows y - 1, y, y + 1.
+        self.measurable_row(buf, 0, noise, &mut rows[1], stats);
+        if h > 1 {
+            self.measurable_row(buf, 1, noise, &mut rows[2], stats);
+        }
+        for y in 0..h {
+            let [above, here, below] = &*rows;
+            let base = y * w;
+            if y == 0 || y + 1 == h || w < 3 {
+                // No four neighbours: no flying pixels.
+                out.extend(
+                    here.iter()
+                        .enumerate()
+                        .map(|(x, &zi)| self.measure(zi, 0.0, base + x, noise, stats)),
+                );
+            } else {
+                out.push(self.measure(here[0], 0.0, base, noise, stats));
+                // Flying pixels: at a depth edge the matcher mixes the two sides; the farther
+                // side is the farthest neighbour more than a step behind.
+                out.extend(
+                    here.windows(3)
+                        .zip(above[1..].iter().zip(&below[1..]))
+                        .enumerate()
+                        .map(|(x, (lmr, (&up, &down)))| {
+                            let zi = lmr[1];
+                            let t = zi + self.step;
+                            let behind = |zj: f32| if zj > t { zj } else { 0.0 };
+                            let far = behind(lmr[0])
+                                .max(behind(lmr[2]))
+                                .max(behind(up))
+                                .max(behind(down));
+                            self.measure(zi, far, base + x + 1, noise, stats)
+                        }),
+                );
+                out.push(self.measure(here[w - 1], 0.0, base + w - 1, noise, stats));
+            }
+            rows.rotate_left(1);
+            if y + 2 < h {
+                self.measurable_row(buf, y + 2, noise, &mut rows[2], stats);
             }
         }
     }
-    // Flying pixels (at a depth edge the matcher mixes the two sides), then disparity noise
-    // and quantisation, in one pass.
-    let step = model.edge_step_m as f32;
-    let flying_p = model.flying_probability as f32;
-    let sigma = model.subpixel as f32;
-    let units = depth_units;
-    let data = image.data_mut();
-    for y in 0..h {
-        let interior_row = y > 0 && y + 1 < h;
-        for x in 0..w {
-            let i = y * w + x;
-            let zi = z[i];
-            if zi <= 0.0 {
-                continue;
-            }
-            let mut zo = zi;
-            if interior_row && x > 0 && x + 1 < w {
-                let mut far = 0.0_f32;
-                for zj in [z[i - 1], z[i + 1], z[i - w], z[i + w]] {
-                    if zj > zi + step && zj > far {
-                        far = zj;
-                    }
-                }
-                if far > 0.0 && noise.uniform(i as u64 * 4 + 2) < flying_p {
-                    let t = 0.15 + 0.7 * noise.uniform(i as u64 * 4 + 3);
-                    zo = zi + (far - zi) * t;
-                    stats.flying += 1;
-                }
-            }
-            let d = fb_baseline / zo + sigma * noise.normal(i as u64 * 4);
-            if d <= 0.0 {
-                continue;
-            }
-            // Round to the nearest unit (values are positive; no libm call).
-            let q = fb_baseline / (d * units) + 0.5;
-            if (1.0..65536.0).contains(&q) {
-                data[i] = q as u16;
-            }
-        }
-    }
-    // Random small holes.
-    let n_holes = {
-        // Poisson by inversion (means are small).
-        let mean = model.holes_per_image;
-        let u = f64::from(noise.uniform(u64::MAX - 1));
-        let (mut kk, mut p, mut cdf) = (0u32, (-mean).exp(), (-mean).exp());
-        while u > cdf && kk < 200 {
-            kk += 1;
-            p *= mean / f64::from(kk);
-            cdf += p;
-        }
-        kk
-    };
-    for hole in 0..n_holes {
-        let base = u64::MAX / 2 + u64::from(hole) * 8;
-        let hx = noise.uniform(base) * w as f32;
-        let hy = noise.uniform(base + 1) * h as f32;
-        let [r0, r1] = model.hole_radius_px.map(|v| v as f32);
-        let rx = r0 + (r1 - r0) * noise.uniform(base + 2);
-        let ry = rx * (0.5 + noise.uniform(base + 3));
-        let (xa, xb) = ((hx - rx).max(0.0) as usize, ((hx + rx) as usize).min(w - 1));
-        let (ya, yb) = ((hy - ry).max(0.0) as usize, ((hy + ry) as usize).min(h - 1));
-        for y in ya..=yb {
-            for x in xa..=xb {
-                let (dx, dy) = ((x as f32 - hx) / rx, (y as f32 - hy) / ry);
-                let i = y * w + x;
-                if dx * dx + dy * dy <= 1.0 && data[i] > 0 {
-                    data[i] = 0;
-                    stats.holes += 1;
-                }
-            }
-        }
-    }
-    Ok((image, stats))
 }
 
 /// Lights of the room, in the world frame (z up).
@@ -636,9 +770,8 @@ pub fn render_color(
 ) -> Result<RgbImage, RenderError> {
     k.validate()?;
     let (w, h) = (k.width as usize, k.height as usize);
-    let mut img = RgbImage::black(k.width, k.height);
     if radiance.len() != scene.positions.len() || w == 0 || h == 0 {
-        return Ok(img);
+        return Ok(RgbImage::black(k.width, k.height));
     }
     let camera_centre = world_from_color.translation().as_vec3();
     let cam_from_world = world_from_color.inverse().to_f32();
@@ -669,16 +802,42 @@ pub fn render_color(
         near: NEAR,
         far: f32::INFINITY,
     };
+    let t0 = Instant::now();
+    color_objects(scene, k, world_from_color, &view, scratch);
+    let t1 = Instant::now();
+    color_room(scene, k, world_from_color, &view, scratch);
+    let t2 = Instant::now();
+    let data = compose_and_finish(
+        &scratch.color_buf,
+        &scratch.room_buf,
+        noise,
+        &mut scratch.rows,
+    );
+    scratch.times.color_objects = t1 - t0;
+    scratch.times.color_room = t2 - t1;
+    scratch.times.color_finish = t2.elapsed();
+    Ok(RgbImage::new(k.width, k.height, data)?)
+}
+
+/// The patient and any objects at full resolution into `scratch.color_buf`.
+#[inline(never)]
+fn color_objects<T, P, A>(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_color: &RigidTransform,
+    view: &raster::View<T, P, A>,
+    scratch: &mut RenderScratch,
+) where
+    T: Fn(Vec3) -> Vec3,
+    P: Fn(Vec3) -> Option<Vec2>,
+    A: Fn(usize, Vec3) -> [f32; 3],
+{
     let RenderScratch {
         color_buf,
         color_stage,
-        room_buf,
-        room_stage,
         ranges,
-        rows,
         ..
     } = scratch;
-    // The patient and any objects at full resolution.
     visible_ranges(
         scene,
         k,
@@ -693,14 +852,35 @@ pub fn render_color(
         raster::draw(
             color_buf,
             &scene.positions,
-            &view,
+            view,
             &scene.triangles[a as usize..b as usize],
             color_stage,
         );
     }
-    // The room at half resolution: it is smooth at that scale (colours vary over centimetres
-    // and its edges are out of focus), always behind the objects in it, and most of the image.
-    // Half-resolution pixel (i, j) is centred on full-resolution (2i + 0.5, 2j + 0.5).
+}
+
+/// The room at half resolution into `scratch.room_buf`: it is smooth at that scale (colours
+/// vary over centimetres and its edges are out of focus), always behind the objects in it, and
+/// most of the image. Half-resolution pixel (i, j) is centred on full-resolution
+/// (2i + 0.5, 2j + 0.5).
+#[inline(never)]
+fn color_room<T, P, A>(
+    scene: &PreparedScene,
+    k: &Intrinsics,
+    world_from_color: &RigidTransform,
+    view: &raster::View<T, P, A>,
+    scratch: &mut RenderScratch,
+) where
+    T: Fn(Vec3) -> Vec3 + Copy,
+    P: Fn(Vec3) -> Option<Vec2>,
+    A: Fn(usize, Vec3) -> [f32; 3] + Copy,
+{
+    let RenderScratch {
+        room_buf,
+        room_stage,
+        ranges,
+        ..
+    } = scratch;
     let (hw, hh) = (k.width.div_ceil(2), k.height.div_ceil(2));
     visible_ranges(
         scene,
@@ -718,7 +898,8 @@ pub fn render_color(
         near: NEAR,
         far: f32::INFINITY,
     };
-    room_buf.reset(hw, hh, true);
+    // Every pixel's attributes are written by `fill_holes` below.
+    room_buf.reset(hw, hh, false);
     room_stage.begin(scene.positions.len());
     for &(a, b) in ranges.iter() {
         raster::draw(
@@ -730,8 +911,6 @@ pub fn render_color(
         );
     }
     room_buf.fill_holes();
-    compose_and_finish(color_buf, room_buf, noise, rows, img.data_mut());
-    Ok(img)
 }
 
 /// Row buffers for [`compose_and_finish`] (interleaved RGB, 16-bit linear).
@@ -739,6 +918,8 @@ pub fn render_color(
 struct ColorRows {
     /// Horizontally upsampled room rows, and the half-resolution row each holds.
     up: [Vec<u16>; 2],
+    /// Scratch for the upsampling: even and odd output pixels.
+    halves: [Vec<u16>; 2],
     up_rows: [usize; 2],
     /// Composed row (objects over the room).
     composed: Vec<u16>,
@@ -746,6 +927,8 @@ struct ColorRows {
     blurred: [Vec<u16>; 3],
     /// Noise table indices of the output row.
     index: Vec<u16>,
+    /// Random bytes for the output row's noise.
+    random: Vec<u8>,
 }
 
 /// `(a + b + 1) / 2`: one SSE2 `pavgw` per eight lanes when vectorised.
@@ -768,8 +951,8 @@ fn blur121(l: u16, c: u16, r: u16) -> u16 {
 
 /// Half-resolution RGB row `src` (`rw` pixels) upsampled to `w` pixels: full-resolution pixel
 /// `x` is centred a quarter of a half-resolution pixel from `x / 2`, towards its left neighbour
-/// for even `x` and its right neighbour for odd `x` (edges repeat).
-fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
+/// for even `x` and its right neighbour for odd `x` (edges repeat). `halves` is scratch.
+fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>, halves: &mut [Vec<u16>; 2]) {
     let rw = src.len() / 3;
     // Every element is written below.
     dst.resize(w * 3, 0);
@@ -777,23 +960,24 @@ fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
         return;
     }
     let at = |i: usize, ch: usize| src[i.min(rw - 1) * 3 + ch];
-    if w == 2 * rw && rw >= 3 {
-        // Interior pixels pairwise, without index arithmetic; the two ends apart.
-        for (out, ((l, c), r)) in dst[6..w * 3 - 6].chunks_exact_mut(6).zip(
-            src.chunks_exact(3)
-                .zip(src[3..].chunks_exact(3))
-                .zip(src[6..].chunks_exact(3)),
-        ) {
-            for ch in 0..3 {
-                out[ch] = mix31(c[ch], l[ch]);
-                out[ch + 3] = mix31(c[ch], r[ch]);
-            }
-        }
-        for i in [0, rw - 1] {
-            for ch in 0..3 {
-                dst[i * 6 + ch] = mix31(at(i, ch), at(i.saturating_sub(1), ch));
-                dst[i * 6 + 3 + ch] = mix31(at(i, ch), at(i + 1, ch));
-            }
+    if w == 2 * rw {
+        // The even and the odd output pixels as two rows (channel j against j -+ 3, which
+        // vectorises), then interleaved pixel by pixel.
+        let n = rw * 3;
+        let [even, odd] = halves;
+        even.clear();
+        even.extend_from_slice(&src[..3]);
+        even.extend(src[3..n].iter().zip(src).map(|(&c, &l)| mix31(c, l)));
+        odd.clear();
+        odd.extend(src[..n].iter().zip(&src[3..n]).map(|(&c, &r)| mix31(c, r)));
+        odd.extend_from_slice(&src[n - 3..n]);
+        for ((d, e), o) in dst
+            .chunks_exact_mut(6)
+            .zip(even.chunks_exact(3))
+            .zip(odd.chunks_exact(3))
+        {
+            d[..3].copy_from_slice(e);
+            d[3..].copy_from_slice(o);
         }
     } else {
         for x in 0..w {
@@ -812,22 +996,26 @@ fn upsample_row(src: &[u16], w: usize, dst: &mut Vec<u16>) {
 
 /// Compose the objects (full resolution) over the room (half resolution, upsampled
 /// bilinearly), blur by the 3x3 binomial filter (lens and demosaicing softness, which also
-/// removes stair-step aliasing) in linear light, add sensor noise and encode sRGB into `out`.
+/// removes stair-step aliasing) in linear light, add sensor noise and encode sRGB: the RGB8
+/// image, row-major (empty if a buffer is empty).
+#[inline(never)]
 fn compose_and_finish(
     objects: &raster::Buffer<3>,
     room: &raster::Buffer<3>,
     noise: Noise,
     rows: &mut ColorRows,
-    out: &mut [u8],
-) {
+) -> Vec<u8> {
     let (w, h) = (objects.width(), objects.height());
     let (rw, rh) = (room.width(), room.height());
-    if w == 0 || h == 0 || rw == 0 || rh == 0 || out.len() != w * h * 3 {
-        return;
+    let mut out = Vec::new();
+    if w == 0 || h == 0 || rw == 0 || rh == 0 {
+        return out;
     }
+    out.reserve_exact(w * h * 3);
     let room_px = room.attributes().as_flattened();
     let obj_z = objects.inv_depth();
     let obj_px = objects.attributes();
+    let drawn = objects.drawn_rect();
     // Row y composed and blurred horizontally into `rows.blurred[dst]`: objects where drawn,
     // else the room, bilinear (3:1 with the nearer half-resolution row).
     let compose = |y: usize, rows: &mut ColorRows, dst: usize| {
@@ -850,6 +1038,7 @@ fn compose_and_finish(
                         &room_px[row * rw * 3..(row + 1) * rw * 3],
                         w,
                         &mut rows.up[s],
+                        &mut rows.halves,
                     );
                     rows.up_rows[s] = row;
                     s
@@ -860,13 +1049,19 @@ fn compose_and_finish(
         let composed = &mut rows.composed;
         composed.clear();
         composed.extend(near.iter().zip(far).map(|(&a, &b)| mix31(a, b)));
-        for ((&z, px), c) in obj_z[y * w..(y + 1) * w]
-            .iter()
-            .zip(&obj_px[y * w..(y + 1) * w])
-            .zip(composed.chunks_exact_mut(3))
-        {
-            if z > 0.0 {
-                c.copy_from_slice(px);
+        // Objects only where they were drawn.
+        if let Some([x0, x1, y0, y1]) = drawn {
+            if (y0..=y1).contains(&y) {
+                let span = y * w + x0..=y * w + x1;
+                for ((&z, px), c) in obj_z[span.clone()]
+                    .iter()
+                    .zip(&obj_px[span])
+                    .zip(composed[x0 * 3..].chunks_exact_mut(3))
+                {
+                    if z > 0.0 {
+                        c.copy_from_slice(px);
+                    }
+                }
             }
         }
         // Horizontal [1 2 1] / 4 (edge pixels repeat).
@@ -902,40 +1097,45 @@ fn compose_and_finish(
             let [_, b1, b2] = &mut rows.blurred;
             b2.clone_from(b1);
         }
-        // Vertical [1 2 1] / 4, then the top 12 bits of the 16-bit value and 4 bits of noise
-        // index the noise table; one 64-bit draw serves 5 pixels of a row.
+        // Vertical [1 2 1] / 4; the top 12 bits of the 16-bit value and 4 random bits index
+        // the noise table. The random bits: one 64-bit draw per 8 bytes, the low nibble of
+        // byte j for channel j of the row's first half, its high nibble for channel
+        // j + half (so that both passes vectorise).
         let [above, here, below] = &rows.blurred;
-        let row = y * w;
-        let dst = &mut out[row * 3..(row + w) * 3];
+        let n = w * 3;
+        let half = n.div_ceil(2);
         let row_key = (y as u64) << 32;
-        // Vertical pass (vectorised): 12-bit table row indices, shifted left by 4.
-        rows.index.clear();
-        rows.index.extend(
-            above
-                .iter()
-                .zip(here)
-                .zip(below)
-                .map(|((&a, &m), &b)| (blur121(a, m, b) >> 4) << 4),
+        let random = &mut rows.random;
+        random.resize(half.div_ceil(8) * 8, 0);
+        for (q, bytes) in random.chunks_exact_mut(8).enumerate() {
+            bytes.copy_from_slice(&noise.bits(row_key | q as u64).to_le_bytes());
+        }
+        let index = &mut rows.index;
+        index.clear();
+        let blur = |((&a, &m), &b): ((&u16, &u16), &u16)| (blur121(a, m, b) >> 4) << 4;
+        let (a0, a1) = above.split_at(half);
+        let (m0, m1) = here.split_at(half);
+        let (b0, b1) = below.split_at(half);
+        index.extend(
+            a0.iter()
+                .zip(m0)
+                .zip(b0)
+                .map(blur)
+                .zip(&random[..half])
+                .map(|(v, &r)| v | u16::from(r & 15)),
         );
-        let full = w * 3 / 15 * 15;
-        for (q, (o, i)) in dst[..full]
-            .chunks_exact_mut(15)
-            .zip(rows.index[..full].chunks_exact(15))
-            .enumerate()
-        {
-            let mut bits = noise.bits(row_key | q as u64);
-            for (o, &i) in o.iter_mut().zip(i) {
-                *o = table[usize::from(i | (bits as u16 & 15))];
-                bits >>= 4;
-            }
-        }
-        let mut bits = noise.bits(row_key | (full / 15) as u64);
-        for (o, &i) in dst[full..].iter_mut().zip(&rows.index[full..]) {
-            *o = table[usize::from(i | (bits as u16 & 15))];
-            bits >>= 4;
-        }
+        index.extend(
+            a1.iter()
+                .zip(m1)
+                .zip(b1)
+                .map(blur)
+                .zip(&random[..half])
+                .map(|(v, &r)| v | u16::from(r >> 4)),
+        );
+        out.extend(index.iter().map(|&i| table[usize::from(i)]));
         rows.blurred.rotate_left(1);
     }
+    out
 }
 
 /// Deproject a depth image to camera-frame points (metres), skipping invalid pixels.
@@ -951,4 +1151,38 @@ pub fn deproject(depth: &DepthImage, k: &Intrinsics) -> Vec<Vec3> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upsampled_rows_match_the_bilinear_weights() {
+        for rw in [1_usize, 2, 3, 7, 960] {
+            let src: Vec<u16> = (0..rw * 3)
+                .map(|j| ((j as u32).wrapping_mul(2_654_435_761) >> 16) as u16)
+                .collect();
+            let w = 2 * rw;
+            let (mut dst, mut halves) = (Vec::new(), Default::default());
+            upsample_row(&src, w, &mut dst, &mut halves);
+            assert_eq!(dst.len(), w * 3);
+            for x in 0..w {
+                let i = x / 2;
+                let n = if x % 2 == 0 {
+                    i.saturating_sub(1)
+                } else {
+                    (i + 1).min(rw - 1)
+                };
+                for ch in 0..3 {
+                    let (c, o) = (u32::from(src[i * 3 + ch]), u32::from(src[n * 3 + ch]));
+                    // (3 c + o) / 4 within the two roundings of the averages.
+                    let exact = (3 * c + o) as f32 / 4.0;
+                    let got = f32::from(dst[x * 3 + ch]);
+                    assert!((got - exact).abs() <= 1.0, "rw {rw} x {x} ch {ch}");
+                    assert_eq!(dst[x * 3 + ch], mix31(src[i * 3 + ch], src[n * 3 + ch]));
+                }
+            }
+        }
+    }
 }
