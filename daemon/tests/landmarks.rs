@@ -104,10 +104,16 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
         l.found()
     );
     // A fused landmark needs two cameras that agree, so fingers only one camera sees are NaN:
-    // this view, with all three cameras on the hand, must still fuse 12 of 21.
-    assert!(l.found() >= 12, "only {} fused landmarks", l.found());
+    // this view, with all three cameras on the hand, must still fuse twice what the verdict
+    // warns below (4), each within the 10 mm.
+    assert!(l.found() >= 8, "only {} fused landmarks", l.found());
     let median = errors_mm[errors_mm.len() / 2];
-    assert!(median < 8.0, "median {median:.1} mm");
+    assert!(median < 4.0, "median {median:.1} mm");
+    let max = errors_mm[errors_mm.len() - 1];
+    assert!(
+        max <= 10.0,
+        "a fused landmark {max:.1} mm from its joint centre"
+    );
     for cam in &l.per_camera {
         for p in cam.landmarks.iter().filter(|p| p.is_found()) {
             assert!(p.score > 0.0 && p.score <= 1.0, "score {}", p.score);

@@ -25,10 +25,15 @@ fn thread_cpu_s() -> f64 {
 
 fn main() {
     let mut params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
-    // CELL_MM overrides the polygonisation cell of the render mesh (default 1 mm; the truth mesh
-    // is refined to half of it), to weigh resolution against build and render time.
-    if let Some(c) = std::env::var("CELL_MM").ok().and_then(|v| v.parse().ok()) {
+    // RENDER_CELL_MM overrides the polygonisation cell of the render mesh (default 1.5 mm) and
+    // CELL_MM the truth's (default 1 mm, refined to half of it), to weigh resolution against
+    // build and render time.
+    let cell = |name: &str| std::env::var(name).ok().and_then(|v| v.parse().ok());
+    if let Some(c) = cell("CELL_MM") {
         params.cell_mm = c;
+    }
+    if let Some(c) = cell("RENDER_CELL_MM") {
+        params.render_cell_mm = c;
     }
     let t = Instant::now();
     let patient = Patient::build(&params).expect("preset builds");
@@ -38,7 +43,7 @@ fn main() {
         patient.mesh.triangle_count(),
         patient.defect_edges,
         patient.render_mesh.triangle_count(),
-        params.cell_mm
+        params.render_cell_mm.max(params.cell_mm)
     );
     let mut scene = Scene::room();
     scene

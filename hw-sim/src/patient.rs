@@ -315,12 +315,27 @@ pub struct PatientParams {
     pub pose: Pose,
     /// Condition.
     pub condition: Condition,
-    /// Polygonisation cell size, mm: the render mesh's; the truth mesh is refined once more
-    /// (a `cell_mm / 2` resolution).
+    /// Polygonisation cell size, mm, of the truth mesh, which is then refined once more (a
+    /// `cell_mm / 2` resolution).
     pub cell_mm: f32,
+    /// Polygonisation cell size, mm, of the mesh the simulated cameras draw
+    /// ([`DEFAULT_RENDER_CELL_MM`]); the truth's own polygonisation when not coarser.
+    #[serde(default = "default_render_cell_mm")]
+    pub render_cell_mm: f32,
 }
 
-/// Default polygonisation cell, mm (the render mesh); the truth mesh splits each triangle in
+/// Default cell of the render mesh, mm. At the ring's 0.25-0.4 m a 1.5 mm cell's triangles
+/// span ~20-40 colour pixels and ~8-16 depth pixels, their chords lie within cell^2 / (32 r)
+/// = 0.018 mm of the surface on a 4 mm fingertip radius (a tenth of the depth noise at
+/// 0.3 m), and interpolated per-vertex shading hides the facets; it has 2.3x fewer triangles
+/// than the 1 mm truth polygonisation, and the rasteriser's cost is per triangle drawn.
+pub const DEFAULT_RENDER_CELL_MM: f32 = 1.5;
+
+fn default_render_cell_mm() -> f32 {
+    DEFAULT_RENDER_CELL_MM
+}
+
+/// Default polygonisation cell, mm, of the truth: the truth mesh splits each triangle in
 /// four with the new vertices moved onto the surface, so it resolves the surface as a 0.5 mm
 /// polygonisation would. Vertices lie on the implicit surface (a few micrometres), chords
 /// within cell^2 / (32 r) = 0.008 mm of it on a 4 mm fingertip radius.
@@ -470,6 +485,7 @@ impl PatientParams {
             pose,
             condition,
             cell_mm: DEFAULT_CELL_MM,
+            render_cell_mm: DEFAULT_RENDER_CELL_MM,
         }
     }
 
@@ -615,6 +631,7 @@ impl PatientParams {
                 10.0,
             ),
             ("cell_mm".into(), self.cell_mm, 0.2, 3.0),
+            ("render_cell_mm".into(), self.render_cell_mm, 0.2, 3.0),
         ];
         for (i, s) in d.thumb.segment_mm.iter().enumerate() {
             checks.push((format!("dims.thumb.segment_mm[{i}]"), *s, 10.0, 70.0));
@@ -1067,14 +1084,14 @@ pub struct Measurements {
 pub struct Patient {
     /// Its parameters.
     pub params: PatientParams,
-    /// The true surface in the patient frame (closed, outward-facing): the render mesh refined
-    /// once onto the implicit surface, edges half as long (a `cell_mm / 2` resolution).
+    /// The true surface in the patient frame (closed, outward-facing): the polygonisation at
+    /// `cell_mm` refined once onto the implicit surface, edges half as long (a `cell_mm / 2`
+    /// resolution).
     pub mesh: TriangleMesh,
     /// Per-vertex albedo of `mesh`, sRGB.
     pub vertex_rgb: Vec<[u8; 3]>,
-    /// The surface the simulated cameras draw: the polygonisation at `cell_mm` (its triangles
-    /// are already smaller than a depth or colour pixel's footprint at the ring's distances;
-    /// within ~0.02 mm of the truth).
+    /// The surface the simulated cameras draw: the polygonisation at `render_cell_mm` (see
+    /// [`DEFAULT_RENDER_CELL_MM`]; within ~0.02 mm of the truth).
     pub render_mesh: TriangleMesh,
     /// Per-vertex albedo of `render_mesh`, sRGB.
     pub render_rgb: Vec<[u8; 3]>,
@@ -1082,7 +1099,8 @@ pub struct Patient {
     pub keypoints: [Vec3; KEYPOINT_COUNT],
     /// Figures measured on the mesh.
     pub measurements: Measurements,
-    /// Open or non-manifold edges in the polygonised mesh (0 for a closed manifold).
+    /// Open or non-manifold edges in the truth and render meshes (0 when both are closed
+    /// manifolds).
     pub defect_edges: usize,
     /// Largest |field| at triangle centroids, metres (how far the mesh strays from the surface).
     pub max_surface_error_m: f32,
@@ -1133,10 +1151,10 @@ impl Patient {
         params.validate()?;
         let skeleton = Skeleton::new(params);
         let (field, regions) = build_field(params, &skeleton);
-        // The render mesh is the polygonisation; the truth is that refined once onto the
-        // surface (half the edge lengths; see `DEFAULT_CELL_MM`).
+        // The truth is the polygonisation at `cell_mm` refined once onto the surface (half the
+        // edge lengths; see `DEFAULT_CELL_MM`); the cameras draw a coarser one.
         let poly = surface::polygonise(&field, mm(params.cell_mm))?;
-        let render_rgb = colour_vertices(
+        let poly_rgb = colour_vertices(
             params,
             &skeleton,
             &field,
@@ -1144,9 +1162,19 @@ impl Patient {
             &poly.vertices,
             &poly.normals,
         );
+        let render = if params.render_cell_mm > params.cell_mm {
+            let r = surface::polygonise(&field, mm(params.render_cell_mm))?;
+            let rgb = colour_vertices(params, &skeleton, &field, &regions, &r.vertices, &r.normals);
+            Some((r, rgb))
+        } else {
+            None
+        };
         let fine = surface::subdivide(&field, &poly);
-        let defect_edges =
-            surface::open_or_nonmanifold_edges(&fine.surface.triangles) + poly.missing_quads;
+        let defect_edges = surface::open_or_nonmanifold_edges(&fine.surface.triangles)
+            + poly.missing_quads
+            + render.as_ref().map_or(0, |(r, _)| {
+                surface::open_or_nonmanifold_edges(&r.triangles) + r.missing_quads
+            });
         let max_surface_error_m = fine
             .surface
             .triangles
@@ -1162,18 +1190,19 @@ impl Patient {
             })
             .fold(0.0, f32::max);
         // New vertices take the mean colour of the edge they split.
-        let mut vertex_rgb = render_rgb.clone();
+        let mut vertex_rgb = poly_rgb.clone();
         vertex_rgb.extend(fine.parents.iter().map(|&[a, b]| {
-            let (ca, cb) = (render_rgb[a as usize], render_rgb[b as usize]);
+            let (ca, cb) = (poly_rgb[a as usize], poly_rgb[b as usize]);
             std::array::from_fn(|i| (u16::from(ca[i]) + u16::from(cb[i])).div_ceil(2) as u8)
         }));
         let mut keypoints = skeleton.keypoints;
+        let (render_poly, render_rgb) = render.unwrap_or((poly, poly_rgb));
         let surface::Polygonised {
             vertices: mut render_vertices,
             normals: mut render_normals,
             triangles: mut render_triangles,
             ..
-        } = poly;
+        } = render_poly;
         let surface::Polygonised {
             mut vertices,
             mut normals,

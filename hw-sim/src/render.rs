@@ -715,9 +715,10 @@ fn sensor_noise_table() -> &'static [u8; 65536] {
 
 /// Per-vertex diffuse radiance (albedo times the view-independent lighting), linear light.
 ///
-/// Triangles are smaller than a colour pixel's footprint on the patient's render mesh, so
-/// Gouraud shading is indistinguishable from per-pixel shading there; the room's planes have
-/// constant normals. The view-dependent specular term is added per view and vertex by
+/// The patient's render mesh bends by ~10 degrees between neighbouring triangles (1.5 mm
+/// edges on a finger of 8 mm radius), so Gouraud shading of its smooth vertex normals is
+/// indistinguishable from per-pixel shading at sensor noise; the room's planes have constant
+/// normals. The view-dependent specular term is added per view and vertex by
 /// [`render_color`].
 #[must_use]
 pub fn vertex_radiance(scene: &PreparedScene, lighting: &Lighting) -> Vec<Vec3> {

@@ -201,8 +201,11 @@ const TYPICAL_BONE_MM: [f32; NUM_LANDMARKS] = [
 ];
 
 /// A bone this much shorter or longer than typical (after scaling to the hand) is wrong:
-/// individual proportions vary by ~10-15%, a misplaced landmark by far more.
-const BONE_RATIO_RANGE: [f32; 2] = [0.6, 1.6];
+/// individual proportions vary by ~10-15%, a misplaced landmark by far more. The lower bound
+/// catches a fingertip the network draws short in every view (a thumb tip 15-17 mm from its
+/// IP against a true 26 mm, 13 mm off in all three cameras of one simulated acquisition); on
+/// nine simulated sessions it costs 5 % of the landmarks found, none of them wrong.
+const BONE_RATIO_RANGE: [f32; 2] = [0.75, 1.4];
 
 /// Largest bend at a finger joint between one bone and the next, degrees: anatomical flexion
 /// reaches ~90 deg at the MCP, ~110 at the PIP and ~90 at the DIP; a landmark that folds the
