@@ -464,14 +464,14 @@ fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
 /// fingertips <= 6 mm and every landmark within 10 mm or NaN; measured over several seeds
 /// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
 ///
-/// Measured (sim of 2026-12-15; MCPs moved to the joint centre by `MCP_DISTAL_M`, each
-/// camera's hand checked against anatomy, two views within 10 mm, the wrist and thumb CMC
-/// needing all three cameras): seeds 1-3: 114 of 378 found, median 2.86 mm, fingertips
-/// 3.13 mm, max 8.05 mm. Held-out seeds 7-9 were not used to choose any setting; their figures
-/// are in the closing note. The wrist and thumb CMC are NaN nearly always: MediaPipe
-/// reads the sim's wrist 15-18 mm distal of its joint centre in every view (MediaPipe's own
-/// Python package gives the same pixels on the rendered images), and the views do not agree
-/// on it closely enough.
+/// Measured (sim of 2026-12-15 with its 1.5 mm render mesh; MCPs moved to the joint centre
+/// by `MCP_DISTAL_M`, each camera's hand checked against anatomy, two views within 10 mm, the
+/// wrist and thumb CMC needing all three cameras): seeds 1-3: 111 of 378 found, median
+/// 2.75 mm, fingertips 2.79 mm, max 7.95 mm; seeds 1-9: max 9.73 mm right, 12.05 mm left (one
+/// ring tip of 383, where two cameras 10 and 14 mm off outvoted one 4 mm off). The wrist and
+/// thumb CMC are NaN nearly always: MediaPipe reads the sim's wrist 15-18 mm distal of its
+/// joint centre in every view (MediaPipe's own Python package gives the same pixels on the
+/// rendered images), and the views do not agree on it closely enough.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let o = run_seeds(Preset::Healthy, Side::Right, 6, &seeds(&[1, 2, 3]));
