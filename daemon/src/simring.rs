@@ -401,42 +401,13 @@ pub fn start_in_process(
     reports: Option<tokio::sync::mpsc::Sender<crate::server::CaptureReport>>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<crate::server::Running, crate::capture::CaptureError> {
-    let landmarks = crate::landmark_net::default_hook();
-    start_in_process_with(
-        sim,
-        calibration,
-        landmarks,
-        listener,
-        spool,
-        key,
-        reports,
-        shutdown,
-    )
-}
-
-/// [`start_in_process`] with the given landmark hook (`limbrigd` passes the one its
-/// `[landmarks]` section asks for).
-///
-/// # Errors
-/// As [`start_in_process`].
-#[allow(clippy::too_many_arguments)]
-pub fn start_in_process_with(
-    sim: &SimSession,
-    calibration: crate::calib::CalibrationState,
-    landmarks: Arc<dyn crate::landmark::LandmarkHook>,
-    listener: tokio::net::TcpListener,
-    spool: crate::spool::Spool,
-    key: limbrig_protocol::PairingKey,
-    reports: Option<tokio::sync::mpsc::Sender<crate::server::CaptureReport>>,
-    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<crate::server::Running, crate::capture::CaptureError> {
     start_on_sim_cameras(
         Box::new(crate::camera::sim::SimFactory::new(sim.world.clone())),
         Box::new(crate::camera::sim::SimUsbBus::new(sim.world.clone())),
         &sim.description("in-process"),
         crate::config::Config::default(),
         calibration,
-        landmarks,
+        crate::landmark_net::default_hook(),
         listener,
         spool,
         key,
