@@ -36,9 +36,9 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
         assert_eq!(cam.serial, frame.serial);
     }
     // Each camera's colour-image pixels carry the hand it lifted: a lifted landmark projects
-    // back onto its pixel (the skin-to-joint step runs along the view ray). The thumb CMC (1)
-    // and the MCPs are moved along their metacarpals before the lift, so their pixels are the
-    // network's.
+    // back onto its pixel (the skin-to-joint step runs along the view ray). The wrist (0), the
+    // thumb CMC (1) and the MCPs are moved to their joint centres before the lift, so their
+    // pixels are the network's.
     let mut checked = 0;
     for cam in &l.per_camera {
         let model = s
@@ -67,7 +67,7 @@ fn a_capture_carries_landmarks_near_the_true_joint_centres() {
                 cam.serial
             );
             assert!(px.score > 0.0 && px.score <= 1.0, "score {}", px.score);
-            if k == 1 || limbrig_landmarks::MCPS.contains(&k) || !p3.is_found() {
+            if k <= 1 || limbrig_landmarks::MCPS.contains(&k) || !p3.is_found() {
                 continue;
             }
             let q = model

@@ -3,6 +3,9 @@
 use crate::backend::NUM_LANDMARKS;
 use crate::lift::{Hand3d, Landmark3d};
 
+/// The thumb CMC's index in MediaPipe order.
+const THUMB_CMC: usize = 1;
+
 /// Fusion settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FuseConfig {
@@ -18,12 +21,13 @@ pub struct FuseConfig {
     /// such landmarks are wrong by more than 10 mm about half the time (a finger the network
     /// put on the wrong digit, a hidden joint guessed), so by default they are NaN.
     pub min_cameras: usize,
-    /// Fewest cameras that must agree on the wrist and the thumb CMC. MediaPipe reads both
-    /// distal of the joint centres by an amount that depends on the view (on the simulated
-    /// ring the wrist by 15 mm from the back and 18 mm from the palm, the thumb CMC by 2 and
-    /// 12 mm after [`crate::LiftConfig::anatomical_thumb_cmc`]), so two views that agree can
-    /// both be wrong by more than 10 mm: by default all three cameras must agree.
-    pub min_cameras_wrist_cmc: usize,
+    /// Fewest cameras that must agree on the thumb CMC. MediaPipe reads it distal of the
+    /// trapeziometacarpal joint by a view-dependent amount (on the simulated ring 2 mm from one
+    /// side and 12 mm from the other after [`crate::LiftConfig::anatomical_thumb_cmc`]), so two
+    /// views that agree can both be wrong by more than 10 mm: by default all three cameras must
+    /// agree. (The wrist, read distal too, is moved to its joint centre by
+    /// [`crate::LiftConfig::wrist_distal_m`] and needs only [`Self::min_cameras`].)
+    pub min_cameras_thumb_cmc: usize,
     /// Check each camera's hand and the fused hand against anatomy ([`check_anatomy`]) and
     /// drop what does not fit. Checking each camera first matters: a camera that read the hand
     /// wrongly can agree with another by chance on one landmark that its own skeleton shows to
@@ -36,7 +40,7 @@ impl Default for FuseConfig {
         Self {
             outlier_m: 0.005,
             min_cameras: 2,
-            min_cameras_wrist_cmc: 3,
+            min_cameras_thumb_cmc: 3,
             anatomy: true,
         }
     }
@@ -120,8 +124,8 @@ pub fn fuse_with(hands: &[Hand3d], config: &FuseConfig) -> FusedHand {
             .copied()
             .filter(|l| distance(l.position, med) <= config.outlier_m)
             .collect();
-        let need = if i <= 1 {
-            config.min_cameras_wrist_cmc
+        let need = if i == THUMB_CMC {
+            config.min_cameras_thumb_cmc
         } else {
             config.min_cameras
         };
@@ -299,10 +303,12 @@ mod tests {
         let x = f.landmarks[5].position[0];
         assert!((x - (0.100 + 0.104 * 0.5) / 1.5).abs() < 1e-6, "{x}");
         assert_eq!(f.cameras[5], 2);
-        // The wrist and thumb CMC need all three cameras to agree: two are not enough.
-        assert!(!f.landmarks[0].is_found() && !f.landmarks[1].is_found());
+        // The thumb CMC needs all three cameras to agree: two are not enough. The wrist needs two.
+        assert!(f.landmarks[0].is_found() && !f.landmarks[1].is_found());
+        assert_eq!(f.cameras[0], 2);
         let all = fuse(&[a, b.clone(), b]);
-        assert_eq!(all.cameras[0], 3);
+        assert!(all.landmarks[1].is_found());
+        assert_eq!(all.cameras[1], 3);
         // Landmark 3: a is missing; b and c disagree by 10 cm with no majority: unknown.
         assert!(!f.landmarks[3].is_found());
         assert_eq!(f.cameras[3], 0);
@@ -313,7 +319,7 @@ mod tests {
         e.landmarks[8].position = [0.4, 0.0, 0.0];
         let single = FuseConfig {
             min_cameras: 1,
-            min_cameras_wrist_cmc: 1,
+            min_cameras_thumb_cmc: 1,
             anatomy: false,
             ..FuseConfig::default()
         };
@@ -423,10 +429,11 @@ mod tests {
         let f = fuse(&cams);
         assert!(!f.landmarks[18].is_found(), "{:?}", f.landmarks[18]);
         assert_eq!(f.cameras[18], 0);
-        // The pinky MCP and DIP only A saw, the wrist and CMC need a third camera; everything
-        // else both confirm.
+        // The pinky MCP and DIP only A saw, the thumb CMC needs a third camera; everything else
+        // both confirm.
         assert!(!f.landmarks[17].is_found() && !f.landmarks[19].is_found());
-        assert_eq!(f.found(), NUM_LANDMARKS - 5);
+        assert!(f.landmarks[0].is_found() && !f.landmarks[1].is_found());
+        assert_eq!(f.found(), NUM_LANDMARKS - 4);
         // Without the anatomy check the wrong PIP is confirmed.
         let unchecked = fuse_with(
             &cams,

@@ -33,7 +33,7 @@ pub use landmarker::{
 };
 pub use lift::{
     CameraGeometry, Hand3d, JOINT_DEPTH_M, Landmark3d, LiftConfig, LiftError, MCP_DISTAL_M, MCPS,
-    back_facing_camera, lift, lift_with,
+    WRIST_DISTAL_M, back_facing_camera, lift, lift_with,
 };
 pub use palm::PalmDetection;
 

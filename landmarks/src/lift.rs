@@ -10,10 +10,14 @@ use crate::backend::NUM_LANDMARKS;
 use crate::landmarker::{Hand2d, Handedness};
 
 /// How far (metres) the joint centre lies behind the skin the camera sees, per landmark:
-/// about half the thickness of an adult hand at that point (wrist ~35 mm thick, thumb base
-/// ~24 mm, finger MCPs ~20 mm, PIPs ~16 mm, DIPs ~14 mm, tips ~12 mm).
+/// about half the thickness of an adult hand at that point (thumb base ~24 mm, finger MCPs
+/// ~20 mm, PIPs ~16 mm, DIPs ~14 mm, tips ~12 mm). The wrist's cross-section is an oval about
+/// 55 x 38 mm, and the ring's cameras look at it from round the arm, so a ray through its
+/// centre meets the skin 19-27 mm from the joint: on the simulated ring the wrist lifted with
+/// half the thickness (17.5 mm) lay 6 mm (back) to 10 mm (palm) in front of the joint centre,
+/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6).
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
-    0.0175, // 0 wrist
+    0.0255, // 0 wrist (see below)
     0.012, 0.009, 0.008, 0.006, // thumb CMC, MCP, IP, tip
     0.010, 0.008, 0.007, 0.006, // index MCP, PIP, DIP, tip
     0.010, 0.008, 0.007, 0.006, // middle
@@ -37,6 +41,14 @@ pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
 /// (healthy preset, seeds 1-6, per camera, errors below 20 mm): the medians along the
 /// metacarpal were 4.4-9.8 mm from the palm and 2.0-4.6 mm from the back.
 pub const MCP_DISTAL_M: [f64; 2] = [0.007, 0.003];
+
+/// How far (metres) MediaPipe's wrist landmark lies distal of the wrist joint centre along the
+/// hand's axis (wrist towards the middle MCP), seen from the palm and from the back of the
+/// hand. The network marks the wrist at the heel of the hand in the image, where the palm
+/// meets the forearm, not at the radiocarpal joint. Measured on the simulated ring against the
+/// true joint centres (healthy and stroke presets, seeds 1-6, per camera): the medians along
+/// the axis were 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm.
+pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
 
 /// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
 pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
@@ -122,6 +134,10 @@ pub struct LiftConfig {
     /// when the camera sees the palm (first) or the back of the hand (second), to the joint
     /// centre ([`MCP_DISTAL_M`]); zeros turn it off.
     pub mcp_distal_m: [f64; 2],
+    /// Move the wrist landmark proximally along the hand's axis by this much (metres) when the
+    /// camera sees the palm (first) or the back of the hand (second), to the wrist joint centre
+    /// ([`WRIST_DISTAL_M`]); zeros turn it off.
+    pub wrist_distal_m: [f64; 2],
 }
 
 impl Default for LiftConfig {
@@ -137,6 +153,7 @@ impl Default for LiftConfig {
             min_ray_bone_deg: 25.0,
             anatomical_thumb_cmc: true,
             mcp_distal_m: MCP_DISTAL_M,
+            wrist_distal_m: WRIST_DISTAL_M,
         }
     }
 }
@@ -376,17 +393,18 @@ pub fn lift_with(
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
     }
-    if config.mcp_distal_m != [0.0, 0.0] {
-        let facing = back_facing_camera(hand, &geometry.colour);
-        let shift = if facing.is_some_and(|c| c < 0.0) {
-            config.mcp_distal_m[0]
-        } else {
-            config.mcp_distal_m[1]
-        };
-        mcps_to_joint_centres(&mut px, &world, shift);
+    // Which side of the hand the camera sees picks the palm or the back offsets.
+    let palm_side = back_facing_camera(hand, &geometry.colour).is_some_and(|c| c < 0.0);
+    let by_side = |pair: [f64; 2]| if palm_side { pair[0] } else { pair[1] };
+    let network_wrist = px[0];
+    if config.wrist_distal_m != [0.0, 0.0] {
+        wrist_to_joint_centre(&mut px, &world, by_side(config.wrist_distal_m));
     }
-    // Hand scale in the image: wrist -> middle MCP is ~90 mm on an adult hand.
-    let span_px = (px[9] - px[0]).length().max(1.0);
+    if config.mcp_distal_m != [0.0, 0.0] {
+        mcps_to_joint_centres(&mut px, &world, by_side(config.mcp_distal_m));
+    }
+    // Hand scale in the image: the network's wrist -> middle MCP is ~90 mm on an adult hand.
+    let span_px = (px[9] - network_wrist).length().max(1.0);
     let radius = (span_px / 90.0 * config.window_radius_mm).max(config.min_window_px);
     let r = radius.ceil() as i64;
     let (mut bx0, mut by0, mut bx1, mut by1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
@@ -532,6 +550,18 @@ fn mcps_to_joint_centres(px: &mut [DVec2], world: &[[f32; 3]; NUM_LANDMARKS], sh
     }
 }
 
+/// Move the wrist landmark proximally by `shift` metres along the image of the hand's axis
+/// (middle MCP -> wrist), converted to pixels with the network's own 3D wrist-to-middle-MCP
+/// length; at most a third of that span.
+fn wrist_to_joint_centre(px: &mut [DVec2], world: &[[f32; 3]; NUM_LANDMARKS], shift: f64) {
+    let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
+    let length = (w(9) - w(0)).length();
+    if !(length > 0.02 && px[0].is_finite() && px[9].is_finite()) {
+        return;
+    }
+    px[0] += (px[0] - px[9]) * (shift / length).min(1.0 / 3.0);
+}
+
 /// Move MediaPipe's thumb "CMC" (about halfway along the first metacarpal) proximally along
 /// the metacarpal to the trapeziometacarpal joint: the metacarpal is
 /// [`THUMB_METACARPAL_OVER_PROXIMAL`] times the proximal phalanx, measured in the network's own
@@ -643,5 +673,28 @@ mod tests {
         for i in [0, 1, 3, 4, 6, 8, 20] {
             assert_eq!(px[i], before[i]);
         }
+    }
+
+    #[test]
+    fn the_wrist_moves_away_from_the_middle_mcp_by_the_shift() {
+        let hand = back_of_right_hand();
+        let mut px: Vec<DVec2> = hand
+            .landmarks
+            .iter()
+            .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
+            .collect();
+        let before = px.clone();
+        wrist_to_joint_centre(&mut px, &hand.world, 0.018);
+        // 2000 px/m: 18 mm is 36 px, straight away from the middle MCP (at -y).
+        let moved = px[0] - before[0];
+        assert!((moved - DVec2::new(0.0, 36.0)).length() < 0.05, "{moved}");
+        assert!(px[1..].iter().zip(&before[1..]).all(|(a, b)| a == b));
+        // Never more than a third of the hand's span, and nothing without a 3D hand.
+        let mut far = before.clone();
+        wrist_to_joint_centre(&mut far, &hand.world, 0.5);
+        assert!(((far[0] - before[0]).length() - 60.0).abs() < 0.05);
+        let mut flat = before.clone();
+        wrist_to_joint_centre(&mut flat, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
+        assert_eq!(flat, before);
     }
 }

@@ -426,9 +426,21 @@ fn session_coverage(o: &Outcome, acquisitions: usize) -> Vec<usize> {
 }
 
 /// The acceptance checks shared by the healthy sessions: median, fingertips, every found
-/// landmark within 10 mm; `min_found` guards the fraction found against a regression.
+/// landmark within 10 mm; `min_found` guards the fraction found against a regression, and at
+/// least half the sessions must find the wrist (the next wave's keypoints hang the hand on it).
 fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
     let (median, tips, max, found, total) = report(name, o);
+    let sessions = o.errors.chunks(6).count();
+    let with_wrist = o
+        .errors
+        .chunks(6)
+        .filter(|s| s.iter().any(|e| e[0].is_finite()))
+        .count();
+    eprintln!("{name}: the wrist is found in {with_wrist} of {sessions} sessions");
+    assert!(
+        2 * with_wrist >= sessions,
+        "the wrist is found in only {with_wrist} of {sessions} sessions"
+    );
     eprintln!(
         "{name} acceptance figures: median {:.2} mm (goal 4), fingertips {:.2} mm (goal 6), \
          max {:.2} mm (goal: every landmark within 10 mm or NaN); {found} of {total} found; \
@@ -465,13 +477,13 @@ fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
 /// (`LIMBRIG_SIM_SEEDS`, default 1, 2, 3).
 ///
 /// Measured (sim of 2026-12-15 with its 1.5 mm render mesh; MCPs moved to the joint centre
-/// by `MCP_DISTAL_M`, each camera's hand checked against anatomy, two views within 10 mm, the
-/// wrist and thumb CMC needing all three cameras): seeds 1-3: 111 of 378 found, median
-/// 2.75 mm, fingertips 2.79 mm, max 7.95 mm; seeds 1-9: max 9.73 mm right, 12.05 mm left (one
-/// ring tip of 383, where two cameras 10 and 14 mm off outvoted one 4 mm off). The wrist and
-/// thumb CMC are NaN nearly always: MediaPipe reads the sim's wrist 15-18 mm distal of its
-/// joint centre in every view (MediaPipe's own Python package gives the same pixels on the
-/// rendered images), and the views do not agree on it closely enough.
+/// by `MCP_DISTAL_M` and the wrist by `WRIST_DISTAL_M`, each camera's hand checked against
+/// anatomy, two views within 10 mm, the thumb CMC needing all three cameras): seeds 1-3: 122
+/// of 378 found, median 2.81 mm, fingertips 2.79 mm, max 7.95 mm, the wrist in 7 of 18
+/// acquisitions (median 4.3 mm, max 7.8 mm); seeds 1-9: max 9.73 mm right, 12.05 mm left (one
+/// ring tip of 410, where two cameras 10 and 14 mm off outvoted one 4 mm off), the wrist in
+/// 20 and 15 of 54 acquisitions, within 7.8 and 8.7 mm, in every session. The thumb CMC is
+/// NaN nearly always: the views do not agree on it closely enough.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let o = run_seeds(Preset::Healthy, Side::Right, 6, &seeds(&[1, 2, 3]));
