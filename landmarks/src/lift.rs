@@ -384,11 +384,7 @@ pub fn lift_with(
             want_h: geometry.colour.height,
         });
     }
-    let mut px: Vec<DVec2> = hand
-        .landmarks
-        .iter()
-        .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
-        .collect();
+    let mut px = pixels(hand);
     let mut world = hand.world;
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
@@ -550,6 +546,14 @@ fn mcps_to_joint_centres(px: &mut [DVec2], world: &[[f32; 3]; NUM_LANDMARKS], sh
     }
 }
 
+/// The landmarks' image positions, colour pixels.
+fn pixels(hand: &Hand2d) -> Vec<DVec2> {
+    hand.landmarks
+        .iter()
+        .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
+        .collect()
+}
+
 /// Move the wrist landmark proximally by `shift` metres along the image of the hand's axis
 /// (middle MCP -> wrist), converted to pixels with the network's own 3D wrist-to-middle-MCP
 /// length; at most a third of that span.
@@ -656,11 +660,7 @@ mod tests {
     #[test]
     fn mcps_move_toward_their_metacarpal_base_by_the_shift() {
         let hand = back_of_right_hand();
-        let mut px: Vec<DVec2> = hand
-            .landmarks
-            .iter()
-            .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
-            .collect();
+        let mut px = pixels(&hand);
         let before = px.clone();
         mcps_to_joint_centres(&mut px, &hand.world, 0.007);
         // 2000 px/m: 7 mm is 14 px toward the wrist (the thumb's: toward its CMC).
@@ -678,11 +678,7 @@ mod tests {
     #[test]
     fn the_wrist_moves_away_from_the_middle_mcp_by_the_shift() {
         let hand = back_of_right_hand();
-        let mut px: Vec<DVec2> = hand
-            .landmarks
-            .iter()
-            .map(|l| DVec2::new(f64::from(l.x), f64::from(l.y)))
-            .collect();
+        let mut px = pixels(&hand);
         let before = px.clone();
         wrist_to_joint_centre(&mut px, &hand.world, 0.018);
         // 2000 px/m: 18 mm is 36 px, straight away from the middle MCP (at -y).
