@@ -13,7 +13,6 @@
 //!
 //! Lives in the binary (not the host library) because it pulls in the daemon and the simulator.
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -476,23 +475,12 @@ async fn calibrate(
 
 /// Binary little-endian PLY of coloured points, written atomically.
 fn write_ply(path: &Path, points: &[(Vec3, [u8; 3])]) -> anyhow::Result<()> {
-    let mut data = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment limbrig demo merged scan (world frame, metres)\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-        points.len()
-    )
-    .into_bytes();
-    for (p, c) in points {
-        for v in p.to_array() {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-        data.extend_from_slice(c);
-    }
-    let tmp = path.with_extension("ply.tmp");
-    let mut f =
-        std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(&data)
-        .and_then(|()| f.sync_all())
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    let (positions, colours): (Vec<Vec3>, Vec<[u8; 3]>) = points.iter().copied().unzip();
+    let cloud = limbrig_geometry::PointCloud::new(positions).with_colors(colours)?;
+    limbrig_geometry::ply::write_ply_cloud(
+        path,
+        &cloud,
+        limbrig_geometry::ply::PlyFormat::default(),
+    )?;
     Ok(())
 }

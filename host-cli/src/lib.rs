@@ -1,12 +1,14 @@
 //! The limbrig host library: what the `limbrig` CLI does, as functions other programs can call.
 //!
 //! Modules arrive with their issues: the geometry benchmark (issue 2), the session store and
-//! capture client (issue 6), the template arm (issue 8). This library never depends on the daemon
+//! capture client (issue 6) with `inspect` to show and export a stored session, the template arm
+//! (issue 8). This library never depends on the daemon
 //! or the simulated ring; only the `limbrig` binary does, for `limbrig demo` and `limbrig sim`.
 
 pub mod bench;
 pub mod calibrate;
 pub mod capture;
+pub mod inspect;
 pub mod landmarks;
 pub mod ring_calibration;
 pub mod session;

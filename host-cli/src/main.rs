@@ -72,6 +72,10 @@ enum Command {
         #[arg(long)]
         trigger: bool,
     },
+    /// Look at a stored session: `show` verifies and summarises it, `export` writes its clouds
+    /// and landmarks as PLY and JSON files for a viewer.
+    #[command(subcommand)]
+    Session(SessionCommand),
     /// Run the ring in-process on the simulated ring: a scripted operator presses ~6 times, the
     /// host captures the session and writes the merged scan.
     Demo {
@@ -91,6 +95,29 @@ enum Command {
     /// The template arm (MakeHuman/MPFB2, CC0): build, inspect, export.
     #[command(subcommand)]
     Template(TemplateCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum SessionCommand {
+    /// Verify every file of a session (checksums, decoding) and print what each acquisition
+    /// holds: points, coverage, skew, landmarks, the ring's verdict, per camera.
+    Show {
+        /// The session directory (as written by `limbrig capture` or `limbrig demo`).
+        dir: std::path::PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write each acquisition's cloud (acq-NNNN.ply, ring frame, metres, with normals and
+    /// colours), its fused hand landmarks (acq-NNNN-landmarks.ply) and landmarks.json into a new
+    /// directory; the session itself is only read.
+    Export {
+        /// The session directory.
+        dir: std::path::PathBuf,
+        /// Directory to create (never replaced).
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -216,6 +243,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 "stored {} acquisitions in {}",
                 outcome.received.len(),
                 outcome.dir.display()
+            );
+            Ok(())
+        }
+        Command::Session(SessionCommand::Show { dir, json }) => {
+            let summary = limbrig_host::inspect::summarise(&dir)
+                .with_context(|| format!("reading session {}", dir.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            } else {
+                print!("{}", summary.text());
+            }
+            Ok(())
+        }
+        Command::Session(SessionCommand::Export { dir, out }) => {
+            let report = limbrig_host::inspect::export(&dir, &out)
+                .with_context(|| format!("exporting session {}", dir.display()))?;
+            println!(
+                "wrote {} files ({} points) to {}",
+                report.files.len(),
+                report.points,
+                report.dir.display()
             );
             Ok(())
         }

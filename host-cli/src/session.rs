@@ -23,6 +23,9 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use limbrig_protocol::Message;
+use limbrig_protocol::acquisition::Acquisition;
+use limbrig_protocol::message::decode_messages;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest as _, Sha256};
 
@@ -58,6 +61,17 @@ pub enum SessionError {
     /// An acquisition file does not match its checksum.
     #[error("{path}: {reason} (the file was altered or damaged after capture)")]
     Checksum {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong.
+        reason: String,
+    },
+    /// An acquisition file passed its checksum but does not hold a readable acquisition.
+    #[error(
+        "{path}: not a readable acquisition: {reason} (a file written by a newer limbrig needs that \
+         version; otherwise it was damaged before its checksum was taken)"
+    )]
+    Decode {
         /// The file.
         path: PathBuf,
         /// What was wrong.
@@ -366,6 +380,39 @@ impl Session {
         let path = self.dir.join(&entry.file);
         fs::read(&path).map_err(io(&path, "reading"))
     }
+
+    /// Read and decode one acquisition: its file must hold exactly one frame, an
+    /// [`Acquisition`] message whose sequence number is the manifest's.
+    ///
+    /// # Errors
+    /// [`SessionError::Decode`], I/O errors.
+    pub fn acquisition(&self, entry: &AcquisitionEntry) -> Result<Acquisition, SessionError> {
+        let path = self.dir.join(&entry.file);
+        let bytes = self.read(entry)?;
+        let bad = |reason: String| SessionError::Decode {
+            path: path.clone(),
+            reason,
+        };
+        let mut messages = decode_messages(&bytes).map_err(|e| bad(e.to_string()))?;
+        if messages.len() != 1 {
+            return Err(bad(format!(
+                "{} messages, an acquisition file holds one",
+                messages.len()
+            )));
+        }
+        match messages.pop() {
+            Some(Message::Acquisition(a)) if a.id.seq == entry.seq => Ok(a),
+            Some(Message::Acquisition(a)) => Err(bad(format!(
+                "acquisition {} where the manifest lists {}",
+                a.id.seq, entry.seq
+            ))),
+            Some(other) => Err(bad(format!(
+                "a {} message, not an acquisition",
+                other.kind().name()
+            ))),
+            None => Err(bad("no message".into())),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -406,6 +453,47 @@ mod tests {
         fs::write(path.join("acq-0002.lbr"), b"tw0").expect("tamper");
         let e = Session::open(&path).expect_err("checksum");
         assert!(e.to_string().contains("SHA-256"), "{e}");
+    }
+
+    #[test]
+    fn acquisition_files_that_hold_no_acquisition_are_clear_errors() {
+        use limbrig_protocol::control::Ack;
+        use limbrig_protocol::message::encode_message;
+        use limbrig_protocol::session::{AcquisitionId, SessionId};
+        let root = tempfile::tempdir().expect("tempdir");
+        let dest = root.path().join("s");
+        let mut w =
+            SessionWriter::create(&dest, "cd34", "right", serde_json::Value::Null).expect("create");
+        let ack = encode_message(&Message::Ack(Ack {
+            id: AcquisitionId {
+                session: SessionId(7),
+                seq: 2,
+            },
+        }))
+        .expect("encode");
+        w.store(1, b"not a frame", serde_json::Value::Null)
+            .expect("store");
+        w.store(2, &ack, serde_json::Value::Null).expect("store");
+        w.store(3, &[ack.clone(), ack].concat(), serde_json::Value::Null)
+            .expect("store");
+        let s = Session::open(&w.finish().expect("finish")).expect("checksums match");
+        let errors: Vec<String> = s
+            .manifest
+            .acquisitions
+            .iter()
+            .map(|e| s.acquisition(e).expect_err("no acquisition").to_string())
+            .collect();
+        assert!(
+            errors[0].contains("acq-0001.lbr: not a readable acquisition"),
+            "{}",
+            errors[0]
+        );
+        assert!(
+            errors[1].contains("Ack message, not an acquisition"),
+            "{}",
+            errors[1]
+        );
+        assert!(errors[2].contains("2 messages"), "{}", errors[2]);
     }
 
     #[test]

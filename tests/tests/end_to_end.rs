@@ -120,11 +120,76 @@ async fn full_session_is_stored_and_lies_on_the_truth_surface() {
             stats.p95_mm
         );
     }
+    check_show_and_export(&session, &out.path().join("export"));
     // The last acknowledgement may still be on its way to the ring.
     tokio::time::sleep(Duration::from_millis(500)).await;
     let _ = d.stop.take().map(|s| s.send(()));
     let spool_after = d.running.task.await.expect("daemon stops");
     assert!(spool_after.is_empty(), "everything acknowledged");
+}
+
+/// `limbrig session show` and `export` on a real stored session: the summary and the exported
+/// files say what the acquisition files hold, the session is left as it was, and an export
+/// never replaces a directory.
+fn check_show_and_export(session: &Session, export_dir: &std::path::Path) {
+    use limbrig_host::inspect;
+    let manifest_before = std::fs::read(session.dir.join("manifest.json")).expect("manifest");
+    let summary = inspect::summarise(&session.dir).expect("summary");
+    assert_eq!(
+        summary.acquisitions.len(),
+        session.manifest.acquisitions.len()
+    );
+    let report = inspect::export(&session.dir, export_dir).expect("export");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(export_dir.join("landmarks.json")).expect("json"))
+            .expect("landmarks.json parses");
+    let mut total = 0;
+    for (k, (entry, s)) in session
+        .manifest
+        .acquisitions
+        .iter()
+        .zip(&summary.acquisitions)
+        .enumerate()
+    {
+        let a = session.acquisition(entry).expect("decodes");
+        let cloud = a.cloud.decode().expect("cloud");
+        assert_eq!(s.seq, a.id.seq);
+        assert_eq!(s.points as usize, cloud.positions.len());
+        assert_eq!(s.landmarks_found, a.fused_landmarks.found());
+        assert_eq!(s.cameras.len(), a.cameras.len());
+        let ply = limbrig_geometry::ply::read_ply_cloud(
+            export_dir.join(format!("acq-{:04}.ply", a.id.seq)),
+        )
+        .expect("exported cloud reads back");
+        assert_eq!(ply.len(), cloud.positions.len());
+        assert_eq!(ply.positions()[0].to_array(), cloud.positions[0]);
+        assert_eq!(ply.normals().is_some(), cloud.normals.is_some());
+        assert_eq!(ply.colors().is_some(), cloud.colours.is_some());
+        let marks = limbrig_geometry::ply::read_ply_cloud(
+            export_dir.join(format!("acq-{:04}-landmarks.ply", a.id.seq)),
+        )
+        .expect("landmarks read back");
+        assert_eq!(marks.len(), a.fused_landmarks.found());
+        let fused = json["acquisitions"][k]["fused"]
+            .as_object()
+            .expect("fused landmarks by name");
+        assert_eq!(fused.len(), 21);
+        assert_eq!(
+            fused.values().filter(|v| !v.is_null()).count(),
+            a.fused_landmarks.found()
+        );
+        total += cloud.positions.len();
+    }
+    assert_eq!(report.points, total);
+    assert_eq!(report.files.len(), 2 * summary.acquisitions.len() + 1);
+    assert!(summary.text().contains("acquisitions good"));
+    let again = inspect::export(&session.dir, export_dir).expect_err("exists");
+    assert!(again.to_string().contains("already exists"), "{again}");
+    assert_eq!(
+        std::fs::read(session.dir.join("manifest.json")).expect("manifest"),
+        manifest_before,
+        "show and export only read the session"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -1,0 +1,391 @@
+//! `limbrig session show` and `limbrig session export`: what a stored session holds, and its
+//! clouds and landmarks as files a person can open (MeshLab, CloudCompare, Blender).
+//!
+//! Both read through [`Session::open`] (every checksum verified) and [`Session::acquisition`]
+//! (every file decoded), so they double as a check that a session is intact. Nothing here
+//! writes into the session: an export goes to a new directory of its own, built as
+//! `OUT.partial/` and renamed to `OUT` when complete; an existing `OUT` is never touched.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use limbrig_geometry::PointCloud;
+use limbrig_geometry::keypoints::HAND_LANDMARK_NAMES;
+use limbrig_geometry::ply::{PlyError, PlyFormat, write_ply_cloud};
+use limbrig_protocol::acquisition::{Acquisition, HandLandmarks, QualityWarning};
+use limbrig_protocol::points::CloudError;
+use serde::Serialize;
+
+use crate::session::{Session, SessionError};
+
+/// Errors from showing or exporting a session.
+#[derive(Debug, thiserror::Error)]
+pub enum InspectError {
+    /// The session could not be opened or one of its files read.
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    /// An acquisition's cloud does not decode.
+    #[error("acquisition {seq}: its cloud does not decode: {source}")]
+    Cloud {
+        /// Sequence number.
+        seq: u32,
+        /// What was wrong.
+        source: CloudError,
+    },
+    /// A decoded cloud's attributes do not line up with its points.
+    #[error("acquisition {seq}: {source}")]
+    Attributes {
+        /// Sequence number.
+        seq: u32,
+        /// What was wrong.
+        source: limbrig_geometry::CloudError,
+    },
+    /// The export's destination exists.
+    #[error("{0} already exists; choose another --out (an export never replaces a directory)")]
+    Exists(PathBuf),
+    /// A file operation failed.
+    #[error("{path}: {action}: {source}")]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// What was being done.
+        action: &'static str,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Writing a PLY file failed.
+    #[error(transparent)]
+    Ply(#[from] PlyError),
+}
+
+/// One camera's part in an acquisition.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CameraSummary {
+    /// Position on the ring.
+    pub slot: u8,
+    /// Serial number.
+    pub serial: String,
+    /// Points it contributed.
+    pub points: u32,
+    /// Landmarks it lifted to 3D on its own.
+    pub landmarks_found: usize,
+}
+
+/// One acquisition, as the ring judged it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AcquisitionSummary {
+    /// Sequence number.
+    pub seq: u32,
+    /// File size, bytes.
+    pub bytes: u64,
+    /// Points in the merged cloud.
+    pub points: u32,
+    /// Fraction of the way round the ring axis holding points.
+    pub coverage: f32,
+    /// Spread of the cameras' timestamps, microseconds.
+    pub skew_us: u32,
+    /// Fused hand landmarks found (of 21).
+    pub landmarks_found: usize,
+    /// Names of the fused landmarks found.
+    pub landmarks: Vec<&'static str>,
+    /// The ring's verdict.
+    pub good: bool,
+    /// Its warnings, by name.
+    pub warnings: Vec<String>,
+    /// Ring calibration used to merge the cameras.
+    pub calibration_id: String,
+    /// Per camera.
+    pub cameras: Vec<CameraSummary>,
+}
+
+/// A whole session.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SessionSummary {
+    /// Directory.
+    pub dir: PathBuf,
+    /// Session id.
+    pub session: String,
+    /// Arm side.
+    pub side: String,
+    /// Creation time, seconds since the Unix epoch.
+    pub created_unix_s: u64,
+    /// The device as it introduced itself.
+    pub device: serde_json::Value,
+    /// The acquisitions, by sequence number.
+    pub acquisitions: Vec<AcquisitionSummary>,
+    /// Hand landmarks found in at least one acquisition (of 21).
+    pub landmarks_found_in_any: usize,
+}
+
+fn warning_name(w: QualityWarning) -> String {
+    match w {
+        QualityWarning::FEW_POINTS => "few points".into(),
+        QualityWarning::HIGH_SKEW => "high skew".into(),
+        QualityWarning::HAND_NOT_FOUND => "hand not found".into(),
+        QualityWarning::CAMERA_MISSING => "camera missing".into(),
+        QualityWarning::LOW_COVERAGE => "low coverage".into(),
+        QualityWarning::CAMERAS_DISAGREE => "cameras disagree".into(),
+        QualityWarning(code) => format!("warning {code}"),
+    }
+}
+
+fn found_names(h: &HandLandmarks) -> Vec<&'static str> {
+    h.points
+        .iter()
+        .zip(HAND_LANDMARK_NAMES)
+        .filter(|(l, _)| l.is_found())
+        .map(|(_, n)| n)
+        .collect()
+}
+
+fn summarise_acquisition(a: &Acquisition, bytes: u64) -> AcquisitionSummary {
+    AcquisitionSummary {
+        seq: a.id.seq,
+        bytes,
+        points: a.quality.points,
+        coverage: a.quality.coverage,
+        skew_us: a.skew_us,
+        landmarks_found: a.fused_landmarks.found(),
+        landmarks: found_names(&a.fused_landmarks),
+        good: a.quality.good,
+        warnings: a
+            .quality
+            .warnings
+            .iter()
+            .map(|w| warning_name(*w))
+            .collect(),
+        calibration_id: a.calibration_id.clone(),
+        cameras: a
+            .cameras
+            .iter()
+            .map(|c| CameraSummary {
+                slot: c.slot,
+                serial: c.serial.clone(),
+                points: c.points,
+                landmarks_found: c.landmarks.found(),
+            })
+            .collect(),
+    }
+}
+
+/// Open `dir` and summarise every acquisition (each file verified and decoded).
+///
+/// # Errors
+/// [`InspectError::Session`] when the session does not open or a file does not decode.
+pub fn summarise(dir: &Path) -> Result<SessionSummary, InspectError> {
+    let session = Session::open(dir)?;
+    let mut acquisitions = Vec::with_capacity(session.manifest.acquisitions.len());
+    let mut any = [false; HAND_LANDMARK_NAMES.len()];
+    for entry in &session.manifest.acquisitions {
+        let a = session.acquisition(entry)?;
+        for (seen, l) in any.iter_mut().zip(&a.fused_landmarks.points) {
+            *seen |= l.is_found();
+        }
+        acquisitions.push(summarise_acquisition(&a, entry.bytes));
+    }
+    Ok(SessionSummary {
+        dir: dir.to_owned(),
+        session: session.manifest.session.clone(),
+        side: session.manifest.side.clone(),
+        created_unix_s: session.manifest.created_unix_s,
+        device: session.manifest.device.clone(),
+        acquisitions,
+        landmarks_found_in_any: any.iter().filter(|&&f| f).count(),
+    })
+}
+
+impl SessionSummary {
+    /// The summary as lines of text for a person.
+    #[must_use]
+    pub fn text(&self) -> String {
+        let mut out = format!(
+            "session {} ({} arm), {} acquisitions, in {}\n",
+            self.session,
+            self.side,
+            self.acquisitions.len(),
+            self.dir.display()
+        );
+        let good = self.acquisitions.iter().filter(|a| a.good).count();
+        for a in &self.acquisitions {
+            let cams: Vec<String> = a
+                .cameras
+                .iter()
+                .map(|c| format!("{} {} pts/{} lm", c.serial, c.points, c.landmarks_found))
+                .collect();
+            out.push_str(&format!(
+                "  {:>3}: {} {:>7} points, coverage {:>3.0} %, skew {:>5} us, {:>2} of 21 landmarks; cameras: {}{}\n",
+                a.seq,
+                if a.good { "good" } else { "POOR" },
+                a.points,
+                a.coverage * 100.0,
+                a.skew_us,
+                a.landmarks_found,
+                cams.join(", "),
+                if a.warnings.is_empty() {
+                    String::new()
+                } else {
+                    format!("; {}", a.warnings.join(", "))
+                }
+            ));
+        }
+        out.push_str(&format!(
+            "{good} of {} acquisitions good; {} of 21 hand landmarks found in at least one\n",
+            self.acquisitions.len(),
+            self.landmarks_found_in_any
+        ));
+        out
+    }
+}
+
+/// What [`export`] wrote.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExportReport {
+    /// The export directory.
+    pub dir: PathBuf,
+    /// The files in it, by name.
+    pub files: Vec<String>,
+    /// Points written over all clouds.
+    pub points: usize,
+}
+
+fn io_err<'a>(
+    path: &'a Path,
+    action: &'static str,
+) -> impl FnOnce(std::io::Error) -> InspectError + 'a {
+    move |source| InspectError::Io {
+        path: path.to_owned(),
+        action,
+        source,
+    }
+}
+
+/// A colour per digit, for the landmark files: wrist grey, then thumb to pinky.
+const DIGIT_COLOURS: [[u8; 3]; 6] = [
+    [200, 200, 200],
+    [230, 60, 60],
+    [240, 160, 40],
+    [60, 190, 80],
+    [60, 130, 230],
+    [170, 80, 220],
+];
+
+fn landmark_cloud(h: &HandLandmarks) -> Result<PointCloud, limbrig_geometry::CloudError> {
+    let (positions, colours): (Vec<Vec3>, Vec<[u8; 3]>) = h
+        .points
+        .iter()
+        .enumerate()
+        .filter(|(_, l)| l.is_found())
+        .map(|(i, l)| {
+            let digit = if i == 0 { 0 } else { (i - 1) / 4 + 1 };
+            (Vec3::new(l.x, l.y, l.z), DIGIT_COLOURS[digit])
+        })
+        .unzip();
+    PointCloud::new(positions).with_colors(colours)
+}
+
+fn landmarks_json(h: &HandLandmarks) -> serde_json::Value {
+    let map: serde_json::Map<String, serde_json::Value> = h
+        .points
+        .iter()
+        .zip(HAND_LANDMARK_NAMES)
+        .map(|(l, name)| {
+            let v = if l.is_found() {
+                serde_json::json!({ "position_m": [l.x, l.y, l.z], "score": l.score })
+            } else {
+                serde_json::Value::Null
+            };
+            (name.to_owned(), v)
+        })
+        .collect();
+    serde_json::Value::Object(map)
+}
+
+/// Write each acquisition's cloud (`acq-NNNN.ply`: positions, normals and colours in that
+/// acquisition's ring frame, metres), its fused hand landmarks (`acq-NNNN-landmarks.ply`, one
+/// vertex per landmark found, coloured by digit), and `landmarks.json` (fused and per-camera
+/// landmarks of every acquisition, ring frame, metres; null where not found) into the new
+/// directory `out`.
+///
+/// # Errors
+/// [`InspectError::Exists`] when `out` (or an interrupted `out.partial`) exists; session, decode
+/// and write errors.
+pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
+    if out.exists() {
+        return Err(InspectError::Exists(out.to_owned()));
+    }
+    let mut partial_name = out.file_name().unwrap_or_default().to_os_string();
+    partial_name.push(".partial");
+    let partial = out.with_file_name(partial_name);
+    if partial.exists() {
+        return Err(InspectError::Exists(partial));
+    }
+    let session = Session::open(dir)?;
+    fs::create_dir_all(&partial).map_err(io_err(&partial, "creating the export directory"))?;
+    let mut files = Vec::new();
+    let mut points = 0;
+    let mut landmarks = Vec::new();
+    for entry in &session.manifest.acquisitions {
+        let a = session.acquisition(entry)?;
+        let seq = a.id.seq;
+        let decoded = a
+            .cloud
+            .decode()
+            .map_err(|source| InspectError::Cloud { seq, source })?;
+        let n = decoded.positions.len();
+        let mut cloud = PointCloud::new(decoded.positions.iter().map(|p| Vec3::from(*p)).collect());
+        let shape = |source| InspectError::Attributes { seq, source };
+        if let Some(normals) = decoded.normals {
+            cloud = cloud
+                .with_normals(normals.into_iter().map(Vec3::from).collect())
+                .map_err(shape)?;
+        }
+        if let Some(colours) = decoded.colours {
+            cloud = cloud.with_colors(colours).map_err(shape)?;
+        }
+        let name = format!("acq-{seq:04}.ply");
+        write_ply_cloud(partial.join(&name), &cloud, PlyFormat::BinaryLittleEndian)?;
+        files.push(name);
+        points += n;
+        let name = format!("acq-{seq:04}-landmarks.ply");
+        write_ply_cloud(
+            partial.join(&name),
+            &landmark_cloud(&a.fused_landmarks).map_err(shape)?,
+            PlyFormat::Ascii,
+        )?;
+        files.push(name);
+        landmarks.push(serde_json::json!({
+            "seq": seq,
+            "frame": "ring",
+            "fused": landmarks_json(&a.fused_landmarks),
+            "cameras": a.cameras.iter().map(|c| serde_json::json!({
+                "slot": c.slot,
+                "serial": c.serial,
+                "landmarks": landmarks_json(&c.landmarks),
+            })).collect::<Vec<_>>(),
+        }));
+    }
+    let json = serde_json::json!({
+        "session": session.manifest.session,
+        "side": session.manifest.side,
+        "acquisitions": landmarks,
+    });
+    let path = partial.join("landmarks.json");
+    let text = serde_json::to_vec_pretty(&json).map_err(|e| InspectError::Io {
+        path: path.clone(),
+        action: "encoding",
+        source: std::io::Error::other(e),
+    })?;
+    limbrig_geometry::fsio::write_atomic(&path, &text).map_err(io_err(&path, "writing"))?;
+    files.push("landmarks.json".into());
+    limbrig_geometry::fsio::sync_dir(&partial).map_err(io_err(&partial, "syncing"))?;
+    fs::rename(&partial, out).map_err(io_err(out, "renaming the finished export into place"))?;
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        limbrig_geometry::fsio::sync_dir(parent).map_err(io_err(parent, "syncing"))?;
+    }
+    Ok(ExportReport {
+        dir: out.to_owned(),
+        files,
+        points,
+    })
+}
