@@ -13,7 +13,7 @@
 //!
 //! Lives in the binary (not the host library) because it pulls in the daemon and the simulator.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -139,6 +139,7 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
                 .unwrap_or(f64::NAN),
         );
     }
+    let gauge_f64 = gauge;
     let gauge = gauge.to_f32();
     let session_dir = opts.out.join("session");
     let copts = CaptureOptions {
@@ -170,13 +171,14 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     let _ = running.task.await;
     // Place the acquisitions with the truth ring poses (registration comes with a later issue);
     // each acquisition itself was merged on the ring with the estimated calibration.
-    let mut merged: Vec<(Vec3, [u8; 3])> = Vec::new();
+    let (mut positions, mut colours, mut normals) = (Vec::new(), Vec::new(), Some(Vec::new()));
+    let mut markers: Vec<(Vec3, [u8; 3])> = Vec::new();
     let mut landmark_errors: Vec<[f64; HAND_LANDMARKS]> = Vec::new();
     for r in &outcome.received {
         let a = &r.acquisition;
         let k = (a.id.seq - 1) as usize;
         let cloud = a.cloud.decode().context("decoding a cloud")?;
-        let world_from_ring = sim.world_from_ring(k)?.to_f32();
+        let world_from_ring = sim.world_from_ring(k)?;
         let truth = sim.truth_in_ring(k)?;
         let pts: Vec<Vec3> = cloud
             .positions
@@ -185,15 +187,22 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             .collect();
         let in_true_ring: Vec<Vec3> = pts.iter().map(|p| gauge.transform_point(*p)).collect();
         let d = truth.stats(&in_true_ring);
-        let colours = cloud
-            .colours
-            .clone()
-            .unwrap_or_else(|| vec![[200, 200, 200]; pts.len()]);
-        for (p, c) in pts.iter().zip(colours) {
-            merged.push((
-                world_from_ring.transform_point(gauge.transform_point(*p)),
-                c,
-            ));
+        let world_from_estimate = (world_from_ring * gauge_f64).to_f32();
+        positions.extend(pts.iter().map(|p| world_from_estimate.transform_point(*p)));
+        match &cloud.colours {
+            Some(c) => colours.extend_from_slice(c),
+            None => colours.extend(std::iter::repeat_n([200, 200, 200], pts.len())),
+        }
+        // Normals only when every acquisition has them.
+        normals = normals.zip(cloud.normals.as_ref()).map(|(mut all, n)| {
+            all.extend(
+                n.iter()
+                    .map(|v| world_from_estimate.transform_vector(Vec3::from_array(*v))),
+            );
+            all
+        });
+        for (p, c) in limbrig_host::inspect::landmark_markers(&a.fused_landmarks) {
+            markers.push((world_from_estimate.transform_point(p), c));
         }
         let keypoints = sim.keypoints_in_ring(k)?;
         let lm = LandmarkScore::new(a, &keypoints, &gauge);
@@ -232,8 +241,27 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             );
         }
     }
+    let mut merged = limbrig_geometry::PointCloud::new(positions).with_colors(colours)?;
+    if let Some(n) = normals {
+        merged = merged.with_normals(n)?;
+    }
     let ply = opts.out.join("scan.ply");
-    write_ply(&ply, &merged)?;
+    limbrig_geometry::ply::write_ply_cloud(
+        &ply,
+        &merged,
+        limbrig_geometry::ply::PlyFormat::default(),
+    )?;
+    let picture = opts.out.join("scan.png");
+    let image = limbrig_host::preview::render(
+        &limbrig_host::preview::Scene {
+            points: merged.positions(),
+            colours: merged.colors(),
+            normals: merged.normals(),
+            markers: &markers,
+        },
+        limbrig_host::preview::DEFAULT_TILE,
+    )?;
+    limbrig_host::preview::write_png(&picture, &image)?;
     let summary = landmark_summary(&landmark_errors);
     if opts.json {
         println!(
@@ -253,10 +281,11 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     }
     if !opts.json {
         println!(
-            "session: {}\nmerged scan: {} ({} points)",
+            "session: {}\nmerged scan: {} ({} points), picture {}",
             outcome.dir.display(),
             ply.display(),
-            merged.len()
+            merged.len(),
+            picture.display()
         );
     }
     Ok(())
@@ -471,16 +500,4 @@ async fn calibrate(
         std::path::Path::new("<calibration from the ring>"),
     )
     .context("reading the ring's calibration")
-}
-
-/// Binary little-endian PLY of coloured points, written atomically.
-fn write_ply(path: &Path, points: &[(Vec3, [u8; 3])]) -> anyhow::Result<()> {
-    let (positions, colours): (Vec<Vec3>, Vec<[u8; 3]>) = points.iter().copied().unzip();
-    let cloud = limbrig_geometry::PointCloud::new(positions).with_colors(colours)?;
-    limbrig_geometry::ply::write_ply_cloud(
-        path,
-        &cloud,
-        limbrig_geometry::ply::PlyFormat::default(),
-    )?;
-    Ok(())
 }

@@ -17,6 +17,7 @@ use limbrig_protocol::acquisition::{Acquisition, HandLandmarks, QualityWarning};
 use limbrig_protocol::points::CloudError;
 use serde::Serialize;
 
+use crate::preview::{self, digit_colour};
 use crate::session::{Session, SessionError};
 
 /// Errors from showing or exporting a session.
@@ -54,6 +55,9 @@ pub enum InspectError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// Drawing or writing a preview picture failed.
+    #[error(transparent)]
+    Preview(#[from] preview::PreviewError),
     /// Writing a PLY file failed.
     #[error(transparent)]
     Ply(#[from] PlyError),
@@ -260,27 +264,19 @@ fn io_err<'a>(
     }
 }
 
-/// A colour per digit, for the landmark files: wrist grey, then thumb to pinky.
-const DIGIT_COLOURS: [[u8; 3]; 6] = [
-    [200, 200, 200],
-    [230, 60, 60],
-    [240, 160, 40],
-    [60, 190, 80],
-    [60, 130, 230],
-    [170, 80, 220],
-];
-
-fn landmark_cloud(h: &HandLandmarks) -> Result<PointCloud, limbrig_geometry::CloudError> {
-    let (positions, colours): (Vec<Vec3>, Vec<[u8; 3]>) = h
-        .points
+/// The found landmarks of `h`, each with its digit's colour.
+#[must_use]
+pub fn landmark_markers(h: &HandLandmarks) -> Vec<(Vec3, [u8; 3])> {
+    h.points
         .iter()
         .enumerate()
         .filter(|(_, l)| l.is_found())
-        .map(|(i, l)| {
-            let digit = if i == 0 { 0 } else { (i - 1) / 4 + 1 };
-            (Vec3::new(l.x, l.y, l.z), DIGIT_COLOURS[digit])
-        })
-        .unzip();
+        .map(|(i, l)| (Vec3::new(l.x, l.y, l.z), digit_colour(i)))
+        .collect()
+}
+
+fn landmark_cloud(h: &HandLandmarks) -> Result<PointCloud, limbrig_geometry::CloudError> {
+    let (positions, colours): (Vec<Vec3>, Vec<[u8; 3]>) = landmark_markers(h).into_iter().unzip();
     PointCloud::new(positions).with_colors(colours)
 }
 
@@ -302,7 +298,8 @@ fn landmarks_json(h: &HandLandmarks) -> serde_json::Value {
 }
 
 /// Write each acquisition's cloud (`acq-NNNN.ply`: positions, normals and colours in that
-/// acquisition's ring frame, metres), its fused hand landmarks (`acq-NNNN-landmarks.ply`, one
+/// acquisition's ring frame, metres), a picture of it with its landmarks from three sides
+/// (`acq-NNNN.png`, [`preview`]), its fused hand landmarks (`acq-NNNN-landmarks.ply`, one
 /// vertex per landmark found, coloured by digit), and `landmarks.json` (fused and per-camera
 /// landmarks of every acquisition, ring frame, metres; null where not found) into the new
 /// directory `out`.
@@ -346,6 +343,21 @@ pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
         let name = format!("acq-{seq:04}.ply");
         write_ply_cloud(partial.join(&name), &cloud, PlyFormat::BinaryLittleEndian)?;
         files.push(name);
+        if !cloud.is_empty() {
+            let markers = landmark_markers(&a.fused_landmarks);
+            let picture = preview::render(
+                &preview::Scene {
+                    points: cloud.positions(),
+                    colours: cloud.colors(),
+                    normals: cloud.normals(),
+                    markers: &markers,
+                },
+                preview::DEFAULT_TILE,
+            )?;
+            let name = format!("acq-{seq:04}.png");
+            preview::write_png(&partial.join(&name), &picture)?;
+            files.push(name);
+        }
         points += n;
         let name = format!("acq-{seq:04}-landmarks.ply");
         write_ply_cloud(

@@ -170,6 +170,9 @@ fn check_show_and_export(session: &Session, export_dir: &std::path::Path) {
         )
         .expect("landmarks read back");
         assert_eq!(marks.len(), a.fused_landmarks.found());
+        let png = std::fs::read(export_dir.join(format!("acq-{:04}.png", a.id.seq)))
+            .expect("picture written");
+        assert_eq!(&png[1..4], b"PNG");
         let fused = json["acquisitions"][k]["fused"]
             .as_object()
             .expect("fused landmarks by name");
@@ -181,7 +184,8 @@ fn check_show_and_export(session: &Session, export_dir: &std::path::Path) {
         total += cloud.positions.len();
     }
     assert_eq!(report.points, total);
-    assert_eq!(report.files.len(), 2 * summary.acquisitions.len() + 1);
+    // A cloud, a picture and the landmarks per acquisition, and landmarks.json.
+    assert_eq!(report.files.len(), 3 * summary.acquisitions.len() + 1);
     assert!(summary.text().contains("acquisitions good"));
     let again = inspect::export(&session.dir, export_dir).expect_err("exists");
     assert!(again.to_string().contains("already exists"), "{again}");
