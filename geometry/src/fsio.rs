@@ -73,6 +73,23 @@ pub fn sync_dir(dir: &Path) -> io::Result<()> {
     File::open(dir)?.sync_all()
 }
 
+/// Move the finished directory `from` to `to`, which must not exist yet (not even as a
+/// dangling symlink or an empty directory), and make the move durable. The name is claimed
+/// first with `create_dir`, which fails on anything already there, and the rename then
+/// replaces that empty directory in one step; so a directory that appears at `to` meanwhile is
+/// never replaced. On failure `from` is left as it was and nothing stays at `to`.
+///
+/// # Errors
+/// `AlreadyExists` when `to` exists; other I/O errors.
+pub fn rename_dir_new(from: &Path, to: &Path) -> io::Result<()> {
+    fs::create_dir(to)?;
+    if let Err(e) = fs::rename(from, to) {
+        let _ = fs::remove_dir(to);
+        return Err(e);
+    }
+    sync_dir(&parent_dir(to))
+}
+
 fn parent_dir(path: &Path) -> PathBuf {
     match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
@@ -83,6 +100,29 @@ fn parent_dir(path: &Path) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_directory_moves_only_to_a_free_name() {
+        let root = tempfile::tempdir().expect("tempdir");
+        let (from, to) = (root.path().join("a.partial"), root.path().join("a"));
+        fs::create_dir(&from).expect("mkdir");
+        fs::write(from.join("f"), b"x").expect("write");
+        // Taken names, even an empty directory or a dangling symlink, are refused.
+        fs::create_dir(&to).expect("mkdir");
+        let e = rename_dir_new(&from, &to).expect_err("taken");
+        assert_eq!(e.kind(), io::ErrorKind::AlreadyExists);
+        fs::remove_dir(&to).expect("rmdir");
+        std::os::unix::fs::symlink(root.path().join("nowhere"), &to).expect("symlink");
+        assert!(rename_dir_new(&from, &to).is_err());
+        fs::remove_file(&to).expect("rm");
+        assert!(
+            from.join("f").exists(),
+            "the source is untouched on failure"
+        );
+        rename_dir_new(&from, &to).expect("free name");
+        assert_eq!(fs::read(to.join("f")).expect("moved"), b"x");
+        assert!(!from.exists());
+    }
 
     #[test]
     fn writes_replaces_and_leaves_no_temporaries() {

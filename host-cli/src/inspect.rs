@@ -42,6 +42,20 @@ pub enum InspectError {
         /// What was wrong.
         source: limbrig_geometry::CloudError,
     },
+    /// An interrupted export left its temporary directory.
+    #[error("{0} was left by an interrupted export; delete it and run the export again")]
+    Leftover(PathBuf),
+    /// `--out` cannot be the export's directory.
+    #[error("--out {out}: {reason}; give a new directory outside the session, e.g. exports/s1")]
+    BadOut {
+        /// The path given.
+        out: PathBuf,
+        /// Why not.
+        reason: &'static str,
+    },
+    /// The session holds no acquisition.
+    #[error("session {0} holds no acquisitions; there is nothing to export")]
+    NothingToExport(PathBuf),
     /// The export's destination exists.
     #[error("{0} already exists; choose another --out (an export never replaces a directory)")]
     Exists(PathBuf),
@@ -300,25 +314,87 @@ fn landmarks_json(h: &HandLandmarks) -> serde_json::Value {
 /// Write each acquisition's cloud (`acq-NNNN.ply`: positions, normals and colours in that
 /// acquisition's ring frame, metres), a picture of it with its landmarks from three sides
 /// (`acq-NNNN.png`, [`preview`]), its fused hand landmarks (`acq-NNNN-landmarks.ply`, one
-/// vertex per landmark found, coloured by digit), and `landmarks.json` (fused and per-camera
-/// landmarks of every acquisition, ring frame, metres; null where not found) into the new
-/// directory `out`.
+/// vertex per landmark found, coloured by digit; none when no landmark was found), and
+/// `landmarks.json` (fused and per-camera landmarks of every acquisition, ring frame, metres;
+/// null where not found) into the new directory `out`. Each acquisition is in its own ring
+/// frame: placing them in one scan is registration's job.
 ///
 /// # Errors
-/// [`InspectError::Exists`] when `out` (or an interrupted `out.partial`) exists; session, decode
-/// and write errors.
+/// [`InspectError::Exists`] when `out` exists, [`InspectError::Leftover`] when an interrupted
+/// export left `out.partial`, [`InspectError::BadOut`] for an `--out` that names no new
+/// directory or lies inside the session, [`InspectError::NothingToExport`] for a session
+/// without acquisitions; session, decode and write errors (after which nothing is left behind).
 pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
-    if out.exists() {
+    let Some(name) = out.file_name() else {
+        return Err(InspectError::BadOut {
+            out: out.to_owned(),
+            reason: "it names no directory",
+        });
+    };
+    if out.symlink_metadata().is_ok() {
         return Err(InspectError::Exists(out.to_owned()));
     }
-    let mut partial_name = out.file_name().unwrap_or_default().to_os_string();
+    let mut partial_name = name.to_os_string();
     partial_name.push(".partial");
     let partial = out.with_file_name(partial_name);
-    if partial.exists() {
-        return Err(InspectError::Exists(partial));
+    if partial.symlink_metadata().is_ok() {
+        return Err(InspectError::Leftover(partial));
     }
     let session = Session::open(dir)?;
+    let inside = dir
+        .canonicalize()
+        .ok()
+        .zip(nearest_existing(out))
+        .is_some_and(|(d, o)| o.starts_with(d));
+    if inside {
+        return Err(InspectError::BadOut {
+            out: out.to_owned(),
+            reason: "it lies inside the session, which an export never writes into",
+        });
+    }
+    if session.manifest.acquisitions.is_empty() {
+        return Err(InspectError::NothingToExport(dir.to_owned()));
+    }
     fs::create_dir_all(&partial).map_err(io_err(&partial, "creating the export directory"))?;
+    let written = write_export(&session, &partial).and_then(|report| {
+        match limbrig_geometry::fsio::rename_dir_new(&partial, out) {
+            Ok(()) => Ok(report),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                Err(InspectError::Exists(out.to_owned()))
+            }
+            Err(e) => Err(io_err(out, "renaming the finished export into place")(e)),
+        }
+    });
+    match written {
+        Ok((files, points)) => Ok(ExportReport {
+            dir: out.to_owned(),
+            files,
+            points,
+        }),
+        Err(e) => {
+            // Ours alone (it did not exist before), so removing it loses nothing.
+            let _ = fs::remove_dir_all(&partial);
+            Err(e)
+        }
+    }
+}
+
+/// The nearest ancestor of `p` (itself included) that exists, canonicalised; relative paths
+/// start from the working directory.
+fn nearest_existing(p: &Path) -> Option<PathBuf> {
+    let absolute = if p.is_absolute() {
+        p.to_owned()
+    } else {
+        std::env::current_dir().ok()?.join(p)
+    };
+    absolute
+        .ancestors()
+        .find(|a| a.exists())
+        .and_then(|a| a.canonicalize().ok())
+}
+
+/// Write the export's files into `partial`; returns their names and the points written.
+fn write_export(session: &Session, partial: &Path) -> Result<(Vec<String>, usize), InspectError> {
     let mut files = Vec::new();
     let mut points = 0;
     let mut landmarks = Vec::new();
@@ -330,8 +406,8 @@ pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
             .decode()
             .map_err(|source| InspectError::Cloud { seq, source })?;
         let n = decoded.positions.len();
-        let mut cloud = PointCloud::new(decoded.positions.iter().map(|p| Vec3::from(*p)).collect());
         let shape = |source| InspectError::Attributes { seq, source };
+        let mut cloud = PointCloud::new(decoded.positions.iter().map(|p| Vec3::from(*p)).collect());
         if let Some(normals) = decoded.normals {
             cloud = cloud
                 .with_normals(normals.into_iter().map(Vec3::from).collect())
@@ -343,8 +419,9 @@ pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
         let name = format!("acq-{seq:04}.ply");
         write_ply_cloud(partial.join(&name), &cloud, PlyFormat::BinaryLittleEndian)?;
         files.push(name);
+        points += n;
+        let markers = landmark_markers(&a.fused_landmarks);
         if !cloud.is_empty() {
-            let markers = landmark_markers(&a.fused_landmarks);
             let picture = preview::render(
                 &preview::Scene {
                     points: cloud.positions(),
@@ -358,14 +435,15 @@ pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
             preview::write_png(&partial.join(&name), &picture)?;
             files.push(name);
         }
-        points += n;
-        let name = format!("acq-{seq:04}-landmarks.ply");
-        write_ply_cloud(
-            partial.join(&name),
-            &landmark_cloud(&a.fused_landmarks).map_err(shape)?,
-            PlyFormat::Ascii,
-        )?;
-        files.push(name);
+        if !markers.is_empty() {
+            let name = format!("acq-{seq:04}-landmarks.ply");
+            write_ply_cloud(
+                partial.join(&name),
+                &landmark_cloud(&a.fused_landmarks).map_err(shape)?,
+                PlyFormat::Ascii,
+            )?;
+            files.push(name);
+        }
         landmarks.push(serde_json::json!({
             "seq": seq,
             "frame": "ring",
@@ -390,14 +468,86 @@ pub fn export(dir: &Path, out: &Path) -> Result<ExportReport, InspectError> {
     })?;
     limbrig_geometry::fsio::write_atomic(&path, &text).map_err(io_err(&path, "writing"))?;
     files.push("landmarks.json".into());
-    limbrig_geometry::fsio::sync_dir(&partial).map_err(io_err(&partial, "syncing"))?;
-    fs::rename(&partial, out).map_err(io_err(out, "renaming the finished export into place"))?;
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        limbrig_geometry::fsio::sync_dir(parent).map_err(io_err(parent, "syncing"))?;
+    limbrig_geometry::fsio::sync_dir(partial).map_err(io_err(partial, "syncing"))?;
+    Ok((files, points))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::session::SessionWriter;
+
+    fn session(root: &Path, files: &[&[u8]]) -> PathBuf {
+        let mut w = SessionWriter::create(
+            &root.join("session"),
+            "ef56",
+            "right",
+            serde_json::Value::Null,
+        )
+        .expect("create");
+        for (k, f) in files.iter().enumerate() {
+            w.store(k as u32 + 1, f, serde_json::Value::Null)
+                .expect("store");
+        }
+        w.finish().expect("finish")
     }
-    Ok(ExportReport {
-        dir: out.to_owned(),
-        files,
-        points,
-    })
+
+    fn listing(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = fs::read_dir(dir)
+            .expect("list")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn exports_that_cannot_be_made_are_refused_before_writing() {
+        let root = tempfile::tempdir().expect("tempdir");
+        let empty = session(root.path(), &[]);
+        let before = listing(root.path());
+        let e = export(&empty, &root.path().join("out")).expect_err("empty");
+        assert!(matches!(e, InspectError::NothingToExport(_)), "{e}");
+        let e = export(&empty, &empty.join("sub")).expect_err("inside");
+        assert!(e.to_string().contains("inside the session"), "{e}");
+        let e = export(&empty, &empty.join("new").join("deeper")).expect_err("inside");
+        assert!(matches!(e, InspectError::BadOut { .. }), "{e}");
+        let e = export(&empty, &root.path().join("x").join("..")).expect_err("no name");
+        assert!(e.to_string().contains("names no directory"), "{e}");
+        fs::create_dir(root.path().join("taken")).expect("mkdir");
+        let e = export(&empty, &root.path().join("taken")).expect_err("exists");
+        assert!(matches!(e, InspectError::Exists(_)), "{e}");
+        fs::create_dir(root.path().join("left.partial")).expect("mkdir");
+        let e = export(&empty, &root.path().join("left")).expect_err("leftover");
+        assert!(
+            e.to_string().contains("interrupted export; delete it"),
+            "{e}"
+        );
+        let mut after = listing(root.path());
+        after.retain(|n| n != "taken" && n != "left.partial");
+        assert_eq!(after, before, "nothing written");
+        assert_eq!(listing(&empty), vec!["manifest.json".to_owned()]);
+    }
+
+    #[test]
+    fn a_failed_export_leaves_nothing_behind_and_can_be_run_again() {
+        let root = tempfile::tempdir().expect("tempdir");
+        let bad = session(root.path(), &[b"not a frame"]);
+        let out = root.path().join("out");
+        let e = export(&bad, &out).expect_err("undecodable");
+        assert!(e.to_string().contains("not a readable acquisition"), "{e}");
+        assert!(!out.exists());
+        assert!(!root.path().join("out.partial").exists(), "cleaned up");
+        // The same call fails the same way, not on a leftover.
+        let again = export(&bad, &out).expect_err("undecodable");
+        assert!(matches!(again, InspectError::Session(_)), "{again}");
+        let e = summarise(&bad).expect_err("show decodes too");
+        assert!(e.to_string().contains("acq-0001.lbr"), "{e}");
+    }
+
+    #[test]
+    fn warnings_have_names_and_unknown_codes_stay_readable() {
+        assert_eq!(warning_name(QualityWarning::LOW_COVERAGE), "low coverage");
+        assert_eq!(warning_name(QualityWarning(99)), "warning 99");
+    }
 }

@@ -357,18 +357,21 @@ impl From<TemplateCommand> for limbrig_host::template::cli::Command {
 
 /// The error and its causes, as `{:#}` prints them but without repeats: most library errors
 /// here name their cause in their own message (so that a plain `{}` is complete), and `{:#}`
-/// would print that cause a second time. A cause already in the text is left out. (`limbrig`
-/// and `limbrigd` each carry this; they share no crate for command-line plumbing.)
+/// would print that cause a second time. A cause whose text its direct parent's message
+/// already holds is left out. (`limbrig` and `limbrigd` each carry this; they share no crate
+/// for command-line plumbing.)
 fn report(e: &anyhow::Error) -> String {
     let mut out = String::new();
+    let mut parent = String::new();
     for cause in e.chain() {
         let msg = cause.to_string();
-        if !out.contains(&msg) {
+        if !parent.contains(&msg) {
             if !out.is_empty() {
                 out.push_str(": ");
             }
             out.push_str(&msg);
         }
+        parent = msg;
     }
     out
 }
@@ -408,5 +411,13 @@ mod report_tests {
         assert_eq!(format!("{e:#}").matches("no such file").count(), 2);
         let plain = anyhow::anyhow!("refused").context("connecting");
         assert_eq!(super::report(&plain), "connecting: refused");
+        // Only the direct parent counts: a cause repeating an earlier, unrelated context stays.
+        let deep = anyhow::anyhow!("timed out")
+            .context("reading the reply")
+            .context("timed out");
+        assert_eq!(
+            super::report(&deep),
+            "timed out: reading the reply: timed out"
+        );
     }
 }

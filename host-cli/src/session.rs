@@ -23,9 +23,10 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use limbrig_protocol::FrameError;
 use limbrig_protocol::Message;
 use limbrig_protocol::acquisition::Acquisition;
-use limbrig_protocol::message::decode_messages;
+use limbrig_protocol::message::{ReadError, decode_messages};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest as _, Sha256};
 
@@ -40,6 +41,9 @@ pub enum SessionError {
     /// The destination exists already.
     #[error("session {0} already exists; choose another --out (sessions are never overwritten)")]
     Exists(PathBuf),
+    /// The destination path ends in no directory name (`..`, `/`).
+    #[error("{0} names no directory; give --out a new directory, e.g. sessions/patient-01")]
+    NoName(PathBuf),
     /// A file operation failed.
     #[error("{path}: {action}: {source}")]
     Io {
@@ -154,10 +158,6 @@ fn partial_path(dest: &Path) -> PathBuf {
     dest.with_file_name(name)
 }
 
-fn sync_dir(dir: &Path) -> Result<(), SessionError> {
-    limbrig_geometry::fsio::sync_dir(dir).map_err(io(dir, "syncing the directory"))
-}
-
 fn write_atomic(dir: &Path, name: &str, data: &[u8]) -> Result<(), SessionError> {
     let dest = dir.join(name);
     limbrig_geometry::fsio::write_atomic(&dest, data).map_err(io(&dest, "writing atomically"))
@@ -184,7 +184,10 @@ impl SessionWriter {
         side: &str,
         device: serde_json::Value,
     ) -> Result<Self, SessionError> {
-        if dest.exists() {
+        if dest.file_name().is_none() {
+            return Err(SessionError::NoName(dest.to_owned()));
+        }
+        if dest.symlink_metadata().is_ok() {
             return Err(SessionError::Exists(dest.to_owned()));
         }
         let partial = partial_path(dest);
@@ -300,15 +303,13 @@ impl SessionWriter {
     /// # Errors
     /// [`SessionError::Exists`] if the destination appeared meanwhile; I/O errors.
     pub fn finish(self) -> Result<PathBuf, SessionError> {
-        if self.dest.exists() {
-            return Err(SessionError::Exists(self.dest));
+        match limbrig_geometry::fsio::rename_dir_new(&self.partial, &self.dest) {
+            Ok(()) => Ok(self.dest),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                Err(SessionError::Exists(self.dest))
+            }
+            Err(e) => Err(io(&self.dest, "renaming the session into place")(e)),
         }
-        fs::rename(&self.partial, &self.dest)
-            .map_err(io(&self.dest, "renaming the session into place"))?;
-        if let Some(parent) = self.dest.parent().filter(|p| !p.as_os_str().is_empty()) {
-            sync_dir(parent)?;
-        }
-        Ok(self.dest)
     }
 }
 
@@ -389,11 +390,23 @@ impl Session {
     pub fn acquisition(&self, entry: &AcquisitionEntry) -> Result<Acquisition, SessionError> {
         let path = self.dir.join(&entry.file);
         let bytes = self.read(entry)?;
+        // Checked again: the file may have changed since the session was opened.
+        if bytes.len() as u64 != entry.bytes || sha256_hex(&bytes) != entry.sha256 {
+            return Err(SessionError::Checksum {
+                path,
+                reason: "the file changed since the session was opened".into(),
+            });
+        }
         let bad = |reason: String| SessionError::Decode {
             path: path.clone(),
             reason,
         };
-        let mut messages = decode_messages(&bytes).map_err(|e| bad(e.to_string()))?;
+        let mut messages = decode_messages(&bytes).map_err(|e| match e {
+            ReadError::Frame(FrameError::BadMagic { found }) => bad(format!(
+                "it does not start with a limbrig frame (first bytes {found:02x?})"
+            )),
+            other => bad(other.to_string()),
+        })?;
         if messages.len() != 1 {
             return Err(bad(format!(
                 "{} messages, an acquisition file holds one",
@@ -445,6 +458,10 @@ mod tests {
         assert_eq!(s.manifest.acquisitions.len(), 2);
         assert_eq!(s.read(&s.manifest.acquisitions[1]).expect("read"), b"two");
         assert_eq!(s.manifest.device["ring"], "r1");
+        // A destination without a name is refused before anything is written.
+        let e = SessionWriter::create(&dest.join(".."), "ab12", "left", serde_json::Value::Null)
+            .expect_err("no name");
+        assert!(matches!(e, SessionError::NoName(_)), "{e}");
         // Never overwritten.
         let e = SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null)
             .expect_err("exists");
@@ -494,6 +511,11 @@ mod tests {
             errors[1]
         );
         assert!(errors[2].contains("2 messages"), "{}", errors[2]);
+        assert!(
+            errors[0].contains("does not start with a limbrig frame"),
+            "{}",
+            errors[0]
+        );
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::landmarker::{Hand2d, Handedness};
 /// half the thickness (17.5 mm) lay 6 mm (back) to 10 mm (palm) in front of the joint centre,
 /// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6).
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
-    0.0255, // 0 wrist (see below)
+    0.0255, // 0 wrist (see above)
     0.012, 0.009, 0.008, 0.006, // thumb CMC, MCP, IP, tip
     0.010, 0.008, 0.007, 0.006, // index MCP, PIP, DIP, tip
     0.010, 0.008, 0.007, 0.006, // middle
@@ -392,15 +392,19 @@ pub fn lift_with(
     // Which side of the hand the camera sees picks the palm or the back offsets.
     let palm_side = back_facing_camera(hand, &geometry.colour).is_some_and(|c| c < 0.0);
     let by_side = |pair: [f64; 2]| if palm_side { pair[0] } else { pair[1] };
-    let network_wrist = px[0];
+    // Both steps below take their directions from the network's pixels, so neither moves the
+    // other's base (the MCPs step toward the network's wrist, the wrist away from the network's
+    // middle MCP).
+    let network = px.clone();
     if config.wrist_distal_m != [0.0, 0.0] {
-        wrist_to_joint_centre(&mut px, &world, by_side(config.wrist_distal_m));
+        wrist_to_joint_centre(&mut px, &network, &world, by_side(config.wrist_distal_m));
     }
     if config.mcp_distal_m != [0.0, 0.0] {
-        mcps_to_joint_centres(&mut px, &world, by_side(config.mcp_distal_m));
+        mcps_to_joint_centres(&mut px, &network, &world, by_side(config.mcp_distal_m));
     }
-    // Hand scale in the image: the network's wrist -> middle MCP is ~90 mm on an adult hand.
-    let span_px = (px[9] - network_wrist).length().max(1.0);
+    // Hand scale in the image: the network's wrist to the middle MCP at its joint centre, ~90 mm
+    // on an adult hand (the window radius was tuned with this span).
+    let span_px = (px[9] - network[0]).length().max(1.0);
     let radius = (span_px / 90.0 * config.window_radius_mm).max(config.min_window_px);
     let r = radius.ceil() as i64;
     let (mut bx0, mut by0, mut bx1, mut by1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
@@ -534,15 +538,20 @@ pub fn back_facing_camera(hand: &Hand2d, colour: &Intrinsics) -> Option<f64> {
 /// (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves along the
 /// image of the metacarpal by `shift` over the metacarpal's length in the network's 3D hand,
 /// so a metacarpal seen end on barely moves.
-fn mcps_to_joint_centres(px: &mut [DVec2], world: &[[f32; 3]; NUM_LANDMARKS], shift: f64) {
+fn mcps_to_joint_centres(
+    px: &mut [DVec2],
+    network: &[DVec2],
+    world: &[[f32; 3]; NUM_LANDMARKS],
+    shift: f64,
+) {
     let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
     for &i in &MCPS {
         let base = if i == 2 { 1 } else { 0 };
         let length = (w(i) - w(base)).length();
-        if !(length > 0.01 && px[i].is_finite() && px[base].is_finite()) {
+        if !(length > 0.01 && network[i].is_finite() && network[base].is_finite()) {
             continue;
         }
-        px[i] += (px[base] - px[i]) * (shift / length).min(0.5);
+        px[i] = network[i] + (network[base] - network[i]) * (shift / length).min(0.5);
     }
 }
 
@@ -557,13 +566,18 @@ fn pixels(hand: &Hand2d) -> Vec<DVec2> {
 /// Move the wrist landmark proximally by `shift` metres along the image of the hand's axis
 /// (middle MCP -> wrist), converted to pixels with the network's own 3D wrist-to-middle-MCP
 /// length; at most a third of that span.
-fn wrist_to_joint_centre(px: &mut [DVec2], world: &[[f32; 3]; NUM_LANDMARKS], shift: f64) {
+fn wrist_to_joint_centre(
+    px: &mut [DVec2],
+    network: &[DVec2],
+    world: &[[f32; 3]; NUM_LANDMARKS],
+    shift: f64,
+) {
     let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
     let length = (w(9) - w(0)).length();
-    if !(length > 0.02 && px[0].is_finite() && px[9].is_finite()) {
+    if !(length > 0.02 && network[0].is_finite() && network[9].is_finite()) {
         return;
     }
-    px[0] += (px[0] - px[9]) * (shift / length).min(1.0 / 3.0);
+    px[0] = network[0] + (network[0] - network[9]) * (shift / length).min(1.0 / 3.0);
 }
 
 /// Move MediaPipe's thumb "CMC" (about halfway along the first metacarpal) proximally along
@@ -662,7 +676,7 @@ mod tests {
         let hand = back_of_right_hand();
         let mut px = pixels(&hand);
         let before = px.clone();
-        mcps_to_joint_centres(&mut px, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut px, &before, &hand.world, 0.007);
         // 2000 px/m: 7 mm is 14 px toward the wrist (the thumb's: toward its CMC).
         for (i, base) in [(5, 0), (9, 0), (13, 0), (17, 0), (2, 1)] {
             let moved = px[i] - before[i];
@@ -676,21 +690,42 @@ mod tests {
     }
 
     #[test]
+    fn the_wrist_and_mcp_steps_do_not_move_each_others_base() {
+        let hand = back_of_right_hand();
+        let network = pixels(&hand);
+        let mut px = network.clone();
+        wrist_to_joint_centre(&mut px, &network, &hand.world, 0.018);
+        mcps_to_joint_centres(&mut px, &network, &hand.world, 0.007);
+        // Each step moves by its own shift along the network's own lines: the middle MCP 7 mm
+        // (14 px at 2000 px/m) toward the network's wrist, not toward the moved one.
+        let moved = px[9] - network[9];
+        assert!((moved.length() - 14.0).abs() < 0.05, "{moved}");
+        let toward = (network[0] - network[9]).normalize();
+        assert!(moved.normalize().dot(toward) > 0.9999);
+        assert!(((px[0] - network[0]).length() - 36.0).abs() < 0.05);
+        // Either order gives the same pixels.
+        let mut other = network.clone();
+        mcps_to_joint_centres(&mut other, &network, &hand.world, 0.007);
+        wrist_to_joint_centre(&mut other, &network, &hand.world, 0.018);
+        assert_eq!(px, other);
+    }
+
+    #[test]
     fn the_wrist_moves_away_from_the_middle_mcp_by_the_shift() {
         let hand = back_of_right_hand();
         let mut px = pixels(&hand);
         let before = px.clone();
-        wrist_to_joint_centre(&mut px, &hand.world, 0.018);
+        wrist_to_joint_centre(&mut px, &before, &hand.world, 0.018);
         // 2000 px/m: 18 mm is 36 px, straight away from the middle MCP (at -y).
         let moved = px[0] - before[0];
         assert!((moved - DVec2::new(0.0, 36.0)).length() < 0.05, "{moved}");
         assert!(px[1..].iter().zip(&before[1..]).all(|(a, b)| a == b));
         // Never more than a third of the hand's span, and nothing without a 3D hand.
         let mut far = before.clone();
-        wrist_to_joint_centre(&mut far, &hand.world, 0.5);
+        wrist_to_joint_centre(&mut far, &before, &hand.world, 0.5);
         assert!(((far[0] - before[0]).length() - 60.0).abs() < 0.05);
         let mut flat = before.clone();
-        wrist_to_joint_centre(&mut flat, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
+        wrist_to_joint_centre(&mut flat, &before, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
         assert_eq!(flat, before);
     }
 }

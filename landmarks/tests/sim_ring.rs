@@ -414,6 +414,9 @@ fn seeds(default: &[u64]) -> Vec<u64> {
 }
 
 /// How many of the 21 landmarks each session (`acquisitions` in a row) found at least once.
+/// Acquisitions per scripted session, as the issue asks.
+const ACQUISITIONS: usize = 6;
+
 fn session_coverage(o: &Outcome, acquisitions: usize) -> Vec<usize> {
     o.errors
         .chunks(acquisitions)
@@ -427,18 +430,19 @@ fn session_coverage(o: &Outcome, acquisitions: usize) -> Vec<usize> {
 
 /// The acceptance checks shared by the healthy sessions: median, fingertips, every found
 /// landmark within 10 mm; `min_found` guards the fraction found against a regression, and at
-/// least half the sessions must find the wrist (the next wave's keypoints hang the hand on it).
+/// every session must find the wrist at least once (the next wave's keypoints hang the hand on
+/// it; on seeds 1-9 of both arms every session does, in 1 to 4 of its 6 acquisitions).
 fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
     let (median, tips, max, found, total) = report(name, o);
-    let sessions = o.errors.chunks(6).count();
+    let sessions = o.errors.chunks(ACQUISITIONS).count();
     let with_wrist = o
         .errors
-        .chunks(6)
+        .chunks(ACQUISITIONS)
         .filter(|s| s.iter().any(|e| e[0].is_finite()))
         .count();
     eprintln!("{name}: the wrist is found in {with_wrist} of {sessions} sessions");
     assert!(
-        2 * with_wrist >= sessions,
+        with_wrist == sessions,
         "the wrist is found in only {with_wrist} of {sessions} sessions"
     );
     eprintln!(
@@ -448,7 +452,7 @@ fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
         median * 1e3,
         tips * 1e3,
         max * 1e3,
-        session_coverage(o, 6),
+        session_coverage(o, ACQUISITIONS),
     );
     assert!(
         found as f64 >= min_found * total as f64,
@@ -478,15 +482,20 @@ fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
 ///
 /// Measured (sim of 2026-12-15 with its 1.5 mm render mesh; MCPs moved to the joint centre
 /// by `MCP_DISTAL_M` and the wrist by `WRIST_DISTAL_M`, each camera's hand checked against
-/// anatomy, two views within 10 mm, the thumb CMC needing all three cameras): seeds 1-3: 122
-/// of 378 found, median 2.81 mm, fingertips 2.79 mm, max 7.95 mm, the wrist in 7 of 18
-/// acquisitions (median 4.3 mm, max 7.8 mm); seeds 1-9: max 9.73 mm right, 12.05 mm left (one
-/// ring tip of 410, where two cameras 10 and 14 mm off outvoted one 4 mm off), the wrist in
-/// 20 and 15 of 54 acquisitions, within 7.8 and 8.7 mm, in every session. The thumb CMC is
-/// NaN nearly always: the views do not agree on it closely enough.
+/// anatomy, two views within 10 mm, the thumb CMC needing all three cameras): seeds 1-3: 123
+/// of 378 found, median 2.77 mm, fingertips 2.79 mm, max 7.95 mm, the wrist in 7 of 18
+/// acquisitions (max 7.8 mm); seeds 1-9: max 9.73 mm right, 12.05 mm left (one ring tip of
+/// 410, where two cameras 10 and 14 mm off outvoted one 4 mm off), the wrist in 20 and 16 of
+/// 54 acquisitions, within 7.8 and 8.7 mm, in every session. The thumb CMC is NaN nearly
+/// always: the views do not agree on it closely enough.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
-    let o = run_seeds(Preset::Healthy, Side::Right, 6, &seeds(&[1, 2, 3]));
+    let o = run_seeds(
+        Preset::Healthy,
+        Side::Right,
+        ACQUISITIONS,
+        &seeds(&[1, 2, 3]),
+    );
     assert_acceptance("healthy", &o, 0.25);
 }
 
@@ -494,7 +503,7 @@ fn healthy_hand_landmarks_match_the_true_joint_centres() {
 /// the hand faces a camera (for the MCP step) follows the label.
 #[test]
 fn healthy_left_hand_landmarks_match_the_true_joint_centres() {
-    let o = run_seeds(Preset::Healthy, Side::Left, 6, &seeds(&[1]));
+    let o = run_seeds(Preset::Healthy, Side::Left, ACQUISITIONS, &seeds(&[1]));
     assert_acceptance("healthy left", &o, 0.2);
 }
 
@@ -506,7 +515,12 @@ fn healthy_left_hand_landmarks_match_the_true_joint_centres() {
 #[test]
 #[ignore = "slow: renders 6 more acquisitions per seed; run with --include-ignored for the report"]
 fn stroke_hand_landmarks_are_reported() {
-    let o = run_seeds(Preset::Stroke, Side::Right, 6, &seeds(&[1, 2, 3]));
+    let o = run_seeds(
+        Preset::Stroke,
+        Side::Right,
+        ACQUISITIONS,
+        &seeds(&[1, 2, 3]),
+    );
     let (_, _, max, found, total) = report("stroke", &o);
     eprintln!("stroke: {found} of {total} found, max {:.1} mm", max * 1e3);
     assert!(

@@ -129,21 +129,33 @@ async fn full_session_is_stored_and_lies_on_the_truth_surface() {
 }
 
 /// `limbrig session show` and `export` on a real stored session: the summary and the exported
-/// files say what the acquisition files hold, the session is left as it was, and an export
-/// never replaces a directory.
+/// files say what the acquisition files hold, the session is left as it was, an export never
+/// replaces a directory, and a file filed under another sequence number is refused.
 fn check_show_and_export(session: &Session, export_dir: &std::path::Path) {
     use limbrig_host::inspect;
-    let manifest_before = std::fs::read(session.dir.join("manifest.json")).expect("manifest");
+    let listing = |dir: &std::path::Path| {
+        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+            .expect("list")
+            .map(|e| {
+                let e = e.expect("entry");
+                (
+                    e.file_name().to_string_lossy().into_owned(),
+                    std::fs::read(e.path()).expect("read"),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let before = listing(&session.dir);
     let summary = inspect::summarise(&session.dir).expect("summary");
-    assert_eq!(
-        summary.acquisitions.len(),
-        session.manifest.acquisitions.len()
-    );
+    let n = session.manifest.acquisitions.len();
+    assert_eq!(summary.acquisitions.len(), n);
     let report = inspect::export(&session.dir, export_dir).expect("export");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(export_dir.join("landmarks.json")).expect("json"))
             .expect("landmarks.json parses");
-    let mut total = 0;
+    let (mut total, mut files, mut good) = (0, 1, 0);
     for (k, (entry, s)) in session
         .manifest
         .acquisitions
@@ -153,6 +165,7 @@ fn check_show_and_export(session: &Session, export_dir: &std::path::Path) {
     {
         let a = session.acquisition(entry).expect("decodes");
         let cloud = a.cloud.decode().expect("cloud");
+        good += usize::from(a.quality.good);
         assert_eq!(s.seq, a.id.seq);
         assert_eq!(s.points as usize, cloud.positions.len());
         assert_eq!(s.landmarks_found, a.fused_landmarks.found());
@@ -161,38 +174,100 @@ fn check_show_and_export(session: &Session, export_dir: &std::path::Path) {
             export_dir.join(format!("acq-{:04}.ply", a.id.seq)),
         )
         .expect("exported cloud reads back");
-        assert_eq!(ply.len(), cloud.positions.len());
-        assert_eq!(ply.positions()[0].to_array(), cloud.positions[0]);
+        let back: Vec<[f32; 3]> = ply.positions().iter().map(|p| p.to_array()).collect();
+        assert_eq!(back, cloud.positions, "every point exported as stored");
         assert_eq!(ply.normals().is_some(), cloud.normals.is_some());
-        assert_eq!(ply.colors().is_some(), cloud.colours.is_some());
-        let marks = limbrig_geometry::ply::read_ply_cloud(
-            export_dir.join(format!("acq-{:04}-landmarks.ply", a.id.seq)),
-        )
-        .expect("landmarks read back");
-        assert_eq!(marks.len(), a.fused_landmarks.found());
+        assert_eq!(ply.colors().map(<[_]>::to_vec), cloud.colours);
         let png = std::fs::read(export_dir.join(format!("acq-{:04}.png", a.id.seq)))
             .expect("picture written");
         assert_eq!(&png[1..4], b"PNG");
+        files += 2;
+        let found: Vec<[f32; 3]> = a
+            .fused_landmarks
+            .points
+            .iter()
+            .filter(|l| l.is_found())
+            .map(|l| [l.x, l.y, l.z])
+            .collect();
+        if !found.is_empty() {
+            let marks = limbrig_geometry::ply::read_ply_cloud(
+                export_dir.join(format!("acq-{:04}-landmarks.ply", a.id.seq)),
+            )
+            .expect("landmarks read back");
+            let marks: Vec<[f32; 3]> = marks.positions().iter().map(|p| p.to_array()).collect();
+            assert_eq!(marks.len(), found.len());
+            for (m, f) in marks.iter().zip(&found) {
+                // ASCII PLY: shortest round-trip decimal, so exact.
+                assert_eq!(m, f);
+            }
+            files += 1;
+        }
         let fused = json["acquisitions"][k]["fused"]
             .as_object()
             .expect("fused landmarks by name");
         assert_eq!(fused.len(), 21);
-        assert_eq!(
-            fused.values().filter(|v| !v.is_null()).count(),
-            a.fused_landmarks.found()
-        );
+        for (l, name) in a
+            .fused_landmarks
+            .points
+            .iter()
+            .zip(limbrig_geometry::keypoints::HAND_LANDMARK_NAMES)
+        {
+            let v = &fused[name];
+            if l.is_found() {
+                let p: Vec<f64> = v["position_m"]
+                    .as_array()
+                    .expect("position")
+                    .iter()
+                    .map(|x| x.as_f64().expect("number"))
+                    .collect();
+                let want = [l.x, l.y, l.z].map(f64::from);
+                assert!(
+                    p.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+                    "{name}"
+                );
+            } else {
+                assert!(v.is_null(), "{name}");
+            }
+        }
         total += cloud.positions.len();
     }
     assert_eq!(report.points, total);
-    // A cloud, a picture and the landmarks per acquisition, and landmarks.json.
-    assert_eq!(report.files.len(), 3 * summary.acquisitions.len() + 1);
-    assert!(summary.text().contains("acquisitions good"));
+    assert_eq!(report.files.len(), files);
+    assert!(
+        summary
+            .text()
+            .contains(&format!("{good} of {n} acquisitions good")),
+        "{}",
+        summary.text()
+    );
     let again = inspect::export(&session.dir, export_dir).expect_err("exists");
     assert!(again.to_string().contains("already exists"), "{again}");
     assert_eq!(
-        std::fs::read(session.dir.join("manifest.json")).expect("manifest"),
-        manifest_before,
+        listing(&session.dir),
+        before,
         "show and export only read the session"
+    );
+    // Acquisition 2's file filed as acquisition 1 of another session: refused on reading.
+    let root = export_dir.parent().expect("parent");
+    let mut w = limbrig_host::session::SessionWriter::create(
+        &root.join("misfiled"),
+        "0123",
+        "right",
+        serde_json::Value::Null,
+    )
+    .expect("create");
+    let second = session
+        .read(&session.manifest.acquisitions[1])
+        .expect("read");
+    w.store(1, &second, serde_json::Value::Null).expect("store");
+    let misfiled = Session::open(&w.finish().expect("finish")).expect("checksums match");
+    let e = misfiled
+        .acquisition(&misfiled.manifest.acquisitions[0])
+        .expect_err("wrong seq");
+    assert!(
+        e.to_string()
+            .contains("acquisition 2 where the manifest lists 1"),
+        "{e}"
     );
 }
 
