@@ -24,6 +24,7 @@ pub mod feedback;
 pub mod landmark;
 pub mod landmark_net;
 pub mod process;
+pub mod report;
 pub mod server;
 pub mod simring;
 pub mod spool;
