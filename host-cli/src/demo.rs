@@ -139,7 +139,7 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
                 .unwrap_or(f64::NAN),
         );
     }
-    let gauge_f64 = gauge;
+    let true_ring_from_estimate = gauge;
     let gauge = gauge.to_f32();
     let session_dir = opts.out.join("session");
     let copts = CaptureOptions {
@@ -187,7 +187,7 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             .collect();
         let in_true_ring: Vec<Vec3> = pts.iter().map(|p| gauge.transform_point(*p)).collect();
         let d = truth.stats(&in_true_ring);
-        let world_from_estimate = (world_from_ring * gauge_f64).to_f32();
+        let world_from_estimate = (world_from_ring * true_ring_from_estimate).to_f32();
         positions.extend(pts.iter().map(|p| world_from_estimate.transform_point(*p)));
         match &cloud.colours {
             Some(c) => colours.extend_from_slice(c),

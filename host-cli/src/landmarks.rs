@@ -57,25 +57,17 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage, LandmarksCmdError> {
     RgbImage::new(w, h, img.into_raw()).map_err(|e| read(e.to_string()))
 }
 
-/// Write an RGB image as PNG, atomically (temporary file + rename).
+/// Write an RGB image as PNG, atomically ([`crate::preview::write_png`]).
 ///
 /// # Errors
 /// [`LandmarksCmdError::Write`].
 pub fn write_png(path: &Path, image: &RgbImage) -> Result<(), LandmarksCmdError> {
-    let fail = |message: String| LandmarksCmdError::Write {
+    crate::preview::write_png(path, image).map_err(|e| LandmarksCmdError::Write {
         path: path.to_path_buf(),
-        message,
-    };
-    let buf = image::RgbImage::from_raw(image.width(), image.height(), image.data().to_vec())
-        .ok_or_else(|| fail("image buffer does not match its size".to_owned()))?;
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    buf.save_with_format(&tmp, image::ImageFormat::Png)
-        .map_err(|e| fail(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        fail(e.to_string())
+        message: match e {
+            crate::preview::PreviewError::Write { message, .. } => message,
+            other => other.to_string(),
+        },
     })
 }
 

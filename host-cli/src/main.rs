@@ -109,8 +109,9 @@ enum SessionCommand {
         json: bool,
     },
     /// Write each acquisition's cloud (acq-NNNN.ply, ring frame, metres, with normals and
-    /// colours), its fused hand landmarks (acq-NNNN-landmarks.ply) and landmarks.json into a new
-    /// directory; the session itself is only read.
+    /// colours), a picture of it from three sides (acq-NNNN.png), its fused hand landmarks
+    /// (acq-NNNN-landmarks.ply) and landmarks.json into a new directory; the session itself is
+    /// only read.
     Export {
         /// The session directory.
         dir: std::path::PathBuf,

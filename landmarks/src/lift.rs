@@ -544,15 +544,32 @@ fn mcps_to_joint_centres(
     world: &[[f32; 3]; NUM_LANDMARKS],
     shift: f64,
 ) {
-    let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
     for &i in &MCPS {
         let base = if i == 2 { 1 } else { 0 };
-        let length = (w(i) - w(base)).length();
-        if !(length > 0.01 && network[i].is_finite() && network[base].is_finite()) {
-            continue;
-        }
-        px[i] = network[i] + (network[base] - network[i]) * (shift / length).min(0.5);
+        step_along(px, network, world, i, [i, base], shift, 0.01, 0.5);
     }
+}
+
+/// Move landmark `i` by `shift` metres along the image of the network's line `from -> to`:
+/// the pixel step is `shift` over that line's length in the network's 3D hand (so a line
+/// seen end on barely moves), at most `max_fraction` of the line. Nothing moves when the 3D
+/// line is shorter than `min_length_m` or either end has no pixel.
+fn step_along(
+    px: &mut [DVec2],
+    network: &[DVec2],
+    world: &[[f32; 3]; NUM_LANDMARKS],
+    i: usize,
+    [from, to]: [usize; 2],
+    shift: f64,
+    min_length_m: f64,
+    max_fraction: f64,
+) {
+    let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
+    let length = (w(to) - w(from)).length();
+    if !(length > min_length_m && network[from].is_finite() && network[to].is_finite()) {
+        return;
+    }
+    px[i] = network[i] + (network[to] - network[from]) * (shift / length).min(max_fraction);
 }
 
 /// The landmarks' image positions, colour pixels.
@@ -572,12 +589,7 @@ fn wrist_to_joint_centre(
     world: &[[f32; 3]; NUM_LANDMARKS],
     shift: f64,
 ) {
-    let w = |k: usize| DVec3::from_array(world[k].map(f64::from));
-    let length = (w(9) - w(0)).length();
-    if !(length > 0.02 && network[0].is_finite() && network[9].is_finite()) {
-        return;
-    }
-    px[0] = network[0] + (network[0] - network[9]) * (shift / length).min(1.0 / 3.0);
+    step_along(px, network, world, 0, [9, 0], shift, 0.02, 1.0 / 3.0);
 }
 
 /// Move MediaPipe's thumb "CMC" (about halfway along the first metacarpal) proximally along
