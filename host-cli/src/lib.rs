@@ -10,7 +10,12 @@ pub mod calibrate;
 pub mod capture;
 pub mod inspect;
 pub mod landmarks;
-pub mod preview;
 pub mod ring_calibration;
 pub mod session;
-pub mod template;
+pub mod template_cli;
+
+/// Pictures of scans (its own crate, `limbrig-preview`), re-exported for the CLI's callers.
+pub use limbrig_preview as preview;
+
+/// The template arm (its own crate, `limbrig-template`), re-exported for the CLI's callers.
+pub use limbrig_template as template;

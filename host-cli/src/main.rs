@@ -331,13 +331,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", limbrig_sim::output::summary_table(&summary));
             Ok(())
         }
-        Command::Template(t) => limbrig_host::template::cli::run(t.into()),
+        Command::Template(t) => limbrig_host::template_cli::run(t.into()),
     }
 }
 
-impl From<TemplateCommand> for limbrig_host::template::cli::Command {
+impl From<TemplateCommand> for limbrig_host::template_cli::Command {
     fn from(t: TemplateCommand) -> Self {
-        use limbrig_host::template::cli::Command as C;
+        use limbrig_host::template_cli::Command as C;
         match t {
             TemplateCommand::Build { from, side, out } => C::Build { from, side, out },
             TemplateCommand::Info { asset, side, json } => C::Info { asset, side, json },

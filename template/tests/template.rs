@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 
 use glam::{DMat4, DVec3, DVec4, Mat4, Vec3};
 use limbrig_geometry::topology::MeshTopology;
-use limbrig_host::template::{
-    self, AssetError, KEYPOINT_COUNT, Shape, Side, TemplateArm, asset::keypoint_positions,
+use limbrig_template::{
+    self as template, AssetError, KEYPOINT_COUNT, Shape, Side, TemplateArm,
+    asset::keypoint_positions,
 };
 
 const SIDES: [Side; 2] = [Side::Left, Side::Right];

@@ -531,7 +531,7 @@ impl TemplateArm {
             },
             other => other,
         })?;
-        crate::template::write_atomically(path, &bytes).map_err(|source| AssetError::Io {
+        crate::write_atomically(path, &bytes).map_err(|source| AssetError::Io {
             path: path.to_owned(),
             source,
         })

@@ -12,7 +12,7 @@ use glam::{Mat4, Quat, Vec3};
 use gltf_json as json;
 use json::validation::{Checked, USize64};
 
-use crate::template::asset::{Shape, TemplateArm};
+use crate::asset::{Shape, TemplateArm};
 
 /// Errors from the glTF export.
 #[derive(Debug, thiserror::Error)]

@@ -9,7 +9,7 @@
 
 use limbrig_geometry::obj::{ObjGroupKind, parse_obj};
 
-use crate::template::source::SourceMesh;
+use crate::source::SourceMesh;
 
 /// Read `text` as OBJ into positions and `g` groups (faces as triangles).
 ///

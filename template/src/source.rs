@@ -254,7 +254,7 @@ pub struct SourceData {
 /// # Errors
 /// [`SourceError::Obj`] if the text is not a readable OBJ.
 pub fn parse_base_obj(entry: &str, text: &str) -> Result<SourceMesh, SourceError> {
-    crate::template::obj_adapter::read_groups(text).map_err(|reason| SourceError::Obj {
+    crate::obj_adapter::read_groups(text).map_err(|reason| SourceError::Obj {
         entry: entry.to_owned(),
         reason,
     })

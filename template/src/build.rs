@@ -18,12 +18,10 @@ use std::collections::{BTreeMap, HashMap};
 use glam::DVec3;
 use limbrig_geometry::topology::MeshTopology;
 
-use crate::template::asset::{
+use crate::asset::{
     Bone, CutPlane, KEYPOINT_COUNT, Modifier, NamedPoint, Offsets, Provenance, Side, TemplateArm,
 };
-use crate::template::source::{
-    DATA_PREFIX, RIG_JSON, RigPlacement, SourceData, Target, WEIGHTS_JSON,
-};
+use crate::source::{DATA_PREFIX, RIG_JSON, RigPlacement, SourceData, Target, WEIGHTS_JSON};
 
 /// MakeHuman units (decimetres) to metres.
 pub const METRES_PER_SOURCE_UNIT: f64 = 0.1;
