@@ -2,12 +2,13 @@
 //!
 //! Reads `ascii`, `binary_little_endian` and `binary_big_endian` files. The `vertex` element gives
 //! positions (`x y z`, any numeric type, stored as f32 metres), optional normals (`nx ny nz`),
-//! colours (`red green blue`, which must be `uchar`) and a per-point `confidence`. The `face`
-//! element's `vertex_indices` (or `vertex_index`) list gives faces; polygons with more than three
+//! colours (`red green blue`, which must be `uchar`), a per-point `confidence`, and every other
+//! scalar vertex property as a named f32 column ([`PlyData::scalars`]: an acquisition index, a
+//! deviation; [`PlyVertices::scalars`] writes them as `float`). The `face` element's `vertex_indices` (or `vertex_index`) list gives faces; polygons with more than three
 //! corners are **fan-triangulated** (`a b c d` becomes `a b c`, `a c d`), which is exact for the
 //! convex, planar polygons PLY writers produce, and [`PlyData::triangulated_polygons`] says how
-//! many were split. Faces with fewer than three corners are an error. Every other property and
-//! element is skipped by its declared type.
+//! many were split. Faces with fewer than three corners are an error. Every other property (lists
+//! in the vertex element, anything in other elements) is skipped by its declared type.
 //!
 //! Untrusted input is handled defensively: the header is limited to [`MAX_HEADER_BYTES`], every
 //! declared element count is checked against the bytes that follow the header before anything is
@@ -325,9 +326,20 @@ pub struct PlyData {
     pub format: PlyFormat,
     /// The header's `comment` lines, without the keyword.
     pub comments: Vec<String>,
+    /// Every other scalar vertex property, by name, in header order, as f32 (one per vertex).
+    pub scalars: Vec<(String, Vec<f32>)>,
 }
 
 impl PlyData {
+    /// The extra scalar vertex property `name`, if the file has it.
+    #[must_use]
+    pub fn scalar(&self, name: &str) -> Option<&[f32]> {
+        self.scalars
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_slice())
+    }
+
     /// The vertices and faces as a mesh (with the vertex normals, if present; colours and
     /// confidence are not part of [`TriangleMesh`] and are dropped).
     ///
@@ -674,12 +686,14 @@ fn shorten(s: &str) -> String {
 // What the vertex and face elements mean.
 
 /// Where each vertex attribute lives in the vertex element.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct VertexLayout {
     pos: [usize; 3],
     normal: Option<[usize; 3]>,
     color: Option<[usize; 3]>,
     confidence: Option<usize>,
+    /// Other scalar properties: name and property index.
+    extra: Vec<(String, usize)>,
 }
 
 fn scalar_prop(el: &Element, name: &'static str) -> Result<Option<(usize, Scalar)>, PlyError> {
@@ -753,11 +767,25 @@ fn vertex_layout(el: &Element) -> Result<VertexLayout, PlyError> {
             }
         }
     }
+    let normal = triple(el, ["nx", "ny", "nz"])?;
+    let confidence = scalar_prop(el, "confidence")?.map(|(i, _)| i);
+    let mut used: Vec<usize> = pos.to_vec();
+    used.extend(normal.iter().flatten());
+    used.extend(color.iter().flatten());
+    used.extend(confidence);
+    let extra = el
+        .props
+        .iter()
+        .enumerate()
+        .filter(|(i, p)| matches!(p.kind, PropKind::Scalar(_)) && !used.contains(i))
+        .map(|(i, p)| (p.name.clone(), i))
+        .collect();
     Ok(VertexLayout {
         pos,
-        normal: triple(el, ["nx", "ny", "nz"])?,
+        normal,
         color,
-        confidence: scalar_prop(el, "confidence")?.map(|(i, _)| i),
+        confidence,
+        extra,
     })
 }
 
@@ -796,6 +824,7 @@ struct Vertices {
     normals: Option<Vec<Vec3>>,
     colors: Option<Vec<[u8; 3]>>,
     confidence: Option<Vec<f32>>,
+    extra: Vec<(String, Vec<f32>)>,
 }
 
 /// Faces being collected, with fan triangulation.
@@ -972,6 +1001,7 @@ pub fn parse_ply(data: &[u8]) -> Result<PlyData, PlyError> {
         triangulated_polygons: faces.split,
         format: header.format,
         comments: header.comments,
+        scalars: verts.extra,
     })
 }
 
@@ -1281,6 +1311,11 @@ fn binary_vertices(
         v.normals = layout.normal.map(|_| Vec::new());
         v.colors = layout.color.map(|_| Vec::new());
         v.confidence = layout.confidence.map(|_| Vec::new());
+        v.extra = layout
+            .extra
+            .iter()
+            .map(|(name, _)| (name.clone(), Vec::new()))
+            .collect();
         return Ok((v, end));
     }
     let (o, t) = fields(layout.pos);
@@ -1316,6 +1351,18 @@ fn binary_vertices(
             c[r] = x as f32
         });
         v.confidence = Some(c);
+    }
+    for (name, i) in &layout.extra {
+        let mut c = vec![0f32; n];
+        column(
+            records,
+            stride,
+            offsets[*i].0,
+            offsets[*i].1,
+            big,
+            |r, x| c[r] = x as f32,
+        );
+        v.extra.push((name.clone(), c));
     }
     Ok((v, end))
 }
@@ -1407,6 +1454,8 @@ enum Slot {
     Normal(usize),
     Color(usize),
     Confidence,
+    /// The i-th named extra scalar.
+    Extra(usize),
     Skip,
 }
 
@@ -1473,11 +1522,19 @@ impl<'a> AsciiReader<'a> {
         if let Some(i) = layout.confidence {
             slots[i] = Slot::Confidence;
         }
+        for (j, (_, i)) in layout.extra.iter().enumerate() {
+            slots[*i] = Slot::Extra(j);
+        }
         let mut v = Vertices {
             positions: Vec::with_capacity(n),
             normals: layout.normal.map(|_| Vec::with_capacity(n)),
             colors: layout.color.map(|_| Vec::with_capacity(n)),
             confidence: layout.confidence.map(|_| Vec::with_capacity(n)),
+            extra: layout
+                .extra
+                .iter()
+                .map(|(name, _)| (name.clone(), Vec::with_capacity(n)))
+                .collect(),
         };
         for r in 0..el.count {
             if el.props.is_empty() {
@@ -1495,6 +1552,7 @@ impl<'a> AsciiReader<'a> {
                             Slot::Normal(k) => nrm[k] = x as f32,
                             Slot::Color(k) => col[k] = x as u8,
                             Slot::Confidence => conf = x as f32,
+                            Slot::Extra(j) => v.extra[j].1.push(x as f32),
                             Slot::Skip => {}
                         }
                     }
@@ -1710,6 +1768,8 @@ pub struct PlyVertices<'a> {
     pub colors: Option<&'a [[u8; 3]]>,
     /// Confidence (one per position).
     pub confidence: Option<&'a [f32]>,
+    /// Extra named scalars (one value per position each), written as `property float NAME`.
+    pub scalars: &'a [(&'a str, &'a [f32])],
 }
 
 impl<'a> PlyVertices<'a> {
@@ -1721,6 +1781,7 @@ impl<'a> PlyVertices<'a> {
             normals: cloud.normals(),
             colors: cloud.colors(),
             confidence: cloud.confidence(),
+            scalars: &[],
         }
     }
 
@@ -1732,6 +1793,7 @@ impl<'a> PlyVertices<'a> {
             normals: mesh.normals(),
             colors: None,
             confidence: None,
+            scalars: &[],
         }
     }
 
@@ -1750,6 +1812,44 @@ impl<'a> PlyVertices<'a> {
                         attribute,
                         expected: n,
                         got,
+                    }
+                    .into(),
+                );
+            }
+        }
+        const RESERVED: [&str; 10] = [
+            "x",
+            "y",
+            "z",
+            "nx",
+            "ny",
+            "nz",
+            "red",
+            "green",
+            "blue",
+            "confidence",
+        ];
+        for (k, (name, values)) in self.scalars.iter().enumerate() {
+            let bad_name = name.is_empty()
+                || !name.chars().all(|c| c.is_ascii_graphic())
+                || RESERVED.contains(name)
+                || self.scalars[..k].iter().any(|(other, _)| other == name);
+            if bad_name {
+                return fail(
+                    Location::default(),
+                    PlyErrorKind::BadHeader(format!(
+                        "extra vertex property name {name:?} is empty, not plain ASCII, \
+                         reserved or repeated; choose another name"
+                    )),
+                );
+            }
+            if values.len() != n {
+                return fail(
+                    Location::default(),
+                    CloudError::AttributeLength {
+                        attribute: "extra scalar",
+                        expected: n,
+                        got: values.len(),
                     }
                     .into(),
                 );
@@ -1816,6 +1916,9 @@ pub fn encode_ply<W: Write>(
     if v.confidence.is_some() {
         head.push_str("property float confidence\n");
     }
+    for (name, _) in v.scalars {
+        head.push_str(&format!("property float {name}\n"));
+    }
     // Indices as `int` (the convention every reader knows) unless they do not fit.
     let index_type = if n > i32::MAX as usize { "uint" } else { "int" };
     if !faces.is_empty() {
@@ -1849,6 +1952,9 @@ pub fn encode_ply<W: Write>(
             if let Some(c) = v.confidence {
                 let _ = write!(s, " {}", c[i]);
             }
+            for (_, c) in v.scalars {
+                let _ = write!(s, " {}", c[i]);
+            }
             s.push('\n');
             buf.extend_from_slice(s.as_bytes());
         } else {
@@ -1864,6 +1970,9 @@ pub fn encode_ply<W: Write>(
                 buf.extend_from_slice(&c[i]);
             }
             if let Some(c) = v.confidence {
+                buf.extend_from_slice(&c[i].to_le_bytes());
+            }
+            for (_, c) in v.scalars {
                 buf.extend_from_slice(&c[i].to_le_bytes());
             }
         }
@@ -2054,6 +2163,8 @@ element extra 2\nproperty list int double stuff\nend_header\n"
         assert_eq!(d.cloud.positions()[2], Vec3::new(1.0, 1.0, 0.0));
         assert_eq!(d.faces, vec![[0, 1, 2], [0, 2, 3]]);
         assert_eq!(d.triangulated_polygons, 1);
+        // The unknown short comes back as a named extra scalar, in the list-compacted path too.
+        assert_eq!(d.scalar("junk"), Some(&[-7.0f32; 4][..]));
         let mesh = d.into_mesh().unwrap();
         assert_eq!(mesh.triangle_count(), 2);
     }
@@ -2208,5 +2319,48 @@ property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_he
             read_ply_mesh(&path).unwrap_err().kind(),
             PlyErrorKind::NoFaceElement
         ));
+    }
+
+    #[test]
+    fn extra_scalars_round_trip_in_both_formats_and_bad_names_are_refused() {
+        let pts = vec![Vec3::new(0.0, 0.0, 0.0), Vec3::new(1.0, 2.0, 3.0)];
+        let acq = [0.0f32, 5.0];
+        let dev = [-0.25f32, 1.5e-3];
+        let scalars = [("acquisition", &acq[..]), ("deviation_mm", &dev[..])];
+        for format in [PlyFormat::Ascii, PlyFormat::BinaryLittleEndian] {
+            let mut bytes = Vec::new();
+            let v = PlyVertices {
+                positions: &pts,
+                scalars: &scalars,
+                ..PlyVertices::default()
+            };
+            encode_ply(&mut bytes, v, &[], format).unwrap();
+            let d = parse_ply(&bytes).unwrap();
+            assert_eq!(d.cloud.positions(), &pts[..]);
+            assert_eq!(d.scalar("acquisition"), Some(&acq[..]));
+            assert_eq!(d.scalar("deviation_mm"), Some(&dev[..]));
+            assert_eq!(d.scalars.len(), 2);
+            assert!(d.scalar("missing").is_none());
+        }
+        for bad in ["", "has space", "x", "acquisition"] {
+            let twice = [("acquisition", &acq[..]), (bad, &dev[..])];
+            let v = PlyVertices {
+                positions: &pts,
+                scalars: &twice,
+                ..PlyVertices::default()
+            };
+            let e = encode_ply(Vec::new(), v, &[], PlyFormat::Ascii).unwrap_err();
+            assert!(
+                matches!(e.kind(), PlyErrorKind::BadHeader(_)),
+                "{bad:?}: {e}"
+            );
+        }
+        let short = [1.0f32];
+        let v = PlyVertices {
+            positions: &pts,
+            scalars: &[("acquisition", &short[..])],
+            ..PlyVertices::default()
+        };
+        assert!(encode_ply(Vec::new(), v, &[], PlyFormat::Ascii).is_err());
     }
 }
