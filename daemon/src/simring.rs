@@ -89,7 +89,25 @@ impl SimSession {
         acquisitions: usize,
         mounts: Vec<limbrig_sim::CameraMount>,
     ) -> Result<Self, SimSessionError> {
-        let params = PatientParams::preset(preset, BodySize::Medium, side);
+        Self::with_params(
+            PatientParams::preset(preset, BodySize::Medium, side),
+            seed,
+            acquisitions,
+            mounts,
+        )
+    }
+
+    /// A session with any patient (a preset of any size and side, or a patient file's) on a
+    /// ring with these camera mounts.
+    ///
+    /// # Errors
+    /// [`SimSessionError`].
+    pub fn with_params(
+        params: PatientParams,
+        seed: u64,
+        acquisitions: usize,
+        mounts: Vec<limbrig_sim::CameraMount>,
+    ) -> Result<Self, SimSessionError> {
         let patient = Patient::build(&params)?;
         let plan = session::plan(
             &SessionConfig {
@@ -324,6 +342,8 @@ pub struct DistanceStats {
     pub points: usize,
     /// Mean, millimetres.
     pub mean_mm: f64,
+    /// Median, millimetres.
+    pub median_mm: f64,
     /// 95th percentile, millimetres.
     pub p95_mm: f64,
     /// Maximum, millimetres.
@@ -373,6 +393,7 @@ impl TruthSurface {
             } else {
                 d.iter().sum::<f64>() / n as f64
             },
+            median_mm: if n == 0 { 0.0 } else { d[n / 2] },
             p95_mm: if n == 0 {
                 0.0
             } else {

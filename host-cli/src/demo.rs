@@ -31,13 +31,17 @@ use limbrig_landmarks::LANDMARK_NAMES;
 use limbrig_protocol::acquisition::HAND_LANDMARKS;
 use limbrig_protocol::calibration::PlacementQuality;
 use limbrig_protocol::session::ArmSide;
-use limbrig_sim::{Preset, Side};
+use limbrig_sim::Side;
 
 /// Options of the demo.
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
-    /// Patient preset.
+    /// Patient preset or patient TOML file.
     pub patient: String,
+    /// Which arm (overrides the file; presets default to the right).
+    pub side: Option<Side>,
+    /// Body size for presets (default medium).
+    pub size: Option<limbrig_sim::BodySize>,
     /// Seed.
     pub seed: u64,
     /// Output directory (must not exist yet, or be empty).
@@ -53,7 +57,15 @@ pub struct DemoOptions {
 /// # Errors
 /// Any step's error, with context.
 pub fn run(opts: &DemoOptions) -> anyhow::Result<()> {
-    let preset: Preset = opts.patient.parse().context("--patient")?;
+    let params = limbrig_sim::output::patient_params(&limbrig_sim::RenderOptions {
+        patient: limbrig_sim::PatientSource::parse(&opts.patient),
+        side: opts.side,
+        size: opts.size,
+        seed: opts.seed,
+        acquisitions: opts.acquisitions,
+        force: false,
+    })
+    .context("--patient")?;
     if opts.out.exists()
         && std::fs::read_dir(&opts.out)
             .map(|mut d| d.next().is_some())
@@ -67,8 +79,13 @@ pub fn run(opts: &DemoOptions) -> anyhow::Result<()> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
     let sim = Arc::new(
-        SimSession::new(preset, Side::Right, opts.seed, opts.acquisitions)
-            .context("building the simulated ring")?,
+        SimSession::with_params(
+            params,
+            opts.seed,
+            opts.acquisitions,
+            limbrig_sim::camera::as_built_mounts(opts.seed),
+        )
+        .context("building the simulated ring")?,
     );
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -147,7 +164,10 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         key,
         out: session_dir.clone(),
         count: sim.plan.len(),
-        side: ArmSide::Right,
+        side: match sim.patient.params.side {
+            Side::Left => ArmSide::Left,
+            Side::Right => ArmSide::Right,
+        },
         session: None,
         reconnects: 5,
         trigger: false,
@@ -169,41 +189,20 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     let outcome = host.await.context("host task")?.context("capture")?;
     let _ = stop_tx.send(());
     let _ = running.task.await;
-    // Place the acquisitions with the truth ring poses (registration comes with a later issue);
-    // each acquisition itself was merged on the ring with the estimated calibration.
-    let (mut positions, mut colours, mut normals) = (Vec::new(), Vec::new(), Some(Vec::new()));
-    let mut markers: Vec<(Vec3, [u8; 3])> = Vec::new();
+    // Each acquisition on its own: the cloud against the truth in its (true) ring frame, and its
+    // landmarks.
     let mut landmark_errors: Vec<[f64; HAND_LANDMARKS]> = Vec::new();
     for r in &outcome.received {
         let a = &r.acquisition;
         let k = (a.id.seq - 1) as usize;
         let cloud = a.cloud.decode().context("decoding a cloud")?;
-        let world_from_ring = sim.world_from_ring(k)?;
         let truth = sim.truth_in_ring(k)?;
-        let pts: Vec<Vec3> = cloud
+        let in_true_ring: Vec<Vec3> = cloud
             .positions
             .iter()
-            .map(|p| Vec3::from_array(*p))
+            .map(|p| gauge.transform_point(Vec3::from_array(*p)))
             .collect();
-        let in_true_ring: Vec<Vec3> = pts.iter().map(|p| gauge.transform_point(*p)).collect();
         let d = truth.stats(&in_true_ring);
-        let world_from_estimate = (world_from_ring * true_ring_from_estimate).to_f32();
-        positions.extend(pts.iter().map(|p| world_from_estimate.transform_point(*p)));
-        match &cloud.colours {
-            Some(c) => colours.extend_from_slice(c),
-            None => colours.extend(std::iter::repeat_n([200, 200, 200], pts.len())),
-        }
-        // Normals only when every acquisition has them.
-        normals = normals.zip(cloud.normals.as_ref()).map(|(mut all, n)| {
-            all.extend(
-                n.iter()
-                    .map(|v| world_from_estimate.transform_vector(Vec3::from_array(*v))),
-            );
-            all
-        });
-        for (p, c) in limbrig_host::inspect::landmark_markers(&a.fused_landmarks) {
-            markers.push((world_from_estimate.transform_point(p), c));
-        }
         let keypoints = sim.keypoints_in_ring(k)?;
         let lm = LandmarkScore::new(a, &keypoints, &gauge);
         landmark_errors.push(lm.errors_mm);
@@ -241,27 +240,6 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             );
         }
     }
-    let mut merged = limbrig_geometry::PointCloud::new(positions).with_colors(colours)?;
-    if let Some(n) = normals {
-        merged = merged.with_normals(n)?;
-    }
-    let ply = opts.out.join("scan.ply");
-    limbrig_geometry::ply::write_ply_cloud(
-        &ply,
-        &merged,
-        limbrig_geometry::ply::PlyFormat::default(),
-    )?;
-    let picture = opts.out.join("scan.png");
-    let image = limbrig_host::preview::render(
-        &limbrig_host::preview::Scene {
-            points: merged.positions(),
-            colours: merged.colors(),
-            normals: merged.normals(),
-            markers: &markers,
-        },
-        limbrig_host::preview::DEFAULT_TILE,
-    )?;
-    limbrig_host::preview::write_png(&picture, &image)?;
     let summary = landmark_summary(&landmark_errors);
     if opts.json {
         println!(
@@ -279,13 +257,59 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             summary["fingertips_median_mm"]
         );
     }
-    if !opts.json {
+    // Registration of the stored session, as `limbrig register` does it, scored against truth.
+    let scan_dir = opts.out.join("scan");
+    let started = std::time::Instant::now();
+    let (reg, _) = limbrig_host::register::register_session(
+        &outcome.dir,
+        &scan_dir,
+        &limbrig_register::RegisterOptions::default(),
+    )
+    .context("registering the session")?;
+    let register_ms = started.elapsed().as_secs_f64() * 1e3;
+    let session = limbrig_host::session::Session::open(&outcome.dir)?;
+    let clouds: Vec<Vec<Vec3>> = limbrig_host::register::inputs(&session)?
+        .iter()
+        .map(|a| a.cloud.positions().to_vec())
+        .collect();
+    let mut exposure_us = vec![None; sim.plan.len()];
+    for r in &outcome.received {
+        let c = &r.acquisition.cameras;
+        if let Some(slot) = exposure_us.get_mut((r.acquisition.id.seq as usize).saturating_sub(1))
+            && !c.is_empty()
+        {
+            *slot =
+                Some(c.iter().map(|m| m.depth_timestamp_us as f64).sum::<f64>() / c.len() as f64);
+        }
+    }
+    let truth = crate::demo_truth::Truth::new(&sim, &true_ring_from_estimate, &exposure_us)?;
+    let score = crate::demo_truth::score(&truth, &reg, &clouds)?;
+    let seqs: Vec<u32> = reg.acquisitions.iter().map(|a| a.seq).collect();
+    crate::demo_truth::write(
+        &opts.out.join("truth"),
+        &truth,
+        &sim,
+        &score.world_from_scan,
+        &seqs,
+    )?;
+    if opts.json {
         println!(
-            "session: {}\nmerged scan: {} ({} points), picture {}",
+            "{}",
+            serde_json::json!({ "registration": {"wall_ms": register_ms, "vs_truth": score.json, "warnings": reg.warnings} })
+        );
+    } else {
+        print!("{}", limbrig_host::register::summary_text(&reg));
+        for l in &score.lines {
+            println!("{l}");
+        }
+        println!(
+            "session: {}\nscan: {} ({} points, registered in {:.0} ms), picture {}\ntruth: {}",
             outcome.dir.display(),
-            ply.display(),
-            merged.len(),
-            picture.display()
+            scan_dir.join("scan.ply").display(),
+            reg.scan.len(),
+            register_ms,
+            scan_dir.join("scan.png").display(),
+            opts.out.join("truth").display()
         );
     }
     Ok(())

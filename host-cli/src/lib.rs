@@ -10,6 +10,7 @@ pub mod calibrate;
 pub mod capture;
 pub mod inspect;
 pub mod landmarks;
+pub mod register;
 pub mod ring_calibration;
 pub mod session;
 pub mod template_cli;

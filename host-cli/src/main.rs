@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod demo;
+mod demo_truth;
 mod sim_calibration;
 
 /// limbrig turns a handheld 3D scan of a patient's arm into a watertight, rigged model.
@@ -79,9 +80,15 @@ enum Command {
     /// Run the ring in-process on the simulated ring: a scripted operator presses ~6 times, the
     /// host captures the session and writes the merged scan.
     Demo {
-        /// Patient preset: healthy, sports-injury, stroke.
+        /// Patient: a preset (healthy, sports-injury, stroke) or a patient TOML file.
         #[arg(long, default_value = "healthy")]
         patient: String,
+        /// Which arm (overrides the file).
+        #[arg(long)]
+        side: Option<limbrig_sim::Side>,
+        /// Body size for presets: small, medium, large.
+        #[arg(long)]
+        size: Option<limbrig_sim::BodySize>,
         /// Seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -95,6 +102,27 @@ enum Command {
     /// The template arm (MakeHuman/MPFB2, CC0): build, inspect, export.
     #[command(subcommand)]
     Template(TemplateCommand),
+    /// Register a stored session's acquisitions into one scan and find the 23 keypoints.
+    ///
+    /// Reads SESSION (never writes into it) and creates the directory --out with scan.ply (the
+    /// merged scan in the scan frame, metres, normals, colours and each point's acquisition),
+    /// registration.json (each acquisition's scan_from_ring and how it was found),
+    /// keypoints.json (21 hand landmarks, elbow, arm start; null where not found) and scan.png
+    /// (the scan from three sides coloured by acquisition, with the keypoints).
+    Register {
+        /// The session directory (as written by `limbrig capture` or `limbrig demo`).
+        session: std::path::PathBuf,
+        /// Directory to create (never replaced).
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Print the result as JSON (registration.json's content).
+        #[arg(long)]
+        json: bool,
+        /// Set a keypoint by hand, NAME=X,Y,Z in metres in the scan frame (repeatable), e.g.
+        /// --keypoint elbow=0.01,-0.02,-0.15.
+        #[arg(long = "keypoint", value_name = "NAME=X,Y,Z")]
+        keypoints: Vec<String>,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -270,11 +298,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demo {
             patient,
+            side,
+            size,
             seed,
             out,
             json,
         } => demo::run(&demo::DemoOptions {
             patient,
+            side,
+            size,
             seed,
             out,
             json,
@@ -332,6 +364,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Template(t) => limbrig_host::template_cli::run(t.into()),
+        Command::Register {
+            session,
+            out,
+            json,
+            keypoints,
+        } => {
+            let overrides = keypoints
+                .iter()
+                .map(|k| limbrig_host::register::parse_override(k))
+                .collect::<Result<Vec<_>, _>>()?;
+            let opts = limbrig_register::RegisterOptions {
+                overrides,
+                ..limbrig_register::RegisterOptions::default()
+            };
+            let (reg, dir) = limbrig_host::register::register_session(&session, &out, &opts)
+                .with_context(|| format!("registering session {}", session.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&dir.registration)?);
+            } else {
+                print!("{}", limbrig_host::register::summary_text(&reg));
+                println!("wrote {}", out.display());
+            }
+            Ok(())
+        }
     }
 }
 

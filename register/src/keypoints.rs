@@ -1,0 +1,217 @@
+//! The 23 keypoints in the scan frame: the hand landmarks merged across acquisitions (a robust
+//! centre, outlying acquisitions rejected), and the elbow and arm start from the scanned arm's
+//! centreline (the forearm's and the upper arm's axes, each a robust line through per-slice circle
+//! centres; the elbow where they meet, the arm start where the scan ends along the upper arm).
+//! A keypoint that cannot be found is left missing, never invented.
+
+use glam::{DVec3, Vec3};
+use limbrig_geometry::keypoints::{ARM_START, ELBOW, HAND_LANDMARK_COUNT, KEYPOINT_NAMES};
+
+use crate::axis::{Axis, AxisFit, fit_axis, principal_direction};
+use crate::scandir::{Keypoint, KeypointSource, Keypoints};
+
+/// An estimate farther than this from the others' median is an outlier, metres (unless the
+/// estimates scatter more: then 2.5 times their median distance).
+pub const LANDMARK_OUTLIER_M: f64 = 0.006;
+
+/// Merge each landmark's estimates (one per acquisition that found it, scan frame).
+#[must_use]
+pub fn merge_landmarks(estimates: &[[Option<DVec3>; HAND_LANDMARK_COUNT]]) -> Vec<Keypoint> {
+    (0..HAND_LANDMARK_COUNT)
+        .map(|i| {
+            let c: Vec<DVec3> = estimates.iter().filter_map(|e| e[i]).collect();
+            merge_one(i, &c)
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+fn merge_one(i: usize, c: &[DVec3]) -> Keypoint {
+    if c.is_empty() {
+        return Keypoint::missing(i);
+    }
+    let m = DVec3::new(
+        median(c.iter().map(|p| p.x).collect()),
+        median(c.iter().map(|p| p.y).collect()),
+        median(c.iter().map(|p| p.z).collect()),
+    );
+    let d: Vec<f64> = c.iter().map(|p| p.distance(m)).collect();
+    let limit = LANDMARK_OUTLIER_M.max(2.5 * median(d.clone()));
+    let inl: Vec<DVec3> = c
+        .iter()
+        .zip(&d)
+        .filter(|(_, d)| **d <= limit)
+        .map(|(p, _)| *p)
+        .collect();
+    let inl = if inl.is_empty() { vec![m] } else { inl };
+    let pos = inl.iter().copied().sum::<DVec3>() / inl.len() as f64;
+    let spread =
+        (inl.iter().map(|p| p.distance_squared(pos)).sum::<f64>() / inl.len() as f64).sqrt();
+    Keypoint {
+        index: i,
+        name: KEYPOINT_NAMES[i],
+        position: Some(pos.to_array()),
+        source: KeypointSource::Landmarks,
+        spread_mm: Some(spread * 1e3),
+        agreed: inl.len(),
+        seen: c.len(),
+    }
+}
+
+/// The scanned arm's centreline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Centreline {
+    /// The forearm's axis (with its slices).
+    pub forearm: AxisFit,
+    /// The upper arm's axis, when enough of it was scanned.
+    pub upper_arm: Option<AxisFit>,
+    /// The elbow: where the two axes pass closest (when they are at least 20 degrees apart).
+    pub elbow: Option<DVec3>,
+    /// The arm start: the proximal end of the scan on the upper arm's axis (or the forearm's).
+    pub arm_start: Option<DVec3>,
+    /// Angle between the axes, radians (elbow flexion as scanned).
+    pub flexion: Option<f64>,
+    /// Closest distance between the two axes, metres (a check on the elbow).
+    pub axes_gap: Option<f64>,
+}
+
+/// Find the centreline of a merged scan. `hint` is a direction roughly along the forearm towards
+/// the hand (the ring's axis); `hand` an optional hand landmark centre that fixes which end is the
+/// hand when the hint is not enough.
+#[must_use]
+pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
+    let (c, mut d) = principal_direction(points)?;
+    if d.dot(hint) < 0.0 {
+        d = -d;
+    }
+    let forearm = fit_axis(
+        points,
+        &Axis {
+            origin: c,
+            direction: d,
+        },
+        0.010,
+        0.004,
+    )?;
+    let fa = forearm.axis;
+    let first = forearm.slices.first()?;
+    let r_prox = first.radius;
+    // Upper-arm points: proximal of the forearm's straight part and well off its axis.
+    let upper: Vec<Vec3> = points
+        .iter()
+        .copied()
+        .filter(|p| {
+            let q = p.as_dvec3();
+            fa.along(q) < first.along + 0.03 && fa.distance(q) > r_prox + 0.012
+        })
+        .collect();
+    let mut out = Centreline {
+        forearm: forearm.clone(),
+        upper_arm: None,
+        elbow: None,
+        arm_start: None,
+        flexion: None,
+        axes_gap: None,
+    };
+    let proximal_end = |axis: &Axis, pts: &[Vec3], sign: f64| {
+        let mut u: Vec<f64> = pts
+            .iter()
+            .map(|p| sign * axis.along(p.as_dvec3()))
+            .collect();
+        u.sort_by(f64::total_cmp);
+        let k = ((u.len() as f64 * 0.995) as usize).min(u.len().saturating_sub(1));
+        u.get(k).map(|&v| axis.at(sign * v))
+    };
+    if upper.len() >= 1500
+        && let Some((uc, mut ud)) = principal_direction(&upper)
+    {
+        // Oriented from the elbow towards the shoulder.
+        if ud.dot(uc - fa.at(first.along)) < 0.0 {
+            ud = -ud;
+        }
+        if let Some(ua) = fit_axis(
+            &upper,
+            &Axis {
+                origin: uc,
+                direction: ud,
+            },
+            0.010,
+            0.005,
+        ) && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
+        {
+            out.flexion = Some(angle);
+            out.axes_gap = Some(on_fa.distance(on_ua));
+            if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
+                // On the forearm's axis: it is the longer, better determined of the two.
+                out.elbow = Some(on_fa);
+                // The end of the upper arm's straight part (its last slice that lies on the
+                // line), not the scan's last point: a rounded end is not the arm's.
+                out.arm_start = ua
+                    .slices
+                    .last()
+                    .map(|s| ua.axis.at(s.along + 0.005))
+                    .or_else(|| proximal_end(&ua.axis, &upper, 1.0));
+            }
+            out.upper_arm = Some(ua);
+        }
+    }
+    if out.arm_start.is_none() {
+        // A straight arm (or no upper arm): the scan's proximal end on the forearm's axis.
+        out.arm_start = proximal_end(&fa, points, -1.0);
+    }
+    Some(out)
+}
+
+/// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,
+/// scan frame, metres; an override wins and is marked so).
+#[must_use]
+pub fn assemble(
+    landmarks: Vec<Keypoint>,
+    centreline: Option<&Centreline>,
+    overrides: &[(usize, DVec3)],
+) -> Keypoints {
+    let mut k = Keypoints::default();
+    for (i, l) in landmarks.into_iter().enumerate().take(HAND_LANDMARK_COUNT) {
+        k.0[i] = l;
+    }
+    if let Some(c) = centreline {
+        for (idx, p) in [(ELBOW, c.elbow), (ARM_START, c.arm_start)] {
+            if let Some(p) = p {
+                k.0[idx] = Keypoint {
+                    index: idx,
+                    name: KEYPOINT_NAMES[idx],
+                    position: Some(p.to_array()),
+                    source: KeypointSource::Centreline,
+                    spread_mm: None,
+                    agreed: 1,
+                    seen: 1,
+                };
+            }
+        }
+    }
+    for &(idx, p) in overrides {
+        if idx < k.0.len() {
+            k.0[idx] = Keypoint {
+                index: idx,
+                name: KEYPOINT_NAMES[idx],
+                position: Some(p.to_array()),
+                source: KeypointSource::Override,
+                spread_mm: None,
+                agreed: 1,
+                seen: 1,
+            };
+        }
+    }
+    k
+}
