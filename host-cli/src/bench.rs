@@ -298,6 +298,52 @@ pub fn format_report(r: &BenchReport) -> String {
     s
 }
 
+/// `limbrig bench register SESSION`: registration of a stored session, `reps` timed runs after
+/// one warm-up (the session is read and decoded once, outside the timing, as the peer loads its
+/// clouds before timing), with the machine's threads (rayon's default pool) or `threads`.
+///
+/// # Errors
+/// Reading the session or registering it.
+pub fn run_register(
+    session: &Path,
+    reps: usize,
+    threads: Option<usize>,
+) -> Result<serde_json::Value> {
+    let s = crate::session::Session::open(session)
+        .with_context(|| format!("opening session {}", session.display()))?;
+    let inputs = crate::register::inputs(&s)?;
+    let pool = {
+        let mut b = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = threads {
+            b = b.num_threads(t);
+        }
+        b.build().context("building the thread pool")?
+    };
+    let opts = limbrig_register::RegisterOptions::default();
+    let once = || pool.install(|| limbrig_register::register(&inputs, &opts));
+    let warm = once()?;
+    let mut times = Vec::new();
+    let mut last = warm;
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        last = once()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(serde_json::json!({
+        "op": "register",
+        "session": session.display().to_string(),
+        "acquisitions": inputs.len(),
+        "points": inputs.iter().map(|a| a.cloud.len()).sum::<usize>(),
+        "threads": pool.current_num_threads(),
+        "median_ms": times[times.len() / 2],
+        "min_ms": times[0],
+        "max_ms": times[times.len() - 1],
+        "stage_ms_last_run": last.timings_ms.iter().map(|(k, v)| ((*k).to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
+        "poses": last.acquisitions.iter().map(|a| a.scan_from_ring.to_rows()).collect::<Vec<_>>(),
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -282,13 +282,19 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
                 Some(c.iter().map(|m| m.depth_timestamp_us as f64).sum::<f64>() / c.len() as f64);
         }
     }
-    let truth = crate::demo_truth::Truth::new(&sim, &true_ring_from_estimate, &exposure_us)?;
-    let score = crate::demo_truth::score(&truth, &reg, &clouds)?;
+    let truth = limbrig_sim::truth::Truth::new(
+        &sim.patient,
+        &sim.plan,
+        &true_ring_from_estimate,
+        &exposure_us,
+    )?;
+    let score = limbrig_sim::truth::score(&truth, &estimate(&reg, &clouds))?;
     let seqs: Vec<u32> = reg.acquisitions.iter().map(|a| a.seq).collect();
-    crate::demo_truth::write(
+    limbrig_sim::truth::write(
         &opts.out.join("truth"),
         &truth,
-        &sim,
+        &sim.patient,
+        sim.seed,
         &score.world_from_scan,
         &seqs,
     )?;
@@ -313,6 +319,39 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// A registration as the simulator's scorer takes it (`clouds`: each acquisition's points in its
+/// ring frame, in the registration's order).
+pub fn estimate<'a>(
+    reg: &'a limbrig_register::Registration,
+    clouds: &'a [Vec<Vec3>],
+) -> limbrig_sim::truth::Estimate<'a> {
+    limbrig_sim::truth::Estimate {
+        acquisitions: reg
+            .acquisitions
+            .iter()
+            .zip(clouds)
+            .map(|(a, c)| limbrig_sim::truth::Registered {
+                seq: a.seq,
+                scan_from_ring: a.scan_from_ring,
+                points: c,
+            })
+            .collect(),
+        scan: reg.scan.positions(),
+        scan_acquisition: &reg.scan_acquisition,
+        keypoints: std::array::from_fn(|i| reg.keypoints.0[i].point()),
+        arm_start_axis: reg.centreline.as_ref().map(|c| {
+            c.upper_arm
+                .as_ref()
+                .map_or(c.forearm.axis.direction, |u| u.axis.direction)
+        }),
+        hand_reference: reg
+            .acquisitions
+            .iter()
+            .position(|a| a.hand == limbrig_register::HandStatus::Registered)
+            .unwrap_or(0),
+    }
 }
 
 /// Fingertip landmarks (thumb, index, middle, ring, pinky).

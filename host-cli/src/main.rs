@@ -6,7 +6,6 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod demo;
-mod demo_truth;
 mod sim_calibration;
 
 /// limbrig turns a handheld 3D scan of a patient's arm into a watertight, rigged model.
@@ -151,6 +150,18 @@ enum SessionCommand {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
+    /// Time the registration of a stored session (decoding not timed; one warm-up run); prints
+    /// JSON with the median and the poses (`scripts/bench-register` compares it with Open3D).
+    Register {
+        /// The session directory.
+        session: std::path::PathBuf,
+        /// Timed repetitions.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// Time the geometry kernels on one thread on the standard peer inputs.
     Geometry {
         /// Directory written by `../shared/peers/make_inputs.py --out DIR`.
@@ -326,6 +337,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Landmarks { image, json, draw } => {
             limbrig_host::landmarks::run(&image, json, draw.as_deref(), &mut std::io::stdout())?;
+            Ok(())
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Register {
+                    session,
+                    reps,
+                    threads,
+                },
+        } => {
+            let report = limbrig_host::bench::run_register(&session, reps, threads)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
             Ok(())
         }
         Command::Bench {

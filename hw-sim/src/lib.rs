@@ -17,6 +17,7 @@ pub mod ring;
 pub mod scene;
 pub mod session;
 pub mod surface;
+pub mod truth;
 
 pub use camera::{CameraInfo, CameraMount, DepthErrorModel, DepthMode};
 pub use output::{PatientSource, RenderOptions, Summary, render_to_dir};

@@ -37,9 +37,19 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
+/// Two acquisitions whose estimates of one landmark are farther apart than this cannot both be
+/// right, and nothing tells which is: the landmark is left missing, metres.
+pub const LANDMARK_DISAGREE_M: f64 = 0.008;
+
 fn merge_one(i: usize, c: &[DVec3]) -> Keypoint {
     if c.is_empty() {
         return Keypoint::missing(i);
+    }
+    if c.len() == 2 && c[0].distance(c[1]) > LANDMARK_DISAGREE_M {
+        return Keypoint {
+            seen: 2,
+            ..Keypoint::missing(i)
+        };
     }
     let m = DVec3::new(
         median(c.iter().map(|p| p.x).collect()),
@@ -67,6 +77,20 @@ fn merge_one(i: usize, c: &[DVec3]) -> Keypoint {
         agreed: inl.len(),
         seen: c.len(),
     }
+}
+
+/// The points the centreline is found from: the scan on a 2 mm grid (dense enough for every
+/// 10 mm slice of the upper arm to hold its circle, sparse enough to be quick).
+///
+/// # Errors
+/// The voxel grid's error for a degenerate cloud.
+pub fn centreline_points(
+    scan: &limbrig_geometry::PointCloud,
+) -> Result<Vec<Vec3>, limbrig_geometry::VoxelError> {
+    let plain = limbrig_geometry::PointCloud::new(scan.positions().to_vec());
+    Ok(limbrig_geometry::voxel::voxel_downsample(&plain, 0.002)?
+        .positions()
+        .to_vec())
 }
 
 /// The scanned arm's centreline.
@@ -133,7 +157,7 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         let k = ((u.len() as f64 * 0.995) as usize).min(u.len().saturating_sub(1));
         u.get(k).map(|&v| axis.at(sign * v))
     };
-    if upper.len() >= 1500
+    if upper.len() >= 400
         && let Some((uc, mut ud)) = principal_direction(&upper)
     {
         // Oriented from the elbow towards the shoulder.
@@ -155,13 +179,9 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
             if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
                 // On the forearm's axis: it is the longer, better determined of the two.
                 out.elbow = Some(on_fa);
-                // The end of the upper arm's straight part (its last slice that lies on the
-                // line), not the scan's last point: a rounded end is not the arm's.
-                out.arm_start = ua
-                    .slices
-                    .last()
-                    .map(|s| ua.axis.at(s.along + 0.005))
-                    .or_else(|| proximal_end(&ua.axis, &upper, 1.0));
+                // Where the upper arm stops widening towards the shoulder (a scan's rounded end
+                // narrows again), or the scan's last slice on its axis when it never does.
+                out.arm_start = widest_end(&ua).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
             }
             out.upper_arm = Some(ua);
         }
@@ -171,6 +191,35 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         out.arm_start = proximal_end(&fa, points, -1.0);
     }
     Some(out)
+}
+
+/// Where the limb's round part ends along an axis fit's slices (sorted from the elbow outwards).
+/// A scan that reaches a rounded end (the slices narrow there) gives the end's centre: each end
+/// slice narrower than the limb (radius r < 0.97 R, R the median radius of the inner slices)
+/// lies sqrt(R^2 - r^2) beyond it. A scan that stops on the limb gives its last slice.
+fn widest_end(fit: &AxisFit) -> Option<DVec3> {
+    let s = &fit.slices;
+    let last = s.last()?;
+    if s.len() < 4 {
+        return Some(fit.axis.at(last.along));
+    }
+    let inner = &s[s.len() / 4..s.len() - s.len() / 4];
+    let mut radii: Vec<f64> = inner.iter().map(|x| x.radius).collect();
+    radii.sort_by(f64::total_cmp);
+    let r_limb = radii[radii.len() / 2];
+    let ends: Vec<f64> = s[s.len() / 2..]
+        .iter()
+        .filter(|x| x.radius < 0.97 * r_limb)
+        .map(|x| x.along - (r_limb * r_limb - x.radius * x.radius).sqrt())
+        .collect();
+    let u = if ends.is_empty() {
+        last.along
+    } else {
+        let mut e = ends;
+        e.sort_by(f64::total_cmp);
+        e[e.len() / 2]
+    };
+    Some(fit.axis.at(u))
 }
 
 /// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,

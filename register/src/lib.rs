@@ -687,7 +687,11 @@ pub fn register(
             prep[k].samples.iter().map(move |p| t.transform_point(*p))
         })
         .collect();
-    let centreline = keypoints::centreline(&merged_final, DVec3::Z);
+    let dense = keypoints::centreline_points(&scan).map_err(|e| RegisterError::Cloud {
+        seq: order[0].seq,
+        reason: e.to_string(),
+    })?;
+    let centreline = keypoints::centreline(&dense, DVec3::Z);
     if centreline.as_ref().is_none_or(|c| c.elbow.is_none()) {
         warnings.push("the elbow could not be found from the scan's centreline (too little of the upper arm, or a straight arm); the fit takes it from the template".into());
     }

@@ -74,6 +74,15 @@ pub async fn start_daemon_with(
     }
 }
 
+/// A simulated session of `n` acquisitions of a preset patient (medium size).
+///
+/// # Panics
+/// When the simulated ring cannot be built.
+#[must_use]
+pub fn sim_session_of(preset: Preset, side: Side, n: usize, seed: u64) -> Arc<SimSession> {
+    Arc::new(SimSession::new(preset, side, seed, n).expect("sim session"))
+}
+
 /// A simulated session of `n` acquisitions.
 ///
 /// # Panics
