@@ -423,6 +423,7 @@ pub struct RigSource<'a> {
     presses: std_mpsc::Receiver<()>,
     cancelled: &'a dyn Fn() -> bool,
     sequence: u64,
+    target_toml: String,
 }
 
 impl std::fmt::Debug for RigSource<'_> {
@@ -437,7 +438,9 @@ impl std::fmt::Debug for RigSource<'_> {
 impl<'a> RigSource<'a> {
     /// A source over every camera of the rig; `nominal` are the cameras' design poses (they
     /// define the ring frame; without them it is camera 0's frame). `cancelled` is polled while
-    /// waiting for a press (the host went away, the daemon stops).
+    /// waiting for a press (the host went away, the daemon stops). On a backend that sets its own
+    /// scene (the simulated ring) each placement shows `target_toml` where the scripted
+    /// technician puts it, before the press is awaited.
     ///
     /// # Errors
     /// A message naming a camera that is not streaming (calibrate with all cameras plugged in).
@@ -447,6 +450,7 @@ impl<'a> RigSource<'a> {
         nominal: Option<&[RigidTransform]>,
         presses: std_mpsc::Receiver<()>,
         cancelled: &'a dyn Fn() -> bool,
+        target_toml: &str,
     ) -> Result<Self, String> {
         rig.reconnect();
         let infos = rig.camera_infos();
@@ -482,6 +486,7 @@ impl<'a> RigSource<'a> {
             presses,
             cancelled,
             sequence: 0,
+            target_toml: target_toml.to_owned(),
         })
     }
 }
@@ -491,7 +496,12 @@ impl CaptureSource for RigSource<'_> {
         &self.cameras
     }
 
-    fn capture(&mut self, _placement: usize) -> Result<RoutineFrameset, RoutineCaptureError> {
+    fn capture(&mut self, placement: usize) -> Result<RoutineFrameset, RoutineCaptureError> {
+        if let Some(scene) = self.rig.scene() {
+            scene
+                .show_target(&self.target_toml, placement)
+                .map_err(|e| RoutineCaptureError::Failed(e.to_string()))?;
+        }
         loop {
             match self.presses.recv_timeout(Duration::from_millis(100)) {
                 Ok(()) => break,

@@ -287,6 +287,12 @@ impl Rig {
         self.slots.iter().map(|s| s.serial.clone()).collect()
     }
 
+    /// The backend's scene control (the simulated ring's; `None` on real cameras).
+    #[must_use]
+    pub fn scene(&self) -> Option<&dyn crate::camera::SceneControl> {
+        self.factory.scene()
+    }
+
     /// The serials of the D415s the backend lists now (connected, in its order).
     ///
     /// # Errors

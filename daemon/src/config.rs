@@ -1,8 +1,13 @@
 //! The daemon's TOML configuration (`/etc/limbrig/limbrigd.toml` on the ring). Every field has a
 //! default except where a wrong guess would be dangerous; unknown keys are rejected so a typo is
 //! an error, not a silently ignored setting. See `daemon/limbrigd.example.toml`.
+//!
+//! A relative path in the file is taken relative to the file's own directory, so a config kept
+//! beside its key, calibration and spool works from any working directory. The hand models' and
+//! ONNX Runtime's defaults come from `limbrig_landmarks::install` (next to the binary, the
+//! package, or the checkout of a development build).
 
-use std::net::SocketAddr;
+use std::net::{SocketAddr, ToSocketAddrs as _};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -30,6 +35,28 @@ pub enum ConfigError {
         /// What toml said, with line and column.
         message: String,
     },
+    /// `listen` is not a usable address.
+    #[error("config {path}: `listen` = {value:?}: {why}")]
+    Listen {
+        /// The file.
+        path: PathBuf,
+        /// The value as written.
+        value: String,
+        /// What is wrong and what to write.
+        why: String,
+    },
+    /// A name that is not one of the known ones.
+    #[error("config {path}: `{key}` = {value:?}: {why}")]
+    Name {
+        /// The file.
+        path: PathBuf,
+        /// The key.
+        key: &'static str,
+        /// The value as written.
+        value: String,
+        /// The known names.
+        why: String,
+    },
     /// A value is out of range.
     #[error("config {path}: `{key}` = {value}: {why}")]
     Invalid {
@@ -43,6 +70,10 @@ pub enum ConfigError {
         why: &'static str,
     },
 }
+
+/// The port `limbrigd` listens on unless configured otherwise (and `limbrig` connects to when an
+/// address gives none).
+pub const DEFAULT_PORT: u16 = 7870;
 
 /// Most neighbours the outlier filter may look at (its cost grows with them).
 pub const MAX_OUTLIER_NEIGHBOURS: usize = 64;
@@ -64,8 +95,8 @@ pub enum BackendKind {
 pub struct Config {
     /// Camera backend.
     pub backend: BackendKind,
-    /// Address the server listens on.
-    pub listen: SocketAddr,
+    /// Address the server listens on, `host:port` (an IP address or a name such as `localhost`).
+    pub listen: String,
     /// File holding the pairing key shared with the host.
     pub pairing_key: PathBuf,
     /// Calibration file (serials, intrinsics, `ring_from_depth`, `depth_from_color`).
@@ -90,9 +121,9 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             backend: BackendKind::Sim,
-            listen: SocketAddr::from(([0, 0, 0, 0], 7870)),
+            listen: format!("0.0.0.0:{DEFAULT_PORT}"),
             pairing_key: PathBuf::from("/etc/limbrig/pairing.key"),
-            calibration: PathBuf::from("/etc/limbrig/calibration.toml"),
+            calibration: PathBuf::from("/var/lib/limbrig/calibration.toml"),
             spool_dir: PathBuf::from("/var/lib/limbrig/spool"),
             capture: CaptureConfig::default(),
             processing: ProcessingConfig::default(),
@@ -218,7 +249,7 @@ pub struct FeedbackConfig {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
-    /// Patient preset.
+    /// Patient preset: healthy, sports-injury, stroke.
     pub patient: String,
     /// Random seed.
     pub seed: u64,
@@ -227,7 +258,7 @@ pub struct SimConfig {
 impl Default for SimConfig {
     fn default() -> Self {
         Self {
-            patient: "default".into(),
+            patient: "healthy".into(),
             seed: 1,
         }
     }
@@ -247,7 +278,7 @@ impl Config {
         Ok(config)
     }
 
-    /// Read, parse and validate a file.
+    /// Read, parse and validate a file; relative paths in it are made relative to its directory.
     ///
     /// # Errors
     /// [`ConfigError`].
@@ -256,7 +287,44 @@ impl Config {
             path: path.to_owned(),
             source,
         })?;
-        Self::from_toml(&text, path)
+        let mut config = Self::from_toml(&text, path)?;
+        if let Some(dir) = path.parent() {
+            config.resolve_relative_to(dir);
+        }
+        Ok(config)
+    }
+
+    /// Make every relative path of the configuration relative to `dir`.
+    pub fn resolve_relative_to(&mut self, dir: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = dir.join(&*p);
+            }
+        };
+        fix(&mut self.pairing_key);
+        fix(&mut self.calibration);
+        fix(&mut self.spool_dir);
+        fix(&mut self.landmarks.model_dir);
+        fix(&mut self.landmarks.runtime_library);
+    }
+
+    /// The addresses `listen` names.
+    ///
+    /// # Errors
+    /// A sentence saying what is wrong with it and what to write instead.
+    pub fn listen_addrs(&self) -> Result<Vec<SocketAddr>, String> {
+        listen_addrs(&self.listen)
+    }
+
+    /// The configuration as TOML, each number as written (an `f32` 0.001 prints as 0.001, not
+    /// as the `f64` nearest to it).
+    ///
+    /// # Errors
+    /// The serialiser's message (not expected).
+    pub fn to_toml(&self) -> Result<String, String> {
+        let mut value = toml::Value::try_from(self).map_err(|e| e.to_string())?;
+        tidy_floats(&mut value);
+        toml::to_string_pretty(&value).map_err(|e| e.to_string())
     }
 
     fn validate(&self, path: &Path) -> Result<(), ConfigError> {
@@ -322,7 +390,61 @@ impl Config {
         if let Err((key, value, why)) = self.landmarks.check() {
             return Err(invalid(key, value, why));
         }
+        if let Err(why) = self.listen_addrs() {
+            return Err(ConfigError::Listen {
+                path: path.to_owned(),
+                value: self.listen.clone(),
+                why,
+            });
+        }
+        if let Err(e) = self.sim.patient.parse::<limbrig_sim::Preset>() {
+            return Err(ConfigError::Name {
+                path: path.to_owned(),
+                key: "sim.patient",
+                value: self.sim.patient.clone(),
+                why: e.to_string(),
+            });
+        }
         Ok(())
+    }
+}
+
+/// The addresses a `host:port` names (a name is looked up).
+fn listen_addrs(listen: &str) -> Result<Vec<SocketAddr>, String> {
+    let help = format!(
+        "write host:port, e.g. \"0.0.0.0:{DEFAULT_PORT}\" (every interface), \"127.0.0.1:{DEFAULT_PORT}\" or \"localhost:{DEFAULT_PORT}\""
+    );
+    if listen.rsplit_once(':').is_none_or(|(_, port)| port.parse::<u16>().is_err()) {
+        return Err(format!("no port; {help}"));
+    }
+    match listen.to_socket_addrs() {
+        Ok(addrs) => {
+            let addrs: Vec<SocketAddr> = addrs.collect();
+            if addrs.is_empty() {
+                Err(format!("the name resolves to no address; {help}"))
+            } else {
+                Ok(addrs)
+            }
+        }
+        Err(e) => Err(format!("{e}; {help}")),
+    }
+}
+
+/// Replace every float that is exactly an `f32` by the shortest decimal that reads back as that
+/// `f32` (the configuration's `f32` fields widen to `f64` on the way to TOML).
+fn tidy_floats(value: &mut toml::Value) {
+    match value {
+        toml::Value::Float(x) => {
+            let narrow = *x as f32;
+            if f64::from(narrow) == *x
+                && let Ok(short) = narrow.to_string().parse::<f64>()
+            {
+                *x = short;
+            }
+        }
+        toml::Value::Array(items) => items.iter_mut().for_each(tidy_floats),
+        toml::Value::Table(table) => table.iter_mut().for_each(|(_, v)| tidy_floats(v)),
+        _ => {}
     }
 }
 
@@ -337,7 +459,62 @@ mod tests {
             Config::from_toml(text, Path::new("limbrigd.example.toml")).expect("example parses");
         assert_eq!(c.backend, BackendKind::Sim);
         assert!(c.processing.thinning_spacing_m <= 0.001);
+        // The button's table, uncommented, reads as documented.
+        let with_button = text.replace("# [triggers.gpio]", "[triggers.gpio]")
+            .replace("# chip = \"/dev/gpiochip0\"\n# line", "chip = \"/dev/gpiochip0\"\nline")
+            .replace("# active_low", "active_low")
+            .replace("# debounce_ms", "debounce_ms");
+        let c = Config::from_toml(&with_button, Path::new("limbrigd.example.toml"))
+            .expect("example with the button");
         assert_eq!(c.triggers.gpio.as_ref().map(|g| g.line), Some(17));
+    }
+
+    #[test]
+    fn example_file_is_the_defaults_and_runs_on_the_sim_backend() {
+        let text = include_str!("../limbrigd.example.toml");
+        let mut c =
+            Config::from_toml(text, Path::new("limbrigd.example.toml")).expect("example parses");
+        assert!(c.triggers.gpio.is_none(), "no button on a bench: the table ships commented out");
+        // The shipped values are the defaults, except the paths the resolver finds.
+        c.landmarks.model_dir = Config::default().landmarks.model_dir;
+        c.landmarks.runtime_library = Config::default().landmarks.runtime_library;
+        assert_eq!(c, Config::default());
+    }
+
+    #[test]
+    fn numbers_print_as_written_and_paths_follow_the_file() {
+        let c = Config::default();
+        let text = c.to_toml().expect("toml");
+        assert!(text.contains("thinning_spacing_m = 0.001\n"), "{text}");
+        assert!(!text.contains("0.0010000000474974513"), "{text}");
+        let back = Config::from_toml(&text, Path::new("printed.toml")).expect("reads back");
+        assert_eq!(back, c, "the printed configuration reads back the same");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("limbrigd.toml");
+        std::fs::write(&path, "pairing_key = \"pairing.key\"\nspool_dir = \"/abs/spool\"\n")
+            .expect("write");
+        let c = Config::load(&path).expect("load");
+        assert_eq!(c.pairing_key, dir.path().join("pairing.key"));
+        assert_eq!(c.spool_dir, PathBuf::from("/abs/spool"));
+    }
+
+    #[test]
+    fn listen_names_and_patients_are_checked_with_what_to_write() {
+        let c = Config::from_toml("listen = \"localhost:7890\"", Path::new("c.toml"))
+            .expect("a name resolves");
+        let addrs = c.listen_addrs().expect("addrs");
+        assert!(addrs.iter().all(|a| a.port() == 7890 && a.ip().is_loopback()), "{addrs:?}");
+        for bad in ["localhost", "0.0.0.0", "1.2.3.4:99999", "no such host.invalid:7870"] {
+            let e = Config::from_toml(&format!("listen = \"{bad}\""), Path::new("c.toml"))
+                .expect_err(bad);
+            let msg = e.to_string();
+            assert!(msg.contains("host:port") && msg.contains(bad), "{bad}: {msg}");
+        }
+        let e = Config::from_toml("[sim]\npatient = \"helthy\"", Path::new("c.toml"))
+            .expect_err("misspelt");
+        let msg = e.to_string();
+        assert!(msg.contains("helthy") && msg.contains("healthy, sports-injury, stroke"), "{msg}");
+        assert_eq!(Config::default().sim.patient, "healthy", "a name the error lists");
     }
 
     #[test]

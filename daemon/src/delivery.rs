@@ -232,10 +232,19 @@ impl State {
             }
         };
         if link.to_host.send(Outgoing { id, body }).await.is_err() {
-            tracing::info!("host connection closed; acquisitions stay spooled");
+            tracing::info!("host connection closed; {}", self.spooled_line());
             self.link = None;
         } else {
             self.stats.sent += 1;
+        }
+    }
+
+    /// What waits in the spool, as the end of a log line.
+    fn spooled_line(&self) -> String {
+        match self.spool.len() {
+            0 => "every acquisition was acknowledged; the spool is empty".to_owned(),
+            1 => "1 unacknowledged acquisition stays spooled until the host is back".to_owned(),
+            n => format!("{n} unacknowledged acquisitions stay spooled until the host is back"),
         }
     }
 
@@ -287,7 +296,7 @@ async fn run(
                 match event {
                     Some(HostEvent::Ack(id)) => state.ack(id),
                     None => {
-                        tracing::info!("host disconnected; acquisitions stay spooled until it is back");
+                        tracing::info!("host disconnected; {}", state.spooled_line());
                         state.link = None;
                     }
                 }
@@ -460,6 +469,22 @@ mod tests {
             (stats.spooled, stats.acknowledged, stats.connections),
             (5, 5, 2)
         );
+    }
+
+    #[test]
+    fn the_disconnect_line_says_what_is_left() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut state = State {
+            spool: Spool::open(dir.path()).expect("spool"),
+            link: None,
+            stats: DeliveryStats::default(),
+        };
+        assert!(state.spooled_line().contains("every acquisition was acknowledged"));
+        for _ in 0..2 {
+            let id = state.spool.allocate(S).expect("id");
+            state.spool.put(id, b"x").expect("put");
+        }
+        assert!(state.spooled_line().starts_with("2 unacknowledged"), "{}", state.spooled_line());
     }
 
     #[tokio::test]

@@ -13,7 +13,7 @@
 //! - [`delivery`]: spool first, send, remove on ack, resend on reconnect; transport-agnostic links.
 //! - [`calib`]: the calibration file in use (load, serial check, store with `.bak`, serve) and
 //!   the capture source of the on-ring calibration routine.
-//! - [`config`]: the TOML configuration.
+//! - [`config`]: the TOML configuration; [`preflight`]: what `limbrigd --check-config` checks.
 
 pub mod calib;
 pub mod camera;
@@ -23,6 +23,7 @@ pub mod delivery;
 pub mod feedback;
 pub mod landmark;
 pub mod landmark_net;
+pub mod preflight;
 pub mod process;
 pub mod report;
 pub mod server;

@@ -14,16 +14,23 @@ use limbrig_daemon::usb::{RusbBus, UsbBus as _, warn_slow_links};
 /// into one point cloud in the ring's frame, judges it (points, arm coverage, camera skew), spools
 /// it to disk and sends it to the paired host, keeping it until the host acknowledges it.
 ///
-/// Configuration is a TOML file (see limbrigd.example.toml); logs go to stderr (set RUST_LOG, e.g.
-/// RUST_LOG=limbrig_daemon=debug). Stop it with SIGTERM or Ctrl-C: the capture in progress
-/// finishes and the spool stays consistent.
+/// Configuration is a TOML file (see limbrigd.example.toml; relative paths in it are taken
+/// relative to its directory); logs go to stderr, coloured only on a terminal (set RUST_LOG, e.g.
+/// RUST_LOG=limbrig_daemon=debug). Stop it with SIGTERM or Ctrl-C: a capture in progress finishes
+/// and the spool stays consistent.
+///
+/// Exit codes: 0 stopped cleanly (or the check passed); 1 an error (the message says which), or
+/// --check-config found a problem that would stop the start; 2 a bad command line.
 #[derive(Debug, Parser)]
 #[command(name = "limbrigd", version, about, long_about)]
 struct Cli {
     /// Configuration file.
     #[arg(short, long, default_value = "/etc/limbrig/limbrigd.toml")]
     config: PathBuf,
-    /// Check the configuration, print it as the daemon reads it, and exit.
+    /// Print the configuration as the daemon reads it (defaults filled in, paths resolved),
+    /// check every file, mode and name the start needs (pairing key, spool and its lock,
+    /// calibration, GPIO chips, the hand networks: loaded), and exit: 0 when the daemon would
+    /// start, 1 when not.
     #[arg(long)]
     check_config: bool,
     /// List the D415s on the USB bus (serial, link speed) and exit.
@@ -38,27 +45,27 @@ struct Cli {
     sim_ring_child: bool,
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let mut config = if cli.config.exists() || !cli.check_config {
         Config::load(&cli.config).with_context(|| "loading the configuration")?
     } else {
+        println!(
+            "# no configuration at {}: the defaults",
+            cli.config.display()
+        );
         Config::default()
     };
     if cli.sim_ring_child {
         let preset = sim_preset(&config.sim.patient)?;
         limbrig_daemon::camera::simproc::child_main(preset, config.sim.seed)
             .context("simulated ring process")?;
-        return Ok(());
+        return Ok(ExitCode::SUCCESS);
     }
     if cli.stdin_trigger {
         config.triggers.stdin = true;
     }
     if cli.check_config {
-        print!(
-            "{}",
-            toml::to_string_pretty(&config).context("printing the configuration")?
-        );
-        return Ok(());
+        return check_config(&config, &cli.config);
     }
     if cli.list_usb {
         let bus = RusbBus::new().context("opening the USB bus")?;
@@ -73,16 +80,44 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
         }
         warn_slow_links(&cameras);
-        return Ok(());
+        return Ok(ExitCode::SUCCESS);
     }
-    serve(config, &cli.config)
+    serve(config, &cli.config)?;
+    Ok(ExitCode::SUCCESS)
 }
 
-/// The `[sim] patient` preset ("default" is the healthy arm).
-fn sim_preset(name: &str) -> anyhow::Result<limbrig_sim::Preset> {
-    if name == "default" {
-        return Ok(limbrig_sim::Preset::Healthy);
+/// `--check-config`: the configuration as read (valid TOML), then each check as a comment.
+fn check_config(config: &Config, path: &std::path::Path) -> anyhow::Result<ExitCode> {
+    use limbrig_daemon::preflight::{self, Level};
+    println!(
+        "# limbrigd configuration from {} (defaults filled in, paths resolved)",
+        path.display()
+    );
+    print!(
+        "{}",
+        config
+            .to_toml()
+            .map_err(|e| anyhow::anyhow!("printing the configuration: {e}"))?
+    );
+    println!();
+    println!("# checks (what the start needs)");
+    let checks = preflight::run(config, true);
+    for c in &checks {
+        println!("# {c}");
     }
+    let failed = checks.iter().filter(|c| c.level == Level::Fail).count();
+    let warned = checks.iter().filter(|c| c.level == Level::Warn).count();
+    if failed > 0 {
+        println!("# limbrigd would not start: {failed} check(s) failed");
+        Ok(ExitCode::FAILURE)
+    } else {
+        println!("# limbrigd would start ({warned} warning(s))");
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
+/// The `[sim] patient` preset (the configuration has checked the name).
+fn sim_preset(name: &str) -> anyhow::Result<limbrig_sim::Preset> {
     name.parse()
         .map_err(|e| anyhow::anyhow!("config `sim.patient` = {name:?}: {e}"))
 }
@@ -106,9 +141,9 @@ fn serve(config: Config, config_path: &std::path::Path) -> anyhow::Result<()> {
         if !spool.is_empty() {
             tracing::info!(count = spool.len(), "acquisitions from before the restart wait for the host");
         }
-        let listener = tokio::net::TcpListener::bind(config.listen)
+        let listener = tokio::net::TcpListener::bind(config.listen.as_str())
             .await
-            .with_context(|| format!("listening on {}", config.listen))?;
+            .with_context(|| format!("listening on {} (config `listen`)", config.listen))?;
         let shutdown = async {
             let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
                 Ok(s) => s,
@@ -117,10 +152,11 @@ fn serve(config: Config, config_path: &std::path::Path) -> anyhow::Result<()> {
                     return std::future::pending::<()>().await;
                 }
             };
-            tokio::select! {
-                _ = term.recv() => tracing::info!("SIGTERM: finishing the capture in progress"),
-                _ = tokio::signal::ctrl_c() => tracing::info!("interrupted: finishing the capture in progress"),
-            }
+            let why = tokio::select! {
+                _ = term.recv() => "SIGTERM",
+                _ = tokio::signal::ctrl_c() => "interrupted",
+            };
+            tracing::info!("{why}: stopping (a capture in progress, or a press already accepted, is finished and spooled first)");
         };
         // The calibration is loaded for every backend. Without a usable one the daemon still
         // starts (so that it can be calibrated through it) but refuses captures; see `calib`.
@@ -172,8 +208,15 @@ fn serve(config: Config, config_path: &std::path::Path) -> anyhow::Result<()> {
             limbrig_daemon::trigger::spawn_gpio_button(g, running.triggers.clone(), running.button.clone())
                 .context("watching the capture button")?;
         }
-        running.task.await.context("service task")?;
+        let spool = running.task.await.context("service task")?;
         drop(sim_ring);
+        match spool.len() {
+            0 => tracing::info!("limbrigd stopped; the spool is empty"),
+            n => tracing::info!(
+                spool = %spool.dir().display(),
+                "limbrigd stopped; {n} unacknowledged acquisition(s) wait in the spool for the host"
+            ),
+        }
         Ok(())
     })
 }
@@ -274,15 +317,18 @@ fn realsense(
 }
 
 fn main() -> ExitCode {
+    use std::io::IsTerminal as _;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only for a person at a terminal, never in a log file or the journal.
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("limbrigd: error: {}", limbrig_daemon::report::chain(&e));
             ExitCode::FAILURE

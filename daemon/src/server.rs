@@ -187,6 +187,7 @@ pub fn start(
         capture: parts.capture,
         thresholds: parts.thresholds,
         reports: parts.reports,
+        scan_captures: 0,
     };
     let task = tokio::spawn(async move {
         capture.run(trigger_rx, commands_rx, shutdown).await;
@@ -280,6 +281,8 @@ struct CaptureLoop {
     capture: CaptureConfig,
     thresholds: VerdictThresholds,
     reports: Option<mpsc::Sender<CaptureReport>>,
+    /// Scan captures taken (the simulated ring's scripted operator shows pose N next).
+    scan_captures: usize,
 }
 
 impl CaptureLoop {
@@ -605,6 +608,8 @@ impl CaptureLoop {
         });
         let cfg = self.capture.clone();
         let nominal = self.nominal.clone();
+        let target_toml = target_toml.clone();
+        let scan_pose = self.scan_captures;
         let worker = tokio::task::spawn_blocking(move || {
             let watch = to_host.clone();
             let cancelled = move || watch.is_closed();
@@ -628,8 +633,14 @@ impl CaptureLoop {
                 ..CalibrateOptions::default()
             };
             let outcome = {
-                let source =
-                    RigSource::new(&mut rig, cfg, nominal.as_deref(), presses_rx, &cancelled);
+                let source = RigSource::new(
+                    &mut rig,
+                    cfg,
+                    nominal.as_deref(),
+                    presses_rx,
+                    &cancelled,
+                    &target_toml,
+                );
                 match (source, check_with) {
                     (Err(e), None) => JobOutcome::Calibrated(Err(e)),
                     (Err(e), Some(s)) => JobOutcome::Checked(Err(e), s.id),
@@ -652,6 +663,12 @@ impl CaptureLoop {
                     ),
                 }
             };
+            // The technician takes the target out; a simulated ring shows the patient again.
+            if let Some(scene) = rig.scene()
+                && let Err(e) = scene.show_patient(scan_pose)
+            {
+                tracing::warn!("the simulated ring cannot show the patient again: {e}");
+            }
             (rig, outcome)
         });
         let done = done.clone();
@@ -767,7 +784,15 @@ impl CaptureLoop {
         self.indicator.show(&Signal::Capturing);
         let hook = Arc::clone(&self.landmarks);
         let cfg = self.capture.clone();
+        let scan_pose = self.scan_captures;
+        self.scan_captures += 1;
         let joined = tokio::task::spawn_blocking(move || {
+            // A simulated ring shows the scripted operator's next pose round the arm.
+            if let Some(scene) = rig.scene()
+                && let Err(e) = scene.show_patient(scan_pose)
+            {
+                tracing::warn!("the simulated ring cannot show the patient: {e}");
+            }
             let fs = rig.capture(&cfg);
             let frames_done = Instant::now();
             let result = fs.map_err(|e| e.to_string()).and_then(|fs| {

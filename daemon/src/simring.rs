@@ -14,7 +14,7 @@ use limbrig_sim::{
     BodySize, Patient, PatientParams, Preset, RingConfig, Scene, SessionConfig, Side, SimRing,
 };
 
-use crate::camera::StreamConfig;
+use crate::camera::{CameraError, StreamConfig};
 use crate::camera::sim::SimWorld;
 use crate::process::CameraModel;
 
@@ -55,6 +55,33 @@ pub struct SimSession {
     pub seed: u64,
     /// Streams matching the ring's depth mode.
     pub stream: StreamConfig,
+}
+
+impl crate::camera::SceneControl for SimSession {
+    fn show_target(&self, target_toml: &str, placement: usize) -> Result<(), CameraError> {
+        let target = limbrig_calibration::TargetGeometry::from_toml(
+            target_toml,
+            std::path::Path::new("<calibration target>"),
+        )
+        .map_err(|e| scene_error(e.to_string()))?;
+        self.place_target(&target, placement)
+            .map(|_| ())
+            .map_err(|e| scene_error(e.to_string()))
+    }
+
+    fn show_patient(&self, capture: usize) -> Result<(), CameraError> {
+        let k = capture % self.plan.len().max(1);
+        self.pose(k, true)
+            .map(|_| ())
+            .map_err(|e| scene_error(e.to_string()))
+    }
+}
+
+fn scene_error(message: String) -> CameraError {
+    CameraError::Backend {
+        backend: "sim",
+        message: format!("setting the simulated scene: {message}"),
+    }
 }
 
 impl SimSession {
@@ -219,6 +246,7 @@ impl SimSession {
             stream: self.stream,
             nominal_ring_from_depth: self.nominal_ring_from_depth.clone(),
             world: world.to_owned(),
+            scene: true,
         }
     }
 

@@ -7,7 +7,10 @@
 //!   + CRC-32 of the body (u32 LE) + the body (the protocol's encoded acquisition, opaque here);
 //! - `next-<session:032x>`: the session's next sequence number, decimal, so a sequence number is
 //!   never reused within a session, across restarts too;
-//! - `*.tmp`: a write in progress; a crash leaves at most one, removed on open.
+//! - `*.tmp`: a write in progress; a crash leaves at most one, removed on open;
+//! - `limbrigd.lock`: held (`flock`, exclusive) by the daemon that has the spool open, holding
+//!   its process id: a second daemon on the same directory is refused, naming that process.
+//!   The lock goes with the process (a killed daemon leaves the file, never the lock).
 //!
 //! Each file is written to a temp name, fsynced, renamed into place and the directory fsynced:
 //! a file with the final name is always complete. A file whose checksum fails is renamed to
@@ -53,6 +56,19 @@ pub enum SpoolError {
         /// What was wrong.
         reason: String,
     },
+    /// Another process holds the spool.
+    #[error(
+        "spool {dir} is in use by {holder} (its lock {lock} is held): one daemon per spool; stop \
+         that limbrigd, or give this one another spool_dir"
+    )]
+    Locked {
+        /// The spool directory.
+        dir: PathBuf,
+        /// The lock file.
+        lock: PathBuf,
+        /// Who holds it, as far as the lock file says ("process 1234").
+        holder: String,
+    },
     /// No such entry.
     #[error("acquisition {id} is not in the spool")]
     Missing {
@@ -84,10 +100,16 @@ impl std::fmt::Display for EntryId {
     }
 }
 
-/// The spool. One owner (the daemon's delivery task); not shared between processes.
+/// Name of the lock file inside the spool directory.
+pub const LOCK_FILE: &str = "limbrigd.lock";
+
+/// The spool. One owner (the daemon's delivery task); never shared between processes (the
+/// lock file sees to that).
 #[derive(Debug)]
 pub struct Spool {
     dir: PathBuf,
+    /// The open, locked lock file: the lock lasts as long as the spool.
+    _lock: File,
     /// Next sequence number per session seen.
     next_seq: BTreeMap<u128, u32>,
     /// Entries on disk -> body length.
@@ -102,6 +124,7 @@ impl Spool {
     /// [`SpoolError::Io`].
     pub fn open(dir: &Path) -> Result<Self, SpoolError> {
         fs::create_dir_all(dir).map_err(io(dir, "creating the directory"))?;
+        let lock = lock(dir)?;
         let mut entries = BTreeMap::new();
         let mut next_seq: BTreeMap<u128, u32> = BTreeMap::new();
         for item in fs::read_dir(dir).map_err(io(dir, "listing"))? {
@@ -150,9 +173,45 @@ impl Spool {
         }
         Ok(Self {
             dir: dir.to_owned(),
+            _lock: lock,
             next_seq,
             entries,
         })
+    }
+
+    /// Whether a daemon could open the spool at `dir` now, changing nothing in it: the
+    /// directory exists (or can be made: its nearest existing parent is a directory) and no other
+    /// process holds its lock. `Ok` says which.
+    ///
+    /// # Errors
+    /// [`SpoolError::Locked`] naming the holder, [`SpoolError::Io`].
+    pub fn check(dir: &Path) -> Result<&'static str, SpoolError> {
+        if !dir.exists() {
+            let parent = dir.ancestors().skip(1).find(|a| a.exists());
+            return match parent {
+                Some(p) if p.is_dir() => Ok("does not exist yet; the daemon creates it"),
+                _ => Err(io(dir, "finding a parent directory")(std::io::Error::from(
+                    std::io::ErrorKind::NotFound,
+                ))),
+            };
+        }
+        if !dir.is_dir() {
+            return Err(io(dir, "opening")(std::io::Error::from(
+                std::io::ErrorKind::NotADirectory,
+            )));
+        }
+        let path = dir.join(LOCK_FILE);
+        if path.exists() {
+            // Probe the lock without taking the file over (its pid stays the holder's).
+            use rustix::fs::{FlockOperation, flock};
+            let mut file = File::open(&path).map_err(io(&path, "opening the lock file"))?;
+            return match flock(&file, FlockOperation::NonBlockingLockShared) {
+                Ok(()) => Ok("free"),
+                Err(e) if e == rustix::io::Errno::WOULDBLOCK => Err(locked(dir, path, &mut file)),
+                Err(e) => Err(io(&path, "locking")(e.into())),
+            };
+        }
+        Ok("free")
     }
 
     /// The spool directory.
@@ -263,6 +322,44 @@ impl Spool {
     #[must_use]
     pub fn disk_bytes(&self) -> u64 {
         self.entries.values().map(|b| b + HEADER as u64).sum()
+    }
+}
+
+/// Take the spool's lock (non-blocking) and write our process id into the lock file.
+fn lock(dir: &Path) -> Result<File, SpoolError> {
+    use std::io::{Seek as _, Write as _};
+    use rustix::fs::{FlockOperation, flock};
+    let path = dir.join(LOCK_FILE);
+    let mut file = fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(io(&path, "opening the lock file"))?;
+    match flock(&file, FlockOperation::NonBlockingLockExclusive) {
+        Ok(()) => {}
+        Err(e) if e == rustix::io::Errno::WOULDBLOCK => return Err(locked(dir, path, &mut file)),
+        Err(e) => return Err(io(&path, "locking")(e.into())),
+    }
+    file.set_len(0).map_err(io(&path, "writing the lock file"))?;
+    file.rewind().map_err(io(&path, "writing the lock file"))?;
+    writeln!(file, "{}", std::process::id()).map_err(io(&path, "writing the lock file"))?;
+    Ok(file)
+}
+
+/// The error for a spool whose lock `file` another process holds.
+fn locked(dir: &Path, lock: PathBuf, file: &mut File) -> SpoolError {
+    let mut text = String::new();
+    let _ = file.read_to_string(&mut text);
+    let holder = match text.trim().parse::<u32>() {
+        Ok(pid) => format!("limbrigd process {pid}"),
+        Err(_) => "another process".to_owned(),
+    };
+    SpoolError::Locked {
+        dir: dir.to_owned(),
+        lock,
+        holder,
     }
 }
 
@@ -402,6 +499,23 @@ mod tests {
         assert!(p2.with_extension("corrupt").exists());
         assert!(!tmp.exists());
         assert!(matches!(s.get(two), Err(SpoolError::Missing { .. })));
+    }
+
+    #[test]
+    fn a_second_owner_is_refused_naming_the_first() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let first = Spool::open(dir.path()).expect("open");
+        let e = Spool::open(dir.path()).expect_err("locked");
+        let msg = e.to_string();
+        assert!(matches!(e, SpoolError::Locked { .. }), "{msg}");
+        assert!(
+            msg.contains(&format!("process {}", std::process::id())),
+            "names the holder: {msg}"
+        );
+        assert!(matches!(Spool::check(dir.path()), Err(SpoolError::Locked { .. })));
+        drop(first);
+        assert_eq!(Spool::check(dir.path()).expect("free"), "free");
+        Spool::open(dir.path()).expect("free again once the first is closed");
     }
 
     #[test]

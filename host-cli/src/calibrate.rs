@@ -18,9 +18,22 @@ use limbrig_calibration::{Calibration, TargetGeometry};
 use limbrig_geometry::RigidTransform;
 use serde::Serialize;
 
+/// Exit code of `limbrig calibrate check` when it measured the seam and advises recalibrating.
+pub const EXIT_RECALIBRATE: u8 = 3;
+
+/// What `limbrig calibrate --help` says about exit codes.
+pub const EXIT_CODES_HELP: &str = "Exit codes: 0 done (a check measured the seam and it is good); \
+1 an error, or a check that measured nothing (no sphere seen by two cameras); 2 a bad command \
+line; 3 a check measured the seam and advises recalibrating.";
+
+/// `limbrig calibrate check` measured the seam and it is beyond the threshold.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct RecalibrateAdvised(pub String);
+
 /// `limbrig calibrate ...`
 #[derive(Debug, Args)]
-#[command(args_conflicts_with_subcommands = true)]
+#[command(args_conflicts_with_subcommands = true, after_help = EXIT_CODES_HELP)]
 pub struct CalibrateArgs {
     /// Check a stored calibration, or write the target STL.
     #[command(subcommand)]
@@ -37,6 +50,11 @@ pub struct CalibrateArgs {
     /// With --daemon: only write the file; do not have the ring store and use it.
     #[arg(long)]
     pub no_apply: bool,
+    /// With --daemon: install this calibration file on the running ring instead of calibrating
+    /// (checked against its cameras' serials, the previous file kept as .bak, used from the next
+    /// capture; no restart).
+    #[arg(long, value_name = "FILE", requires = "daemon", conflicts_with_all = ["sim", "no_apply"])]
+    pub upload: Option<PathBuf>,
 }
 
 /// Capture source and target flags shared by `calibrate` and `calibrate check`.
@@ -45,13 +63,16 @@ pub struct SourceArgs {
     /// Run on the simulated ring, in-process (a scripted technician places the target).
     #[arg(long, conflicts_with = "daemon")]
     pub sim: bool,
-    /// Run through the scanner daemon at ADDR (host:port).
+    /// Run through the scanner daemon at ADDR (host:port; the port defaults to 7870).
     #[arg(long, value_name = "ADDR")]
     pub daemon: Option<String>,
     /// Seed of the simulated ring (its build, placements and noise).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Target geometry file (TOML, mm); the default is the committed seven-sphere tree.
+    /// The calibration target's geometry file (TOML: sphere diameter and centres in mm; see
+    /// assets/calibration/). The default is the committed seven-sphere tree, the target that
+    /// `limbrig calibrate target-stl` prints and the simulated ring shows; give a file only for
+    /// a target of your own.
     #[arg(long, value_name = "FILE")]
     pub target: Option<PathBuf>,
     /// Print a JSON report (with errors against the simulator's truth under --sim).
@@ -60,6 +81,13 @@ pub struct SourceArgs {
     /// The pairing key shared with the ring (with --daemon).
     #[arg(long, default_value = "pairing.key")]
     pub key: PathBuf,
+    /// With --daemon: capture each placement from here as soon as the ring asks, without
+    /// waiting for a press (scripts; the simulated ring places the target itself).
+    #[arg(long, requires = "daemon")]
+    pub trigger: bool,
+    /// With --daemon: give up when no press comes within SECONDS of a prompt.
+    #[arg(long, value_name = "SECONDS", requires = "daemon")]
+    pub timeout: Option<u64>,
 }
 
 /// Sub-actions of `limbrig calibrate`.
@@ -242,6 +270,7 @@ fn run_calibrate_daemon(args: &CalibrateArgs, addr: &str) -> anyhow::Result<()> 
     let placements = u16::try_from(args.placements).unwrap_or(u16::MAX);
     let result = runtime()?.block_on(async {
         let mut link = RingLink::connect(addr, &key).await?;
+        link.press_timeout = s.timeout.map(std::time::Duration::from_secs);
         if !s.json {
             println!(
                 "calibrating ring {} ({} cameras) through its daemon at {addr}",
@@ -249,7 +278,10 @@ fn run_calibrate_daemon(args: &CalibrateArgs, addr: &str) -> anyhow::Result<()> 
                 link.device.cameras.len()
             );
         }
-        let mut technician = TerminalTechnician { quiet: s.json };
+        let mut technician = TerminalTechnician {
+            quiet: s.json,
+            trigger: s.trigger,
+        };
         link.calibrate(&target, placements, !args.no_apply, &mut technician)
             .await
     });
@@ -308,6 +340,70 @@ fn run_calibrate_daemon(args: &CalibrateArgs, addr: &str) -> anyhow::Result<()> 
     Ok(())
 }
 
+/// `--upload FILE`: validate the file here, then have the ring check it against its cameras,
+/// store it (the previous one kept as .bak) and use it from the next capture.
+fn run_upload(s: &SourceArgs, addr: &str, file: &Path) -> anyhow::Result<()> {
+    use crate::ring_calibration::RingLink;
+    use limbrig_protocol::calibration::{CalibrationSummary, CameraResidual, RingCalibration};
+    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let cal = Calibration::from_toml(&text, file)
+        .with_context(|| format!("{} is not a calibration file this build reads", file.display()))?;
+    let id = cal.id()?;
+    let narrow = |n: u32| u16::try_from(n).unwrap_or(u16::MAX);
+    let wire = RingCalibration {
+        calibration_id: id.clone(),
+        file_toml: text,
+        summary: CalibrationSummary {
+            created_utc: cal.created_utc.clone(),
+            target: cal.target.clone(),
+            placements: narrow(cal.placements),
+            seam_rms_mm: cal.seam_rms_mm as f32,
+            cameras: cal
+                .cameras
+                .iter()
+                .enumerate()
+                .map(|(i, c)| CameraResidual {
+                    slot: u8::try_from(i).unwrap_or(u8::MAX),
+                    serial: c.serial.clone(),
+                    residual_rms_mm: c.residual_rms_mm as f32,
+                    spheres_used: narrow(c.spheres_used),
+                    placements_used: narrow(c.placements_used),
+                })
+                .collect(),
+        },
+    };
+    let key = limbrig_protocol::pairing::read_key_file(&s.key)
+        .with_context(|| format!("reading the pairing key {}", s.key.display()))?;
+    let data = runtime()?
+        .block_on(async {
+            let mut link = RingLink::connect(addr, &key).await?;
+            link.set(wire).await
+        })
+        .with_context(|| format!("installing {} on the ring at {addr}", file.display()))?;
+    let used = data.calibration.as_ref().map(|c| c.calibration_id.as_str());
+    if used != Some(id.as_str()) || data.problem.is_some() {
+        bail!(
+            "the ring did not take calibration {id}: {}",
+            data.problem.as_deref().unwrap_or("it reports another calibration in use")
+        );
+    }
+    if s.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "calibration_id": id, "uploaded": file.display().to_string(), "applied": true,
+            }))?
+        );
+    } else {
+        println!(
+            "calibration {id} from {} installed on the ring at {addr}: stored (the previous file \
+             kept as .bak) and used from the next capture",
+            file.display()
+        );
+    }
+    Ok(())
+}
+
 fn run_check_daemon(s: &SourceArgs, addr: &str, placements: usize) -> anyhow::Result<()> {
     use crate::ring_calibration::{RingLink, TerminalTechnician};
     let target = target_text(s.target.as_deref())?;
@@ -317,7 +413,11 @@ fn run_check_daemon(s: &SourceArgs, addr: &str, placements: usize) -> anyhow::Re
     let report = runtime()?
         .block_on(async {
             let mut link = RingLink::connect(addr, &key).await?;
-            let mut technician = TerminalTechnician { quiet: s.json };
+            link.press_timeout = s.timeout.map(std::time::Duration::from_secs);
+            let mut technician = TerminalTechnician {
+                quiet: s.json,
+                trigger: s.trigger,
+            };
             link.check(&target, placements, &mut technician).await
         })
         .context("calibration check through the ring failed")?;
@@ -335,13 +435,29 @@ fn run_check_daemon(s: &SourceArgs, addr: &str, placements: usize) -> anyhow::Re
     } else {
         println!("calibration {}: {}", report.calibration_id, report.verdict);
     }
+    check_outcome(report.seam.is_some(), report.recalibrate, &report.verdict)
+}
+
+/// A check's exit: measured nothing is an error (exit 1), measured and advises recalibrating is
+/// [`RecalibrateAdvised`] (exit [`EXIT_RECALIBRATE`]).
+fn check_outcome(measured: bool, recalibrate: bool, verdict: &str) -> anyhow::Result<()> {
+    if !measured {
+        bail!("the check measured nothing: {verdict}");
+    }
+    if recalibrate {
+        return Err(RecalibrateAdvised(verdict.to_owned()).into());
+    }
     Ok(())
 }
 
 fn run_calibrate(args: &CalibrateArgs, sim: SimFactory<'_>) -> anyhow::Result<()> {
     let s = &args.source;
     if let Some(addr) = &s.daemon {
-        return run_calibrate_daemon(args, addr);
+        let addr = crate::capture::ring_addr(addr);
+        if let Some(file) = &args.upload {
+            return run_upload(s, &addr, file);
+        }
+        return run_calibrate_daemon(args, &addr);
     }
     let target = load_target(s.target.as_deref())?;
     let mut ring = open_source(s, &target, sim)?;
@@ -446,7 +562,7 @@ fn run_check(
     sim: SimFactory<'_>,
 ) -> anyhow::Result<()> {
     if let Some(addr) = &s.daemon {
-        return run_check_daemon(s, addr, placements);
+        return run_check_daemon(s, &crate::capture::ring_addr(addr), placements);
     }
     let target = load_target(s.target.as_deref())?;
     let cal = Calibration::load(calibration)?;
@@ -469,5 +585,5 @@ fn run_check(
     } else {
         println!("{}", report.verdict);
     }
-    Ok(())
+    check_outcome(report.seam.is_some(), report.recalibrate, &report.verdict)
 }

@@ -9,13 +9,35 @@ use std::time::{Duration, Instant};
 
 use limbrig_protocol::acquisition::Acquisition;
 use limbrig_protocol::control::Ack;
-use limbrig_protocol::handshake::{HostHello, HostIdentity};
+use limbrig_protocol::handshake::{DeviceIdentity, HostHello, HostIdentity};
 use limbrig_protocol::session::{ArmSide, SessionEnd, SessionId, SessionStart};
 use limbrig_protocol::transport::{self, TransportError};
 use limbrig_protocol::{Message, PairingKey, encode_message};
 use tokio::net::TcpStream;
 
-use crate::session::{SessionError, SessionWriter};
+use crate::session::{PartialCapture, SessionError, SessionWriter};
+
+/// The port `limbrigd` listens on by default (an address given without a port gets it).
+pub const DEFAULT_PORT: u16 = 7870;
+
+/// `host:port` for a ring address given as `host`, `host:port`, `[v6]` or `[v6]:port`: a
+/// missing port is the daemon's default, [`DEFAULT_PORT`].
+#[must_use]
+pub fn ring_addr(addr: &str) -> String {
+    let addr = addr.trim();
+    if let Some(rest) = addr.strip_prefix('[') {
+        return match rest.split_once(']') {
+            Some((_, "")) => format!("{addr}:{DEFAULT_PORT}"),
+            _ => addr.to_owned(),
+        };
+    }
+    match addr.rsplit_once(':') {
+        // A bare IPv6 address has several colons and no brackets.
+        Some((host, _)) if host.contains(':') => format!("[{addr}]:{DEFAULT_PORT}"),
+        Some(_) => addr.to_owned(),
+        None => format!("{addr}:{DEFAULT_PORT}"),
+    }
+}
 
 /// Errors from a capture.
 #[derive(Debug, thiserror::Error)]
@@ -58,6 +80,62 @@ pub enum CaptureError {
     /// The ring reported an error.
     #[error("the ring reported: {0}")]
     Ring(String),
+    /// The ring has no usable calibration, so it would refuse every capture.
+    #[error(
+        "the ring at {addr} is not calibrated, so it refuses captures: calibrate it first \
+         (`limbrig calibrate --daemon {addr}`, or install a calibration file with \
+         `limbrig calibrate --daemon {addr} --upload FILE`)"
+    )]
+    NotCalibrated {
+        /// Address.
+        addr: String,
+    },
+    /// Nothing arrived within the timeout.
+    #[error(
+        "no acquisition arrived within {waited_s} s ({stored} of {wanted} stored){}",
+        if *stored > 0 { "; the partial session keeps them: run the same command again to resume" } else { "" }
+    )]
+    TimedOut {
+        /// The timeout, seconds.
+        waited_s: u64,
+        /// Stored so far.
+        stored: usize,
+        /// Wanted.
+        wanted: usize,
+    },
+}
+
+/// How a capture waits, and what it does with a partial capture in its way.
+#[derive(Debug, Clone, Default)]
+pub struct CaptureControl {
+    /// Give up when no acquisition arrives for this long (`None`: wait as long as it takes).
+    pub timeout: Option<Duration>,
+    /// Move a partial capture of the same `--out` aside (`NAME.partial.discarded-<time>`) and
+    /// start afresh, instead of resuming it.
+    pub discard_partial: bool,
+}
+
+/// What a capture reports as it goes, for the person running it.
+#[derive(Debug)]
+pub enum Progress<'a> {
+    /// An empty partial capture (a refused or killed capture's manifest) was removed.
+    RemovedEmptyPartial(&'a std::path::Path),
+    /// A partial capture was moved aside (`--discard-partial`).
+    DiscardedPartial(&'a std::path::Path),
+    /// A partial capture is resumed: its session id is used, the ring resends what it holds.
+    Resuming(&'a PartialCapture),
+    /// Connected to the ring.
+    Connected(&'a DeviceIdentity),
+    /// Waiting for `remaining` more acquisitions: from the ring's button (`button`), or
+    /// requested from here.
+    Waiting {
+        /// Acquisitions still to come.
+        remaining: usize,
+        /// Whether they come from the ring's button.
+        button: bool,
+    },
+    /// One acquisition was stored.
+    Stored(&'a Received, usize),
 }
 
 /// Options of a capture.
@@ -113,21 +191,88 @@ fn session_id(opts: &CaptureOptions) -> u128 {
     })
 }
 
-/// Run a capture to completion.
+/// Run a capture to completion, waiting as long as it takes, reporting nothing.
 ///
 /// # Errors
 /// [`CaptureError`].
 pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureError> {
+    capture_with(opts, &CaptureControl::default(), &mut |_| {}).await
+}
+
+/// Run a capture to completion, reporting progress to `on`.
+///
+/// A partial capture at `opts.out` is resumed (its session id is used, so the ring resends
+/// what it still holds) unless `control.discard_partial` moves it aside; one without any
+/// acquisition (a refused or killed capture's) is removed. A capture that fails before storing
+/// anything leaves nothing behind, so the same command can be run again.
+///
+/// # Errors
+/// [`CaptureError`].
+pub async fn capture_with(
+    opts: &CaptureOptions,
+    control: &CaptureControl,
+    on: &mut (dyn FnMut(Progress<'_>) + Send),
+) -> Result<CaptureOutcome, CaptureError> {
+    let mut opts = opts.clone();
+    opts.daemon = ring_addr(&opts.daemon);
+    if control.discard_partial {
+        if let Some(aside) = SessionWriter::discard_partial(&opts.out)? {
+            on(Progress::DiscardedPartial(&aside));
+        }
+    } else if let Some(partial) = SessionWriter::partial(&opts.out)? {
+        if partial.stored == 0 {
+            SessionWriter::remove_empty_partial(&opts.out)?;
+            on(Progress::RemovedEmptyPartial(&partial.path));
+        } else {
+            if opts.session.is_none() {
+                opts.session = u128::from_str_radix(&partial.session, 16).ok();
+            }
+            on(Progress::Resuming(&partial));
+        }
+    }
+    let mut writer: Option<SessionWriter> = None;
+    let result = receive(&opts, control, &mut writer, on).await;
+    match result {
+        Ok((received, connections)) => {
+            let Some(w) = writer else {
+                return Err(CaptureError::Ring("no session was opened".into()));
+            };
+            let dir = w.finish()?;
+            Ok(CaptureOutcome {
+                dir,
+                received,
+                connections,
+            })
+        }
+        Err(e) => {
+            if let Some(w) = writer {
+                // An empty partial directory would only be in the way of the retry.
+                if let Err(cleanup) = w.abandon() {
+                    tracing::warn!("cannot remove the empty partial session: {cleanup}");
+                }
+            }
+            Err(e)
+        }
+    }
+}
+
+#[allow(clippy::too_many_lines)]
+async fn receive(
+    opts: &CaptureOptions,
+    control: &CaptureControl,
+    writer: &mut Option<SessionWriter>,
+    on: &mut (dyn FnMut(Progress<'_>) + Send),
+) -> Result<(Vec<Received>, u32), CaptureError> {
     let session = session_id(opts);
     let sid = SessionId(session);
     let side = match opts.side {
         ArmSide::Left => "left",
         ArmSide::Right => "right",
     };
-    let mut writer: Option<SessionWriter> = None;
     let mut received = Vec::new();
     let mut connections = 0;
     let mut failures = 0;
+    let mut last_progress = Instant::now();
     let hello = HostHello {
         host: HostIdentity {
             host_name: "limbrig".into(),
@@ -166,6 +311,14 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
             .await
             .map_err(transport_err)?;
         connections += 1;
+        if welcome.device.calibration_id.is_none() {
+            return Err(CaptureError::NotCalibrated {
+                addr: opts.daemon.clone(),
+            });
+        }
+        if connections == 1 {
+            on(Progress::Connected(&welcome.device));
+        }
         if writer.is_none() {
             let device = serde_json::json!({
                 "ring_id": welcome.device.ring_id,
@@ -175,7 +328,7 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
                     "slot": c.slot, "serial": c.serial, "firmware": c.firmware, "model": c.model,
                 })).collect::<Vec<_>>(),
             });
-            writer = Some(SessionWriter::create(
+            *writer = Some(SessionWriter::create(
                 &opts.out,
                 &format!("{session:032x}"),
                 side,
@@ -194,6 +347,10 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
             continue;
         }
         let mut asked = w.len();
+        on(Progress::Waiting {
+            remaining: opts.count - w.len(),
+            button: !opts.trigger,
+        });
         if opts.trigger && asked < opts.count {
             let _ = conn
                 .send(&Message::CaptureTrigger(
@@ -207,7 +364,20 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
         }
         // Receive until done or the link drops.
         while w.len() < opts.count {
-            let m = match conn.recv().await {
+            let next = match control.timeout {
+                Some(t) => match tokio::time::timeout_at((last_progress + t).into(), conn.recv()).await {
+                    Ok(r) => r,
+                    Err(_) => {
+                        return Err(CaptureError::TimedOut {
+                            waited_s: t.as_secs(),
+                            stored: w.len(),
+                            wanted: opts.count,
+                        });
+                    }
+                },
+                None => conn.recv().await,
+            };
+            let m = match next {
                 Ok(Some(m)) => m,
                 Ok(None) => break,
                 Err(e) => {
@@ -235,11 +405,20 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
                         "good": a.quality.good,
                     });
                     if w.store(id.seq, &encoded, summary)? {
-                        received.push(Received {
+                        let r = Received {
                             acquisition: a,
                             received_at: arrived,
                             bytes: encoded.len(),
-                        });
+                        };
+                        last_progress = arrived;
+                        on(Progress::Stored(&r, opts.count.saturating_sub(w.len())));
+                        received.push(r);
+                        if !opts.trigger && w.len() < opts.count {
+                            on(Progress::Waiting {
+                                remaining: opts.count - w.len(),
+                                button: true,
+                            });
+                        }
                     }
                     // Stored (or already stored): acknowledge so the ring can drop it.
                     if conn.send(&Message::Ack(Ack { id })).await.is_err() {
@@ -281,15 +460,7 @@ pub async fn capture(opts: &CaptureOptions) -> Result<CaptureOutcome, CaptureErr
                 .await;
         }
     }
-    let Some(w) = writer else {
-        return Err(CaptureError::Ring("no session was opened".into()));
-    };
-    let dir = w.finish()?;
-    Ok(CaptureOutcome {
-        dir,
-        received,
-        connections,
-    })
+    Ok((received, connections))
 }
 
 /// The ring's verdict on one acquisition, as one line for the operator.
@@ -311,4 +482,19 @@ pub fn verdict_line(a: &Acquisition) -> String {
             format!(", warnings {}", warnings.join(" "))
         }
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_address_without_a_port_gets_the_daemons() {
+        assert_eq!(ring_addr("127.0.0.1"), "127.0.0.1:7870");
+        assert_eq!(ring_addr("ring.local"), "ring.local:7870");
+        assert_eq!(ring_addr("127.0.0.1:7890"), "127.0.0.1:7890");
+        assert_eq!(ring_addr("[::1]"), "[::1]:7870");
+        assert_eq!(ring_addr("[::1]:7890"), "[::1]:7890");
+        assert_eq!(ring_addr("::1"), "[::1]:7870");
+    }
 }

@@ -9,6 +9,9 @@ mod demo;
 mod sim_calibration;
 
 /// limbrig turns a handheld 3D scan of a patient's arm into a watertight, rigged model.
+///
+/// Exit codes: 0 done; 1 an error (the message says what and how to fix it); 2 a bad command
+/// line; 3 `calibrate check` measured the seam and advises recalibrating.
 #[derive(Debug, Parser)]
 #[command(name = "limbrig", version)]
 struct Cli {
@@ -18,7 +21,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Print the version and what this build contains.
+    /// Print the version and what this build contains: features, the ONNX Runtime and hand
+    /// models it finds (and their SHA-256), the built-in template arms' hashes.
     Info,
     /// Make a pairing key file (mode 0600) for a ring and this host; copy the same file to the
     /// ring (the format is in protocol/README.md).
@@ -52,8 +56,13 @@ enum Command {
     #[command(subcommand)]
     Sim(SimCommand),
     /// Receive a session from a ring and store it (manifest + one file per acquisition).
+    ///
+    /// Without --trigger it waits for the operator to press the ring's button (saying how many
+    /// presses remain); the simulated ring has no button, so use --trigger there. An interrupted
+    /// capture leaves OUT.partial/, which the same command resumes (the ring resends what it
+    /// still holds); one that stored nothing leaves nothing.
     Capture {
-        /// The ring, host:port.
+        /// The ring, host:port (the port defaults to 7870).
         #[arg(long)]
         daemon: String,
         /// Session directory to create (never overwritten).
@@ -71,6 +80,13 @@ enum Command {
         /// Request each capture from the host instead of waiting for the ring's button.
         #[arg(long)]
         trigger: bool,
+        /// Give up when no acquisition arrives for SECONDS (what was stored stays resumable).
+        #[arg(long, value_name = "SECONDS")]
+        timeout: Option<u64>,
+        /// Move a partial capture at OUT.partial/ aside (to OUT.partial.discarded-<time>/)
+        /// and start a new session, instead of resuming it.
+        #[arg(long)]
+        discard_partial: bool,
     },
     /// Look at a stored session: `show` verifies and summarises it, `export` writes its clouds
     /// and landmarks as PLY and JSON files for a viewer.
@@ -85,7 +101,8 @@ enum Command {
         /// Seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Output directory.
+        /// Output directory (created; must be absent or empty). `scripts/main` passes
+        /// out/demo-<UTC time>/.
         #[arg(long, default_value = "out/demo")]
         out: std::path::PathBuf,
         /// Print one JSON object per acquisition.
@@ -217,6 +234,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             side,
             key,
             trigger,
+            timeout,
+            discard_partial,
         } => {
             let side = match side.as_str() {
                 "left" => limbrig_protocol::session::ArmSide::Left,
@@ -235,11 +254,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 reconnects: 20,
                 trigger,
             };
+            let control = limbrig_host::capture::CaptureControl {
+                timeout: timeout.map(std::time::Duration::from_secs),
+                discard_partial,
+            };
             let rt = tokio::runtime::Runtime::new().context("starting the runtime")?;
-            let outcome = rt.block_on(limbrig_host::capture::capture(&opts))?;
-            for r in &outcome.received {
-                println!("{}", limbrig_host::capture::verdict_line(&r.acquisition));
-            }
+            let outcome = rt.block_on(limbrig_host::capture::capture_with(
+                &opts,
+                &control,
+                &mut print_progress,
+            ))?;
             println!(
                 "stored {} acquisitions in {}",
                 outcome.received.len(),
@@ -281,7 +305,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             acquisitions: 6,
         }),
         Command::Info => {
-            println!("limbrig {}", env!("CARGO_PKG_VERSION"));
+            print!("{}", info());
             Ok(())
         }
         Command::Pair { out, force } => {
@@ -356,10 +380,114 @@ impl From<TemplateCommand> for limbrig_host::template_cli::Command {
     }
 }
 
+/// `limbrig capture`'s lines for the operator, as things happen.
+fn print_progress(p: limbrig_host::capture::Progress<'_>) {
+    use limbrig_host::capture::Progress;
+    match p {
+        Progress::RemovedEmptyPartial(path) => println!(
+            "removed {}: a capture that stored nothing (refused or interrupted)",
+            path.display()
+        ),
+        Progress::DiscardedPartial(path) => {
+            println!("moved the partial capture aside to {}", path.display());
+        }
+        Progress::Resuming(partial) => println!(
+            "resuming the partial capture in {} ({} acquisition(s) stored, session {}); \
+             --discard-partial starts afresh instead",
+            partial.path.display(),
+            partial.stored,
+            partial.session
+        ),
+        Progress::Connected(device) => println!(
+            "connected to ring {} ({} cameras, calibration {})",
+            device.ring_id,
+            device.cameras.len(),
+            device.calibration_id.as_deref().unwrap_or("none")
+        ),
+        Progress::Waiting {
+            remaining,
+            button: true,
+        } => println!(
+            "waiting for the ring's capture button: {remaining} press(es) to go (Ctrl-C stops; \
+             the same command resumes)"
+        ),
+        Progress::Waiting { remaining, .. } => {
+            println!("requesting {remaining} capture(s) from the ring (--trigger)");
+        }
+        Progress::Stored(r, _) => {
+            println!("{}", limbrig_host::capture::verdict_line(&r.acquisition));
+        }
+    }
+}
+
+/// `limbrig info`.
+fn info() -> String {
+    use std::fmt::Write as _;
+    let sha = |p: &std::path::Path| {
+        std::fs::read(p)
+            .map(|b| limbrig_host::session::sha256_hex(&b))
+            .unwrap_or_else(|e| format!("unreadable ({e})"))
+    };
+    let mut out = String::new();
+    let _ = writeln!(out, "limbrig {}", env!("CARGO_PKG_VERSION"));
+    let _ = writeln!(
+        out,
+        "build: {} profile; features: none (the RealSense backend is limbrigd's, built with \
+         --features realsense; librealsense2 is not linked into limbrig)",
+        if cfg!(debug_assertions) { "debug" } else { "release" }
+    );
+    let _ = writeln!(
+        out,
+        "wire protocol: {:?}",
+        limbrig_protocol::version::PROTOCOL_VERSION
+    );
+    let ort = limbrig_landmarks::install::onnx_runtime();
+    let _ = writeln!(
+        out,
+        "ONNX Runtime {} (pinned): {} [{}]",
+        limbrig_landmarks::backend::ORT_VERSION,
+        ort.path.display(),
+        ort.origin
+    );
+    let models = limbrig_landmarks::install::hand_models();
+    let _ = writeln!(out, "hand models: {} [{}]", models.path.display(), models.origin);
+    for f in [
+        limbrig_landmarks::backend::PALM_MODEL_FILE,
+        limbrig_landmarks::backend::LANDMARK_MODEL_FILE,
+    ] {
+        let _ = writeln!(out, "  {f} sha256 {}", sha(&models.path.join(f)));
+    }
+    for side in [
+        limbrig_host::template::Side::Left,
+        limbrig_host::template::Side::Right,
+    ] {
+        let hash = limbrig_host::template::builtin(side)
+            .and_then(|t| t.to_bytes())
+            .map(|b| limbrig_host::session::sha256_hex(&b))
+            .unwrap_or_else(|e| format!("unreadable ({e})"));
+        let _ = writeln!(
+            out,
+            "template {} (built in) sha256 {hash}",
+            limbrig_host::template::asset_file_name(side)
+        );
+    }
+    let _ = writeln!(
+        out,
+        "calibration target (built in): {} bytes, sha256 {}",
+        limbrig_calibration::target::DEFAULT_TARGET_TOML.len(),
+        limbrig_host::session::sha256_hex(limbrig_calibration::target::DEFAULT_TARGET_TOML.as_bytes())
+    );
+    out
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.is::<limbrig_host::calibrate::RecalibrateAdvised>() => {
+            eprintln!("limbrig: {}", limbrig_daemon::report::chain(&e));
+            ExitCode::from(limbrig_host::calibrate::EXIT_RECALIBRATE)
+        }
         Err(e) => {
             eprintln!("limbrig: error: {}", limbrig_daemon::report::chain(&e));
             ExitCode::FAILURE

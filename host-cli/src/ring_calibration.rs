@@ -52,6 +52,9 @@ pub struct RingLink {
     conn: Connection<TcpStream>,
     /// How the ring introduced itself.
     pub device: DeviceIdentity,
+    /// Longest wait for a press (the ring's button or the technician's key) before giving up
+    /// (`None`: as long as it takes).
+    pub press_timeout: Option<std::time::Duration>,
 }
 
 /// The technician at the host: told to place the target, shown each placement's quality.
@@ -95,6 +98,7 @@ impl RingLink {
         Ok(Self {
             conn,
             device: welcome.device,
+            press_timeout: None,
         })
     }
 
@@ -149,7 +153,18 @@ impl RingLink {
     ) -> Result<T, RingCalibrationError> {
         let mut presses = technician.press();
         let mut waiting = false;
+        let mut waiting_since = tokio::time::Instant::now();
         loop {
+            let deadline = self
+                .press_timeout
+                .filter(|_| waiting)
+                .map(|t| (waiting_since + t, t));
+            let timed_out = async {
+                match deadline {
+                    Some((at, _)) => tokio::time::sleep_until(at).await,
+                    None => std::future::pending().await,
+                }
+            };
             let m = match presses.as_mut() {
                 Some(p) if waiting => tokio::select! {
                     m = self.next() => m?,
@@ -158,12 +173,22 @@ impl RingLink {
                             self.trigger().await?;
                             waiting = false;
                         } else {
-                            presses = None;
+                            // A script's stdin (or </dev/null) ended: nobody will press Enter.
+                            return Err(RingCalibrationError::Technician(
+                                "standard input ended while waiting for a press: press capture on \
+                                 the ring, or run with --trigger to capture each placement from \
+                                 here without a key"
+                                    .into(),
+                            ));
                         }
                         continue;
                     }
+                    () = timed_out => return Err(no_press(deadline)),
                 },
-                _ => self.next().await?,
+                _ => tokio::select! {
+                    m = self.next() => m?,
+                    () = timed_out => return Err(no_press(deadline)),
+                },
             };
             match m {
                 Message::CalibrationPrompt(p) => {
@@ -174,6 +199,7 @@ impl RingLink {
                         self.trigger().await?;
                     } else {
                         waiting = true;
+                        waiting_since = tokio::time::Instant::now();
                     }
                 }
                 Message::CalibrationPlacement(p) => {
@@ -249,6 +275,14 @@ impl RingLink {
     }
 }
 
+fn no_press(deadline: Option<(tokio::time::Instant, std::time::Duration)>) -> RingCalibrationError {
+    RingCalibrationError::Technician(format!(
+        "no press within {} s (--timeout): place the target and press capture on the ring or \
+         Enter here, or run with --trigger",
+        deadline.map_or(0, |(_, t)| t.as_secs())
+    ))
+}
+
 fn unexpected(m: &Message) -> RingCalibrationError {
     RingCalibrationError::Ring(format!("unexpected {} during calibration", m.kind().name()))
 }
@@ -307,25 +341,38 @@ pub(crate) fn print_placement_lines<'a>(
 }
 
 /// The technician at a terminal: prompts on stdout, Enter on stdin (or the ring's button)
-/// captures.
+/// captures; with `trigger`, each placement is captured as soon as the ring asks (a script, or
+/// the simulated ring, which places the target itself).
 #[derive(Debug, Default)]
 pub struct TerminalTechnician {
     /// Print nothing (JSON output).
     pub quiet: bool,
+    /// Capture each placement from here at once, reading no key.
+    pub trigger: bool,
 }
 
 impl Technician for TerminalTechnician {
     fn place(&mut self, placement: u16, wanted: u16) -> Result<bool, String> {
         if !self.quiet {
-            println!(
-                "place the target at the ring's centre (placement {} of at least {wanted}), then press capture on the ring or Enter here",
-                placement + 1
-            );
+            if self.trigger {
+                println!(
+                    "placement {} of at least {wanted}: capturing now (--trigger)",
+                    placement + 1
+                );
+            } else {
+                println!(
+                    "place the target at the ring's centre (placement {} of at least {wanted}), then press capture on the ring or Enter here",
+                    placement + 1
+                );
+            }
         }
-        Ok(false)
+        Ok(self.trigger)
     }
 
     fn press(&mut self) -> Option<tokio::sync::mpsc::Receiver<()>> {
+        if self.trigger {
+            return None;
+        }
         let (tx, rx) = tokio::sync::mpsc::channel(1);
         // A plain thread: stdin has no async reader worth a runtime thread, and it ends with
         // the process.

@@ -140,6 +140,17 @@ pub struct Manifest {
     pub acquisitions: Vec<AcquisitionEntry>,
 }
 
+/// A partial capture left at `SESSION_DIR.partial/` (interrupted, killed, or refused).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PartialCapture {
+    /// The partial directory.
+    pub path: PathBuf,
+    /// Its session id (32 hex digits).
+    pub session: String,
+    /// Acquisitions stored in it.
+    pub stored: usize,
+}
+
 /// A session being written.
 #[derive(Debug)]
 pub struct SessionWriter {
@@ -173,6 +184,78 @@ pub fn sha256_hex(data: &[u8]) -> String {
 }
 
 impl SessionWriter {
+    /// The partial capture in the way of `dest`, if any.
+    ///
+    /// # Errors
+    /// [`SessionError::Manifest`] when the partial directory's manifest is unreadable (the error
+    /// names it: move it away by hand, or with [`SessionWriter::discard_partial`]).
+    pub fn partial(dest: &Path) -> Result<Option<PartialCapture>, SessionError> {
+        let path = partial_path(dest);
+        let manifest = path.join("manifest.json");
+        if !manifest.exists() {
+            return Ok(None);
+        }
+        let m = read_manifest(&manifest)?;
+        Ok(Some(PartialCapture {
+            path,
+            session: m.session,
+            stored: m.acquisitions.len(),
+        }))
+    }
+
+    /// Move a partial capture of `dest` aside, to `SESSION_DIR.partial.discarded-<unix time>/`
+    /// (nothing a patient sat for is deleted); `None` when there was none.
+    ///
+    /// # Errors
+    /// I/O errors.
+    pub fn discard_partial(dest: &Path) -> Result<Option<PathBuf>, SessionError> {
+        let path = partial_path(dest);
+        if path.symlink_metadata().is_err() {
+            return Ok(None);
+        }
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+        name.push(format!(".discarded-{t}"));
+        let aside = path.with_file_name(name);
+        limbrig_geometry::fsio::rename_dir_new(&path, &aside)
+            .map_err(io(&aside, "moving the partial capture aside"))?;
+        Ok(Some(aside))
+    }
+
+    /// Remove an empty partial capture of `dest` (a manifest and no acquisition: a capture
+    /// that was refused, or killed before the first acquisition arrived). Returns whether there
+    /// was one; a partial capture holding acquisitions is never removed.
+    ///
+    /// # Errors
+    /// I/O errors, [`SessionError::Manifest`].
+    pub fn remove_empty_partial(dest: &Path) -> Result<bool, SessionError> {
+        match Self::partial(dest)? {
+            Some(p) if p.stored == 0 => {
+                remove_empty_partial_dir(&p.path)?;
+                Ok(true)
+            }
+            _ => Ok(false),
+        }
+    }
+
+    /// Give up writing: an empty partial directory (no acquisition stored) is removed, so the
+    /// same command can simply be run again; one holding acquisitions stays for the retry to
+    /// resume. Returns the partial directory when it stays.
+    ///
+    /// # Errors
+    /// I/O errors.
+    pub fn abandon(self) -> Result<Option<PathBuf>, SessionError> {
+        if self.is_empty() {
+            remove_empty_partial_dir(&self.partial)?;
+            Ok(None)
+        } else {
+            Ok(Some(self.partial))
+        }
+    }
+
     /// Start (or resume) writing the session `session` to `dest`.
     ///
     /// # Errors
@@ -311,6 +394,22 @@ impl SessionWriter {
             Err(e) => Err(io(&self.dest, "renaming the session into place")(e)),
         }
     }
+}
+
+/// Remove a partial directory that holds no acquisition: its manifest and temp files only.
+fn remove_empty_partial_dir(dir: &Path) -> Result<(), SessionError> {
+    for item in fs::read_dir(dir).map_err(io(dir, "listing"))? {
+        let item = item.map_err(io(dir, "listing"))?;
+        let name = item.file_name();
+        let name = name.to_string_lossy();
+        if name == "manifest.json" || name.contains(".tmp-") {
+            fs::remove_file(item.path()).map_err(io(dir, "removing an empty partial capture"))?;
+        } else {
+            // Anything else is not ours to delete: keep the directory.
+            return Ok(());
+        }
+    }
+    fs::remove_dir(dir).map_err(io(dir, "removing an empty partial capture"))
 }
 
 fn read_manifest(path: &Path) -> Result<Manifest, SessionError> {
@@ -470,6 +569,31 @@ mod tests {
         fs::write(path.join("acq-0002.lbr"), b"tw0").expect("tamper");
         let e = Session::open(&path).expect_err("checksum");
         assert!(e.to_string().contains("SHA-256"), "{e}");
+    }
+
+    #[test]
+    fn an_empty_partial_goes_a_full_one_is_kept_or_moved_aside() {
+        let root = tempfile::tempdir().expect("tempdir");
+        let dest = root.path().join("s");
+        assert_eq!(SessionWriter::partial(&dest).expect("none"), None);
+        // Refused before the first acquisition: the manifest only, removed on abandon.
+        let w = SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null).expect("create");
+        assert_eq!(SessionWriter::partial(&dest).expect("one").map(|p| p.stored), Some(0));
+        assert_eq!(w.abandon().expect("abandon"), None);
+        assert!(!root.path().join("s.partial").exists(), "nothing left to block a retry");
+        // Killed with the manifest only: removed at the next start.
+        drop(SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null).expect("create"));
+        assert!(SessionWriter::remove_empty_partial(&dest).expect("remove"));
+        // With an acquisition: kept, named with its session, and moved aside on request.
+        let mut w = SessionWriter::create(&dest, "cd34", "left", serde_json::Value::Null).expect("create");
+        w.store(1, b"one", serde_json::Value::Null).expect("store");
+        let kept = w.abandon().expect("abandon").expect("kept");
+        assert!(!SessionWriter::remove_empty_partial(&dest).expect("not empty"));
+        let p = SessionWriter::partial(&dest).expect("read").expect("there");
+        assert_eq!((p.path, p.session.as_str(), p.stored), (kept, "cd34", 1));
+        let aside = SessionWriter::discard_partial(&dest).expect("discard").expect("moved");
+        assert!(aside.join("acq-0001.lbr").exists(), "moved, not deleted");
+        assert_eq!(SessionWriter::partial(&dest).expect("none"), None);
     }
 
     #[test]

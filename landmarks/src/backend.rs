@@ -168,25 +168,18 @@ pub struct OrtConfig {
 }
 
 impl OrtConfig {
-    /// The default library path: `$LIMBRIG_ORT_LIB`, else this repository's
-    /// `.cache/onnxruntime/libonnxruntime.so.1.31.1` (where `scripts/setup` puts it).
+    /// The default library path: `$LIMBRIG_ORT_LIB`, next to the binary, the package's, or a
+    /// checkout's `.cache/onnxruntime/` ([`crate::install`]).
     #[must_use]
     pub fn default_library() -> PathBuf {
-        match std::env::var_os(ORT_LIB_ENV) {
-            Some(p) if !p.is_empty() => PathBuf::from(p),
-            _ => repo_root()
-                .join(".cache/onnxruntime")
-                .join(format!("libonnxruntime.so.{ORT_VERSION}")),
-        }
+        crate::install::onnx_runtime().path
     }
 
-    /// The default model directory: `$LIMBRIG_HAND_MODELS`, else this repository's `assets/hand`.
+    /// The default model directory: `$LIMBRIG_HAND_MODELS`, next to the binary, the package's,
+    /// or a checkout's `assets/hand/` ([`crate::install`]).
     #[must_use]
     pub fn default_model_dir() -> PathBuf {
-        match std::env::var_os(MODEL_DIR_ENV) {
-            Some(p) if !p.is_empty() => PathBuf::from(p),
-            _ => repo_root().join("assets/hand"),
-        }
+        crate::install::hand_models().path
     }
 
     /// Models from `dir`, the given library, one intra-op thread.
@@ -205,13 +198,6 @@ impl Default for OrtConfig {
     fn default() -> Self {
         Self::with_paths(Self::default_library(), &Self::default_model_dir())
     }
-}
-
-fn repo_root() -> PathBuf {
-    // landmarks/ sits at the top of the workspace.
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .map_or_else(|| PathBuf::from("."), Path::to_path_buf)
 }
 
 /// The process-wide ONNX Runtime environment: ONNX Runtime allows one per process, and the

@@ -20,6 +20,7 @@ pub mod backend;
 pub mod crop;
 pub mod draw;
 pub mod fuse;
+pub mod install;
 pub mod landmarker;
 pub mod lift;
 pub mod palm;

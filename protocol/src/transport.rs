@@ -88,8 +88,9 @@ pub enum TransportError {
     Handshake(#[from] HandshakeError),
     /// The peer is not a limbrig endpoint.
     #[error(
-        "the peer is not a limbrig endpoint (it sent {found:02x?} instead of the limbrig \
-         preamble); check the address and port"
+        "the peer is not a limbrig endpoint (it sent {} instead of the limbrig preamble); check \
+         the address and port",
+        peer_bytes(found)
     )]
     NotLimbrig {
         /// What it sent.
@@ -595,5 +596,35 @@ impl<R: AsyncRead + Unpin> Receiver<R> {
             self.plain_pos = 0;
             self.filled = 0;
         }
+    }
+}
+
+/// A non-limbrig peer's first bytes as a person reads them: text when they are text (an HTTP
+/// or SSH server says who it is), hex otherwise.
+fn peer_bytes(found: &[u8]) -> String {
+    if found
+        .iter()
+        .all(|&b| b.is_ascii_graphic() || b == b' ' || b == b'\r' || b == b'\n')
+    {
+        format!("{:?}", String::from_utf8_lossy(found))
+    } else {
+        format!("the bytes {found:02x?}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_non_limbrig_peer_is_quoted_as_text_when_it_is_text() {
+        let e = TransportError::NotLimbrig {
+            found: *b"HTTP/1.1",
+        };
+        assert!(e.to_string().contains("it sent \"HTTP/1.1\""), "{e}");
+        let e = TransportError::NotLimbrig {
+            found: [0, 1, 2, 0xff, 4, 5, 6, 7],
+        };
+        assert!(e.to_string().contains("[00, 01, 02, ff"), "{e}");
     }
 }

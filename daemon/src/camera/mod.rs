@@ -256,6 +256,31 @@ pub trait DeviceFactory: Send + Sync + std::fmt::Debug {
     /// # Errors
     /// [`CameraError::NotFound`] when no such camera is connected.
     fn open(&self, serial: &str) -> Result<Box<dyn Camera>, CameraError>;
+
+    /// What the cameras look at, where this backend can set it (the simulated ring); `None`
+    /// (the default, and every real backend): the scene is whatever is in front of the ring.
+    fn scene(&self) -> Option<&dyn SceneControl> {
+        None
+    }
+}
+
+/// The scene in front of a simulated ring, set by the daemon where a person would act on the
+/// real one: during the calibration routine the technician holds the target in the ring for each
+/// placement; between two scan captures the operator moves the ring round the arm. On the real
+/// ring these happen by hand and no backend offers this.
+pub trait SceneControl: Send + Sync + std::fmt::Debug {
+    /// Show the calibration target (`target_toml`, a target geometry file) where the scripted
+    /// technician puts it for placement `placement` (from 0), with no patient in the ring.
+    ///
+    /// # Errors
+    /// [`CameraError::Backend`] when the target cannot be built or the scene set.
+    fn show_target(&self, target_toml: &str, placement: usize) -> Result<(), CameraError>;
+    /// Show the patient as the scripted operator holds the ring for scan capture `capture`
+    /// (from 0; the plan repeats when it runs out).
+    ///
+    /// # Errors
+    /// [`CameraError::Backend`] when the scene cannot be set.
+    fn show_patient(&self, capture: usize) -> Result<(), CameraError>;
 }
 
 /// The name probe-rs would give it: a backend is a device factory.

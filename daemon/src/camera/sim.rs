@@ -16,7 +16,10 @@ use limbrig_calibration::Intrinsics;
 use limbrig_geometry::{RgbImage, RigidTransform};
 use limbrig_sim::{CameraHandle, DeviceError, SimRing, UsbLink};
 
-use super::{Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, StreamConfig};
+use super::{
+    Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, SceneControl,
+    StreamConfig,
+};
 use crate::usb::{LinkSpeed, UsbBus, UsbCamera, UsbError};
 
 const BACKEND: &str = "sim";
@@ -100,19 +103,34 @@ fn link(l: UsbLink) -> LinkSpeed {
 #[derive(Debug, Clone)]
 pub struct SimFactory {
     world: Arc<SimWorld>,
+    scene: Option<Arc<dyn SceneControl>>,
 }
 
 impl SimFactory {
-    /// A factory for the cameras of `world`.
+    /// A factory for the cameras of `world`; whoever plays the operator sets the scene.
     #[must_use]
     pub fn new(world: Arc<SimWorld>) -> Self {
-        Self { world }
+        Self { world, scene: None }
+    }
+
+    /// A factory whose scene the daemon sets itself ([`DeviceFactory::scene`]): the calibration
+    /// routine shows the target, each scan capture the patient (the simulated ring's process).
+    #[must_use]
+    pub fn with_scene(world: Arc<SimWorld>, scene: Arc<dyn SceneControl>) -> Self {
+        Self {
+            world,
+            scene: Some(scene),
+        }
     }
 }
 
 impl DeviceFactory for SimFactory {
     fn name(&self) -> &'static str {
         BACKEND
+    }
+
+    fn scene(&self) -> Option<&dyn SceneControl> {
+        self.scene.as_deref()
     }
 
     fn list(&self) -> Result<Vec<DeviceInfo>, CameraError> {

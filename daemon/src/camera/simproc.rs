@@ -28,7 +28,10 @@ use limbrig_geometry::{DepthImage, RgbImage, RigidTransform};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use super::{Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, StreamConfig};
+use super::{
+    Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, SceneControl,
+    StreamConfig,
+};
 use crate::usb::{UsbBus, UsbCamera, UsbError};
 
 const BACKEND: &str = "sim-ring process";
@@ -97,6 +100,9 @@ pub struct RingDescription {
     pub nominal_ring_from_depth: Vec<RigidTransform>,
     /// The patient preset and seed the world was built from, for the logs.
     pub world: String,
+    /// Whether the daemon sets the scene ([`SceneControl`]: the calibration target during the
+    /// routine, the scripted operator's poses between scan captures).
+    pub scene: bool,
 }
 
 /// One request from the daemon to the simulated ring.
@@ -126,6 +132,10 @@ pub enum Request {
     UsbCameras,
     /// [`UsbBus::reset`].
     UsbReset(String),
+    /// [`SceneControl::show_target`]: the target file's text and the placement.
+    ShowTarget(String, u32),
+    /// [`SceneControl::show_patient`]: the scan capture.
+    ShowPatient(u32),
 }
 
 impl Request {
@@ -143,6 +153,8 @@ impl Request {
             Self::HardwareReset(_) => "hardware reset",
             Self::UsbCameras => "usb cameras",
             Self::UsbReset(_) => "usb reset",
+            Self::ShowTarget(..) => "show target",
+            Self::ShowPatient(_) => "show patient",
         }
     }
 }
@@ -483,11 +495,32 @@ pub fn serve<R: Read, W: Write>(
                 Ok(()) => Reply::Done,
                 Err(e) => Reply::UsbError(e.to_string()),
             },
+            Request::ShowTarget(target, placement) => scene_call(factory, |s| {
+                s.show_target(&target, placement as usize)
+            }),
+            Request::ShowPatient(capture) => {
+                scene_call(factory, |s| s.show_patient(capture as usize))
+            }
         };
         write_message(&mut output, &reply)?;
         output.flush()?;
     }
     Ok(())
+}
+
+fn scene_call(
+    factory: &dyn DeviceFactory,
+    f: impl FnOnce(&dyn SceneControl) -> Result<(), CameraError>,
+) -> Reply {
+    match factory.scene() {
+        None => Reply::CameraError(WireCameraError::Other(
+            "this simulated ring does not set its own scene".into(),
+        )),
+        Some(scene) => match f(scene) {
+            Ok(()) => Reply::Done,
+            Err(e) => Reply::CameraError(e.into()),
+        },
+    }
 }
 
 fn camera_call(
@@ -691,6 +724,7 @@ impl SimRingProcess {
     pub fn factory(&self) -> ProcFactory {
         ProcFactory {
             link: Arc::clone(&self.link),
+            scene: self.description.scene,
         }
     }
 
@@ -703,15 +737,54 @@ impl SimRingProcess {
     }
 }
 
-/// [`DeviceFactory`] over the link.
+/// [`DeviceFactory`] over the link (and [`SceneControl`] when the ring's process sets its scene).
 #[derive(Debug, Clone)]
 pub struct ProcFactory {
     link: Arc<Mutex<Link>>,
+    scene: bool,
+}
+
+impl ProcFactory {
+    fn done(&self, request: &Request) -> Result<(), CameraError> {
+        match lock(&self.link).call(request).map_err(camera_error)? {
+            (Reply::Done, _) => Ok(()),
+            (Reply::CameraError(e), _) => Err(e.into()),
+            (other, _) => Err(unexpected(request, &other)),
+        }
+    }
+}
+
+impl SceneControl for ProcFactory {
+    fn show_target(&self, target_toml: &str, placement: usize) -> Result<(), CameraError> {
+        // Refused here, not by the link's size check, which would break the link for good.
+        let limit = MAX_MESSAGE_BYTES as usize - 64;
+        if target_toml.len() > limit {
+            return Err(camera_error(SimProcError::World(format!(
+                "the target file of {} bytes is too large to show on the simulated ring (at most \
+                 {limit} bytes; strip its comments)",
+                target_toml.len()
+            ))));
+        }
+        self.done(&Request::ShowTarget(
+            target_toml.to_owned(),
+            u32::try_from(placement).unwrap_or(u32::MAX),
+        ))
+    }
+
+    fn show_patient(&self, capture: usize) -> Result<(), CameraError> {
+        self.done(&Request::ShowPatient(
+            u32::try_from(capture).unwrap_or(u32::MAX),
+        ))
+    }
 }
 
 impl DeviceFactory for ProcFactory {
     fn name(&self) -> &'static str {
         "sim"
+    }
+
+    fn scene(&self) -> Option<&dyn SceneControl> {
+        self.scene.then_some(self as &dyn SceneControl)
     }
 
     fn list(&self) -> Result<Vec<DeviceInfo>, CameraError> {
@@ -873,12 +946,17 @@ impl UsbBus for ProcUsbBus {
 /// # Errors
 /// [`SimProcError::World`] when the world cannot be built, the link's errors.
 pub fn child_main(preset: limbrig_sim::Preset, seed: u64) -> Result<(), SimProcError> {
-    let sim = crate::simring::SimSession::new(preset, limbrig_sim::Side::Right, seed, 6)
-        .map_err(|e| SimProcError::World(e.to_string()))?;
+    let sim = Arc::new(
+        crate::simring::SimSession::new(preset, limbrig_sim::Side::Right, seed, 6)
+            .map_err(|e| SimProcError::World(e.to_string()))?,
+    );
     sim.pose(0, true)
         .map_err(|e| SimProcError::World(e.to_string()))?;
     let description = sim.description(&format!("patient {preset:?}, seed {seed}"));
-    let factory = super::sim::SimFactory::new(Arc::clone(&sim.world));
+    let factory = super::sim::SimFactory::with_scene(
+        Arc::clone(&sim.world),
+        Arc::clone(&sim) as Arc<dyn SceneControl>,
+    );
     let usb = super::sim::SimUsbBus::new(Arc::clone(&sim.world));
     serve(
         &description,
@@ -1002,6 +1080,7 @@ mod tests {
                 stream: StreamConfig::default(),
                 nominal_ring_from_depth: vec![RigidTransform::IDENTITY],
                 world: "test".into(),
+                scene: false,
             };
             write_message(&mut w, &Reply::Described(description)).expect("reply");
             let second: Option<Request> = read_message(&mut r).expect("list");
