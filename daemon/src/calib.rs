@@ -194,7 +194,10 @@ fn how_to_calibrate(path: Option<&Path>) -> String {
         |p| format!("the daemon stores it at {}", p.display()),
     );
     format!(
-        "calibrate the ring with `limbrig calibrate --daemon ADDR --target FILE --out calibration.toml` ({store})"
+        "calibrate the ring through this daemon with `limbrig calibrate --daemon ADDR` (the \
+         simulated ring shows the target itself; add --trigger to capture each placement from \
+         the host), or install an existing file with `limbrig calibrate --daemon ADDR --upload \
+         FILE` ({store})"
     )
 }
 

@@ -288,9 +288,11 @@ impl Config {
             source,
         })?;
         let mut config = Self::from_toml(&text, path)?;
-        if let Some(dir) = path.parent() {
-            config.resolve_relative_to(dir);
-        }
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        config.resolve_relative_to(&dir.canonicalize().unwrap_or(dir));
         Ok(config)
     }
 
