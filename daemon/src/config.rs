@@ -416,7 +416,10 @@ fn listen_addrs(listen: &str) -> Result<Vec<SocketAddr>, String> {
     let help = format!(
         "write host:port, e.g. \"0.0.0.0:{DEFAULT_PORT}\" (every interface), \"127.0.0.1:{DEFAULT_PORT}\" or \"localhost:{DEFAULT_PORT}\""
     );
-    if listen.rsplit_once(':').is_none_or(|(_, port)| port.parse::<u16>().is_err()) {
+    if listen
+        .rsplit_once(':')
+        .is_none_or(|(_, port)| port.parse::<u16>().is_err())
+    {
         return Err(format!("no port; {help}"));
     }
     match listen.to_socket_addrs() {
@@ -462,8 +465,12 @@ mod tests {
         assert_eq!(c.backend, BackendKind::Sim);
         assert!(c.processing.thinning_spacing_m <= 0.001);
         // The button's table, uncommented, reads as documented.
-        let with_button = text.replace("# [triggers.gpio]", "[triggers.gpio]")
-            .replace("# chip = \"/dev/gpiochip0\"\n# line", "chip = \"/dev/gpiochip0\"\nline")
+        let with_button = text
+            .replace("# [triggers.gpio]", "[triggers.gpio]")
+            .replace(
+                "# chip = \"/dev/gpiochip0\"\n# line",
+                "chip = \"/dev/gpiochip0\"\nline",
+            )
             .replace("# active_low", "active_low")
             .replace("# debounce_ms", "debounce_ms");
         let c = Config::from_toml(&with_button, Path::new("limbrigd.example.toml"))
@@ -476,7 +483,10 @@ mod tests {
         let text = include_str!("../limbrigd.example.toml");
         let mut c =
             Config::from_toml(text, Path::new("limbrigd.example.toml")).expect("example parses");
-        assert!(c.triggers.gpio.is_none(), "no button on a bench: the table ships commented out");
+        assert!(
+            c.triggers.gpio.is_none(),
+            "no button on a bench: the table ships commented out"
+        );
         // The shipped values are the defaults, except the paths the resolver finds.
         c.landmarks.model_dir = Config::default().landmarks.model_dir;
         c.landmarks.runtime_library = Config::default().landmarks.runtime_library;
@@ -493,8 +503,11 @@ mod tests {
         assert_eq!(back, c, "the printed configuration reads back the same");
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("limbrigd.toml");
-        std::fs::write(&path, "pairing_key = \"pairing.key\"\nspool_dir = \"/abs/spool\"\n")
-            .expect("write");
+        std::fs::write(
+            &path,
+            "pairing_key = \"pairing.key\"\nspool_dir = \"/abs/spool\"\n",
+        )
+        .expect("write");
         let c = Config::load(&path).expect("load");
         assert_eq!(c.pairing_key, dir.path().join("pairing.key"));
         assert_eq!(c.spool_dir, PathBuf::from("/abs/spool"));
@@ -505,18 +518,38 @@ mod tests {
         let c = Config::from_toml("listen = \"localhost:7890\"", Path::new("c.toml"))
             .expect("a name resolves");
         let addrs = c.listen_addrs().expect("addrs");
-        assert!(addrs.iter().all(|a| a.port() == 7890 && a.ip().is_loopback()), "{addrs:?}");
-        for bad in ["localhost", "0.0.0.0", "1.2.3.4:99999", "no such host.invalid:7870"] {
+        assert!(
+            addrs
+                .iter()
+                .all(|a| a.port() == 7890 && a.ip().is_loopback()),
+            "{addrs:?}"
+        );
+        for bad in [
+            "localhost",
+            "0.0.0.0",
+            "1.2.3.4:99999",
+            "no such host.invalid:7870",
+        ] {
             let e = Config::from_toml(&format!("listen = \"{bad}\""), Path::new("c.toml"))
                 .expect_err(bad);
             let msg = e.to_string();
-            assert!(msg.contains("host:port") && msg.contains(bad), "{bad}: {msg}");
+            assert!(
+                msg.contains("host:port") && msg.contains(bad),
+                "{bad}: {msg}"
+            );
         }
         let e = Config::from_toml("[sim]\npatient = \"helthy\"", Path::new("c.toml"))
             .expect_err("misspelt");
         let msg = e.to_string();
-        assert!(msg.contains("helthy") && msg.contains("healthy, sports-injury, stroke"), "{msg}");
-        assert_eq!(Config::default().sim.patient, "healthy", "a name the error lists");
+        assert!(
+            msg.contains("helthy") && msg.contains("healthy, sports-injury, stroke"),
+            "{msg}"
+        );
+        assert_eq!(
+            Config::default().sim.patient,
+            "healthy",
+            "a name the error lists"
+        );
     }
 
     #[test]

@@ -479,12 +479,20 @@ mod tests {
             link: None,
             stats: DeliveryStats::default(),
         };
-        assert!(state.spooled_line().contains("every acquisition was acknowledged"));
+        assert!(
+            state
+                .spooled_line()
+                .contains("every acquisition was acknowledged")
+        );
         for _ in 0..2 {
             let id = state.spool.allocate(S).expect("id");
             state.spool.put(id, b"x").expect("put");
         }
-        assert!(state.spooled_line().starts_with("2 unacknowledged"), "{}", state.spooled_line());
+        assert!(
+            state.spooled_line().starts_with("2 unacknowledged"),
+            "{}",
+            state.spooled_line()
+        );
     }
 
     #[tokio::test]

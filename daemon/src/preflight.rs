@@ -78,7 +78,10 @@ pub fn run(config: &Config, load_landmarks: bool) -> Vec<Check> {
                     .join(", ")
             ),
         )),
-        Err(why) => out.push(check(Level::Fail, format!("listen {:?}: {why}", config.listen))),
+        Err(why) => out.push(check(
+            Level::Fail,
+            format!("listen {:?}: {why}", config.listen),
+        )),
     }
     out.push(
         match limbrig_protocol::pairing::read_key_file(&config.pairing_key) {
@@ -91,10 +94,7 @@ pub fn run(config: &Config, load_landmarks: bool) -> Vec<Check> {
             ),
             Err(e) => check(
                 Level::Fail,
-                format!(
-                    "pairing key {}: {e}",
-                    config.pairing_key.display()
-                ),
+                format!("pairing key {}: {e}", config.pairing_key.display()),
             ),
         },
     );
@@ -122,11 +122,19 @@ pub fn run(config: &Config, load_landmarks: bool) -> Vec<Check> {
     for (what, chip) in [
         (
             "capture button",
-            config.triggers.gpio.as_ref().map(|g| Path::new(g.chip.as_str())),
+            config
+                .triggers
+                .gpio
+                .as_ref()
+                .map(|g| Path::new(g.chip.as_str())),
         ),
         (
             "status LED",
-            config.feedback.gpio.as_ref().map(|g| Path::new(g.chip.as_str())),
+            config
+                .feedback
+                .gpio
+                .as_ref()
+                .map(|g| Path::new(g.chip.as_str())),
         ),
     ] {
         if let Some(chip) = chip {
@@ -169,7 +177,10 @@ pub fn run(config: &Config, load_landmarks: bool) -> Vec<Check> {
         .map(|p| p.display().to_string())
         .collect();
         out.push(if missing.is_empty() {
-            check(Level::Ok, "hand landmarks: runtime and models present".into())
+            check(
+                Level::Ok,
+                "hand landmarks: runtime and models present".into(),
+            )
         } else {
             check(
                 Level::Fail,

@@ -14,8 +14,8 @@ use limbrig_sim::{
     BodySize, Patient, PatientParams, Preset, RingConfig, Scene, SessionConfig, Side, SimRing,
 };
 
-use crate::camera::{CameraError, StreamConfig};
 use crate::camera::sim::SimWorld;
+use crate::camera::{CameraError, StreamConfig};
 use crate::process::CameraModel;
 
 /// Errors setting up the simulated session.

@@ -327,8 +327,8 @@ impl Spool {
 
 /// Take the spool's lock (non-blocking) and write our process id into the lock file.
 fn lock(dir: &Path) -> Result<File, SpoolError> {
-    use std::io::{Seek as _, Write as _};
     use rustix::fs::{FlockOperation, flock};
+    use std::io::{Seek as _, Write as _};
     let path = dir.join(LOCK_FILE);
     let mut file = fs::OpenOptions::new()
         .read(true)
@@ -342,7 +342,8 @@ fn lock(dir: &Path) -> Result<File, SpoolError> {
         Err(e) if e == rustix::io::Errno::WOULDBLOCK => return Err(locked(dir, path, &mut file)),
         Err(e) => return Err(io(&path, "locking")(e.into())),
     }
-    file.set_len(0).map_err(io(&path, "writing the lock file"))?;
+    file.set_len(0)
+        .map_err(io(&path, "writing the lock file"))?;
     file.rewind().map_err(io(&path, "writing the lock file"))?;
     writeln!(file, "{}", std::process::id()).map_err(io(&path, "writing the lock file"))?;
     Ok(file)
@@ -512,7 +513,10 @@ mod tests {
             msg.contains(&format!("process {}", std::process::id())),
             "names the holder: {msg}"
         );
-        assert!(matches!(Spool::check(dir.path()), Err(SpoolError::Locked { .. })));
+        assert!(matches!(
+            Spool::check(dir.path()),
+            Err(SpoolError::Locked { .. })
+        ));
         drop(first);
         assert_eq!(Spool::check(dir.path()).expect("free"), "free");
         Spool::open(dir.path()).expect("free again once the first is closed");

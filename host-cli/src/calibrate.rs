@@ -345,9 +345,14 @@ fn run_calibrate_daemon(args: &CalibrateArgs, addr: &str) -> anyhow::Result<()> 
 fn run_upload(s: &SourceArgs, addr: &str, file: &Path) -> anyhow::Result<()> {
     use crate::ring_calibration::RingLink;
     use limbrig_protocol::calibration::{CalibrationSummary, CameraResidual, RingCalibration};
-    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
-    let cal = Calibration::from_toml(&text, file)
-        .with_context(|| format!("{} is not a calibration file this build reads", file.display()))?;
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let cal = Calibration::from_toml(&text, file).with_context(|| {
+        format!(
+            "{} is not a calibration file this build reads",
+            file.display()
+        )
+    })?;
     let id = cal.id()?;
     let narrow = |n: u32| u16::try_from(n).unwrap_or(u16::MAX);
     let wire = RingCalibration {
@@ -384,7 +389,9 @@ fn run_upload(s: &SourceArgs, addr: &str, file: &Path) -> anyhow::Result<()> {
     if used != Some(id.as_str()) || data.problem.is_some() {
         bail!(
             "the ring did not take calibration {id}: {}",
-            data.problem.as_deref().unwrap_or("it reports another calibration in use")
+            data.problem
+                .as_deref()
+                .unwrap_or("it reports another calibration in use")
         );
     }
     if s.json {

@@ -365,16 +365,18 @@ async fn receive(
         // Receive until done or the link drops.
         while w.len() < opts.count {
             let next = match control.timeout {
-                Some(t) => match tokio::time::timeout_at((last_progress + t).into(), conn.recv()).await {
-                    Ok(r) => r,
-                    Err(_) => {
-                        return Err(CaptureError::TimedOut {
-                            waited_s: t.as_secs(),
-                            stored: w.len(),
-                            wanted: opts.count,
-                        });
+                Some(t) => {
+                    match tokio::time::timeout_at((last_progress + t).into(), conn.recv()).await {
+                        Ok(r) => r,
+                        Err(_) => {
+                            return Err(CaptureError::TimedOut {
+                                waited_s: t.as_secs(),
+                                stored: w.len(),
+                                wanted: opts.count,
+                            });
+                        }
                     }
-                },
+                }
                 None => conn.recv().await,
             };
             let m = match next {

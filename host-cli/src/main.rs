@@ -434,7 +434,11 @@ fn info() -> String {
         out,
         "build: {} profile; features: none (the RealSense backend is limbrigd's, built with \
          --features realsense; librealsense2 is not linked into limbrig)",
-        if cfg!(debug_assertions) { "debug" } else { "release" }
+        if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
     );
     let _ = writeln!(
         out,
@@ -450,7 +454,12 @@ fn info() -> String {
         ort.origin
     );
     let models = limbrig_landmarks::install::hand_models();
-    let _ = writeln!(out, "hand models: {} [{}]", models.path.display(), models.origin);
+    let _ = writeln!(
+        out,
+        "hand models: {} [{}]",
+        models.path.display(),
+        models.origin
+    );
     for f in [
         limbrig_landmarks::backend::PALM_MODEL_FILE,
         limbrig_landmarks::backend::LANDMARK_MODEL_FILE,
@@ -475,7 +484,9 @@ fn info() -> String {
         out,
         "calibration target (built in): {} bytes, sha256 {}",
         limbrig_calibration::target::DEFAULT_TARGET_TOML.len(),
-        limbrig_host::session::sha256_hex(limbrig_calibration::target::DEFAULT_TARGET_TOML.as_bytes())
+        limbrig_host::session::sha256_hex(
+            limbrig_calibration::target::DEFAULT_TARGET_TOML.as_bytes()
+        )
     );
     out
 }

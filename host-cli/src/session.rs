@@ -217,7 +217,10 @@ impl SessionWriter {
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0);
-        let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+        let mut name = path
+            .file_name()
+            .map(|n| n.to_os_string())
+            .unwrap_or_default();
         name.push(format!(".discarded-{t}"));
         let aside = path.with_file_name(name);
         limbrig_geometry::fsio::rename_dir_new(&path, &aside)
@@ -577,21 +580,35 @@ mod tests {
         let dest = root.path().join("s");
         assert_eq!(SessionWriter::partial(&dest).expect("none"), None);
         // Refused before the first acquisition: the manifest only, removed on abandon.
-        let w = SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null).expect("create");
-        assert_eq!(SessionWriter::partial(&dest).expect("one").map(|p| p.stored), Some(0));
+        let w =
+            SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null).expect("create");
+        assert_eq!(
+            SessionWriter::partial(&dest)
+                .expect("one")
+                .map(|p| p.stored),
+            Some(0)
+        );
         assert_eq!(w.abandon().expect("abandon"), None);
-        assert!(!root.path().join("s.partial").exists(), "nothing left to block a retry");
+        assert!(
+            !root.path().join("s.partial").exists(),
+            "nothing left to block a retry"
+        );
         // Killed with the manifest only: removed at the next start.
-        drop(SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null).expect("create"));
+        drop(
+            SessionWriter::create(&dest, "ab12", "left", serde_json::Value::Null).expect("create"),
+        );
         assert!(SessionWriter::remove_empty_partial(&dest).expect("remove"));
         // With an acquisition: kept, named with its session, and moved aside on request.
-        let mut w = SessionWriter::create(&dest, "cd34", "left", serde_json::Value::Null).expect("create");
+        let mut w =
+            SessionWriter::create(&dest, "cd34", "left", serde_json::Value::Null).expect("create");
         w.store(1, b"one", serde_json::Value::Null).expect("store");
         let kept = w.abandon().expect("abandon").expect("kept");
         assert!(!SessionWriter::remove_empty_partial(&dest).expect("not empty"));
         let p = SessionWriter::partial(&dest).expect("read").expect("there");
         assert_eq!((p.path, p.session.as_str(), p.stored), (kept, "cd34", 1));
-        let aside = SessionWriter::discard_partial(&dest).expect("discard").expect("moved");
+        let aside = SessionWriter::discard_partial(&dest)
+            .expect("discard")
+            .expect("moved");
         assert!(aside.join("acq-0001.lbr").exists(), "moved, not deleted");
         assert_eq!(SessionWriter::partial(&dest).expect("none"), None);
     }

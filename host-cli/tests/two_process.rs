@@ -102,7 +102,10 @@ impl Daemon {
         let deadline = Instant::now() + Duration::from_secs(300);
         while !self.log().contains(needle) {
             if let Ok(Some(status)) = self.child.try_wait() {
-                panic!("limbrigd exited ({status}) before {needle:?}:\n{}", self.log());
+                panic!(
+                    "limbrigd exited ({status}) before {needle:?}:\n{}",
+                    self.log()
+                );
             }
             assert!(
                 Instant::now() < deadline,
@@ -179,7 +182,11 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
 
     // A wrong key: refused with the words, nothing left behind.
     let wrong = work.path().join("wrong.key");
-    assert!(run(Command::new(limbrig()).args(["pair", "--out"]).arg(&wrong)).status.success());
+    assert!(
+        run(Command::new(limbrig()).args(["pair", "--out"]).arg(&wrong))
+            .status
+            .success()
+    );
     let session = work.path().join("sessions/patient-01");
     let capture = |key: &Path| {
         let mut c = Command::new(limbrig());
@@ -191,7 +198,11 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
     };
     let out = run(&mut capture(&wrong));
     assert!(!out.status.success());
-    assert!(text(&out).contains("pairing key mismatch"), "{}", text(&out));
+    assert!(
+        text(&out).contains("pairing key mismatch"),
+        "{}",
+        text(&out)
+    );
 
     // Uncalibrated, the ring refuses: a clear error, and nothing that blocks the retry.
     let out = run(&mut capture(&key));
@@ -206,7 +217,11 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
         .arg("--out")
         .arg(work.path().join("never.toml")));
     assert_eq!(out.status.code(), Some(1), "{}", text(&out));
-    assert!(text(&out).contains("standard input ended"), "{}", text(&out));
+    assert!(
+        text(&out).contains("standard input ended"),
+        "{}",
+        text(&out)
+    );
     // The ring notices the host has gone and ends that run.
     daemon.wait_for("calibration failed");
 
@@ -228,7 +243,11 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
         .arg(&key)
         .args(["--trigger", "--timeout", "120"]));
     assert_eq!(out.status.code(), Some(0), "{}", text(&out));
-    assert!(text(&out).contains("the calibration is good"), "{}", text(&out));
+    assert!(
+        text(&out).contains("the calibration is good"),
+        "{}",
+        text(&out)
+    );
 
     // The operator captures six acquisitions: the refused capture's retry, same command.
     let out = run(&mut capture(&key));
@@ -236,7 +255,9 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
     assert!(out.status.success(), "{captured}");
     assert!(captured.contains("stored 6 acquisitions"), "{captured}");
     assert!(captured.contains("requesting 6 capture(s)"), "{captured}");
-    let out = run(Command::new(limbrig()).args(["session", "show"]).arg(&session));
+    let out = run(Command::new(limbrig())
+        .args(["session", "show"])
+        .arg(&session));
     assert!(out.status.success(), "{}", text(&out));
 
     // An existing calibration file installed on the running ring: the old one kept as .bak.
@@ -246,22 +267,35 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
         .arg("--upload")
         .arg(&host_copy));
     assert!(out.status.success(), "{}", text(&out));
-    assert!(text(&out).contains("installed on the ring"), "{}", text(&out));
+    assert!(
+        text(&out).contains("installed on the ring"),
+        "{}",
+        text(&out)
+    );
     assert!(ring.join("calibration.toml.bak").is_file());
 
     // SIGTERM while idle: a clean stop that says what is left; no colour codes in the file.
     let (status, log) = daemon.terminate();
     assert!(status.success(), "{status}\n{log}");
-    assert!(log.contains("limbrigd stopped; the spool is empty"), "{log}");
+    assert!(
+        log.contains("limbrigd stopped; the spool is empty"),
+        "{log}"
+    );
     assert!(log.contains("every acquisition was acknowledged"), "{log}");
-    assert!(!log.contains('\u{1b}'), "no ANSI codes in a log file:\n{log}");
+    assert!(
+        !log.contains('\u{1b}'),
+        "no ANSI codes in a log file:\n{log}"
+    );
     let mut spool = String::new();
     for e in std::fs::read_dir(ring.join("spool")).expect("spool") {
         let name = e.expect("entry").file_name();
         spool.push_str(&name.to_string_lossy());
         spool.push(' ');
     }
-    assert!(!spool.contains("acq-"), "nothing left unacknowledged: {spool}");
+    assert!(
+        !spool.contains("acq-"),
+        "nothing left unacknowledged: {spool}"
+    );
     let mut lock = String::new();
     std::fs::File::open(ring.join("spool/limbrigd.lock"))
         .and_then(|mut f| f.read_to_string(&mut lock))

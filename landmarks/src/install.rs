@@ -18,7 +18,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::backend::{LANDMARK_MODEL_FILE, MODEL_DIR_ENV, ORT_LIB_ENV, ORT_VERSION, PALM_MODEL_FILE};
+use crate::backend::{
+    LANDMARK_MODEL_FILE, MODEL_DIR_ENV, ORT_LIB_ENV, ORT_VERSION, PALM_MODEL_FILE,
+};
 
 /// The package's directory of hand models.
 pub const PACKAGE_MODEL_DIR: &str = "/usr/share/limbrig/models/hand";
@@ -47,7 +49,9 @@ impl std::fmt::Display for Origin {
             Self::NextToBinary => f.write_str("next to the binary"),
             Self::Package => f.write_str("the package's"),
             Self::Checkout => f.write_str("the source checkout's"),
-            Self::Missing => f.write_str("missing: not next to the binary, not installed, no checkout"),
+            Self::Missing => {
+                f.write_str("missing: not next to the binary, not installed, no checkout")
+            }
         }
     }
 }
@@ -119,7 +123,8 @@ impl Search {
     /// The directory of the hand networks.
     #[must_use]
     pub fn hand_models(&self) -> Found {
-        let holds = |d: &Path| d.join(PALM_MODEL_FILE).is_file() && d.join(LANDMARK_MODEL_FILE).is_file();
+        let holds =
+            |d: &Path| d.join(PALM_MODEL_FILE).is_file() && d.join(LANDMARK_MODEL_FILE).is_file();
         if let Some(p) = &self.model_env {
             return Found {
                 path: p.clone(),
@@ -128,7 +133,10 @@ impl Search {
         }
         let mut candidates = Vec::new();
         if let Some(exe) = &self.exe_dir {
-            candidates.push((exe.join("../share/limbrig/models/hand"), Origin::NextToBinary));
+            candidates.push((
+                exe.join("../share/limbrig/models/hand"),
+                Origin::NextToBinary,
+            ));
             candidates.push((exe.join("models/hand"), Origin::NextToBinary));
         }
         candidates.push((self.package(PACKAGE_MODEL_DIR), Origin::Package));
@@ -156,7 +164,10 @@ impl Search {
         let package = self.package(PACKAGE_LIB_DIR).join(&file);
         candidates.push((package.clone(), Origin::Package));
         if let Some(root) = self.checkout() {
-            candidates.push((root.join(".cache/onnxruntime").join(&file), Origin::Checkout));
+            candidates.push((
+                root.join(".cache/onnxruntime").join(&file),
+                Origin::Checkout,
+            ));
         }
         first(candidates, |p| p.is_file(), package)
     }
@@ -167,20 +178,17 @@ fn first(
     holds: impl Fn(&Path) -> bool,
     missing: PathBuf,
 ) -> Found {
-    candidates
-        .into_iter()
-        .find(|(p, _)| holds(p))
-        .map_or(
-            Found {
-                path: missing,
-                origin: Origin::Missing,
-            },
-            |(p, origin)| Found {
-                // `<exe>/../share` reads better without the `..`.
-                path: p.canonicalize().unwrap_or(p),
-                origin,
-            },
-        )
+    candidates.into_iter().find(|(p, _)| holds(p)).map_or(
+        Found {
+            path: missing,
+            origin: Origin::Missing,
+        },
+        |(p, origin)| Found {
+            // `<exe>/../share` reads better without the `..`.
+            path: p.canonicalize().unwrap_or(p),
+            origin,
+        },
+    )
 }
 
 /// The hand networks' directory for this process ([`Search::current`]).
@@ -228,7 +236,10 @@ mod tests {
         let f = search.hand_models();
         assert_eq!(f.origin, Origin::Missing);
         assert_eq!(f.path, root.join("usr/share/limbrig/models/hand"));
-        assert_eq!(search.onnx_runtime().path, root.join("usr/lib/limbrig").join(&lib));
+        assert_eq!(
+            search.onnx_runtime().path,
+            root.join("usr/lib/limbrig").join(&lib)
+        );
         // A checkout (found by walking up from target/release).
         models(&checkout.join("assets/hand"));
         touch(&checkout.join(".cache/onnxruntime").join(&lib));
@@ -244,7 +255,10 @@ mod tests {
         touch(&exe_dir.join(&lib));
         let f = search.hand_models();
         assert_eq!(f.origin, Origin::NextToBinary);
-        assert!(f.path.ends_with("target/share/limbrig/models/hand"), "{f:?}");
+        assert!(
+            f.path.ends_with("target/share/limbrig/models/hand"),
+            "{f:?}"
+        );
         assert_eq!(search.onnx_runtime().origin, Origin::NextToBinary);
         // The environment wins over everything.
         let env = Search {
@@ -253,7 +267,10 @@ mod tests {
             ..search
         };
         assert_eq!(env.hand_models().origin, Origin::Environment(MODEL_DIR_ENV));
-        assert_eq!(env.onnx_runtime().path, PathBuf::from("/elsewhere/libonnxruntime.so"));
+        assert_eq!(
+            env.onnx_runtime().path,
+            PathBuf::from("/elsewhere/libonnxruntime.so")
+        );
     }
 
     #[test]

@@ -17,8 +17,7 @@ use limbrig_geometry::{RgbImage, RigidTransform};
 use limbrig_sim::{CameraHandle, DeviceError, SimRing, UsbLink};
 
 use super::{
-    Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, SceneControl,
-    StreamConfig,
+    Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, SceneControl, StreamConfig,
 };
 use crate::usb::{LinkSpeed, UsbBus, UsbCamera, UsbError};
 

@@ -29,8 +29,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, SceneControl,
-    StreamConfig,
+    Camera, CameraError, DeviceFactory, DeviceInfo, Frame, HardwareSync, SceneControl, StreamConfig,
 };
 use crate::usb::{UsbBus, UsbCamera, UsbError};
 
@@ -495,9 +494,9 @@ pub fn serve<R: Read, W: Write>(
                 Ok(()) => Reply::Done,
                 Err(e) => Reply::UsbError(e.to_string()),
             },
-            Request::ShowTarget(target, placement) => scene_call(factory, |s| {
-                s.show_target(&target, placement as usize)
-            }),
+            Request::ShowTarget(target, placement) => {
+                scene_call(factory, |s| s.show_target(&target, placement as usize))
+            }
             Request::ShowPatient(capture) => {
                 scene_call(factory, |s| s.show_patient(capture as usize))
             }
