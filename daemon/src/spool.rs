@@ -179,9 +179,9 @@ impl Spool {
         })
     }
 
-    /// Whether a daemon could open the spool at `dir` now, changing nothing in it: the
-    /// directory exists (or can be made: its nearest existing parent is a directory) and no other
-    /// process holds its lock. `Ok` says which.
+    /// Whether a daemon could open the spool at `dir` now, touching no entry (at most creating
+    /// the empty lock file): the directory exists and is writable (or can be made: its nearest
+    /// existing parent is a directory) and no other process holds its lock. `Ok` says which.
     ///
     /// # Errors
     /// [`SpoolError::Locked`] naming the holder, [`SpoolError::Io`].
@@ -200,18 +200,23 @@ impl Spool {
                 std::io::ErrorKind::NotADirectory,
             )));
         }
+        // Open (or create) the lock file for writing, as the start does: this also shows the
+        // directory is writable. The probe takes a shared lock and drops it at once, leaving
+        // the file's pid (the holder's) as it is.
+        use rustix::fs::{FlockOperation, flock};
         let path = dir.join(LOCK_FILE);
-        if path.exists() {
-            // Probe the lock without taking the file over (its pid stays the holder's).
-            use rustix::fs::{FlockOperation, flock};
-            let mut file = File::open(&path).map_err(io(&path, "opening the lock file"))?;
-            return match flock(&file, FlockOperation::NonBlockingLockShared) {
-                Ok(()) => Ok("free"),
-                Err(e) if e == rustix::io::Errno::WOULDBLOCK => Err(locked(dir, path, &mut file)),
-                Err(e) => Err(io(&path, "locking")(e.into())),
-            };
+        let mut file = fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io(&path, "opening the lock file"))?;
+        match flock(&file, FlockOperation::NonBlockingLockShared) {
+            Ok(()) => Ok("free"),
+            Err(e) if e == rustix::io::Errno::WOULDBLOCK => Err(locked(dir, path, &mut file)),
+            Err(e) => Err(io(&path, "locking")(e.into())),
         }
-        Ok("free")
     }
 
     /// The spool directory.

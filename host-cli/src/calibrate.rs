@@ -594,3 +594,19 @@ fn run_check(
     }
     check_outcome(report.seam.is_some(), report.recalibrate, &report.verdict)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_check_that_measured_nothing_fails_and_a_bad_seam_says_recalibrate() {
+        let e = check_outcome(false, true, "no target sphere was seen by two cameras")
+            .expect_err("measured nothing is not a pass");
+        assert!(!e.is::<RecalibrateAdvised>(), "exit 1, not 3");
+        assert!(e.to_string().contains("measured nothing"), "{e}");
+        let e = check_outcome(true, true, "seam 0.5 mm RMS exceeds 0.3 mm").expect_err("bad seam");
+        assert!(e.is::<RecalibrateAdvised>(), "exit {EXIT_RECALIBRATE}");
+        check_outcome(true, false, "within").expect("a good seam passes");
+    }
+}

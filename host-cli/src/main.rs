@@ -262,7 +262,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let outcome = rt.block_on(limbrig_host::capture::capture_with(
                 &opts,
                 &control,
-                &mut print_progress,
+                &mut |p| print_progress(p, trigger),
             ))?;
             println!(
                 "stored {} acquisitions in {}",
@@ -381,7 +381,7 @@ impl From<TemplateCommand> for limbrig_host::template_cli::Command {
 }
 
 /// `limbrig capture`'s lines for the operator, as things happen.
-fn print_progress(p: limbrig_host::capture::Progress<'_>) {
+fn print_progress(p: limbrig_host::capture::Progress<'_>, trigger: bool) {
     use limbrig_host::capture::Progress;
     match p {
         Progress::RemovedEmptyPartial(path) => println!(
@@ -398,12 +398,22 @@ fn print_progress(p: limbrig_host::capture::Progress<'_>) {
             partial.stored,
             partial.session
         ),
-        Progress::Connected(device) => println!(
-            "connected to ring {} ({} cameras, calibration {})",
-            device.ring_id,
-            device.cameras.len(),
-            device.calibration_id.as_deref().unwrap_or("none")
-        ),
+        Progress::Connected(device) => {
+            println!(
+                "connected to ring {} ({} cameras, calibration {})",
+                device.ring_id,
+                device.cameras.len(),
+                device.calibration_id.as_deref().unwrap_or("none")
+            );
+            let simulated = device.cameras.iter().any(|c| c.model.contains("simulated"));
+            if simulated && !trigger {
+                println!(
+                    "note: this ring is simulated and has no capture button: add --trigger to \
+                     request each capture from here (or start limbrigd with --stdin-trigger and \
+                     press Enter there); --timeout SECONDS bounds the wait"
+                );
+            }
+        }
         Progress::Waiting {
             remaining,
             button: true,

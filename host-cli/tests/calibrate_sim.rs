@@ -174,8 +174,17 @@ fn check_flags_a_knocked_camera_for_recalibration() {
             "--calibration",
             file.to_str().expect("utf-8"),
         ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("JSON check report")
+        let report =
+            serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("JSON check report");
+        // Exit 0: measured and good; 3: measured, recalibrate (`limbrig calibrate --help`).
+        let expected = if report["recalibrate"] == true { 3 } else { 0 };
+        assert_eq!(
+            o.status.code(),
+            Some(expected),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        report
     };
     let good = check(&fresh);
     assert_eq!(good["recalibrate"], false, "{good:#}");
