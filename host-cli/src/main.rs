@@ -450,11 +450,8 @@ fn info() -> String {
             "release"
         }
     );
-    let _ = writeln!(
-        out,
-        "wire protocol: {:?}",
-        limbrig_protocol::version::PROTOCOL_VERSION
-    );
+    let v = limbrig_protocol::version::PROTOCOL_VERSION;
+    let _ = writeln!(out, "wire protocol: {}.{}", v.major, v.minor);
     let ort = limbrig_landmarks::install::onnx_runtime();
     let _ = writeln!(
         out,
