@@ -499,6 +499,19 @@ fn info() -> String {
 }
 
 fn main() -> ExitCode {
+    use std::io::IsTerminal as _;
+    // The libraries' warnings (a dropped link being re-established, a ring's non-fatal error)
+    // go to stderr; RUST_LOG=limbrig_host=debug shows more. Colour only on a terminal.
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .without_time()
+        .with_target(false)
+        .init();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
