@@ -1,0 +1,422 @@
+//! What the fit takes: the scan's points with outward normals, the 23 keypoints and the side,
+//! read from a scan directory (INTERFACES.md: `scan.ply`, `keypoints.json`,
+//! `registration.json`), and every check that makes bad input a named error before anything
+//! is fitted or written.
+//!
+//! Until `limbrig_register::scandir` is on main, [`read_scan_dir`] reads the format itself.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT, KEYPOINT_NAMES};
+use limbrig_template::Side;
+
+/// Fewest scan points the fit accepts (a six-acquisition scan has ~600 000 at 0.5 mm).
+pub const MIN_POINTS: usize = 20_000;
+/// Smallest extent (bounding-box diagonal) of a scan the fit accepts, metres.
+pub const MIN_EXTENT_M: f32 = 0.2;
+/// A measured keypoint farther than this from every scan point is not on the scanned limb.
+pub const MAX_KEYPOINT_OFF_SCAN_M: f32 = 0.06;
+/// The fingers' curl (mean distance of the PIP, DIP and tip from the palm plane, over the
+/// fingers) must exceed this for the handedness test to decide, metres.
+pub const MIN_CURL_M: f32 = 0.004;
+
+/// Where a keypoint in `keypoints.json` came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KeypointSource {
+    /// Found by registration (landmarks or the arm's centreline).
+    Measured,
+    /// Set by a person.
+    Override,
+    /// Not found.
+    Missing,
+}
+
+/// The fit's input, in the scan frame, metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitInput {
+    /// Scan points.
+    pub points: Vec<Vec3>,
+    /// Outward unit normals, one per point.
+    pub normals: Vec<Vec3>,
+    /// The 23 keypoints (`None` = not found).
+    pub keypoints: [Option<Vec3>; KEYPOINT_COUNT],
+    /// Per keypoint: measured, overridden or missing.
+    pub sources: [KeypointSource; KEYPOINT_COUNT],
+    /// The patient's arm side.
+    pub side: Side,
+}
+
+/// Errors from reading or checking the input. Each names the problem and the file when there
+/// is one.
+#[derive(Debug, thiserror::Error)]
+pub enum InputError {
+    /// A file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// The scan PLY is unreadable.
+    #[error("{path}: {message}")]
+    Ply {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A JSON file is malformed or has the wrong format.
+    #[error("{path}: {message}")]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// No points.
+    #[error("the scan is empty; register a session whose acquisitions hold the arm")]
+    Empty,
+    /// Too few points.
+    #[error(
+        "the scan has {points} points, fewer than the {min} a fit needs; capture more of the arm"
+    )]
+    TooFewPoints {
+        /// Points.
+        points: usize,
+        /// Minimum.
+        min: usize,
+    },
+    /// Too small.
+    #[error(
+        "the scan spans {extent_mm:.0} mm, less than the {min_mm:.0} mm of a forearm and hand; capture the whole forearm and hand"
+    )]
+    TooSmall {
+        /// Diagonal of its bounding box, mm.
+        extent_mm: f32,
+        /// Minimum, mm.
+        min_mm: f32,
+    },
+    /// A NaN or infinite coordinate.
+    #[error("{what} {index} is not finite (NaN or infinite){file}; the file is damaged")]
+    NonFinite {
+        /// "scan point", "scan normal" or "keypoint".
+        what: &'static str,
+        /// Its index.
+        index: usize,
+        /// ", in FILE" or empty.
+        file: String,
+    },
+    /// Normals are missing or of the wrong count.
+    #[error(
+        "the scan has {normals} normals for {points} points; registration writes one outward normal per point"
+    )]
+    Normals {
+        /// Normals.
+        normals: usize,
+        /// Points.
+        points: usize,
+    },
+    /// An arm keypoint the fit needs is missing.
+    #[error(
+        "keypoint {index} ({name}) is missing; the fit needs the elbow and the arm start: give them as overrides in keypoints.json"
+    )]
+    MissingKeypoint {
+        /// Index.
+        index: usize,
+        /// Name.
+        name: &'static str,
+    },
+    /// A keypoint is far from every scan point.
+    #[error(
+        "keypoint {index} ({name}) is {distance_mm:.0} mm from the nearest scan point: it is not on the scanned arm (keypoints of the other side of the body, or another frame?)"
+    )]
+    KeypointOffScan {
+        /// Index.
+        index: usize,
+        /// Name.
+        name: &'static str,
+        /// Distance, mm.
+        distance_mm: f32,
+    },
+    /// The hand's keypoints are of the other hand.
+    #[error(
+        "the hand keypoints are a {found} hand's but the scan is of the {expected} arm: the keypoints are of the wrong side of the body (or registration.json's side is wrong)"
+    )]
+    WrongHand {
+        /// Side of the scan.
+        expected: &'static str,
+        /// Side the keypoints show.
+        found: &'static str,
+    },
+    /// A template of the other side was given.
+    #[error(
+        "the template is of the {template} arm but the scan is of the {scan} arm; use the {scan} template"
+    )]
+    TemplateSide {
+        /// The template's side.
+        template: &'static str,
+        /// The scan's side.
+        scan: &'static str,
+    },
+}
+
+impl FitInput {
+    /// Check everything the fit relies on (see [`InputError`]).
+    ///
+    /// # Errors
+    /// The first problem found.
+    pub fn validate(&self) -> Result<(), InputError> {
+        if self.points.is_empty() {
+            return Err(InputError::Empty);
+        }
+        if let Some(index) = self.points.iter().position(|p| !p.is_finite()) {
+            return Err(InputError::NonFinite {
+                what: "scan point",
+                index,
+                file: String::new(),
+            });
+        }
+        if self.normals.len() != self.points.len() {
+            return Err(InputError::Normals {
+                normals: self.normals.len(),
+                points: self.points.len(),
+            });
+        }
+        if let Some(index) = self
+            .normals
+            .iter()
+            .position(|n| !n.is_finite() || n.length_squared() < 0.25)
+        {
+            return Err(InputError::NonFinite {
+                what: "scan normal",
+                index,
+                file: String::new(),
+            });
+        }
+        if self.points.len() < MIN_POINTS {
+            return Err(InputError::TooFewPoints {
+                points: self.points.len(),
+                min: MIN_POINTS,
+            });
+        }
+        let (lo, hi) = self.points.iter().fold(
+            (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+        );
+        let extent = lo.distance(hi);
+        if extent < MIN_EXTENT_M {
+            return Err(InputError::TooSmall {
+                extent_mm: extent * 1e3,
+                min_mm: MIN_EXTENT_M * 1e3,
+            });
+        }
+        if let Some(index) = self
+            .keypoints
+            .iter()
+            .position(|k| k.is_some_and(|p| !p.is_finite()))
+        {
+            return Err(InputError::NonFinite {
+                what: "keypoint",
+                index,
+                file: String::new(),
+            });
+        }
+        for index in [ELBOW, ARM_START] {
+            if self.keypoints[index].is_none() {
+                return Err(InputError::MissingKeypoint {
+                    index,
+                    name: KEYPOINT_NAMES[index],
+                });
+            }
+        }
+        self.check_keypoints_on_scan()?;
+        if let Some(found) = hand_side(&self.keypoints) {
+            if found != self.side {
+                return Err(InputError::WrongHand {
+                    expected: self.side.name(),
+                    found: found.name(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn check_keypoints_on_scan(&self) -> Result<(), InputError> {
+        // A coarse grid of the scan is enough to tell on-arm from elsewhere.
+        let sample: Vec<Vec3> = self.points.iter().step_by(16).copied().collect();
+        let Ok(tree) = limbrig_geometry::KdTree::build(&sample) else {
+            return Ok(());
+        };
+        for (index, k) in self.keypoints.iter().enumerate() {
+            let Some(k) = k else { continue };
+            let d = tree
+                .nearest(*k)
+                .map_or(f32::INFINITY, |n| n.distance_squared.sqrt());
+            if d > MAX_KEYPOINT_OFF_SCAN_M {
+                return Err(InputError::KeypointOffScan {
+                    index,
+                    name: KEYPOINT_NAMES[index],
+                    distance_mm: d * 1e3,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Which hand the keypoints show, when they can tell: the fingers curl toward the palm, and
+/// for a right hand palmar x radial (index side) = distal. `None` without the wrist, the
+/// index, middle and little MCPs, or with too little curl to decide.
+#[must_use]
+pub fn hand_side(kp: &[Option<Vec3>; KEYPOINT_COUNT]) -> Option<Side> {
+    let (w, i, m, p) = (kp[0]?, kp[5]?, kp[9]?, kp[17]?);
+    let distal = (m - w).normalize_or_zero();
+    let radial = i - p;
+    let n0 = distal.cross(radial).normalize_or_zero();
+    if n0 == Vec3::ZERO {
+        return None;
+    }
+    let mut curl = 0.0;
+    let mut count = 0;
+    for f in 1..5 {
+        let mcp = kp[1 + 4 * f]?;
+        for j in 1..4 {
+            if let Some(q) = kp[1 + 4 * f + j] {
+                curl += (q - mcp).dot(n0);
+                count += 1;
+            }
+        }
+    }
+    if count < 4 {
+        return None;
+    }
+    let curl = curl / count as f32;
+    if curl.abs() < MIN_CURL_M {
+        return None;
+    }
+    // Right hand: the fingers curl along -(distal x radial).
+    Some(if curl < 0.0 { Side::Right } else { Side::Left })
+}
+
+fn json_err(path: &Path, message: impl Into<String>) -> InputError {
+    InputError::Json {
+        path: path.to_owned(),
+        message: message.into(),
+    }
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value, InputError> {
+    let bytes = std::fs::read(path).map_err(|source| InputError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    serde_json::from_slice(&bytes).map_err(|e| json_err(path, format!("not valid JSON: {e}")))
+}
+
+/// Parse `keypoints.json` (format `limbrig-keypoints/1`).
+///
+/// # Errors
+/// [`InputError::Json`] naming the entry; [`InputError::NonFinite`] for a NaN position.
+pub fn parse_keypoints(
+    v: &serde_json::Value,
+    path: &Path,
+) -> Result<([Option<Vec3>; KEYPOINT_COUNT], [KeypointSource; KEYPOINT_COUNT]), InputError> {
+    if v.get("format").and_then(|f| f.as_str()) != Some("limbrig-keypoints/1") {
+        return Err(json_err(path, "format is not \"limbrig-keypoints/1\""));
+    }
+    let list = v
+        .get("keypoints")
+        .and_then(|k| k.as_array())
+        .ok_or_else(|| json_err(path, "no \"keypoints\" list"))?;
+    if list.len() != KEYPOINT_COUNT {
+        return Err(json_err(
+            path,
+            format!("{} keypoints, expected {KEYPOINT_COUNT}", list.len()),
+        ));
+    }
+    let mut kp = [None; KEYPOINT_COUNT];
+    let mut src = [KeypointSource::Missing; KEYPOINT_COUNT];
+    for (i, e) in list.iter().enumerate() {
+        let index = e.get("index").and_then(serde_json::Value::as_u64);
+        if index != Some(i as u64) {
+            return Err(json_err(path, format!("entry {i} has index {index:?}")));
+        }
+        let pos = e.get("position").unwrap_or(&serde_json::Value::Null);
+        if pos.is_null() {
+            continue;
+        }
+        let arr = pos
+            .as_array()
+            .filter(|a| a.len() == 3)
+            .ok_or_else(|| json_err(path, format!("keypoint {i}'s position is not [x, y, z]")))?;
+        let mut c = [0.0f32; 3];
+        for (k, x) in arr.iter().enumerate() {
+            // serde_json reads NaN as null and refuses "NaN"; a string or null here is damage.
+            c[k] = x.as_f64().ok_or_else(|| InputError::NonFinite {
+                what: "keypoint",
+                index: i,
+                file: format!(", in {}", path.display()),
+            })? as f32;
+        }
+        let p = Vec3::from(c);
+        if !p.is_finite() {
+            return Err(InputError::NonFinite {
+                what: "keypoint",
+                index: i,
+                file: format!(", in {}", path.display()),
+            });
+        }
+        kp[i] = Some(p);
+        src[i] = match e.get("source").and_then(|s| s.as_str()) {
+            Some("override") => KeypointSource::Override,
+            _ => KeypointSource::Measured,
+        };
+    }
+    Ok((kp, src))
+}
+
+/// Read a scan directory into a [`FitInput`] (checked with [`FitInput::validate`]).
+///
+/// # Errors
+/// [`InputError`] naming the file and the problem.
+pub fn read_scan_dir(dir: &Path) -> Result<FitInput, InputError> {
+    let ply_path = dir.join("scan.ply");
+    let data = limbrig_geometry::read_ply(&ply_path).map_err(|e| InputError::Ply {
+        path: ply_path.clone(),
+        message: e.to_string(),
+    })?;
+    let (points, normals, _, _) = data.cloud.into_parts();
+    if let Some(index) = points.iter().position(|p| !p.is_finite()) {
+        return Err(InputError::NonFinite {
+            what: "scan point",
+            index,
+            file: format!(", in {}", ply_path.display()),
+        });
+    }
+    let normals = normals.unwrap_or_default();
+    let kp_path = dir.join("keypoints.json");
+    let (keypoints, sources) = parse_keypoints(&read_json(&kp_path)?, &kp_path)?;
+    let reg_path = dir.join("registration.json");
+    let reg = read_json(&reg_path)?;
+    let side = match reg.get("side").and_then(|s| s.as_str()) {
+        Some("left") => Side::Left,
+        Some("right") => Side::Right,
+        other => {
+            return Err(json_err(
+                &reg_path,
+                format!("\"side\" is {other:?}; expected \"left\" or \"right\""),
+            ));
+        }
+    };
+    let input = FitInput {
+        points,
+        normals,
+        keypoints,
+        sources,
+        side,
+    };
+    input.validate()?;
+    Ok(input)
+}

@@ -1,0 +1,341 @@
+//! The fit: the template arm shaped, posed and deformed onto a registered scan, with its rig
+//! carried through, and exported as the model directory (`model.glb`, `model.stl`, `model.ply`,
+//! `keypoints.json`, `fit.json`, `model.png`).
+//!
+//! Stages, each a plain function over plain data:
+//! - [`shape`]: the template's linear modifiers against the scan (girths), bone lengths by the
+//!   pose's stretch;
+//! - [`pose`]: bones swung (and stretched) onto the keypoints, linear blend skinning;
+//! - [`icp`]: what the scan says where keypoints are missing (the wrist and hand of the stroke
+//!   fist, a finger the landmarks lost);
+//! - [`subdiv`]: Loop subdivision to the scan's resolution, carrying the skin;
+//! - [`surface`]: limbrig's regularised non-rigid fit, and the paper's shrinkwrap baseline;
+//! - [`check`]: watertight, oriented, one component, no self-intersection, weights;
+//! - [`export`], [`model_dir`]: glTF 2.0 with skin, STL, PLY, JSON, picture; written atomically.
+//!
+//! The entry point is [`fit`] over a [`FitInput`] (points, normals, keypoints, side), which
+//! [`input::read_scan_dir`] makes from a scan directory; [`model_dir::write`] writes the result.
+//! Everything is in the scan frame, metres.
+
+pub mod check;
+pub mod export;
+pub mod icp;
+pub mod input;
+pub mod model_dir;
+pub mod pose;
+pub mod scan;
+pub mod shape;
+pub mod subdiv;
+pub mod surface;
+
+use std::time::Instant;
+
+use glam::Vec3;
+use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
+use limbrig_template::{Shape, Side, TemplateArm};
+
+pub use input::{FitInput, InputError, KeypointSource};
+pub use pose::{KeypointUse, Pose, PoseError};
+pub use subdiv::RigMesh;
+
+/// Which surface method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// limbrig's: subdivide, then the regularised non-rigid fit.
+    Limbrig,
+    /// The paper's: weighted nearest-surface shrinkwrap, then subdivide.
+    Shrinkwrap,
+}
+
+/// Settings of the whole fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitSettings {
+    /// Surface method.
+    pub method: Method,
+    /// Modifier solve.
+    pub shape: shape::ShapeSettings,
+    /// Shape/pose alternations.
+    pub shape_rounds: usize,
+    /// Non-rigid fit.
+    pub surface: surface::SurfaceSettings,
+    /// Subdivide until the 90th percentile edge is at most this, metres (at most
+    /// [`FitSettings::max_levels`] levels).
+    pub max_edge: f32,
+    /// Subdivision levels at most.
+    pub max_levels: usize,
+    /// Weight-map value on the hand (1 on the arm; a smooth transition at the wrist follows
+    /// the skin weights): limbrig's data weight.
+    pub hand_weight: f32,
+    /// The same for the paper's shrinkwrap.
+    pub shrinkwrap_hand_weight: f32,
+}
+
+impl Default for FitSettings {
+    fn default() -> Self {
+        Self {
+            method: Method::Limbrig,
+            shape: shape::ShapeSettings::default(),
+            shape_rounds: 3,
+            surface: surface::SurfaceSettings::default(),
+            max_edge: 0.003,
+            max_levels: 2,
+            hand_weight: 0.6,
+            shrinkwrap_hand_weight: 0.2,
+        }
+    }
+}
+
+/// Errors from the fit.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    /// The input is unusable.
+    #[error(transparent)]
+    Input(#[from] InputError),
+    /// The template could not be loaded.
+    #[error("the built-in template: {0}")]
+    Template(#[from] limbrig_template::AssetError),
+    /// Posing failed.
+    #[error(transparent)]
+    Pose(#[from] PoseError),
+    /// Shaping failed.
+    #[error("shaping the template: {0}")]
+    Shape(#[from] limbrig_template::ShapeError),
+    /// The scan could not be indexed.
+    #[error(transparent)]
+    Index(#[from] scan::ScanIndexError),
+    /// The result failed a check it must pass (a bug; the message says which).
+    #[error("the fitted model fails a check: {0}; please report it with the scan")]
+    Check(String),
+}
+
+/// One stage's record for `fit.json`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StageRecord {
+    /// Stage name.
+    pub stage: String,
+    /// RMS point-to-plane residual to the scan of the matched model vertices, mm.
+    pub rms_mm: f32,
+    /// Model vertices matched.
+    pub matched: usize,
+    /// Wall time, milliseconds.
+    pub ms: f64,
+}
+
+/// The fitted model.
+#[derive(Debug, Clone)]
+pub struct FitResult {
+    /// The side.
+    pub side: Side,
+    /// The template used.
+    pub template: TemplateArm,
+    /// The shaped template (rest).
+    pub shape: Shape,
+    /// Net modifier values, by modifier index.
+    pub modifiers: Vec<(String, f32)>,
+    /// The pose (bones, keypoints, joints).
+    pub pose: Pose,
+    /// The shaped and posed template before the surface step (template topology).
+    pub posed: RigMesh,
+    /// The final model.
+    pub model: RigMesh,
+    /// Per-stage records.
+    pub stages: Vec<StageRecord>,
+    /// The surface fit's rounds.
+    pub rounds: Vec<surface::Round>,
+    /// Method used.
+    pub method: Method,
+}
+
+/// The weight map: 1 on the arm, `hand` on the hand, blended by the hand bones' skin weights
+/// (which fall off smoothly across the wrist).
+#[must_use]
+pub fn weight_map(arm: &TemplateArm, rig: &pose::Rig, hand: f32) -> Vec<f32> {
+    let hand_bones: Vec<usize> = std::iter::once(rig.wrist)
+        .chain(rig.metacarpal)
+        .chain(rig.digit.iter().flatten().copied())
+        .collect();
+    arm.joints()
+        .iter()
+        .zip(arm.weights())
+        .map(|(j, w)| {
+            let h: f32 = (0..4)
+                .filter(|&k| hand_bones.contains(&usize::from(j[k])))
+                .map(|k| w[k])
+                .sum();
+            1.0 - (1.0 - hand) * h.clamp(0.0, 1.0)
+        })
+        .collect()
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Fit the template to `input` (see the crate docs).
+///
+/// # Errors
+/// [`FitError`]: bad input (named), a pose that cannot be made, a failed check.
+pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitError> {
+    input.validate()?;
+    let arm = limbrig_template::builtin(input.side)?;
+    let rig = pose::Rig::new(&arm)?;
+    let mut stages = Vec::new();
+
+    // The scan, cropped at the arm start's plane (the model ends there, flat).
+    let t = Instant::now();
+    let (elbow, arm_start) = match (input.keypoints[ELBOW], input.keypoints[ARM_START]) {
+        (Some(e), Some(a)) => (e, a),
+        (None, _) => return Err(PoseError::Missing(ELBOW, "elbow").into()),
+        (_, None) => return Err(PoseError::Missing(ARM_START, "arm_start").into()),
+    };
+    let axis = (arm_start - elbow).normalize_or(Vec3::X);
+    let (points, normals): (Vec<Vec3>, Vec<Vec3>) = input
+        .points
+        .iter()
+        .zip(&input.normals)
+        .filter(|(p, _)| (**p - arm_start).dot(axis) < 0.0)
+        .map(|(p, n)| (*p, *n))
+        .unzip();
+    let scan = scan::ScanIndex::new(points, normals)?;
+    stages.push(StageRecord {
+        stage: "index".into(),
+        rms_mm: 0.0,
+        matched: scan.points().len(),
+        ms: ms(t),
+    });
+
+    // Missing arm keypoints from the scan.
+    let t = Instant::now();
+    let mut coeffs = shape::Coefficients::zero(&arm);
+    let mut shaped = arm.default_shape();
+    let overrides = icp::overrides(&arm, &rig, &shaped, &input.keypoints, &scan);
+    stages.push(StageRecord {
+        stage: "keypoints".into(),
+        rms_mm: 0.0,
+        matched: 0,
+        ms: ms(t),
+    });
+
+    // Shape and pose, alternated.
+    let t = Instant::now();
+    let shape_weight: Vec<f32> = (0..arm.positions().len())
+        .map(|v| if rig.cap.contains(&(v as u32)) { 0.0 } else { 1.0 })
+        .collect();
+    let mut last_rms = 0.0;
+    let mut overrides = overrides;
+    for round in 0..settings.shape_rounds {
+        let p = pose::pose(&arm, &rig, &shaped, &input.keypoints, &overrides)?;
+        let posed = pose::skin(&arm, &p, &shaped.positions);
+        let nrm = surface::vertex_normals(&posed, arm.triangles());
+        let lin = pose::skin_linear(&arm, &p);
+        let (c, rms) = shape::solve(
+            &arm,
+            &coeffs,
+            &posed,
+            &nrm,
+            &lin,
+            &shape_weight,
+            &scan,
+            &settings.shape,
+        );
+        last_rms = rms;
+        coeffs = c;
+        shaped = coeffs.shape(&arm)?;
+        if round + 1 == settings.shape_rounds / 2 + 1 {
+            overrides = icp::overrides(&arm, &rig, &shaped, &input.keypoints, &scan);
+        }
+    }
+    let p = pose::pose(&arm, &rig, &shaped, &input.keypoints, &overrides)?;
+    let posed_positions = pose::skin(&arm, &p, &shaped.positions);
+    stages.push(StageRecord {
+        stage: "shape+pose".into(),
+        rms_mm: (last_rms * 1e3) as f32,
+        matched: 0,
+        ms: ms(t),
+    });
+
+    let cap_set: std::collections::HashSet<u32> = rig.cap.iter().copied().collect();
+    let skin: Vec<subdiv::Skin> = arm
+        .joints()
+        .iter()
+        .zip(arm.weights())
+        .map(|(j, w)| (*j, *w))
+        .collect();
+    let hand_w = match settings.method {
+        Method::Limbrig => settings.hand_weight,
+        Method::Shrinkwrap => settings.shrinkwrap_hand_weight,
+    };
+    let posed = RigMesh {
+        positions: posed_positions,
+        triangles: arm.triangles().to_vec(),
+        skin,
+        data_weight: weight_map(&arm, &rig, hand_w),
+        cap: (0..arm.positions().len() as u32)
+            .map(|v| cap_set.contains(&v))
+            .collect(),
+    };
+    let cap_plane = surface::CapPlane {
+        origin: arm_start,
+        normal: axis,
+    };
+
+    let t = Instant::now();
+    let subdivide = |mut m: RigMesh| {
+        for _ in 0..settings.max_levels {
+            if subdiv::edge_quantile(&m.positions, &m.triangles, 0.9) <= settings.max_edge {
+                break;
+            }
+            m = subdiv::loop_once(&m);
+        }
+        m
+    };
+    let (model, rounds) = match settings.method {
+        Method::Limbrig => {
+            let mut m = subdivide(posed.clone());
+            let (fitted, rounds) = surface::nonrigid(
+                &m.positions,
+                &m.triangles,
+                &m.data_weight,
+                &m.cap,
+                Some(cap_plane),
+                &scan,
+                &settings.surface,
+            );
+            m.positions = fitted;
+            (m, rounds)
+        }
+        Method::Shrinkwrap => {
+            let mut m = posed.clone();
+            m.positions = surface::shrinkwrap(&m.positions, &m.data_weight, &scan, 0.05);
+            (subdivide(m), Vec::new())
+        }
+    };
+    stages.push(StageRecord {
+        stage: "surface".into(),
+        rms_mm: rounds.last().map_or(0.0, |r| r.rms_mm),
+        matched: rounds.last().map_or(0, |r| r.matched),
+        ms: ms(t),
+    });
+    let modifiers = arm
+        .modifiers()
+        .iter()
+        .zip(coeffs.values(&arm))
+        .map(|(m, v)| (m.name.clone(), v))
+        .collect();
+    Ok(FitResult {
+        side: input.side,
+        shape: shaped,
+        modifiers,
+        pose: p,
+        posed,
+        model,
+        stages,
+        rounds,
+        method: settings.method,
+        template: arm,
+    })
+}
+
+/// Number of keypoints (re-exported for callers).
+pub const KEYPOINTS: usize = KEYPOINT_COUNT;

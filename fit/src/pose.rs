@@ -1,0 +1,524 @@
+//! Pose: the shaped template's bones turned (and stretched along their axes) so its joints land
+//! on the keypoints, and linear blend skinning of the template under that pose.
+//!
+//! Each bone carries a map `p -> head + R S (p - rest_head)`, `S` a stretch by `scale` along the
+//! bone's rest axis (so a finger segment takes the measured length without getting thicker).
+//! The chain, proximal to distal:
+//! - upper arm: the template's axis from the elbow to the shoulder cap (the cut plane's normal)
+//!   swings onto elbow -> arm start and is stretched so that the cap lands on the arm start
+//!   (the proximal end of the scan); its twist puts the template's elbow hinge (upper arm x
+//!   forearm) on the measured one;
+//! - forearm: the rest (axis, hinge) frame onto the measured one, then the pronation from the
+//!   hand, a quarter on `lowerarm01` and three quarters on `lowerarm02`;
+//! - hand (`wrist`): the rigid fit of the template's wrist and MCPs onto the measured ones;
+//! - metacarpals and phalanges: each swings from its parent's frame onto the next keypoint and
+//!   stretches to its length; a missing keypoint keeps the parent's rotation (the template's
+//!   own angle), or comes from the scan by [`crate::icp`].
+
+use glam::{Mat3, Quat, Vec3};
+use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
+use limbrig_template::{Shape, TemplateArm};
+
+/// Where a keypoint used by the fit came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KeypointUse {
+    /// Measured on the scan (registration's landmark or centreline).
+    Measured,
+    /// The scan's keypoint, overridden by a person.
+    Override,
+    /// Fitted to the scan points by the per-bone ICP (the keypoint was missing).
+    Scan,
+    /// The template's own joint under its parent's pose (missing and not found on the scan).
+    Template,
+}
+
+/// One bone's map from the rest (shaped) template to the scan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoneMap {
+    /// Rotation.
+    pub rotation: Quat,
+    /// The rest point that is held fixed (moved to `head`).
+    pub rest_head: Vec3,
+    /// Where `rest_head` goes.
+    pub head: Vec3,
+    /// Unit rest axis the stretch acts along.
+    pub axis: Vec3,
+    /// Stretch along `axis` (1 = none).
+    pub scale: f32,
+}
+
+impl BoneMap {
+    /// The identity map at `p`.
+    #[must_use]
+    pub fn identity(p: Vec3) -> Self {
+        Self {
+            rotation: Quat::IDENTITY,
+            rest_head: p,
+            head: p,
+            axis: Vec3::X,
+            scale: 1.0,
+        }
+    }
+
+    /// The linear part `R S`.
+    #[must_use]
+    pub fn linear(&self) -> Mat3 {
+        let a = self.axis;
+        let s = Mat3::IDENTITY + (self.scale - 1.0) * Mat3::from_cols(a * a.x, a * a.y, a * a.z);
+        Mat3::from_quat(self.rotation) * s
+    }
+
+    /// Map a rest point.
+    #[must_use]
+    pub fn apply(&self, p: Vec3) -> Vec3 {
+        let d = p - self.rest_head;
+        let stretched = d + (self.scale - 1.0) * self.axis * self.axis.dot(d);
+        self.head + self.rotation * stretched
+    }
+}
+
+/// The posed skeleton.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pose {
+    /// Per bone (template order).
+    pub bones: Vec<BoneMap>,
+    /// The 23 keypoints of the posed model, scan frame.
+    pub keypoints: [Vec3; KEYPOINT_COUNT],
+    /// Where each came from.
+    pub sources: [KeypointUse; KEYPOINT_COUNT],
+    /// Per bone: posed head and tail (the joints written to `fit.json` and the glTF).
+    pub joints: Vec<(Vec3, Vec3)>,
+    /// Per bone: its frame for export (+Y along the bone, the template's roll carried).
+    pub frames: Vec<Quat>,
+}
+
+/// Errors from posing.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PoseError {
+    /// A keypoint the fit cannot do without is missing.
+    #[error(
+        "keypoint {0} ({1}) is missing and the fit needs it; check the scan reaches it, or give it in keypoints.json as an override"
+    )]
+    Missing(usize, &'static str),
+    /// Two keypoints that must be apart coincide.
+    #[error("keypoints {0} and {1} are {2:.1} mm apart; the scan's keypoints are wrong")]
+    Degenerate(usize, usize, f32),
+    /// The template lacks a bone.
+    #[error("the template has no bone {0}; rebuild it with `limbrig template build`")]
+    NoBone(String),
+}
+
+/// Bone indices of the template, by role.
+#[derive(Debug, Clone)]
+pub struct Rig {
+    /// upperarm01, upperarm02.
+    pub upper: [usize; 2],
+    /// lowerarm01, lowerarm02.
+    pub lower: [usize; 2],
+    /// wrist.
+    pub wrist: usize,
+    /// metacarpal1..4 (index..little).
+    pub metacarpal: [usize; 4],
+    /// finger{1..5}-{1..3}: thumb first.
+    pub digit: [[usize; 3]; 5],
+    /// Vertices of the shoulder cap (on the cut plane).
+    pub cap: Vec<u32>,
+}
+
+impl Rig {
+    /// Look the bones up by name.
+    ///
+    /// # Errors
+    /// [`PoseError::NoBone`].
+    pub fn new(arm: &TemplateArm) -> Result<Self, PoseError> {
+        let sfx = arm.side().bone_suffix();
+        let b = |n: &str| {
+            let name = format!("{n}{sfx}");
+            arm.bone_index(&name).ok_or(PoseError::NoBone(name))
+        };
+        let cut = arm.cut();
+        let (o, n) = (Vec3::from(cut.origin), Vec3::from(cut.normal));
+        let cap = arm
+            .positions()
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| (Vec3::from(**p) - o).dot(n).abs() < 2e-4)
+            .map(|(i, _)| i as u32)
+            .collect();
+        let mut digit = [[0; 3]; 5];
+        for (f, row) in digit.iter_mut().enumerate() {
+            for (j, slot) in row.iter_mut().enumerate() {
+                *slot = b(&format!("finger{}-{}", f + 1, j + 1))?;
+            }
+        }
+        Ok(Self {
+            upper: [b("upperarm01")?, b("upperarm02")?],
+            lower: [b("lowerarm01")?, b("lowerarm02")?],
+            wrist: b("wrist")?,
+            metacarpal: [
+                b("metacarpal1")?,
+                b("metacarpal2")?,
+                b("metacarpal3")?,
+                b("metacarpal4")?,
+            ],
+            digit,
+            cap,
+        })
+    }
+}
+
+/// The rotation about unit `axis` that best turns `from` onto `to` (both projected
+/// perpendicular to the axis), as a quaternion.
+fn twist_onto(axis: Vec3, from: Vec3, to: Vec3) -> Quat {
+    let a = (from - axis * axis.dot(from)).normalize_or_zero();
+    let b = (to - axis * axis.dot(to)).normalize_or_zero();
+    if a == Vec3::ZERO || b == Vec3::ZERO {
+        return Quat::IDENTITY;
+    }
+    let angle = a.cross(b).dot(axis).atan2(a.dot(b));
+    Quat::from_axis_angle(axis, angle)
+}
+
+/// The twist angle of `q` about unit `axis` (swing-twist decomposition), radians.
+fn twist_angle(q: Quat, axis: Vec3) -> f32 {
+    let v = Vec3::new(q.x, q.y, q.z);
+    let p = axis * v.dot(axis);
+    let t = Quat::from_xyzw(p.x, p.y, p.z, q.w);
+    let t = if t.length_squared() < 1e-12 {
+        Quat::IDENTITY
+    } else {
+        t.normalize()
+    };
+    let a = 2.0 * t.w.clamp(-1.0, 1.0).acos();
+    let a = if Vec3::new(t.x, t.y, t.z).dot(axis) < 0.0 {
+        -a
+    } else {
+        a
+    };
+    // Wrap to (-pi, pi].
+    (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
+}
+
+/// A rotation taking the orthonormal frame of (`a0`, `b0`) onto that of (`a1`, `b1`)
+/// (first vectors exactly, second as nearly as possible).
+fn frame_onto(a0: Vec3, b0: Vec3, a1: Vec3, b1: Vec3) -> Quat {
+    let f = |a: Vec3, b: Vec3| {
+        let a = a.normalize();
+        let c = a.cross(b).normalize();
+        Mat3::from_cols(a, c.cross(a), c)
+    };
+    Quat::from_mat3(&(f(a1, b1) * f(a0, b0).transpose())).normalize()
+}
+
+/// Best rotation (Kabsch, about centroids) taking `src` onto `dst`; `None` if degenerate.
+fn fit_rotation(src: &[Vec3], dst: &[Vec3]) -> Option<Quat> {
+    let s: Vec<_> = src.iter().map(|p| p.as_dvec3()).collect();
+    let d: Vec<_> = dst.iter().map(|p| p.as_dvec3()).collect();
+    let fit = limbrig_geometry::kabsch(&s, &d, None).ok()?;
+    Some(fit.target_from_source.rotation().as_quat().normalize())
+}
+
+/// The rest-pose figures posing needs from a shape.
+struct Rest<'a> {
+    arm: &'a TemplateArm,
+    shape: &'a Shape,
+}
+
+impl Rest<'_> {
+    fn kp(&self, k: usize) -> Vec3 {
+        self.shape.points[usize::from(self.arm.keypoints()[k])]
+    }
+    fn head(&self, b: usize) -> Vec3 {
+        self.shape.points[usize::from(self.arm.bones()[b].head)]
+    }
+    fn tail(&self, b: usize) -> Vec3 {
+        self.shape.points[usize::from(self.arm.bones()[b].tail)]
+    }
+}
+
+/// Keypoint index of finger `f`'s (0 = thumb) joint `j` (0 = CMC/MCP ... 3 = tip).
+#[must_use]
+pub fn digit_keypoint(f: usize, j: usize) -> usize {
+    1 + 4 * f + j
+}
+
+/// Pose `shape` onto `keypoints` (`None` = missing; at least elbow, arm start and wrist, or
+/// elbow, arm start and `fallback_wrist` when the wrist is missing).
+///
+/// `hand_rotation`, when given, replaces the rigid fit of the palm (the ICP's answer when the
+/// hand's landmarks are missing); `digit_rotations[f][j]`, when given, the swing of phalanx `j`
+/// of digit `f` relative to its parent.
+///
+/// # Errors
+/// [`PoseError`] for missing or coincident arm keypoints.
+pub fn pose(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    overrides: &PoseOverrides,
+) -> Result<Pose, PoseError> {
+    let rest = Rest { arm, shape };
+    let names = limbrig_geometry::keypoints::KEYPOINT_NAMES;
+    let need = |k: usize| keypoints[k].ok_or(PoseError::Missing(k, names[k]));
+    let e_m = need(ELBOW)?;
+    let a_m = need(ARM_START)?;
+    let mut sources = [KeypointUse::Measured; KEYPOINT_COUNT];
+    let (w_m, wrist_source) = match (keypoints[0], overrides.wrist) {
+        (Some(w), _) => (w, KeypointUse::Measured),
+        (None, Some(w)) => (w, KeypointUse::Scan),
+        (None, None) => return Err(PoseError::Missing(0, names[0])),
+    };
+    sources[0] = wrist_source;
+    for (a, b) in [(ELBOW, ARM_START), (ELBOW, 0)] {
+        let (pa, pb) = (
+            if a == 0 { w_m } else { keypoints[a].unwrap_or(e_m) },
+            if b == 0 { w_m } else { keypoints[b].unwrap_or(e_m) },
+        );
+        let d = pa.distance(pb);
+        if d < 0.02 {
+            return Err(PoseError::Degenerate(a, b, d * 1e3));
+        }
+    }
+    let nb = arm.bones().len();
+    let mut bones: Vec<BoneMap> = (0..nb).map(|b| BoneMap::identity(rest.head(b))).collect();
+
+    // Upper arm: the cut plane's normal points into the arm, from the cap towards the elbow.
+    let e = rest.kp(ELBOW);
+    let w = rest.kp(0);
+    let cut_n = Vec3::from(arm.cut().normal).normalize();
+    let cap_c = if rig.cap.is_empty() {
+        Vec3::from(arm.cut().origin)
+    } else {
+        rig.cap
+            .iter()
+            .map(|&v| shape.positions[v as usize])
+            .sum::<Vec3>()
+            / rig.cap.len() as f32
+    };
+    let u_rest = -cut_n;
+    let u_len_rest = (cap_c - e).dot(u_rest).max(1e-3);
+    let u_meas = a_m - e_m;
+    let u_dir = u_meas.normalize();
+    let f_rest = (w - e).normalize();
+    let f_meas = w_m - e_m;
+    let f_dir = f_meas.normalize();
+    let h_rest = u_rest.cross(f_rest).normalize_or_zero();
+    let hinge = u_dir.cross(f_dir);
+    let hinge = (hinge.length() > 0.26).then(|| hinge.normalize());
+    let swing_u = Quat::from_rotation_arc(u_rest, u_dir);
+    let r_u = match hinge {
+        Some(h) => twist_onto(u_dir, swing_u * h_rest, h) * swing_u,
+        None => swing_u,
+    };
+    for &b in &rig.upper {
+        bones[b] = BoneMap {
+            rotation: r_u,
+            rest_head: e,
+            head: e_m,
+            axis: u_rest,
+            scale: u_meas.length() / u_len_rest,
+        };
+    }
+    let r_f0 = match hinge {
+        Some(h) => frame_onto(f_rest, h_rest, f_dir, h),
+        None => Quat::from_rotation_arc(r_u * f_rest, f_dir) * r_u,
+    };
+
+    // Hand: the palm's rigid fit (wrist + the four MCPs + the thumb CMC, where measured).
+    let palm_k = [0usize, 1, 5, 9, 13, 17];
+    let (src, dst): (Vec<Vec3>, Vec<Vec3>) = palm_k
+        .iter()
+        .filter_map(|&k| {
+            let m = if k == 0 { Some(w_m) } else { keypoints[k] };
+            m.map(|m| (rest.kp(k), m))
+        })
+        .unzip();
+    let fitted = (src.len() >= 4).then(|| fit_rotation(&src, &dst)).flatten();
+    let r_hand = overrides.hand_rotation.or(fitted).unwrap_or(r_f0);
+    // Pronation: the hand's twist about the forearm, relative to the forearm's swing.
+    let theta = twist_angle(r_f0.inverse() * r_hand, f_rest);
+    let f_scale = f_meas.length() / (w - e).length().max(1e-3);
+    for (&b, frac) in rig.lower.iter().zip([0.25f32, 0.75]) {
+        bones[b] = BoneMap {
+            rotation: r_f0 * Quat::from_axis_angle(f_rest, frac * theta),
+            rest_head: e,
+            head: e_m,
+            axis: f_rest,
+            scale: f_scale,
+        };
+    }
+    bones[rig.wrist] = BoneMap {
+        rotation: r_hand,
+        rest_head: w,
+        head: w_m,
+        axis: Vec3::X,
+        scale: 1.0,
+    };
+
+    // Metacarpals and digits.
+    let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
+    kp_out[0] = w_m;
+    kp_out[ELBOW] = e_m;
+    kp_out[ARM_START] = a_m;
+    for f in 0..5 {
+        let parent = if f == 0 {
+            rig.wrist
+        } else {
+            rig.metacarpal[f - 1]
+        };
+        if f > 0 {
+            let mc = rig.metacarpal[f - 1];
+            let k = digit_keypoint(f, 0);
+            let (hm, tm) = (rest.head(mc), rest.tail(mc));
+            let head = bones[rig.wrist].apply(hm);
+            let (tail, src) = match keypoints[k] {
+                Some(t) => (t, KeypointUse::Measured),
+                None => (bones[rig.wrist].apply(tm), KeypointUse::Template),
+            };
+            sources[k] = src;
+            bones[mc] = stretch_onto(r_hand, hm, tm, head, tail);
+            kp_out[k] = tail;
+        }
+        let mut parent = parent;
+        for j in 0..3 {
+            let b = rig.digit[f][j];
+            let (kh, kt) = (digit_keypoint(f, j), digit_keypoint(f, j + 1));
+            let (rh, rt) = (rest.head(b), rest.tail(b));
+            let head = if j == 0 && f == 0 {
+                match keypoints[kh] {
+                    Some(p) => p,
+                    None => {
+                        sources[kh] = KeypointUse::Template;
+                        bones[parent].apply(rh)
+                    }
+                }
+            } else {
+                kp_out[kh]
+            };
+            if j == 0 && f == 0 {
+                kp_out[kh] = head;
+            }
+            let r_parent = bones[parent].rotation;
+            let tail = match (keypoints[kt], overrides.digit_rotations[f][j]) {
+                (Some(t), _) => t,
+                (None, Some(q)) => {
+                    sources[kt] = KeypointUse::Scan;
+                    head + (q * r_parent) * (rt - rh)
+                }
+                (None, None) => {
+                    sources[kt] = KeypointUse::Template;
+                    head + r_parent * (rt - rh)
+                }
+            };
+            bones[b] = stretch_onto(r_parent, rh, rt, head, tail);
+            kp_out[kt] = tail;
+            parent = b;
+        }
+    }
+    for (k, src) in sources.iter_mut().enumerate() {
+        if *src == KeypointUse::Measured && keypoints[k].is_none() && k != 0 {
+            *src = KeypointUse::Template;
+        }
+    }
+
+    // Joints and frames for export.
+    let mut joints: Vec<(Vec3, Vec3)> = (0..nb)
+        .map(|b| (bones[b].apply(rest.head(b)), bones[b].apply(rest.tail(b))))
+        .collect();
+    // The upper arm's bones run from the arm start (the model's cap) to the elbow, split as the
+    // template splits them.
+    let [u1, u2] = rig.upper;
+    let l1 = rest.head(u1).distance(rest.tail(u1));
+    let l2 = rest.head(u2).distance(rest.tail(u2));
+    let mid = a_m + (e_m - a_m) * (l1 / (l1 + l2).max(1e-6));
+    joints[u1] = (a_m, mid);
+    joints[u2] = (mid, e_m);
+    let frames = (0..nb)
+        .map(|b| {
+            let rest_dir = (rest.tail(b) - rest.head(b)).normalize_or(Vec3::Y);
+            let q_rest = Quat::from_rotation_arc(Vec3::Y, rest_dir);
+            let q = bones[b].rotation * q_rest;
+            let (h, t) = joints[b];
+            let dir = (t - h).normalize_or(q * Vec3::Y);
+            (Quat::from_rotation_arc(q * Vec3::Y, dir) * q).normalize()
+        })
+        .collect();
+    Ok(Pose {
+        bones,
+        keypoints: kp_out,
+        sources,
+        joints,
+        frames,
+    })
+}
+
+/// What the scan decided where keypoints are missing.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PoseOverrides {
+    /// Wrist joint centre found on the scan.
+    pub wrist: Option<Vec3>,
+    /// The hand's rotation found on the scan.
+    pub hand_rotation: Option<Quat>,
+    /// Per digit and phalanx: rotation relative to the parent found on the scan.
+    pub digit_rotations: [[Option<Quat>; 3]; 5],
+}
+
+/// The map of a bone whose rest segment `rh -> rt` goes onto `head -> tail`: its parent's
+/// rotation `r_parent`, swung onto the new direction, stretched to the new length.
+fn stretch_onto(r_parent: Quat, rh: Vec3, rt: Vec3, head: Vec3, tail: Vec3) -> BoneMap {
+    let rest = rt - rh;
+    let len = rest.length().max(1e-6);
+    let axis = rest / len;
+    let to = tail - head;
+    let rotation = if to.length() > 1e-6 {
+        (Quat::from_rotation_arc(r_parent * axis, to.normalize()) * r_parent).normalize()
+    } else {
+        r_parent
+    };
+    BoneMap {
+        rotation,
+        rest_head: rh,
+        head,
+        axis,
+        scale: (to.length() / len).clamp(0.3, 3.0),
+    }
+}
+
+/// Linear blend skinning: each rest vertex mapped by its bones' maps, weighted.
+#[must_use]
+pub fn skin(arm: &TemplateArm, pose: &Pose, rest: &[Vec3]) -> Vec<Vec3> {
+    rest.iter()
+        .zip(arm.joints().iter().zip(arm.weights()))
+        .map(|(&p, (j, w))| {
+            let mut out = Vec3::ZERO;
+            for k in 0..4 {
+                if w[k] > 0.0 {
+                    out += w[k] * pose.bones[usize::from(j[k])].apply(p);
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+/// The blended linear part `sum_k w_k R_k S_k` per vertex (the derivative of [`skin`] in the rest
+/// positions).
+#[must_use]
+pub fn skin_linear(arm: &TemplateArm, pose: &Pose) -> Vec<Mat3> {
+    let lin: Vec<Mat3> = pose.bones.iter().map(BoneMap::linear).collect();
+    arm.joints()
+        .iter()
+        .zip(arm.weights())
+        .map(|(j, w)| {
+            let mut m = Mat3::ZERO;
+            for k in 0..4 {
+                if w[k] > 0.0 {
+                    m += w[k] * lin[usize::from(j[k])];
+                }
+            }
+            m
+        })
+        .collect()
+}

@@ -1,0 +1,112 @@
+//! The scan as the fit queries it: a k-d tree over the points with their outward normals, and
+//! the correspondence rule every stage uses (nearest points, normal-compatible, distance-
+//! rejected, averaged into a local plane so one noisy point does not decide).
+
+use glam::Vec3;
+use limbrig_geometry::{KdTree, Neighbour};
+
+/// The scan points and their index.
+#[derive(Debug)]
+pub struct ScanIndex {
+    points: Vec<Vec3>,
+    normals: Vec<Vec3>,
+    tree: KdTree,
+}
+
+/// A correspondence target: a point on the scan's local plane and its unit normal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Target {
+    /// Point on the scan surface, metres.
+    pub point: Vec3,
+    /// Outward unit normal.
+    pub normal: Vec3,
+    /// Distance from the query to the nearest scan point, metres.
+    pub distance: f32,
+}
+
+/// Errors from indexing the scan.
+#[derive(Debug, thiserror::Error)]
+pub enum ScanIndexError {
+    /// Tree build failed (non-finite points are rejected before).
+    #[error("cannot index the scan: {0}")]
+    Tree(#[from] limbrig_geometry::KdTreeError),
+}
+
+impl ScanIndex {
+    /// Index points with their unit normals.
+    ///
+    /// # Errors
+    /// [`ScanIndexError::Tree`].
+    pub fn new(points: Vec<Vec3>, normals: Vec<Vec3>) -> Result<Self, ScanIndexError> {
+        let tree = KdTree::build(&points)?;
+        Ok(Self {
+            points,
+            normals,
+            tree,
+        })
+    }
+
+    /// The points.
+    #[must_use]
+    pub fn points(&self) -> &[Vec3] {
+        &self.points
+    }
+
+    /// The normals.
+    #[must_use]
+    pub fn normals(&self) -> &[Vec3] {
+        &self.normals
+    }
+
+    /// Nearest scan point to `q` within `max_distance`.
+    #[must_use]
+    pub fn nearest(&self, q: Vec3, max_distance: f32) -> Option<Neighbour> {
+        self.tree.nearest_within(q, max_distance)
+    }
+
+    /// The correspondence of a model point `q` with outward normal `n`: the `k` scan points
+    /// nearest to `q` within `max_distance` whose normals are within `acos(min_cos)` of `n`,
+    /// averaged (position and normal). `None` when none qualifies.
+    #[must_use]
+    pub fn target(
+        &self,
+        q: Vec3,
+        n: Vec3,
+        max_distance: f32,
+        min_cos: f32,
+        k: usize,
+        scratch: &mut Vec<Neighbour>,
+    ) -> Option<Target> {
+        self.tree.knn_into(q, k, scratch);
+        let mut sum_p = Vec3::ZERO;
+        let mut sum_n = Vec3::ZERO;
+        let mut count = 0u32;
+        let mut nearest = f32::INFINITY;
+        let max2 = max_distance * max_distance;
+        for nb in scratch.iter() {
+            if nb.distance_squared > max2 {
+                continue;
+            }
+            let i = nb.index as usize;
+            if self.normals[i].dot(n) < min_cos {
+                continue;
+            }
+            sum_p += self.points[i];
+            sum_n += self.normals[i];
+            count += 1;
+            nearest = nearest.min(nb.distance_squared);
+        }
+        if count == 0 {
+            return None;
+        }
+        let normal = sum_n.normalize_or_zero();
+        if normal == Vec3::ZERO {
+            return None;
+        }
+        Some(Target {
+            point: sum_p / count as f32,
+            normal,
+            distance: nearest.sqrt(),
+        })
+    }
+}

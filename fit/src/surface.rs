@@ -1,0 +1,346 @@
+//! Surface: the posed, subdivided template deformed onto the scan.
+//!
+//! limbrig's fit ([`nonrigid`]) solves for a displacement `d` of every vertex from the posed
+//! template, minimising
+//!
+//! ```text
+//! sum_i  w_i [ (n_i . (x_i + d_i - q_i))^2 + beta |x_i + d_i - q_i|^2 ]      data
+//!   + lambda sum_(i,j) |d_i - d_j|^2                                        smoothness
+//!   + eps |d|^2
+//! ```
+//!
+//! `q_i`, `n_i` the scan's local plane near vertex `i` ([`crate::scan::ScanIndex::target`]:
+//! nearest points within the step's distance, normal-compatible), `w_i` the weight map (the data
+//! weight: lower on the hand). The smoothness acts on the displacement, so where the scan has
+//! no point (between the fingers, under holes, the palm's hidden side) the surface keeps the
+//! template's shape and follows its neighbours. Each schedule step fixes `lambda` and the
+//! correspondence distance and runs a few ICP rounds (correspondences, then a conjugate-gradient
+//! solve with a block-Jacobi preconditioner, warm-started). The shoulder cap's vertices stay on
+//! the cap plane.
+//!
+//! The paper's baseline ([`shrinkwrap`]): each vertex moves toward its nearest scan surface by
+//! its weight-map value (1 on the arm, low on the hand), no smoothing; subdivision after.
+
+use glam::{Mat3, Vec3};
+use rayon::prelude::*;
+
+use crate::scan::ScanIndex;
+
+/// One row of the stiffness schedule.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Step {
+    /// Smoothness weight `lambda` (per edge, relative to a data weight of 1).
+    pub smoothness: f32,
+    /// Correspondences farther than this are rejected, millimetres.
+    pub max_distance_mm: f32,
+    /// ICP rounds at this row.
+    pub rounds: u32,
+}
+
+/// The stiffness schedule: stiff and far-reaching first, then supple and close. See the crate
+/// README for how it was tuned.
+pub const SCHEDULE: [Step; 5] = [
+    Step { smoothness: 40.0, max_distance_mm: 10.0, rounds: 2 },
+    Step { smoothness: 10.0, max_distance_mm: 6.0, rounds: 2 },
+    Step { smoothness: 3.0, max_distance_mm: 4.0, rounds: 2 },
+    Step { smoothness: 1.0, max_distance_mm: 3.0, rounds: 2 },
+    Step { smoothness: 0.4, max_distance_mm: 2.0, rounds: 2 },
+];
+
+/// Settings of the non-rigid fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SurfaceSettings {
+    /// The schedule.
+    pub schedule: Vec<Step>,
+    /// Point-to-point share of the data term (`beta`).
+    pub point_weight: f32,
+    /// Scan points averaged per correspondence.
+    pub neighbours: usize,
+    /// Smallest cosine between model and scan normals for a correspondence.
+    pub min_normal_cos: f32,
+    /// Conjugate-gradient iterations per solve.
+    pub cg_iterations: usize,
+}
+
+impl Default for SurfaceSettings {
+    fn default() -> Self {
+        Self {
+            schedule: SCHEDULE.to_vec(),
+            point_weight: 0.05,
+            neighbours: 8,
+            min_normal_cos: 0.5,
+            cg_iterations: 60,
+        }
+    }
+}
+
+/// What one round did.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Round {
+    /// Smoothness.
+    pub smoothness: f32,
+    /// Rejection distance, mm.
+    pub max_distance_mm: f32,
+    /// Vertices with a correspondence.
+    pub matched: usize,
+    /// RMS point-to-plane residual of the matched vertices before the solve, mm.
+    pub rms_mm: f32,
+}
+
+/// Vertex adjacency in CSR form.
+#[derive(Debug, Clone)]
+pub struct Adjacency {
+    start: Vec<u32>,
+    nbr: Vec<u32>,
+}
+
+impl Adjacency {
+    /// From triangles.
+    #[must_use]
+    pub fn new(n: usize, triangles: &[[u32; 3]]) -> Self {
+        let mut lists: Vec<Vec<u32>> = vec![Vec::new(); n];
+        for t in triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                lists[a as usize].push(b);
+                lists[b as usize].push(a);
+            }
+        }
+        let mut start = Vec::with_capacity(n + 1);
+        let mut nbr = Vec::new();
+        start.push(0);
+        for l in &mut lists {
+            l.sort_unstable();
+            l.dedup();
+            nbr.extend_from_slice(l);
+            start.push(nbr.len() as u32);
+        }
+        Self { start, nbr }
+    }
+
+    /// Neighbours of `v`.
+    #[must_use]
+    pub fn of(&self, v: usize) -> &[u32] {
+        &self.nbr[self.start[v] as usize..self.start[v + 1] as usize]
+    }
+}
+
+/// Area-weighted vertex normals.
+#[must_use]
+pub fn vertex_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
+    let mut n = vec![Vec3::ZERO; positions.len()];
+    for t in triangles {
+        let [a, b, c] = t.map(|i| positions[i as usize]);
+        let f = (b - a).cross(c - a);
+        for &i in t {
+            n[i as usize] += f;
+        }
+    }
+    n.into_iter().map(|v| v.normalize_or(Vec3::Z)).collect()
+}
+
+/// A plane the cap vertices are held on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CapPlane {
+    /// A point on it.
+    pub origin: Vec3,
+    /// Unit normal.
+    pub normal: Vec3,
+}
+
+impl CapPlane {
+    fn project(&self, p: Vec3) -> Vec3 {
+        p - self.normal * self.normal.dot(p - self.origin)
+    }
+}
+
+/// limbrig's regularised non-rigid fit (see the module docs). Returns the fitted positions and
+/// the per-round record.
+#[must_use]
+pub fn nonrigid(
+    rest: &[Vec3],
+    triangles: &[[u32; 3]],
+    data_weight: &[f32],
+    cap: &[bool],
+    cap_plane: Option<CapPlane>,
+    scan: &ScanIndex,
+    settings: &SurfaceSettings,
+) -> (Vec<Vec3>, Vec<Round>) {
+    let n = rest.len();
+    let adj = Adjacency::new(n, triangles);
+    let mut d = vec![Vec3::ZERO; n];
+    let mut rounds = Vec::new();
+    let beta = settings.point_weight;
+    let eps = 1e-4f32;
+    for step in &settings.schedule {
+        let lambda = step.smoothness;
+        let max_d = step.max_distance_mm * 1e-3;
+        for _ in 0..step.rounds {
+            let x: Vec<Vec3> = rest.iter().zip(&d).map(|(a, b)| *a + *b).collect();
+            let normals = vertex_normals(&x, triangles);
+            // Per vertex: data block and right-hand side.
+            let data: Vec<(Mat3, Vec3, f32)> = x
+                .par_iter()
+                .zip(normals.par_iter())
+                .enumerate()
+                .map_init(Vec::new, |scratch, (i, (&p, &nrm))| {
+                    let w = data_weight[i];
+                    if w <= 0.0 || cap[i] {
+                        return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
+                    }
+                    let Some(t) = scan.target(
+                        p,
+                        nrm,
+                        max_d,
+                        settings.min_normal_cos,
+                        settings.neighbours,
+                        scratch,
+                    ) else {
+                        return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
+                    };
+                    let nn = t.normal;
+                    let r = nn.dot(p - t.point);
+                    // A smooth down-weighting of far residuals within the gate.
+                    let g = 1.0 / (1.0 + (r / (0.5 * max_d)).powi(2));
+                    let m = (Mat3::from_cols(nn * nn.x, nn * nn.y, nn * nn.z)
+                        + Mat3::IDENTITY * beta)
+                        * (w * g);
+                    (m, m * (t.point - rest[i]), r)
+                })
+                .collect();
+            let matched: Vec<f32> = data.iter().map(|e| e.2).filter(|r| r.is_finite()).collect();
+            let rms = if matched.is_empty() {
+                0.0
+            } else {
+                (matched.iter().map(|r| r * r).sum::<f32>() / matched.len() as f32).sqrt()
+            };
+            rounds.push(Round {
+                smoothness: lambda,
+                max_distance_mm: step.max_distance_mm,
+                matched: matched.len(),
+                rms_mm: rms * 1e3,
+            });
+            solve_cg(&data, &adj, lambda, eps, &mut d, settings.cg_iterations);
+            if let Some(plane) = cap_plane {
+                for i in 0..n {
+                    if cap[i] {
+                        d[i] = plane.project(rest[i] + d[i]) - rest[i];
+                    }
+                }
+            }
+        }
+    }
+    let out = rest.iter().zip(&d).map(|(a, b)| *a + *b).collect();
+    (out, rounds)
+}
+
+/// Solve `(B + lambda L + eps I) d = rhs` by preconditioned conjugate gradients from `d`.
+fn solve_cg(
+    data: &[(Mat3, Vec3, f32)],
+    adj: &Adjacency,
+    lambda: f32,
+    eps: f32,
+    d: &mut [Vec3],
+    iterations: usize,
+) {
+    let n = d.len();
+    let apply = |x: &[Vec3], y: &mut [Vec3]| {
+        y.par_iter_mut().enumerate().for_each(|(i, yi)| {
+            let nb = adj.of(i);
+            let mut lap = x[i] * nb.len() as f32;
+            for &j in nb {
+                lap -= x[j as usize];
+            }
+            *yi = data[i].0 * x[i] + lap * lambda + x[i] * eps;
+        });
+    };
+    let precond: Vec<Mat3> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let m = data[i].0 + Mat3::IDENTITY * (lambda * adj.of(i).len() as f32 + eps);
+            if m.determinant().abs() > 1e-20 {
+                m.inverse()
+            } else {
+                Mat3::IDENTITY
+            }
+        })
+        .collect();
+    let mut r = vec![Vec3::ZERO; n];
+    apply(d, &mut r);
+    r.par_iter_mut()
+        .zip(data.par_iter())
+        .for_each(|(ri, di)| *ri = di.1 - *ri);
+    let mut z: Vec<Vec3> = r.iter().zip(&precond).map(|(ri, m)| *m * *ri).collect();
+    let mut p = z.clone();
+    let dot = |a: &[Vec3], b: &[Vec3]| -> f64 {
+        a.par_iter()
+            .zip(b.par_iter())
+            .map(|(x, y)| f64::from(x.dot(*y)))
+            .sum()
+    };
+    let mut rz = dot(&r, &z);
+    let r0 = dot(&r, &r).sqrt();
+    if r0 == 0.0 {
+        return;
+    }
+    let mut ap = vec![Vec3::ZERO; n];
+    for _ in 0..iterations {
+        apply(&p, &mut ap);
+        let pap = dot(&p, &ap);
+        if pap <= 0.0 {
+            break;
+        }
+        let alpha = (rz / pap) as f32;
+        d.par_iter_mut()
+            .zip(p.par_iter())
+            .for_each(|(di, pi)| *di += *pi * alpha);
+        r.par_iter_mut()
+            .zip(ap.par_iter())
+            .for_each(|(ri, api)| *ri -= *api * alpha);
+        if dot(&r, &r).sqrt() < 1e-6 * r0 {
+            break;
+        }
+        z.par_iter_mut()
+            .zip(r.par_iter().zip(precond.par_iter()))
+            .for_each(|(zi, (ri, m))| *zi = *m * *ri);
+        let rz_new = dot(&r, &z);
+        let b = (rz_new / rz) as f32;
+        rz = rz_new;
+        p.par_iter_mut()
+            .zip(z.par_iter())
+            .for_each(|(pi, zi)| *pi = *zi + *pi * b);
+    }
+}
+
+/// The paper's baseline: each vertex moves toward the scan's nearest local surface by its
+/// weight (nearest-surface shrinkwrap with a weight map). Vertices with no scan point within
+/// `max_distance` stay.
+#[must_use]
+pub fn shrinkwrap(
+    positions: &[Vec3],
+    weight: &[f32],
+    scan: &ScanIndex,
+    max_distance: f32,
+) -> Vec<Vec3> {
+    positions
+        .par_iter()
+        .zip(weight.par_iter())
+        .map_init(Vec::new, |scratch, (&p, &w)| {
+            // Blender's nearest-surface mode ignores normals: any direction qualifies.
+            let mut best = None;
+            for n in [Vec3::X, -Vec3::X] {
+                if let Some(t) = scan.target(p, n, max_distance, -1.0, 6, scratch) {
+                    best = Some(t);
+                    break;
+                }
+            }
+            match best {
+                Some(t) => {
+                    let proj = p - t.normal * t.normal.dot(p - t.point);
+                    p + (proj - p) * w
+                }
+                None => p,
+            }
+        })
+        .collect()
+}
