@@ -137,9 +137,15 @@ fn segment_hits_triangle(p0: Vec3, p1: Vec3, [a, b, c]: [Vec3; 3]) -> bool {
 /// against triangle narrow phase).
 #[must_use]
 pub fn self_intersections(positions: &[Vec3], triangles: &[[u32; 3]]) -> usize {
+    self_intersecting_pairs(positions, triangles).len()
+}
+
+/// The intersecting pairs of triangles that share no vertex, sorted.
+#[must_use]
+pub fn self_intersecting_pairs(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<(u32, u32)> {
     use std::collections::HashMap;
     if triangles.is_empty() {
-        return 0;
+        return Vec::new();
     }
     let tri = |t: usize| triangles[t].map(|i| positions[i as usize]);
     let boxes: Vec<(Vec3, Vec3)> = (0..triangles.len())
@@ -197,5 +203,5 @@ pub fn self_intersections(positions: &[Vec3], triangles: &[[u32; 3]]) -> usize {
         .collect();
     pairs.sort_unstable();
     pairs.dedup();
-    pairs.len()
+    pairs
 }

@@ -59,11 +59,12 @@ pub struct FitSettings {
     pub shape_rounds: usize,
     /// Non-rigid fit.
     pub surface: surface::SurfaceSettings,
-    /// Subdivide until the 90th percentile edge is at most this, metres (at most
-    /// [`FitSettings::max_levels`] levels).
+    /// Longest edge after subdivision, metres.
     pub max_edge: f32,
-    /// Subdivision levels at most.
+    /// Loop subdivision levels before the long edges are split.
     pub max_levels: usize,
+    /// The scan is averaged over cubes of this side before fitting, metres.
+    pub scan_cell: f32,
     /// Weight-map value on the hand (1 on the arm; a smooth transition at the wrist follows
     /// the skin weights): limbrig's data weight.
     pub hand_weight: f32,
@@ -79,7 +80,8 @@ impl Default for FitSettings {
             shape_rounds: 3,
             surface: surface::SurfaceSettings::default(),
             max_edge: 0.003,
-            max_levels: 2,
+            max_levels: 1,
+            scan_cell: 0.001,
             hand_weight: 0.6,
             shrinkwrap_hand_weight: 0.2,
         }
@@ -172,6 +174,35 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// The plane of the posed cap: through its vertices' centroid, normal away from the elbow.
+fn cap_plane(rig: &pose::Rig, posed: &[Vec3], p: &Pose) -> surface::CapPlane {
+    let pts: Vec<Vec3> = rig.cap.iter().map(|&v| posed[v as usize]).collect();
+    let away = (p.keypoints[ARM_START] - p.keypoints[ELBOW]).normalize_or(Vec3::X);
+    if pts.len() < 3 {
+        return surface::CapPlane {
+            origin: p.keypoints[ARM_START],
+            normal: away,
+        };
+    }
+    let c = pts.iter().sum::<Vec3>() / pts.len() as f32;
+    let mut m = [0.0f64; 6];
+    for q in &pts {
+        let d = (*q - c).as_dvec3();
+        m[0] += d.x * d.x;
+        m[1] += d.x * d.y;
+        m[2] += d.x * d.z;
+        m[3] += d.y * d.y;
+        m[4] += d.y * d.z;
+        m[5] += d.z * d.z;
+    }
+    let n = limbrig_geometry::normals::smallest_eigenvector(m).as_vec3();
+    let n = if n.dot(away) < 0.0 { -n } else { n };
+    surface::CapPlane {
+        origin: c,
+        normal: n.normalize_or(away),
+    }
+}
+
 /// Fit the template to `input` (see the crate docs).
 ///
 /// # Errors
@@ -182,22 +213,19 @@ pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitErr
     let rig = pose::Rig::new(&arm)?;
     let mut stages = Vec::new();
 
-    // The scan, cropped at the arm start's plane (the model ends there, flat).
+    // The scan, cropped at the plane of the posed template's cap (the model ends there, flat).
     let t = Instant::now();
-    let (elbow, arm_start) = match (input.keypoints[ELBOW], input.keypoints[ARM_START]) {
-        (Some(e), Some(a)) => (e, a),
-        (None, _) => return Err(PoseError::Missing(ELBOW, "elbow").into()),
-        (_, None) => return Err(PoseError::Missing(ARM_START, "arm_start").into()),
-    };
-    let axis = (arm_start - elbow).normalize_or(Vec3::X);
+    let shaped0 = arm.default_shape();
+    let first = pose::pose(&arm, &rig, &shaped0, &input.keypoints, &pose::PoseOverrides::default())?;
+    let cap_plane0 = cap_plane(&rig, &pose::skin(&arm, &first, &shaped0.positions), &first);
     let (points, normals): (Vec<Vec3>, Vec<Vec3>) = input
         .points
         .iter()
         .zip(&input.normals)
-        .filter(|(p, _)| (**p - arm_start).dot(axis) < 0.0)
+        .filter(|(p, _)| (**p - cap_plane0.origin).dot(cap_plane0.normal) < 0.0)
         .map(|(p, n)| (*p, *n))
         .unzip();
-    let scan = scan::ScanIndex::new(points, normals)?;
+    let scan = scan::ScanIndex::averaged(&points, &normals, settings.scan_cell)?;
     stages.push(StageRecord {
         stage: "index".into(),
         rms_mm: 0.0,
@@ -266,6 +294,8 @@ pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitErr
         Method::Limbrig => settings.hand_weight,
         Method::Shrinkwrap => settings.shrinkwrap_hand_weight,
     };
+    let mut posed_positions = posed_positions;
+    surface::untangle(&mut posed_positions, arm.triangles(), 1, 12);
     let posed = RigMesh {
         positions: posed_positions,
         triangles: arm.triangles().to_vec(),
@@ -275,20 +305,16 @@ pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitErr
             .map(|v| cap_set.contains(&v))
             .collect(),
     };
-    let cap_plane = surface::CapPlane {
-        origin: arm_start,
-        normal: axis,
-    };
+    let cap_plane = cap_plane(&rig, &posed.positions, &p);
 
     let t = Instant::now();
-    let subdivide = |mut m: RigMesh| {
+    // One Loop level for smoothness, then long edges split until none exceeds max_edge.
+    let subdivide = |m: RigMesh| {
+        let mut m = m;
         for _ in 0..settings.max_levels {
-            if subdiv::edge_quantile(&m.positions, &m.triangles, 0.9) <= settings.max_edge {
-                break;
-            }
             m = subdiv::loop_once(&m);
         }
-        m
+        subdiv::split_long_edges(&m, settings.max_edge, 12)
     };
     let (model, rounds) = match settings.method {
         Method::Limbrig => {
@@ -303,12 +329,15 @@ pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitErr
                 &settings.surface,
             );
             m.positions = fitted;
+            surface::untangle(&mut m.positions, &m.triangles, 2, 12);
             (m, rounds)
         }
         Method::Shrinkwrap => {
             let mut m = posed.clone();
             m.positions = surface::shrinkwrap(&m.positions, &m.data_weight, &scan, 0.05);
-            (subdivide(m), Vec::new())
+            let mut m = subdivide(m);
+            surface::untangle(&mut m.positions, &m.triangles, 2, 12);
+            (m, Vec::new())
         }
     };
     stages.push(StageRecord {

@@ -4,8 +4,8 @@
 //! Each bone carries a map `p -> head + R S (p - rest_head)`, `S` a stretch by `scale` along the
 //! bone's rest axis (so a finger segment takes the measured length without getting thicker).
 //! The chain, proximal to distal:
-//! - upper arm: the template's axis from the elbow to the shoulder cap (the cut plane's normal)
-//!   swings onto elbow -> arm start and is stretched so that the cap lands on the arm start
+//! - upper arm: the template's axis from the elbow to the centre of the shoulder cap swings
+//!   onto elbow -> arm start and is stretched so that the cap's centre lands on the arm start
 //!   (the proximal end of the scan); its twist puts the template's elbow hinge (upper arm x
 //!   forearm) on the measured one;
 //! - forearm: the rest (axis, hinge) frame onto the measured one, then the pronation from the
@@ -42,10 +42,9 @@ pub struct BoneMap {
     pub rest_head: Vec3,
     /// Where `rest_head` goes.
     pub head: Vec3,
-    /// Unit rest axis the stretch acts along.
-    pub axis: Vec3,
-    /// Stretch along `axis` (1 = none).
-    pub scale: f32,
+    /// The linear map applied before the rotation (a stretch along the bone, or for the upper
+    /// arm a stretch that also turns the cap plane square to the axis).
+    pub stretch: Mat3,
 }
 
 impl BoneMap {
@@ -56,25 +55,27 @@ impl BoneMap {
             rotation: Quat::IDENTITY,
             rest_head: p,
             head: p,
-            axis: Vec3::X,
-            scale: 1.0,
+            stretch: Mat3::IDENTITY,
         }
+    }
+
+    /// A stretch by `scale` along unit `axis`.
+    #[must_use]
+    pub fn axial(axis: Vec3, scale: f32) -> Mat3 {
+        let a = axis;
+        Mat3::IDENTITY + (scale - 1.0) * Mat3::from_cols(a * a.x, a * a.y, a * a.z)
     }
 
     /// The linear part `R S`.
     #[must_use]
     pub fn linear(&self) -> Mat3 {
-        let a = self.axis;
-        let s = Mat3::IDENTITY + (self.scale - 1.0) * Mat3::from_cols(a * a.x, a * a.y, a * a.z);
-        Mat3::from_quat(self.rotation) * s
+        Mat3::from_quat(self.rotation) * self.stretch
     }
 
     /// Map a rest point.
     #[must_use]
     pub fn apply(&self, p: Vec3) -> Vec3 {
-        let d = p - self.rest_head;
-        let stretched = d + (self.scale - 1.0) * self.axis * self.axis.dot(d);
-        self.head + self.rotation * stretched
+        self.head + self.rotation * (self.stretch * (p - self.rest_head))
     }
 }
 
@@ -297,8 +298,10 @@ pub fn pose(
             .sum::<Vec3>()
             / rig.cap.len() as f32
     };
-    let u_rest = -cut_n;
-    let u_len_rest = (cap_c - e).dot(u_rest).max(1e-3);
+    // The template's upper-arm axis runs from its elbow to the centre of its cap (the cap is
+    // tilted ~15 degrees to it; a stretch along the axis keeps it a plane).
+    let u_len_rest = (cap_c - e).length().max(1e-3);
+    let u_rest = (cap_c - e) / u_len_rest;
     let u_meas = a_m - e_m;
     let u_dir = u_meas.normalize();
     let f_rest = (w - e).normalize();
@@ -312,13 +315,20 @@ pub fn pose(
         Some(h) => twist_onto(u_dir, swing_u * h_rest, h) * swing_u,
         None => swing_u,
     };
+    // Along the axis by s, and the cap plane (normal n) onto the plane square to the axis:
+    // v -> (v - u (u.v)) + s (n.v) / (n.u) u.
+    let s_u = u_meas.length() / u_len_rest;
+    let n_out = -cut_n;
+    let nu = n_out.dot(u_rest).max(0.5);
+    let outer = |a: Vec3, b: Vec3| Mat3::from_cols(a * b.x, a * b.y, a * b.z);
+    let upper_stretch =
+        Mat3::IDENTITY - outer(u_rest, u_rest) + outer(u_rest, n_out) * (s_u / nu);
     for &b in &rig.upper {
         bones[b] = BoneMap {
             rotation: r_u,
             rest_head: e,
             head: e_m,
-            axis: u_rest,
-            scale: u_meas.length() / u_len_rest,
+            stretch: upper_stretch,
         };
     }
     let r_f0 = match hinge {
@@ -345,16 +355,14 @@ pub fn pose(
             rotation: r_f0 * Quat::from_axis_angle(f_rest, frac * theta),
             rest_head: e,
             head: e_m,
-            axis: f_rest,
-            scale: f_scale,
+            stretch: BoneMap::axial(f_rest, f_scale),
         };
     }
     bones[rig.wrist] = BoneMap {
         rotation: r_hand,
         rest_head: w,
         head: w_m,
-        axis: Vec3::X,
-        scale: 1.0,
+        stretch: Mat3::IDENTITY,
     };
 
     // Metacarpals and digits.
@@ -481,8 +489,7 @@ fn stretch_onto(r_parent: Quat, rh: Vec3, rt: Vec3, head: Vec3, tail: Vec3) -> B
         rotation,
         rest_head: rh,
         head,
-        axis,
-        scale: (to.length() / len).clamp(0.3, 3.0),
+        stretch: BoneMap::axial(axis, (to.length() / len).clamp(0.3, 3.0)),
     }
 }
 

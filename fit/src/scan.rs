@@ -33,6 +33,39 @@ pub enum ScanIndexError {
 }
 
 impl ScanIndex {
+    /// Index the means of `points` and `normals` over cubes of side `cell` (metres): a 1 mm
+    /// grid over a 0.5 mm scan averages ~4-8 points into each, so a single nearest point is
+    /// already a denoised local plane, and the tree is a quarter the size.
+    ///
+    /// # Errors
+    /// [`ScanIndexError::Tree`].
+    pub fn averaged(points: &[Vec3], normals: &[Vec3], cell: f32) -> Result<Self, ScanIndexError> {
+        use std::collections::HashMap;
+        let mut slot: HashMap<(i32, i32, i32), u32> = HashMap::with_capacity(points.len() / 3);
+        let mut sums: Vec<(Vec3, Vec3, u32)> = Vec::with_capacity(points.len() / 3);
+        for (p, n) in points.iter().zip(normals) {
+            let q = (*p / cell).floor();
+            let key = (q.x as i32, q.y as i32, q.z as i32);
+            let next = sums.len() as u32;
+            let s = *slot.entry(key).or_insert(next);
+            if s == next {
+                sums.push((Vec3::ZERO, Vec3::ZERO, 0));
+            }
+            let e = &mut sums[s as usize];
+            e.0 += *p;
+            e.1 += *n;
+            e.2 += 1;
+        }
+        let (pts, nrm): (Vec<Vec3>, Vec<Vec3>) = sums
+            .into_iter()
+            .filter_map(|(p, n, c)| {
+                let n = n.normalize_or_zero();
+                (n != Vec3::ZERO).then(|| (p / c as f32, n))
+            })
+            .unzip();
+        Self::new(pts, nrm)
+    }
+
     /// Index points with their unit normals.
     ///
     /// # Errors
@@ -62,6 +95,19 @@ impl ScanIndex {
     #[must_use]
     pub fn nearest(&self, q: Vec3, max_distance: f32) -> Option<Neighbour> {
         self.tree.nearest_within(q, max_distance)
+    }
+
+    /// The nearest indexed point to `q` within `max_distance` if its normal is within
+    /// `acos(min_cos)` of `n`.
+    #[must_use]
+    pub fn nearest_compatible(&self, q: Vec3, n: Vec3, max_distance: f32, min_cos: f32) -> Option<Target> {
+        let nb = self.tree.nearest_within(q, max_distance)?;
+        let i = nb.index as usize;
+        (self.normals[i].dot(n) >= min_cos).then(|| Target {
+            point: self.points[i],
+            normal: self.normals[i],
+            distance: nb.distance_squared.sqrt(),
+        })
     }
 
     /// The correspondence of a model point `q` with outward normal `n`: the `k` scan points

@@ -167,3 +167,57 @@ pub fn loop_once(m: &RigMesh) -> RigMesh {
         cap,
     }
 }
+
+/// Split every edge longer than `max_edge` at its midpoint (longest first, one edge per
+/// triangle per pass, passes until none is left; at most `max_passes`). Attributes of a new
+/// vertex are its edge's mean, like [`loop_once`]'s. Keeps the mesh closed and oriented.
+#[must_use]
+pub fn split_long_edges(m: &RigMesh, max_edge: f32, max_passes: usize) -> RigMesh {
+    let mut out = m.clone();
+    let max2 = max_edge * max_edge;
+    for _ in 0..max_passes {
+        // Directed edge -> triangle.
+        let mut owner: HashMap<(u32, u32), u32> = HashMap::with_capacity(out.triangles.len() * 3);
+        for (t, tri) in out.triangles.iter().enumerate() {
+            for k in 0..3 {
+                owner.insert((tri[k], tri[(k + 1) % 3]), t as u32);
+            }
+        }
+        let mut long: Vec<(f32, u32, u32)> = owner
+            .keys()
+            .filter(|(a, b)| a < b)
+            .map(|&(a, b)| (out.positions[a as usize].distance_squared(out.positions[b as usize]), a, b))
+            .filter(|e| e.0 > max2)
+            .collect();
+        if long.is_empty() {
+            break;
+        }
+        long.sort_by(|x, y| y.0.total_cmp(&x.0).then((x.1, x.2).cmp(&(y.1, y.2))));
+        let mut busy = vec![false; out.triangles.len()];
+        for (_, a, b) in long {
+            let (Some(&t1), Some(&t2)) = (owner.get(&(a, b)), owner.get(&(b, a))) else {
+                continue;
+            };
+            if busy[t1 as usize] || busy[t2 as usize] {
+                continue;
+            }
+            busy[t1 as usize] = true;
+            busy[t2 as usize] = true;
+            let mid = out.positions.len() as u32;
+            let (ia, ib) = (a as usize, b as usize);
+            out.positions.push(0.5 * (out.positions[ia] + out.positions[ib]));
+            out.skin.push(merge_skin(&[(out.skin[ia], 0.5), (out.skin[ib], 0.5)]));
+            out.data_weight.push(0.5 * (out.data_weight[ia] + out.data_weight[ib]));
+            out.cap.push(out.cap[ia] && out.cap[ib]);
+            for (t, (p, q)) in [(t1, (a, b)), (t2, (b, a))] {
+                let tri = out.triangles[t as usize];
+                let k = (0..3).find(|&k| tri[k] == p && tri[(k + 1) % 3] == q).unwrap_or(0);
+                let c = tri[(k + 2) % 3];
+                out.triangles[t as usize] = [p, mid, c];
+                out.triangles.push([mid, q, c]);
+                busy.push(true);
+            }
+        }
+    }
+    out
+}

@@ -39,8 +39,9 @@ pub struct Step {
 
 /// The stiffness schedule: stiff and far-reaching first, then supple and close. See the crate
 /// README for how it was tuned.
-pub const SCHEDULE: [Step; 5] = [
-    Step { smoothness: 40.0, max_distance_mm: 10.0, rounds: 2 },
+pub const SCHEDULE: [Step; 6] = [
+    Step { smoothness: 100.0, max_distance_mm: 25.0, rounds: 2 },
+    Step { smoothness: 30.0, max_distance_mm: 12.0, rounds: 2 },
     Step { smoothness: 10.0, max_distance_mm: 6.0, rounds: 2 },
     Step { smoothness: 3.0, max_distance_mm: 4.0, rounds: 2 },
     Step { smoothness: 1.0, max_distance_mm: 3.0, rounds: 2 },
@@ -60,6 +61,9 @@ pub struct SurfaceSettings {
     pub min_normal_cos: f32,
     /// Conjugate-gradient iterations per solve.
     pub cg_iterations: usize,
+    /// Every n-th scan point also pulls its nearest model vertex (0 = off): the scan-to-model
+    /// direction, which catches what sticks out of the model (an olecranon the template lacks).
+    pub reverse_stride: usize,
 }
 
 impl Default for SurfaceSettings {
@@ -67,9 +71,10 @@ impl Default for SurfaceSettings {
         Self {
             schedule: SCHEDULE.to_vec(),
             point_weight: 0.05,
-            neighbours: 8,
+            neighbours: 1,
             min_normal_cos: 0.5,
-            cg_iterations: 60,
+            cg_iterations: 40,
+            reverse_stride: 2,
         }
     }
 }
@@ -176,6 +181,7 @@ pub fn nonrigid(
         let lambda = step.smoothness;
         let max_d = step.max_distance_mm * 1e-3;
         for _ in 0..step.rounds {
+            let t0 = std::time::Instant::now();
             let x: Vec<Vec3> = rest.iter().zip(&d).map(|(a, b)| *a + *b).collect();
             let normals = vertex_normals(&x, triangles);
             // Per vertex: data block and right-hand side.
@@ -188,14 +194,12 @@ pub fn nonrigid(
                     if w <= 0.0 || cap[i] {
                         return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
                     }
-                    let Some(t) = scan.target(
-                        p,
-                        nrm,
-                        max_d,
-                        settings.min_normal_cos,
-                        settings.neighbours,
-                        scratch,
-                    ) else {
+                    let t = if settings.neighbours <= 1 {
+                        scan.nearest_compatible(p, nrm, max_d, settings.min_normal_cos)
+                    } else {
+                        scan.target(p, nrm, max_d, settings.min_normal_cos, settings.neighbours, scratch)
+                    };
+                    let Some(t) = t else {
                         return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
                     };
                     let nn = t.normal;
@@ -220,7 +224,16 @@ pub fn nonrigid(
                 matched: matched.len(),
                 rms_mm: rms * 1e3,
             });
+            let t1 = t0.elapsed();
+            let mut data = data;
+            if settings.reverse_stride > 0 {
+                add_reverse(&mut data, &x, &normals, rest, data_weight, cap, scan, max_d, settings);
+            }
+            let t2 = t0.elapsed();
             solve_cg(&data, &adj, lambda, eps, &mut d, settings.cg_iterations);
+            if std::env::var_os("LIMBRIG_FIT_TRACE").is_some() {
+                eprintln!("round: forward {:?} reverse {:?} solve {:?}", t1, t2 - t1, t0.elapsed() - t2);
+            }
             if let Some(plane) = cap_plane {
                 for i in 0..n {
                     if cap[i] {
@@ -232,6 +245,61 @@ pub fn nonrigid(
     }
     let out = rest.iter().zip(&d).map(|(a, b)| *a + *b).collect();
     (out, rounds)
+}
+
+/// Add the scan-to-model terms: every `reverse_stride`-th scan point finds its nearest model
+/// vertex (within the gate, normal-compatible); each vertex gets the mean of the planes that
+/// chose it, with its weight-map weight.
+fn add_reverse(
+    data: &mut [(Mat3, Vec3, f32)],
+    x: &[Vec3],
+    normals: &[Vec3],
+    rest: &[Vec3],
+    data_weight: &[f32],
+    cap: &[bool],
+    scan: &ScanIndex,
+    max_d: f32,
+    settings: &SurfaceSettings,
+) {
+    let Ok(tree) = limbrig_geometry::KdTree::build(x) else {
+        return;
+    };
+    let pts = scan.points();
+    let nrm = scan.normals();
+    let picks: Vec<(u32, u32)> = (0..pts.len())
+        .into_par_iter()
+        .step_by(settings.reverse_stride)
+        .filter_map(|i| {
+            let nb = tree.nearest_within(pts[i], max_d)?;
+            let v = nb.index as usize;
+            (normals[v].dot(nrm[i]) >= settings.min_normal_cos && !cap[v])
+                .then_some((nb.index, i as u32))
+        })
+        .collect();
+    let mut acc: Vec<(Vec3, Vec3, u32)> = vec![(Vec3::ZERO, Vec3::ZERO, 0); x.len()];
+    for (v, i) in picks {
+        let e = &mut acc[v as usize];
+        e.0 += pts[i as usize];
+        e.1 += nrm[i as usize];
+        e.2 += 1;
+    }
+    let beta = settings.point_weight;
+    for (v, (sp, sn, c)) in acc.into_iter().enumerate() {
+        if c == 0 || data_weight[v] <= 0.0 {
+            continue;
+        }
+        let q = sp / c as f32;
+        let nn = sn.normalize_or_zero();
+        if nn == Vec3::ZERO {
+            continue;
+        }
+        let r = nn.dot(x[v] - q);
+        let g = 1.0 / (1.0 + (r / (0.5 * max_d)).powi(2));
+        let m = (Mat3::from_cols(nn * nn.x, nn * nn.y, nn * nn.z) + Mat3::IDENTITY * beta)
+            * (data_weight[v] * g);
+        data[v].0 += m;
+        data[v].1 += m * (q - rest[v]);
+    }
 }
 
 /// Solve `(B + lambda L + eps I) d = rhs` by preconditioned conjugate gradients from `d`.
@@ -310,6 +378,58 @@ fn solve_cg(
             .zip(z.par_iter())
             .for_each(|(pi, zi)| *pi = *zi + *pi * b);
     }
+}
+
+/// Remove self-intersections by local smoothing: the vertices of intersecting triangles and
+/// `rings` rings around them are relaxed toward their neighbours' mean (a few passes), until no
+/// pair is left or `max_rounds` rounds have run. Returns the pairs left. The crease inside a
+/// flexed elbow is where linear blend skinning folds the template into itself; this relaxes
+/// only there.
+pub fn untangle(positions: &mut [Vec3], triangles: &[[u32; 3]], rings: usize, max_rounds: usize) -> usize {
+    let adj = Adjacency::new(positions.len(), triangles);
+    let mut left = 0;
+    for round in 0..=max_rounds {
+        let pairs = crate::check::self_intersecting_pairs(positions, triangles);
+        left = pairs.len();
+        if left == 0 || round == max_rounds {
+            break;
+        }
+        let mut mark = vec![false; positions.len()];
+        let mut front: Vec<u32> = pairs
+            .iter()
+            .flat_map(|(a, b)| triangles[*a as usize].into_iter().chain(triangles[*b as usize]))
+            .collect();
+        for &v in &front {
+            mark[v as usize] = true;
+        }
+        for _ in 0..rings + round {
+            let mut next = Vec::new();
+            for &v in &front {
+                for &u in adj.of(v as usize) {
+                    if !mark[u as usize] {
+                        mark[u as usize] = true;
+                        next.push(u);
+                    }
+                }
+            }
+            front = next;
+        }
+        let moving: Vec<usize> = (0..positions.len()).filter(|&v| mark[v]).collect();
+        for _ in 0..4 {
+            let new: Vec<Vec3> = moving
+                .iter()
+                .map(|&v| {
+                    let nb = adj.of(v);
+                    let mean = nb.iter().map(|&u| positions[u as usize]).sum::<Vec3>() / nb.len().max(1) as f32;
+                    0.5 * (positions[v] + mean)
+                })
+                .collect();
+            for (&v, p) in moving.iter().zip(new) {
+                positions[v] = p;
+            }
+        }
+    }
+    left
 }
 
 /// The paper's baseline: each vertex moves toward the scan's nearest local surface by its
