@@ -208,8 +208,26 @@ fn cap_plane(rig: &pose::Rig, posed: &[Vec3], p: &Pose) -> surface::CapPlane {
 /// # Errors
 /// [`FitError`]: bad input (named), a pose that cannot be made, a failed check.
 pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitError> {
+    fit_with(input, limbrig_template::builtin(input.side)?, settings)
+}
+
+/// [`fit`] with a given template (which must be of the scan's side).
+///
+/// # Errors
+/// As [`fit`]; [`InputError::TemplateSide`] for a template of the other arm.
+pub fn fit_with(
+    input: &FitInput,
+    arm: TemplateArm,
+    settings: &FitSettings,
+) -> Result<FitResult, FitError> {
     input.validate()?;
-    let arm = limbrig_template::builtin(input.side)?;
+    if arm.side() != input.side {
+        return Err(InputError::TemplateSide {
+            template: arm.side().name(),
+            scan: input.side.name(),
+        }
+        .into());
+    }
     let rig = pose::Rig::new(&arm)?;
     let mut stages = Vec::new();
 
@@ -368,3 +386,80 @@ pub fn fit(input: &FitInput, settings: &FitSettings) -> Result<FitResult, FitErr
 
 /// Number of keypoints (re-exported for callers).
 pub const KEYPOINTS: usize = KEYPOINT_COUNT;
+
+/// Errors of [`fit_scan_dir`].
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Reading or checking the input.
+    #[error(transparent)]
+    Input(#[from] InputError),
+    /// The template file.
+    #[error(transparent)]
+    Template(#[from] limbrig_template::AssetError),
+    /// The fit.
+    #[error(transparent)]
+    Fit(#[from] FitError),
+    /// Writing the model directory.
+    #[error(transparent)]
+    Write(#[from] model_dir::ModelDirError),
+}
+
+/// What [`fit_scan_dir`] did.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// The model directory and its `fit.json`.
+    pub written: model_dir::Written,
+    /// Wall time of the fit (after reading), milliseconds.
+    pub fit_ms: f64,
+    /// Wall time of reading the scan directory, milliseconds.
+    pub read_ms: f64,
+    /// Wall time of writing the model directory, milliseconds.
+    pub write_ms: f64,
+}
+
+/// `limbrig fit SCAN_DIR --out DIR`: read a scan directory, fit, write the model directory
+/// (atomically, never over anything). `template`: a template asset to use instead of the
+/// built-in one of the scan's side. The entry point for callers that already hold a scan
+/// directory; a session is registered first by the caller.
+///
+/// # Errors
+/// [`RunError`]; nothing is written on any error.
+pub fn fit_scan_dir(
+    scan_dir: &std::path::Path,
+    out: &std::path::Path,
+    stages: bool,
+    template: Option<&std::path::Path>,
+    settings: &FitSettings,
+) -> Result<RunReport, RunError> {
+    if std::fs::symlink_metadata(out).is_ok() {
+        return Err(model_dir::ModelDirError::Exists(out.to_owned()).into());
+    }
+    let t = Instant::now();
+    let input = input::read_scan_dir(scan_dir)?;
+    let read_ms = ms(t);
+    let arm = match template {
+        Some(p) => TemplateArm::load(p)?,
+        None => limbrig_template::builtin(input.side)?,
+    };
+    let t = Instant::now();
+    let result = fit_with(&input, arm, settings)?;
+    let fit_ms = ms(t);
+    let t = Instant::now();
+    let mut timings: Vec<(String, f64)> = vec![("read".into(), read_ms)];
+    timings.extend(result.stages.iter().map(|s| (s.stage.clone(), s.ms)));
+    timings.push(("fit".into(), fit_ms));
+    let written = model_dir::write(
+        &result,
+        &input,
+        &scan_dir.display().to_string(),
+        out,
+        stages,
+        &timings,
+    )?;
+    Ok(RunReport {
+        written,
+        fit_ms,
+        read_ms,
+        write_ms: ms(t),
+    })
+}

@@ -95,6 +95,29 @@ enum Command {
     /// The template arm (MakeHuman/MPFB2, CC0): build, inspect, export.
     #[command(subcommand)]
     Template(TemplateCommand),
+    /// Fit the template arm to a registered scan: writes model.glb (rigged), model.stl (mm),
+    /// model.ply, keypoints.json, fit.json and model.png into a new directory.
+    Fit {
+        /// The scan directory (as written by `limbrig register`).
+        scan_dir: std::path::PathBuf,
+        /// Directory to create (never replaced).
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Print fit.json instead of a summary.
+        #[arg(long)]
+        json: bool,
+        /// Also write the shaped and posed template before the surface step (posed.glb,
+        /// posed.ply).
+        #[arg(long)]
+        stages: bool,
+        /// A template asset to use instead of the built-in one of the scan's side.
+        #[arg(long)]
+        template: Option<std::path::PathBuf>,
+        /// The paper's surface method (weighted shrinkwrap, then subdivision) instead of
+        /// limbrig's.
+        #[arg(long)]
+        shrinkwrap: bool,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -332,6 +355,36 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Template(t) => limbrig_host::template_cli::run(t.into()),
+        Command::Fit {
+            scan_dir,
+            out,
+            json,
+            stages,
+            template,
+            shrinkwrap,
+        } => {
+            let mut settings = limbrig_fit::FitSettings::default();
+            if shrinkwrap {
+                settings.method = limbrig_fit::Method::Shrinkwrap;
+            }
+            let r = limbrig_fit::fit_scan_dir(&scan_dir, &out, stages, template.as_deref(), &settings)
+                .with_context(|| format!("fit {}", scan_dir.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r.written.fit_json)?);
+            } else {
+                println!(
+                    "fitted {} in {:.0} ms (read {:.0} ms, write {:.0} ms): {} vertices; wrote {} into {}",
+                    scan_dir.display(),
+                    r.fit_ms,
+                    r.read_ms,
+                    r.write_ms,
+                    r.written.checks.vertices,
+                    r.written.files.join(", "),
+                    r.written.dir.display()
+                );
+            }
+            Ok(())
+        }
     }
 }
 
