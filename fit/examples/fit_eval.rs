@@ -32,6 +32,12 @@ fn main() {
     let capc: glam::Vec3 = fit.posed.positions.iter().zip(&fit.posed.cap).filter(|(_, c)| **c).map(|(p, _)| *p).sum::<glam::Vec3>() / fit.posed.cap.iter().filter(|c| **c).count().max(1) as f32;
     println!("cap centroid {capc:?} arm start {:?} elbow {:?}", fit.pose.keypoints[22], fit.pose.keypoints[21]);
     let checks = limbrig_fit::check::check(&fit.model);
+    if let Ok(tk) = std::fs::read(dir.join("truth/keypoints.json")) {
+        let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
+        let (tk, _) = limbrig_fit::input::parse_keypoints(&v, &dir).unwrap();
+        let d: Vec<String> = (0..23).map(|k| format!("{k}:{:.1}", tk[k].unwrap().distance(fit.pose.keypoints[k]) * 1e3)).collect();
+        println!("keypoints vs truth mm: {}", d.join(" "));
+    }
     for (name, m) in [("posed", &fit.posed), ("model", &fit.model)] {
         let pairs = limbrig_fit::check::self_intersecting_pairs(&m.positions, &m.triangles);
         let mut near = std::collections::BTreeMap::new();

@@ -1,20 +1,356 @@
-//! What the scan says where keypoints are missing.
+//! What the scan says where keypoints are missing: the wrist, the hand's rotation and each
+//! phalanx's, found by fitting the posed template's bone regions to the scan points.
+//!
+//! - Wrist (missing, as in the stroke fist whose hand the landmark network does not find): the
+//!   forearm's axis is the main axis of the scan points beyond the elbow; the wrist's distance
+//!   along it is the one whose posed forearm and palm fit the scan best (a 1-D search, each
+//!   candidate with its best hand rotation).
+//! - Hand rotation (fewer than four of the wrist, CMC and MCPs measured): a coarse search over
+//!   wrist flexion and deviation, then rotation-only ICP of the palm's vertices about the wrist.
+//! - A phalanx whose distal keypoint is missing: a coarse search over its flexion about the
+//!   hand's radial axis, then rotation-only ICP of its own vertices about its proximal joint,
+//!   proximal to distal so each child starts from its parent's answer.
+//!
+//! Correspondences are the fit's own (nearest scan point within a gate, normal-compatible);
+//! an unmatched vertex costs the gate squared, so a region pushed off the scan scores badly.
 
-use glam::Vec3;
-use limbrig_geometry::keypoints::KEYPOINT_COUNT;
+use glam::{Mat3, Quat, Vec3};
+use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
 use limbrig_template::{Shape, TemplateArm};
 
-use crate::pose::{PoseOverrides, Rig};
+use crate::pose::{self, PoseOverrides, Rig, digit_keypoint};
 use crate::scan::ScanIndex;
 
-/// Poses for the bones whose keypoints are missing, found on the scan.
+/// Correspondence gate of the searches, metres.
+const GATE: f32 = 0.008;
+
+/// Vertices whose skin weight on `bones` sums to more than a half.
+fn region(arm: &TemplateArm, bones: &[usize]) -> Vec<usize> {
+    arm.joints()
+        .iter()
+        .zip(arm.weights())
+        .enumerate()
+        .filter(|(_, (j, w))| {
+            (0..4)
+                .filter(|&k| bones.contains(&usize::from(j[k])))
+                .map(|k| w[k])
+                .sum::<f32>()
+                > 0.5
+        })
+        .map(|(v, _)| v)
+        .collect()
+}
+
+/// Sum of clamped squared point-to-plane residuals of `verts` (and the matches).
+fn residual(
+    posed: &[Vec3],
+    normals: &[Vec3],
+    verts: &[usize],
+    scan: &ScanIndex,
+) -> (f32, Vec<(usize, Vec3, Vec3)>) {
+    let mut sum = 0.0;
+    let mut matches = Vec::with_capacity(verts.len());
+    for &v in verts {
+        match scan.nearest_compatible(posed[v], normals[v], GATE, 0.3) {
+            Some(t) => {
+                let r = t.normal.dot(posed[v] - t.point);
+                sum += r * r;
+                matches.push((v, t.point, t.normal));
+            }
+            None => sum += GATE * GATE,
+        }
+    }
+    (sum / verts.len().max(1) as f32, matches)
+}
+
+/// Rotation-only Gauss-Newton step about `pivot` for the matches: the small rotation vector.
+fn rotation_step(posed: &[Vec3], pivot: Vec3, matches: &[(usize, Vec3, Vec3)]) -> Vec3 {
+    let mut a = Mat3::ZERO;
+    let mut b = Vec3::ZERO;
+    for &(v, q, n) in matches {
+        let j = (posed[v] - pivot).cross(n);
+        let r = n.dot(posed[v] - q);
+        a += Mat3::from_cols(j * j.x, j * j.y, j * j.z);
+        b -= j * r;
+    }
+    a += Mat3::IDENTITY * 1e-8;
+    if a.determinant().abs() < 1e-18 {
+        return Vec3::ZERO;
+    }
+    let w = a.inverse() * b;
+    // Small steps only: the linearisation holds for a few degrees.
+    let max = 0.2;
+    if w.length() > max { w * (max / w.length()) } else { w }
+}
+
+/// Pose, skin, normals.
+fn posed(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    o: &PoseOverrides,
+) -> Option<(pose::Pose, Vec<Vec3>, Vec<Vec3>)> {
+    let p = pose::pose(arm, rig, shape, kp, o).ok()?;
+    let x = pose::skin(arm, &p, &shape.positions);
+    let n = crate::surface::vertex_normals(&x, arm.triangles());
+    Some((p, x, n))
+}
+
+/// The forearm's centre line from the scan: a point on it and its direction (away from the
+/// elbow). First guess: toward the centroid of the points 80-170 mm from the elbow on the side
+/// away from the arm start; then three times the main axis of the points 50-170 mm along the
+/// current line and within 60 mm of it (a cut by the arm start's side alone would drop the top
+/// of the forearm near a flexed elbow and tilt the axis).
+fn forearm_line(scan: &ScanIndex, elbow: Vec3, arm_start: Vec3) -> Option<(Vec3, Vec3)> {
+    let up = (arm_start - elbow).normalize_or_zero();
+    let first: Vec<Vec3> = scan
+        .points()
+        .iter()
+        .filter(|p| {
+            let d = **p - elbow;
+            (0.08..0.17).contains(&d.length()) && d.dot(up) < 0.0
+        })
+        .copied()
+        .collect();
+    if first.len() < 100 {
+        return None;
+    }
+    let mut c = first.iter().sum::<Vec3>() / first.len() as f32;
+    let mut axis = (c - elbow).normalize_or_zero();
+    for _ in 0..3 {
+        let pts: Vec<Vec3> = scan
+            .points()
+            .iter()
+            .filter(|p| {
+                let d = **p - elbow;
+                let t = d.dot(axis);
+                let r = (d - axis * t).length();
+                (0.05..0.17).contains(&t) && r < 0.06
+            })
+            .copied()
+            .collect();
+        if pts.len() < 100 {
+            return None;
+        }
+        // A line through the centroids of 20 mm slices (the forearm is nearly as wide as a
+        // 120 mm piece of it is long, so the points' own main axis is unreliable).
+        let mut cents = Vec::new();
+        for k in 0..6 {
+            let (lo, hi) = (0.05 + 0.02 * k as f32, 0.07 + 0.02 * k as f32);
+            let slice: Vec<Vec3> = pts
+                .iter()
+                .filter(|p| (lo..hi).contains(&(**p - elbow).dot(axis)))
+                .copied()
+                .collect();
+            if slice.len() > 20 {
+                cents.push(slice.iter().sum::<Vec3>() / slice.len() as f32);
+            }
+        }
+        if cents.len() < 3 {
+            return None;
+        }
+        c = cents.iter().sum::<Vec3>() / cents.len() as f32;
+        let mut m = Mat3::ZERO;
+        for p in &cents {
+            let d = *p - c;
+            m += Mat3::from_cols(d * d.x, d * d.y, d * d.z);
+        }
+        let mut v = axis;
+        for _ in 0..60 {
+            v = (m * v).normalize_or(v);
+        }
+        axis = if v.dot(axis) < 0.0 { -v } else { v };
+    }
+    Some((c, axis))
+}
+
+/// The hand rotation that fits the palm best, starting from the pose's own and searching
+/// wrist flexion/deviation, then ICP. Returns (rotation, residual).
+fn fit_hand(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    palm: &[usize],
+    scan: &ScanIndex,
+    coarse: bool,
+) -> Option<(Quat, f32)> {
+    let mut o = base.clone();
+    o.hand_rotation = None;
+    let (p0, x0, _) = posed(arm, rig, shape, kp, &o)?;
+    let r0 = p0.bones[rig.wrist].rotation;
+    let w = p0.keypoints[0];
+    // The hand's radial axis (index MCP side) and its dorsal normal, posed.
+    let radial = (x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])])
+        .normalize_or(Vec3::X);
+    let distal = (p0.keypoints[9] - w).normalize_or(Vec3::Y);
+    let normal = distal.cross(radial).normalize_or(Vec3::Z);
+    let mut best: Option<(Quat, f32)> = None;
+    let angles: &[f32] = if coarse {
+        &[-40.0, -20.0, 0.0, 20.0, 40.0, 60.0, 80.0]
+    } else {
+        &[0.0]
+    };
+    let devs: &[f32] = if coarse { &[-20.0, 0.0, 20.0] } else { &[0.0] };
+    for &a in angles {
+        for &d in devs {
+            let q = Quat::from_axis_angle(normal, d.to_radians())
+                * Quat::from_axis_angle(radial, a.to_radians())
+                * r0;
+            o.hand_rotation = Some(q);
+            let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+            let (r, _) = residual(&x, &n, palm, scan);
+            if best.is_none_or(|b| r < b.1) {
+                best = Some((q, r));
+            }
+        }
+    }
+    let (mut q, mut r) = best?;
+    for _ in 0..8 {
+        o.hand_rotation = Some(q);
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let (res, m) = residual(&x, &n, palm, scan);
+        r = res;
+        if m.len() < 10 {
+            break;
+        }
+        let step = rotation_step(&x, w, &m);
+        if step.length() < 1e-4 {
+            break;
+        }
+        q = (Quat::from_scaled_axis(step) * q).normalize();
+    }
+    Some((q, r))
+}
+
+fn nearest_vertex(x: &[Vec3], p: Vec3) -> usize {
+    (0..x.len())
+        .min_by(|&a, &b| x[a].distance_squared(p).total_cmp(&x[b].distance_squared(p)))
+        .unwrap_or(0)
+}
+
+/// Poses for the bones whose keypoints are missing, found on the scan (see the module docs).
 #[must_use]
 pub fn overrides(
-    _arm: &TemplateArm,
-    _rig: &Rig,
-    _shape: &Shape,
-    _keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
-    _scan: &ScanIndex,
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
 ) -> PoseOverrides {
-    PoseOverrides::default()
+    let mut o = PoseOverrides::default();
+    let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
+        return o;
+    };
+    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
+    let palm = region(arm, &palm_bones);
+    let forearm = region(arm, &rig.lower);
+    let palm_measured = [0usize, 1, 5, 9, 13, 17]
+        .iter()
+        .filter(|&&k| keypoints[k].is_some())
+        .count();
+    if keypoints[0].is_none() {
+        let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
+            return o;
+        };
+        let rest_len = shape.points[usize::from(arm.keypoints()[0])]
+            .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
+        let mut best: Option<(f32, Vec3, Quat)> = None;
+        let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
+        for i in 0..=16 {
+            let len = rest_len * (0.8 + 0.025 * i as f32);
+            let w = centre + axis * (len - (centre - elbow).dot(axis));
+            o.wrist = Some(w);
+            let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true) else {
+                continue;
+            };
+            let mut oq = o.clone();
+            oq.hand_rotation = Some(q);
+            let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
+                continue;
+            };
+            let (r, _) = residual(&x, &n, &both, scan);
+            if std::env::var_os("LIMBRIG_FIT_TRACE").is_some() {
+                eprintln!("wrist search: axis {axis:?} len {:.1} mm residual {:.3} mm", len * 1e3, r.sqrt() * 1e3);
+            }
+            if best.is_none_or(|b| r < b.0) {
+                best = Some((r, w, q));
+            }
+        }
+        if let Some((_, w, q)) = best {
+            o.wrist = Some(w);
+            o.hand_rotation = Some(q);
+        }
+    } else if palm_measured < 4 {
+        if let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true) {
+            o.hand_rotation = Some(q);
+        }
+    }
+    // Phalanges with a missing distal keypoint, proximal to distal.
+    for f in 0..5 {
+        for j in 0..3 {
+            if keypoints[digit_keypoint(f, j + 1)].is_some() {
+                continue;
+            }
+            let b = rig.digit[f][j];
+            let own = region(arm, &[b]);
+            if own.len() < 8 {
+                continue;
+            }
+            if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, &o, f, j, &own, scan) {
+                o.digit_rotations[f][j] = Some(q);
+            }
+        }
+    }
+    o
+}
+
+/// The relative rotation of phalanx `j` of digit `f` that fits its own vertices best.
+fn fit_phalanx(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    f: usize,
+    j: usize,
+    own: &[usize],
+    scan: &ScanIndex,
+) -> Option<Quat> {
+    let mut o = base.clone();
+    o.digit_rotations[f][j] = None;
+    let (p0, x0, _) = posed(arm, rig, shape, kp, &o)?;
+    let b = rig.digit[f][j];
+    let head = p0.joints[b].0;
+    let dir = (p0.joints[b].1 - head).normalize_or(Vec3::X);
+    // Flexion axis: across the hand (index to little MCP), square to the bone.
+    let across = x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
+    let axis = (across - dir * dir.dot(across)).normalize_or(Vec3::Z);
+    let mut best: Option<(Quat, f32)> = None;
+    for a in [-30.0f32, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0] {
+        let q = Quat::from_axis_angle(axis, a.to_radians());
+        o.digit_rotations[f][j] = Some(q);
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let (r, _) = residual(&x, &n, own, scan);
+        if best.is_none_or(|bst| r < bst.1) {
+            best = Some((q, r));
+        }
+    }
+    let (mut q, _) = best?;
+    for _ in 0..6 {
+        o.digit_rotations[f][j] = Some(q);
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let (_, m) = residual(&x, &n, own, scan);
+        if m.len() < 6 {
+            break;
+        }
+        let step = rotation_step(&x, head, &m);
+        if step.length() < 1e-4 {
+            break;
+        }
+        q = (Quat::from_scaled_axis(step) * q).normalize();
+    }
+    Some(q)
 }

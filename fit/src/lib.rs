@@ -233,9 +233,16 @@ pub fn fit_with(
 
     // The scan, cropped at the plane of the posed template's cap (the model ends there, flat).
     let t = Instant::now();
-    let shaped0 = arm.default_shape();
-    let first = pose::pose(&arm, &rig, &shaped0, &input.keypoints, &pose::PoseOverrides::default())?;
-    let cap_plane0 = cap_plane(&rig, &pose::skin(&arm, &first, &shaped0.positions), &first);
+    // The posed cap is square to elbow -> arm start with its centre on the arm start (see
+    // `pose`), so that plane crops the scan.
+    let (Some(elbow), Some(arm_start)) = (input.keypoints[ELBOW], input.keypoints[ARM_START])
+    else {
+        return Err(PoseError::Missing(ELBOW, "elbow").into());
+    };
+    let cap_plane0 = surface::CapPlane {
+        origin: arm_start,
+        normal: (arm_start - elbow).normalize_or(Vec3::X),
+    };
     let (points, normals): (Vec<Vec3>, Vec<Vec3>) = input
         .points
         .iter()

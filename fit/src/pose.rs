@@ -365,7 +365,13 @@ pub fn pose(
         stretch: Mat3::IDENTITY,
     };
 
-    // Metacarpals and digits.
+    // Metacarpals and digits. A joint the hand's map places is from the scan when the hand's
+    // rotation is.
+    let hand_guess = if fitted.is_none() && overrides.hand_rotation.is_some() {
+        KeypointUse::Scan
+    } else {
+        KeypointUse::Template
+    };
     let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
     kp_out[0] = w_m;
     kp_out[ELBOW] = e_m;
@@ -383,7 +389,7 @@ pub fn pose(
             let head = bones[rig.wrist].apply(hm);
             let (tail, src) = match keypoints[k] {
                 Some(t) => (t, KeypointUse::Measured),
-                None => (bones[rig.wrist].apply(tm), KeypointUse::Template),
+                None => (bones[rig.wrist].apply(tm), hand_guess),
             };
             sources[k] = src;
             bones[mc] = stretch_onto(r_hand, hm, tm, head, tail);
@@ -398,7 +404,7 @@ pub fn pose(
                 match keypoints[kh] {
                     Some(p) => p,
                     None => {
-                        sources[kh] = KeypointUse::Template;
+                        sources[kh] = hand_guess;
                         bones[parent].apply(rh)
                     }
                 }
