@@ -176,6 +176,7 @@ fn fit_hand(
     palm: &[usize],
     scan: &ScanIndex,
     coarse: bool,
+    start: Option<Quat>,
 ) -> Option<(Quat, f32)> {
     let mut o = base.clone();
     o.hand_rotation = None;
@@ -194,16 +195,29 @@ fn fit_hand(
         &[0.0]
     };
     let devs: &[f32] = if coarse { &[-20.0, 0.0, 20.0] } else { &[0.0] };
-    for &a in angles {
-        for &d in devs {
-            let q = Quat::from_axis_angle(normal, d.to_radians())
-                * Quat::from_axis_angle(radial, a.to_radians())
-                * r0;
-            o.hand_rotation = Some(q);
-            let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
-            let (r, _) = residual(&x, &n, palm, scan);
-            if best.is_none_or(|b| r < b.1) {
-                best = Some((q, r));
+    // Pronation: the template's hand may face another way than the patient's.
+    let forearm = (w - p0.keypoints[ELBOW]).normalize_or(Vec3::X);
+    let twists: &[f32] = if coarse {
+        &[0.0, 60.0, 120.0, 180.0, 240.0, 300.0]
+    } else {
+        &[0.0]
+    };
+    let r0 = start.unwrap_or(r0);
+    for &t in twists {
+        let rt = Quat::from_axis_angle(forearm, t.to_radians());
+        let (radial, normal) = (rt * radial, rt * normal);
+        for &a in angles {
+            for &d in devs {
+                let q = Quat::from_axis_angle(normal, d.to_radians())
+                    * Quat::from_axis_angle(radial, a.to_radians())
+                    * rt
+                    * r0;
+                o.hand_rotation = Some(q);
+                let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+                let (r, _) = residual(&x, &n, palm, scan);
+                if best.is_none_or(|b| r < b.1) {
+                    best = Some((q, r));
+                }
             }
         }
     }
@@ -259,11 +273,16 @@ pub fn overrides(
             .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
         let mut best: Option<(f32, Vec3, Quat)> = None;
         let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
+        let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
+        // The hand's way round at the template's forearm length, then the length with that.
+        o.wrist = Some(at(rest_len * 1.1));
+        let start = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None).map(|h| h.0);
         for i in 0..=16 {
             let len = rest_len * (0.8 + 0.025 * i as f32);
-            let w = centre + axis * (len - (centre - elbow).dot(axis));
+            let w = at(len);
             o.wrist = Some(w);
-            let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true) else {
+            let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, false, start)
+            else {
                 continue;
             };
             let mut oq = o.clone();
@@ -273,7 +292,7 @@ pub fn overrides(
             };
             let (r, _) = residual(&x, &n, &both, scan);
             if std::env::var_os("LIMBRIG_FIT_TRACE").is_some() {
-                eprintln!("wrist search: axis {axis:?} len {:.1} mm residual {:.3} mm", len * 1e3, r.sqrt() * 1e3);
+                eprintln!("wrist search: len {:.1} mm residual {:.3} mm", len * 1e3, r.sqrt() * 1e3);
             }
             if best.is_none_or(|b| r < b.0) {
                 best = Some((r, w, q));
@@ -284,7 +303,7 @@ pub fn overrides(
             o.hand_rotation = Some(q);
         }
     } else if palm_measured < 4 {
-        if let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true) {
+        if let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None) {
             o.hand_rotation = Some(q);
         }
     }
