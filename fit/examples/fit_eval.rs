@@ -18,9 +18,16 @@ fn main() {
     if args.iter().any(|a| a == "shrinkwrap") {
         settings.method = limbrig_fit::Method::Shrinkwrap;
     }
+    let cpu = || -> f64 {
+        let s = std::fs::read_to_string("/proc/self/stat").unwrap();
+        let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
+        (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) * 10.0
+    };
+    let c0 = cpu();
     let t = Instant::now();
     let fit = limbrig_fit::fit(&input, &settings).unwrap();
     let wall = t.elapsed().as_secs_f64() * 1e3;
+    println!("fit cpu {:.0} ms", cpu() - c0);
     for s in &fit.stages {
         println!("{:<12} {:8.1} ms  rms {:.3} mm  matched {}", s.stage, s.ms, s.rms_mm, s.matched);
     }

@@ -63,6 +63,8 @@ pub struct FitSettings {
     pub max_edge: f32,
     /// Loop subdivision levels before the long edges are split.
     pub max_levels: usize,
+    /// Schedule rows run before the long edges are split ([`surface::COARSE_ROWS`]).
+    pub coarse_rows: usize,
     /// The scan is averaged over cubes of this side before fitting, metres.
     pub scan_cell: f32,
     /// Weight-map value on the hand (1 on the arm; a smooth transition at the wrist follows
@@ -81,6 +83,7 @@ impl Default for FitSettings {
             surface: surface::SurfaceSettings::default(),
             max_edge: 0.003,
             max_levels: 1,
+            coarse_rows: surface::COARSE_ROWS,
             scan_cell: 0.001,
             hand_weight: 0.6,
             shrinkwrap_hand_weight: 0.2,
@@ -343,17 +346,40 @@ pub fn fit_with(
     };
     let (model, rounds) = match settings.method {
         Method::Limbrig => {
-            let mut m = subdivide(posed.clone());
-            let (fitted, rounds) = surface::nonrigid(
-                &m.positions,
-                &m.triangles,
-                &m.data_weight,
-                &m.cap,
-                Some(cap_plane),
-                &scan,
-                &settings.surface,
-            );
-            m.positions = fitted;
+            // Coarse to fine: the stiff, far-reaching rows on one Loop level, then the long
+            // edges split and the supple, close rows on the final mesh.
+            let mut m = posed.clone();
+            for _ in 0..settings.max_levels {
+                m = subdiv::loop_once(&m);
+            }
+            let split = settings.coarse_rows.min(settings.surface.schedule.len());
+            let mut rounds = Vec::new();
+            for (i, rows) in [
+                &settings.surface.schedule[..split],
+                &settings.surface.schedule[split..],
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                if i == 1 {
+                    m = subdiv::split_long_edges(&m, settings.max_edge, 12);
+                }
+                let s = surface::SurfaceSettings {
+                    schedule: rows.to_vec(),
+                    ..settings.surface.clone()
+                };
+                let (fitted, r) = surface::nonrigid(
+                    &m.positions,
+                    &m.triangles,
+                    &m.data_weight,
+                    &m.cap,
+                    Some(cap_plane),
+                    &scan,
+                    &s,
+                );
+                m.positions = fitted;
+                rounds.extend(r);
+            }
             surface::untangle(&mut m.positions, &m.triangles, 2, 12);
             (m, rounds)
         }

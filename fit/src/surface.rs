@@ -40,13 +40,17 @@ pub struct Step {
 /// The stiffness schedule: stiff and far-reaching first, then supple and close. See the crate
 /// README for how it was tuned.
 pub const SCHEDULE: [Step; 6] = [
-    Step { smoothness: 100.0, max_distance_mm: 25.0, rounds: 2 },
-    Step { smoothness: 30.0, max_distance_mm: 12.0, rounds: 2 },
-    Step { smoothness: 10.0, max_distance_mm: 6.0, rounds: 2 },
+    Step { smoothness: 50.0, max_distance_mm: 25.0, rounds: 3 },
+    Step { smoothness: 15.0, max_distance_mm: 12.0, rounds: 2 },
+    Step { smoothness: 5.0, max_distance_mm: 6.0, rounds: 2 },
     Step { smoothness: 3.0, max_distance_mm: 4.0, rounds: 2 },
-    Step { smoothness: 1.0, max_distance_mm: 3.0, rounds: 2 },
+    Step { smoothness: 1.0, max_distance_mm: 3.0, rounds: 1 },
     Step { smoothness: 0.4, max_distance_mm: 2.0, rounds: 2 },
 ];
+
+/// The first this many rows of [`SCHEDULE`] run on the coarse mesh (one Loop level), before
+/// its long edges are split to the final resolution.
+pub const COARSE_ROWS: usize = 0;
 
 /// Settings of the non-rigid fit.
 #[derive(Debug, Clone, PartialEq)]
@@ -73,8 +77,8 @@ impl Default for SurfaceSettings {
             point_weight: 0.05,
             neighbours: 1,
             min_normal_cos: 0.5,
-            cg_iterations: 40,
-            reverse_stride: 2,
+            cg_iterations: 25,
+            reverse_stride: 3,
         }
     }
 }
