@@ -29,20 +29,51 @@ fn main() {
     let wall = t.elapsed().as_secs_f64() * 1e3;
     println!("fit cpu {:.0} ms", cpu() - c0);
     for s in &fit.stages {
-        println!("{:<12} {:8.1} ms  rms {:.3} mm  matched {}", s.stage, s.ms, s.rms_mm, s.matched);
+        println!(
+            "{:<12} {:8.1} ms  rms {:.3} mm  matched {}",
+            s.stage, s.ms, s.rms_mm, s.matched
+        );
     }
     for r in &fit.rounds {
-        println!("  round lambda {:5.1} gate {:4.1} mm: {} matched, rms {:.3} mm", r.smoothness, r.max_distance_mm, r.matched, r.rms_mm);
+        println!(
+            "  round lambda {:5.1} gate {:4.1} mm: {} matched, rms {:.3} mm",
+            r.smoothness, r.max_distance_mm, r.matched, r.rms_mm
+        );
     }
-    println!("fit {wall:.0} ms, {} vertices; modifiers {:?}", fit.model.positions.len(),
-        fit.modifiers.iter().filter(|m| m.1 != 0.0).map(|m| format!("{}={:.2}", m.0, m.1)).collect::<Vec<_>>());
-    let capc: glam::Vec3 = fit.posed.positions.iter().zip(&fit.posed.cap).filter(|(_, c)| **c).map(|(p, _)| *p).sum::<glam::Vec3>() / fit.posed.cap.iter().filter(|c| **c).count().max(1) as f32;
-    println!("cap centroid {capc:?} arm start {:?} elbow {:?}", fit.pose.keypoints[22], fit.pose.keypoints[21]);
+    println!(
+        "fit {wall:.0} ms, {} vertices; modifiers {:?}",
+        fit.model.positions.len(),
+        fit.modifiers
+            .iter()
+            .filter(|m| m.1 != 0.0)
+            .map(|m| format!("{}={:.2}", m.0, m.1))
+            .collect::<Vec<_>>()
+    );
+    let capc: glam::Vec3 = fit
+        .posed
+        .positions
+        .iter()
+        .zip(&fit.posed.cap)
+        .filter(|(_, c)| **c)
+        .map(|(p, _)| *p)
+        .sum::<glam::Vec3>()
+        / fit.posed.cap.iter().filter(|c| **c).count().max(1) as f32;
+    println!(
+        "cap centroid {capc:?} arm start {:?} elbow {:?}",
+        fit.pose.keypoints[22], fit.pose.keypoints[21]
+    );
     let checks = limbrig_fit::check::check(&fit.model);
     if let Ok(tk) = std::fs::read(dir.join("truth/keypoints.json")) {
         let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
         let (tk, _) = limbrig_fit::input::parse_keypoints(&v, &dir).unwrap();
-        let d: Vec<String> = (0..23).map(|k| format!("{k}:{:.1}", tk[k].unwrap().distance(fit.pose.keypoints[k]) * 1e3)).collect();
+        let d: Vec<String> = (0..23)
+            .map(|k| {
+                format!(
+                    "{k}:{:.1}",
+                    tk[k].unwrap().distance(fit.pose.keypoints[k]) * 1e3
+                )
+            })
+            .collect();
         println!("keypoints vs truth mm: {}", d.join(" "));
     }
     for (name, m) in [("posed", &fit.posed), ("model", &fit.model)] {
@@ -50,10 +81,19 @@ fn main() {
         let mut near = std::collections::BTreeMap::new();
         for (a, _) in &pairs {
             let c = m.positions[m.triangles[*a as usize][0] as usize];
-            let k = (0..23).min_by(|&i, &j| fit.pose.keypoints[i].distance(c).total_cmp(&fit.pose.keypoints[j].distance(c))).unwrap();
+            let k = (0..23)
+                .min_by(|&i, &j| {
+                    fit.pose.keypoints[i]
+                        .distance(c)
+                        .total_cmp(&fit.pose.keypoints[j].distance(c))
+                })
+                .unwrap();
             *near.entry(k).or_insert(0) += 1;
         }
-        println!("{name}: {} self-intersecting pairs, by nearest keypoint {near:?}", pairs.len());
+        println!(
+            "{name}: {} self-intersecting pairs, by nearest keypoint {near:?}",
+            pairs.len()
+        );
     }
     println!("checks: {checks:?}");
     let s = score::score(&fit, &truth, &input.points, &input.keypoints);
@@ -61,27 +101,72 @@ fn main() {
     let tb = limbrig_geometry::Bvh::build(&truth).unwrap();
     {
         use std::io::Write;
-        let mb = limbrig_geometry::Bvh::build(&limbrig_geometry::TriangleMesh::new(fit.model.positions.clone(), fit.model.triangles.clone()).unwrap()).unwrap();
+        let mb = limbrig_geometry::Bvh::build(
+            &limbrig_geometry::TriangleMesh::new(
+                fit.model.positions.clone(),
+                fit.model.triangles.clone(),
+            )
+            .unwrap(),
+        )
+        .unwrap();
         let mut f = std::io::BufWriter::new(std::fs::File::create("/tmp/fit-t2m.csv").unwrap());
         let st = limbrig_geometry::KdTree::build(&input.points).unwrap();
-        for (v, c) in truth.vertices().iter().zip(mb.closest_points(truth.vertices())) {
+        for (v, c) in truth
+            .vertices()
+            .iter()
+            .zip(mb.closest_points(truth.vertices()))
+        {
             let c = c.unwrap();
             let h = u8::from(st.nearest_within(*v, 0.003).is_none());
             writeln!(f, "{},{},{},{},{h}", v.x, v.y, v.z, c.distance()).unwrap();
         }
         let mut f = std::io::BufWriter::new(std::fs::File::create("/tmp/fit-m2t.csv").unwrap());
-        for (i, (v, c)) in fit.model.positions.iter().zip(tb.closest_points(&fit.model.positions)).enumerate() {
+        for (i, (v, c)) in fit
+            .model
+            .positions
+            .iter()
+            .zip(tb.closest_points(&fit.model.positions))
+            .enumerate()
+        {
             let c = c.unwrap();
-            writeln!(f, "{},{},{},{},{}", v.x, v.y, v.z, c.distance(), u8::from(fit.model.cap[i])).unwrap();
+            writeln!(
+                f,
+                "{},{},{},{},{}",
+                v.x,
+                v.y,
+                v.z,
+                c.distance(),
+                u8::from(fit.model.cap[i])
+            )
+            .unwrap();
         }
     }
     for (name, m) in [("model", &fit.model), ("posed", &fit.posed)] {
-        let err: Vec<f32> = tb.closest_points(&m.positions).iter().map(|c| c.map_or(0.0, |c| c.distance() * 1e3)).collect();
-        debug_png(&format!("/tmp/fit-debug-{name}.png"), &input.points, &m.positions, &err);
+        let err: Vec<f32> = tb
+            .closest_points(&m.positions)
+            .iter()
+            .map(|c| c.map_or(0.0, |c| c.distance() * 1e3))
+            .collect();
+        debug_png(
+            &format!("/tmp/fit-debug-{name}.png"),
+            &input.points,
+            &m.positions,
+            &err,
+        );
     }
     if let Some(out) = args.get(2).filter(|a| *a != "shrinkwrap") {
-        let w = limbrig_fit::model_dir::write(&fit, &input, &args[1], std::path::Path::new(out), true, &[]);
-        match w { Ok(w) => println!("wrote {:?}", w.files), Err(e) => println!("write: {e}") }
+        let w = limbrig_fit::model_dir::write(
+            &fit,
+            &input,
+            &args[1],
+            std::path::Path::new(out),
+            true,
+            &[],
+        );
+        match w {
+            Ok(w) => println!("wrote {:?}", w.files),
+            Err(e) => println!("write: {e}"),
+        }
     }
 }
 
@@ -96,7 +181,12 @@ pub fn debug_png(path: &str, scan: &[glam::Vec3], model: &[glam::Vec3], err_mm: 
         col.push([(255.0 * t) as u8, (255.0 * (1.0 - t)) as u8, 60]);
     }
     let img = limbrig_preview::render(
-        &limbrig_preview::Scene { points: &pts, colours: Some(&col), normals: None, markers: &[] },
+        &limbrig_preview::Scene {
+            points: &pts,
+            colours: Some(&col),
+            normals: None,
+            markers: &[],
+        },
         [800, 600],
     )
     .unwrap();

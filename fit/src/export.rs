@@ -175,11 +175,23 @@ pub fn glb(
         extras: json::Extras::default(),
     });
     root.buffer_views = std::mem::take(&mut bin.views);
-    let a_pos = root.push(accessor(v_pos, n, ComponentType::F32, Type::Vec3, Some((lo, hi))));
+    let a_pos = root.push(accessor(
+        v_pos,
+        n,
+        ComponentType::F32,
+        Type::Vec3,
+        Some((lo, hi)),
+    ));
     let a_nor = root.push(accessor(v_nor, n, ComponentType::F32, Type::Vec3, None));
     let a_joi = root.push(accessor(v_joi, n, ComponentType::U8, Type::Vec4, None));
     let a_wei = root.push(accessor(v_wei, n, ComponentType::F32, Type::Vec4, None));
-    let a_ibm = root.push(accessor(v_ibm, ibm.len(), ComponentType::F32, Type::Mat4, None));
+    let a_ibm = root.push(accessor(
+        v_ibm,
+        ibm.len(),
+        ComponentType::F32,
+        Type::Mat4,
+        None,
+    ));
     let a_idx = root.push(accessor(
         v_idx,
         mesh.triangles.len() * 3,
@@ -253,7 +265,9 @@ pub fn glb(
         nodes: vec![json::Index::new(0), mesh_node],
     });
     root.scene = Some(scene);
-    let mut text = root.to_vec().map_err(|e| ExportError::Json(e.to_string()))?;
+    let mut text = root
+        .to_vec()
+        .map_err(|e| ExportError::Json(e.to_string()))?;
     while text.len() % 4 != 0 {
         text.push(b' ');
     }

@@ -80,7 +80,11 @@ fn rotation_step(posed: &[Vec3], pivot: Vec3, matches: &[(usize, Vec3, Vec3)]) -
     let w = a.inverse() * b;
     // Small steps only: the linearisation holds for a few degrees.
     let max = 0.2;
-    if w.length() > max { w * (max / w.length()) } else { w }
+    if w.length() > max {
+        w * (max / w.length())
+    } else {
+        w
+    }
 }
 
 /// Pose, skin, normals.
@@ -184,8 +188,9 @@ fn fit_hand(
     let r0 = p0.bones[rig.wrist].rotation;
     let w = p0.keypoints[0];
     // The hand's radial axis (index MCP side) and its dorsal normal, posed.
-    let radial = (x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])])
-        .normalize_or(Vec3::X);
+    let radial = (x0[nearest_vertex(&x0, p0.keypoints[5])]
+        - x0[nearest_vertex(&x0, p0.keypoints[17])])
+    .normalize_or(Vec3::X);
     let distal = (p0.keypoints[9] - w).normalize_or(Vec3::Y);
     let normal = distal.cross(radial).normalize_or(Vec3::Z);
     let mut best: Option<(Quat, f32)> = None;
@@ -241,7 +246,10 @@ fn fit_hand(
 
 fn nearest_vertex(x: &[Vec3], p: Vec3) -> usize {
     (0..x.len())
-        .min_by(|&a, &b| x[a].distance_squared(p).total_cmp(&x[b].distance_squared(p)))
+        .min_by(|&a, &b| {
+            x[a].distance_squared(p)
+                .total_cmp(&x[b].distance_squared(p))
+        })
         .unwrap_or(0)
 }
 
@@ -291,9 +299,11 @@ pub fn overrides(
                 continue;
             };
             let (r, _) = residual(&x, &n, &both, scan);
-            if std::env::var_os("LIMBRIG_FIT_TRACE").is_some() {
-                eprintln!("wrist search: len {:.1} mm residual {:.3} mm", len * 1e3, r.sqrt() * 1e3);
-            }
+            tracing::debug!(
+                "wrist search: len {:.1} mm residual {:.3} mm",
+                len * 1e3,
+                r.sqrt() * 1e3
+            );
             if best.is_none_or(|b| r < b.0) {
                 best = Some((r, w, q));
             }
@@ -345,7 +355,8 @@ fn fit_phalanx(
     let head = p0.joints[b].0;
     let dir = (p0.joints[b].1 - head).normalize_or(Vec3::X);
     // Flexion axis: across the hand (index to little MCP), square to the bone.
-    let across = x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
+    let across =
+        x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
     let axis = (across - dir * dir.dot(across)).normalize_or(Vec3::Z);
     let mut best: Option<(Quat, f32)> = None;
     for a in [-30.0f32, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0] {

@@ -322,7 +322,13 @@ fn read_json(path: &Path) -> Result<serde_json::Value, InputError> {
 pub fn parse_keypoints(
     v: &serde_json::Value,
     path: &Path,
-) -> Result<([Option<Vec3>; KEYPOINT_COUNT], [KeypointSource; KEYPOINT_COUNT]), InputError> {
+) -> Result<
+    (
+        [Option<Vec3>; KEYPOINT_COUNT],
+        [KeypointSource; KEYPOINT_COUNT],
+    ),
+    InputError,
+> {
     if v.get("format").and_then(|f| f.as_str()) != Some("limbrig-keypoints/1") {
         return Err(json_err(path, "format is not \"limbrig-keypoints/1\""));
     }

@@ -177,35 +177,6 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// The plane of the posed cap: through its vertices' centroid, normal away from the elbow.
-fn cap_plane(rig: &pose::Rig, posed: &[Vec3], p: &Pose) -> surface::CapPlane {
-    let pts: Vec<Vec3> = rig.cap.iter().map(|&v| posed[v as usize]).collect();
-    let away = (p.keypoints[ARM_START] - p.keypoints[ELBOW]).normalize_or(Vec3::X);
-    if pts.len() < 3 {
-        return surface::CapPlane {
-            origin: p.keypoints[ARM_START],
-            normal: away,
-        };
-    }
-    let c = pts.iter().sum::<Vec3>() / pts.len() as f32;
-    let mut m = [0.0f64; 6];
-    for q in &pts {
-        let d = (*q - c).as_dvec3();
-        m[0] += d.x * d.x;
-        m[1] += d.x * d.y;
-        m[2] += d.x * d.z;
-        m[3] += d.y * d.y;
-        m[4] += d.y * d.z;
-        m[5] += d.z * d.z;
-    }
-    let n = limbrig_geometry::normals::smallest_eigenvector(m).as_vec3();
-    let n = if n.dot(away) < 0.0 { -n } else { n };
-    surface::CapPlane {
-        origin: c,
-        normal: n.normalize_or(away),
-    }
-}
-
 /// Fit the template to `input` (see the crate docs).
 ///
 /// # Errors
@@ -276,7 +247,13 @@ pub fn fit_with(
     // Shape and pose, alternated.
     let t = Instant::now();
     let shape_weight: Vec<f32> = (0..arm.positions().len())
-        .map(|v| if rig.cap.contains(&(v as u32)) { 0.0 } else { 1.0 })
+        .map(|v| {
+            if rig.cap.contains(&(v as u32)) {
+                0.0
+            } else {
+                1.0
+            }
+        })
         .collect();
     let mut last_rms = 0.0;
     let mut overrides = overrides;
@@ -333,7 +310,14 @@ pub fn fit_with(
             .map(|v| cap_set.contains(&v))
             .collect(),
     };
-    let cap_plane = cap_plane(&rig, &posed.positions, &p);
+    let cap_plane = cap_plane0;
+    let flatten = |m: &mut RigMesh| {
+        for (x, &c) in m.positions.iter_mut().zip(&m.cap) {
+            if c {
+                *x = cap_plane.project(*x);
+            }
+        }
+    };
 
     let t = Instant::now();
     // One Loop level for smoothness, then long edges split until none exceeds max_edge.
@@ -381,6 +365,7 @@ pub fn fit_with(
                 rounds.extend(r);
             }
             surface::untangle(&mut m.positions, &m.triangles, 2, 12);
+            flatten(&mut m);
             (m, rounds)
         }
         Method::Shrinkwrap => {
@@ -388,6 +373,7 @@ pub fn fit_with(
             m.positions = surface::shrinkwrap(&m.positions, &m.data_weight, &scan, 0.05);
             let mut m = subdivide(m);
             surface::untangle(&mut m.positions, &m.triangles, 2, 12);
+            flatten(&mut m);
             (m, Vec::new())
         }
     };

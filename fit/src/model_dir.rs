@@ -231,13 +231,22 @@ pub fn write(
         let label = format!("arm-{}", result.side.name());
         put(
             "model.glb",
-            &export::glb(arm, &result.model, &result.pose.joints, &result.pose.frames, &label)?,
+            &export::glb(
+                arm,
+                &result.model,
+                &result.pose.joints,
+                &result.pose.frames,
+                &label,
+            )?,
         )?;
         put(
             "model.stl",
             &export::stl_mm(&result.model.positions, &result.model.triangles),
         )?;
-        put("model.ply", &ply_bytes(&result.model, &partial.join("model.ply"))?)?;
+        put(
+            "model.ply",
+            &ply_bytes(&result.model, &partial.join("model.ply"))?,
+        )?;
         let kp = keypoints_json(result, input);
         put("keypoints.json", &json_bytes(&kp))?;
         let fj = fit_json(result, scan_dir, &checks, timings_ms);
@@ -245,9 +254,18 @@ pub fn write(
         if stages {
             put(
                 "posed.glb",
-                &export::glb(arm, &result.posed, &result.pose.joints, &result.pose.frames, &label)?,
+                &export::glb(
+                    arm,
+                    &result.posed,
+                    &result.pose.joints,
+                    &result.pose.frames,
+                    &label,
+                )?,
             )?;
-            put("posed.ply", &ply_bytes(&result.posed, &partial.join("posed.ply"))?)?;
+            put(
+                "posed.ply",
+                &ply_bytes(&result.posed, &partial.join("posed.ply"))?,
+            )?;
         }
         let (pts, nrm) = surface_samples(&result.model, 0.0008);
         let markers: Vec<(Vec3, [u8; 3])> = result

@@ -274,8 +274,16 @@ pub fn pose(
     sources[0] = wrist_source;
     for (a, b) in [(ELBOW, ARM_START), (ELBOW, 0)] {
         let (pa, pb) = (
-            if a == 0 { w_m } else { keypoints[a].unwrap_or(e_m) },
-            if b == 0 { w_m } else { keypoints[b].unwrap_or(e_m) },
+            if a == 0 {
+                w_m
+            } else {
+                keypoints[a].unwrap_or(e_m)
+            },
+            if b == 0 {
+                w_m
+            } else {
+                keypoints[b].unwrap_or(e_m)
+            },
         );
         let d = pa.distance(pb);
         if d < 0.02 {
@@ -321,8 +329,7 @@ pub fn pose(
     let n_out = -cut_n;
     let nu = n_out.dot(u_rest).max(0.5);
     let outer = |a: Vec3, b: Vec3| Mat3::from_cols(a * b.x, a * b.y, a * b.z);
-    let upper_stretch =
-        Mat3::IDENTITY - outer(u_rest, u_rest) + outer(u_rest, n_out) * (s_u / nu);
+    let upper_stretch = Mat3::IDENTITY - outer(u_rest, u_rest) + outer(u_rest, n_out) * (s_u / nu);
     for &b in &rig.upper {
         bones[b] = BoneMap {
             rotation: r_u,

@@ -100,7 +100,13 @@ impl ScanIndex {
     /// The nearest indexed point to `q` within `max_distance` if its normal is within
     /// `acos(min_cos)` of `n`.
     #[must_use]
-    pub fn nearest_compatible(&self, q: Vec3, n: Vec3, max_distance: f32, min_cos: f32) -> Option<Target> {
+    pub fn nearest_compatible(
+        &self,
+        q: Vec3,
+        n: Vec3,
+        max_distance: f32,
+        min_cos: f32,
+    ) -> Option<Target> {
         let nb = self.tree.nearest_within(q, max_distance)?;
         let i = nb.index as usize;
         (self.normals[i].dot(n) >= min_cos).then(|| Target {

@@ -68,9 +68,7 @@ pub fn merge_skin(parts: &[(Skin, f32)]) -> Skin {
 pub fn max_edge(positions: &[Vec3], triangles: &[[u32; 3]]) -> f32 {
     triangles
         .iter()
-        .flat_map(|t| {
-            (0..3).map(move |k| (t[k], t[(k + 1) % 3]))
-        })
+        .flat_map(|t| (0..3).map(move |k| (t[k], t[(k + 1) % 3])))
         .map(|(a, b)| positions[a as usize].distance(positions[b as usize]))
         .fold(0.0, f32::max)
 }
@@ -127,7 +125,11 @@ pub fn loop_once(m: &RigMesh) -> RigMesh {
             positions.push(m.positions[v]);
             continue;
         }
-        let beta = if k == 3 { 3.0 / 16.0 } else { 3.0 / (8.0 * k as f32) };
+        let beta = if k == 3 {
+            3.0 / 16.0
+        } else {
+            3.0 / (8.0 * k as f32)
+        };
         let sum: Vec3 = nb.iter().map(|&u| m.positions[u as usize]).sum();
         positions.push((1.0 - k as f32 * beta) * m.positions[v] + beta * sum);
     }
@@ -138,12 +140,16 @@ pub fn loop_once(m: &RigMesh) -> RigMesh {
         let (_, opp, uses) = edges[&(a, b)];
         let (pa, pb) = (m.positions[a as usize], m.positions[b as usize]);
         let p = if uses == 2 {
-            0.375 * (pa + pb) + 0.125 * (m.positions[opp[0] as usize] + m.positions[opp[1] as usize])
+            0.375 * (pa + pb)
+                + 0.125 * (m.positions[opp[0] as usize] + m.positions[opp[1] as usize])
         } else {
             0.5 * (pa + pb)
         };
         positions.push(p);
-        skin.push(merge_skin(&[(m.skin[a as usize], 0.5), (m.skin[b as usize], 0.5)]));
+        skin.push(merge_skin(&[
+            (m.skin[a as usize], 0.5),
+            (m.skin[b as usize], 0.5),
+        ]));
         data_weight.push(0.5 * (m.data_weight[a as usize] + m.data_weight[b as usize]));
         cap.push(m.cap[a as usize] && m.cap[b as usize]);
     }
@@ -186,7 +192,13 @@ pub fn split_long_edges(m: &RigMesh, max_edge: f32, max_passes: usize) -> RigMes
         let mut long: Vec<(f32, u32, u32)> = owner
             .keys()
             .filter(|(a, b)| a < b)
-            .map(|&(a, b)| (out.positions[a as usize].distance_squared(out.positions[b as usize]), a, b))
+            .map(|&(a, b)| {
+                (
+                    out.positions[a as usize].distance_squared(out.positions[b as usize]),
+                    a,
+                    b,
+                )
+            })
             .filter(|e| e.0 > max2)
             .collect();
         if long.is_empty() {
@@ -205,13 +217,18 @@ pub fn split_long_edges(m: &RigMesh, max_edge: f32, max_passes: usize) -> RigMes
             busy[t2 as usize] = true;
             let mid = out.positions.len() as u32;
             let (ia, ib) = (a as usize, b as usize);
-            out.positions.push(0.5 * (out.positions[ia] + out.positions[ib]));
-            out.skin.push(merge_skin(&[(out.skin[ia], 0.5), (out.skin[ib], 0.5)]));
-            out.data_weight.push(0.5 * (out.data_weight[ia] + out.data_weight[ib]));
+            out.positions
+                .push(0.5 * (out.positions[ia] + out.positions[ib]));
+            out.skin
+                .push(merge_skin(&[(out.skin[ia], 0.5), (out.skin[ib], 0.5)]));
+            out.data_weight
+                .push(0.5 * (out.data_weight[ia] + out.data_weight[ib]));
             out.cap.push(out.cap[ia] && out.cap[ib]);
             for (t, (p, q)) in [(t1, (a, b)), (t2, (b, a))] {
                 let tri = out.triangles[t as usize];
-                let k = (0..3).find(|&k| tri[k] == p && tri[(k + 1) % 3] == q).unwrap_or(0);
+                let k = (0..3)
+                    .find(|&k| tri[k] == p && tri[(k + 1) % 3] == q)
+                    .unwrap_or(0);
                 let c = tri[(k + 2) % 3];
                 out.triangles[t as usize] = [p, mid, c];
                 out.triangles.push([mid, q, c]);

@@ -37,15 +37,28 @@ pub struct Step {
     pub rounds: u32,
 }
 
+impl Step {
+    /// A row: smoothness, rejection distance (mm), rounds.
+    #[must_use]
+    pub const fn new(smoothness: f32, max_distance_mm: f32, rounds: u32) -> Self {
+        Self {
+            smoothness,
+            max_distance_mm,
+            rounds,
+        }
+    }
+}
+
 /// The stiffness schedule: stiff and far-reaching first, then supple and close. See the crate
 /// README for how it was tuned.
 pub const SCHEDULE: [Step; 6] = [
-    Step { smoothness: 50.0, max_distance_mm: 25.0, rounds: 3 },
-    Step { smoothness: 15.0, max_distance_mm: 12.0, rounds: 2 },
-    Step { smoothness: 5.0, max_distance_mm: 6.0, rounds: 2 },
-    Step { smoothness: 3.0, max_distance_mm: 4.0, rounds: 2 },
-    Step { smoothness: 1.0, max_distance_mm: 3.0, rounds: 1 },
-    Step { smoothness: 0.4, max_distance_mm: 2.0, rounds: 2 },
+    //        smoothness  gate mm  rounds
+    Step::new(50.0, 25.0, 3),
+    Step::new(15.0, 12.0, 2),
+    Step::new(5.0, 6.0, 2),
+    Step::new(3.0, 4.0, 2),
+    Step::new(1.0, 3.0, 1),
+    Step::new(0.4, 2.0, 2),
 ];
 
 /// The first this many rows of [`SCHEDULE`] run on the coarse mesh (one Loop level), before
@@ -158,7 +171,9 @@ pub struct CapPlane {
 }
 
 impl CapPlane {
-    fn project(&self, p: Vec3) -> Vec3 {
+    /// `p` moved along the normal onto the plane.
+    #[must_use]
+    pub fn project(&self, p: Vec3) -> Vec3 {
         p - self.normal * self.normal.dot(p - self.origin)
     }
 }
@@ -201,7 +216,14 @@ pub fn nonrigid(
                     let t = if settings.neighbours <= 1 {
                         scan.nearest_compatible(p, nrm, max_d, settings.min_normal_cos)
                     } else {
-                        scan.target(p, nrm, max_d, settings.min_normal_cos, settings.neighbours, scratch)
+                        scan.target(
+                            p,
+                            nrm,
+                            max_d,
+                            settings.min_normal_cos,
+                            settings.neighbours,
+                            scratch,
+                        )
                     };
                     let Some(t) = t else {
                         return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
@@ -231,13 +253,26 @@ pub fn nonrigid(
             let t1 = t0.elapsed();
             let mut data = data;
             if settings.reverse_stride > 0 {
-                add_reverse(&mut data, &x, &normals, rest, data_weight, cap, scan, max_d, settings);
+                add_reverse(
+                    &mut data,
+                    &x,
+                    &normals,
+                    rest,
+                    data_weight,
+                    cap,
+                    scan,
+                    max_d,
+                    settings,
+                );
             }
             let t2 = t0.elapsed();
             solve_cg(&data, &adj, lambda, eps, &mut d, settings.cg_iterations);
-            if std::env::var_os("LIMBRIG_FIT_TRACE").is_some() {
-                eprintln!("round: forward {:?} reverse {:?} solve {:?}", t1, t2 - t1, t0.elapsed() - t2);
-            }
+            tracing::debug!(
+                "round: forward {:?} reverse {:?} solve {:?}",
+                t1,
+                t2 - t1,
+                t0.elapsed() - t2
+            );
             if let Some(plane) = cap_plane {
                 for i in 0..n {
                     if cap[i] {
@@ -389,7 +424,12 @@ fn solve_cg(
 /// pair is left or `max_rounds` rounds have run. Returns the pairs left. The crease inside a
 /// flexed elbow is where linear blend skinning folds the template into itself; this relaxes
 /// only there.
-pub fn untangle(positions: &mut [Vec3], triangles: &[[u32; 3]], rings: usize, max_rounds: usize) -> usize {
+pub fn untangle(
+    positions: &mut [Vec3],
+    triangles: &[[u32; 3]],
+    rings: usize,
+    max_rounds: usize,
+) -> usize {
     let adj = Adjacency::new(positions.len(), triangles);
     let mut left = 0;
     for round in 0..=max_rounds {
@@ -401,7 +441,11 @@ pub fn untangle(positions: &mut [Vec3], triangles: &[[u32; 3]], rings: usize, ma
         let mut mark = vec![false; positions.len()];
         let mut front: Vec<u32> = pairs
             .iter()
-            .flat_map(|(a, b)| triangles[*a as usize].into_iter().chain(triangles[*b as usize]))
+            .flat_map(|(a, b)| {
+                triangles[*a as usize]
+                    .into_iter()
+                    .chain(triangles[*b as usize])
+            })
             .collect();
         for &v in &front {
             mark[v as usize] = true;
@@ -424,7 +468,8 @@ pub fn untangle(positions: &mut [Vec3], triangles: &[[u32; 3]], rings: usize, ma
                 .iter()
                 .map(|&v| {
                     let nb = adj.of(v);
-                    let mean = nb.iter().map(|&u| positions[u as usize]).sum::<Vec3>() / nb.len().max(1) as f32;
+                    let mean = nb.iter().map(|&u| positions[u as usize]).sum::<Vec3>()
+                        / nb.len().max(1) as f32;
                     0.5 * (positions[v] + mean)
                 })
                 .collect();

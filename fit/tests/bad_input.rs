@@ -57,7 +57,11 @@ fn write_dir(dir: &Path, pts: &[Vec3], nrm: &[Vec3], kp: &[Option<Vec3>], side: 
     .unwrap();
     let kp: [Option<Vec3>; 23] = std::array::from_fn(|i| kp.get(i).copied().flatten());
     let json = common::simscan::keypoints_json(&kp, "landmarks");
-    std::fs::write(dir.join("keypoints.json"), serde_json::to_vec(&json).unwrap()).unwrap();
+    std::fs::write(
+        dir.join("keypoints.json"),
+        serde_json::to_vec(&json).unwrap(),
+    )
+    .unwrap();
     std::fs::write(
         dir.join("registration.json"),
         format!(r#"{{"format": "limbrig-registration/1", "side": "{side}", "acquisitions": []}}"#),
@@ -85,18 +89,30 @@ fn an_empty_or_tiny_scan_is_refused() {
     write_dir(&d, &pts[..5000], &nrm[..5000], &kp, "right");
     let (e, written) = run(&d, None);
     assert!(
-        matches!(e, RunError::Input(InputError::TooFewPoints { points: 5000, .. })),
+        matches!(
+            e,
+            RunError::Input(InputError::TooFewPoints { points: 5000, .. })
+        ),
         "{e}"
     );
     assert!(!written);
     // Enough points, but all within a few centimetres: not an arm.
     let small: Vec<Vec3> = (0..30_000)
-        .map(|i| Vec3::new((i % 100) as f32, ((i / 100) % 100) as f32, (i / 10_000) as f32) * 1e-4)
+        .map(|i| {
+            Vec3::new(
+                (i % 100) as f32,
+                ((i / 100) % 100) as f32,
+                (i / 10_000) as f32,
+            ) * 1e-4
+        })
         .collect();
     let d = root.path().join("small");
     write_dir(&d, &small, &vec![Vec3::Z; small.len()], &kp, "right");
     let (e, written) = run(&d, None);
-    assert!(matches!(e, RunError::Input(InputError::TooSmall { .. })), "{e}");
+    assert!(
+        matches!(e, RunError::Input(InputError::TooSmall { .. })),
+        "{e}"
+    );
     assert!(!written);
 }
 
@@ -109,7 +125,11 @@ fn nan_in_a_file_is_a_named_error() {
     write_dir(&d, &pts, &nrm, &kp, "right");
     let ply = d.join("scan.ply");
     let mut bytes = std::fs::read(&ply).unwrap();
-    let body = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+    let body = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .unwrap()
+        + 11;
     bytes[body..body + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     std::fs::write(&ply, bytes).unwrap();
     let (e, written) = run(&d, None);
@@ -137,7 +157,11 @@ fn nan_in_a_file_is_a_named_error() {
     );
     assert!(e.to_string().contains("keypoints.json"), "{e}");
     assert!(!written);
-    std::fs::write(&path, b"{\"format\": \"limbrig-keypoints/1\", \"keypoints\": [NaN]}").unwrap();
+    std::fs::write(
+        &path,
+        b"{\"format\": \"limbrig-keypoints/1\", \"keypoints\": [NaN]}",
+    )
+    .unwrap();
     let (e, _) = run(&d, None);
     assert!(matches!(e, RunError::Input(InputError::Json { .. })), "{e}");
 }

@@ -85,7 +85,10 @@ fn every_model_is_watertight_oriented_one_piece_and_weighted() {
         for (j, w) in &c.fit.model.skin {
             let s: f32 = w.iter().sum();
             assert!((s - 1.0).abs() < 1e-5, "{w:?}");
-            assert!(j.iter().all(|&b| usize::from(b) < c.fit.template.bones().len()));
+            assert!(
+                j.iter()
+                    .all(|&b| usize::from(b) < c.fit.template.bones().len())
+            );
         }
     }
 }
@@ -148,11 +151,17 @@ fn the_model_matches_the_scan_as_the_paper_measures() {
 #[test]
 fn joints_sit_on_the_keypoints_they_were_fitted_to() {
     for c in cases() {
-        assert!(c.score.joint_max_mm <= 3.0, "{:?}: {}", c.scan.preset, c.score);
+        assert!(
+            c.score.joint_max_mm <= 3.0,
+            "{:?}: {}",
+            c.scan.preset,
+            c.score
+        );
         // And the bone ends written to the rig are those joints.
         let arm = &c.fit.template;
         let sfx = arm.side().bone_suffix();
-        let joint = |bone: &str| c.fit.pose.joints[arm.bone_index(&format!("{bone}{sfx}")).unwrap()];
+        let joint =
+            |bone: &str| c.fit.pose.joints[arm.bone_index(&format!("{bone}{sfx}")).unwrap()];
         for (k, p) in c.input.keypoints.iter().enumerate() {
             let Some(p) = p else { continue };
             let at = match k {
@@ -172,7 +181,11 @@ fn missing_keypoints_say_where_they_came_from() {
     // The stroke fist has no hand landmarks: the wrist comes from the scan, the rest from the
     // scan's ICP or the template, and the output says which.
     for k in 0..21 {
-        assert_ne!(c.fit.pose.sources[k], limbrig_fit::KeypointUse::Measured, "{k}");
+        assert_ne!(
+            c.fit.pose.sources[k],
+            limbrig_fit::KeypointUse::Measured,
+            "{k}"
+        );
     }
     assert_eq!(c.fit.pose.sources[21], limbrig_fit::KeypointUse::Measured);
     let h = healthy();
@@ -188,7 +201,10 @@ fn missing_keypoints_say_where_they_came_from() {
         .iter()
         .map(|&k| c.fit.pose.keypoints[k].distance(c.scan.true_keypoints[k]))
         .fold(0.0, f32::max);
-    eprintln!("stroke fingertips within {:.1} mm of the truth", worst * 1e3);
+    eprintln!(
+        "stroke fingertips within {:.1} mm of the truth",
+        worst * 1e3
+    );
     assert!(worst < 0.025, "{} mm", worst * 1e3);
 }
 
@@ -238,12 +254,16 @@ fn the_model_directory_round_trips_and_is_never_overwritten() {
     // keypoints.json in the scan-dir format, every entry marked.
     let kp: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("keypoints.json")).unwrap()).unwrap();
-    let (parsed, _) = limbrig_fit::input::parse_keypoints(&kp, &out.join("keypoints.json")).unwrap();
+    let (parsed, _) =
+        limbrig_fit::input::parse_keypoints(&kp, &out.join("keypoints.json")).unwrap();
     assert!(parsed.iter().all(Option::is_some));
     let fj: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("fit.json")).unwrap()).unwrap();
     assert_eq!(fj["format"], "limbrig-fit/1");
-    assert_eq!(fj["joints"].as_array().unwrap().len(), c.fit.template.bones().len());
+    assert_eq!(
+        fj["joints"].as_array().unwrap().len(),
+        c.fit.template.bones().len()
+    );
 
     // glTF: the mesh, the template's bones and hierarchy, bind pose = the scanned pose.
     let bytes = std::fs::read(out.join("model.glb")).unwrap();
@@ -268,7 +288,12 @@ fn the_model_directory_round_trips_and_is_never_overwritten() {
     for (b, bone) in arm.bones().iter().enumerate() {
         assert_eq!(jn[b].name(), Some(bone.name.as_str()));
         let expect = bone.parent.map(|p| jn[usize::from(p)].index());
-        assert_eq!(parent_of.get(&jn[b].index()).copied(), expect, "{}", bone.name);
+        assert_eq!(
+            parent_of.get(&jn[b].index()).copied(),
+            expect,
+            "{}",
+            bone.name
+        );
     }
     let ibm: Vec<Mat4> = skin
         .reader(get)
@@ -312,7 +337,9 @@ fn the_model_directory_round_trips_and_is_never_overwritten() {
         .fold(0.0, f32::max);
     assert!(worst < 1e-5, "bind pose off by {worst} m");
     // Turning the wrist moves the fingers and not the upper arm.
-    let wrist = arm.bone_index(&format!("wrist{}", arm.side().bone_suffix())).unwrap();
+    let wrist = arm
+        .bone_index(&format!("wrist{}", arm.side().bone_suffix()))
+        .unwrap();
     let mut turned = local.clone();
     turned[wrist] = local[wrist] * Mat4::from_quat(Quat::from_rotation_x(0.5));
     let moved = skinned(&world(&turned));
@@ -323,7 +350,32 @@ fn the_model_directory_round_trips_and_is_never_overwritten() {
             .min_by(|&a, &b| pos[a].distance(q).total_cmp(&pos[b].distance(q)))
             .unwrap()
     };
-    let (vt, vu) = (near(tip), near(upper + (c.fit.pose.keypoints[21] - upper) * 0.3));
+    let (vt, vu) = (
+        near(tip),
+        near(upper + (c.fit.pose.keypoints[21] - upper) * 0.3),
+    );
     assert!(moved[vt].distance(pos[vt]) > 0.02, "the fingertip moved");
     assert!(moved[vu].distance(pos[vu]) < 1e-6, "the upper arm stayed");
+}
+
+#[test]
+fn the_hand_keypoints_tell_left_from_right() {
+    use limbrig_fit::input::{InputError, hand_side};
+    let (h, s) = (healthy(), sports());
+    assert_eq!(hand_side(&h.input.keypoints), Some(limbrig_template::Side::Right));
+    assert_eq!(hand_side(&s.input.keypoints), Some(limbrig_template::Side::Left));
+    // A right hand's keypoints said to be a left arm's: a named error, before any fitting.
+    let mut wrong = h.input.clone();
+    wrong.side = limbrig_template::Side::Left;
+    let e = fit(&wrong, &FitSettings::default()).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            limbrig_fit::FitError::Input(InputError::WrongHand {
+                expected: "left",
+                found: "right"
+            })
+        ),
+        "{e}"
+    );
 }

@@ -367,8 +367,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if shrinkwrap {
                 settings.method = limbrig_fit::Method::Shrinkwrap;
             }
-            let r = limbrig_fit::fit_scan_dir(&scan_dir, &out, stages, template.as_deref(), &settings)
-                .with_context(|| format!("fit {}", scan_dir.display()))?;
+            let r =
+                limbrig_fit::fit_scan_dir(&scan_dir, &out, stages, template.as_deref(), &settings)
+                    .with_context(|| format!("fit {}", scan_dir.display()))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r.written.fit_json)?);
             } else {

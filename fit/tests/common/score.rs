@@ -87,7 +87,54 @@ pub fn score(
     scan: &[Vec3],
     measured: &[Option<Vec3>; 23],
 ) -> Score {
-    let model = TriangleMesh::new(fit.model.positions.clone(), fit.model.triangles.clone()).unwrap();
+    let regions: Vec<usize> = (0..fit.model.positions.len())
+        .map(|v| vertex_region(fit, v))
+        .collect();
+    score_mesh(
+        &fit.model.positions,
+        &fit.model.triangles,
+        &regions,
+        &fit.model.cap,
+        fit,
+        truth,
+        scan,
+        measured,
+    )
+}
+
+/// Score another mesh (the Blender peer's) the same way, its regions and cap taken from the
+/// nearest vertex of `fit`'s model.
+pub fn score_other(
+    positions: &[Vec3],
+    triangles: &[[u32; 3]],
+    fit: &FitResult,
+    truth: &TriangleMesh,
+    scan: &[Vec3],
+    measured: &[Option<Vec3>; 23],
+) -> Score {
+    let tree = KdTree::build(&fit.model.positions).unwrap();
+    let (regions, cap): (Vec<usize>, Vec<bool>) = positions
+        .iter()
+        .map(|p| {
+            let v = tree.nearest(*p).unwrap().index as usize;
+            (vertex_region(fit, v), fit.model.cap[v])
+        })
+        .unzip();
+    score_mesh(positions, triangles, &regions, &cap, fit, truth, scan, measured)
+}
+
+/// The scoring behind [`score`] and [`score_other`].
+pub fn score_mesh(
+    mv: &[Vec3],
+    mt: &[[u32; 3]],
+    regions: &[usize],
+    cap: &[bool],
+    fit: &FitResult,
+    truth: &TriangleMesh,
+    scan: &[Vec3],
+    measured: &[Option<Vec3>; 23],
+) -> Score {
+    let model = TriangleMesh::new(mv.to_vec(), mt.to_vec()).unwrap();
     let model_bvh = Bvh::build(&model).unwrap();
     let truth_bvh = Bvh::build(truth).unwrap();
     let scan_tree = KdTree::build(scan).unwrap();
@@ -95,9 +142,6 @@ pub fn score(
     let (e, a) = (kp[21], kp[22]);
     let axis = (a - e).normalize();
     let beyond = |p: Vec3| (p - a).dot(axis) > 0.0;
-    let regions: Vec<usize> = (0..fit.model.positions.len())
-        .map(|v| vertex_region(fit, v))
-        .collect();
     let mut sum = [[0.0f64; 3]; 4]; // per region: (sum w d^2, sum w, sum w d)
     let mut add = |r: usize, w: f64, d: f64| {
         sum[r][0] += w * d * d;
@@ -106,15 +150,14 @@ pub fn score(
     };
     let hidden = |p: Vec3| scan_tree.nearest_within(p, 0.003).is_none();
     // Model -> truth.
-    let ma = vertex_areas(&fit.model.positions, &fit.model.triangles);
-    let mv = &fit.model.positions;
+    let ma = vertex_areas(mv, mt);
     let md: Vec<f64> = truth_bvh
         .closest_points(mv)
         .into_iter()
         .map(|c| c.map_or(f64::NAN, |c| f64::from(c.distance())))
         .collect();
     for v in 0..mv.len() {
-        if fit.model.cap[v] || beyond(mv[v]) || !md[v].is_finite() {
+        if cap[v] || beyond(mv[v]) || !md[v].is_finite() {
             continue;
         }
         add(regions[v], ma[v], md[v]);
@@ -131,7 +174,7 @@ pub fn score(
         if beyond(tv[i]) {
             continue;
         }
-        let tri = fit.model.triangles[c.triangle as usize];
+        let tri = mt[c.triangle as usize];
         let corner = (0..3)
             .max_by(|&x, &y| c.barycentric[x].total_cmp(&c.barycentric[y]))
             .unwrap_or(0);

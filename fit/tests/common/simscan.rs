@@ -107,7 +107,8 @@ pub fn sim_scan(preset: Preset, side: Side, seed: u64, model: KeypointModel) -> 
         for (i, frame) in ring.frameset(acq.trigger_us).into_iter().enumerate() {
             let frame = frame.unwrap();
             let k = infos[i].depth_intrinsics;
-            let scan_from_depth = scan_from_world0 * world0_from_world * frame.truth_world_from_depth;
+            let scan_from_depth =
+                scan_from_world0 * world0_from_world * frame.truth_world_from_depth;
             let pts: Vec<Vec3> = limbrig_sim::render::deproject(&frame.depth, &k)
                 .into_iter()
                 .map(|q| scan_from_depth.transform_point(q.as_dvec3()).as_vec3())
@@ -116,10 +117,7 @@ pub fn sim_scan(preset: Preset, side: Side, seed: u64, model: KeypointModel) -> 
             // Keep the patient (near the truth), then normals from this camera's points.
             let near: Vec<Vec3> = pts
                 .into_iter()
-                .filter(|&p| {
-                    bvh.closest_point_within(p, SEGMENT_MM * 1e-3)
-                        .is_some()
-                })
+                .filter(|&p| bvh.closest_point_within(p, SEGMENT_MM * 1e-3).is_some())
                 .collect();
             if near.len() < 30 {
                 continue;
@@ -168,7 +166,12 @@ pub fn sim_scan(preset: Preset, side: Side, seed: u64, model: KeypointModel) -> 
 
 /// Voxel thinning: the mean position and normal of each `size` cube, the first point's
 /// acquisition.
-fn thin(points: &[Vec3], normals: &[Vec3], acq: &[u16], size: f32) -> (Vec<Vec3>, Vec<Vec3>, Vec<u16>) {
+fn thin(
+    points: &[Vec3],
+    normals: &[Vec3],
+    acq: &[u16],
+    size: f32,
+) -> (Vec<Vec3>, Vec<Vec3>, Vec<u16>) {
     use std::collections::HashMap;
     let mut cells: HashMap<(i32, i32, i32), (DVec3, DVec3, u32, u16)> = HashMap::new();
     let mut order = Vec::new();
@@ -253,7 +256,10 @@ pub fn write_scan_dir(scan: &SimScan, dir: &std::path::Path) -> std::io::Result<
         "scan_frame": "the simulator's world frame at acquisition 0's patient pose (fixture)",
         "acquisitions": [],
     });
-    std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(&reg)?)?;
+    std::fs::write(
+        dir.join("registration.json"),
+        serde_json::to_vec_pretty(&reg)?,
+    )?;
     write_ply(
         dir.join("truth/surface-scan.ply"),
         PlyVertices::from_mesh(&scan.truth),
@@ -263,6 +269,9 @@ pub fn write_scan_dir(scan: &SimScan, dir: &std::path::Path) -> std::io::Result<
     .map_err(std::io::Error::other)?;
     let tk: [Option<Vec3>; 23] = std::array::from_fn(|i| Some(scan.true_keypoints[i]));
     let tk = keypoints_json(&tk, "truth");
-    std::fs::write(dir.join("truth/keypoints.json"), serde_json::to_vec_pretty(&tk)?)?;
+    std::fs::write(
+        dir.join("truth/keypoints.json"),
+        serde_json::to_vec_pretty(&tk)?,
+    )?;
     Ok(())
 }

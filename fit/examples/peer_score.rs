@@ -1,0 +1,29 @@
+//! Score the Blender peer's model against the same truth and scan as limbrig's, with the same
+//! code (regions and cap from limbrig's model, which this fits again: the fit is deterministic).
+//!
+//! `cargo run --release -p limbrig-fit --example peer_score -- SCAN_DIR PEER_MODEL.ply`
+
+#![allow(clippy::unwrap_used, clippy::print_stdout)]
+
+#[path = "../tests/common/score.rs"]
+mod score;
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = std::path::PathBuf::from(&args[1]);
+    let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
+    let truth = limbrig_geometry::read_ply_mesh(dir.join("truth/surface-scan.ply")).unwrap();
+    let fit = limbrig_fit::fit(&input, &limbrig_fit::FitSettings::default()).unwrap();
+    let mine = score::score(&fit, &truth, &input.points, &input.keypoints);
+    println!("limbrig:        {mine}");
+    let mut settings = limbrig_fit::FitSettings::default();
+    settings.method = limbrig_fit::Method::Shrinkwrap;
+    let sw = limbrig_fit::fit(&input, &settings).unwrap();
+    let s = score::score_other(&sw.model.positions, &sw.model.triangles, &fit, &truth, &input.points, &input.keypoints);
+    println!("shrinkwrap (rust): {s}");
+    if let Some(p) = args.get(2) {
+        let peer = limbrig_geometry::read_ply_mesh(p).unwrap();
+        let s = score::score_other(peer.vertices(), peer.triangles(), &fit, &truth, &input.points, &input.keypoints);
+        println!("blender peer:   {s}");
+    }
+}
