@@ -16,14 +16,30 @@ fn main() {
     let fit = limbrig_fit::fit(&input, &limbrig_fit::FitSettings::default()).unwrap();
     let mine = score::score(&fit, &truth, &input.points, &input.keypoints);
     println!("limbrig:        {mine}");
-    let mut settings = limbrig_fit::FitSettings::default();
-    settings.method = limbrig_fit::Method::Shrinkwrap;
+    let settings = limbrig_fit::FitSettings {
+        method: limbrig_fit::Method::Shrinkwrap,
+        ..Default::default()
+    };
     let sw = limbrig_fit::fit(&input, &settings).unwrap();
-    let s = score::score_other(&sw.model.positions, &sw.model.triangles, &fit, &truth, &input.points, &input.keypoints);
+    let s = score::score_other(
+        &sw.model.positions,
+        &sw.model.triangles,
+        &fit,
+        &truth,
+        &input.points,
+        &input.keypoints,
+    );
     println!("shrinkwrap (rust): {s}");
     if let Some(p) = args.get(2) {
         let peer = limbrig_geometry::read_ply_mesh(p).unwrap();
-        let s = score::score_other(peer.vertices(), peer.triangles(), &fit, &truth, &input.points, &input.keypoints);
+        let s = score::score_other(
+            peer.vertices(),
+            peer.triangles(),
+            &fit,
+            &truth,
+            &input.points,
+            &input.keypoints,
+        );
         println!("blender peer:   {s}");
     }
 }

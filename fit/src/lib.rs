@@ -300,7 +300,7 @@ pub fn fit_with(
         Method::Shrinkwrap => settings.shrinkwrap_hand_weight,
     };
     let mut posed_positions = posed_positions;
-    surface::untangle(&mut posed_positions, arm.triangles(), 1, 12);
+    surface::untangle(&mut posed_positions, arm.triangles(), &[], 1, 12);
     let posed = RigMesh {
         positions: posed_positions,
         triangles: arm.triangles().to_vec(),
@@ -364,16 +364,16 @@ pub fn fit_with(
                 m.positions = fitted;
                 rounds.extend(r);
             }
-            surface::untangle(&mut m.positions, &m.triangles, 2, 12);
             flatten(&mut m);
+            surface::untangle(&mut m.positions, &m.triangles, &m.cap, 2, 12);
             (m, rounds)
         }
         Method::Shrinkwrap => {
             let mut m = posed.clone();
             m.positions = surface::shrinkwrap(&m.positions, &m.data_weight, &scan, 0.05);
             let mut m = subdivide(m);
-            surface::untangle(&mut m.positions, &m.triangles, 2, 12);
             flatten(&mut m);
+            surface::untangle(&mut m.positions, &m.triangles, &m.cap, 2, 12);
             (m, Vec::new())
         }
     };

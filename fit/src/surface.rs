@@ -423,10 +423,11 @@ fn solve_cg(
 /// `rings` rings around them are relaxed toward their neighbours' mean (a few passes), until no
 /// pair is left or `max_rounds` rounds have run. Returns the pairs left. The crease inside a
 /// flexed elbow is where linear blend skinning folds the template into itself; this relaxes
-/// only there.
+/// only there. Vertices marked `fixed` (the cap, held on its plane) do not move.
 pub fn untangle(
     positions: &mut [Vec3],
     triangles: &[[u32; 3]],
+    fixed: &[bool],
     rings: usize,
     max_rounds: usize,
 ) -> usize {
@@ -462,7 +463,9 @@ pub fn untangle(
             }
             front = next;
         }
-        let moving: Vec<usize> = (0..positions.len()).filter(|&v| mark[v]).collect();
+        let moving: Vec<usize> = (0..positions.len())
+            .filter(|&v| mark[v] && !fixed.get(v).copied().unwrap_or(false))
+            .collect();
         for _ in 0..4 {
             let new: Vec<Vec3> = moving
                 .iter()

@@ -362,8 +362,14 @@ fn the_model_directory_round_trips_and_is_never_overwritten() {
 fn the_hand_keypoints_tell_left_from_right() {
     use limbrig_fit::input::{InputError, hand_side};
     let (h, s) = (healthy(), sports());
-    assert_eq!(hand_side(&h.input.keypoints), Some(limbrig_template::Side::Right));
-    assert_eq!(hand_side(&s.input.keypoints), Some(limbrig_template::Side::Left));
+    assert_eq!(
+        hand_side(&h.input.keypoints),
+        Some(limbrig_template::Side::Right)
+    );
+    assert_eq!(
+        hand_side(&s.input.keypoints),
+        Some(limbrig_template::Side::Left)
+    );
     // A right hand's keypoints said to be a left arm's: a named error, before any fitting.
     let mut wrong = h.input.clone();
     wrong.side = limbrig_template::Side::Left;

@@ -120,7 +120,9 @@ pub fn score_other(
             (vertex_region(fit, v), fit.model.cap[v])
         })
         .unzip();
-    score_mesh(positions, triangles, &regions, &cap, fit, truth, scan, measured)
+    score_mesh(
+        positions, triangles, &regions, &cap, fit, truth, scan, measured,
+    )
 }
 
 /// The scoring behind [`score`] and [`score_other`].
@@ -186,14 +188,16 @@ pub fn score_mesh(
         }
     }
     let mut out = Score::default();
-    for r in 0..4 {
-        out.rms_mm[r] = (sum[r][0] / sum[r][1].max(1e-30)).sqrt() * 1e3;
-        out.mean_mm[r] = sum[r][2] / sum[r][1].max(1e-30) * 1e3;
+    for (r, acc) in sum.iter().enumerate() {
+        out.rms_mm[r] = (acc[0] / acc[1].max(1e-30)).sqrt() * 1e3;
+        out.mean_mm[r] = acc[2] / acc[1].max(1e-30) * 1e3;
     }
     // Against the scan, the paper's sign: scan point inside the model = model outside = +.
     let sd = SignedDistance::new(&model).unwrap();
+    // Scan points beyond the cap plane (where the model ends, flat) are left out too.
+    let inside: Vec<Vec3> = scan.iter().copied().filter(|p| !beyond(*p)).collect();
     let vals: Vec<f64> = sd
-        .signed_distances(scan)
+        .signed_distances(&inside)
         .into_iter()
         .flatten()
         .map(|s| -f64::from(s.distance) * 1e3)

@@ -173,7 +173,9 @@ fn thin(
     size: f32,
 ) -> (Vec<Vec3>, Vec<Vec3>, Vec<u16>) {
     use std::collections::HashMap;
-    let mut cells: HashMap<(i32, i32, i32), (DVec3, DVec3, u32, u16)> = HashMap::new();
+    /// Position sum, normal sum, count, first acquisition.
+    type Cell = (DVec3, DVec3, u32, u16);
+    let mut cells: HashMap<(i32, i32, i32), Cell> = HashMap::new();
     let mut order = Vec::new();
     for ((p, n), &a) in points.iter().zip(normals).zip(acq) {
         let key = (
