@@ -122,7 +122,7 @@ fn the_shoulder_cap_is_closed_and_flat() {
 fn bounds(preset: Preset) -> [f64; 6] {
     match preset {
         Preset::Stroke => [3.5, 1.0, 4.0, 4.5, 0.6, 3.0],
-        _ => [3.5, 1.0, 1.0, 4.5, 0.3, 1.2],
+        _ => [3.5, 1.0, 1.0, 4.5, 0.3, 0.6],
     }
 }
 
