@@ -1,0 +1,710 @@
+//! limbrig's deviation report: how well a rigged model matches its scan (and, on the simulated
+//! ring, the true surface), as the paper measures it, plus the figures a therapist takes with a
+//! tape and a goniometer.
+//!
+//! - [`deviation`]: the 3D deviation of every tester point, signed by [`sign::SIGN_RULE`];
+//! - [`stats`]: the paper's Table 1 figures (mean |d|, signed mean, positive/negative means,
+//!   std, RMS, p95, histogram), whole and per [`region`] (from the rig's skin weights);
+//! - [`section`]: the four sections of Table 2 (mid upper arm, mid forearm, wrist, palm);
+//! - [`measure`]: circumferences, lengths, angles;
+//! - [`render`] and [`html`]: the pictures and the self-contained `report.html`;
+//! - [`inputs`]: the model, scan and truth directories read through their file formats;
+//! - [`fixture`]: a model directory from any closed mesh and its keypoints (tests, benches, and
+//!   reports on the simulator's truth itself).
+//!
+//! [`build`] makes a [`Report`] from read inputs (the step `limbrig fit` calls), [`Report::write`]
+//! puts it into a new directory, [`run`] does both from paths (`limbrig report`).
+
+pub mod deviation;
+pub mod fixture;
+pub mod html;
+pub mod inputs;
+pub mod measure;
+pub mod ply_out;
+pub mod region;
+pub mod render;
+pub mod section;
+pub mod sign;
+pub mod stats;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::{DVec3, Vec3};
+use limbrig_geometry::TriangleMesh;
+use limbrig_template::Side;
+use serde::Serialize;
+
+use crate::deviation::{ModelSurface, PointDeviation, SignMethod};
+use crate::inputs::{InputError, Keypoints, ModelDir, ScanDir, TruthDir};
+use crate::measure::{Measure, MeasureComparison};
+use crate::region::Region;
+use crate::section::{Section, SectionKind};
+use crate::sign::SignRuleJson;
+use crate::stats::Stats;
+
+/// The format name `report.json` carries.
+pub const REPORT_FORMAT: &str = "limbrig-report/1";
+
+/// Default half-range of the colour map, mm (+-3 mm spans the paper's figures).
+pub const DEFAULT_COLOUR_RANGE_MM: f64 = 3.0;
+
+/// Errors from making or writing a report.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// An input could not be read.
+    #[error(transparent)]
+    Input(#[from] InputError),
+    /// The model cannot be measured against.
+    #[error(transparent)]
+    Deviation(#[from] deviation::DeviationError),
+    /// A picture could not be made.
+    #[error(transparent)]
+    Render(#[from] render::RenderError),
+    /// No scan directory was given and `fit.json` names none that exists.
+    #[error(
+        "no scan to compare with: give --scan SCAN_DIR (fit.json names {hint:?}, which has no scan.ply)"
+    )]
+    NoScan {
+        /// What fit.json named, if anything.
+        hint: Option<PathBuf>,
+    },
+    /// The model has no side and the inputs say none.
+    #[error(
+        "cannot tell the arm's side: fit.json has no \"side\" and the bone names carry neither .L nor .R"
+    )]
+    NoSide,
+    /// The output directory exists.
+    #[error("{0} already exists; the report goes into a new directory (choose another --out)")]
+    OutExists(PathBuf),
+    /// The output path has no usable name.
+    #[error("{0} is not a usable output directory name")]
+    BadOut(PathBuf),
+    /// Writing failed.
+    #[error("cannot write {path}: {source}")]
+    Write {
+        /// The file or directory.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The JSON could not be serialised.
+    #[error("cannot serialise report.json: {0}")]
+    Json(String),
+}
+
+/// Settings of a report.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportOptions {
+    /// Half-range of the colour map, mm.
+    pub colour_range_mm: f64,
+}
+
+impl Default for ReportOptions {
+    fn default() -> Self {
+        Self {
+            colour_range_mm: DEFAULT_COLOUR_RANGE_MM,
+        }
+    }
+}
+
+/// Everything a report is made from.
+#[derive(Debug, Clone)]
+pub struct ReportInputs {
+    /// The model directory.
+    pub model: ModelDir,
+    /// The scan directory, if there is one to compare with.
+    pub scan: Option<ScanDir>,
+    /// The simulator's truth, if known.
+    pub truth: Option<TruthDir>,
+}
+
+/// A region's row of the per-region table.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegionRow {
+    /// Region name (`upper_arm`, ..., and `hand` for the palm with the digits).
+    pub region: &'static str,
+    /// Name for people.
+    pub label: &'static str,
+    /// Its statistics.
+    pub stats: Stats,
+}
+
+/// A section's row of Table 2.
+#[derive(Debug, Clone, Serialize)]
+pub struct SectionRow {
+    /// Section name.
+    pub section: &'static str,
+    /// Name for people.
+    pub label: &'static str,
+    /// Plane origin (the section's centre), scan frame, mm.
+    pub origin_mm: [f64; 3],
+    /// Plane normal (distal), unit.
+    pub normal: [f64; 3],
+    /// First in-plane axis of the plot, unit.
+    pub e1: [f64; 3],
+    /// Second in-plane axis of the plot (`normal x e1`), unit.
+    pub e2: [f64; 3],
+    /// Length of the model's contour, mm (`None` when the plane misses the model).
+    pub contour_length_mm: Option<f64>,
+    /// Perimeter of the contour's convex hull (the tape), mm.
+    pub hull_perimeter_mm: Option<f64>,
+    /// How many polylines the plane cuts from the model (the section uses one).
+    pub loops: usize,
+    /// In-plane deviations of the tester points within +-1 mm of the plane.
+    pub stats: Stats,
+}
+
+/// One comparison of the model with a tester (the scan, or the true surface).
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// `scan` or `truth`.
+    pub tester: &'static str,
+    /// Tester points measured.
+    pub points: usize,
+    /// Table 1: every point.
+    pub whole: Stats,
+    /// Per region (points whose closest model point is in it).
+    pub regions: Vec<RegionRow>,
+    /// Table 2: the four sections (those whose keypoints are known).
+    pub sections: Vec<SectionRow>,
+}
+
+/// What `report.json` says about the model.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelFacts {
+    /// The model directory, as given.
+    pub dir: String,
+    /// Vertices.
+    pub vertices: usize,
+    /// Triangles.
+    pub triangles: usize,
+    /// How deviations are signed (pseudo-normals for a closed model).
+    pub sign_method: SignMethod,
+    /// Vertices merged because they shared a position.
+    pub welded_vertices: usize,
+    /// `left` or `right`.
+    pub side: &'static str,
+    /// Skin joints.
+    pub bones: usize,
+    /// Vertices without weight on a known bone (no region).
+    pub vertices_without_region: usize,
+    /// The keypoints the measurements use: name, source, found.
+    pub keypoints: Vec<KeypointFact>,
+}
+
+/// One keypoint as the report used it.
+#[derive(Debug, Clone, Serialize)]
+pub struct KeypointFact {
+    /// Keypoint name.
+    pub name: &'static str,
+    /// `source` from keypoints.json.
+    pub source: String,
+    /// Position, scan frame, mm (`None`: not found).
+    pub position_mm: Option<[f64; 3]>,
+}
+
+/// What `report.json` says about the scan.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScanFacts {
+    /// The scan directory, as given.
+    pub dir: String,
+    /// Points in scan.ply.
+    pub points: usize,
+    /// registration.json's session name, if any.
+    pub session: Option<String>,
+    /// registration.json's acquisitions as written (without their matrices).
+    pub acquisitions: Vec<serde_json::Value>,
+}
+
+/// The comparison with the simulator's truth.
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthReport {
+    /// The truth directory, as given or found.
+    pub dir: String,
+    /// truth.json's preset, size, side and seed.
+    pub patient: serde_json::Value,
+    /// The model against the true surface.
+    pub deviation: Comparison,
+    /// The scan against the true surface, when there is a scan (how good the input was).
+    pub scan_deviation: Option<Stats>,
+    /// Each measurement on the model and on the true surface (true keypoints).
+    pub measurements: Vec<MeasureComparison>,
+}
+
+/// `report.json`: every figure of the page, mm and degrees, with the sign rule.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReportJson {
+    /// [`REPORT_FORMAT`].
+    pub format: &'static str,
+    /// Units of every figure.
+    pub units: serde_json::Value,
+    /// The sign rule of every deviation.
+    pub sign_rule: SignRuleJson,
+    /// Half-range of the colour map, mm.
+    pub colour_range_mm: f64,
+    /// The model.
+    pub model: ModelFacts,
+    /// The scan, if compared.
+    pub scan: Option<ScanFacts>,
+    /// Model vs scan (Tables 1 and 2), if there is a scan.
+    pub deviation: Option<Comparison>,
+    /// Measurements of the model.
+    pub measurements: Vec<Measure>,
+    /// The truth comparison, on the simulator.
+    pub truth: Option<TruthReport>,
+    /// Wall time of each step, ms.
+    pub timings_ms: serde_json::Map<String, serde_json::Value>,
+}
+
+/// A finished report: the JSON, the page and the coloured PLY, in memory.
+#[derive(Debug, Clone)]
+pub struct Report {
+    /// `report.json`'s content.
+    pub json: ReportJson,
+    /// `report.html`.
+    pub html: String,
+    /// `deviation.ply`.
+    pub deviation_ply: Vec<u8>,
+}
+
+/// The tester's deviations, with the sections, summarised.
+struct Measured {
+    comparison: Comparison,
+    /// Per model vertex, mm (NaN: no data).
+    vertex_mm: Vec<f32>,
+    sections: Vec<Section>,
+    /// Per tester point, mm.
+    point_mm: Vec<f64>,
+}
+
+fn region_of(
+    model_regions: &[Option<Region>],
+    mesh: &TriangleMesh,
+    d: &PointDeviation,
+) -> Option<Region> {
+    let t = mesh.triangles()[d.triangle as usize];
+    let k = (0..3)
+        .max_by(|&a, &b| d.barycentric[a].total_cmp(&d.barycentric[b]))
+        .unwrap_or(0);
+    model_regions[t[k] as usize]
+}
+
+fn compare_with(
+    tester: &'static str,
+    points: &[Vec3],
+    surface: &ModelSurface,
+    mesh: &TriangleMesh,
+    regions: &[Option<Region>],
+    keypoints: &Keypoints,
+) -> Measured {
+    let devs = surface.deviations(points);
+    let point_mm: Vec<f64> = devs
+        .iter()
+        .map(|d| d.map_or(f64::NAN, |d| f64::from(d.deviation_m) * 1e3))
+        .collect();
+    let whole = Stats::of(&point_mm);
+    let mut per: Vec<Vec<f64>> = vec![Vec::new(); Region::ALL.len()];
+    let mut hand = Vec::new();
+    for (d, &mm) in devs.iter().zip(&point_mm) {
+        let Some(d) = d else { continue };
+        if let Some(r) = region_of(regions, mesh, d) {
+            per[r as usize].push(mm);
+            if r.is_hand() {
+                hand.push(mm);
+            }
+        }
+    }
+    let mut rows = Vec::new();
+    for r in Region::ALL {
+        rows.push(RegionRow {
+            region: r.name(),
+            label: r.label(),
+            stats: Stats::of(&per[r as usize]),
+        });
+        if r == Region::Wrist {
+            rows.push(RegionRow {
+                region: "hand",
+                label: "hand (palm and digits)",
+                stats: Stats::of(&hand),
+            });
+        }
+    }
+    let mut sections = Vec::new();
+    let mut section_rows = Vec::new();
+    for kind in SectionKind::ALL {
+        let Some(plane) = section::place(kind, keypoints) else {
+            continue;
+        };
+        let s = section::section(kind, plane, mesh, points);
+        let values: Vec<f64> = s.points.iter().map(|p| p.deviation_m * 1e3).collect();
+        let contour = s.contour();
+        let mm3 = |v: DVec3| [v.x * 1e3, v.y * 1e3, v.z * 1e3];
+        section_rows.push(SectionRow {
+            section: kind.name(),
+            label: kind.label(),
+            origin_mm: mm3(plane.origin),
+            normal: plane.normal.to_array(),
+            e1: plane.e1.to_array(),
+            e2: plane.e2.to_array(),
+            contour_length_mm: contour.map(|c| c.length() * 1e3),
+            hull_perimeter_mm: contour.map(|c| section::hull_perimeter(&c.points) * 1e3),
+            loops: s.contours.len(),
+            stats: Stats::of(&values),
+        });
+        sections.push(s);
+    }
+    let vertex_mm = deviation::vertex_deviations(mesh, &devs)
+        .into_iter()
+        .map(|d| d * 1e3)
+        .collect();
+    Measured {
+        comparison: Comparison {
+            tester,
+            points: points.len(),
+            whole,
+            regions: rows,
+            sections: section_rows,
+        },
+        vertex_mm,
+        sections,
+        point_mm,
+    }
+}
+
+fn ms(t: Instant) -> serde_json::Value {
+    serde_json::json!((t.elapsed().as_secs_f64() * 1e4).round() / 10.0)
+}
+
+fn keypoint_facts(k: &Keypoints) -> Vec<KeypointFact> {
+    (0..limbrig_geometry::keypoints::KEYPOINT_COUNT)
+        .map(|i| KeypointFact {
+            name: limbrig_geometry::keypoints::KEYPOINT_NAMES[i],
+            source: k.sources.get(i).cloned().unwrap_or_default(),
+            position_mm: k.get(i).map(|p| (p.as_dvec3() * 1e3).to_array()),
+        })
+        .collect()
+}
+
+fn scan_facts(scan: &ScanDir) -> ScanFacts {
+    let reg = scan.registration.as_ref();
+    let acquisitions = reg
+        .and_then(|r| r.get("acquisitions"))
+        .and_then(|a| a.as_array())
+        .map(|a| {
+            a.iter()
+                .map(|acq| match acq {
+                    serde_json::Value::Object(o) => serde_json::Value::Object(
+                        o.iter()
+                            .filter(|(_, v)| !v.is_array() && !v.is_object())
+                            .map(|(k, v)| (k.clone(), v.clone()))
+                            .collect(),
+                    ),
+                    other => other.clone(),
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    ScanFacts {
+        dir: scan.dir.display().to_string(),
+        points: scan.cloud.len(),
+        session: reg
+            .and_then(|r| r.get("session"))
+            .and_then(|s| s.as_str())
+            .map(str::to_owned),
+        acquisitions,
+    }
+}
+
+/// Make the report (the library step `limbrig fit` calls).
+///
+/// # Errors
+/// [`ReportError`] when the model cannot be indexed or a picture cannot be made.
+pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, ReportError> {
+    let t_all = Instant::now();
+    let mut timings = serde_json::Map::new();
+    let model = &inputs.model;
+    let side = model
+        .side()
+        .or_else(|| {
+            inputs
+                .scan
+                .as_ref()
+                .and_then(|s| s.registration.as_ref())
+                .and_then(|r| r.get("side"))
+                .and_then(|s| s.as_str())
+                .and_then(|s| s.parse().ok())
+        })
+        .ok_or(ReportError::NoSide)?;
+    let t = Instant::now();
+    let surface = ModelSurface::new(&model.model.mesh)?;
+    timings.insert("index_model".into(), ms(t));
+    let mesh = &model.model.mesh;
+    let regions = &model.model.vertex_region;
+    let keypoints = &model.keypoints;
+
+    let t = Instant::now();
+    let scan = inputs.scan.as_ref().map(|s| {
+        compare_with(
+            "scan",
+            s.cloud.positions(),
+            &surface,
+            mesh,
+            regions,
+            keypoints,
+        )
+    });
+    timings.insert("scan_deviation".into(), ms(t));
+
+    let t = Instant::now();
+    let measurements = measure::measure(mesh, surface.bvh(), keypoints, side);
+    timings.insert("measurements".into(), ms(t));
+
+    let t = Instant::now();
+    let truth = match &inputs.truth {
+        Some(truth) => {
+            let m = compare_with(
+                "truth",
+                truth.surface.vertices(),
+                &surface,
+                mesh,
+                regions,
+                keypoints,
+            );
+            let truth_surface = ModelSurface::new(&truth.surface)?;
+            let truth_measures =
+                measure::measure(&truth.surface, truth_surface.bvh(), &truth.keypoints, side);
+            let scan_deviation = inputs.scan.as_ref().map(|s| {
+                let d: Vec<f64> = truth_surface
+                    .deviations(s.cloud.positions())
+                    .into_iter()
+                    .map(|d| d.map_or(f64::NAN, |d| f64::from(d.deviation_m) * 1e3))
+                    .collect();
+                Stats::of(&d)
+            });
+            let patient = serde_json::json!({
+                "preset": truth.json.get("preset"),
+                "size": truth.json.get("size"),
+                "side": truth.json.get("side"),
+                "seed": truth.json.get("seed"),
+            });
+            Some((
+                TruthReport {
+                    dir: truth.dir.display().to_string(),
+                    patient,
+                    deviation: m.comparison.clone(),
+                    scan_deviation,
+                    measurements: measure::compare(&measurements, &truth_measures),
+                },
+                m,
+            ))
+        }
+        None => None,
+    };
+    timings.insert("truth".into(), ms(t));
+
+    let t = Instant::now();
+    let range = options.colour_range_mm;
+    let colour_of = |v: &[f32]| -> Vec<[u8; 3]> {
+        v.iter()
+            .map(|&d| render::colour(f64::from(d), range))
+            .collect()
+    };
+    let scan_colours = scan.as_ref().map(|s| colour_of(&s.vertex_mm));
+    let truth_colours = truth.as_ref().map(|(_, m)| colour_of(&m.vertex_mm));
+    let scan_png = match &scan_colours {
+        Some(c) => Some(render::model_views(mesh, c)?),
+        None => None,
+    };
+    let truth_png = match &truth_colours {
+        Some(c) => Some(render::model_views(mesh, c)?),
+        None => None,
+    };
+    timings.insert("pictures".into(), ms(t));
+
+    let nan = vec![f32::NAN; mesh.vertex_count()];
+    let ply_colours = scan_colours
+        .clone()
+        .or_else(|| truth_colours.clone())
+        .unwrap_or_else(|| colour_of(&nan));
+    let mut scalars: Vec<(&str, &[f32])> = Vec::new();
+    if let Some(s) = &scan {
+        scalars.push(("deviation_mm", &s.vertex_mm));
+    }
+    if let Some((_, m)) = &truth {
+        scalars.push(("truth_deviation_mm", &m.vertex_mm));
+    }
+    let deviation_ply = ply_out::encode(mesh, &ply_colours, &scalars);
+
+    let json = ReportJson {
+        format: REPORT_FORMAT,
+        units: serde_json::json!({"length": "mm", "angle": "deg", "positions": "scan frame, mm"}),
+        sign_rule: SignRuleJson::current(),
+        colour_range_mm: range,
+        model: ModelFacts {
+            dir: model.dir.display().to_string(),
+            vertices: mesh.vertex_count(),
+            triangles: mesh.triangle_count(),
+            sign_method: surface.sign_method,
+            welded_vertices: surface.welded_vertices,
+            side: side.name(),
+            bones: model.model.bone_names.len(),
+            vertices_without_region: regions.iter().filter(|r| r.is_none()).count(),
+            keypoints: keypoint_facts(keypoints),
+        },
+        scan: inputs.scan.as_ref().map(scan_facts),
+        deviation: scan.as_ref().map(|s| s.comparison.clone()),
+        measurements,
+        truth: truth.as_ref().map(|(t, _)| t.clone()),
+        timings_ms: timings,
+    };
+    let t = Instant::now();
+    let page = html::Page {
+        json: &json,
+        scan_views_png: scan_png.as_deref(),
+        truth_views_png: truth_png.as_deref(),
+        scan_sections: scan.as_ref().map(|s| s.sections.as_slice()),
+        truth_sections: truth.as_ref().map(|(_, m)| m.sections.as_slice()),
+        range_mm: range,
+    };
+    let html = page.render();
+    let mut json = json;
+    json.timings_ms.insert("page".into(), ms(t));
+    json.timings_ms.insert("total".into(), ms(t_all));
+    let _ = scan.as_ref().map(|s| s.point_mm.len());
+    Ok(Report {
+        json,
+        html,
+        deviation_ply,
+    })
+}
+
+impl Report {
+    /// Write `report.html`, `report.json` and `deviation.ply` into the new directory `out`
+    /// (made beside it under a temporary name and renamed into place, so `out` appears whole
+    /// or not at all; an existing `out` is refused).
+    ///
+    /// # Errors
+    /// [`ReportError::OutExists`], [`ReportError::Write`].
+    pub fn write(&self, out: &Path) -> Result<(), ReportError> {
+        if out.symlink_metadata().is_ok() {
+            return Err(ReportError::OutExists(out.to_owned()));
+        }
+        let name = out
+            .file_name()
+            .ok_or_else(|| ReportError::BadOut(out.to_owned()))?;
+        let parent = match out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_owned(),
+            _ => PathBuf::from("."),
+        };
+        let tmp = parent.join(format!(
+            ".{}.partial-{}",
+            name.to_string_lossy(),
+            std::process::id()
+        ));
+        let werr = |path: &Path| {
+            let path = path.to_owned();
+            move |source| ReportError::Write { path, source }
+        };
+        std::fs::create_dir_all(&parent).map_err(werr(&parent))?;
+        std::fs::create_dir(&tmp).map_err(werr(&tmp))?;
+        let result = (|| {
+            let text = serde_json::to_string_pretty(&self.json)
+                .map_err(|e| ReportError::Json(e.to_string()))?;
+            for (file, bytes) in [
+                ("report.json", text.as_bytes()),
+                ("report.html", self.html.as_bytes()),
+                ("deviation.ply", self.deviation_ply.as_slice()),
+            ] {
+                let p = tmp.join(file);
+                limbrig_geometry::fsio::write_atomic(&p, bytes).map_err(werr(&p))?;
+            }
+            limbrig_geometry::fsio::rename_dir_new(&tmp, out).map_err(|source| {
+                if source.kind() == std::io::ErrorKind::AlreadyExists {
+                    ReportError::OutExists(out.to_owned())
+                } else {
+                    ReportError::Write {
+                        path: out.to_owned(),
+                        source,
+                    }
+                }
+            })
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        result
+    }
+}
+
+/// Where the inputs are.
+#[derive(Debug, Clone, Default)]
+pub struct ReportPaths {
+    /// The model directory.
+    pub model: PathBuf,
+    /// The scan directory (default: the one fit.json names).
+    pub scan: Option<PathBuf>,
+    /// The truth directory (default: a `truth/` beside the model or scan, if any).
+    pub truth: Option<PathBuf>,
+    /// Compare with the scan at all (false: measurements and truth only).
+    pub no_scan: bool,
+}
+
+/// Read the inputs named by `paths`.
+///
+/// # Errors
+/// [`ReportError`] for unreadable inputs or a scan that cannot be found.
+pub fn read_inputs(paths: &ReportPaths) -> Result<ReportInputs, ReportError> {
+    let model = ModelDir::read(&paths.model)?;
+    let scan_dir = match (&paths.scan, paths.no_scan) {
+        (_, true) => None,
+        (Some(s), false) => Some(s.clone()),
+        (None, false) => {
+            let hint = model.scan_dir_hint();
+            let found = hint.as_ref().and_then(|h| {
+                [
+                    h.clone(),
+                    paths.model.join(h),
+                    paths.model.parent().map_or(h.clone(), |p| p.join(h)),
+                ]
+                .into_iter()
+                .find(|c| c.join("scan.ply").is_file())
+            });
+            Some(found.ok_or(ReportError::NoScan { hint })?)
+        }
+    };
+    let scan = match &scan_dir {
+        Some(d) => Some(ScanDir::read(d)?),
+        None => None,
+    };
+    let truth_dir = paths
+        .truth
+        .clone()
+        .or_else(|| TruthDir::find(&paths.model, scan_dir.as_deref()));
+    let truth = match &truth_dir {
+        Some(d) => Some(TruthDir::read(d)?),
+        None => None,
+    };
+    Ok(ReportInputs { model, scan, truth })
+}
+
+/// `limbrig report`: read the inputs, make the report and write it into the new directory `out`.
+///
+/// # Errors
+/// [`ReportError`].
+pub fn run(
+    paths: &ReportPaths,
+    out: &Path,
+    options: &ReportOptions,
+) -> Result<Report, ReportError> {
+    let inputs = read_inputs(paths)?;
+    let report = build(&inputs, options)?;
+    report.write(out)?;
+    Ok(report)
+}
+
+/// The side of a report's model (for callers that print it).
+#[must_use]
+pub fn side_name(side: Side) -> &'static str {
+    side.name()
+}
