@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod demo;
+mod report_cli;
 mod sim_calibration;
 
 /// limbrig turns a handheld 3D scan of a patient's arm into a watertight, rigged model.
@@ -95,6 +96,9 @@ enum Command {
     /// The template arm (MakeHuman/MPFB2, CC0): build, inspect, export.
     #[command(subcommand)]
     Template(TemplateCommand),
+    /// The deviation report of a fitted model against its scan (and, on the simulator, the
+    /// truth): report.html, report.json and a colour-mapped deviation.ply in a new directory.
+    Report(report_cli::ReportArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -123,6 +127,8 @@ enum SessionCommand {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
+    /// Time the report of one model (`limbrig report` without writing).
+    Report(report_cli::BenchArgs),
     /// Time the geometry kernels on one thread on the standard peer inputs.
     Geometry {
         /// Directory written by `../shared/peers/make_inputs.py --out DIR`.
@@ -332,6 +338,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Template(t) => limbrig_host::template_cli::run(t.into()),
+        Command::Report(args) => report_cli::run(&args),
+        Command::Bench {
+            which: BenchCommand::Report(args),
+        } => report_cli::bench(&args),
     }
 }
 

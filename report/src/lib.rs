@@ -32,7 +32,6 @@ use std::time::Instant;
 
 use glam::{DVec3, Vec3};
 use limbrig_geometry::TriangleMesh;
-use limbrig_template::Side;
 use serde::Serialize;
 
 use crate::deviation::{ModelSurface, PointDeviation, SignMethod};
@@ -48,6 +47,11 @@ pub const REPORT_FORMAT: &str = "limbrig-report/1";
 
 /// Default half-range of the colour map, mm (+-3 mm spans the paper's figures).
 pub const DEFAULT_COLOUR_RANGE_MM: f64 = 3.0;
+
+/// Spacing of the points sampled on the true surface for the truth comparison, metres: area
+/// uniform, a fixed seed, so the figures repeat (the truth mesh's own vertices are 0.5 mm apart,
+/// four times as many points for the same figures within 0.01 mm; see the README).
+pub const TRUTH_SAMPLE_SPACING_M: f32 = 0.001;
 
 /// Errors from making or writing a report.
 #[derive(Debug, thiserror::Error)]
@@ -274,8 +278,6 @@ struct Measured {
     /// Per model vertex, mm (NaN: no data).
     vertex_mm: Vec<f32>,
     sections: Vec<Section>,
-    /// Per tester point, mm.
-    point_mm: Vec<f64>,
 }
 
 fn region_of(
@@ -368,7 +370,6 @@ fn compare_with(
         },
         vertex_mm,
         sections,
-        point_mm,
     }
 }
 
@@ -463,9 +464,19 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
     let t = Instant::now();
     let truth = match &inputs.truth {
         Some(truth) => {
+            let sample = fixture::scan_like(
+                &truth.surface,
+                &fixture::ScanLike {
+                    spacing_m: TRUTH_SAMPLE_SPACING_M,
+                    noise_m: 0.0,
+                    holes: 0,
+                    hole_radius_m: 0.0,
+                    seed: 1,
+                },
+            );
             let m = compare_with(
                 "truth",
-                truth.surface.vertices(),
+                sample.positions(),
                 &surface,
                 mesh,
                 regions,
@@ -571,7 +582,6 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
     let mut json = json;
     json.timings_ms.insert("page".into(), ms(t));
     json.timings_ms.insert("total".into(), ms(t_all));
-    let _ = scan.as_ref().map(|s| s.point_mm.len());
     Ok(Report {
         json,
         html,
@@ -580,6 +590,59 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
 }
 
 impl Report {
+    /// A few lines for a terminal: Table 1, Table 2, the truth's Table 1.
+    #[must_use]
+    pub fn summary_text(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let j = &self.json;
+        let table = |s: &mut String, c: &Comparison| {
+            let _ = writeln!(
+                s,
+                "  Table 1, whole model: {} points, Avg (+avg/-avg), Std = {} mm; mean |d| {:.2}, RMS {:.2}, p95 |d| {:.2}",
+                c.whole.count,
+                c.whole.paper_cell(),
+                c.whole.mean_abs_mm,
+                c.whole.rms_mm,
+                c.whole.p95_abs_mm
+            );
+            for r in &c.sections {
+                let _ = writeln!(
+                    s,
+                    "  Table 2, {:<20} {:5} points, Avg {:+.2} mm, Std {:.2} mm",
+                    r.label, r.stats.count, r.stats.mean_mm, r.stats.std_mm
+                );
+            }
+        };
+        let _ = writeln!(s, "sign: {}", j.sign_rule.text);
+        if let Some(d) = &j.deviation {
+            let _ = writeln!(s, "model against the scan:");
+            table(&mut s, d);
+        }
+        if let Some(t) = &j.truth {
+            let _ = writeln!(s, "model against the true surface ({}):", t.dir);
+            table(&mut s, &t.deviation);
+        }
+        let shown: Vec<String> = j
+            .measurements
+            .iter()
+            .filter(|m| {
+                m.name.ends_with("circumference")
+                    || m.name == "forearm_length"
+                    || m.name == "hand_length"
+            })
+            .map(|m| {
+                format!(
+                    "{} {}",
+                    m.label,
+                    m.value.map_or("-".into(), |v| format!("{v:.1} {}", m.unit))
+                )
+            })
+            .collect();
+        let _ = writeln!(s, "measurements: {}", shown.join("; "));
+        s
+    }
+
     /// Write `report.html`, `report.json` and `deviation.ply` into the new directory `out`
     /// (made beside it under a temporary name and renamed into place, so `out` appears whole
     /// or not at all; an existing `out` is refused).
@@ -646,8 +709,10 @@ pub struct ReportPaths {
     pub scan: Option<PathBuf>,
     /// The truth directory (default: a `truth/` beside the model or scan, if any).
     pub truth: Option<PathBuf>,
-    /// Compare with the scan at all (false: measurements and truth only).
+    /// Leave the scan out (measurements and truth only).
     pub no_scan: bool,
+    /// Leave the truth out even if one is found.
+    pub no_truth: bool,
 }
 
 /// Read the inputs named by `paths`.
@@ -677,10 +742,14 @@ pub fn read_inputs(paths: &ReportPaths) -> Result<ReportInputs, ReportError> {
         Some(d) => Some(ScanDir::read(d)?),
         None => None,
     };
-    let truth_dir = paths
-        .truth
-        .clone()
-        .or_else(|| TruthDir::find(&paths.model, scan_dir.as_deref()));
+    let truth_dir = if paths.no_truth {
+        None
+    } else {
+        paths
+            .truth
+            .clone()
+            .or_else(|| TruthDir::find(&paths.model, scan_dir.as_deref()))
+    };
     let truth = match &truth_dir {
         Some(d) => Some(TruthDir::read(d)?),
         None => None,
@@ -701,10 +770,4 @@ pub fn run(
     let report = build(&inputs, options)?;
     report.write(out)?;
     Ok(report)
-}
-
-/// The side of a report's model (for callers that print it).
-#[must_use]
-pub fn side_name(side: Side) -> &'static str {
-    side.name()
 }

@@ -31,6 +31,8 @@ pub const FOREARM_SEARCH_STEP: f64 = 0.025;
 /// Where along a segment (fractions from its proximal keypoint) the sections that give its
 /// surface axis sit.
 pub const AXIS_SECTIONS: [f64; 2] = [0.3, 0.7];
+/// Longest skin beyond a tip, as a multiple of the tip keypoint's distance to the surface.
+pub const TIP_RAY_LIMIT: f64 = 1.1;
 /// Longest skin extension beyond a tip keypoint, metres (a ray that goes further missed the tip).
 pub const MAX_TIP_SKIN_M: f32 = 0.025;
 
@@ -149,14 +151,21 @@ fn surface_axis(mesh: &TriangleMesh, a: DVec3, b: DVec3) -> Option<DVec3> {
     Some(centroid(AXIS_SECTIONS[1])? - centroid(AXIS_SECTIONS[0])?)
 }
 
-/// Skin beyond a tip keypoint: the ray from `tip` along `dir` to the surface, metres (0 when the
-/// tip is on or outside the surface).
+/// Skin beyond a tip keypoint, metres: the ray from `tip` along `dir` to the surface, but no
+/// more than [`TIP_RAY_LIMIT`] times the tip's distance to the nearest surface (a curled finger
+/// pressed into the palm would let the ray run on through the palm); 0 when the ray misses
+/// within [`MAX_TIP_SKIN_M`] (the tip is on or outside the surface).
 fn skin_beyond(bvh: &Bvh, tip: DVec3, dir: DVec3) -> f64 {
     let Some(d) = dir.try_normalize() else {
         return 0.0;
     };
-    bvh.ray_cast(&Ray::new(tip.as_vec3(), d.as_vec3()), MAX_TIP_SKIN_M)
-        .map_or(0.0, |h| f64::from(h.distance))
+    let ray = bvh
+        .ray_cast(&Ray::new(tip.as_vec3(), d.as_vec3()), MAX_TIP_SKIN_M)
+        .map_or(0.0, |h| f64::from(h.distance));
+    let nearest = bvh
+        .closest_point(tip.as_vec3())
+        .map_or(0.0, |c| f64::from(c.distance()));
+    ray.min(TIP_RAY_LIMIT * nearest)
 }
 
 /// Length along a keypoint chain, metres, plus the skin beyond its last point.

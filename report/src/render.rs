@@ -103,7 +103,7 @@ impl Canvas {
             let mut enc = png::Encoder::new(&mut out, self.w as u32, self.h as u32);
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
-            enc.set_compression(png::Compression::Best);
+            enc.set_compression(png::Compression::Fast);
             let mut wr = enc
                 .write_header()
                 .map_err(|e| RenderError::Png(e.to_string()))?;
@@ -161,50 +161,67 @@ pub fn model_views(mesh: &TriangleMesh, vertex_rgb: &[[u8; 3]]) -> Result<Vec<u8
                 ]
             })
             .collect();
-        let mut depth = vec![f64::INFINITY; VIEW_WIDTH * vh];
         let y0 = k * vh;
-        for t in mesh.triangles() {
+        // Depth pass: the nearest triangle and its barycentric weights per pixel; shading
+        // afterwards, once per pixel.
+        let mut depth = vec![f64::INFINITY; VIEW_WIDTH * vh];
+        let mut owner = vec![(u32::MAX, 0.0f32, 0.0f32); VIEW_WIDTH * vh];
+        for (ti, t) in mesh.triangles().iter().enumerate() {
             let [a, b, cc] = t.map(|i| proj[i as usize]);
             let area = (b[0] - a[0]) * (cc[1] - a[1]) - (b[1] - a[1]) * (cc[0] - a[0]);
             if area.abs() < 1e-12 {
                 continue;
             }
-            let xmin = a[0].min(b[0]).min(cc[0]).floor().max(0.0) as usize;
-            let xmax = (a[0].max(b[0]).max(cc[0]).ceil() as usize).min(VIEW_WIDTH - 1);
-            let ymin = a[1].min(b[1]).min(cc[1]).floor().max(0.0) as usize;
-            let ymax = (a[1].max(b[1]).max(cc[1]).ceil() as usize).min(vh - 1);
-            for y in ymin..=ymax {
-                for x in xmin..=xmax {
-                    let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                    let w0 = ((b[0] - px) * (cc[1] - py) - (b[1] - py) * (cc[0] - px)) / area;
-                    let w1 = ((cc[0] - px) * (a[1] - py) - (cc[1] - py) * (a[0] - px)) / area;
+            let inv = 1.0 / area;
+            let xmin = (a[0].min(b[0]).min(cc[0]) - 0.5).ceil().max(0.0) as usize;
+            let xmax = ((a[0].max(b[0]).max(cc[0]) - 0.5).floor().max(-1.0) as isize)
+                .min(VIEW_WIDTH as isize - 1);
+            let ymin = (a[1].min(b[1]).min(cc[1]) - 0.5).ceil().max(0.0) as usize;
+            let ymax =
+                ((a[1].max(b[1]).max(cc[1]) - 0.5).floor().max(-1.0) as isize).min(vh as isize - 1);
+            if xmax < 0 || ymax < 0 {
+                continue;
+            }
+            for y in ymin..=ymax as usize {
+                let py = y as f64 + 0.5;
+                for x in xmin..=xmax as usize {
+                    let px = x as f64 + 0.5;
+                    let w0 = ((b[0] - px) * (cc[1] - py) - (b[1] - py) * (cc[0] - px)) * inv;
+                    let w1 = ((cc[0] - px) * (a[1] - py) - (cc[1] - py) * (a[0] - px)) * inv;
                     let w2 = 1.0 - w0 - w1;
                     if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
                         continue;
                     }
                     let z = w0 * a[2] + w1 * b[2] + w2 * cc[2];
                     let cell = y * VIEW_WIDTH + x;
-                    if z >= depth[cell] {
-                        continue;
-                    }
-                    depth[cell] = z;
-                    let w = [w0, w1, w2];
-                    let mut rgb = [0.0f64; 3];
-                    let mut n = DVec3::ZERO;
-                    for (j, &vi) in t.iter().enumerate() {
-                        let col = vertex_rgb[vi as usize];
-                        for ch in 0..3 {
-                            rgb[ch] += w[j] * f64::from(col[ch]);
-                        }
-                        n += normals[vi as usize].as_dvec3() * w[j];
-                    }
-                    let lambert = n.normalize_or_zero().dot(-forward).abs();
-                    let shade = 0.35 + 0.65 * lambert;
-                    let o = ((y0 + y) * VIEW_WIDTH + x) * 3;
-                    for ch in 0..3 {
-                        canvas.rgb[o + ch] = (rgb[ch] * shade).round().clamp(0.0, 255.0) as u8;
+                    if z < depth[cell] {
+                        depth[cell] = z;
+                        owner[cell] = (ti as u32, w0 as f32, w1 as f32);
                     }
                 }
+            }
+        }
+        let tris = mesh.triangles();
+        for (cell, &(ti, w0, w1)) in owner.iter().enumerate() {
+            if ti == u32::MAX {
+                continue;
+            }
+            let t = tris[ti as usize];
+            let w = [w0, w1, 1.0 - w0 - w1];
+            let mut rgb = [0.0f32; 3];
+            let mut n = Vec3::ZERO;
+            for (j, &vi) in t.iter().enumerate() {
+                let col = vertex_rgb[vi as usize];
+                for ch in 0..3 {
+                    rgb[ch] += w[j] * f32::from(col[ch]);
+                }
+                n += normals[vi as usize] * w[j];
+            }
+            let lambert = f64::from(n.normalize_or_zero().dot(-forward.as_vec3()).abs());
+            let shade = (0.35 + 0.65 * lambert) as f32;
+            let o = (y0 * VIEW_WIDTH + cell) * 3;
+            for ch in 0..3 {
+                canvas.rgb[o + ch] = (rgb[ch] * shade).round().clamp(0.0, 255.0) as u8;
             }
         }
     }

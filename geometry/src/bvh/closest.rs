@@ -3,11 +3,8 @@
 
 use glam::{Vec3, Vec4};
 
+use super::Bvh;
 use super::wide::EMPTY;
-use super::{Bvh, STACK};
-
-/// Deepest stack the wide traversal can need: each level pops one entry and pushes up to four.
-const WIDE_STACK: usize = 3 * STACK + 1;
 
 /// Which part of a triangle a closest point lies on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -117,7 +114,8 @@ impl Bvh {
     /// A finite bound prunes the search and makes far queries cheap.
     #[must_use]
     pub fn closest_point_within(&self, q: Vec3, max_distance: f32) -> Option<ClosestPoint> {
-        self.closest_seeded(q, max_distance * max_distance, None)
+        let mut stack = Vec::with_capacity(64);
+        self.closest_seeded(q, max_distance * max_distance, None, &mut stack)
             .map(|(_, c)| c)
     }
 
@@ -131,11 +129,15 @@ impl Bvh {
     /// than the triangles (many points per triangle) gain more. The answer's distance is the same with or without a seed (it is the
     /// minimum over all triangles either way); only which of several equally near triangles is
     /// reported may differ.
+    ///
+    /// `stack` is the traversal stack, reused between queries: a fixed array zeroed per query
+    /// (3.5 KB) cost more instructions than the search itself on 0.5-1 mm scan points.
     fn closest_seeded(
         &self,
         q: Vec3,
         bound: f32,
         seed: Option<u32>,
+        stack: &mut Vec<(u32, u32, f32)>,
     ) -> Option<(u32, ClosestPoint)> {
         if self.tris.is_empty() || !q.is_finite() || bound.is_nan() {
             return None;
@@ -156,12 +158,9 @@ impl Bvh {
         }
         let (qx, qy, qz) = (Vec4::splat(q.x), Vec4::splat(q.y), Vec4::splat(q.z));
         // (first, count, squared box distance): a wide node when count == 0, else a leaf.
-        let mut stack = [(0u32, 0u32, 0.0f32); WIDE_STACK];
-        stack[0] = (0, 0, root_d);
-        let mut sp = 1usize;
-        while sp > 0 {
-            sp -= 1;
-            let (first, count, d) = stack[sp];
+        stack.clear();
+        stack.push((0, 0, root_d));
+        while let Some((first, count, d)) = stack.pop() {
             if d > best {
                 continue;
             }
@@ -195,8 +194,7 @@ impl Bvh {
                 }
             }
             for &(dl, lane) in &lanes[..n] {
-                stack[sp] = (node.first[lane], node.count[lane], dl);
-                sp += 1;
+                stack.push((node.first[lane], node.count[lane], dl));
             }
         }
         found.map(|f| self.answer(f, best))
@@ -246,9 +244,10 @@ impl Bvh {
             .zip(order.par_chunks(BATCH_CHUNK))
             .for_each(|(out, idx)| {
                 let mut seed = None;
+                let mut stack = Vec::with_capacity(64);
                 for (o, &i) in out.iter_mut().zip(idx) {
                     let q = queries[i as usize];
-                    let hit = self.closest_seeded(q, f32::INFINITY, seed);
+                    let hit = self.closest_seeded(q, f32::INFINITY, seed, &mut stack);
                     if let Some((s, _)) = hit {
                         seed = Some(s);
                     }

@@ -6,8 +6,6 @@
 //! face normals on an edge, and the angle-weighted sum of incident face normals at a vertex.
 //! Negative distances are inside.
 
-use std::collections::HashMap;
-
 use glam::{DVec3, Vec3};
 
 use super::closest::Feature;
@@ -75,8 +73,10 @@ impl SignedDistance {
         let verts = mesh.vertices();
         let mut face_normals = Vec::with_capacity(triangles.len());
         let mut vertex_acc = vec![DVec3::ZERO; verts.len()];
-        // Directed edge (a, b) -> triangle using it.
-        let mut edges: HashMap<(u32, u32), u32> = HashMap::with_capacity(triangles.len() * 3 / 2);
+        // Every directed edge as (undirected key, corner slot 3 t + k); sorted, each closed,
+        // consistently oriented edge is a run of exactly two opposite halves. (Sorting is ~10x
+        // cheaper than hashing the 3 t directed edges of a large mesh.)
+        let mut halves: Vec<(u64, u32)> = Vec::with_capacity(triangles.len() * 3);
         for (t, tri) in triangles.iter().enumerate() {
             let p = tri.map(|i| verts[i as usize].as_dvec3());
             let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
@@ -87,20 +87,49 @@ impl SignedDistance {
                 let angle = e1.dot(e2).clamp(-1.0, 1.0).acos();
                 vertex_acc[tri[k] as usize] += n * angle;
                 let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                if edges.insert((a, b), t as u32).is_some() {
-                    return Err(SignedDistanceError::BadEdge(a.min(b), a.max(b)));
-                }
+                halves.push((
+                    (u64::from(a.min(b)) << 32) | u64::from(a.max(b)),
+                    (3 * t + k) as u32,
+                ));
             }
         }
+        halves.sort_unstable();
+        let ends = |slot: u32| {
+            let (t, k) = (slot as usize / 3, slot as usize % 3);
+            (triangles[t][k], triangles[t][(k + 1) % 3])
+        };
+        let split = |key: u64| ((key >> 32) as u32, key as u32);
         let mut edge_normals = vec![[Vec3::ZERO; 3]; triangles.len()];
-        for (t, tri) in triangles.iter().enumerate() {
-            for k in 0..3 {
-                let (a, b) = (tri[k], tri[(k + 1) % 3]);
-                let Some(&other) = edges.get(&(b, a)) else {
-                    return Err(SignedDistanceError::OpenEdge(a.min(b), a.max(b)));
-                };
-                edge_normals[t][k] = face_normals[t] + face_normals[other as usize];
+        let mut open = None;
+        let mut i = 0;
+        while i < halves.len() {
+            let key = halves[i].0;
+            let mut j = i + 1;
+            while j < halves.len() && halves[j].0 == key {
+                j += 1;
             }
+            let (lo, hi) = split(key);
+            let run = &halves[i..j];
+            if lo == hi {
+                // A repeated index (degenerate triangle): the edge is its own opposite.
+                for &(_, slot) in run {
+                    let t = slot as usize / 3;
+                    edge_normals[t][slot as usize % 3] = face_normals[t] * 2.0;
+                }
+            } else if run.len() == 2 && ends(run[0].1) != ends(run[1].1) {
+                let (s0, s1) = (run[0].1 as usize, run[1].1 as usize);
+                let sum = face_normals[s0 / 3] + face_normals[s1 / 3];
+                edge_normals[s0 / 3][s0 % 3] = sum;
+                edge_normals[s1 / 3][s1 % 3] = sum;
+            } else if run.len() == 1 {
+                open.get_or_insert((lo, hi));
+            } else {
+                return Err(SignedDistanceError::BadEdge(lo, hi));
+            }
+            i = j;
+        }
+        if let Some((a, b)) = open {
+            return Err(SignedDistanceError::OpenEdge(a, b));
         }
         let vertex_normals = vertex_acc
             .into_iter()
