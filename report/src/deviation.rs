@@ -169,9 +169,14 @@ impl ModelSurface {
     }
 }
 
-/// Least weight a vertex must gather to carry a deviation in the colour map (one point's worth,
-/// spread by barycentric weights over the triangle's corners).
-pub const MIN_VERTEX_WEIGHT: f32 = 0.5;
+/// Least weight a vertex must gather to carry a deviation in the colour map (a tenth of one
+/// point's worth, spread by barycentric weights over the triangle's corners). A vertex with
+/// less takes the mean of its neighbours when at least [`FILL_SHARE`] of them have a value, so a
+/// model finer than the scan shows no speckle while the scan's holes stay grey.
+pub const MIN_VERTEX_WEIGHT: f32 = 0.1;
+
+/// Share of a vertex's neighbours that must have a value for it to take their mean.
+pub const FILL_SHARE: f32 = 0.75;
 
 /// Per model vertex: the barycentric-weighted mean deviation (metres) of the tester points whose
 /// closest point lies on its triangles; NaN where fewer than [`MIN_VERTEX_WEIGHT`] gathered
@@ -190,13 +195,42 @@ pub fn vertex_deviations(mesh: &TriangleMesh, devs: &[Option<PointDeviation>]) -
             weight[t[k] as usize] += w;
         }
     }
-    sum.iter()
+    let own: Vec<f32> = sum
+        .iter()
         .zip(&weight)
         .map(|(&s, &w)| {
             if w >= MIN_VERTEX_WEIGHT {
                 (s / f64::from(w)) as f32
             } else {
                 f32::NAN
+            }
+        })
+        .collect();
+    // One pass over the edges: each empty vertex sums its neighbours' values.
+    let mut nsum = vec![0.0f32; n];
+    let mut nval = vec![0u32; n];
+    let mut nall = vec![0u32; n];
+    for t in tris {
+        for k in 0..3 {
+            let (a, b) = (t[k] as usize, t[(k + 1) % 3] as usize);
+            for (x, y) in [(a, b), (b, a)] {
+                if own[x].is_nan() {
+                    nall[x] += 1;
+                    if !own[y].is_nan() {
+                        nval[x] += 1;
+                        nsum[x] += own[y];
+                    }
+                }
+            }
+        }
+    }
+    own.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            if v.is_nan() && nval[i] > 0 && nval[i] as f32 >= FILL_SHARE * nall[i] as f32 {
+                nsum[i] / nval[i] as f32
+            } else {
+                v
             }
         })
         .collect()

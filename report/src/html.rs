@@ -60,7 +60,7 @@ const STYLE: &str = "body{font-family:sans-serif;margin:24px auto;max-width:980p
 h1{font-size:1.6em;margin-bottom:0}h2{border-bottom:2px solid #ccc;padding-bottom:2px;margin-top:1.8em}\
 table{border-collapse:collapse;margin:8px 0 16px}th,td{border:1px solid #bbb;padding:3px 8px;text-align:right}\
 th{background:#eef}td.l,th.l{text-align:left}.note{color:#555;font-size:0.9em}\
-.grid{display:flex;flex-wrap:wrap;gap:12px}.grid figure{margin:0}figcaption{font-size:0.9em;text-align:center}\
+.grid{display:flex;flex-wrap:wrap;gap:12px}.grid figure{margin:0;width:300px}figcaption{font-size:0.9em;text-align:center}\
 img.views{max-width:100%;border:1px solid #ccc}.rule{background:#fff8e0;border:1px solid #e0c060;padding:6px 10px}";
 
 impl Page<'_> {

@@ -212,16 +212,16 @@ pub fn model_views(mesh: &TriangleMesh, vertex_rgb: &[[u8; 3]]) -> Result<Vec<u8
             let mut n = Vec3::ZERO;
             for (j, &vi) in t.iter().enumerate() {
                 let col = vertex_rgb[vi as usize];
-                for ch in 0..3 {
-                    rgb[ch] += w[j] * f32::from(col[ch]);
+                for (acc, c) in rgb.iter_mut().zip(col) {
+                    *acc += w[j] * f32::from(c);
                 }
                 n += normals[vi as usize] * w[j];
             }
             let lambert = f64::from(n.normalize_or_zero().dot(-forward.as_vec3()).abs());
             let shade = (0.35 + 0.65 * lambert) as f32;
             let o = (y0 * VIEW_WIDTH + cell) * 3;
-            for ch in 0..3 {
-                canvas.rgb[o + ch] = (rgb[ch] * shade).round().clamp(0.0, 255.0) as u8;
+            for (px, c) in canvas.rgb[o..o + 3].iter_mut().zip(rgb) {
+                *px = (c * shade).round().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -277,7 +277,12 @@ pub fn histogram_svg(h: &Histogram, range_mm: f64) -> String {
     let total: u64 = h.counts.iter().sum::<u64>() + h.below + h.above;
     let total = total.max(1) as f64;
     let peak = h.counts.iter().copied().max().unwrap_or(0).max(1) as f64 / total * 100.0;
-    let top = (peak / 5.0).ceil().max(1.0) * 5.0;
+    // Four ticks of a round step (1, 2, 5, 10, 20, 25, 50 %) that reach the peak.
+    let step = [1.0, 2.0, 5.0, 10.0, 20.0, 25.0]
+        .into_iter()
+        .find(|s| 4.0 * s >= peak)
+        .unwrap_or(25.0);
+    let top = 4.0 * step;
     let n = h.counts.len().max(1) as f64;
     let bw = (x1 - x0) / n;
     let mut s = format!(
@@ -387,20 +392,20 @@ pub fn section_svg(s: &Section, range_mm: f64) -> String {
             );
         }
     }
-    let _ = write!(
-        out,
-        r##"<path d="{}" fill="none" stroke="#123a80" stroke-width="1.6"/>"##,
-        poly(contour)
-    );
     let step = s.points.len().div_ceil(MAX_PLOT_POINTS).max(1);
     for p in s.points.iter().step_by(step) {
         let (x, y) = to(p.at);
         let _ = write!(
             out,
-            r#"<circle cx="{x:.1}" cy="{y:.1}" r="1.6" fill="{}"/>"#,
+            r#"<circle cx="{x:.1}" cy="{y:.1}" r="1.3" fill="{}"/>"#,
             hex(colour(p.deviation_m * 1e3, range_mm))
         );
     }
+    let _ = write!(
+        out,
+        r##"<path d="{}" fill="none" stroke="#123a80" stroke-width="1.6"/>"##,
+        poly(contour)
+    );
     let bar = 0.010 * scale;
     let _ = write!(
         out,

@@ -436,7 +436,7 @@ pub fn section(kind: SectionKind, plane: Plane, mesh: &TriangleMesh, tester: &[V
             }
             let q = plane.to_2d(p);
             let d = contours[sel].distance(q);
-            if !(d <= MAX_IN_PLANE_DISTANCE_M) {
+            if d.is_nan() || d > MAX_IN_PLANE_DISTANCE_M {
                 continue;
             }
             let nearer_elsewhere = contours

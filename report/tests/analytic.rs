@@ -1,6 +1,8 @@
 //! The exact tests the issue names: sphere in sphere and offset plane (known deviations and
 //! signs), a cylinder section's circumference, a bent cylinder's angle.
 
+#![allow(clippy::unwrap_used)] // test helpers panic on setup failure by design
+
 use glam::{DVec3, Vec3};
 use limbrig_geometry::TriangleMesh;
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};

@@ -1,5 +1,7 @@
 //! The template's real rig as the model, and bad inputs rejected with clear errors.
 
+#![allow(clippy::unwrap_used)] // test helpers panic on setup failure by design
+
 use std::path::Path;
 
 use limbrig_geometry::keypoints::KEYPOINT_COUNT;

@@ -2,6 +2,8 @@
 //! true surface moved out by a known offset, a scan sampled from the true surface, and the
 //! simulator's measurements and pose.
 
+#![allow(clippy::unwrap_used)] // test helpers panic on setup failure by design
+
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -16,8 +18,8 @@ use limbrig_template::Side;
 const OFFSET_M: f32 = 0.0004;
 
 fn patient(preset: Preset, side: SimSide) -> &'static Patient {
-    static CACHE: OnceLock<std::sync::Mutex<Vec<(Preset, SimSide, &'static Patient)>>> =
-        OnceLock::new();
+    type Built = Vec<(Preset, SimSide, &'static Patient)>;
+    static CACHE: OnceLock<std::sync::Mutex<Built>> = OnceLock::new();
     let cache = CACHE.get_or_init(|| std::sync::Mutex::new(Vec::new()));
     let mut c = cache.lock().unwrap();
     if let Some((_, _, p)) = c.iter().find(|(a, b, _)| *a == preset && *b == side) {
