@@ -8,6 +8,7 @@
 //! - [`section`]: the four sections of Table 2 (mid upper arm, mid forearm, wrist, palm);
 //! - [`measure`]: circumferences, lengths, angles;
 //! - [`render`] and [`html`]: the pictures and the self-contained `report.html`;
+//! - [`ply_out`]: `deviation.ply`, the model with colours and the deviation as properties;
 //! - [`inputs`]: the model, scan and truth directories read through their file formats;
 //! - [`fixture`]: a model directory from any closed mesh and its keypoints (tests, benches, and
 //!   reports on the simulator's truth itself).
