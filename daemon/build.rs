@@ -17,6 +17,9 @@ fn main() {
     if std::env::var_os("CARGO_FEATURE_REALSENSE").is_none() {
         return;
     }
+    if std::env::var("CARGO_CFG_TARGET_ARCH").as_deref() == Ok("aarch64") {
+        require_board_librealsense();
+    }
     let manifest = std::path::PathBuf::from(
         std::env::var("CARGO_MANIFEST_DIR").expect("cargo always sets CARGO_MANIFEST_DIR"),
     );
@@ -38,5 +41,31 @@ fn main() {
         if !dir.is_empty() {
             println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
         }
+    }
+}
+
+/// On aarch64 (the ring's board) there is no pyrealsense2 wheel to take librealsense2 from, so the
+/// `realsense` feature needs a librealsense 2.56 built on or for the board. Without one, stop here
+/// with what to install instead of realsense-sys's bare "pkg-config failed".
+fn require_board_librealsense() {
+    println!("cargo:rerun-if-env-changed=PKG_CONFIG_PATH");
+    println!("cargo:rerun-if-env-changed=PKG_CONFIG_LIBDIR_aarch64_unknown_linux_gnu");
+    println!("cargo:rerun-if-env-changed=PKG_CONFIG_PATH_aarch64_unknown_linux_gnu");
+    match pkg_config::Config::new()
+        .atleast_version("2.56")
+        .cargo_metadata(false)
+        .probe("realsense2")
+    {
+        Ok(_) => {}
+        Err(e) => panic!(
+            "the `realsense` feature on aarch64 needs librealsense 2.56 (realsense2.pc) for the \
+             board, and pkg-config did not find it ({e}). PyPI has no aarch64 pyrealsense2 wheel, \
+             so build librealsense v2.56.5 from source on the board (or into a sysroot for it) \
+             with -DFORCE_RSUSB_BACKEND=ON -DBUILD_EXAMPLES=OFF -DBUILD_GRAPHICAL_EXAMPLES=OFF, \
+             install it (it puts realsense2.pc under <prefix>/lib/pkgconfig), and point \
+             PKG_CONFIG_PATH (or, cross-building, PKG_CONFIG_PATH_aarch64_unknown_linux_gnu) at \
+             that directory; the recipe is in daemon/README.md, \"On the board\". Or build \
+             without the feature (the default): limbrigd then runs the simulated ring."
+        ),
     }
 }

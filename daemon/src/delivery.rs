@@ -50,7 +50,7 @@ pub struct Produced {
     /// The encoded message.
     pub body: Vec<u8>,
     /// Told when the acquisition is on disk (or why not).
-    pub spooled: Option<oneshot::Sender<Result<(), String>>>,
+    pub spooled: Option<oneshot::Sender<Result<(), Refusal>>>,
 }
 
 /// Counters for tests and status.
@@ -66,10 +66,28 @@ pub struct DeliveryStats {
     pub connections: u64,
 }
 
+/// Why the spool did not take an acquisition (or could not number one).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Refusal {
+    /// The spool's error, as text.
+    pub message: String,
+    /// Whether the spool's filesystem is full ([`SpoolError::is_storage_full`]).
+    pub storage_full: bool,
+}
+
+impl From<SpoolError> for Refusal {
+    fn from(e: SpoolError) -> Self {
+        Self {
+            storage_full: e.is_storage_full(),
+            message: e.to_string(),
+        }
+    }
+}
+
 /// Requests other tasks may make of the delivery task.
 #[derive(Debug)]
 enum Request {
-    Allocate(u128, oneshot::Sender<Result<EntryId, String>>),
+    Allocate(u128, oneshot::Sender<Result<EntryId, Refusal>>),
     Pending(oneshot::Sender<Vec<EntryId>>),
     Backlog(oneshot::Sender<Backlog>),
     Stats(oneshot::Sender<DeliveryStats>),
@@ -98,9 +116,21 @@ pub enum DeliveryError {
     /// The delivery task has stopped (shutdown).
     #[error("the delivery task has stopped (the daemon is shutting down)")]
     Stopped,
-    /// The spool refused the acquisition.
-    #[error("spooling failed: {0}")]
-    Spool(String),
+    /// The spool refused the acquisition (or its id): a full disk, a failing one.
+    #[error("{}", spool_message(.0))]
+    Spool(Refusal),
+}
+
+fn spool_message(r: &Refusal) -> String {
+    if r.storage_full {
+        format!(
+            "the ring's storage is full, the acquisition was not kept: {} (let the host take the \
+             waiting acquisitions, or free space on the spool's filesystem)",
+            r.message
+        )
+    } else {
+        format!("spooling failed: {}", r.message)
+    }
 }
 
 impl DeliveryHandle {
@@ -294,7 +324,7 @@ async fn run(
             }
             request = requests.recv() => match request {
                 Some(Request::Allocate(session, reply)) => {
-                    let _ = reply.send(state.spool.allocate(session).map_err(|e| e.to_string()));
+                    let _ = reply.send(state.spool.allocate(session).map_err(Refusal::from));
                 }
                 Some(Request::Pending(reply)) => {
                     let _ = reply.send(state.spool.pending());
@@ -315,7 +345,7 @@ async fn run(
                 let result = state.spool.put(item.id, &item.body).map(|_| ());
                 let ok = result.is_ok();
                 if let Some(reply) = item.spooled {
-                    let _ = reply.send(result.map_err(|e: SpoolError| e.to_string()));
+                    let _ = reply.send(result.map_err(Refusal::from));
                 }
                 if ok {
                     state.stats.spooled += 1;

@@ -746,6 +746,21 @@ impl CaptureLoop {
         self.publish_status().await;
     }
 
+    /// A capture that could not be spooled (a full disk, a failing one) is refused: the operator
+    /// sees it on the ring, the host (when connected) gets the reason, and nothing half-written
+    /// stays behind (the spool's writes are atomic). The next press tries again.
+    fn refuse_unspooled(&mut self, e: &delivery::DeliveryError) {
+        let code = match e {
+            delivery::DeliveryError::Spool(r) if r.storage_full => ErrorCode::SPOOL_FULL,
+            _ => ErrorCode::CAPTURE_FAILED,
+        };
+        tracing::warn!("capture refused: {e}");
+        self.indicator.show(&Signal::Failed(e.to_string()));
+        let _ = self
+            .notices
+            .send(error(code, &format!("capture refused: {e}")));
+    }
+
     async fn one(&mut self, event: TriggerEvent) {
         let Some(processor) = self.processor.clone() else {
             let why = self
@@ -809,7 +824,7 @@ impl CaptureLoop {
         let id = match self.delivery.allocate(session).await {
             Ok(id) => id,
             Err(e) => {
-                self.indicator.show(&Signal::Failed(e.to_string()));
+                self.refuse_unspooled(&e);
                 return;
             }
         };
@@ -844,7 +859,7 @@ impl CaptureLoop {
         };
         let encoded_bytes = bytes.len();
         if let Err(e) = self.delivery.submit(id, bytes).await {
-            self.indicator.show(&Signal::Failed(e.to_string()));
+            self.refuse_unspooled(&e);
             return;
         }
         let spooled = Instant::now();

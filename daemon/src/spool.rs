@@ -7,7 +7,8 @@
 //!   + CRC-32 of the body (u32 LE) + the body (the protocol's encoded acquisition, opaque here);
 //! - `next-<session:032x>`: the session's next sequence number, decimal, so a sequence number is
 //!   never reused within a session, across restarts too;
-//! - `*.tmp`: a write in progress; a crash leaves at most one, removed on open.
+//! - `.<name>.tmp-<pid>-<n>` ([`limbrig_geometry::fsio`]'s temporary sibling) and `*.tmp`: a write
+//!   in progress; a crash (a power cut, SIGKILL) leaves at most one of each, removed on open.
 //!
 //! Each file is written to a temp name, fsynced, renamed into place and the directory fsynced:
 //! a file with the final name is always complete. A file whose checksum fails is renamed to
@@ -61,6 +62,40 @@ pub enum SpoolError {
     },
 }
 
+impl SpoolError {
+    /// Whether the spool's filesystem is full (or the user's quota spent): the capture is refused
+    /// until the host takes what waits, or space is freed.
+    #[must_use]
+    pub fn is_storage_full(&self) -> bool {
+        match self {
+            Self::Io { source, .. } => {
+                source.kind() == std::io::ErrorKind::StorageFull
+                    || source.kind() == std::io::ErrorKind::QuotaExceeded
+                    || source.raw_os_error() == Some(28) // ENOSPC on Linux
+                    || source.raw_os_error() == Some(122) // EDQUOT on Linux
+            }
+            _ => false,
+        }
+    }
+}
+
+/// Whether `name` is [`limbrig_geometry::fsio`]'s temporary sibling of a spool file
+/// (`.<name>.tmp-<pid>-<n>`): a write a crash interrupted.
+fn is_write_in_progress(name: &str) -> bool {
+    let Some(rest) = name.strip_prefix('.') else {
+        return false;
+    };
+    let Some((target, suffix)) = rest.rsplit_once(".tmp-") else {
+        return false;
+    };
+    let counters = suffix.split('-').collect::<Vec<_>>();
+    (target.starts_with("acq-") || target.starts_with("next-"))
+        && counters.len() == 2
+        && counters
+            .iter()
+            .all(|c| !c.is_empty() && c.bytes().all(|b| b.is_ascii_digit()))
+}
+
 fn io<'a>(path: &'a Path, action: &'static str) -> impl FnOnce(std::io::Error) -> SpoolError + 'a {
     move |source| SpoolError::Io {
         path: path.to_owned(),
@@ -110,7 +145,7 @@ impl Spool {
             let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_owned) else {
                 continue;
             };
-            if name.ends_with(".tmp") {
+            if name.ends_with(".tmp") || is_write_in_progress(&name) {
                 tracing::warn!(file = %path.display(), "removing an interrupted spool write");
                 fs::remove_file(&path).map_err(io(&path, "removing a temp file"))?;
                 continue;
@@ -402,6 +437,52 @@ mod tests {
         assert!(p2.with_extension("corrupt").exists());
         assert!(!tmp.exists());
         assert!(matches!(s.get(two), Err(SpoolError::Missing { .. })));
+    }
+
+    #[test]
+    fn a_write_cut_by_a_crash_is_removed_on_open() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut s = Spool::open(dir.path()).expect("open");
+        let one = EntryId { session: S, seq: 1 };
+        s.put(one, b"kept").expect("put");
+        drop(s);
+        // What fsio leaves when the process dies between create and rename: a torn entry and a
+        // torn sequence counter, each under its temporary name.
+        let torn = [
+            format!(".{}.tmp-4242-0", entry_name(EntryId { session: S, seq: 2 })),
+            format!(".next-{S:032x}.tmp-4242-1"),
+        ];
+        for t in &torn {
+            fs::write(dir.path().join(t), b"LBRSPOOL torn").expect("write");
+        }
+        // Not ours: left alone.
+        fs::write(dir.path().join(".hidden.tmp-x"), b"x").expect("write");
+        let s = Spool::open(dir.path()).expect("reopen");
+        assert_eq!(s.pending(), vec![one]);
+        for t in &torn {
+            assert!(!dir.path().join(t).exists(), "{t} removed");
+        }
+        assert!(dir.path().join(".hidden.tmp-x").exists());
+        assert!(is_write_in_progress(".acq-x.bin.tmp-1-2"));
+        assert!(!is_write_in_progress(".acq-x.bin.tmp-1-"));
+        assert!(!is_write_in_progress("acq-x.bin.tmp-1-2"));
+    }
+
+    #[test]
+    fn a_full_disk_is_told_apart() {
+        let full = SpoolError::Io {
+            path: PathBuf::from("/spool/acq.bin"),
+            action: "writing atomically",
+            source: std::io::Error::from_raw_os_error(28),
+        };
+        assert!(full.is_storage_full());
+        let denied = SpoolError::Io {
+            path: PathBuf::from("/spool/acq.bin"),
+            action: "writing atomically",
+            source: std::io::Error::from(std::io::ErrorKind::PermissionDenied),
+        };
+        assert!(!denied.is_storage_full());
+        assert!(!SpoolError::TooLarge { bytes: 1 }.is_storage_full());
     }
 
     #[test]
