@@ -548,6 +548,26 @@ impl Host {
         self.send(&Message::StatusRequest(StatusRequest {})).await
     }
 
+    /// Ask for the ring's status and wait for it (handling what arrives meanwhile); returns the
+    /// spool depth.
+    ///
+    /// # Errors
+    /// When the link drops or no answer comes.
+    pub async fn status(&mut self) -> anyhow::Result<u32> {
+        if !self.ask_status().await {
+            bail!("the link dropped asking for the status");
+        }
+        let t0 = Instant::now();
+        while t0.elapsed() < CAPTURE_TIMEOUT {
+            match self.step(Duration::from_millis(500)).await? {
+                Event::Status(depth) => return Ok(depth),
+                Event::Closed => bail!("the link dropped asking for the status"),
+                _ => {}
+            }
+        }
+        bail!("no status within {CAPTURE_TIMEOUT:?}")
+    }
+
     /// Send the acknowledgements held back.
     pub async fn release_acks(&mut self) {
         self.hold_acks = false;
@@ -1125,6 +1145,7 @@ pub async fn day_of_use(
         warmup,
         ..DayReport::default()
     };
+    host.status().await?;
     report.samples.push(sample(&ring, 0));
     let mut total = 0.0;
     for i in 1..=captures {
@@ -1135,6 +1156,9 @@ pub async fn day_of_use(
             .with_context(|| format!("capture {i}"))?;
         total += t0.elapsed().as_secs_f64();
         if i % every.max(1) == 0 || i == warmup || i == captures {
+            // Sampled at rest: the ring answers a status request from its capture loop, so the
+            // answer means the capture has finished (its frames dropped), not merely arrived.
+            host.status().await?;
             report.samples.push(sample(&ring, i));
         }
     }
