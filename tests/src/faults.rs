@@ -177,6 +177,19 @@ impl Bench {
             "[sim]\nseed = {}\n[landmarks]\nenabled = {}",
             opts.seed, opts.landmarks
         );
+        if opts.landmarks {
+            // This checkout's models and runtime (scripts/setup), named rather than left to the
+            // daemon's defaults, which depend on where its binary lies.
+            let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+            let _ = writeln!(
+                text,
+                "model_dir = {:?}\nruntime_library = {:?}",
+                repo.join("assets/hand").display().to_string(),
+                repo.join(".cache/onnxruntime/libonnxruntime.so.1.31.1")
+                    .display()
+                    .to_string()
+            );
+        }
         std::fs::write(&config, text).context("writing the config")?;
         Ok(Self {
             opts,

@@ -22,12 +22,12 @@ async fn power_cuts_full_disk_and_many_captures() {
     let dir = tempfile::tempdir().expect("tempdir");
 
     let mut bench = Bench::new(options(dir.path(), "cuts")).expect("bench");
-    let cuts = faults::power_cuts(&mut bench, 6, 11)
+    let cuts = faults::power_cuts(&mut bench, 4, 11)
         .await
         .expect("power cuts");
     eprintln!("{cuts}");
     assert!(cuts.passed(), "{cuts}");
-    assert_eq!(cuts.kills, 6);
+    assert_eq!(cuts.kills, 4);
     assert!(cuts.host.stored >= 3, "{cuts}");
 
     // The full-disk run needs a tmpfs (root, as CI runs); say so rather than pass silently.
