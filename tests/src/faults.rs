@@ -911,7 +911,10 @@ pub async fn power_cuts(
                 if t0.elapsed() > give_up {
                     break;
                 }
-                let _ = host.step(Duration::from_micros(300)).await?;
+                // Missed the write (it was over between two looks): cut after delivery instead.
+                if let Event::Acquisition(_) = host.step(Duration::from_micros(300)).await? {
+                    break;
+                }
             }
         } else {
             report.cuts.aimed_at_capture += 1;
