@@ -420,6 +420,9 @@ enum Store {
     Hashes,
 }
 
+/// One encrypted connection to the ring, split into its halves.
+type Link = (Receiver<ReadHalf<TcpStream>>, Sender<WriteHalf<TcpStream>>);
+
 /// The scripted host.
 #[derive(Debug)]
 pub struct Host {
@@ -432,7 +435,7 @@ pub struct Host {
     pub acquisitions: BTreeMap<(u128, u32), (String, usize)>,
     /// Counters.
     pub counts: HostCounts,
-    link: Option<(Receiver<ReadHalf<TcpStream>>, Sender<WriteHalf<TcpStream>>)>,
+    link: Option<Link>,
     /// Hold acknowledgements (a host that has not stored yet) until [`Host::release_acks`].
     pub hold_acks: bool,
     held: Vec<(u128, u32)>,

@@ -38,7 +38,8 @@ fuzz_target!(|data: &[u8]| {
                         let mut bytes = Vec::new();
                         write_frame(&mut bytes, &frame).expect("a decoded frame re-encodes");
                         let mut again = Cursor::new(&bytes);
-                        let Ok(Some(Reply::Frame(h2))) = read_message::<_, Reply>(&mut again) else {
+                        let Ok(Some(Reply::Frame(h2))) = read_message::<_, Reply>(&mut again)
+                        else {
                             panic!("a re-encoded frame header decodes");
                         };
                         let back = read_frame_images(&mut again, h2).expect("its images decode");
