@@ -68,7 +68,24 @@ impl SignedDistance {
         if mesh.triangle_count() == 0 {
             return Err(SignedDistanceError::Empty);
         }
-        let bvh = Bvh::build(mesh)?;
+        // The tree and the pseudo-normals are independent: build them side by side.
+        let (bvh, normals) = rayon::join(|| Bvh::build(mesh), || Self::pseudo_normals(mesh));
+        let bvh = bvh?;
+        let (triangles, face_normals, edge_normals, vertex_normals) = normals?;
+        Ok(Self {
+            bvh,
+            triangles,
+            face_normals,
+            edge_normals,
+            vertex_normals,
+        })
+    }
+
+    /// Face, edge and vertex pseudo-normals of a closed, consistently oriented mesh.
+    #[allow(clippy::type_complexity)]
+    fn pseudo_normals(
+        mesh: &TriangleMesh,
+    ) -> Result<(Vec<[u32; 3]>, Vec<Vec3>, Vec<[Vec3; 3]>, Vec<Vec3>), SignedDistanceError> {
         let triangles = mesh.triangles().to_vec();
         let verts = mesh.vertices();
         let mut face_normals = Vec::with_capacity(triangles.len());
@@ -93,7 +110,10 @@ impl SignedDistance {
                 ));
             }
         }
-        halves.sort_unstable();
+        {
+            use rayon::slice::ParallelSliceMut as _;
+            halves.par_sort_unstable();
+        }
         let ends = |slot: u32| {
             let (t, k) = (slot as usize / 3, slot as usize % 3);
             (triangles[t][k], triangles[t][(k + 1) % 3])
@@ -135,13 +155,7 @@ impl SignedDistance {
             .into_iter()
             .map(|n| n.normalize_or_zero().as_vec3())
             .collect();
-        Ok(Self {
-            bvh,
-            triangles,
-            face_normals,
-            edge_normals,
-            vertex_normals,
-        })
+        Ok((triangles, face_normals, edge_normals, vertex_normals))
     }
 
     /// The BVH (for unsigned closest points and ray casts on the same mesh).
