@@ -109,6 +109,8 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     );
     let options = limbrig_report::ReportOptions::default();
     let (mut read, mut build) = (Vec::new(), Vec::new());
+    // Each step's wall time (report.json's timings_ms; the steps overlap).
+    let mut steps: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     for _ in 0..a.reps.max(1) {
         let t = Instant::now();
         let inputs = limbrig_report::read_inputs(&p)
@@ -117,6 +119,11 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let t = Instant::now();
         let r = limbrig_report::build(&inputs, &options)?;
         build.push(t.elapsed().as_secs_f64());
+        for (k, v) in &r.json.timings_ms {
+            if let Some(v) = v.as_f64() {
+                steps.entry(k.clone()).or_default().push(v / 1e3);
+            }
+        }
         std::hint::black_box(r);
     }
     let med = |v: &mut Vec<f64>| {
@@ -131,6 +138,12 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         a.reps.max(1),
         rayon_threads()
     );
+    let steps: Vec<String> = steps
+        .into_iter()
+        .filter(|(k, _)| k != "total")
+        .map(|(k, mut v)| format!("{k} {:.0}", med(&mut v)))
+        .collect();
+    println!("  steps, ms (median; they overlap): {}", steps.join(", "));
     Ok(())
 }
 

@@ -6,8 +6,6 @@
 //! `limbrig_geometry::SignedDistance`). A model with holes cannot say inside from outside; it is
 //! then signed by the closest triangle's normal, as CloudCompare does, and the report says so.
 
-use std::collections::HashMap;
-
 use glam::Vec3;
 use limbrig_geometry::{Bvh, SignedDistance, SignedDistanceError, TriangleMesh};
 use serde::Serialize;
@@ -62,18 +60,28 @@ pub struct ModelSurface {
 /// The mesh with vertices at bit-identical positions merged (same triangles, same order), and
 /// how many were merged.
 fn weld_exact(mesh: &TriangleMesh) -> (TriangleMesh, usize) {
-    let mut first: HashMap<[u32; 3], u32> = HashMap::with_capacity(mesh.vertex_count());
-    let remap: Vec<u32> = mesh
+    // Sorted by (position bits, index): each run of one position maps to its first index.
+    // (Sorting in parallel is several times cheaper than hashing 800k positions.)
+    use rayon::slice::ParallelSliceMut as _;
+    let mut keyed: Vec<([u32; 3], u32)> = mesh
         .vertices()
         .iter()
         .enumerate()
-        .map(|(i, v)| {
-            *first
-                .entry(v.to_array().map(f32::to_bits))
-                .or_insert(i as u32)
-        })
+        .map(|(i, v)| (v.to_array().map(f32::to_bits), i as u32))
         .collect();
-    let merged = mesh.vertex_count() - first.len();
+    keyed.par_sort_unstable();
+    let mut remap = vec![0u32; keyed.len()];
+    let mut distinct = 0usize;
+    let mut i = 0;
+    while i < keyed.len() {
+        let (key, first) = keyed[i];
+        distinct += 1;
+        while i < keyed.len() && keyed[i].0 == key {
+            remap[keyed[i].1 as usize] = first;
+            i += 1;
+        }
+    }
+    let merged = mesh.vertex_count() - distinct;
     let tris = mesh
         .triangles()
         .iter()

@@ -540,6 +540,30 @@ pub fn scan_like(mesh: &TriangleMesh, s: &ScanLike) -> PointCloud {
     PointCloud::new(pts).with_normals(nrm).unwrap_or_default()
 }
 
+/// Points on `mesh`, area-uniform, about one per `spacing_m` squared: each triangle takes
+/// `floor(area / spacing^2 + u)` points (u uniform in [0, 1)), placed uniformly inside it. One
+/// pass over the triangles in order (no search per point), so a 1.6 M-triangle surface is
+/// sampled in a few tens of milliseconds; the same `seed` gives the same points.
+#[must_use]
+pub fn sample_surface(mesh: &TriangleMesh, spacing_m: f32, seed: u64) -> Vec<Vec3> {
+    let mut rng = SplitMix64::new(seed);
+    let per_area = 1.0 / f64::from(spacing_m).powi(2);
+    let mut pts = Vec::with_capacity((mesh.area() * per_area * 1.01) as usize + 16);
+    for t in 0..mesh.triangle_count() {
+        let [a, b, c] = mesh.triangle(t).map(|v| v.as_dvec3());
+        let expected = 0.5 * (b - a).cross(c - a).length() * per_area;
+        let k = (expected + rng.uniform()).floor() as usize;
+        for _ in 0..k {
+            let (mut u, mut v) = (rng.uniform(), rng.uniform());
+            if u + v > 1.0 {
+                (u, v) = (1.0 - u, 1.0 - v);
+            }
+            pts.push((a + (b - a) * u + (c - a) * v).as_vec3());
+        }
+    }
+    pts
+}
+
 /// `mesh` with every vertex moved along its normal by `offset(vertex)` metres (positive
 /// outwards).
 #[must_use]

@@ -114,6 +114,13 @@ impl Page<'_> {
                 esc(&t.dir),
                 esc(&t.patient.to_string())
             );
+            if let Some(l) = t.proximal_limit_mm {
+                let _ = write!(
+                    s,
+                    "<p class=\"note\">The true surface is compared as far up the arm as the scan reaches ({l:.0} mm above the true elbow); {} sampled points beyond are left out.</p>",
+                    t.points_beyond_limit
+                );
+            }
             if let Some(sd) = &t.scan_deviation {
                 let _ = write!(
                     s,
@@ -286,7 +293,7 @@ impl Page<'_> {
         let truth = j.truth.as_ref().map(|t| &t.measurements);
         match truth {
             Some(_) => s.push_str(
-                "<tr><th class=\"l\">measurement</th><th>model</th><th>truth</th><th>model &minus; truth</th><th>unit</th></tr>",
+                "<tr><th class=\"l\">measurement</th><th>model</th><th>truth</th><th>model &minus; truth</th><th>model surface at the true keypoints &minus; truth</th><th>unit</th></tr>",
             ),
             None => s.push_str("<tr><th class=\"l\">measurement</th><th>model</th><th>unit</th></tr>"),
         }
@@ -296,12 +303,15 @@ impl Page<'_> {
                 Some(c) => {
                     let _ = write!(
                         s,
-                        "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                        "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
                         esc(&m.label),
                         opt(m.value, digits),
                         opt(c.truth, digits),
                         c.difference
                             .map_or("&ndash;".to_owned(), |d| format!("{d:+.1}")),
+                        c.model_at_true_keypoints
+                            .zip(c.truth)
+                            .map_or("&ndash;".to_owned(), |(a, t)| format!("{:+.1}", a - t)),
                         m.unit
                     );
                 }
@@ -316,7 +326,7 @@ impl Page<'_> {
                 }
             }
         }
-        s.push_str("</table><p class=\"note\">Circumferences: the convex hull of the model's section (a tape). Lengths: between joint centres along the chain, plus the skin beyond a fingertip. Angles: from the keypoints (README of limbrig-report).</p>");
+        s.push_str("</table><p class=\"note\">Circumferences: the convex hull of the model's section (a tape). Lengths: between joint centres along the chain, plus the skin beyond a fingertip. Angles: from the keypoints (README of limbrig-report). With the truth, the last difference is the model's surface measured at the true keypoints: what is left of the difference once the fit's keypoints are set aside.</p>");
     }
 
     fn keypoints(&self, s: &mut String) {

@@ -33,6 +33,7 @@ use std::time::Instant;
 
 use glam::{DVec3, Vec3};
 use limbrig_geometry::TriangleMesh;
+use limbrig_template::Side;
 use serde::Serialize;
 
 use crate::deviation::{ModelSurface, PointDeviation, SignMethod};
@@ -96,6 +97,9 @@ pub enum ReportError {
     /// The JSON could not be serialised.
     #[error("cannot serialise report.json: {0}")]
     Json(String),
+    /// deviation.ply could not be encoded (a per-vertex value missing: a bug to report).
+    #[error("cannot encode deviation.ply: {0}")]
+    DeviationPly(limbrig_geometry::PlyError),
 }
 
 /// Settings of a report.
@@ -235,6 +239,12 @@ pub struct TruthReport {
     pub scan_deviation: Option<Stats>,
     /// Each measurement on the model and on the true surface (true keypoints).
     pub measurements: Vec<MeasureComparison>,
+    /// The true surface is compared only as far up the arm as the scan reaches (the simulated
+    /// patient goes on to the shoulder, the scan and the model stop): the plane's distance from
+    /// the true elbow along the upper arm, mm (`None`: the whole true surface was used).
+    pub proximal_limit_mm: Option<f64>,
+    /// True-surface points left out beyond that plane.
+    pub points_beyond_limit: usize,
 }
 
 /// `report.json`: every figure of the page, mm and degrees, with the sign rule.
@@ -418,6 +428,142 @@ fn scan_facts(scan: &ScanDir) -> ScanFacts {
     }
 }
 
+/// How far past the true elbow, along the true upper arm (elbow -> arm start), the tester
+/// reaches: the 99.9th percentile of `reach`'s points along that axis (a few stray points do not
+/// move it). `None` without both keypoints. Returns (elbow, unit axis, limit in metres).
+fn proximal_limit(k: &Keypoints, reach: &[Vec3]) -> Option<(Vec3, Vec3, f32)> {
+    use limbrig_geometry::keypoints::{ARM_START, ELBOW};
+    let (e, a) = (k.get(ELBOW)?, k.get(ARM_START)?);
+    let up = (a - e).try_normalize()?;
+    let mut along: Vec<f32> = reach
+        .iter()
+        .map(|p| (*p - e).dot(up))
+        .filter(|d| d.is_finite())
+        .collect();
+    if along.is_empty() {
+        return None;
+    }
+    let i = ((along.len() - 1) as f64 * 0.999).round() as usize;
+    let (_, l, _) = along.select_nth_unstable_by(i, f32::total_cmp);
+    Some((e, up, *l))
+}
+
+/// The truth comparison's parts that do not depend on the model's measurements.
+struct TruthParts {
+    dir: String,
+    proximal_limit_mm: Option<f64>,
+    points_beyond_limit: usize,
+    patient: serde_json::Value,
+    scan_deviation: Option<Stats>,
+    measurements: Vec<Measure>,
+    at_true_keypoints: Vec<Measure>,
+    timings: Vec<(&'static str, serde_json::Value)>,
+}
+
+/// The model against the true surface (points sampled on it), beside the true surface's own
+/// figures: its index, its measurements with the true keypoints, and the scan's deviation from
+/// it. The two halves run side by side.
+fn truth_comparison(
+    truth: &TruthDir,
+    scan: Option<&ScanDir>,
+    surface: &ModelSurface,
+    mesh: &TriangleMesh,
+    regions: &[Option<Region>],
+    keypoints: &Keypoints,
+    side: Side,
+) -> Result<(TruthParts, Measured), ReportError> {
+    let (model_vs_truth, own) = rayon::join(
+        || {
+            let t = Instant::now();
+            let all = fixture::sample_surface(&truth.surface, TRUTH_SAMPLE_SPACING_M, 1);
+            let reach = match scan {
+                Some(s) => s.cloud.positions(),
+                None => mesh.vertices(),
+            };
+            let limit = proximal_limit(&truth.keypoints, reach);
+            let sample: Vec<Vec3> = match limit {
+                Some((elbow, up, l)) => all
+                    .iter()
+                    .copied()
+                    .filter(|p| (*p - elbow).dot(up) <= l)
+                    .collect(),
+                None => all.clone(),
+            };
+            let beyond = all.len() - sample.len();
+            let t_sample = ms(t);
+            let t = Instant::now();
+            let m = compare_with("truth", &sample, surface, mesh, regions, keypoints);
+            let at_true = measure::measure(mesh, surface.bvh(), &truth.keypoints, side);
+            (
+                m,
+                at_true,
+                limit.map(|l| f64::from(l.2) * 1e3),
+                beyond,
+                t_sample,
+                ms(t),
+            )
+        },
+        || -> Result<_, ReportError> {
+            let t = Instant::now();
+            let truth_surface = ModelSurface::new(&truth.surface)?;
+            let t_index = ms(t);
+            let (measures, scan_deviation) = rayon::join(
+                || {
+                    let t = Instant::now();
+                    let m = measure::measure(
+                        &truth.surface,
+                        truth_surface.bvh(),
+                        &truth.keypoints,
+                        side,
+                    );
+                    (m, ms(t))
+                },
+                || {
+                    let t = Instant::now();
+                    let s = scan.map(|s| {
+                        let d: Vec<f64> = truth_surface
+                            .deviations(s.cloud.positions())
+                            .into_iter()
+                            .map(|d| d.map_or(f64::NAN, |d| f64::from(d.deviation_m) * 1e3))
+                            .collect();
+                        Stats::of(&d)
+                    });
+                    (s, ms(t))
+                },
+            );
+            Ok((t_index, measures, scan_deviation))
+        },
+    );
+    let (m, at_true, proximal_limit_mm, points_beyond_limit, t_sample, t_deviation) =
+        model_vs_truth;
+    let (t_index, (measurements, t_measure), (scan_deviation, t_scan)) = own?;
+    let patient = serde_json::json!({
+        "preset": truth.json.get("preset"),
+        "size": truth.json.get("size"),
+        "side": truth.json.get("side"),
+        "seed": truth.json.get("seed"),
+    });
+    Ok((
+        TruthParts {
+            dir: truth.dir.display().to_string(),
+            proximal_limit_mm,
+            points_beyond_limit,
+            at_true_keypoints: at_true,
+            patient,
+            scan_deviation,
+            measurements,
+            timings: vec![
+                ("sample", t_sample),
+                ("deviation", t_deviation),
+                ("index", t_index),
+                ("measurements", t_measure),
+                ("scan_deviation", t_scan),
+            ],
+        },
+        m,
+    ))
+}
+
 /// Make the report (the library step `limbrig fit` calls).
 ///
 /// # Errors
@@ -445,75 +591,84 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
     let regions = &model.model.vertex_region;
     let keypoints = &model.keypoints;
 
-    let t = Instant::now();
-    let scan = inputs.scan.as_ref().map(|s| {
-        compare_with(
-            "scan",
-            s.cloud.positions(),
-            &surface,
-            mesh,
-            regions,
-            keypoints,
-        )
-    });
-    timings.insert("scan_deviation".into(), ms(t));
-
-    let t = Instant::now();
-    let measurements = measure::measure(mesh, surface.bvh(), keypoints, side);
-    timings.insert("measurements".into(), ms(t));
-
-    let t = Instant::now();
-    let truth = match &inputs.truth {
-        Some(truth) => {
-            let sample = fixture::scan_like(
-                &truth.surface,
-                &fixture::ScanLike {
-                    spacing_m: TRUTH_SAMPLE_SPACING_M,
-                    noise_m: 0.0,
-                    holes: 0,
-                    hole_radius_m: 0.0,
-                    seed: 1,
+    // Three independent pieces side by side (rayon): the scan's deviations, the model's
+    // measurements, and the truth comparison (whose heavy half, the true surface's own index,
+    // measurements and the scan's deviation from it, does not depend on the model at all).
+    // Each step's time is its own wall time; steps overlap, so they add up to more than "total".
+    let ((scan, measurements), truth) = rayon::join(
+        || {
+            rayon::join(
+                || {
+                    let t = Instant::now();
+                    let scan = inputs.scan.as_ref().map(|s| {
+                        compare_with(
+                            "scan",
+                            s.cloud.positions(),
+                            &surface,
+                            mesh,
+                            regions,
+                            keypoints,
+                        )
+                    });
+                    (scan, ms(t))
                 },
-            );
-            let m = compare_with(
-                "truth",
-                sample.positions(),
-                &surface,
-                mesh,
-                regions,
-                keypoints,
-            );
-            let truth_surface = ModelSurface::new(&truth.surface)?;
-            let truth_measures =
-                measure::measure(&truth.surface, truth_surface.bvh(), &truth.keypoints, side);
-            let scan_deviation = inputs.scan.as_ref().map(|s| {
-                let d: Vec<f64> = truth_surface
-                    .deviations(s.cloud.positions())
-                    .into_iter()
-                    .map(|d| d.map_or(f64::NAN, |d| f64::from(d.deviation_m) * 1e3))
-                    .collect();
-                Stats::of(&d)
-            });
-            let patient = serde_json::json!({
-                "preset": truth.json.get("preset"),
-                "size": truth.json.get("size"),
-                "side": truth.json.get("side"),
-                "seed": truth.json.get("seed"),
-            });
+                || {
+                    let t = Instant::now();
+                    let m = measure::measure(mesh, surface.bvh(), keypoints, side);
+                    (m, ms(t))
+                },
+            )
+        },
+        || {
+            let t = Instant::now();
+            let truth = inputs
+                .truth
+                .as_ref()
+                .map(|truth| {
+                    truth_comparison(
+                        truth,
+                        inputs.scan.as_ref(),
+                        &surface,
+                        mesh,
+                        regions,
+                        keypoints,
+                        side,
+                    )
+                })
+                .transpose();
+            (truth, ms(t))
+        },
+    );
+    let (scan, t_scan) = scan;
+    let (measurements, t_measure) = measurements;
+    let (truth, t_truth) = truth;
+    timings.insert("scan_deviation".into(), t_scan);
+    timings.insert("measurements".into(), t_measure);
+    timings.insert("truth".into(), t_truth);
+    let truth = match truth? {
+        Some((parts, m)) => {
+            for (k, v) in parts.timings {
+                timings.insert(format!("truth_{k}"), v);
+            }
             Some((
                 TruthReport {
-                    dir: truth.dir.display().to_string(),
-                    patient,
+                    dir: parts.dir,
+                    patient: parts.patient,
                     deviation: m.comparison.clone(),
-                    scan_deviation,
-                    measurements: measure::compare(&measurements, &truth_measures),
+                    scan_deviation: parts.scan_deviation,
+                    measurements: measure::compare_split(
+                        &measurements,
+                        &parts.at_true_keypoints,
+                        &parts.measurements,
+                    ),
+                    proximal_limit_mm: parts.proximal_limit_mm,
+                    points_beyond_limit: parts.points_beyond_limit,
                 },
                 m,
             ))
         }
         None => None,
     };
-    timings.insert("truth".into(), ms(t));
 
     let t = Instant::now();
     let range = options.colour_range_mm;
@@ -524,14 +679,10 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
     };
     let scan_colours = scan.as_ref().map(|s| colour_of(&s.vertex_mm));
     let truth_colours = truth.as_ref().map(|(_, m)| colour_of(&m.vertex_mm));
-    let scan_png = match &scan_colours {
-        Some(c) => Some(render::model_views(mesh, c)?),
-        None => None,
-    };
-    let truth_png = match &truth_colours {
-        Some(c) => Some(render::model_views(mesh, c)?),
-        None => None,
-    };
+    let picture =
+        |c: &Option<Vec<[u8; 3]>>| c.as_ref().map(|c| render::model_views(mesh, c)).transpose();
+    let (scan_png, truth_png) = rayon::join(|| picture(&scan_colours), || picture(&truth_colours));
+    let (scan_png, truth_png) = (scan_png?, truth_png?);
     timings.insert("pictures".into(), ms(t));
 
     let nan = vec![f32::NAN; mesh.vertex_count()];
@@ -546,7 +697,8 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
     if let Some((_, m)) = &truth {
         scalars.push(("truth_deviation_mm", &m.vertex_mm));
     }
-    let deviation_ply = ply_out::encode(mesh, &ply_colours, &scalars);
+    let deviation_ply =
+        ply_out::encode(mesh, &ply_colours, &scalars).map_err(ReportError::DeviationPly)?;
 
     let json = ReportJson {
         format: REPORT_FORMAT,

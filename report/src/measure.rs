@@ -112,12 +112,19 @@ fn forearm_widest(mesh: &TriangleMesh, k: &Keypoints) -> Option<(f64, f64)> {
     let (e, w) = (kp(k, ELBOW)?, kp(k, 0)?);
     let radial = kp(k, 5).zip(kp(k, 17)).map(|(a, b)| a - b);
     let steps = ((FOREARM_SEARCH[1] - FOREARM_SEARCH[0]) / FOREARM_SEARCH_STEP).round() as usize;
-    (0..=steps)
-        .filter_map(|i| {
+    // The cuts in parallel, the choice in order (as a sequential search would pick).
+    use rayon::prelude::*;
+    let found: Vec<Option<(f64, f64)>> = (0..=steps)
+        .into_par_iter()
+        .map(|i| {
             let f = FOREARM_SEARCH[0] + i as f64 * FOREARM_SEARCH_STEP;
             let plane = Plane::new(e + (w - e) * f, w - e, radial)?;
             circumference(mesh, &plane).map(|c| (c, f))
         })
+        .collect();
+    found
+        .into_iter()
+        .flatten()
         .max_by(|a, b| a.0.total_cmp(&b.0))
 }
 
@@ -376,6 +383,10 @@ pub struct MeasureComparison {
     pub truth: Option<f64>,
     /// Model minus truth.
     pub difference: Option<f64>,
+    /// On the model's surface with the true keypoints (when known): `model - this` is the
+    /// keypoints' share of the difference (where the fit put the joints), `this - truth` the
+    /// surface's share (the same for every measurement made from keypoints alone).
+    pub model_at_true_keypoints: Option<f64>,
 }
 
 /// Pair each model measurement with the truth's of the same name.
@@ -395,7 +406,26 @@ pub fn compare(model: &[Measure], truth: &[Measure]) -> Vec<MeasureComparison> {
                 model: a.value,
                 truth: t,
                 difference: a.value.zip(t).map(|(a, t)| a - t),
+                model_at_true_keypoints: None,
             }
         })
         .collect()
+}
+
+/// [`compare`], with each measurement also made on the model's surface at the true keypoints
+/// (`at_true`), which splits a difference into the keypoints' share and the surface's.
+#[must_use]
+pub fn compare_split(
+    model: &[Measure],
+    at_true: &[Measure],
+    truth: &[Measure],
+) -> Vec<MeasureComparison> {
+    let mut out = compare(model, truth);
+    for c in &mut out {
+        c.model_at_true_keypoints = at_true
+            .iter()
+            .find(|m| m.name == c.name)
+            .and_then(|m| m.value);
+    }
+    out
 }

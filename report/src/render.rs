@@ -140,12 +140,10 @@ pub fn model_views(mesh: &TriangleMesh, vertex_rgb: &[[u8; 3]]) -> Result<Vec<u8
     let scale = (VIEW_WIDTH as f64 - 2.0 * margin) / (u1 - u0).max(1e-6);
     let vh = ((v1 - v0) * scale + 2.0 * margin).ceil().clamp(64.0, 900.0) as usize;
     let bg = [255, 255, 255];
-    let mut canvas = Canvas::new(VIEW_WIDTH, vh * 2, bg);
     let normals = mesh.compute_vertex_normals();
-    for (k, (right, down, forward)) in [(long, -mid, least), (-long, -mid, -least)]
-        .into_iter()
-        .enumerate()
-    {
+    // One view into its own rows (the two views are drawn side by side on the rayon pool).
+    let view = |k: usize, (right, down, forward): (DVec3, DVec3, DVec3)| -> Vec<u8> {
+        let mut canvas = Canvas::new(VIEW_WIDTH, vh, bg);
         let (cu, cv) = ((u0 + u1) / 2.0, (v0 + v1) / 2.0);
         // For the back view the image's right is -long, so the centre flips with it.
         let cu = if k == 0 { cu } else { -cu };
@@ -161,7 +159,6 @@ pub fn model_views(mesh: &TriangleMesh, vertex_rgb: &[[u8; 3]]) -> Result<Vec<u8
                 ]
             })
             .collect();
-        let y0 = k * vh;
         // Depth pass: the nearest triangle and its barycentric weights per pixel; shading
         // afterwards, once per pixel.
         let mut depth = vec![f64::INFINITY; VIEW_WIDTH * vh];
@@ -219,12 +216,24 @@ pub fn model_views(mesh: &TriangleMesh, vertex_rgb: &[[u8; 3]]) -> Result<Vec<u8
             }
             let lambert = f64::from(n.normalize_or_zero().dot(-forward.as_vec3()).abs());
             let shade = (0.35 + 0.65 * lambert) as f32;
-            let o = (y0 * VIEW_WIDTH + cell) * 3;
+            let o = cell * 3;
             for (px, c) in canvas.rgb[o..o + 3].iter_mut().zip(rgb) {
                 *px = (c * shade).round().clamp(0.0, 255.0) as u8;
             }
         }
-    }
+        canvas.rgb
+    };
+    let (front, back) = rayon::join(
+        || view(0, (long, -mid, least)),
+        || view(1, (-long, -mid, -least)),
+    );
+    let mut rgb = front;
+    rgb.extend_from_slice(&back);
+    let mut canvas = Canvas {
+        w: VIEW_WIDTH,
+        h: vh * 2,
+        rgb,
+    };
     // A thin line between the two views.
     for x in 0..VIEW_WIDTH {
         let o = (vh * VIEW_WIDTH + x) * 3;
