@@ -107,25 +107,56 @@ fn circumference(mesh: &TriangleMesh, plane: &Plane) -> Option<f64> {
     c.closed.then(|| section::hull_perimeter(&c.points))
 }
 
-/// The forearm's widest circumference (metres) and where (fraction of elbow -> wrist).
-fn forearm_widest(mesh: &TriangleMesh, k: &Keypoints) -> Option<(f64, f64)> {
-    let (e, w) = (kp(k, ELBOW)?, kp(k, 0)?);
+/// The forearm's circumference (metres, `None` where the plane gives no closed loop) at each
+/// fraction of elbow -> wrist in [`FOREARM_SEARCH`], [`FOREARM_SEARCH_STEP`] apart, planes
+/// perpendicular to elbow -> wrist. Empty without the elbow and wrist keypoints.
+#[must_use]
+pub fn forearm_profile(mesh: &TriangleMesh, k: &Keypoints) -> Vec<(f64, Option<f64>)> {
+    let (Some(e), Some(w)) = (kp(k, ELBOW), kp(k, 0)) else {
+        return Vec::new();
+    };
     let radial = kp(k, 5).zip(kp(k, 17)).map(|(a, b)| a - b);
     let steps = ((FOREARM_SEARCH[1] - FOREARM_SEARCH[0]) / FOREARM_SEARCH_STEP).round() as usize;
-    // The cuts in parallel, the choice in order (as a sequential search would pick).
+    // The cuts in parallel, in order.
     use rayon::prelude::*;
-    let found: Vec<Option<(f64, f64)>> = (0..=steps)
+    (0..=steps)
         .into_par_iter()
         .map(|i| {
             let f = FOREARM_SEARCH[0] + i as f64 * FOREARM_SEARCH_STEP;
-            let plane = Plane::new(e + (w - e) * f, w - e, radial)?;
-            circumference(mesh, &plane).map(|c| (c, f))
+            let c =
+                Plane::new(e + (w - e) * f, w - e, radial).and_then(|p| circumference(mesh, &p));
+            (f, c)
         })
-        .collect();
-    found
-        .into_iter()
-        .flatten()
-        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .collect()
+}
+
+/// The forearm's widest circumference from its profile: the largest *local* maximum inside the
+/// search (the muscle belly, where a therapist puts the tape), not the flare into the elbow at
+/// the search's proximal end. On the simulated arms the profile falls from the elbow to ~15 %,
+/// rises to the belly at 25-30 % and falls to the wrist; the flare's end value moves by ~4 mm of
+/// circumference per mm the elbow keypoint moves (a 9 mm elbow error read +36 mm there, the
+/// belly +1.4 mm). A profile without an interior maximum (monotone) gives its largest value.
+/// Returns (metres, fraction).
+#[must_use]
+pub fn widest_of_profile(profile: &[(f64, Option<f64>)]) -> Option<(f64, f64)> {
+    let at = |i: usize| profile.get(i).and_then(|p| p.1);
+    let interior = (1..profile.len().saturating_sub(1))
+        .filter_map(|i| {
+            let c = at(i)?;
+            (c >= at(i - 1)? && c >= at(i + 1)?).then_some((c, profile[i].0))
+        })
+        .max_by(|a, b| a.0.total_cmp(&b.0));
+    interior.or_else(|| {
+        profile
+            .iter()
+            .filter_map(|&(f, c)| c.map(|c| (c, f)))
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+    })
+}
+
+/// The forearm's widest circumference (metres) and where (fraction of elbow -> wrist).
+fn forearm_widest(mesh: &TriangleMesh, k: &Keypoints) -> Option<(f64, f64)> {
+    widest_of_profile(&forearm_profile(mesh, k))
 }
 
 /// Area centroid of a closed polygon (shoelace), in its coordinates.
@@ -428,4 +459,46 @@ pub fn compare_split(
             .and_then(|m| m.value);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn profile(c: &[Option<f64>]) -> Vec<(f64, Option<f64>)> {
+        c.iter()
+            .enumerate()
+            .map(|(i, &c)| (0.1 + 0.025 * i as f64, c))
+            .collect()
+    }
+
+    #[test]
+    fn the_widest_is_the_belly_not_the_flare_at_the_search_end() {
+        // Measured on a simulated forearm (mm): the flare at 10 %, the belly at 30 %.
+        let p = profile(&[
+            Some(280.4),
+            Some(265.2),
+            Some(266.0),
+            Some(272.9),
+            Some(273.6),
+            Some(261.6),
+            Some(253.1),
+        ]);
+        let (c, f) = widest_of_profile(&p).unwrap();
+        assert_eq!(c, 273.6);
+        assert!((f - 0.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_monotone_profile_gives_its_largest_and_gaps_are_skipped() {
+        let p = profile(&[Some(250.0), Some(240.0), None, Some(230.0)]);
+        assert_eq!(widest_of_profile(&p).unwrap().0, 250.0);
+        // A peak next to a gap is not known to be one: no interior maximum, so the largest.
+        let p = profile(&[Some(250.0), None, Some(260.0), Some(255.0), Some(258.0)]);
+        assert_eq!(widest_of_profile(&p).unwrap().0, 260.0);
+        let p = profile(&[Some(270.0), Some(250.0), Some(260.0), Some(255.0), Some(258.0)]);
+        assert_eq!(widest_of_profile(&p).unwrap().0, 260.0);
+        assert!(widest_of_profile(&profile(&[None, None])).is_none());
+        assert!(widest_of_profile(&[]).is_none());
+    }
 }

@@ -159,7 +159,22 @@ fn healthy_right_arm_report_end_to_end() {
             .unwrap()
     };
     assert!((tm("wrist_circumference") - sim.wrist_circumference_mm).abs() < 0.5);
-    assert!((tm("forearm_circumference") - sim.forearm_circumference_mm).abs() < 1.0);
+    // The forearm: the simulator's figure is the largest section over 10-45 %, which here is
+    // the flare into the elbow at 10 %; the report's profile reaches the same largest value,
+    // and the report's figure is the profile's largest interior maximum (the muscle belly).
+    let profile = measure::forearm_profile(&p.mesh, &Keypoints::from_positions(p.keypoints));
+    let largest = profile
+        .iter()
+        .filter_map(|&(_, c)| c)
+        .fold(f64::MIN, f64::max)
+        * 1e3;
+    assert!(
+        (largest - sim.forearm_circumference_mm).abs() < 1.0,
+        "{largest}"
+    );
+    let (belly, at) = measure::widest_of_profile(&profile).unwrap();
+    assert!(at > 0.15 && at < 0.5, "{at}");
+    assert!((tm("forearm_circumference") - belly * 1e3).abs() < 1e-6);
     assert!((tm("forearm_length") - sim.forearm_length_mm).abs() < 0.01);
     assert!((tm("hand_length") - sim.hand_length_mm).abs() < 1.0);
     // The model 0.4 mm out: tapes 2 pi 0.4 = 2.5 mm longer, lengths and angles the same.
