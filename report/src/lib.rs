@@ -538,6 +538,10 @@ fn truth_comparison(
         model_vs_truth;
     let (t_index, (measurements, t_measure), (scan_deviation, t_scan)) = own?;
     let patient = serde_json::json!({
+        "name": truth
+            .json
+            .get("patient_name")
+            .or_else(|| truth.json.get("patient").and_then(|p| p.get("name"))),
         "preset": truth.json.get("preset"),
         "size": truth.json.get("size"),
         "side": truth.json.get("side"),

@@ -496,7 +496,13 @@ mod tests {
         // A peak next to a gap is not known to be one: no interior maximum, so the largest.
         let p = profile(&[Some(250.0), None, Some(260.0), Some(255.0), Some(258.0)]);
         assert_eq!(widest_of_profile(&p).unwrap().0, 260.0);
-        let p = profile(&[Some(270.0), Some(250.0), Some(260.0), Some(255.0), Some(258.0)]);
+        let p = profile(&[
+            Some(270.0),
+            Some(250.0),
+            Some(260.0),
+            Some(255.0),
+            Some(258.0),
+        ]);
         assert_eq!(widest_of_profile(&p).unwrap().0, 260.0);
         assert!(widest_of_profile(&profile(&[None, None])).is_none());
         assert!(widest_of_profile(&[]).is_none());
