@@ -141,6 +141,8 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         "worst_translation_error_mm": errors.iter().map(|e| e.translation_mm.max(e.relative_translation_mm)).fold(0.0, f64::max),
         "ring_frame_gauge": {"rotation_deg": gauge_rad.to_degrees(), "translation_mm": gauge_m * 1e3},
     });
+    let mut record = serde_json::Map::new();
+    record.insert("calibration".into(), calibration_json.clone());
     if opts.json {
         println!("{}", serde_json::json!({ "calibration": calibration_json }));
     } else {
@@ -192,6 +194,7 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     // Each acquisition on its own: the cloud against the truth in its (true) ring frame, and its
     // landmarks.
     let mut landmark_errors: Vec<[f64; HAND_LANDMARKS]> = Vec::new();
+    let mut acquisitions_json = Vec::new();
     for r in &outcome.received {
         let a = &r.acquisition;
         let k = (a.id.seq - 1) as usize;
@@ -209,23 +212,23 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         let report = reports_seen.iter().find(|x| x.id.seq == a.id.seq);
         let latency_ms =
             report.map(|x| r.received_at.duration_since(x.triggered_at).as_secs_f64() * 1e3);
+        let line = serde_json::json!({
+            "seq": a.id.seq,
+            "points": a.quality.points,
+            "coverage": a.quality.coverage,
+            "skew_us": a.skew_us,
+            "capture_to_received_ms": latency_ms,
+            "daemon_process_to_spooled_ms": report.map(|x| x.process_to_spooled_ms),
+            "encoded_bytes": r.bytes,
+            "raw_bytes": report.map(|x| x.raw_bytes),
+            "distance_to_truth_mm": {"mean": d.mean_mm, "p95": d.p95_mm, "max": d.max_mm},
+            "landmarks": lm.json(),
+        });
         if opts.json {
-            println!(
-                "{}",
-                serde_json::json!({
-                    "seq": a.id.seq,
-                    "points": a.quality.points,
-                    "coverage": a.quality.coverage,
-                    "skew_us": a.skew_us,
-                    "capture_to_received_ms": latency_ms,
-                    "daemon_process_to_spooled_ms": report.map(|x| x.process_to_spooled_ms),
-                    "encoded_bytes": r.bytes,
-                    "raw_bytes": report.map(|x| x.raw_bytes),
-                    "distance_to_truth_mm": {"mean": d.mean_mm, "p95": d.p95_mm, "max": d.max_mm},
-                    "landmarks": lm.json(),
-                })
-            );
-        } else {
+            println!("{line}");
+        }
+        acquisitions_json.push(line);
+        if !opts.json {
             println!(
                 "acquisition {}: {} points, coverage {:.0} %, skew {} us, latency {:.0} ms, truth distance mean {:.3} / p95 {:.3} / max {:.3} mm; {}",
                 a.id.seq,
@@ -241,6 +244,8 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         }
     }
     let summary = landmark_summary(&landmark_errors);
+    record.insert("acquisitions".into(), acquisitions_json.into());
+    record.insert("landmarks".into(), summary.clone());
     if opts.json {
         println!(
             "{}",
@@ -290,18 +295,22 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     )?;
     let score = limbrig_sim::truth::score(&truth, &estimate(&reg, &clouds))?;
     let seqs: Vec<u32> = reg.acquisitions.iter().map(|a| a.seq).collect();
+    let truth_dir = opts.out.join("truth");
     limbrig_sim::truth::write(
-        &opts.out.join("truth"),
+        &truth_dir,
         &truth,
         &sim.patient,
         sim.seed,
+        &session.manifest.session,
         &score.world_from_scan,
         &seqs,
     )?;
+    let registration_json = serde_json::json!({"wall_ms": register_ms, "vs_truth": score.json, "warnings": reg.warnings});
+    record.insert("registration".into(), registration_json.clone());
     if opts.json {
         println!(
             "{}",
-            serde_json::json!({ "registration": {"wall_ms": register_ms, "vs_truth": score.json, "warnings": reg.warnings} })
+            serde_json::json!({ "registration": registration_json })
         );
     } else {
         print!("{}", limbrig_host::register::summary_text(&reg));
@@ -309,16 +318,160 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
             println!("{l}");
         }
         println!(
-            "session: {}\nscan: {} ({} points, registered in {:.0} ms), picture {}\ntruth: {}",
-            outcome.dir.display(),
-            scan_dir.join("scan.ply").display(),
-            reg.scan.len(),
+            "registered in {:.0} ms: {} points",
             register_ms,
-            scan_dir.join("scan.png").display(),
-            opts.out.join("truth").display()
+            reg.scan.len()
+        );
+    }
+    let fitted = fit_and_report(&scan_dir, &truth_dir, opts)?;
+    record.insert("model".into(), fitted.json);
+    record.insert(
+        "patient".into(),
+        serde_json::json!({
+            "name": sim.patient.params.name,
+            "side": match sim.patient.params.side { Side::Left => "left", Side::Right => "right" },
+            "seed": sim.seed,
+        }),
+    );
+    let path = opts.out.join("demo.json");
+    let text = serde_json::to_string_pretty(&serde_json::Value::Object(record))? + "\n";
+    limbrig_geometry::fsio::write_atomic(&path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))?;
+    if !opts.json {
+        println!(
+            "\nwritten under {}:\n  session/  the six acquisitions as the ring sent them (`limbrig session show`)\n  scan/     the registered scan: scan.ply, scan.png (coloured by acquisition), keypoints.json\n  model/    model.glb (rigged; Blender: File > Import > glTF 2.0), model.stl (mm, for CAD), model.png\n  report/   {} (open it in a browser): Tables 1 and 2, sections, measurements, the truth\n  truth/    what the simulator knows (the true skin, keypoints, ring poses)",
+            opts.out.display(),
+            fitted.report_html.display()
         );
     }
     Ok(())
+}
+
+/// What [`fit_and_report`] wrote.
+struct Fitted {
+    report_html: PathBuf,
+    /// The model's figures (`demo.json`'s "model").
+    json: serde_json::Value,
+}
+
+/// The fit and the report of the demo's scan, as `limbrig fit` runs them, and their accuracy
+/// against the simulator's truth: the model per region, the measurements.
+fn fit_and_report(
+    scan_dir: &std::path::Path,
+    truth_dir: &std::path::Path,
+    opts: &DemoOptions,
+) -> anyhow::Result<Fitted> {
+    let options = limbrig_host::pipeline::Options::default();
+    let model_dir = opts.out.join("model");
+    let report_dir = opts.out.join("report");
+    let started = std::time::Instant::now();
+    let (written, from_template) =
+        limbrig_host::pipeline::fit_stage(scan_dir, &model_dir, "../scan", &options)
+            .context("fitting the template to the scan")?;
+    let fit_ms = started.elapsed().as_secs_f64() * 1e3;
+    let started = std::time::Instant::now();
+    let report = limbrig_report::run(
+        &limbrig_report::ReportPaths {
+            model: model_dir.clone(),
+            scan: Some(scan_dir.to_owned()),
+            truth: Some(truth_dir.to_owned()),
+            no_scan: false,
+            no_truth: false,
+        },
+        &report_dir,
+        &options.report,
+    )
+    .context("reporting on the model")?;
+    let report_ms = started.elapsed().as_secs_f64() * 1e3;
+    let j = &report.json;
+    let regions = |c: &limbrig_report::Comparison| -> Vec<serde_json::Value> {
+        c.regions
+            .iter()
+            .filter(|r| r.stats.count > 0)
+            .map(|r| {
+                serde_json::json!({
+                    "region": r.region,
+                    "points": r.stats.count,
+                    "mean_mm": mm(r.stats.mean_mm),
+                    "std_mm": mm(r.stats.std_mm),
+                    "rms_mm": mm(r.stats.rms_mm),
+                })
+            })
+            .collect()
+    };
+    let table1 = |c: &limbrig_report::Comparison| {
+        serde_json::json!({
+            "points": c.whole.count,
+            "mean_mm": mm(c.whole.mean_mm),
+            "mean_positive_mm": mm(c.whole.mean_positive_mm),
+            "mean_negative_mm": mm(c.whole.mean_negative_mm),
+            "std_mm": mm(c.whole.std_mm),
+            "rms_mm": mm(c.whole.rms_mm),
+        })
+    };
+    let model_json = serde_json::json!({
+        "wall_ms": fit_ms,
+        "vertices": written.checks.vertices,
+        "checks": written.checks,
+        "files": written.files,
+        "keypoints_from_template": from_template,
+        "vs_scan": j.deviation.as_ref().map(|c| serde_json::json!({"table1": table1(c), "regions": regions(c)})),
+        "vs_truth": j.truth.as_ref().map(|t| serde_json::json!({"table1": table1(&t.deviation), "regions": regions(&t.deviation)})),
+        "measurements_vs_truth": j.truth.as_ref().map(|t| t.measurements.iter().map(|m| serde_json::json!({
+            "name": m.name, "unit": m.unit, "model": m.model.map(mm), "truth": m.truth.map(mm), "difference": m.difference.map(mm),
+        })).collect::<Vec<_>>()),
+        "report_wall_ms": report_ms,
+        "report": report_dir.join("report.html"),
+    });
+    if opts.json {
+        println!("{}", serde_json::json!({ "model": model_json }));
+    } else {
+        println!(
+            "fit: {} vertices in {:.0} ms; report in {:.0} ms",
+            written.checks.vertices, fit_ms, report_ms
+        );
+        if !from_template.is_empty() {
+            println!(
+                "  keypoints posed from the template (not measured): {}",
+                from_template.join(", ")
+            );
+        }
+        if let Some(c) = &j.deviation {
+            println!(
+                "  model vs scan, Table 1: Avg {:+.2} (+{:.2}/{:.2}) mm, std {:.2} mm, RMS {:.2} mm",
+                c.whole.mean_mm,
+                c.whole.mean_positive_mm,
+                c.whole.mean_negative_mm,
+                c.whole.std_mm,
+                c.whole.rms_mm
+            );
+        }
+        if let Some(t) = &j.truth {
+            let c = &t.deviation;
+            println!(
+                "  model vs the true skin: Avg {:+.2} mm, std {:.2} mm, RMS {:.2} mm; per region RMS: {}",
+                c.whole.mean_mm,
+                c.whole.std_mm,
+                c.whole.rms_mm,
+                c.regions
+                    .iter()
+                    .filter(|r| r.stats.count > 0)
+                    .map(|r| format!("{} {:.2}", r.region, r.stats.rms_mm))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            let diffs: Vec<String> = t
+                .measurements
+                .iter()
+                .filter_map(|m| Some(format!("{} {:+.1} {}", m.name, m.difference?, m.unit)))
+                .collect();
+            println!("  measurements, model minus truth: {}", diffs.join(", "));
+        }
+    }
+    Ok(Fitted {
+        report_html: report_dir.join("report.html"),
+        json: model_json,
+    })
 }
 
 /// A registration as the simulator's scorer takes it (`clouds`: each acquisition's points in its

@@ -2,7 +2,8 @@
 //!
 //! Modules arrive with their issues: the geometry benchmark (issue 2), the session store and
 //! capture client (issue 6) with `inspect` to show and export a stored session, the template arm
-//! (issue 8). This library never depends on the daemon
+//! (issue 8), `register` (issue 14) and `pipeline`, the whole job from
+//! a session to the rigged model and its report (issue 17). This library never depends on the daemon
 //! or the simulated ring; only the `limbrig` binary does, for `limbrig demo` and `limbrig sim`.
 
 pub mod bench;
@@ -10,6 +11,7 @@ pub mod calibrate;
 pub mod capture;
 pub mod inspect;
 pub mod landmarks;
+pub mod pipeline;
 pub mod register;
 pub mod ring_calibration;
 pub mod session;

@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod demo;
+mod fit_cli;
 mod report_cli;
 mod sim_calibration;
 
@@ -88,6 +89,10 @@ enum Command {
         /// and start a new session, instead of resuming it.
         #[arg(long)]
         discard_partial: bool,
+        /// As soon as the session is complete, fit it (as `limbrig fit OUT --out RESULT`) into
+        /// the new directory RESULT.
+        #[arg(long, value_name = "RESULT")]
+        fit: Option<std::path::PathBuf>,
     },
     /// Look at a stored session: `show` verifies and summarises it, `export` writes its clouds
     /// and landmarks as PLY and JSON files for a viewer.
@@ -140,29 +145,11 @@ enum Command {
         #[arg(long = "keypoint", value_name = "NAME=X,Y,Z")]
         keypoints: Vec<String>,
     },
-    /// Fit the template arm to a registered scan: writes model.glb (rigged), model.stl (mm),
-    /// model.ply, keypoints.json, fit.json and model.png into a new directory.
-    Fit {
-        /// The scan directory (as written by `limbrig register`).
-        scan_dir: std::path::PathBuf,
-        /// Directory to create (never replaced).
-        #[arg(long)]
-        out: std::path::PathBuf,
-        /// Print fit.json instead of a summary.
-        #[arg(long)]
-        json: bool,
-        /// Also write the shaped and posed template before the surface step (posed.glb,
-        /// posed.ply).
-        #[arg(long)]
-        stages: bool,
-        /// A template asset to use instead of the built-in one of the scan's side.
-        #[arg(long)]
-        template: Option<std::path::PathBuf>,
-        /// The paper's surface method (weighted shrinkwrap, then subdivision) instead of
-        /// limbrig's.
-        #[arg(long)]
-        shrinkwrap: bool,
-    },
+    /// The whole job: register a session, fit the template arm (shape, pose, surface, rig) and
+    /// report its deviations, into a new result directory (scan/, model/, report/,
+    /// summary.json). Also takes a scan directory (`limbrig register`'s), and several inputs
+    /// at once (one result each, going on past a failed one).
+    Fit(fit_cli::FitArgs),
     /// The deviation report of a fitted model against its scan (and, on the simulator, the
     /// truth): report.html, report.json and a colour-mapped deviation.ply in a new directory.
     Report(report_cli::ReportArgs),
@@ -304,7 +291,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             trigger,
             timeout,
             discard_partial,
+            fit,
         } => {
+            if let Some(result) = &fit
+                && std::fs::symlink_metadata(result).is_ok()
+            {
+                anyhow::bail!(
+                    "--fit {} exists; a result is never overwritten: choose a new directory",
+                    result.display()
+                );
+            }
             let side = match side.as_str() {
                 "left" => limbrig_protocol::session::ArmSide::Left,
                 "right" => limbrig_protocol::session::ArmSide::Right,
@@ -337,6 +333,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 outcome.received.len(),
                 outcome.dir.display()
             );
+            if let Some(result) = fit {
+                fit_cli::run_one(
+                    &outcome.dir,
+                    &result,
+                    &limbrig_host::pipeline::Options::default(),
+                    false,
+                )?;
+            }
             Ok(())
         }
         Command::Session(SessionCommand::Show { dir, json }) => {
@@ -464,37 +468,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Fit {
-            scan_dir,
-            out,
-            json,
-            stages,
-            template,
-            shrinkwrap,
-        } => {
-            let mut settings = limbrig_fit::FitSettings::default();
-            if shrinkwrap {
-                settings.method = limbrig_fit::Method::Shrinkwrap;
-            }
-            let r =
-                limbrig_fit::fit_scan_dir(&scan_dir, &out, stages, template.as_deref(), &settings)
-                    .with_context(|| format!("fit {}", scan_dir.display()))?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r.written.fit_json)?);
-            } else {
-                println!(
-                    "fitted {} in {:.0} ms (read {:.0} ms, write {:.0} ms): {} vertices; wrote {} into {}",
-                    scan_dir.display(),
-                    r.fit_ms,
-                    r.read_ms,
-                    r.write_ms,
-                    r.written.checks.vertices,
-                    r.written.files.join(", "),
-                    r.written.dir.display()
-                );
-            }
-            Ok(())
-        }
+        Command::Fit(args) => fit_cli::run(&args),
         Command::Report(args) => report_cli::run(&args),
         Command::Bench {
             which: BenchCommand::Report(args),

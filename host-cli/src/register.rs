@@ -91,32 +91,94 @@ pub fn inputs(session: &Session) -> Result<Vec<AcquisitionInput>, RegisterCmdErr
         .manifest
         .acquisitions
         .iter()
-        .map(|entry| {
-            let a = session.acquisition(entry)?;
-            let seq = a.id.seq;
-            let bad = |reason: String| RegisterCmdError::Cloud { seq, reason };
-            let d = a.cloud.decode().map_err(|e| bad(e.to_string()))?;
-            let mut cloud = PointCloud::new(d.positions.iter().map(|p| Vec3::from(*p)).collect());
-            if let Some(n) = d.normals {
-                cloud = cloud
-                    .with_normals(n.into_iter().map(Vec3::from).collect())
-                    .map_err(|e| bad(e.to_string()))?;
-            }
-            if let Some(c) = d.colours {
-                cloud = cloud.with_colors(c).map_err(|e| bad(e.to_string()))?;
-            }
-            let landmarks: [Option<Vec3>; HAND_LANDMARK_COUNT] = std::array::from_fn(|i| {
-                let l = &a.fused_landmarks.points[i];
-                l.is_found().then(|| Vec3::new(l.x, l.y, l.z))
-            });
-            Ok(AcquisitionInput {
-                seq,
-                file: entry.file.clone(),
-                cloud,
-                landmarks,
-            })
-        })
+        .map(|entry| input_of(session, entry))
         .collect()
+}
+
+/// An acquisition the registration left out because its file is missing, damaged or does not
+/// decode.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct Skipped {
+    /// Its sequence number.
+    pub seq: u32,
+    /// Its file in the session.
+    pub file: String,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+impl Skipped {
+    /// The warning line.
+    #[must_use]
+    pub fn warning(&self) -> String {
+        format!(
+            "acquisition {} ({}) left out: {}; the scan is made of the others",
+            self.seq, self.file, self.reason
+        )
+    }
+}
+
+/// The acquisitions of a leniently opened session ([`Session::open_lenient`]) that decode, and
+/// those that do not, with why.
+#[must_use]
+pub fn inputs_lenient(session: &Session) -> (Vec<AcquisitionInput>, Vec<Skipped>) {
+    let mut good = Vec::new();
+    let mut bad = Vec::new();
+    for entry in &session.manifest.acquisitions {
+        match input_of(session, entry) {
+            Ok(a) => good.push(a),
+            Err(e) => bad.push(Skipped {
+                seq: entry.seq,
+                file: entry.file.clone(),
+                reason: error_chain(&e),
+            }),
+        }
+    }
+    (good, bad)
+}
+
+/// The error's text with its causes.
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let t = c.to_string();
+        if !s.contains(&t) {
+            s.push_str(": ");
+            s.push_str(&t);
+        }
+        cause = c.source();
+    }
+    s
+}
+
+fn input_of(
+    session: &Session,
+    entry: &crate::session::AcquisitionEntry,
+) -> Result<AcquisitionInput, RegisterCmdError> {
+    let a = session.acquisition(entry)?;
+    let seq = a.id.seq;
+    let bad = |reason: String| RegisterCmdError::Cloud { seq, reason };
+    let d = a.cloud.decode().map_err(|e| bad(e.to_string()))?;
+    let mut cloud = PointCloud::new(d.positions.iter().map(|p| Vec3::from(*p)).collect());
+    if let Some(n) = d.normals {
+        cloud = cloud
+            .with_normals(n.into_iter().map(Vec3::from).collect())
+            .map_err(|e| bad(e.to_string()))?;
+    }
+    if let Some(c) = d.colours {
+        cloud = cloud.with_colors(c).map_err(|e| bad(e.to_string()))?;
+    }
+    let landmarks: [Option<Vec3>; HAND_LANDMARK_COUNT] = std::array::from_fn(|i| {
+        let l = &a.fused_landmarks.points[i];
+        l.is_found().then(|| Vec3::new(l.x, l.y, l.z))
+    });
+    Ok(AcquisitionInput {
+        seq,
+        file: entry.file.clone(),
+        cloud,
+        landmarks,
+    })
 }
 
 /// The session's arm side.
@@ -146,7 +208,9 @@ pub fn keypoint_markers(r: &Registration) -> Vec<(Vec3, [u8; 3])> {
         .collect()
 }
 
-/// Register the session at `session_dir` and write the scan directory `out` (new).
+/// Register the session at `session_dir` and write the scan directory `out` (new). An
+/// acquisition whose file is missing, damaged or undecodable is left out with a warning (first in
+/// `warnings`, and under `skipped` in registration.json); the rest are registered.
 ///
 /// # Errors
 /// [`RegisterCmdError`].
@@ -167,11 +231,23 @@ pub fn register_session(
             return Err(RegisterCmdError::InsideSession(out.to_owned()));
         }
     }
-    let session = Session::open(session_dir)?;
+    let (session, damaged) = Session::open_lenient(session_dir)?;
     let side = side(&session)?;
-    let inputs = inputs(&session)?;
-    let reg = limbrig_register::register(&inputs, opts)?;
-    let dir = reg.scan_dir(&session.manifest.session, side);
+    let (inputs, mut skipped) = inputs_lenient(&session);
+    skipped.extend(damaged.into_iter().map(|(entry, e)| Skipped {
+        seq: entry.seq,
+        file: entry.file,
+        reason: error_chain(&e),
+    }));
+    skipped.sort_by_key(|s| s.seq);
+    let mut reg = limbrig_register::register(&inputs, opts)?;
+    for s in skipped.iter().rev() {
+        reg.warnings.insert(0, s.warning());
+    }
+    let mut dir = reg.scan_dir(&session.manifest.session, side);
+    if let Some(o) = dir.registration.as_object_mut() {
+        o.insert("skipped".into(), serde_json::json!(skipped));
+    }
     dir.write(out, &keypoint_markers(&reg))?;
     Ok((reg, dir))
 }

@@ -417,17 +417,37 @@ fn remove_empty_partial_dir(dir: &Path) -> Result<(), SessionError> {
 
 fn read_manifest(path: &Path) -> Result<Manifest, SessionError> {
     let text = fs::read(path).map_err(io(path, "reading"))?;
-    let m: Manifest = serde_json::from_slice(&text).map_err(|e| SessionError::Manifest {
+    let bad = |reason: String| SessionError::Manifest {
         path: path.to_owned(),
-        reason: e.to_string(),
-    })?;
-    if m.format != FORMAT {
-        return Err(SessionError::Manifest {
-            path: path.to_owned(),
-            reason: format!("format is {:?}, this limbrig reads {FORMAT:?}", m.format),
-        });
+        reason,
+    };
+    let value: serde_json::Value =
+        serde_json::from_slice(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+    // The format first: an older or newer manifest may not have this version's fields.
+    let format = value
+        .get("format")
+        .and_then(serde_json::Value::as_str)
+        .ok_or_else(|| bad("it has no \"format\" field".into()))?
+        .to_owned();
+    if format == FORMAT {
+        return serde_json::from_value(value).map_err(|e| bad(e.to_string()));
     }
-    Ok(m)
+    let version = |f: &str| {
+        f.strip_prefix("limbrig-session/")
+            .and_then(|v| v.parse::<u32>().ok())
+    };
+    Err(bad(match (version(&format), version(FORMAT)) {
+        (Some(v), Some(ours)) if v < ours => format!(
+            "format {format:?} was written by an older limbrig; this one reads {FORMAT:?} only: \
+             read it with the limbrig version that wrote it (`limbrig session export` there \
+             keeps its clouds as PLY)"
+        ),
+        (Some(_), Some(_)) => format!(
+            "format {format:?} was written by a newer limbrig; this one reads {FORMAT:?}: \
+             upgrade limbrig to read it"
+        ),
+        _ => format!("format is {format:?}, this limbrig reads {FORMAT:?}"),
+    }))
 }
 
 /// A stored session, checksums verified.
@@ -473,6 +493,56 @@ impl Session {
             dir: dir.to_owned(),
             manifest,
         })
+    }
+
+    /// Open a session, keeping the acquisitions whose files are present and match the manifest,
+    /// and returning the others with what is wrong with each (missing, truncated, altered). The
+    /// manifest itself must be readable. For the model pipeline, which fits with what is left
+    /// and says so; [`Session::open`] is the strict reader.
+    ///
+    /// # Errors
+    /// [`SessionError::Manifest`] (unreadable, another format, a bad entry).
+    pub fn open_lenient(
+        dir: &Path,
+    ) -> Result<(Self, Vec<(AcquisitionEntry, SessionError)>), SessionError> {
+        let mut manifest = read_manifest(&dir.join("manifest.json"))?;
+        let mut bad = Vec::new();
+        let mut good = Vec::new();
+        for a in std::mem::take(&mut manifest.acquisitions) {
+            if a.file.contains('/') || a.file.contains("..") || a.bytes > MAX_ACQUISITION_BYTES {
+                return Err(SessionError::Manifest {
+                    path: dir.join("manifest.json"),
+                    reason: format!("bad acquisition entry {:?}", a.file),
+                });
+            }
+            let path = dir.join(&a.file);
+            let problem = match fs::read(&path) {
+                Err(e) => Some(io(&path, "reading")(e)),
+                Ok(data) if data.len() as u64 != a.bytes => Some(SessionError::Checksum {
+                    path,
+                    reason: format!("{} bytes, manifest says {}", data.len(), a.bytes),
+                }),
+                Ok(data) => {
+                    let sum = sha256_hex(&data);
+                    (sum != a.sha256).then(|| SessionError::Checksum {
+                        path,
+                        reason: format!("SHA-256 {sum}, manifest says {}", a.sha256),
+                    })
+                }
+            };
+            match problem {
+                Some(e) => bad.push((a, e)),
+                None => good.push(a),
+            }
+        }
+        manifest.acquisitions = good;
+        Ok((
+            Self {
+                dir: dir.to_owned(),
+                manifest,
+            },
+            bad,
+        ))
     }
 
     /// Read one acquisition's bytes (verified at open).

@@ -444,7 +444,8 @@ fn write_mesh(path: &Path, mesh: &TriangleMesh, t: &RigidTransform) -> Result<()
     })
 }
 
-/// Write `truth/` (see the module docs) into `dir` (created; must not exist).
+/// Write `truth/` (see the module docs) into `dir` (created; must not exist). `session` is the
+/// session id the truth belongs to (`limbrig fit` uses the truth only for that session).
 ///
 /// # Errors
 /// [`TruthError::Write`].
@@ -453,6 +454,7 @@ pub fn write(
     truth: &Truth,
     patient: &Patient,
     seed: u64,
+    session: &str,
     world_from_scan: &RigidTransform,
     seqs: &[u32],
 ) -> Result<(), TruthError> {
@@ -501,6 +503,7 @@ pub fn write(
     let doc = serde_json::json!({
         "format": "limbrig-truth/1",
         "note": "world = the sim's world frame with the patient where it stood at acquisition 1; scan = the registration's scan frame; world_from_scan links them (points: p_world = world_from_scan * p_scan). Ring poses are of the demo's own (estimated-calibration) ring frame, in which the session's clouds are.",
+        "session": session,
         "patient_name": params.name,
         "side": match params.side { crate::Side::Left => "left", crate::Side::Right => "right" },
         "seed": seed,
