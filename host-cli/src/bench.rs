@@ -344,6 +344,66 @@ pub fn run_register(
     }))
 }
 
+/// `limbrig bench fit INPUT`: time the whole `limbrig fit` (register, fit, report, every file
+/// written) on a stored session or scan directory, `reps` times after one warm-up, each into a
+/// fresh directory under `scratch` (removed afterwards). Prints the median, min and max of the
+/// whole command and the median of each stage.
+///
+/// # Errors
+/// The pipeline's, and scratch-directory I/O.
+pub fn run_fit(
+    input: &Path,
+    reps: usize,
+    scratch: &Path,
+    options: &crate::pipeline::Options,
+) -> Result<serde_json::Value> {
+    let detected = crate::pipeline::Input::detect(input)?;
+    let base = scratch.join(format!("limbrig-bench-fit-{}", std::process::id()));
+    std::fs::create_dir(&base)
+        .with_context(|| format!("creating the scratch directory {}", base.display()))?;
+    let result = (|| -> Result<serde_json::Value> {
+        let mut totals = Vec::new();
+        let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
+        let mut last = None;
+        for k in 0..=reps.max(1) {
+            let out = base.join(format!("run-{k}"));
+            let t = Instant::now();
+            let o = crate::pipeline::run(&detected, &out, options, &mut |_| {})?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            std::fs::remove_dir_all(&out).with_context(|| format!("removing {}", out.display()))?;
+            if k == 0 {
+                continue; // warm-up: page cache, allocator, thread pool
+            }
+            totals.push(ms);
+            for (name, v) in &o.timings_ms {
+                match stages.iter_mut().find(|(n, _)| n == name) {
+                    Some((_, list)) => list.push(*v),
+                    None => stages.push((name.clone(), vec![*v])),
+                }
+            }
+            last = Some(o);
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let total = median(&mut totals);
+        Ok(serde_json::json!({
+            "op": "fit",
+            "input": input.display().to_string(),
+            "threads": rayon::current_num_threads(),
+            "reps": totals.len(),
+            "median_ms": total,
+            "min_ms": totals[0],
+            "max_ms": totals[totals.len() - 1],
+            "stage_median_ms": stages.iter_mut().map(|(n, v)| (n.clone(), serde_json::json!(median(v)))).collect::<serde_json::Map<_, _>>(),
+            "table1_scan": last.as_ref().and_then(|o| o.table1_scan.clone()),
+        }))
+    })();
+    let _ = std::fs::remove_dir_all(&base);
+    result
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

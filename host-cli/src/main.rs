@@ -195,6 +195,21 @@ enum BenchCommand {
     },
     /// Time the report of one model (`limbrig report` without writing).
     Report(report_cli::BenchArgs),
+    /// Time the whole `limbrig fit` (register, fit, report, files written) on a stored session
+    /// or scan directory; prints JSON with the median and each stage's median.
+    Fit {
+        /// The session (or scan) directory.
+        input: std::path::PathBuf,
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Where to write the runs' scratch results (removed afterwards).
+        #[arg(long, default_value_os_t = std::env::temp_dir())]
+        scratch: std::path::PathBuf,
+        /// Leave the report out (time register + fit only).
+        #[arg(long)]
+        no_report: bool,
+    },
     /// Time the geometry kernels on one thread on the standard peer inputs.
     Geometry {
         /// Directory written by `../shared/peers/make_inputs.py --out DIR`.
@@ -405,6 +420,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 },
         } => {
             let report = limbrig_host::bench::run_register(&session, reps, threads)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+            Ok(())
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Fit {
+                    input,
+                    reps,
+                    scratch,
+                    no_report,
+                },
+        } => {
+            let options = limbrig_host::pipeline::Options {
+                no_report,
+                ..limbrig_host::pipeline::Options::default()
+            };
+            let report = limbrig_host::bench::run_fit(&input, reps, &scratch, &options)?;
             println!("{}", serde_json::to_string_pretty(&report)?);
             Ok(())
         }
