@@ -249,12 +249,23 @@ fn the_readme_flow_and_its_failure_cases_with_two_processes() {
         text(&out)
     );
 
-    // The operator captures six acquisitions: the refused capture's retry, same command.
-    let out = run(&mut capture(&key));
+    // The operator captures six acquisitions: the refused capture's retry, same command, now
+    // with --fit: the session is registered, fitted and reported as soon as it is complete.
+    let result = work.path().join("results/patient-01");
+    std::fs::create_dir(work.path().join("results")).expect("mkdir");
+    let out = run(capture(&key).arg("--fit").arg(&result));
     let captured = text(&out);
     assert!(out.status.success(), "{captured}");
     assert!(captured.contains("stored 6 acquisitions"), "{captured}");
     assert!(captured.contains("requesting 6 capture(s)"), "{captured}");
+    assert!(captured.contains("Table 1"), "{captured}");
+    let summary: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(result.join("summary.json")).expect("summary.json after --fit"),
+    )
+    .expect("summary JSON");
+    assert_eq!(summary["format"], "limbrig-result/1");
+    assert!(result.join("model/model.glb").is_file());
+    assert!(result.join("report/report.html").is_file());
     let out = run(Command::new(limbrig())
         .args(["session", "show"])
         .arg(&session));
