@@ -22,7 +22,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use limbrig_register::RegisterOptions;
-use limbrig_register::scandir::ScanDir;
 
 use crate::register::RegisterCmdError;
 
@@ -379,8 +378,15 @@ fn stages(
             scan
         }
         Input::Scan(dir) => {
-            if let Ok(s) = ScanDir::read(dir)
-                && let Some(w) = s.registration.get("warnings").and_then(|w| w.as_array())
+            // The registration's own warnings (registration.json; the fit reads the rest).
+            let registration: Option<serde_json::Value> =
+                std::fs::read(dir.join("registration.json"))
+                    .ok()
+                    .and_then(|b| serde_json::from_slice(&b).ok());
+            if let Some(w) = registration
+                .as_ref()
+                .and_then(|r| r.get("warnings"))
+                .and_then(|w| w.as_array())
             {
                 warnings.extend(w.iter().filter_map(|x| x.as_str().map(str::to_owned)));
             }
