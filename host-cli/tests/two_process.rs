@@ -10,14 +10,12 @@
 //! limbrigd`). Every wait below is bounded so a broken daemon fails the test instead of hanging
 //! it; none of the bounds is a timing assertion.
 
+mod common;
+use common::{limbrig, run, text};
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn limbrig() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_limbrig"))
-}
 
 fn limbrigd() -> PathBuf {
     let path = limbrig().with_file_name("limbrigd");
@@ -28,28 +26,6 @@ fn limbrigd() -> PathBuf {
         path.display()
     );
     path
-}
-
-fn run(cmd: &mut Command) -> Output {
-    let out = cmd
-        .stdin(Stdio::null())
-        .output()
-        .unwrap_or_else(|e| panic!("running {cmd:?}: {e}"));
-    eprintln!(
-        "$ {cmd:?}\n-> {}\n{}{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
 }
 
 fn free_port() -> u16 {

@@ -9,37 +9,13 @@
 //! each once, shared by the tests that use it. The twelve-patient matrix is
 //! `scripts/e2e-matrix` (minutes per patient; the closing notes quote it).
 
+mod common;
+use common::{limbrig, run, text};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::Command;
 use std::sync::OnceLock;
 
 use serde_json::Value;
-
-fn limbrig() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_limbrig"))
-}
-
-fn run(cmd: &mut Command) -> Output {
-    let out = cmd
-        .stdin(Stdio::null())
-        .output()
-        .unwrap_or_else(|e| panic!("running {cmd:?}: {e}"));
-    eprintln!(
-        "$ {cmd:?}\n-> {}\n{}{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
-
-fn text(out: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    )
-}
 
 fn read_json(path: &Path) -> Value {
     serde_json::from_slice(
