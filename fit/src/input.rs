@@ -3,12 +3,17 @@
 //! `registration.json`), and every check that makes bad input a named error before anything
 //! is fitted or written.
 //!
-//! Until `limbrig_register::scandir` is on main, [`read_scan_dir`] reads the format itself.
+//! [`read_scan_dir`] reads through `limbrig_register::scandir::ScanDir::read` (the one reader
+//! of the format) and names the fit's own errors (NaN, side, keypoints off the scan).
 
 use std::path::{Path, PathBuf};
 
 use glam::Vec3;
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT, KEYPOINT_NAMES};
+use limbrig_register::scandir::{
+    KEYPOINTS_JSON, KeypointSource as ScanSource, SCAN_PLY, ScanDir, ScanDirError,
+    Side as ScanSide,
+};
 use limbrig_template::Side;
 
 /// Fewest scan points the fit accepts (a six-acquisition scan has ~600 000 at 0.5 mm).
@@ -307,15 +312,9 @@ fn json_err(path: &Path, message: impl Into<String>) -> InputError {
     }
 }
 
-fn read_json(path: &Path) -> Result<serde_json::Value, InputError> {
-    let bytes = std::fs::read(path).map_err(|source| InputError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
-    serde_json::from_slice(&bytes).map_err(|e| json_err(path, format!("not valid JSON: {e}")))
-}
-
-/// Parse `keypoints.json` (format `limbrig-keypoints/1`).
+/// Parse a `keypoints.json` (format `limbrig-keypoints/1`) of any writer: a model directory's
+/// (sources measured, override, scan, template) or a truth directory's. The scan directory's is
+/// read by [`read_scan_dir`] through `ScanDir::read`; this one is for the fit's own output.
 ///
 /// # Errors
 /// [`InputError::Json`] naming the entry; [`InputError::NonFinite`] for a NaN position.
@@ -383,46 +382,120 @@ pub fn parse_keypoints(
     Ok((kp, src))
 }
 
-/// Read a scan directory into a [`FitInput`] (checked with [`FitInput::validate`]).
+/// Read a scan directory into a [`FitInput`] (checked with [`FitInput::validate`]), through
+/// the one reader of the format, [`ScanDir::read`].
 ///
 /// # Errors
 /// [`InputError`] naming the file and the problem.
 pub fn read_scan_dir(dir: &Path) -> Result<FitInput, InputError> {
-    let ply_path = dir.join("scan.ply");
-    let data = limbrig_geometry::read_ply(&ply_path).map_err(|e| InputError::Ply {
-        path: ply_path.clone(),
-        message: e.to_string(),
-    })?;
-    let (points, normals, _, _) = data.cloud.into_parts();
-    if let Some(index) = points.iter().position(|p| !p.is_finite()) {
-        return Err(InputError::NonFinite {
-            what: "scan point",
+    let scan = ScanDir::read(dir).map_err(|e| from_scan_dir_error(dir, e))?;
+    let input = FitInput::from_scan_dir(scan).map_err(|e| match e {
+        InputError::NonFinite {
+            what: what @ ("scan point" | "scan normal"),
             index,
-            file: format!(", in {}", ply_path.display()),
-        });
-    }
-    let normals = normals.unwrap_or_default();
-    let kp_path = dir.join("keypoints.json");
-    let (keypoints, sources) = parse_keypoints(&read_json(&kp_path)?, &kp_path)?;
-    let reg_path = dir.join("registration.json");
-    let reg = read_json(&reg_path)?;
-    let side = match reg.get("side").and_then(|s| s.as_str()) {
-        Some("left") => Side::Left,
-        Some("right") => Side::Right,
-        other => {
-            return Err(json_err(
-                &reg_path,
-                format!("\"side\" is {other:?}; expected \"left\" or \"right\""),
-            ));
-        }
-    };
-    let input = FitInput {
-        points,
-        normals,
-        keypoints,
-        sources,
-        side,
-    };
+            ..
+        } => InputError::NonFinite {
+            what,
+            index,
+            file: format!(", in {}", dir.join(SCAN_PLY).display()),
+        },
+        e => e,
+    })?;
     input.validate()?;
     Ok(input)
+}
+
+impl FitInput {
+    /// The fit's input from a scan directory in memory (not yet validated: see
+    /// [`FitInput::validate`]). Registration's sources map to [`KeypointSource`]: landmarks and
+    /// centreline are measured, override stays, template (a previous fit's fill) and missing are
+    /// missing, so the fit finds those itself.
+    ///
+    /// # Errors
+    /// [`InputError::NonFinite`] for a NaN in the cloud (the check [`FitInput::validate`] does
+    /// too, here before anything else is looked at).
+    pub fn from_scan_dir(scan: ScanDir) -> Result<Self, InputError> {
+        let side = match scan.side {
+            ScanSide::Left => Side::Left,
+            ScanSide::Right => Side::Right,
+        };
+        let mut keypoints = [None; KEYPOINT_COUNT];
+        let mut sources = [KeypointSource::Missing; KEYPOINT_COUNT];
+        for (i, k) in scan.keypoints.0.iter().enumerate() {
+            let source = match k.source {
+                ScanSource::Landmarks | ScanSource::Centreline => KeypointSource::Measured,
+                ScanSource::Override => KeypointSource::Override,
+                ScanSource::Template | ScanSource::Missing => KeypointSource::Missing,
+            };
+            if let (Some(p), false) = (k.point(), source == KeypointSource::Missing) {
+                keypoints[i] = Some(p.as_vec3());
+                sources[i] = source;
+            }
+        }
+        let (points, normals, _, _) = scan.cloud.into_parts();
+        if let Some(index) = points.iter().position(|p| !p.is_finite()) {
+            return Err(InputError::NonFinite {
+                what: "scan point",
+                index,
+                file: String::new(),
+            });
+        }
+        Ok(Self {
+            points,
+            normals: normals.unwrap_or_default(),
+            keypoints,
+            sources,
+            side,
+        })
+    }
+}
+
+/// The fit's named error for a scan directory the reader refused. A keypoint whose coordinate
+/// is null or a string (JSON has no NaN: a writer that tried leaves one of those) is
+/// [`InputError::NonFinite`] with its index; the rest keep the reader's sentence and file.
+fn from_scan_dir_error(dir: &Path, e: ScanDirError) -> InputError {
+    match e {
+        ScanDirError::Read { path, source } => InputError::Io { path, source },
+        ScanDirError::Ply(e) => InputError::Ply {
+            path: dir.join(SCAN_PLY),
+            message: e.to_string(),
+        },
+        ScanDirError::Invalid { path, reason } => {
+            if path.file_name().is_some_and(|n| n == KEYPOINTS_JSON) {
+                if let Some(index) = non_numeric_keypoint(&path) {
+                    return InputError::NonFinite {
+                        what: "keypoint",
+                        index,
+                        file: format!(", in {}", path.display()),
+                    };
+                }
+            }
+            if path.extension().is_some_and(|x| x == "ply") {
+                InputError::Ply {
+                    path,
+                    message: reason,
+                }
+            } else {
+                InputError::Json {
+                    path,
+                    message: reason,
+                }
+            }
+        }
+        other => InputError::Json {
+            path: dir.to_owned(),
+            message: other.to_string(),
+        },
+    }
+}
+
+/// The first keypoint whose position holds a coordinate that is not a number (null, "NaN"),
+/// when the file is JSON at all: a diagnosis of a refused file, not a second reader.
+fn non_numeric_keypoint(path: &Path) -> Option<usize> {
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).ok()?).ok()?;
+    v.get("keypoints")?.as_array()?.iter().position(|e| {
+        e.get("position")
+            .and_then(serde_json::Value::as_array)
+            .is_some_and(|a| a.iter().any(|x| !x.is_number()))
+    })
 }
