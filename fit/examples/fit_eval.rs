@@ -1,6 +1,8 @@
-//! Fit a scan directory written by `sim_scan` and score the model against its `truth/`.
+//! Fit a scan directory and score the model against the simulator's truth: DIR is either a
+//! `limbrig demo --out DIR` directory (DIR/scan registered from a real session, DIR/truth) or
+//! one written by `sim_scan` (the scan directory itself, with `truth/` inside).
 //!
-//! `cargo run --release -p limbrig-fit --example fit_eval -- SCAN_DIR [OUT_DIR] [shrinkwrap]`
+//! `cargo run --release -p limbrig-fit --example fit_eval -- DIR [OUT_DIR] [shrinkwrap]`
 
 #![allow(clippy::unwrap_used, clippy::print_stdout)]
 
@@ -11,9 +13,14 @@ use std::time::Instant;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let dir = std::path::PathBuf::from(&args[1]);
+    let root = std::path::PathBuf::from(&args[1]);
+    let (dir, truth_dir) = if root.join("scan/scan.ply").exists() {
+        (root.join("scan"), root.join("truth"))
+    } else {
+        (root.clone(), root.join("truth"))
+    };
     let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
-    let truth = limbrig_geometry::read_ply_mesh(dir.join("truth/surface-scan.ply")).unwrap();
+    let truth = limbrig_geometry::read_ply_mesh(truth_dir.join("surface-scan.ply")).unwrap();
     let mut settings = limbrig_fit::FitSettings::default();
     if args.iter().any(|a| a == "shrinkwrap") {
         settings.method = limbrig_fit::Method::Shrinkwrap;
@@ -63,15 +70,30 @@ fn main() {
         fit.pose.keypoints[22], fit.pose.keypoints[21]
     );
     let checks = limbrig_fit::check::check(&fit.model);
-    if let Ok(tk) = std::fs::read(dir.join("truth/keypoints.json")) {
-        let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
-        let (tk, _) = limbrig_fit::input::parse_keypoints(&v, &dir).unwrap();
+    let true_kp: Option<[Option<glam::Vec3>; 23]> =
+        if let Ok(tk) = std::fs::read(truth_dir.join("keypoints.json")) {
+            let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
+            Some(limbrig_fit::input::parse_keypoints(&v, &dir).unwrap().0)
+        } else if let Ok(t) = std::fs::read(truth_dir.join("truth.json")) {
+            let v: serde_json::Value = serde_json::from_slice(&t).unwrap();
+            Some(std::array::from_fn(|k| {
+                v["keypoints_scan"][k].as_array().map(|a| {
+                    glam::Vec3::new(
+                        a[0].as_f64().unwrap() as f32,
+                        a[1].as_f64().unwrap() as f32,
+                        a[2].as_f64().unwrap() as f32,
+                    )
+                })
+            }))
+        } else {
+            None
+        };
+    if let Some(tk) = true_kp {
         let d: Vec<String> = (0..23)
             .map(|k| {
-                format!(
-                    "{k}:{:.1}",
-                    tk[k].unwrap().distance(fit.pose.keypoints[k]) * 1e3
-                )
+                tk[k].map_or(format!("{k}:-"), |t| {
+                    format!("{k}:{:.1}", t.distance(fit.pose.keypoints[k]) * 1e3)
+                })
             })
             .collect();
         println!("keypoints vs truth mm: {}", d.join(" "));
@@ -158,7 +180,7 @@ fn main() {
         let w = limbrig_fit::model_dir::write(
             &fit,
             &input,
-            &args[1],
+            &dir.display().to_string(),
             std::path::Path::new(out),
             true,
             &[],

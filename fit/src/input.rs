@@ -11,8 +11,7 @@ use std::path::{Path, PathBuf};
 use glam::Vec3;
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT, KEYPOINT_NAMES};
 use limbrig_register::scandir::{
-    KEYPOINTS_JSON, KeypointSource as ScanSource, SCAN_PLY, ScanDir, ScanDirError,
-    Side as ScanSide,
+    KEYPOINTS_JSON, KeypointSource as ScanSource, SCAN_PLY, ScanDir, ScanDirError, Side as ScanSide,
 };
 use limbrig_template::Side;
 

@@ -230,16 +230,8 @@ pub fn write(
         };
         let arm = &result.template;
         let label = format!("arm-{}", result.side.name());
-        put(
-            "model.glb",
-            &export::glb(
-                arm,
-                &result.model,
-                &result.pose.joints,
-                &result.pose.frames,
-                &label,
-            )?,
-        )?;
+        let glb = |mesh| export::glb(arm, mesh, &result.pose.joints, &result.pose.frames, &label);
+        put("model.glb", &glb(&result.model)?)?;
         put(
             "model.stl",
             &export::stl_mm(&result.model.positions, &result.model.triangles),
@@ -253,16 +245,7 @@ pub fn write(
         let fj = fit_json(result, scan_dir, &checks, timings_ms);
         put("fit.json", &json_bytes(&fj))?;
         if stages {
-            put(
-                "posed.glb",
-                &export::glb(
-                    arm,
-                    &result.posed,
-                    &result.pose.joints,
-                    &result.pose.frames,
-                    &label,
-                )?,
-            )?;
+            put("posed.glb", &glb(&result.posed)?)?;
             put(
                 "posed.ply",
                 &ply_bytes(&result.posed, &partial.join("posed.ply"))?,

@@ -147,19 +147,7 @@ impl Adjacency {
     }
 }
 
-/// Area-weighted vertex normals.
-#[must_use]
-pub fn vertex_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
-    let mut n = vec![Vec3::ZERO; positions.len()];
-    for t in triangles {
-        let [a, b, c] = t.map(|i| positions[i as usize]);
-        let f = (b - a).cross(c - a);
-        for &i in t {
-            n[i as usize] += f;
-        }
-    }
-    n.into_iter().map(|v| v.normalize_or(Vec3::Z)).collect()
-}
+pub use limbrig_template::gltf::vertex_normals;
 
 /// A plane the cap vertices are held on.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -23,6 +23,12 @@ pub enum GltfError {
     /// A bone has zero length in this shape.
     #[error("bone {0} has zero length in this shape; check the modifier values")]
     DegenerateBone(String),
+    /// The arrays of a skinned mesh disagree in length.
+    #[error("the skinned mesh's arrays disagree: {0}")]
+    Counts(String),
+    /// Too big for a 32-bit GLB.
+    #[error("the model is too large for a GLB file ({0} bytes; GLB's limit is 4 GiB)")]
+    TooLarge(usize),
     /// The shape does not match the template.
     #[error("the shape has {found} vertices but the template has {expected}")]
     ShapeMismatch {
@@ -122,27 +128,81 @@ fn accessor(
     }
 }
 
-/// The template in `shape` as a rigged glTF 2.0 binary.
+/// A skinned mesh and its skeleton, as [`skinned_glb`] writes it: the one glTF skin writer
+/// of limbrig (the template's export and the fit's model both go through it).
+#[derive(Debug, Clone, Copy)]
+pub struct SkinnedMesh<'a> {
+    /// Vertex positions, metres.
+    pub positions: &'a [Vec3],
+    /// Unit vertex normals, one per position.
+    pub normals: &'a [Vec3],
+    /// Triangles (counter-clockwise seen from outside).
+    pub triangles: &'a [[u32; 3]],
+    /// Per vertex: up to 4 bone indices (into the template's bones).
+    pub joints: &'a [[u8; 4]],
+    /// Per vertex: the weights of `joints`, summing to 1.
+    pub weights: &'a [[f32; 4]],
+    /// Per bone (the template's order): its world rotation (+Y along the bone) and its head.
+    /// The inverse bind matrices are the inverses of these: this pose is the bind pose.
+    pub bones: &'a [(Quat, Vec3)],
+}
+
+/// Names and notes of a written glTF file.
+#[derive(Debug, Clone, Default)]
+pub struct GlbInfo {
+    /// The mesh and its node's name (the skin is `NAME-rig`).
+    pub name: String,
+    /// The scene's name.
+    pub scene: String,
+    /// The asset's generator.
+    pub generator: String,
+    /// The asset's copyright line.
+    pub copyright: String,
+    /// The asset's `extras` (e.g. a note on the frame), if any.
+    pub extras: Option<serde_json::Value>,
+}
+
+/// A rigged glTF 2.0 binary of `mesh` with the template's bone names and hierarchy. Each bone
+/// is a node at its head (local transform relative to its parent); the mesh node carries the
+/// skin; the inverse bind matrices are the rigid inverses of `mesh.bones`.
 ///
 /// # Errors
-/// [`GltfError`] for a shape of the wrong size, a zero-length bone, or a serialisation failure.
-pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError> {
+/// [`GltfError::Counts`] when the arrays disagree in length (or with the template's bones),
+/// [`GltfError::TooLarge`] past 4 GiB, [`GltfError::Json`] if serialisation fails.
+pub fn skinned_glb(
+    arm: &TemplateArm,
+    mesh: &SkinnedMesh<'_>,
+    info: &GlbInfo,
+) -> Result<Vec<u8>, GltfError> {
     use json::accessor::{ComponentType, Type};
-    if shape.positions.len() != arm.positions().len() {
-        return Err(GltfError::ShapeMismatch {
-            expected: arm.positions().len(),
-            found: shape.positions.len(),
-        });
+    let n = mesh.positions.len();
+    let bones = arm.bones();
+    if mesh.normals.len() != n
+        || mesh.joints.len() != n
+        || mesh.weights.len() != n
+        || mesh.bones.len() != bones.len()
+    {
+        return Err(GltfError::Counts(format!(
+            "{n} positions, {} normals, {} joints, {} weights; {} bone transforms for {} bones",
+            mesh.normals.len(),
+            mesh.joints.len(),
+            mesh.weights.len(),
+            mesh.bones.len(),
+            bones.len()
+        )));
     }
-    let world = bone_world_transforms(arm, shape)?;
-    let normals = vertex_normals(&shape.positions, arm.triangles());
     let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-    for &p in &shape.positions {
+    for &p in mesh.positions {
         lo = lo.min(p);
         hi = hi.max(p);
     }
-    let positions: Vec<[f32; 3]> = shape.positions.iter().map(|p| p.to_array()).collect();
-    let normals: Vec<[f32; 3]> = normals.iter().map(|p| p.to_array()).collect();
+    let positions: Vec<[f32; 3]> = mesh.positions.iter().map(|p| p.to_array()).collect();
+    let normals: Vec<[f32; 3]> = mesh.normals.iter().map(|p| p.to_array()).collect();
+    let world: Vec<(Quat, Vec3)> = mesh
+        .bones
+        .iter()
+        .map(|&(q, t)| (q.normalize(), t))
+        .collect();
     let ibm: Vec<[f32; 16]> = world
         .iter()
         .map(|&(r, t)| {
@@ -152,7 +212,6 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
             Mat4::from_rotation_translation(inv, -(inv * t)).to_cols_array()
         })
         .collect();
-    let n = positions.len();
 
     let mut bin = BinBuilder {
         data: Vec::new(),
@@ -161,25 +220,29 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
     let array = Some(json::buffer::Target::ArrayBuffer);
     let v_pos = bin.push(bytemuck::cast_slice(&positions), array);
     let v_nor = bin.push(bytemuck::cast_slice(&normals), array);
-    let v_joi = bin.push(bytemuck::cast_slice(arm.joints()), array);
-    let v_wei = bin.push(bytemuck::cast_slice(arm.weights()), array);
+    let v_joi = bin.push(bytemuck::cast_slice(mesh.joints), array);
+    let v_wei = bin.push(bytemuck::cast_slice(mesh.weights), array);
     let v_ibm = bin.push(bytemuck::cast_slice(&ibm), None);
     let v_idx = bin.push(
-        bytemuck::cast_slice(arm.triangles()),
+        bytemuck::cast_slice(mesh.triangles),
         Some(json::buffer::Target::ElementArrayBuffer),
     );
     while bin.data.len() % 4 != 0 {
         bin.data.push(0);
     }
 
+    let extras = match &info.extras {
+        Some(v) => {
+            Some(serde_json::value::to_raw_value(v).map_err(|e| GltfError::Json(e.to_string()))?)
+        }
+        None => None,
+    };
     let mut root = json::Root {
         asset: json::Asset {
-            copyright: Some(
-                "Mesh, rig, skin weights and shape targets: MakeHuman / MPFB2 assets, CC0 1.0"
-                    .into(),
-            ),
-            generator: Some(format!("limbrig {}", env!("CARGO_PKG_VERSION"))),
+            copyright: Some(info.copyright.clone()),
+            generator: Some(info.generator.clone()),
             version: "2.0".into(),
+            extras,
             ..Default::default()
         },
         ..Default::default()
@@ -211,7 +274,7 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
     ));
     let a_idx = root.push(accessor(
         v_idx,
-        arm.triangles().len() * 3,
+        mesh.triangles.len() * 3,
         ComponentType::U32,
         Type::Scalar,
         None,
@@ -222,11 +285,10 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
     attributes.insert(Checked::Valid(json::mesh::Semantic::Normals), a_nor);
     attributes.insert(Checked::Valid(json::mesh::Semantic::Joints(0)), a_joi);
     attributes.insert(Checked::Valid(json::mesh::Semantic::Weights(0)), a_wei);
-    let side = arm.side().name();
-    let mesh = root.push(json::Mesh {
+    let gl_mesh = root.push(json::Mesh {
         extensions: None,
         extras: json::Extras::default(),
-        name: Some(format!("arm-{side}")),
+        name: Some(info.name.clone()),
         primitives: vec![json::mesh::Primitive {
             attributes,
             extensions: None,
@@ -240,7 +302,6 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
     });
 
     // Bone nodes, one per bone, in bone order; children listed per parent.
-    let bones = arm.bones();
     let mut children: Vec<Vec<json::Index<json::Node>>> = vec![Vec::new(); bones.len()];
     for (i, b) in bones.iter().enumerate() {
         if let Some(p) = b.parent {
@@ -271,19 +332,19 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
         extras: json::Extras::default(),
         inverse_bind_matrices: Some(a_ibm),
         joints: (0..bones.len() as u32).map(json::Index::new).collect(),
-        name: Some(format!("arm-{side}-rig")),
+        name: Some(format!("{}-rig", info.name)),
         skeleton: Some(json::Index::new(0)),
     });
     let mesh_node = root.push(json::Node {
-        mesh: Some(mesh),
+        mesh: Some(gl_mesh),
         skin: Some(skin),
-        name: Some(format!("arm-{side}")),
+        name: Some(info.name.clone()),
         ..Default::default()
     });
     let scene = root.push(json::Scene {
         extensions: None,
         extras: json::Extras::default(),
-        name: Some("limbrig template".into()),
+        name: Some(info.scene.clone()),
         nodes: vec![json::Index::new(0), mesh_node],
     });
     root.scene = Some(scene);
@@ -292,21 +353,58 @@ pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError
     while text.len() % 4 != 0 {
         text.push(b' ');
     }
-    Ok(glb(&text, &bin.data))
+    glb(&text, &bin.data)
+}
+
+/// The template in `shape` as a rigged glTF 2.0 binary.
+///
+/// # Errors
+/// [`GltfError`] for a shape of the wrong size, a zero-length bone, or a serialisation failure.
+pub fn export_glb(arm: &TemplateArm, shape: &Shape) -> Result<Vec<u8>, GltfError> {
+    if shape.positions.len() != arm.positions().len() {
+        return Err(GltfError::ShapeMismatch {
+            expected: arm.positions().len(),
+            found: shape.positions.len(),
+        });
+    }
+    let world = bone_world_transforms(arm, shape)?;
+    let normals = vertex_normals(&shape.positions, arm.triangles());
+    let side = arm.side().name();
+    skinned_glb(
+        arm,
+        &SkinnedMesh {
+            positions: &shape.positions,
+            normals: &normals,
+            triangles: arm.triangles(),
+            joints: arm.joints(),
+            weights: arm.weights(),
+            bones: &world,
+        },
+        &GlbInfo {
+            name: format!("arm-{side}"),
+            scene: "limbrig template".into(),
+            generator: format!("limbrig {}", env!("CARGO_PKG_VERSION")),
+            copyright:
+                "Mesh, rig, skin weights and shape targets: MakeHuman / MPFB2 assets, CC0 1.0"
+                    .into(),
+            extras: None,
+        },
+    )
 }
 
 /// Pack a glTF JSON chunk and binary chunk (both already 4-byte padded) as a GLB file.
-fn glb(json_chunk: &[u8], bin_chunk: &[u8]) -> Vec<u8> {
+fn glb(json_chunk: &[u8], bin_chunk: &[u8]) -> Result<Vec<u8>, GltfError> {
     let total = 12 + 8 + json_chunk.len() + 8 + bin_chunk.len();
+    let total32 = u32::try_from(total).map_err(|_| GltfError::TooLarge(total))?;
     let mut out = Vec::with_capacity(total);
     out.extend_from_slice(b"glTF");
     out.extend_from_slice(&2u32.to_le_bytes());
-    out.extend_from_slice(&(total as u32).to_le_bytes());
+    out.extend_from_slice(&total32.to_le_bytes());
     out.extend_from_slice(&(json_chunk.len() as u32).to_le_bytes());
     out.extend_from_slice(b"JSON");
     out.extend_from_slice(json_chunk);
     out.extend_from_slice(&(bin_chunk.len() as u32).to_le_bytes());
     out.extend_from_slice(b"BIN\0");
     out.extend_from_slice(bin_chunk);
-    out
+    Ok(out)
 }
