@@ -25,6 +25,9 @@ fn main() {
     if args.iter().any(|a| a == "shrinkwrap") {
         settings.method = limbrig_fit::Method::Shrinkwrap;
     }
+    if args.iter().any(|a| a == "noprior") {
+        settings.upper_arm_prior = false;
+    }
     let cpu = || -> f64 {
         let s = std::fs::read_to_string("/proc/self/stat").unwrap();
         let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
@@ -69,6 +72,31 @@ fn main() {
         "cap centroid {capc:?} arm start {:?} elbow {:?}",
         fit.pose.keypoints[22], fit.pose.keypoints[21]
     );
+    {
+        let rig = limbrig_fit::pose::Rig::new(&fit.template).unwrap();
+        let upper: Vec<f32> = fit
+            .posed
+            .skin
+            .iter()
+            .map(|(j, w)| {
+                (0..4)
+                    .filter(|&k| rig.upper.contains(&usize::from(j[k])))
+                    .map(|k| w[k])
+                    .sum()
+            })
+            .collect();
+        let mut x = fit.posed.positions.clone();
+        let r = limbrig_fit::prior::apply(
+            &mut x,
+            &upper,
+            &fit.posed.cap,
+            &input.points,
+            fit.pose.keypoints[21],
+            fit.pose.keypoints[22],
+            fit.pose.keypoints[0],
+        );
+        println!("prior again: {r:?}");
+    }
     let checks = limbrig_fit::check::check(&fit.model);
     let true_kp: Option<[Option<glam::Vec3>; 23]> =
         if let Ok(tk) = std::fs::read(truth_dir.join("keypoints.json")) {
@@ -176,7 +204,7 @@ fn main() {
             &err,
         );
     }
-    if let Some(out) = args.get(2).filter(|a| *a != "shrinkwrap") {
+    if let Some(out) = args.get(2).filter(|a| !["shrinkwrap", "noprior"].contains(&a.as_str())) {
         let w = limbrig_fit::model_dir::write(
             &fit,
             &input,

@@ -312,7 +312,7 @@ pub fn overrides(
             o.wrist = Some(w);
             o.hand_rotation = Some(q);
         }
-    } else if palm_measured < 4 {
+    } else if palm_measured < 3 {
         if let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None) {
             o.hand_rotation = Some(q);
         }

@@ -23,6 +23,7 @@ pub mod icp;
 pub mod input;
 pub mod model_dir;
 pub mod pose;
+pub mod prior;
 pub mod scan;
 pub mod shape;
 pub mod subdiv;
@@ -72,6 +73,9 @@ pub struct FitSettings {
     pub hand_weight: f32,
     /// The same for the paper's shrinkwrap.
     pub shrinkwrap_hand_weight: f32,
+    /// Map the posed template's upper arm onto the elliptic cone fitted through the scanned
+    /// part of the upper arm before the surface fit ([`prior`]).
+    pub upper_arm_prior: bool,
 }
 
 impl Default for FitSettings {
@@ -87,8 +91,21 @@ impl Default for FitSettings {
             scan_cell: 0.001,
             hand_weight: 0.6,
             shrinkwrap_hand_weight: 0.2,
+            upper_arm_prior: true,
         }
     }
+}
+
+/// Per vertex: the summed skin weight of the upper-arm bones.
+fn upper_weights(skin: &[subdiv::Skin], rig: &pose::Rig) -> Vec<f32> {
+    skin.iter()
+        .map(|(j, w)| {
+            (0..4)
+                .filter(|&k| rig.upper.contains(&usize::from(j[k])))
+                .map(|k| w[k])
+                .sum()
+        })
+        .collect()
 }
 
 /// Errors from the fit.
@@ -333,6 +350,27 @@ pub fn fit_with(
             // Coarse to fine: the stiff, far-reaching rows on one Loop level, then the long
             // edges split and the supple, close rows on the final mesh.
             let mut m = posed.clone();
+            let mut record = None;
+            if settings.upper_arm_prior {
+                let t = Instant::now();
+                let upper = upper_weights(&m.skin, &rig);
+                record = prior::apply(
+                    &mut m.positions,
+                    &upper,
+                    &m.cap,
+                    scan.points(),
+                    p.keypoints[ELBOW],
+                    p.keypoints[ARM_START],
+                    p.keypoints[0],
+                );
+                tracing::debug!("upper-arm prior: {record:?}");
+                stages.push(StageRecord {
+                    stage: "upper-arm prior".into(),
+                    rms_mm: record.map_or(0.0, |r| r.rms_mm),
+                    matched: record.map_or(0, |r| r.points),
+                    ms: ms(t),
+                });
+            }
             for _ in 0..settings.max_levels {
                 m = subdiv::loop_once(&m);
             }
@@ -352,7 +390,15 @@ pub fn fit_with(
                     schedule: rows.to_vec(),
                     ..settings.surface.clone()
                 };
-                let (fitted, r) = surface::nonrigid(
+                let cone = record.and_then(|r: prior::PriorRecord| r.cone);
+                let weights = cone.map(|c| {
+                    let upper = upper_weights(&m.skin, &rig);
+                    prior::vertex_weights(&c, &m.positions, &upper, &m.cap)
+                });
+                let sp = cone.zip(weights.as_deref()).map(|(cone, weight)| {
+                    surface::SurfacePrior { cone, weight }
+                });
+                let (fitted, r) = surface::nonrigid_with_prior(
                     &m.positions,
                     &m.triangles,
                     &m.data_weight,
@@ -360,6 +406,7 @@ pub fn fit_with(
                     Some(cap_plane),
                     &scan,
                     &s,
+                    sp.as_ref(),
                 );
                 m.positions = fitted;
                 rounds.extend(r);

@@ -352,7 +352,7 @@ pub fn pose(
             m.map(|m| (rest.kp(k), m))
         })
         .unzip();
-    let fitted = (src.len() >= 4).then(|| fit_rotation(&src, &dst)).flatten();
+    let fitted = (src.len() >= 3).then(|| fit_rotation(&src, &dst)).flatten();
     let r_hand = overrides.hand_rotation.or(fitted).unwrap_or(r_f0);
     // Pronation: the hand's twist about the forearm, relative to the forearm's swing.
     let theta = twist_angle(r_f0.inverse() * r_hand, f_rest);

@@ -178,6 +178,46 @@ pub fn nonrigid(
     scan: &ScanIndex,
     settings: &SurfaceSettings,
 ) -> (Vec<Vec3>, Vec<Round>) {
+    nonrigid_with_prior(
+        rest,
+        triangles,
+        data_weight,
+        cap,
+        cap_plane,
+        scan,
+        settings,
+        None,
+    )
+}
+
+/// A shape the surface follows where the scan has no point: vertex `i` with `weight[i] > 0`
+/// whose nearest compatible scan point is missing or farther than [`PRIOR_GATE_M`] is pulled
+/// (point to plane, weight `weight[i]` times its data weight) onto `cone` instead.
+#[derive(Debug, Clone, Copy)]
+pub struct SurfacePrior<'a> {
+    /// The upper arm's cone.
+    pub cone: crate::prior::Cone,
+    /// Per vertex, 0 = no prior.
+    pub weight: &'a [f32],
+}
+
+/// Scan correspondences farther than this leave a vertex with a prior to the prior, metres
+/// (the seen surface lies within ~0.5 mm of the cone after the prior's projection).
+pub const PRIOR_GATE_M: f32 = 0.003;
+
+/// [`nonrigid`] with a [`SurfacePrior`] for the parts the scan did not see.
+#[must_use]
+#[allow(clippy::too_many_arguments)]
+pub fn nonrigid_with_prior(
+    rest: &[Vec3],
+    triangles: &[[u32; 3]],
+    data_weight: &[f32],
+    cap: &[bool],
+    cap_plane: Option<CapPlane>,
+    scan: &ScanIndex,
+    settings: &SurfaceSettings,
+    prior: Option<&SurfacePrior<'_>>,
+) -> (Vec<Vec3>, Vec<Round>) {
     let n = rest.len();
     let adj = Adjacency::new(n, triangles);
     let mut d = vec![Vec3::ZERO; n];
@@ -213,8 +253,17 @@ pub fn nonrigid(
                             scratch,
                         )
                     };
+                    let pw = prior.map_or(0.0, |pr| pr.weight[i]);
+                    let t = t.filter(|t| pw <= 0.0 || t.point.distance(p) <= PRIOR_GATE_M);
                     let Some(t) = t else {
-                        return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
+                        let Some(pr) = prior.filter(|_| pw > 0.0) else {
+                            return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
+                        };
+                        let q = pr.cone.project(p);
+                        let m = (Mat3::from_cols(nrm * nrm.x, nrm * nrm.y, nrm * nrm.z)
+                            + Mat3::IDENTITY * beta)
+                            * (w * pw);
+                        return (m, m * (q - rest[i]), f32::NAN);
                     };
                     let nn = t.normal;
                     let r = nn.dot(p - t.point);

@@ -1,0 +1,447 @@
+//! The upper arm's cross-section prior: an elliptic cone fitted through the part of the upper
+//! arm the scan saw, so the side it did not see follows the patient's section instead of the
+//! template's.
+//!
+//! The ring sees a third to a half of the upper arm's circumference. Without a prior, the
+//! hidden side keeps the template's section and picks up wrong pulls in the surface fit's early,
+//! far-reaching rows (normal-compatible scan points up to 25 mm away on the seen side's edge).
+//! Limb sections are close to ellipses (FITTING.md: R^2 0.90-0.98 on forearms), so one elliptic
+//! cone about the elbow -> arm start axis (centre and both semi-axes linear along the axis, one
+//! orientation) is fitted by Levenberg-damped Gauss-Newton to the scan's upper-arm points (the
+//! Sampson distance to the ellipse of each point's section), pulled weakly toward a straight
+//! round cylinder (see [`PRIOR_SIGMA`]). Then ([`apply`]) the posed template's upper arm is
+//! moved onto the cone (radially within each section, ramped in from the elbow), and the surface
+//! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
+//! point within 3 mm on it.
+
+use glam::{DVec2, Vec3};
+
+/// Where along the upper arm the prior applies: from this share of the elbow -> arm start
+/// length on (nearer the elbow the section is the elbow's, not a cone's)...
+pub const START: f32 = 0.3;
+/// ...reaching full strength at this share.
+pub const FULL: f32 = 0.45;
+/// Fewest scan points on the upper arm for the prior to be fitted.
+pub const MIN_POINTS: usize = 300;
+/// Weight of the pull toward the start, per point: as if each point were off by this much (metres)
+/// for a change of one scale unit of a parameter (`prior_scale`). Tuned on healthy right seed 1
+/// and sports-injury left seed 2 (0.42 mm RMS of the cone to the true upper arm on both, against
+/// 1.04 / 0.75 without the pull and 0.64 / 0.66 at 1e-4).
+pub const PRIOR_SIGMA: f64 = 3e-5;
+
+/// An elliptic cone about the elbow -> arm start axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cone {
+    /// The elbow (the frame's origin).
+    pub origin: Vec3,
+    /// Unit axis, elbow -> arm start.
+    pub axis: Vec3,
+    /// Two unit vectors square to the axis and to each other.
+    pub e1: Vec3,
+    /// See `e1`.
+    pub e2: Vec3,
+    /// Elbow to arm start, metres (the prior holds from [`START`] to 1 of it).
+    pub length: f32,
+    /// `cx0, cx1, cy0, cy1, a0, a1, b0, b1, phi`: the centre `(cx0 + cx1 t, cy0 + cy1 t)`, the
+    /// semi-axes `a0 + a1 t`, `b0 + b1 t` at `t` metres along the axis, the angle of `a`'s
+    /// direction from `e1` (radians).
+    pub p: [f64; 9],
+}
+
+impl Cone {
+    fn frame(origin: Vec3, axis: Vec3) -> Self {
+        let e1 = axis.any_orthonormal_vector();
+        let e2 = axis.cross(e1);
+        Self {
+            origin,
+            axis,
+            e1,
+            e2,
+            length: 0.0,
+            p: [0.0; 9],
+        }
+    }
+
+    /// `(t, x, y)` of a point.
+    fn local(&self, q: Vec3) -> (f64, DVec2) {
+        let d = q - self.origin;
+        (
+            f64::from(d.dot(self.axis)),
+            DVec2::new(f64::from(d.dot(self.e1)), f64::from(d.dot(self.e2))),
+        )
+    }
+
+    /// Centre, semi-axes and the direction of `a` at `t`.
+    fn section(p: &[f64; 9], t: f64) -> (DVec2, f64, f64, DVec2) {
+        let c = DVec2::new(p[0] + p[1] * t, p[2] + p[3] * t);
+        let a = (p[4] + p[5] * t).max(1e-3);
+        let b = (p[6] + p[7] * t).max(1e-3);
+        (c, a, b, DVec2::new(p[8].cos(), p[8].sin()))
+    }
+
+    /// Approximate signed distance (Sampson) of a local point to the cone with parameters `p`.
+    fn residual(p: &[f64; 9], t: f64, xy: DVec2) -> f64 {
+        let (c, a, b, u) = Self::section(p, t);
+        let d = xy - c;
+        let (qx, qy) = (d.dot(u), d.dot(u.perp()));
+        let f = (qx / a).powi(2) + (qy / b).powi(2) - 1.0;
+        let g = 2.0 * ((qx / (a * a)).powi(2) + (qy / (b * b)).powi(2)).sqrt();
+        f / g.max(1e-6)
+    }
+
+    /// Gauss-Newton (Levenberg-damped) from `self.p` on `pts`, pulled toward `prior` when given.
+    fn fit(&mut self, pts: &[Vec3], prior: Option<&[f64; 9]>, iterations: usize) -> f64 {
+        let local: Vec<(f64, DVec2)> = pts.iter().map(|&q| self.local(q)).collect();
+        let mut p = self.p;
+        let mut mu = 1e-6;
+        let cost = |p: &[f64; 9], gate: f64| -> f64 {
+            let mut s = 0.0;
+            for &(t, xy) in &local {
+                let r = Self::residual(p, t, xy);
+                s += r.abs().min(gate).powi(2);
+            }
+            if let Some(q) = prior {
+                s += PRIOR_SIGMA * PRIOR_SIGMA * local.len() as f64 * prior_term(p, q);
+            }
+            s
+        };
+        let mut gate = 0.01;
+        for it in 0..iterations {
+            if it == iterations / 2 {
+                gate = 0.003;
+            }
+            let mut jtj = [[0.0f64; 9]; 9];
+            let mut jtr = [0.0f64; 9];
+            for &(t, xy) in &local {
+                let r = Self::residual(&p, t, xy);
+                if r.abs() > gate {
+                    continue;
+                }
+                let mut j = [0.0f64; 9];
+                for (k, jk) in j.iter_mut().enumerate() {
+                    let h = if k == 8 { 1e-5 } else { 1e-6 };
+                    let mut pp = p;
+                    pp[k] += h;
+                    let mut pm = p;
+                    pm[k] -= h;
+                    *jk = (Self::residual(&pp, t, xy) - Self::residual(&pm, t, xy)) / (2.0 * h);
+                }
+                for a in 0..9 {
+                    jtr[a] += j[a] * r;
+                    for b in 0..9 {
+                        jtj[a][b] += j[a] * j[b];
+                    }
+                }
+            }
+            if let Some(q) = prior {
+                let w = PRIOR_SIGMA * PRIOR_SIGMA * local.len() as f64;
+                let s = prior_scale();
+                for k in 0..9 {
+                    jtj[k][k] += w / (s[k] * s[k]);
+                    jtr[k] += w * (p[k] - q[k]) / (s[k] * s[k]);
+                }
+            }
+            let before = cost(&p, gate);
+            let mut accepted = false;
+            for _ in 0..8 {
+                let mut m = jtj;
+                for (k, row) in m.iter_mut().enumerate() {
+                    row[k] += mu * (1.0 + row[k]);
+                }
+                let Some(step) = solve9(m, jtr) else { break };
+                let mut cand = p;
+                for k in 0..9 {
+                    cand[k] -= step[k];
+                }
+                if cost(&cand, gate) < before {
+                    p = cand;
+                    mu = (mu * 0.3).max(1e-9);
+                    accepted = true;
+                    break;
+                }
+                mu *= 10.0;
+            }
+            if !accepted {
+                break;
+            }
+        }
+        self.p = p;
+        let mut s = 0.0;
+        let mut n = 0usize;
+        for &(t, xy) in &local {
+            let r = Self::residual(&p, t, xy);
+            if r.abs() < 0.003 {
+                s += r * r;
+                n += 1;
+            }
+        }
+        (s / n.max(1) as f64).sqrt()
+    }
+
+    /// The symmetric matrix taking the unit circle onto the section at `t`, and the centre.
+    fn shape(p: &[f64; 9], t: f64) -> (DVec2, [[f64; 2]; 2]) {
+        let (c, a, b, u) = Self::section(p, t);
+        let v = u.perp();
+        let m = [
+            [a * u.x * u.x + b * v.x * v.x, a * u.x * u.y + b * v.x * v.y],
+            [a * u.y * u.x + b * v.y * v.x, a * u.y * u.y + b * v.y * v.y],
+        ];
+        (c, m)
+    }
+
+    /// `q` moved within its section (same `t`) along the ray from the section's centre onto
+    /// the ellipse.
+    #[must_use]
+    pub fn project(&self, q: Vec3) -> Vec3 {
+        let (t, xy) = self.local(q);
+        let (c, a, b, u) = Self::section(&self.p, t);
+        let d = xy - c;
+        let (qx, qy) = (d.dot(u), d.dot(u.perp()));
+        let rho = ((qx / a).powi(2) + (qy / b).powi(2)).sqrt();
+        if rho < 1e-6 {
+            return q;
+        }
+        let moved = c + d / rho - xy;
+        q + self.e1 * moved.x as f32 + self.e2 * moved.y as f32
+    }
+
+    /// `q` mapped from this cone's section onto `to`'s at the same `t` (same frame).
+    #[must_use]
+    pub fn map_onto(&self, to: &Cone, q: Vec3) -> Vec3 {
+        let (t, xy) = self.local(q);
+        let (c0, m0) = Self::shape(&self.p, t);
+        let (c1, m1) = Self::shape(&to.p, t);
+        let det = m0[0][0] * m0[1][1] - m0[0][1] * m0[1][0];
+        if det.abs() < 1e-12 {
+            return q;
+        }
+        let inv = [
+            [m0[1][1] / det, -m0[0][1] / det],
+            [-m0[1][0] / det, m0[0][0] / det],
+        ];
+        let d = xy - c0;
+        let u = DVec2::new(
+            inv[0][0] * d.x + inv[0][1] * d.y,
+            inv[1][0] * d.x + inv[1][1] * d.y,
+        );
+        let out = c1 + DVec2::new(m1[0][0] * u.x + m1[0][1] * u.y, m1[1][0] * u.x + m1[1][1] * u.y);
+        let moved = out - xy;
+        q + self.e1 * moved.x as f32 + self.e2 * moved.y as f32
+    }
+}
+
+/// Per-parameter scale of the prior pull (metres, metres per metre; the orientation is free:
+/// the frame's `e1` is arbitrary).
+fn prior_scale() -> [f64; 9] {
+    [0.003, 0.03, 0.003, 0.03, 0.003, 0.03, 0.003, 0.03, 1e3]
+}
+
+fn prior_term(p: &[f64; 9], q: &[f64; 9]) -> f64 {
+    let s = prior_scale();
+    (0..9).map(|k| ((p[k] - q[k]) / s[k]).powi(2)).sum()
+}
+
+/// Solve a 9x9 system by Gaussian elimination with partial pivoting.
+fn solve9(mut m: [[f64; 9]; 9], mut r: [f64; 9]) -> Option<[f64; 9]> {
+    for c in 0..9 {
+        let piv = (c..9).max_by(|&a, &b| m[a][c].abs().total_cmp(&m[b][c].abs()))?;
+        if m[piv][c].abs() < 1e-300 {
+            return None;
+        }
+        m.swap(c, piv);
+        r.swap(c, piv);
+        for row in c + 1..9 {
+            let f = m[row][c] / m[c][c];
+            for k in c..9 {
+                m[row][k] -= f * m[c][k];
+            }
+            r[row] -= f * r[c];
+        }
+    }
+    let mut x = [0.0; 9];
+    for c in (0..9).rev() {
+        let mut s = r[c];
+        for k in c + 1..9 {
+            s -= m[c][k] * x[k];
+        }
+        x[c] = s / m[c][c];
+    }
+    Some(x)
+}
+
+/// What the prior did.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PriorRecord {
+    /// Scan points it was fitted to.
+    pub points: usize,
+    /// RMS distance of those points (within 3 mm) to the fitted cone, mm.
+    pub rms_mm: f32,
+    /// The start's radius (the points' mean distance from the axis), mm.
+    pub start_radius_mm: f32,
+    /// The fitted semi-axes halfway along the prior's range, mm.
+    pub scan_axes_mm: [f32; 2],
+    /// The cone fitted to the scan.
+    #[serde(skip)]
+    pub cone: Option<Cone>,
+}
+
+/// Per vertex: how strongly the prior holds it (its upper-arm skin weight `upper[v]`, ramped
+/// in from [`START`] to [`FULL`] of the way from the elbow to the arm start; 0 on `fixed`).
+#[must_use]
+pub fn vertex_weights(cone: &Cone, positions: &[Vec3], upper: &[f32], fixed: &[bool]) -> Vec<f32> {
+    let len = cone.length;
+    positions
+        .iter()
+        .zip(upper)
+        .zip(fixed)
+        .map(|((q, w), f)| {
+            if *f || *w <= 0.0 || len <= 0.0 {
+                return 0.0;
+            }
+            let t = (*q - cone.origin).dot(cone.axis) / len;
+            if t > 1.0 {
+                return 0.0;
+            }
+            let s = ((t - START) / (FULL - START)).clamp(0.0, 1.0);
+            s * s * (3.0 - 2.0 * s) * w
+        })
+        .collect()
+}
+
+/// Map the posed template's upper arm onto the elliptic cone of the scan's upper arm (see the
+/// module docs). `upper[v]` is vertex `v`'s skin weight on the upper-arm bones, `fixed[v]`
+/// marks vertices left alone (the cap). `None` (nothing changed) when the scan has too few
+/// upper-arm points or a fit fails.
+#[must_use]
+pub fn apply(
+    positions: &mut [Vec3],
+    upper: &[f32],
+    fixed: &[bool],
+    scan: &[Vec3],
+    elbow: Vec3,
+    arm_start: Vec3,
+    wrist: Vec3,
+) -> Option<PriorRecord> {
+    let len = elbow.distance(arm_start);
+    if len < 0.03 {
+        return None;
+    }
+    let axis = (arm_start - elbow) / len;
+    let fore = (wrist - elbow).normalize_or_zero();
+    let in_range = |q: Vec3| {
+        let d = q - elbow;
+        let t = d.dot(axis);
+        if t < START * len || t > len {
+            return false;
+        }
+        // Nearer the upper arm's axis than the forearm's (a flexed forearm reaches in here).
+        let du = (d - axis * t).length();
+        let tf = d.dot(fore).max(0.0);
+        let df = (d - fore * tf).length();
+        du < df && du < 0.09
+    };
+    let sample: Vec<Vec3> = scan.iter().copied().filter(|q| in_range(*q)).collect();
+    if sample.len() < MIN_POINTS {
+        return None;
+    }
+    let step = (sample.len() / 2000).max(1);
+    let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
+    // Start from, and pull weakly toward, a straight round cylinder about the keypoints' axis
+    // (registration's centreline) with the points' mean radius: with a third to a half of the
+    // circumference seen, the centre's drift and the taper trade off against each other, and the
+    // pull settles them (a pull toward the template's own cone was measured worse: its taper is
+    // not the patient's).
+    let mut sc = Cone::frame(elbow, axis);
+    sc.length = len;
+    let r0 = sample
+        .iter()
+        .map(|&q| f64::from((q - elbow - axis * (q - elbow).dot(axis)).length()))
+        .sum::<f64>()
+        / sample.len() as f64;
+    sc.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
+    let start = sc.p;
+    let rms = sc.fit(&sample, Some(&start), 30);
+    if !sc.p.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
+    let axes = |p: &[f64; 9]| {
+        [
+            ((p[4] + p[5] * mid) * 1e3) as f32,
+            ((p[6] + p[7] * mid) * 1e3) as f32,
+        ]
+    };
+    let record = PriorRecord {
+        points: sample.len(),
+        rms_mm: (rms * 1e3) as f32,
+        start_radius_mm: (r0 * 1e3) as f32,
+        scan_axes_mm: axes(&sc.p),
+        cone: Some(sc),
+    };
+    // A cone the scan cannot support (a degenerate fit, a section off by more than a template's
+    // plausible range) is not used.
+    let r = record.start_radius_mm;
+    if record
+        .scan_axes_mm
+        .iter()
+        .any(|s| !(0.6 * r..=1.6 * r).contains(s))
+        || record.rms_mm > 2.0
+    {
+        return None;
+    }
+    let weights = vertex_weights(&sc, positions, upper, fixed);
+    for (q, s) in positions.iter_mut().zip(weights) {
+        if s > 0.0 {
+            let m = sc.project(*q);
+            *q += (m - *q) * s;
+        }
+    }
+    Some(record)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    fn ring(cone: &Cone, t: f64, angles: std::ops::Range<f64>, n: usize) -> Vec<Vec3> {
+        let (c, a, b, u) = Cone::section(&cone.p, t);
+        let v = u.perp();
+        (0..n)
+            .map(|i| {
+                let th = angles.start + (angles.end - angles.start) * i as f64 / n as f64;
+                let xy = c + u * (a * th.cos()) + v * (b * th.sin());
+                cone.origin
+                    + cone.axis * t as f32
+                    + cone.e1 * xy.x as f32
+                    + cone.e2 * xy.y as f32
+            })
+            .collect()
+    }
+
+    #[test]
+    fn half_a_ring_recovers_the_cone_and_maps_the_hidden_side_onto_it() {
+        let mut truth = Cone::frame(Vec3::ZERO, Vec3::X);
+        truth.p = [0.002, 0.01, -0.001, 0.0, 0.047, -0.05, 0.041, -0.04, 0.3];
+        let mut templ = truth;
+        templ.p = [0.0, 0.0, 0.0, 0.0, 0.043, 0.0, 0.043, 0.0, 0.0];
+        // The scan: half of each section (0..pi), 30..110 mm along.
+        let mut seen = Vec::new();
+        for k in 0..20 {
+            let t = 0.03 + 0.08 * f64::from(k) / 19.0;
+            seen.extend(ring(&truth, t, 0.0..std::f64::consts::PI, 60));
+        }
+        let mut fitted = templ;
+        let rms = fitted.fit(&seen, Some(&templ.p), 40);
+        assert!(rms < 1e-5, "{rms}");
+        // The hidden side of a template section lands on the true one.
+        for q in ring(&templ, 0.08, std::f64::consts::PI..std::f64::consts::TAU, 40) {
+            for m in [templ.map_onto(&fitted, q), fitted.project(q)] {
+                let (t, xy) = truth.local(m);
+                let r = Cone::residual(&truth.p, t, xy);
+                assert!(r.abs() < 2e-4, "{r}");
+            }
+        }
+    }
+}
