@@ -189,6 +189,15 @@ impl Cone {
         (c, m)
     }
 
+    /// The elliptic radius of `q` in its section (1 on the cone, 0 on its axis).
+    #[must_use]
+    pub fn rho(&self, q: Vec3) -> f64 {
+        let (t, xy) = self.local(q);
+        let (c, a, b, u) = Self::section(&self.p, t);
+        let d = xy - c;
+        ((d.dot(u) / a).powi(2) + (d.dot(u.perp()) / b).powi(2)).sqrt()
+    }
+
     /// `q` moved within its section (same `t`) along the ray from the section's centre onto
     /// the ellipse.
     #[must_use]
@@ -310,7 +319,8 @@ pub fn vertex_weights(cone: &Cone, positions: &[Vec3], upper: &[f32], fixed: &[b
 
 /// Map the posed template's upper arm onto the elliptic cone of the scan's upper arm (see the
 /// module docs). `upper[v]` is vertex `v`'s skin weight on the upper-arm bones, `fixed[v]`
-/// marks vertices left alone (the cap). `None` (nothing changed) when the scan has too few
+/// marks the cap (a fan on the cap plane: its rim is moved onto the cone's last section, its
+/// centre stays). `None` (nothing changed) when the scan has too few
 /// upper-arm points or a fit fails.
 #[must_use]
 pub fn apply(
@@ -390,10 +400,15 @@ pub fn apply(
         return None;
     }
     let weights = vertex_weights(&sc, positions, upper, fixed);
-    for (q, s) in positions.iter_mut().zip(weights) {
+    for ((q, s), f) in positions.iter_mut().zip(weights).zip(fixed) {
         if s > 0.0 {
             let m = sc.project(*q);
             *q += (m - *q) * s;
+        } else if *f && sc.rho(*q) > 0.5 {
+            // The cap's rim goes onto the cone's last section (the cap plane: square to the
+            // axis through the arm start), so the flat cap meets the moved wall without a fold;
+            // its centre stays.
+            *q = sc.project(*q);
         }
     }
     Some(record)
