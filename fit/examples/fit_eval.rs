@@ -28,6 +28,20 @@ fn main() {
     if args.iter().any(|a| a == "noprior") {
         settings.upper_arm_prior = false;
     }
+    // Tuning knobs: rounds=3,2,2,2,1,2 (per schedule row), cg=N, coarse=N, stride=N.
+    for a in &args {
+        if let Some(r) = a.strip_prefix("rounds=") {
+            for (row, n) in settings.surface.schedule.iter_mut().zip(r.split(',')) {
+                row.rounds = n.parse().unwrap();
+            }
+        } else if let Some(n) = a.strip_prefix("cg=") {
+            settings.surface.cg_iterations = n.parse().unwrap();
+        } else if let Some(n) = a.strip_prefix("coarse=") {
+            settings.coarse_rows = n.parse().unwrap();
+        } else if let Some(n) = a.strip_prefix("stride=") {
+            settings.surface.reverse_stride = n.parse().unwrap();
+        }
+    }
     let cpu = || -> f64 {
         let s = std::fs::read_to_string("/proc/self/stat").unwrap();
         let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
@@ -204,7 +218,7 @@ fn main() {
             &err,
         );
     }
-    if let Some(out) = args.get(2).filter(|a| !["shrinkwrap", "noprior"].contains(&a.as_str())) {
+    if let Some(out) = args.get(2).filter(|a| !a.contains('=') && !["shrinkwrap", "noprior"].contains(&a.as_str())) {
         let w = limbrig_fit::model_dir::write(
             &fit,
             &input,

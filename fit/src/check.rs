@@ -143,7 +143,6 @@ pub fn self_intersections(positions: &[Vec3], triangles: &[[u32; 3]]) -> usize {
 /// The intersecting pairs of triangles that share no vertex, sorted.
 #[must_use]
 pub fn self_intersecting_pairs(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<(u32, u32)> {
-    use std::collections::HashMap;
     if triangles.is_empty() {
         return Vec::new();
     }
@@ -164,24 +163,43 @@ pub fn self_intersecting_pairs(positions: &[Vec3], triangles: &[[u32; 3]]) -> Ve
         let q = (p / cell).floor();
         (q.x as i32, q.y as i32, q.z as i32)
     };
-    let mut grid: HashMap<(i32, i32, i32), Vec<u32>> = HashMap::new();
-    for (t, (lo, hi)) in boxes.iter().enumerate() {
-        let (a, b) = (key(*lo), key(*hi));
-        for x in a.0..=b.0 {
-            for y in a.1..=b.1 {
-                for z in a.2..=b.2 {
-                    grid.entry((x, y, z)).or_default().push(t as u32);
+    // The grid as a sorted list of (cell, triangle): a sort groups each cell's triangles
+    // faster than a map of lists (a third of the check's time went to the map).
+    let pack = |x: i32, y: i32, z: i32| {
+        let f = |v: i32| u64::from((v as u32) & 0x1f_ffff);
+        (f(x) << 42) | (f(y) << 21) | f(z)
+    };
+    let mut entries: Vec<(u64, u32)> = boxes
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(t, (lo, hi))| {
+            let (a, b) = (key(*lo), key(*hi));
+            let mut out = Vec::with_capacity(8);
+            for x in a.0..=b.0 {
+                for y in a.1..=b.1 {
+                    for z in a.2..=b.2 {
+                        out.push((pack(x, y, z), t as u32));
+                    }
                 }
             }
+            out
+        })
+        .collect();
+    entries.par_sort_unstable();
+    let mut starts: Vec<usize> = Vec::new();
+    for i in 0..entries.len() {
+        if i == 0 || entries[i].0 != entries[i - 1].0 {
+            starts.push(i);
         }
     }
-    let cells: Vec<&Vec<u32>> = grid.values().collect();
-    let mut pairs: Vec<(u32, u32)> = cells
-        .par_iter()
-        .flat_map_iter(|list| {
+    starts.push(entries.len());
+    let mut pairs: Vec<(u32, u32)> = starts
+        .par_windows(2)
+        .flat_map_iter(|w| {
+            let list = &entries[w[0]..w[1]];
             let mut out = Vec::new();
-            for (i, &s) in list.iter().enumerate() {
-                for &t in &list[i + 1..] {
+            for (i, &(_, s)) in list.iter().enumerate() {
+                for &(_, t) in &list[i + 1..] {
                     let (s, t) = (s.min(t), s.max(t));
                     let (bs, bt) = (boxes[s as usize], boxes[t as usize]);
                     if bs.0.cmple(bt.1).all() && bt.0.cmple(bs.1).all() {

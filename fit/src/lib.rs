@@ -19,6 +19,7 @@
 
 pub mod check;
 pub mod export;
+mod fasthash;
 pub mod icp;
 pub mod input;
 pub mod model_dir;
@@ -371,9 +372,11 @@ pub fn fit_with(
                     ms: ms(t),
                 });
             }
+            let ts = Instant::now();
             for _ in 0..settings.max_levels {
                 m = subdiv::loop_once(&m);
             }
+            tracing::debug!("loop subdivision: {:.0} ms", ms(ts));
             let split = settings.coarse_rows.min(settings.surface.schedule.len());
             let mut rounds = Vec::new();
             for (i, rows) in [
@@ -384,7 +387,9 @@ pub fn fit_with(
             .enumerate()
             {
                 if i == 1 {
+                    let ts = Instant::now();
                     m = subdiv::split_long_edges(&m, settings.max_edge, 12);
+                    tracing::debug!("split long edges: {:.0} ms", ms(ts));
                 }
                 let s = surface::SurfaceSettings {
                     schedule: rows.to_vec(),
@@ -411,8 +416,10 @@ pub fn fit_with(
                 m.positions = fitted;
                 rounds.extend(r);
             }
+            let ts = Instant::now();
             flatten(&mut m);
             surface::untangle(&mut m.positions, &m.triangles, &m.cap, 2, 12);
+            tracing::debug!("untangle: {:.0} ms", ms(ts));
             (m, rounds)
         }
         Method::Shrinkwrap => {

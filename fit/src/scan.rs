@@ -40,8 +40,8 @@ impl ScanIndex {
     /// # Errors
     /// [`ScanIndexError::Tree`].
     pub fn averaged(points: &[Vec3], normals: &[Vec3], cell: f32) -> Result<Self, ScanIndexError> {
-        use std::collections::HashMap;
-        let mut slot: HashMap<(i32, i32, i32), u32> = HashMap::with_capacity(points.len() / 3);
+        let mut slot: crate::fasthash::FastMap<(i32, i32, i32), u32> =
+            crate::fasthash::with_capacity(points.len() / 3);
         let mut sums: Vec<(Vec3, Vec3, u32)> = Vec::with_capacity(points.len() / 3);
         for (p, n) in points.iter().zip(normals) {
             let q = (*p / cell).floor();

@@ -8,7 +8,7 @@
 //! shrinkage of a cylinder (`~e^2 / (6 R)`, FITTING.md) is removed by the data term where there
 //! is data.
 
-use std::collections::HashMap;
+use crate::fasthash::{self, FastMap};
 
 use glam::Vec3;
 
@@ -94,8 +94,8 @@ pub fn edge_quantile(positions: &[Vec3], triangles: &[[u32; 3]], q: f32) -> f32 
 pub fn loop_once(m: &RigMesh) -> RigMesh {
     let n = m.positions.len();
     // Undirected edge -> (new vertex, opposite corners).
-    let mut edges: HashMap<(u32, u32), (u32, [u32; 2], u8)> =
-        HashMap::with_capacity(m.triangles.len() * 3 / 2 + 1);
+    let mut edges: FastMap<(u32, u32), (u32, [u32; 2], u8)> =
+        fasthash::with_capacity(m.triangles.len() * 3 / 2 + 1);
     let mut order: Vec<(u32, u32)> = Vec::with_capacity(m.triangles.len() * 3 / 2 + 1);
     for t in &m.triangles {
         for k in 0..3 {
@@ -183,7 +183,7 @@ pub fn split_long_edges(m: &RigMesh, max_edge: f32, max_passes: usize) -> RigMes
     let max2 = max_edge * max_edge;
     for _ in 0..max_passes {
         // Directed edge -> triangle.
-        let mut owner: HashMap<(u32, u32), u32> = HashMap::with_capacity(out.triangles.len() * 3);
+        let mut owner: FastMap<(u32, u32), u32> = fasthash::with_capacity(out.triangles.len() * 3);
         for (t, tri) in out.triangles.iter().enumerate() {
             for k in 0..3 {
                 owner.insert((tri[k], tri[(k + 1) % 3]), t as u32);

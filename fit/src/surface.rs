@@ -468,7 +468,7 @@ pub fn untangle(
     rings: usize,
     max_rounds: usize,
 ) -> usize {
-    let adj = Adjacency::new(positions.len(), triangles);
+    let mut adj: Option<Adjacency> = None;
     let mut left = 0;
     for round in 0..=max_rounds {
         let pairs = crate::check::self_intersecting_pairs(positions, triangles);
@@ -476,6 +476,7 @@ pub fn untangle(
         if left == 0 || round == max_rounds {
             break;
         }
+        let adj = adj.get_or_insert_with(|| Adjacency::new(positions.len(), triangles));
         let mut mark = vec![false; positions.len()];
         let mut front: Vec<u32> = pairs
             .iter()
