@@ -1,6 +1,8 @@
-//! Fit a scan directory written by `sim_scan` and score the model against its `truth/`.
+//! Fit a scan directory and score the model against the simulator's truth: DIR is either a
+//! `limbrig demo --out DIR` directory (DIR/scan registered from a real session, DIR/truth) or
+//! one written by `sim_scan` (the scan directory itself, with `truth/` inside).
 //!
-//! `cargo run --release -p limbrig-fit --example fit_eval -- SCAN_DIR [OUT_DIR] [shrinkwrap]`
+//! `cargo run --release -p limbrig-fit --example fit_eval -- DIR [OUT_DIR] [shrinkwrap]`
 
 #![allow(clippy::unwrap_used, clippy::print_stdout)]
 
@@ -11,12 +13,34 @@ use std::time::Instant;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let dir = std::path::PathBuf::from(&args[1]);
+    let root = std::path::PathBuf::from(&args[1]);
+    let (dir, truth_dir) = if root.join("scan/scan.ply").exists() {
+        (root.join("scan"), root.join("truth"))
+    } else {
+        (root.clone(), root.join("truth"))
+    };
     let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
-    let truth = limbrig_geometry::read_ply_mesh(dir.join("truth/surface-scan.ply")).unwrap();
+    let truth = limbrig_geometry::read_ply_mesh(truth_dir.join("surface-scan.ply")).unwrap();
     let mut settings = limbrig_fit::FitSettings::default();
     if args.iter().any(|a| a == "shrinkwrap") {
         settings.method = limbrig_fit::Method::Shrinkwrap;
+    }
+    if args.iter().any(|a| a == "noprior") {
+        settings.upper_arm_prior = false;
+    }
+    // Tuning knobs: rounds=3,2,2,2,1,2 (per schedule row), cg=N, coarse=N, stride=N.
+    for a in &args {
+        if let Some(r) = a.strip_prefix("rounds=") {
+            for (row, n) in settings.surface.schedule.iter_mut().zip(r.split(',')) {
+                row.rounds = n.parse().unwrap();
+            }
+        } else if let Some(n) = a.strip_prefix("cg=") {
+            settings.surface.cg_iterations = n.parse().unwrap();
+        } else if let Some(n) = a.strip_prefix("coarse=") {
+            settings.coarse_rows = n.parse().unwrap();
+        } else if let Some(n) = a.strip_prefix("stride=") {
+            settings.surface.reverse_stride = n.parse().unwrap();
+        }
     }
     let cpu = || -> f64 {
         let s = std::fs::read_to_string("/proc/self/stat").unwrap();
@@ -62,16 +86,56 @@ fn main() {
         "cap centroid {capc:?} arm start {:?} elbow {:?}",
         fit.pose.keypoints[22], fit.pose.keypoints[21]
     );
+    {
+        let rig = limbrig_fit::pose::Rig::new(&fit.template).unwrap();
+        let upper: Vec<f32> = fit
+            .posed
+            .skin
+            .iter()
+            .map(|(j, w)| {
+                (0..4)
+                    .filter(|&k| rig.upper.contains(&usize::from(j[k])))
+                    .map(|k| w[k])
+                    .sum()
+            })
+            .collect();
+        let mut x = fit.posed.positions.clone();
+        let r = limbrig_fit::prior::apply(
+            &mut x,
+            &upper,
+            &fit.posed.cap,
+            &input.points,
+            fit.pose.keypoints[21],
+            fit.pose.keypoints[22],
+            fit.pose.keypoints[0],
+        );
+        println!("prior again: {r:?}");
+    }
     let checks = limbrig_fit::check::check(&fit.model);
-    if let Ok(tk) = std::fs::read(dir.join("truth/keypoints.json")) {
-        let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
-        let (tk, _) = limbrig_fit::input::parse_keypoints(&v, &dir).unwrap();
+    let true_kp: Option<[Option<glam::Vec3>; 23]> =
+        if let Ok(tk) = std::fs::read(truth_dir.join("keypoints.json")) {
+            let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
+            Some(limbrig_fit::input::parse_keypoints(&v, &dir).unwrap().0)
+        } else if let Ok(t) = std::fs::read(truth_dir.join("truth.json")) {
+            let v: serde_json::Value = serde_json::from_slice(&t).unwrap();
+            Some(std::array::from_fn(|k| {
+                v["keypoints_scan"][k].as_array().map(|a| {
+                    glam::Vec3::new(
+                        a[0].as_f64().unwrap() as f32,
+                        a[1].as_f64().unwrap() as f32,
+                        a[2].as_f64().unwrap() as f32,
+                    )
+                })
+            }))
+        } else {
+            None
+        };
+    if let Some(tk) = true_kp {
         let d: Vec<String> = (0..23)
             .map(|k| {
-                format!(
-                    "{k}:{:.1}",
-                    tk[k].unwrap().distance(fit.pose.keypoints[k]) * 1e3
-                )
+                tk[k].map_or(format!("{k}:-"), |t| {
+                    format!("{k}:{:.1}", t.distance(fit.pose.keypoints[k]) * 1e3)
+                })
             })
             .collect();
         println!("keypoints vs truth mm: {}", d.join(" "));
@@ -154,11 +218,11 @@ fn main() {
             &err,
         );
     }
-    if let Some(out) = args.get(2).filter(|a| *a != "shrinkwrap") {
+    if let Some(out) = args.get(2).filter(|a| !a.contains('=') && !["shrinkwrap", "noprior"].contains(&a.as_str())) {
         let w = limbrig_fit::model_dir::write(
             &fit,
             &input,
-            &args[1],
+            &dir.display().to_string(),
             std::path::Path::new(out),
             true,
             &[],
