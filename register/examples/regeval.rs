@@ -1,0 +1,168 @@
+//! Register a demo's session from its export and score it against the demo's truth, without the
+//! CLI: `limbrig session export DEMO/session --out EXPORT` once, then
+//! `cargo run --release -p limbrig-register --example regeval -- EXPORT DEMO/truth [--json]`.
+//! Prints the registration's figures per acquisition and the keypoints' errors (the same scorer
+//! as `limbrig demo`, `limbrig_sim::truth::score`), with the truth taken in the demo's scan frame.
+
+use std::path::Path;
+
+use glam::{DVec3, Vec3};
+use limbrig_geometry::RigidTransform;
+use limbrig_geometry::keypoints::HAND_LANDMARK_COUNT;
+use limbrig_register::{AcquisitionInput, RegisterOptions, register};
+use limbrig_sim::truth::{AcqTruth, Estimate, Registered, Truth, score};
+
+type Res<T> = Result<T, Box<dyn std::error::Error>>;
+
+fn mat(v: &serde_json::Value) -> Res<RigidTransform> {
+    let rows: Vec<[f64; 4]> = serde_json::from_value(v.clone())?;
+    let r: [[f64; 4]; 4] = rows.try_into().map_err(|_| "a 4x4 matrix")?;
+    Ok(RigidTransform::from_rows(r)?)
+}
+
+fn v3(v: &serde_json::Value) -> Option<Vec3> {
+    let a = v.as_array()?;
+    Some(Vec3::new(
+        a.first()?.as_f64()? as f32,
+        a.get(1)?.as_f64()? as f32,
+        a.get(2)?.as_f64()? as f32,
+    ))
+}
+
+fn main() -> Res<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let usage = "usage: regeval EXPORT_DIR TRUTH_DIR [--json]";
+    let export = Path::new(args.get(1).ok_or(usage)?);
+    let truth_dir = Path::new(args.get(2).ok_or(usage)?);
+    let json_out = args.iter().any(|a| a == "--json");
+    let lm: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(export.join("landmarks.json"))?)?;
+    let names = limbrig_geometry::keypoints::KEYPOINT_NAMES;
+    let mut inputs = Vec::new();
+    for a in lm["acquisitions"].as_array().ok_or("landmarks.json: acquisitions")? {
+        let seq = a["seq"].as_u64().ok_or("seq")? as u32;
+        let file = format!("acq-{seq:04}.ply");
+        let cloud = limbrig_geometry::ply::read_ply_cloud(export.join(&file))?;
+        let landmarks: [Option<Vec3>; HAND_LANDMARK_COUNT] =
+            std::array::from_fn(|i| v3(&a["fused"][names[i]]["position_m"]));
+        inputs.push(AcquisitionInput {
+            seq,
+            file,
+            cloud,
+            landmarks,
+        });
+    }
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(truth_dir.join("truth.json"))?)?;
+    let kps: [Vec3; 23] =
+        std::array::from_fn(|i| v3(&t["keypoints_scan"][i]).unwrap_or(Vec3::splat(f32::NAN)));
+    let mut acqs = Vec::new();
+    let mut reposed = false;
+    let base = limbrig_geometry::ply::read_ply_mesh(truth_dir.join("surface-scan.ply"))?;
+    for a in t["acquisitions"].as_array().ok_or("truth acquisitions")? {
+        let mesh = match a["surface_scan"].as_str() {
+            Some(f) => {
+                reposed = true;
+                limbrig_geometry::ply::read_ply_mesh(truth_dir.join(f))?
+            }
+            None => base.clone(),
+        };
+        acqs.push(AcqTruth {
+            world_from_ring: mat(&a["scan_from_ring"])?,
+            mesh_world: mesh,
+            keypoints_world: kps,
+        });
+    }
+    let truth = Truth {
+        acquisitions: acqs,
+        reposed,
+    };
+    let t0 = std::time::Instant::now();
+    let reg = register(&inputs, &RegisterOptions::default())?;
+    let wall = t0.elapsed().as_secs_f64() * 1e3;
+    let by_seq = |seq: u32| inputs.iter().find(|i| i.seq == seq);
+    let est = Estimate {
+        acquisitions: reg
+            .acquisitions
+            .iter()
+            .filter_map(|a| {
+                Some(Registered {
+                    seq: a.seq,
+                    scan_from_ring: a.scan_from_ring,
+                    points: by_seq(a.seq)?.cloud.positions(),
+                })
+            })
+            .collect(),
+        scan: reg.scan.positions(),
+        scan_acquisition: &reg.scan_acquisition,
+        keypoints: std::array::from_fn(|i| reg.keypoints.0[i].point()),
+        arm_start_axis: reg.centreline.as_ref().map(|c| {
+            c.upper_arm
+                .as_ref()
+                .map_or(c.forearm.axis.direction, |u| u.axis.direction)
+        }),
+        hand_reference: reg
+            .acquisitions
+            .iter()
+            .position(|a| a.hand == limbrig_register::HandStatus::Registered)
+            .unwrap_or(0),
+    };
+    let s = score(&truth, &est)?;
+    if json_out {
+        let mut j = s.json.clone();
+        j["wall_ms"] = serde_json::json!(wall);
+        j["timings_ms"] = serde_json::json!(reg.timings_ms);
+        j["warnings"] = serde_json::json!(reg.warnings);
+        j["seeds"] = serde_json::json!(
+            reg.to_json("eval", limbrig_register::scandir::Side::Right)["acquisitions"]
+                .as_array()
+                .map(|v| v
+                    .iter()
+                    .map(|a| (a["seq"].clone(), a["seeded_by"].clone(), a["hand"].clone()))
+                    .collect::<Vec<_>>())
+        );
+        println!("{j}");
+    } else {
+        for a in &s.acquisitions {
+            println!(
+                "acq {}: {:.3} deg / {:.3} mm; median {:.3} p95 {:.3} arm p95 {:.3} mm",
+                a.seq, a.rotation_deg, a.translation_mm, a.median_mm, a.p95_mm, a.arm_p95_mm
+            );
+        }
+        for l in &s.lines {
+            println!("{l}");
+        }
+        for w in &reg.warnings {
+            println!("warning: {w}");
+        }
+        let j = reg.to_json("eval", limbrig_register::scandir::Side::Right);
+        for a in j["acquisitions"].as_array().into_iter().flatten() {
+            println!(
+                "seq {} seed {} hand {} hand_res {}",
+                a["seq"], a["seeded_by"], a["hand"], a["hand_residual_mm"]
+            );
+        }
+        let k: Vec<String> = s
+            .keypoint_mm
+            .iter()
+            .enumerate()
+            .map(|(i, e)| format!("{i}:{}", e.map_or("-".into(), |v| format!("{v:.1}"))))
+            .collect();
+        println!("keypoints {}", k.join(" "));
+        println!("wall {wall:.0} ms; timings {:?}", reg.timings_ms);
+        if let (Some(c), Some((w, how))) = (&reg.centreline, reg.wrist_along) {
+            let tw = kps[0].as_dvec3();
+            let te = kps[21].as_dvec3();
+            println!(
+                "wrist along forearm axis {:.1} mm ({how}); true wrist {:.1} mm (off axis {:.1}); true elbow along {:.1}; scan distal end {:.1}",
+                w * 1e3,
+                c.forearm.axis.along(tw) * 1e3,
+                c.forearm.axis.distance(tw) * 1e3,
+                c.forearm.axis.along(te) * 1e3,
+                reg.scan.positions().iter().map(|p| c.forearm.axis.along(p.as_dvec3())).fold(f64::MIN, f64::max) * 1e3
+            );
+        }
+        let _ = DVec3::ZERO;
+    }
+    Ok(())
+}
