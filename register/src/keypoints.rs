@@ -158,39 +158,71 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         u.get(k).map(|&v| axis.at(sign * v))
     };
     if upper.len() >= 400
-        && let Some((uc, mut ud)) = principal_direction(&upper)
+        && let Some(ua) = upper_axis(&upper, &fa, fa.at(first.along))
+        && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
     {
-        // Oriented from the elbow towards the shoulder.
-        if ud.dot(uc - fa.at(first.along)) < 0.0 {
-            ud = -ud;
+        out.flexion = Some(angle);
+        out.axes_gap = Some(on_fa.distance(on_ua));
+        if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
+            // On the forearm's axis: it is the longer, better determined of the two.
+            out.elbow = Some(on_fa);
+            // Where the upper arm stops widening towards the shoulder (a scan's rounded end
+            // narrows again), or the scan's last slice on its axis when it never does.
+            out.arm_start = widest_end(&ua).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
         }
-        if let Some(ua) = fit_axis(
-            &upper,
-            &Axis {
-                origin: uc,
-                direction: ud,
-            },
-            0.010,
-            0.005,
-        ) && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
-        {
-            out.flexion = Some(angle);
-            out.axes_gap = Some(on_fa.distance(on_ua));
-            if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
-                // On the forearm's axis: it is the longer, better determined of the two.
-                out.elbow = Some(on_fa);
-                // Where the upper arm stops widening towards the shoulder (a scan's rounded end
-                // narrows again), or the scan's last slice on its axis when it never does.
-                out.arm_start = widest_end(&ua).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
-            }
-            out.upper_arm = Some(ua);
-        }
+        out.upper_arm = Some(ua);
     }
     if out.arm_start.is_none() {
         // A straight arm (or no upper arm): the scan's proximal end on the forearm's axis.
         out.arm_start = proximal_end(&fa, points, -1.0);
     }
     Some(out)
+}
+
+/// The upper arm's axis from the points proximal of the forearm and off its axis. A short
+/// scanned upper arm (100 mm of a limb 80 mm across) has no clear principal direction, so two
+/// starts are tried: the points' principal direction and the direction from the forearm's
+/// proximal end (near the elbow) to their centroid; each fit is re-sliced along its own axis
+/// (slices cut across a tilted start are ellipses whose centres pull the line towards the start)
+/// until it settles. The fit that meets the forearm's axis (gap under 30 mm, 20 degrees or more
+/// apart) with the most inlier slices wins, the lower RMS breaking ties.
+fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
+    let (uc, pca) = principal_direction(upper)?;
+    let towards = (uc - near_elbow).normalize_or(pca);
+    let mut best: Option<(bool, usize, f64, AxisFit)> = None;
+    for mut d in [pca, towards] {
+        // Oriented from the elbow towards the shoulder.
+        if d.dot(uc - near_elbow) < 0.0 {
+            d = -d;
+        }
+        let mut axis = Axis {
+            origin: uc,
+            direction: d,
+        };
+        let mut fit = None;
+        for _ in 0..4 {
+            let Some(f) = fit_axis(upper, &axis, 0.010, 0.005) else {
+                break;
+            };
+            let turned = f.axis.direction.dot(axis.direction).clamp(-1.0, 1.0).acos();
+            axis = f.axis;
+            fit = Some(f);
+            if turned < 1f64.to_radians() {
+                break;
+            }
+        }
+        let Some(f) = fit else { continue };
+        let meets = fa
+            .closest_points(&f.axis)
+            .is_some_and(|(a, b, angle)| angle > 20f64.to_radians() && a.distance(b) < 0.03);
+        let better = best.as_ref().is_none_or(|(m, n, r, _)| {
+            (meets, f.slices.len(), -f.rms) > (*m, *n, -*r)
+        });
+        if better {
+            best = Some((meets, f.slices.len(), f.rms, f));
+        }
+    }
+    best.map(|b| b.3)
 }
 
 /// Where the limb's round part ends along an axis fit's slices (sorted from the elbow outwards).
