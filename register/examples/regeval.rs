@@ -162,6 +162,50 @@ fn main() -> Res<()> {
                 reg.scan.positions().iter().map(|p| c.forearm.axis.along(p.as_dvec3())).fold(f64::MIN, f64::max) * 1e3
             );
         }
+        if std::env::var("LR_LM").is_ok() {
+            let tree = limbrig_geometry::KdTree::build(reg.scan.positions())?;
+            let nor = reg.scan.normals().ok_or("normals")?;
+            let pos = reg.scan.positions();
+            // Signed depth below the skin (positive inside), and the skin's thickness there
+            // along the inward normal is not known: print the depth only.
+            let depth = |q: Vec3| -> (f32, f32) {
+                let nb = tree.nearest(q).map(|n| n.index as usize).unwrap_or(0);
+                (-(q - pos[nb]).dot(nor[nb]) * 1e3, (q - pos[nb]).length() * 1e3)
+            };
+            for i in 0..HAND_LANDMARK_COUNT {
+                let k = &reg.keypoints.0[i];
+                let t = kps[i];
+                let (td, tn) = depth(t);
+                match k.point() {
+                    Some(p) => {
+                        let (d, nd) = depth(p.as_vec3());
+                        println!(
+                            "lm {i:2} {:12} err {:5.1} depth {:5.1} (near {:4.1}) truth depth {:5.1} (near {:4.1}) agreed {}/{} spread {:.1}",
+                            names[i], p.distance(t.as_dvec3()) * 1e3, d, nd, td, tn, k.agreed, k.seen, k.spread_mm.unwrap_or(f64::NAN)
+                        );
+                    }
+                    None => println!("lm {i:2} {:12} missing (seen {}); truth depth {td:5.1}", names[i], k.seen),
+                }
+            }
+        }
+        if let Ok(path) = std::env::var("LR_DUMP") {
+            let per: Vec<serde_json::Value> = reg
+                .acquisitions
+                .iter()
+                .filter_map(|a| {
+                    let inp = by_seq(a.seq)?;
+                    Some(serde_json::json!({"seq": a.seq, "hand": a.hand == limbrig_register::HandStatus::LeftOut,
+                        "landmarks": inp.landmarks.iter().map(|l| l.map(|p| a.scan_from_ring.transform_point(p.as_dvec3()).to_array())).collect::<Vec<_>>()}))
+                })
+                .collect();
+            let j = serde_json::json!({
+                "merged": reg.keypoints.0.iter().map(|k| k.position).collect::<Vec<_>>(),
+                "agreed": reg.keypoints.0.iter().map(|k| (k.agreed, k.seen)).collect::<Vec<_>>(),
+                "truth": kps.iter().map(|p| p.to_array()).collect::<Vec<_>>(),
+                "per_acquisition": per,
+            });
+            std::fs::write(path, j.to_string())?;
+        }
         let _ = DVec3::ZERO;
     }
     Ok(())
