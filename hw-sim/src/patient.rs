@@ -718,6 +718,10 @@ pub struct Skeleton {
     pub hand_frame: [Vec3; 3],
     /// Forearm axis (elbow to wrist, unit).
     pub forearm_axis: Vec3,
+    /// The radial direction at the wrist as the forearm's bones set it: the hand frame's y turned
+    /// by pro/supination only (the wrist's flexion and deviation happen distal of the radius and
+    /// do not turn it about the ulna).
+    pub forearm_radial: Vec3,
     /// Phalanges: thumb (metacarpal, proximal, distal) then each finger's three.
     pub digits: [[Bone; 3]; 5],
 }
@@ -784,6 +788,7 @@ impl Skeleton {
         // Hand frame: palm down, thumb +y; supination about the forearm axis, then wrist angles.
         let sup = |v: Vec3| rot(Vec3::X, pose.supination_deg, v);
         let (mut hx, mut hy, mut hz) = (sup(Vec3::X), sup(Vec3::Y), sup(Vec3::Z));
+        let forearm_radial = hy;
         // Flexion about the radial axis moves the fingers towards the palm (-z).
         let fl = |v: Vec3, hy: Vec3| rot(hy, pose.wrist_flexion_deg, v);
         hx = fl(hx, hy);
@@ -838,6 +843,7 @@ impl Skeleton {
             keypoints: k,
             hand_frame: [hx, hy, hz],
             forearm_axis,
+            forearm_radial,
             digits,
         }
     }
@@ -901,7 +907,10 @@ fn build_field(p: &PatientParams, s: &Skeleton) -> (Field, Vec<Region>) {
     let (wa, wb) = ellipse_for_perimeter(mm(d.wrist_circumference_mm - 9.0), d.wrist_aspect);
     let fl = mm(d.forearm_mm);
     let ax = s.forearm_axis;
-    let wrist_v = (hy - ax * hy.dot(ax)).normalize_or(Vec3::Y);
+    // The cross-section turns with pro/supination (the radius about the ulna), not with the
+    // wrist's deviation: a re-posed (tremor) wrist must not twist the forearm's skin.
+    let radial = s.forearm_radial;
+    let wrist_v = (radial - ax * radial.dot(ax)).normalize_or(Vec3::Y);
     let mid_v = (Vec3::Y + wrist_v).normalize_or(Vec3::Y);
     let belly = elbow + ax * (0.28 * fl);
     let distal = elbow + ax * (0.70 * fl);
