@@ -29,6 +29,20 @@ fn v3(v: &serde_json::Value) -> Option<Vec3> {
     ))
 }
 
+/// This process's CPU time (user + system), milliseconds (Linux; 0 elsewhere): the load of the
+/// shared machine inflates wall time, not this.
+fn cpu_ms() -> f64 {
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            let rest = s.rsplit_once(')')?.1.split_whitespace().collect::<Vec<_>>();
+            let u: f64 = rest.get(11)?.parse().ok()?;
+            let k: f64 = rest.get(12)?.parse().ok()?;
+            Some((u + k) * 10.0)
+        })
+        .unwrap_or(0.0)
+}
+
 fn main() -> Res<()> {
     let args: Vec<String> = std::env::args().collect();
     let usage = "usage: regeval EXPORT_DIR TRUTH_DIR [--json]";
@@ -39,7 +53,10 @@ fn main() -> Res<()> {
         serde_json::from_str(&std::fs::read_to_string(export.join("landmarks.json"))?)?;
     let names = limbrig_geometry::keypoints::KEYPOINT_NAMES;
     let mut inputs = Vec::new();
-    for a in lm["acquisitions"].as_array().ok_or("landmarks.json: acquisitions")? {
+    for a in lm["acquisitions"]
+        .as_array()
+        .ok_or("landmarks.json: acquisitions")?
+    {
         let seq = a["seq"].as_u64().ok_or("seq")? as u32;
         let file = format!("acq-{seq:04}.ply");
         let cloud = limbrig_geometry::ply::read_ply_cloud(export.join(&file))?;
@@ -78,8 +95,10 @@ fn main() -> Res<()> {
         reposed,
     };
     let t0 = std::time::Instant::now();
+    let c0 = cpu_ms();
     let reg = register(&inputs, &RegisterOptions::default())?;
     let wall = t0.elapsed().as_secs_f64() * 1e3;
+    let cpu = cpu_ms() - c0;
     let by_seq = |seq: u32| inputs.iter().find(|i| i.seq == seq);
     let est = Estimate {
         acquisitions: reg
@@ -111,6 +130,7 @@ fn main() -> Res<()> {
     if json_out {
         let mut j = s.json.clone();
         j["wall_ms"] = serde_json::json!(wall);
+        j["cpu_ms"] = serde_json::json!(cpu);
         j["timings_ms"] = serde_json::json!(reg.timings_ms);
         j["warnings"] = serde_json::json!(reg.warnings);
         j["seeds"] = serde_json::json!(
@@ -149,7 +169,10 @@ fn main() -> Res<()> {
             .map(|(i, e)| format!("{i}:{}", e.map_or("-".into(), |v| format!("{v:.1}"))))
             .collect();
         println!("keypoints {}", k.join(" "));
-        println!("wall {wall:.0} ms; timings {:?}", reg.timings_ms);
+        println!(
+            "wall {wall:.0} ms, cpu {cpu:.0} ms; timings {:?}",
+            reg.timings_ms
+        );
         if let (Some(c), Some((w, how))) = (&reg.centreline, reg.wrist_along) {
             let tw = kps[0].as_dvec3();
             let te = kps[21].as_dvec3();
@@ -159,7 +182,12 @@ fn main() -> Res<()> {
                 c.forearm.axis.along(tw) * 1e3,
                 c.forearm.axis.distance(tw) * 1e3,
                 c.forearm.axis.along(te) * 1e3,
-                reg.scan.positions().iter().map(|p| c.forearm.axis.along(p.as_dvec3())).fold(f64::MIN, f64::max) * 1e3
+                reg.scan
+                    .positions()
+                    .iter()
+                    .map(|p| c.forearm.axis.along(p.as_dvec3()))
+                    .fold(f64::MIN, f64::max)
+                    * 1e3
             );
         }
         if std::env::var("LR_LM").is_ok() {
@@ -170,7 +198,10 @@ fn main() -> Res<()> {
             // along the inward normal is not known: print the depth only.
             let depth = |q: Vec3| -> (f32, f32) {
                 let nb = tree.nearest(q).map(|n| n.index as usize).unwrap_or(0);
-                (-(q - pos[nb]).dot(nor[nb]) * 1e3, (q - pos[nb]).length() * 1e3)
+                (
+                    -(q - pos[nb]).dot(nor[nb]) * 1e3,
+                    (q - pos[nb]).length() * 1e3,
+                )
             };
             for i in 0..HAND_LANDMARK_COUNT {
                 let k = &reg.keypoints.0[i];
@@ -181,10 +212,21 @@ fn main() -> Res<()> {
                         let (d, nd) = depth(p.as_vec3());
                         println!(
                             "lm {i:2} {:12} err {:5.1} depth {:5.1} (near {:4.1}) truth depth {:5.1} (near {:4.1}) agreed {}/{} spread {:.1}",
-                            names[i], p.distance(t.as_dvec3()) * 1e3, d, nd, td, tn, k.agreed, k.seen, k.spread_mm.unwrap_or(f64::NAN)
+                            names[i],
+                            p.distance(t.as_dvec3()) * 1e3,
+                            d,
+                            nd,
+                            td,
+                            tn,
+                            k.agreed,
+                            k.seen,
+                            k.spread_mm.unwrap_or(f64::NAN)
                         );
                     }
-                    None => println!("lm {i:2} {:12} missing (seen {}); truth depth {td:5.1}", names[i], k.seen),
+                    None => println!(
+                        "lm {i:2} {:12} missing (seen {}); truth depth {td:5.1}",
+                        names[i], k.seen
+                    ),
                 }
             }
         }

@@ -215,9 +215,9 @@ fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
         let meets = fa
             .closest_points(&f.axis)
             .is_some_and(|(a, b, angle)| angle > 20f64.to_radians() && a.distance(b) < 0.03);
-        let better = best.as_ref().is_none_or(|(m, n, r, _)| {
-            (meets, f.slices.len(), -f.rms) > (*m, *n, -*r)
-        });
+        let better = best
+            .as_ref()
+            .is_none_or(|(m, n, r, _)| (meets, f.slices.len(), -f.rms) > (*m, *n, -*r));
         if better {
             best = Some((meets, f.slices.len(), f.rms, f));
         }
@@ -295,4 +295,72 @@ pub fn assemble(
         }
     }
     k
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Surface points of an elliptical cylinder from `a` along unit `dir` for `len`, semi-axes
+    /// `ra` (along `e1`) and `rb`, on a ~2 mm grid.
+    fn tube(a: DVec3, dir: DVec3, e1: DVec3, len: f64, ra: f64, rb: f64) -> Vec<DVec3> {
+        let e2 = dir.cross(e1);
+        let mut out = Vec::new();
+        let steps = (len / 0.002) as usize;
+        for i in 0..=steps {
+            let u = len * i as f64 / steps as f64;
+            for k in 0..120 {
+                let t = k as f64 / 120.0 * std::f64::consts::TAU;
+                out.push(a + dir * u + e1 * (ra * t.cos()) + e2 * (rb * t.sin()));
+            }
+        }
+        out
+    }
+
+    /// A bent arm whose scanned upper arm is short (100 mm of a limb 82 mm across, so its points
+    /// spread about as much across as along it: their principal direction says little): the
+    /// elbow and the arm start are still found within 10 mm.
+    #[test]
+    fn a_short_upper_arm_still_gives_the_elbow_and_the_arm_start() {
+        let fore_dir = DVec3::Z;
+        let flexion = 70f64.to_radians();
+        // The upper arm leaves the elbow (the origin) at 180 - 70 = 110 degrees from the forearm.
+        let up_dir = DVec3::new(
+            (std::f64::consts::PI - flexion).sin(),
+            0.0,
+            (std::f64::consts::PI - flexion).cos(),
+        );
+        let fore = tube(DVec3::ZERO, fore_dir, DVec3::X, 0.23, 0.042, 0.034);
+        let upper = tube(DVec3::ZERO, up_dir, DVec3::Y, 0.10, 0.041, 0.041);
+        // The union's skin: each tube's points outside the other.
+        let inside_fore = |p: DVec3| {
+            p.z > 0.0 && p.z < 0.23 && (p.x / 0.042).powi(2) + (p.y / 0.034).powi(2) < 1.0
+        };
+        let inside_upper = |p: DVec3| {
+            let u = p.dot(up_dir);
+            u > 0.0 && u < 0.10 && (p - up_dir * u).length() < 0.041
+        };
+        let points: Vec<Vec3> = fore
+            .into_iter()
+            .filter(|p| !inside_upper(*p))
+            .chain(upper.into_iter().filter(|p| !inside_fore(*p)))
+            .map(|p| p.as_vec3())
+            .collect();
+        let c = centreline(&points, DVec3::Z).expect("centreline");
+        let elbow = c.elbow.expect("elbow found");
+        assert!(
+            elbow.length() < 0.010,
+            "elbow {:.1} mm off",
+            elbow.length() * 1e3
+        );
+        let start = c.arm_start.expect("arm start");
+        let along = (start.dot(up_dir) - 0.10).abs();
+        assert!(
+            along < 0.010,
+            "arm start {:.1} mm off along the upper arm",
+            along * 1e3
+        );
+        let flex = c.flexion.expect("flexion").to_degrees();
+        assert!((flex - 70.0).abs() < 5.0, "flexion {flex:.1} deg");
+    }
 }
