@@ -158,39 +158,71 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         u.get(k).map(|&v| axis.at(sign * v))
     };
     if upper.len() >= 400
-        && let Some((uc, mut ud)) = principal_direction(&upper)
+        && let Some(ua) = upper_axis(&upper, &fa, fa.at(first.along))
+        && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
     {
-        // Oriented from the elbow towards the shoulder.
-        if ud.dot(uc - fa.at(first.along)) < 0.0 {
-            ud = -ud;
+        out.flexion = Some(angle);
+        out.axes_gap = Some(on_fa.distance(on_ua));
+        if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
+            // On the forearm's axis: it is the longer, better determined of the two.
+            out.elbow = Some(on_fa);
+            // Where the upper arm stops widening towards the shoulder (a scan's rounded end
+            // narrows again), or the scan's last slice on its axis when it never does.
+            out.arm_start = widest_end(&ua).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
         }
-        if let Some(ua) = fit_axis(
-            &upper,
-            &Axis {
-                origin: uc,
-                direction: ud,
-            },
-            0.010,
-            0.005,
-        ) && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
-        {
-            out.flexion = Some(angle);
-            out.axes_gap = Some(on_fa.distance(on_ua));
-            if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
-                // On the forearm's axis: it is the longer, better determined of the two.
-                out.elbow = Some(on_fa);
-                // Where the upper arm stops widening towards the shoulder (a scan's rounded end
-                // narrows again), or the scan's last slice on its axis when it never does.
-                out.arm_start = widest_end(&ua).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
-            }
-            out.upper_arm = Some(ua);
-        }
+        out.upper_arm = Some(ua);
     }
     if out.arm_start.is_none() {
         // A straight arm (or no upper arm): the scan's proximal end on the forearm's axis.
         out.arm_start = proximal_end(&fa, points, -1.0);
     }
     Some(out)
+}
+
+/// The upper arm's axis from the points proximal of the forearm and off its axis. A short
+/// scanned upper arm (100 mm of a limb 80 mm across) has no clear principal direction, so two
+/// starts are tried: the points' principal direction and the direction from the forearm's
+/// proximal end (near the elbow) to their centroid; each fit is re-sliced along its own axis
+/// (slices cut across a tilted start are ellipses whose centres pull the line towards the start)
+/// until it settles. The fit that meets the forearm's axis (gap under 30 mm, 20 degrees or more
+/// apart) with the most inlier slices wins, the lower RMS breaking ties.
+fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
+    let (uc, pca) = principal_direction(upper)?;
+    let towards = (uc - near_elbow).normalize_or(pca);
+    let mut best: Option<(bool, usize, f64, AxisFit)> = None;
+    for mut d in [pca, towards] {
+        // Oriented from the elbow towards the shoulder.
+        if d.dot(uc - near_elbow) < 0.0 {
+            d = -d;
+        }
+        let mut axis = Axis {
+            origin: uc,
+            direction: d,
+        };
+        let mut fit = None;
+        for _ in 0..4 {
+            let Some(f) = fit_axis(upper, &axis, 0.010, 0.005) else {
+                break;
+            };
+            let turned = f.axis.direction.dot(axis.direction).clamp(-1.0, 1.0).acos();
+            axis = f.axis;
+            fit = Some(f);
+            if turned < 1f64.to_radians() {
+                break;
+            }
+        }
+        let Some(f) = fit else { continue };
+        let meets = fa
+            .closest_points(&f.axis)
+            .is_some_and(|(a, b, angle)| angle > 20f64.to_radians() && a.distance(b) < 0.03);
+        let better = best
+            .as_ref()
+            .is_none_or(|(m, n, r, _)| (meets, f.slices.len(), -f.rms) > (*m, *n, -*r));
+        if better {
+            best = Some((meets, f.slices.len(), f.rms, f));
+        }
+    }
+    best.map(|b| b.3)
 }
 
 /// Where the limb's round part ends along an axis fit's slices (sorted from the elbow outwards).
@@ -263,4 +295,72 @@ pub fn assemble(
         }
     }
     k
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Surface points of an elliptical cylinder from `a` along unit `dir` for `len`, semi-axes
+    /// `ra` (along `e1`) and `rb`, on a ~2 mm grid.
+    fn tube(a: DVec3, dir: DVec3, e1: DVec3, len: f64, ra: f64, rb: f64) -> Vec<DVec3> {
+        let e2 = dir.cross(e1);
+        let mut out = Vec::new();
+        let steps = (len / 0.002) as usize;
+        for i in 0..=steps {
+            let u = len * i as f64 / steps as f64;
+            for k in 0..120 {
+                let t = k as f64 / 120.0 * std::f64::consts::TAU;
+                out.push(a + dir * u + e1 * (ra * t.cos()) + e2 * (rb * t.sin()));
+            }
+        }
+        out
+    }
+
+    /// A bent arm whose scanned upper arm is short (100 mm of a limb 82 mm across, so its points
+    /// spread about as much across as along it: their principal direction says little): the
+    /// elbow and the arm start are still found within 10 mm.
+    #[test]
+    fn a_short_upper_arm_still_gives_the_elbow_and_the_arm_start() {
+        let fore_dir = DVec3::Z;
+        let flexion = 70f64.to_radians();
+        // The upper arm leaves the elbow (the origin) at 180 - 70 = 110 degrees from the forearm.
+        let up_dir = DVec3::new(
+            (std::f64::consts::PI - flexion).sin(),
+            0.0,
+            (std::f64::consts::PI - flexion).cos(),
+        );
+        let fore = tube(DVec3::ZERO, fore_dir, DVec3::X, 0.23, 0.042, 0.034);
+        let upper = tube(DVec3::ZERO, up_dir, DVec3::Y, 0.10, 0.041, 0.041);
+        // The union's skin: each tube's points outside the other.
+        let inside_fore = |p: DVec3| {
+            p.z > 0.0 && p.z < 0.23 && (p.x / 0.042).powi(2) + (p.y / 0.034).powi(2) < 1.0
+        };
+        let inside_upper = |p: DVec3| {
+            let u = p.dot(up_dir);
+            u > 0.0 && u < 0.10 && (p - up_dir * u).length() < 0.041
+        };
+        let points: Vec<Vec3> = fore
+            .into_iter()
+            .filter(|p| !inside_upper(*p))
+            .chain(upper.into_iter().filter(|p| !inside_fore(*p)))
+            .map(|p| p.as_vec3())
+            .collect();
+        let c = centreline(&points, DVec3::Z).expect("centreline");
+        let elbow = c.elbow.expect("elbow found");
+        assert!(
+            elbow.length() < 0.010,
+            "elbow {:.1} mm off",
+            elbow.length() * 1e3
+        );
+        let start = c.arm_start.expect("arm start");
+        let along = (start.dot(up_dir) - 0.10).abs();
+        assert!(
+            along < 0.010,
+            "arm start {:.1} mm off along the upper arm",
+            along * 1e3
+        );
+        let flex = c.flexion.expect("flexion").to_degrees();
+        assert!((flex - 70.0).abs() < 5.0, "flexion {flex:.1} deg");
+    }
 }
