@@ -6,9 +6,7 @@
 
 use std::path::Path;
 
-use glam::{DVec3, Mat4, Vec3};
-use gltf_json as json;
-use json::validation::{Checked, USize64};
+use glam::{DVec3, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT, KEYPOINT_NAMES};
 use limbrig_geometry::synthetic::SplitMix64;
 use limbrig_geometry::{PlyFormat, PointCloud, TriangleMesh};
@@ -34,6 +32,9 @@ pub enum FixtureError {
     /// The glTF could not be serialised.
     #[error("cannot serialise the glTF: {0}")]
     Json(String),
+    /// The template's rig does not fit the fixture's skeleton.
+    #[error("the template arm cannot rig the fixture: {0}")]
+    Template(String),
 }
 
 /// The 24 bones of the template's arm rig (names without the side suffix), each with its parent
@@ -122,216 +123,72 @@ fn all_keypoints(
 }
 
 /// A rigged glb of `mesh` (metres, identity node transforms), skinned rigidly to the nearest
-/// bone of the keypoint skeleton, bones named as the template's for `side`.
+/// bone of the keypoint skeleton, with the template's bones for `side` (names, hierarchy),
+/// written by the one glTF skin writer, `limbrig_template::gltf::skinned_glb`. The skeleton's
+/// bones sit at their keypoint heads (no rotation); template bones outside it (none carry
+/// weight) sit at their nearest skeleton ancestor's head.
 ///
 /// # Errors
-/// [`FixtureError`] for a missing keypoint or a serialisation failure.
+/// [`FixtureError`] for a missing keypoint, a template bone name the skeleton lacks, or a
+/// writer failure.
 pub fn model_glb(
     mesh: &TriangleMesh,
     keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
     side: Side,
 ) -> Result<Vec<u8>, FixtureError> {
-    use json::accessor::{ComponentType, Type};
     let k = all_keypoints(keypoints)?;
     let segs = segments(&k);
     let bone = nearest_bones(mesh, &k);
-    let positions: Vec<[f32; 3]> = mesh.vertices().iter().map(|v| v.to_array()).collect();
-    let normals: Vec<[f32; 3]> = mesh
-        .compute_vertex_normals()
-        .iter()
-        .map(|v| v.to_array())
-        .collect();
-    let joints: Vec<[u16; 4]> = bone.iter().map(|&b| [b, 0, 0, 0]).collect();
-    let weights: Vec<[f32; 4]> = bone.iter().map(|_| [1.0, 0.0, 0.0, 0.0]).collect();
-    let ibm: Vec<[f32; 16]> = segs
-        .iter()
-        .map(|(h, _)| Mat4::from_translation(-*h).to_cols_array())
-        .collect();
-    let indices: Vec<u32> = mesh.triangles().iter().flatten().copied().collect();
-    let mut bin: Vec<u8> = Vec::new();
-    let mut views = Vec::new();
-    let mut push = |bytes: &[u8], target: Option<json::buffer::Target>| {
-        while bin.len() % 4 != 0 {
-            bin.push(0);
-        }
-        let offset = bin.len();
-        bin.extend_from_slice(bytes);
-        views.push(json::buffer::View {
-            buffer: json::Index::new(0),
-            byte_length: USize64::from(bytes.len()),
-            byte_offset: Some(USize64::from(offset)),
-            byte_stride: None,
-            name: None,
-            target: target.map(Checked::Valid),
-            extensions: None,
-            extras: json::Extras::default(),
-        });
-        json::Index::<json::buffer::View>::new(views.len() as u32 - 1)
-    };
-    let array = Some(json::buffer::Target::ArrayBuffer);
-    let flat =
-        |v: &[[f32; 3]]| -> Vec<u8> { v.iter().flatten().flat_map(|x| x.to_le_bytes()).collect() };
-    let v_pos = push(&flat(&positions), array);
-    let v_nor = push(&flat(&normals), array);
-    let jb: Vec<u8> = joints
-        .iter()
-        .flatten()
-        .flat_map(|x| x.to_le_bytes())
-        .collect();
-    let v_joi = push(&jb, array);
-    let wb: Vec<u8> = weights
-        .iter()
-        .flatten()
-        .flat_map(|x| x.to_le_bytes())
-        .collect();
-    let v_wei = push(&wb, array);
-    let ib: Vec<u8> = ibm.iter().flatten().flat_map(|x| x.to_le_bytes()).collect();
-    let v_ibm = push(&ib, None);
-    let xb: Vec<u8> = indices.iter().flat_map(|x| x.to_le_bytes()).collect();
-    let v_idx = push(&xb, Some(json::buffer::Target::ElementArrayBuffer));
-    while bin.len() % 4 != 0 {
-        bin.push(0);
-    }
-    let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
-    for v in mesh.vertices() {
-        lo = lo.min(*v);
-        hi = hi.max(*v);
-    }
-    let accessor = |view, count: usize, ct, ty, mm: Option<(Vec3, Vec3)>| json::Accessor {
-        buffer_view: Some(view),
-        byte_offset: Some(USize64(0)),
-        count: USize64::from(count),
-        component_type: Checked::Valid(json::accessor::GenericComponentType(ct)),
-        extensions: None,
-        extras: json::Extras::default(),
-        type_: Checked::Valid(ty),
-        min: mm.map(|(l, _): (Vec3, Vec3)| json::Value::from(l.to_array().to_vec())),
-        max: mm.map(|(_, h): (Vec3, Vec3)| json::Value::from(h.to_array().to_vec())),
-        name: None,
-        normalized: false,
-        sparse: None,
-    };
-    let mut root = json::Root {
-        asset: json::Asset {
-            generator: Some("limbrig-report fixture".into()),
-            version: "2.0".into(),
-            ..Default::default()
-        },
-        ..Default::default()
-    };
-    root.buffers.push(json::Buffer {
-        byte_length: USize64::from(bin.len()),
-        name: None,
-        uri: None,
-        extensions: None,
-        extras: json::Extras::default(),
-    });
-    root.buffer_views = views;
-    let n = positions.len();
-    let a_pos = root.push(accessor(
-        v_pos,
-        n,
-        ComponentType::F32,
-        Type::Vec3,
-        Some((lo, hi)),
-    ));
-    let a_nor = root.push(accessor(v_nor, n, ComponentType::F32, Type::Vec3, None));
-    let a_joi = root.push(accessor(v_joi, n, ComponentType::U16, Type::Vec4, None));
-    let a_wei = root.push(accessor(v_wei, n, ComponentType::F32, Type::Vec4, None));
-    let a_ibm = root.push(accessor(
-        v_ibm,
-        ibm.len(),
-        ComponentType::F32,
-        Type::Mat4,
-        None,
-    ));
-    let a_idx = root.push(accessor(
-        v_idx,
-        indices.len(),
-        ComponentType::U32,
-        Type::Scalar,
-        None,
-    ));
-    let mut attributes = std::collections::BTreeMap::new();
-    attributes.insert(Checked::Valid(json::mesh::Semantic::Positions), a_pos);
-    attributes.insert(Checked::Valid(json::mesh::Semantic::Normals), a_nor);
-    attributes.insert(Checked::Valid(json::mesh::Semantic::Joints(0)), a_joi);
-    attributes.insert(Checked::Valid(json::mesh::Semantic::Weights(0)), a_wei);
-    let gmesh = root.push(json::Mesh {
-        extensions: None,
-        extras: json::Extras::default(),
-        name: Some("model".into()),
-        primitives: vec![json::mesh::Primitive {
-            attributes,
-            extensions: None,
-            extras: json::Extras::default(),
-            indices: Some(a_idx),
-            material: None,
-            mode: Checked::Valid(json::mesh::Mode::Triangles),
-            targets: None,
-        }],
-        weights: None,
-    });
+    let arm = limbrig_template::builtin(side).map_err(|e| FixtureError::Template(e.to_string()))?;
+    let tbones = arm.bones();
     let suffix = side.bone_suffix();
-    let mut children: Vec<Vec<json::Index<json::Node>>> = vec![Vec::new(); BONES.len()];
-    for (i, (_, p)) in BONES.iter().enumerate() {
-        if let Some(p) = p {
-            children[*p].push(json::Index::new(i as u32));
-        }
+    // Skeleton bone -> template bone index, and each template bone's head.
+    let mut index = [0u8; BONES.len()];
+    for (i, (name, _)) in BONES.iter().enumerate() {
+        let full = format!("{name}{suffix}");
+        let t = tbones
+            .iter()
+            .position(|b| b.name == full)
+            .ok_or_else(|| FixtureError::Template(format!("the template has no bone {full}")))?;
+        index[i] = u8::try_from(t)
+            .map_err(|_| FixtureError::Template(format!("bone {full} past index 255")))?;
     }
-    for (i, (name, parent)) in BONES.iter().enumerate() {
-        let head = segs[i].0;
-        let local = match parent {
-            Some(p) => head - segs[*p].0,
-            None => head,
+    let mut heads: Vec<Vec3> = Vec::with_capacity(tbones.len());
+    for (t, b) in tbones.iter().enumerate() {
+        let own = index.iter().position(|&x| usize::from(x) == t);
+        let head = match (own, b.parent) {
+            (Some(i), _) => segs[i].0,
+            (None, Some(p)) => heads[usize::from(p)],
+            (None, None) => segs[0].0,
         };
-        let kids = std::mem::take(&mut children[i]);
-        root.push(json::Node {
-            children: (!kids.is_empty()).then_some(kids),
-            name: Some(format!("{name}{suffix}")),
-            translation: Some(local.to_array()),
-            ..Default::default()
-        });
+        heads.push(head);
     }
-    let skin = root.push(json::Skin {
-        extensions: None,
-        extras: json::Extras::default(),
-        inverse_bind_matrices: Some(a_ibm),
-        joints: (0..BONES.len() as u32).map(json::Index::new).collect(),
-        name: Some("rig".into()),
-        skeleton: Some(json::Index::new(0)),
-    });
-    let mesh_node = root.push(json::Node {
-        mesh: Some(gmesh),
-        skin: Some(skin),
-        name: Some("model".into()),
-        ..Default::default()
-    });
-    let scene = root.push(json::Scene {
-        extensions: None,
-        extras: json::Extras::default(),
-        name: None,
-        nodes: vec![json::Index::new(0), mesh_node],
-    });
-    root.scene = Some(scene);
-    let mut text = root
-        .to_vec()
-        .map_err(|e| FixtureError::Json(e.to_string()))?;
-    while text.len() % 4 != 0 {
-        text.push(b' ');
-    }
-    let total = 12 + 8 + text.len() + 8 + bin.len();
-    let mut out = Vec::with_capacity(total);
-    out.extend_from_slice(b"glTF");
-    out.extend_from_slice(&2u32.to_le_bytes());
-    out.extend_from_slice(&(total as u32).to_le_bytes());
-    out.extend_from_slice(&(text.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"JSON");
-    out.extend_from_slice(&text);
-    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"BIN\0");
-    out.extend_from_slice(&bin);
-    Ok(out)
+    let bones: Vec<(glam::Quat, Vec3)> = heads.iter().map(|&h| (glam::Quat::IDENTITY, h)).collect();
+    let normals = mesh.compute_vertex_normals();
+    let joints: Vec<[u8; 4]> = bone
+        .iter()
+        .map(|&b| [index[usize::from(b)], 0, 0, 0])
+        .collect();
+    let weights = vec![[1.0f32, 0.0, 0.0, 0.0]; bone.len()];
+    limbrig_template::gltf::skinned_glb(
+        &arm,
+        &limbrig_template::gltf::SkinnedMesh {
+            positions: mesh.vertices(),
+            normals: &normals,
+            triangles: mesh.triangles(),
+            joints: &joints,
+            weights: &weights,
+            bones: &bones,
+        },
+        &limbrig_template::gltf::GlbInfo {
+            name: "model".into(),
+            scene: "limbrig-report fixture".into(),
+            generator: "limbrig-report fixture".into(),
+            copyright: String::new(),
+            extras: None,
+        },
+    )
+    .map_err(|e| FixtureError::Json(e.to_string()))
 }
 
 /// `keypoints.json` (`limbrig-keypoints/1`) for keypoints with one source.
