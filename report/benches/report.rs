@@ -1,6 +1,7 @@
 //! The report of one model: a simulated healthy arm (the 1.5 mm render mesh as the model,
-//! 90k vertices), a scan sampled at 0.5 mm (the registered scan's thinning, ~570k points), with
-//! and without the truth comparison. `cargo bench -p limbrig-report`.
+//! 90k vertices), a scan sampled at 0.5 mm (the registered scan's thinning, ~570k points: a
+//! worst case), one at 1 mm (~141k points, the size of the ring's registered scans), with and
+//! without the truth comparison. `cargo bench -p limbrig-report`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use limbrig_report::fixture::{self, ScanLike};
@@ -51,6 +52,19 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("make report (scan)", |b| {
         b.iter(|| limbrig_report::build(&inputs, &options).expect("report"));
+    });
+    // The registered scans of the simulated ring hold 130-210k points (round 2's five patients):
+    // the same model against a scan of that density.
+    let sparse = fixture::scan_like(&p.mesh, &ScanLike::default());
+    fixture::write_scan_dir(&root.join("scan-1mm"), &sparse, &kp, Side::Right).expect("scan");
+    let sparse_inputs = limbrig_report::read_inputs(&ReportPaths {
+        scan: Some(root.join("scan-1mm")),
+        ..paths(false)
+    })
+    .expect("inputs");
+    eprintln!("registered-like scan {} points", sparse.len());
+    g.bench_function("make report (scan at 1 mm)", |b| {
+        b.iter(|| limbrig_report::build(&sparse_inputs, &options).expect("report"));
     });
     let with_truth = limbrig_report::read_inputs(&paths(true)).expect("inputs");
     g.bench_function("make report (scan and truth)", |b| {
