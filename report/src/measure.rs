@@ -31,6 +31,14 @@ pub const FOREARM_SEARCH_STEP: f64 = 0.025;
 /// Where along a segment (fractions from its proximal keypoint) the sections that give its
 /// surface axis sit.
 pub const AXIS_SECTIONS: [f64; 2] = [0.3, 0.7];
+/// How far proximal of the MCP joint centres' plane (Table 2's palm section) the palm's tape
+/// goes, metres: over the metacarpal heads (about their radius), where the fingers have not yet
+/// parted. At the joint centres the figure sits on a cliff: a few mm distal the plane runs into
+/// the finger webs and the loop around the palm splits (round 2, sports-injury seed 44: the
+/// fit's MCPs 11 mm distal read 148.6 mm for a true 195.8; the same model at -4 / -8 / -12 mm
+/// read 190.0 / 192.0 / 195.3 against 197.6 / 197.5 / 197.1 on the truth; healthy seed 41 within
+/// 0.6 mm at -8 mm).
+pub const PALM_TAPE_PROXIMAL_M: f64 = 0.008;
 /// Longest skin beyond a tip, as a multiple of the tip keypoint's distance to the surface.
 pub const TIP_RAY_LIMIT: f64 = 1.1;
 /// Longest skin extension beyond a tip keypoint, metres (a ray that goes further missed the tip).
@@ -284,9 +292,15 @@ pub fn measure(mesh: &TriangleMesh, bvh: &Bvh, k: &Keypoints, side: Side) -> Vec
     ));
     out.push(m(
         "palm_circumference",
-        "palm at the MCPs",
+        "palm over the metacarpal heads",
         Circumference,
-        circ(SectionKind::Palm),
+        plane(SectionKind::Palm)
+            .map(|p| Plane {
+                origin: p.origin - p.normal * PALM_TAPE_PROXIMAL_M,
+                ..p
+            })
+            .and_then(|p| circumference(mesh, &p))
+            .map(|c| c * 1e3),
     ));
 
     let dist = |a: usize, b: usize| Some(kp(k, a)?.distance(kp(k, b)?) * 1e3);
