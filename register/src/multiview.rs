@@ -35,25 +35,32 @@ pub struct Stage {
     pub iterations: usize,
     /// Residual weighting.
     pub kernel: RobustKernel,
+    /// Every `stride`-th sample is used (1: all): the wide first stages only need to bring the
+    /// poses within the next stage's reach, and fewer samples do that as well, for less time.
+    pub stride: usize,
 }
 
 /// The schedule the registration uses: 4 mm, 2 mm, then 1 mm correspondences (a stage ends
-/// early once no pose moves by more than 2 micrometres or radians x 1e-6).
+/// early once no pose moves by more than 2 micrometres or radians x 1e-6), on a third, a half,
+/// then all of the samples.
 pub const SCHEDULE: [Stage; 3] = [
     Stage {
         max_distance: 0.004,
         iterations: 4,
         kernel: RobustKernel::Huber { scale: 0.001 },
+        stride: 3,
     },
     Stage {
         max_distance: 0.002,
         iterations: 4,
         kernel: RobustKernel::Huber { scale: 0.0005 },
+        stride: 2,
     },
     Stage {
         max_distance: 0.001,
         iterations: 6,
         kernel: RobustKernel::Tukey { scale: 0.001 },
+        stride: 1,
     },
 ];
 
@@ -117,6 +124,7 @@ fn accumulate(
     (i, j): (usize, usize),
     max_distance: f64,
     kernel: RobustKernel,
+    stride: usize,
 ) -> Acc {
     let j_from_i = (poses[j].inverse() * poses[i]).to_f32();
     let scan_from_j = poses[j].to_f32();
@@ -124,10 +132,11 @@ fn accumulate(
     let mut acc = Acc {
         jtj: [0.0; 21],
         jtr: [0.0; 6],
-        stats: (0, views[i].samples.len(), 0.0, 0.0),
+        stats: (0, 0, 0.0, 0.0),
     };
     let target = &views[j];
-    for &p in &views[i].samples {
+    for &p in views[i].samples.iter().step_by(stride.max(1)) {
+        acc.stats.1 += 1;
         let x = j_from_i.transform_point(p);
         let Some(nb) = target.tree.nearest_within(x, max_distance as f32) else {
             continue;
@@ -169,7 +178,7 @@ pub fn pair_stats(
     pairs
         .par_iter()
         .map(|&pair| {
-            let a = accumulate(views, poses, pair, max_distance, RobustKernel::L2);
+            let a = accumulate(views, poses, pair, max_distance, RobustKernel::L2, 1);
             stats_of(&a)
         })
         .collect()
@@ -228,7 +237,16 @@ pub fn optimise(
         for _ in 0..stage.iterations {
             let accs: Vec<Acc> = pairs
                 .par_iter()
-                .map(|&pair| accumulate(views, poses, pair, stage.max_distance, stage.kernel))
+                .map(|&pair| {
+                    accumulate(
+                        views,
+                        poses,
+                        pair,
+                        stage.max_distance,
+                        stage.kernel,
+                        stage.stride,
+                    )
+                })
                 .collect();
             let mut h = nalgebra::DMatrix::<f64>::zeros(dim, dim);
             let mut g = nalgebra::DVector::<f64>::zeros(dim);
