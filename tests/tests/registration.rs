@@ -371,6 +371,15 @@ fn stroke_left_arm_registers_and_its_moving_hand_does_not_blur_the_scan() {
             a.seq,
             a.arm_p95_mm
         );
+        // The surface goals of every preset hold too, now that the simulated tremor no longer
+        // twists the forearm's skin (it turned the arm's sections by up to 1.4 deg).
+        assert!(
+            a.median_mm <= 0.15 && a.p95_mm <= 0.5,
+            "acquisition {}: median {:.3} / p95 {:.3} mm",
+            a.seq,
+            a.median_mm,
+            a.p95_mm
+        );
     }
     let hand = s.merged_hand_p95_mm.expect("hand points");
     assert!(hand <= 0.8, "merged hand p95 {hand:.3} mm");
@@ -378,6 +387,11 @@ fn stroke_left_arm_registers_and_its_moving_hand_does_not_blur_the_scan() {
         s.keypoint_mm[ELBOW].is_some_and(|e| e <= 10.0),
         "elbow {:?}",
         s.keypoint_mm[ELBOW]
+    );
+    assert!(
+        s.arm_start_along_mm.is_some_and(|e| e <= 10.0),
+        "arm start {:?}",
+        s.arm_start_along_mm
     );
 }
 
