@@ -248,6 +248,25 @@ fn main() -> Res<()> {
             });
             std::fs::write(path, j.to_string())?;
         }
+        if std::env::var("LR_UPPER").is_ok()
+            && let Some(u) = reg.centreline.as_ref().and_then(|c| c.upper_arm.as_ref())
+        {
+            let te = kps[21].as_dvec3();
+            let ts = kps[22].as_dvec3();
+            println!(
+                "true arm start along upper axis {:.1} mm, elbow {:.1}",
+                u.axis.along(ts) * 1e3,
+                u.axis.along(te) * 1e3
+            );
+            for sl in &u.slices {
+                println!(
+                    "  slice {:6.1} r {:5.1} n {}",
+                    sl.along * 1e3,
+                    sl.radius * 1e3,
+                    sl.points
+                );
+            }
+        }
         let _ = DVec3::ZERO;
     }
     Ok(())
