@@ -1,7 +1,12 @@
-//! The fit's speed on a simulated scan (issue 15: `fit` after registration <= 2 s wall on the
-//! 2-core machine). The scan is rendered once (healthy, right, seed 1, six acquisitions).
+//! The fit's speed (issue 15: `fit` after registration <= 2 s wall on the 2-core machine).
 //!
-//! `cargo bench -p limbrig-fit --bench fit`
+//! - `healthy-right-seed1`: the round-1 sim fixture (rendered once: healthy, right, seed 1, six
+//!   acquisitions, truth poses, ~670k points);
+//! - `scan-dir`, when `LIMBRIG_FIT_BENCH_DIR` names a scan directory or a `limbrig demo`
+//!   directory: that registered scan (e.g. `limbrig demo --patient healthy --side right --seed 1
+//!   --out /tmp/d`, ~180k points), the fit's real input.
+//!
+//! `cargo bench -p limbrig-fit --bench fit` (`-- scan-dir` for the second alone)
 
 #![allow(clippy::unwrap_used, missing_docs)]
 
@@ -29,13 +34,27 @@ fn input() -> FitInput {
 }
 
 fn bench(c: &mut Criterion) {
-    let input = input();
     let settings = FitSettings::default();
     let mut g = c.benchmark_group("fit");
     g.sample_size(10);
-    g.bench_function("healthy-right-seed1", |b| {
-        b.iter(|| limbrig_fit::fit(&input, &settings).unwrap());
-    });
+    if let Some(dir) = std::env::var_os("LIMBRIG_FIT_BENCH_DIR") {
+        let dir = std::path::PathBuf::from(dir);
+        let dir = if dir.join("scan/scan.ply").exists() {
+            dir.join("scan")
+        } else {
+            dir
+        };
+        let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
+        g.bench_function("scan-dir", |b| {
+            b.iter(|| limbrig_fit::fit(&input, &settings).unwrap());
+        });
+    }
+    if std::env::args().all(|a| a != "scan-dir") {
+        let input = input();
+        g.bench_function("healthy-right-seed1", |b| {
+            b.iter(|| limbrig_fit::fit(&input, &settings).unwrap());
+        });
+    }
     g.finish();
 }
 

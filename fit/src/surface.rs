@@ -428,26 +428,42 @@ fn solve_cg(
         return;
     }
     let mut ap = vec![Vec3::ZERO; n];
+    // Each iteration in three passes over the vertices (the operator with p.Ap; d, r, z with
+    // r.r and r.z; p), not eight: the solve is memory-bound.
     for _ in 0..iterations {
-        apply(&p, &mut ap);
-        let pap = dot(&p, &ap);
+        let pap: f64 = ap
+            .par_iter_mut()
+            .enumerate()
+            .map(|(i, yi)| {
+                let nb = adj.of(i);
+                let pi = p[i];
+                let mut lap = pi * nb.len() as f32;
+                for &j in nb {
+                    lap -= p[j as usize];
+                }
+                *yi = data[i].0 * pi + lap * lambda + pi * eps;
+                f64::from(pi.dot(*yi))
+            })
+            .sum();
         if pap <= 0.0 {
             break;
         }
         let alpha = (rz / pap) as f32;
-        d.par_iter_mut()
-            .zip(p.par_iter())
-            .for_each(|(di, pi)| *di += *pi * alpha);
-        r.par_iter_mut()
-            .zip(ap.par_iter())
-            .for_each(|(ri, api)| *ri -= *api * alpha);
-        if dot(&r, &r).sqrt() < 1e-6 * r0 {
+        let (rr, rz_new) = d
+            .par_iter_mut()
+            .zip(r.par_iter_mut())
+            .zip(z.par_iter_mut())
+            .zip(p.par_iter().zip(ap.par_iter()).zip(precond.par_iter()))
+            .map(|(((di, ri), zi), ((pi, api), m))| {
+                *di += *pi * alpha;
+                *ri -= *api * alpha;
+                *zi = *m * *ri;
+                (f64::from(ri.dot(*ri)), f64::from(ri.dot(*zi)))
+            })
+            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        if rr.sqrt() < 1e-6 * r0 {
             break;
         }
-        z.par_iter_mut()
-            .zip(r.par_iter().zip(precond.par_iter()))
-            .for_each(|(zi, (ri, m))| *zi = *m * *ri);
-        let rz_new = dot(&r, &z);
         let b = (rz_new / rz) as f32;
         rz = rz_new;
         p.par_iter_mut()
