@@ -158,6 +158,19 @@ fn main() {
             "{name}: {} self-intersecting pairs, by nearest keypoint {near:?}",
             pairs.len()
         );
+        let axis = (fit.pose.keypoints[22] - fit.pose.keypoints[21]).normalize();
+        for (a, b) in pairs.iter().take(8) {
+            let d = |t: u32| {
+                let tri = m.triangles[t as usize];
+                let caps = tri.iter().filter(|&&v| m.cap[v as usize]).count();
+                let c = tri.iter().map(|&v| m.positions[v as usize]).sum::<glam::Vec3>() / 3.0;
+                format!(
+                    "{:.2} mm from the cap plane, {caps} cap vertices",
+                    (c - fit.pose.keypoints[22]).dot(axis) * 1e3
+                )
+            };
+            println!("  pair: {} / {}", d(*a), d(*b));
+        }
     }
     println!("checks: {checks:?}");
     let s = score::score(&fit, &truth, &input.points, &input.keypoints);

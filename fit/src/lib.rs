@@ -97,6 +97,26 @@ impl Default for FitSettings {
     }
 }
 
+/// The cap's rim: cap vertices on a triangle with a wall vertex. `untangle` holds these and
+/// lets the cap's inner vertices move (their neighbours' mean stays on the cap plane), so a cap
+/// whose rim the fit moved can unfold within its plane.
+fn cap_rim(m: &RigMesh) -> Vec<bool> {
+    let mut rim = vec![false; m.positions.len()];
+    for t in &m.triangles {
+        if t.iter().any(|&v| !m.cap[v as usize]) {
+            for &v in t {
+                if m.cap[v as usize] {
+                    rim[v as usize] = true;
+                }
+            }
+        }
+    }
+    rim
+}
+
+/// Wall vertices are kept at least this far inside the cap plane, metres.
+const CAP_MARGIN_M: f32 = 1e-4;
+
 /// Per vertex: the summed skin weight of the upper-arm bones.
 fn upper_weights(skin: &[subdiv::Skin], rig: &pose::Rig) -> Vec<f32> {
     skin.iter()
@@ -329,10 +349,18 @@ pub fn fit_with(
             .collect(),
     };
     let cap_plane = cap_plane0;
+    // The cap onto its plane, and every other vertex kept inside it (the scan's rounded end
+    // past the arm start can pull the wall across the flat cap: 1-6 folded pairs at the cap on
+    // the small healthy preset, seed 24), so no wall triangle can cross the cap.
     let flatten = |m: &mut RigMesh| {
         for (x, &c) in m.positions.iter_mut().zip(&m.cap) {
             if c {
                 *x = cap_plane.project(*x);
+            } else {
+                let out = (*x - cap_plane.origin).dot(cap_plane.normal) + CAP_MARGIN_M;
+                if out > 0.0 {
+                    *x -= cap_plane.normal * out;
+                }
             }
         }
     };
@@ -418,7 +446,8 @@ pub fn fit_with(
             }
             let ts = Instant::now();
             flatten(&mut m);
-            surface::untangle(&mut m.positions, &m.triangles, &m.cap, 2, 12);
+            let rim = cap_rim(&m);
+            surface::untangle(&mut m.positions, &m.triangles, &rim, 2, 12);
             tracing::debug!("untangle: {:.0} ms", ms(ts));
             (m, rounds)
         }
@@ -427,7 +456,8 @@ pub fn fit_with(
             m.positions = surface::shrinkwrap(&m.positions, &m.data_weight, &scan, 0.05);
             let mut m = subdivide(m);
             flatten(&mut m);
-            surface::untangle(&mut m.positions, &m.triangles, &m.cap, 2, 12);
+            let rim = cap_rim(&m);
+            surface::untangle(&mut m.positions, &m.triangles, &rim, 2, 12);
             (m, Vec::new())
         }
     };
