@@ -121,8 +121,9 @@ fn the_shoulder_cap_is_closed_and_flat() {
 /// what is measured and why (the sim's upper arm and elbow, the stroke fist).
 fn bounds(preset: Preset) -> [f64; 6] {
     match preset {
-        Preset::Stroke => [3.5, 1.0, 4.0, 4.5, 0.6, 3.0],
-        _ => [3.5, 1.0, 1.0, 4.5, 0.3, 0.6],
+        // Round 2 (upper-arm prior): arm 1.5-1.6, hidden 2.35-2.6 measured; were 3.5 / 4.5.
+        Preset::Stroke => [2.2, 1.0, 3.5, 3.0, 0.6, 3.0],
+        _ => [2.2, 1.0, 1.0, 3.0, 0.3, 0.6],
     }
 }
 
