@@ -163,7 +163,11 @@ fn main() {
             let d = |t: u32| {
                 let tri = m.triangles[t as usize];
                 let caps = tri.iter().filter(|&&v| m.cap[v as usize]).count();
-                let c = tri.iter().map(|&v| m.positions[v as usize]).sum::<glam::Vec3>() / 3.0;
+                let c = tri
+                    .iter()
+                    .map(|&v| m.positions[v as usize])
+                    .sum::<glam::Vec3>()
+                    / 3.0;
                 format!(
                     "{:.2} mm from the cap plane, {caps} cap vertices",
                     (c - fit.pose.keypoints[22]).dot(axis) * 1e3
@@ -231,7 +235,10 @@ fn main() {
             &err,
         );
     }
-    if let Some(out) = args.get(2).filter(|a| !a.contains('=') && !["shrinkwrap", "noprior"].contains(&a.as_str())) {
+    if let Some(out) = args
+        .get(2)
+        .filter(|a| !a.contains('=') && !["shrinkwrap", "noprior"].contains(&a.as_str()))
+    {
         let w = limbrig_fit::model_dir::write(
             &fit,
             &input,

@@ -428,9 +428,9 @@ pub fn fit_with(
                     let upper = upper_weights(&m.skin, &rig);
                     prior::vertex_weights(&c, &m.positions, &upper, &m.cap)
                 });
-                let sp = cone.zip(weights.as_deref()).map(|(cone, weight)| {
-                    surface::SurfacePrior { cone, weight }
-                });
+                let sp = cone
+                    .zip(weights.as_deref())
+                    .map(|(cone, weight)| surface::SurfacePrior { cone, weight });
                 let (fitted, r) = surface::nonrigid_with_prior(
                     &m.positions,
                     &m.triangles,

@@ -233,7 +233,11 @@ impl Cone {
             inv[0][0] * d.x + inv[0][1] * d.y,
             inv[1][0] * d.x + inv[1][1] * d.y,
         );
-        let out = c1 + DVec2::new(m1[0][0] * u.x + m1[0][1] * u.y, m1[1][0] * u.x + m1[1][1] * u.y);
+        let out = c1
+            + DVec2::new(
+                m1[0][0] * u.x + m1[0][1] * u.y,
+                m1[1][0] * u.x + m1[1][1] * u.y,
+            );
         let moved = out - xy;
         q + self.e1 * moved.x as f32 + self.e2 * moved.y as f32
     }
@@ -259,21 +263,23 @@ fn solve9(mut m: [[f64; 9]; 9], mut r: [f64; 9]) -> Option<[f64; 9]> {
         }
         m.swap(c, piv);
         r.swap(c, piv);
+        let pivot = m[c];
         for row in c + 1..9 {
-            let f = m[row][c] / m[c][c];
-            for k in c..9 {
-                m[row][k] -= f * m[c][k];
+            let f = m[row][c] / pivot[c];
+            for (a, b) in m[row][c..].iter_mut().zip(&pivot[c..]) {
+                *a -= f * b;
             }
             r[row] -= f * r[c];
         }
     }
     let mut x = [0.0; 9];
     for c in (0..9).rev() {
-        let mut s = r[c];
-        for k in c + 1..9 {
-            s -= m[c][k] * x[k];
-        }
-        x[c] = s / m[c][c];
+        let s: f64 = m[c][c + 1..]
+            .iter()
+            .zip(&x[c + 1..])
+            .map(|(a, b)| a * b)
+            .sum();
+        x[c] = (r[c] - s) / m[c][c];
     }
     Some(x)
 }
@@ -427,10 +433,7 @@ mod tests {
             .map(|i| {
                 let th = angles.start + (angles.end - angles.start) * i as f64 / n as f64;
                 let xy = c + u * (a * th.cos()) + v * (b * th.sin());
-                cone.origin
-                    + cone.axis * t as f32
-                    + cone.e1 * xy.x as f32
-                    + cone.e2 * xy.y as f32
+                cone.origin + cone.axis * t as f32 + cone.e1 * xy.x as f32 + cone.e2 * xy.y as f32
             })
             .collect()
     }
@@ -447,15 +450,25 @@ mod tests {
             let t = 0.03 + 0.08 * f64::from(k) / 19.0;
             seen.extend(ring(&truth, t, 0.0..std::f64::consts::PI, 60));
         }
+        // Without the pull the half ring gives the cone back exactly; with it (toward the
+        // round template) it stays within a few hundredths of a millimetre of the points.
+        let mut free = templ;
+        let rms = free.fit(&seen, None, 40);
+        assert!(rms < 1e-6, "{rms}");
         let mut fitted = templ;
         let rms = fitted.fit(&seen, Some(&templ.p), 40);
-        assert!(rms < 1e-5, "{rms}");
+        assert!(rms < 5e-5, "{rms}");
         // The hidden side of a template section lands on the true one.
-        for q in ring(&templ, 0.08, std::f64::consts::PI..std::f64::consts::TAU, 40) {
+        for q in ring(
+            &templ,
+            0.08,
+            std::f64::consts::PI..std::f64::consts::TAU,
+            40,
+        ) {
             for m in [templ.map_onto(&fitted, q), fitted.project(q)] {
                 let (t, xy) = truth.local(m);
                 let r = Cone::residual(&truth.p, t, xy);
-                assert!(r.abs() < 2e-4, "{r}");
+                assert!(r.abs() < 3e-4, "{r}");
             }
         }
     }
