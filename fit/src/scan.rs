@@ -116,6 +116,29 @@ impl ScanIndex {
         })
     }
 
+    /// [`Self::nearest_compatible`] warm-started from `hint` (the leaf this vertex's last query
+    /// ended in; `KdTree::NO_HINT` the first time): the same answer, and the next hint.
+    #[must_use]
+    pub fn nearest_compatible_hinted(
+        &self,
+        q: Vec3,
+        n: Vec3,
+        max_distance: f32,
+        min_cos: f32,
+        hint: u32,
+    ) -> (Option<Target>, u32) {
+        let (nb, next) = self.tree.nearest_within_hinted(q, max_distance, hint);
+        let t = nb.and_then(|nb| {
+            let i = nb.index as usize;
+            (self.normals[i].dot(n) >= min_cos).then(|| Target {
+                point: self.points[i],
+                normal: self.normals[i],
+                distance: nb.distance_squared.sqrt(),
+            })
+        });
+        (t, next)
+    }
+
     /// The correspondence of a model point `q` with outward normal `n`: the `k` scan points
     /// nearest to `q` within `max_distance` whose normals are within `acos(min_cos)` of `n`,
     /// averaged (position and normal). `None` when none qualifies.

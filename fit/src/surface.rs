@@ -221,6 +221,9 @@ pub fn nonrigid_with_prior(
     let n = rest.len();
     let adj = Adjacency::new(n, triangles);
     let mut d = vec![Vec3::ZERO; n];
+    // Each vertex's last leaf in the scan's tree: a vertex moves little between rounds, so its
+    // next nearest-point search starts there (same answers, a fraction of the descent).
+    let mut hints = vec![limbrig_geometry::KdTree::NO_HINT; n];
     let mut rounds = Vec::new();
     let beta = settings.point_weight;
     let eps = 1e-4f32;
@@ -235,14 +238,23 @@ pub fn nonrigid_with_prior(
             let data: Vec<(Mat3, Vec3, f32)> = x
                 .par_iter()
                 .zip(normals.par_iter())
+                .zip(hints.par_iter_mut())
                 .enumerate()
-                .map_init(Vec::new, |scratch, (i, (&p, &nrm))| {
+                .map_init(Vec::new, |scratch, (i, ((&p, &nrm), hint))| {
                     let w = data_weight[i];
                     if w <= 0.0 || cap[i] {
                         return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
                     }
                     let t = if settings.neighbours <= 1 {
-                        scan.nearest_compatible(p, nrm, max_d, settings.min_normal_cos)
+                        let (t, next) = scan.nearest_compatible_hinted(
+                            p,
+                            nrm,
+                            max_d,
+                            settings.min_normal_cos,
+                            *hint,
+                        );
+                        *hint = next;
+                        t
                     } else {
                         scan.target(
                             p,

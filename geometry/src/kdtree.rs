@@ -924,6 +924,30 @@ impl KdTree {
         }
     }
 
+    /// [`Self::nearest_within`] warm-started from the leaf `hint` of an earlier, nearby query
+    /// (a vertex's previous round in a non-rigid fit): returns the nearest point (its index as
+    /// given to [`Self::build`]) and the leaf to start from next time. Exact for any hint;
+    /// pass [`Self::NO_HINT`] the first time.
+    #[must_use]
+    pub fn nearest_within_hinted(
+        &self,
+        q: Vec3,
+        max_distance: f32,
+        hint: u32,
+    ) -> (Option<Neighbour>, u32) {
+        let (found, next) = self.nearest_from(q, hint, max_distance);
+        (
+            found.map(|n| Neighbour {
+                index: self.ids[n.index as usize],
+                distance_squared: n.distance_squared,
+            }),
+            next,
+        )
+    }
+
+    /// The hint of a query with no earlier one ([`Self::nearest_within_hinted`]).
+    pub const NO_HINT: u32 = NO_NODE;
+
     /// The indexed points in leaf order (the slots [`Self::nearest_from`] returns).
     pub(crate) fn leaf_points(&self) -> &[Vec3] {
         &self.points
@@ -1314,6 +1338,25 @@ mod tests {
                 tree.nearest_within(q, d * 1.001).unwrap().distance_squared,
                 b[0].0
             );
+        }
+    }
+
+    #[test]
+    fn the_hinted_nearest_search_answers_with_the_build_index() {
+        let pts = random_points(3000, 61);
+        let tree = KdTree::build(&pts).unwrap();
+        let mut hint = KdTree::NO_HINT;
+        for q in random_points(300, 62) {
+            let want = tree.nearest_within(q, 0.2);
+            let (got, next) = tree.nearest_within_hinted(q, 0.2, hint);
+            assert_eq!(got, want);
+            if let Some(g) = got {
+                assert_eq!(
+                    (pts[g.index as usize] - q).length_squared(),
+                    g.distance_squared
+                );
+            }
+            hint = next;
         }
     }
 
