@@ -8,9 +8,10 @@
 //! Limb sections are close to ellipses (FITTING.md: R^2 0.90-0.98 on forearms), so one elliptic
 //! cone about the elbow -> arm start axis (centre and both semi-axes linear along the axis, one
 //! orientation) is fitted by Levenberg-damped Gauss-Newton to the scan's upper-arm points (the
-//! Sampson distance to the ellipse of each point's section), pulled weakly toward a straight
-//! round cylinder (see [`PRIOR_SIGMA`]). Then ([`apply`]) the posed template's upper arm is
-//! moved onto the cone (radially within each section, ramped in from the elbow), and the surface
+//! Sampson distance to the ellipse of each point's section), started from a straight round
+//! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull). Then
+//! ([`apply`]) the posed template's upper arm is moved onto the cone (radially within each
+//! section, ramped in from the elbow), and the surface
 //! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
 //! point within 3 mm on it.
 
@@ -23,10 +24,13 @@ pub const START: f32 = 0.3;
 pub const FULL: f32 = 0.45;
 /// Fewest scan points on the upper arm for the prior to be fitted.
 pub const MIN_POINTS: usize = 300;
-/// Weight of the pull toward the start, per point: as if each point were off by this much (metres)
-/// for a change of one scale unit of a parameter (`prior_scale`). Tuned on healthy right seed 1
-/// and sports-injury left seed 2 (0.42 mm RMS of the cone to the true upper arm on both, against
-/// 1.04 / 0.75 without the pull and 0.64 / 0.66 at 1e-4).
+/// Weight of an optional pull toward a start cone, per point: as if each point were off by
+/// this much (metres) for a change of one scale unit of a parameter (`prior_scale`). Not used
+/// by [`apply`]: RMS of the fitted cone to the true upper arm (demo scans healthy right 1,
+/// sports-injury left 2, sports-injury left large 6) was 0.42 / 0.42 / 7.59 mm with this pull
+/// toward a round cylinder of the points' mean radius, 0.75 / 1.04 / 0.49 without (the third's
+/// axis from registration is 4 mm off, so the mean radius misleads the pull); pulls on the
+/// slopes, the centre or all but the radii alone were worse on at least one of the three.
 pub const PRIOR_SIGMA: f64 = 3e-5;
 
 /// An elliptic cone about the elbow -> arm start axis.
@@ -362,11 +366,9 @@ pub fn apply(
     }
     let step = (sample.len() / 2000).max(1);
     let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
-    // Start from, and pull weakly toward, a straight round cylinder about the keypoints' axis
-    // (registration's centreline) with the points' mean radius: with a third to a half of the
-    // circumference seen, the centre's drift and the taper trade off against each other, and the
-    // pull settles them (a pull toward the template's own cone was measured worse: its taper is
-    // not the patient's).
+    // Start from a straight round cylinder about the keypoints' axis (registration's
+    // centreline) with the points' mean radius, and fit freely: a pull toward that start
+    // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
     let mut sc = Cone::frame(elbow, axis);
     sc.length = len;
     let r0 = sample
@@ -375,8 +377,7 @@ pub fn apply(
         .sum::<f64>()
         / sample.len() as f64;
     sc.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
-    let start = sc.p;
-    let rms = sc.fit(&sample, Some(&start), 30);
+    let rms = sc.fit(&sample, None, 40);
     if !sc.p.iter().all(|v| v.is_finite()) {
         return None;
     }
