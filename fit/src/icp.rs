@@ -269,10 +269,7 @@ pub fn overrides(
     let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
     let palm = region(arm, &palm_bones);
     let forearm = region(arm, &rig.lower);
-    let palm_measured = [0usize, 1, 5, 9, 13, 17]
-        .iter()
-        .filter(|&&k| keypoints[k].is_some())
-        .count();
+    let palm_measured = pose::palm_keypoints(keypoints).len();
     if keypoints[0].is_none() {
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
             return o;

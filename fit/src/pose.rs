@@ -344,7 +344,7 @@ pub fn pose(
     };
 
     // Hand: the palm's rigid fit (wrist + the four MCPs + the thumb CMC, where measured).
-    let palm_k = [0usize, 1, 5, 9, 13, 17];
+    let palm_k = palm_keypoints(keypoints);
     let (src, dst): (Vec<Vec3>, Vec<Vec3>) = palm_k
         .iter()
         .filter_map(|&k| {
@@ -473,6 +473,30 @@ pub fn pose(
         joints,
         frames,
     })
+}
+
+/// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
+/// and the measured thumb CMC and MCPs; when those are fewer than three, the measured PIPs and
+/// the thumb's MCP too (registration can miss every MCP and still see the PIPs: sports-injury
+/// left large seed 6 has the wrist and all four PIPs but no MCP, and the palm's search on the
+/// scan then put the little finger's MCP 94 mm off and folded the hand).
+#[must_use]
+pub fn palm_keypoints(keypoints: &[Option<Vec3>; KEYPOINT_COUNT]) -> Vec<usize> {
+    let mut k: Vec<usize> = std::iter::once(0)
+        .chain(
+            [1usize, 5, 9, 13, 17]
+                .into_iter()
+                .filter(|&k| keypoints[k].is_some()),
+        )
+        .collect();
+    if k.len() < 3 {
+        k.extend(
+            [2usize, 6, 10, 14, 18]
+                .into_iter()
+                .filter(|&k| keypoints[k].is_some()),
+        );
+    }
+    k
 }
 
 /// What the scan decided where keypoints are missing.
