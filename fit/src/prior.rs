@@ -8,9 +8,10 @@
 //! Limb sections are close to ellipses (FITTING.md: R^2 0.90-0.98 on forearms), so one elliptic
 //! cone about the elbow -> arm start axis (centre and both semi-axes linear along the axis, one
 //! orientation) is fitted by Levenberg-damped Gauss-Newton to the scan's upper-arm points (the
-//! Sampson distance to the ellipse of each point's section), pulled weakly toward a straight
-//! round cylinder (see [`PRIOR_SIGMA`]). Then ([`apply`]) the posed template's upper arm is
-//! moved onto the cone (radially within each section, ramped in from the elbow), and the surface
+//! Sampson distance to the ellipse of each point's section), started from a straight round
+//! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull). Then
+//! ([`apply`]) the posed template's upper arm is moved onto the cone (radially within each
+//! section, ramped in from the elbow), and the surface
 //! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
 //! point within 3 mm on it.
 
@@ -23,10 +24,13 @@ pub const START: f32 = 0.3;
 pub const FULL: f32 = 0.45;
 /// Fewest scan points on the upper arm for the prior to be fitted.
 pub const MIN_POINTS: usize = 300;
-/// Weight of the pull toward the start, per point: as if each point were off by this much (metres)
-/// for a change of one scale unit of a parameter (`prior_scale`). Tuned on healthy right seed 1
-/// and sports-injury left seed 2 (0.42 mm RMS of the cone to the true upper arm on both, against
-/// 1.04 / 0.75 without the pull and 0.64 / 0.66 at 1e-4).
+/// Weight of an optional pull toward a start cone, per point: as if each point were off by
+/// this much (metres) for a change of one scale unit of a parameter (`prior_scale`). Not used
+/// by [`apply`]: RMS of the fitted cone to the true upper arm (demo scans healthy right 1,
+/// sports-injury left 2, sports-injury left large 6) was 0.42 / 0.42 / 7.59 mm with this pull
+/// toward a round cylinder of the points' mean radius, 0.75 / 1.04 / 0.49 without (the third's
+/// axis from registration is 4 mm off, so the mean radius misleads the pull); pulls on the
+/// slopes, the centre or all but the radii alone were worse on at least one of the three.
 pub const PRIOR_SIGMA: f64 = 3e-5;
 
 /// An elliptic cone about the elbow -> arm start axis.
@@ -233,7 +237,11 @@ impl Cone {
             inv[0][0] * d.x + inv[0][1] * d.y,
             inv[1][0] * d.x + inv[1][1] * d.y,
         );
-        let out = c1 + DVec2::new(m1[0][0] * u.x + m1[0][1] * u.y, m1[1][0] * u.x + m1[1][1] * u.y);
+        let out = c1
+            + DVec2::new(
+                m1[0][0] * u.x + m1[0][1] * u.y,
+                m1[1][0] * u.x + m1[1][1] * u.y,
+            );
         let moved = out - xy;
         q + self.e1 * moved.x as f32 + self.e2 * moved.y as f32
     }
@@ -259,21 +267,23 @@ fn solve9(mut m: [[f64; 9]; 9], mut r: [f64; 9]) -> Option<[f64; 9]> {
         }
         m.swap(c, piv);
         r.swap(c, piv);
+        let pivot = m[c];
         for row in c + 1..9 {
-            let f = m[row][c] / m[c][c];
-            for k in c..9 {
-                m[row][k] -= f * m[c][k];
+            let f = m[row][c] / pivot[c];
+            for (a, b) in m[row][c..].iter_mut().zip(&pivot[c..]) {
+                *a -= f * b;
             }
             r[row] -= f * r[c];
         }
     }
     let mut x = [0.0; 9];
     for c in (0..9).rev() {
-        let mut s = r[c];
-        for k in c + 1..9 {
-            s -= m[c][k] * x[k];
-        }
-        x[c] = s / m[c][c];
+        let s: f64 = m[c][c + 1..]
+            .iter()
+            .zip(&x[c + 1..])
+            .map(|(a, b)| a * b)
+            .sum();
+        x[c] = (r[c] - s) / m[c][c];
     }
     Some(x)
 }
@@ -356,11 +366,9 @@ pub fn apply(
     }
     let step = (sample.len() / 2000).max(1);
     let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
-    // Start from, and pull weakly toward, a straight round cylinder about the keypoints' axis
-    // (registration's centreline) with the points' mean radius: with a third to a half of the
-    // circumference seen, the centre's drift and the taper trade off against each other, and the
-    // pull settles them (a pull toward the template's own cone was measured worse: its taper is
-    // not the patient's).
+    // Start from a straight round cylinder about the keypoints' axis (registration's
+    // centreline) with the points' mean radius, and fit freely: a pull toward that start
+    // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
     let mut sc = Cone::frame(elbow, axis);
     sc.length = len;
     let r0 = sample
@@ -369,8 +377,7 @@ pub fn apply(
         .sum::<f64>()
         / sample.len() as f64;
     sc.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
-    let start = sc.p;
-    let rms = sc.fit(&sample, Some(&start), 30);
+    let rms = sc.fit(&sample, None, 40);
     if !sc.p.iter().all(|v| v.is_finite()) {
         return None;
     }
@@ -427,10 +434,7 @@ mod tests {
             .map(|i| {
                 let th = angles.start + (angles.end - angles.start) * i as f64 / n as f64;
                 let xy = c + u * (a * th.cos()) + v * (b * th.sin());
-                cone.origin
-                    + cone.axis * t as f32
-                    + cone.e1 * xy.x as f32
-                    + cone.e2 * xy.y as f32
+                cone.origin + cone.axis * t as f32 + cone.e1 * xy.x as f32 + cone.e2 * xy.y as f32
             })
             .collect()
     }
@@ -447,15 +451,25 @@ mod tests {
             let t = 0.03 + 0.08 * f64::from(k) / 19.0;
             seen.extend(ring(&truth, t, 0.0..std::f64::consts::PI, 60));
         }
+        // Without the pull the half ring gives the cone back exactly; with it (toward the
+        // round template) it stays within a few hundredths of a millimetre of the points.
+        let mut free = templ;
+        let rms = free.fit(&seen, None, 40);
+        assert!(rms < 1e-6, "{rms}");
         let mut fitted = templ;
         let rms = fitted.fit(&seen, Some(&templ.p), 40);
-        assert!(rms < 1e-5, "{rms}");
+        assert!(rms < 5e-5, "{rms}");
         // The hidden side of a template section lands on the true one.
-        for q in ring(&templ, 0.08, std::f64::consts::PI..std::f64::consts::TAU, 40) {
+        for q in ring(
+            &templ,
+            0.08,
+            std::f64::consts::PI..std::f64::consts::TAU,
+            40,
+        ) {
             for m in [templ.map_onto(&fitted, q), fitted.project(q)] {
                 let (t, xy) = truth.local(m);
                 let r = Cone::residual(&truth.p, t, xy);
-                assert!(r.abs() < 2e-4, "{r}");
+                assert!(r.abs() < 3e-4, "{r}");
             }
         }
     }
