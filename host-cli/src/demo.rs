@@ -493,17 +493,9 @@ pub fn estimate<'a>(
             .collect(),
         scan: reg.scan.positions(),
         scan_acquisition: &reg.scan_acquisition,
-        keypoints: std::array::from_fn(|i| reg.keypoints.0[i].point()),
-        arm_start_axis: reg.centreline.as_ref().map(|c| {
-            c.upper_arm
-                .as_ref()
-                .map_or(c.forearm.axis.direction, |u| u.axis.direction)
-        }),
-        hand_reference: reg
-            .acquisitions
-            .iter()
-            .position(|a| a.hand == limbrig_register::HandStatus::Registered)
-            .unwrap_or(0),
+        keypoints: reg.keypoint_points(),
+        arm_start_axis: reg.arm_start_axis(),
+        hand_reference: reg.hand_reference(),
     }
 }
 

@@ -907,6 +907,33 @@ fn merge(
 }
 
 impl Registration {
+    /// The 23 keypoints as points in the scan frame (`None` where not found).
+    #[must_use]
+    pub fn keypoint_points(&self) -> [Option<DVec3>; limbrig_geometry::keypoints::KEYPOINT_COUNT] {
+        std::array::from_fn(|i| self.keypoints.0[i].point())
+    }
+
+    /// The axis the arm start lies on: the upper arm's, else the forearm's (for measuring the
+    /// arm start along the centreline).
+    #[must_use]
+    pub fn arm_start_axis(&self) -> Option<DVec3> {
+        self.centreline.as_ref().map(|c| {
+            c.upper_arm
+                .as_ref()
+                .map_or(c.forearm.axis.direction, |u| u.axis.direction)
+        })
+    }
+
+    /// Index of the first acquisition whose hand was registered with the arm (0 when none was):
+    /// the acquisition the merged hand comes from.
+    #[must_use]
+    pub fn hand_reference(&self) -> usize {
+        self.acquisitions
+            .iter()
+            .position(|a| a.hand == HandStatus::Registered)
+            .unwrap_or(0)
+    }
+
     /// The scan directory of this registration (`session` names the session for the record).
     #[must_use]
     pub fn scan_dir(&self, session: &str, side: Side) -> ScanDir {
