@@ -518,6 +518,9 @@ pub struct RunReport {
     pub read_ms: f64,
     /// Wall time of writing the model directory, milliseconds.
     pub write_ms: f64,
+    /// Names of the keypoints the fit posed from the template (neither measured nor found on
+    /// the scan).
+    pub from_template: Vec<String>,
 }
 
 /// `limbrig fit SCAN_DIR --out DIR`: read a scan directory, fit, write the model directory
@@ -529,6 +532,29 @@ pub struct RunReport {
 /// [`RunError`]; nothing is written on any error.
 pub fn fit_scan_dir(
     scan_dir: &std::path::Path,
+    out: &std::path::Path,
+    stages: bool,
+    template: Option<&std::path::Path>,
+    settings: &FitSettings,
+) -> Result<RunReport, RunError> {
+    fit_scan_dir_as(
+        scan_dir,
+        &scan_dir.display().to_string(),
+        out,
+        stages,
+        template,
+        settings,
+    )
+}
+
+/// As [`fit_scan_dir`], with `scan_label` recorded in fit.json as the scan (e.g. a path
+/// relative to the model directory, so a result directory can be moved).
+///
+/// # Errors
+/// [`RunError`]; nothing is written on any error.
+pub fn fit_scan_dir_as(
+    scan_dir: &std::path::Path,
+    scan_label: &str,
     out: &std::path::Path,
     stages: bool,
     template: Option<&std::path::Path>,
@@ -551,18 +577,16 @@ pub fn fit_scan_dir(
     let mut timings: Vec<(String, f64)> = vec![("read".into(), read_ms)];
     timings.extend(result.stages.iter().map(|s| (s.stage.clone(), s.ms)));
     timings.push(("fit".into(), fit_ms));
-    let written = model_dir::write(
-        &result,
-        &input,
-        &scan_dir.display().to_string(),
-        out,
-        stages,
-        &timings,
-    )?;
+    let written = model_dir::write(&result, &input, scan_label, out, stages, &timings)?;
+    let from_template = (0..KEYPOINT_COUNT)
+        .filter(|&i| result.pose.sources[i] == KeypointUse::Template)
+        .map(|i| limbrig_geometry::keypoints::KEYPOINT_NAMES[i].to_owned())
+        .collect();
     Ok(RunReport {
         written,
         fit_ms,
         read_ms,
         write_ms: ms(t),
+        from_template,
     })
 }

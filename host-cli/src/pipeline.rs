@@ -60,18 +60,9 @@ pub enum PipelineError {
     /// Registration failed.
     #[error("registration: {0}")]
     Register(#[from] RegisterCmdError),
-    /// Reading the scan directory failed.
-    #[error("reading the scan: {0}")]
-    Scan(#[from] limbrig_fit::InputError),
-    /// The template could not be loaded.
-    #[error("the template: {0}")]
-    Template(#[from] limbrig_template::AssetError),
-    /// The fit failed.
+    /// The fit failed (reading the scan, the template, the fit, writing the model).
     #[error("the fit: {0}")]
-    Fit(#[from] limbrig_fit::FitError),
-    /// Writing the model directory failed.
-    #[error("writing the model: {0}")]
-    Model(#[from] limbrig_fit::model_dir::ModelDirError),
+    Fit(#[from] limbrig_fit::RunError),
     /// The report failed.
     #[error("the report: {0}")]
     Report(#[from] limbrig_report::ReportError),
@@ -494,39 +485,15 @@ pub fn fit_stage(
     scan_label: &str,
     options: &Options,
 ) -> Result<(limbrig_fit::model_dir::Written, Vec<String>), PipelineError> {
-    let t = Instant::now();
-    let input = limbrig_fit::input::read_scan_dir(scan_dir)?;
-    let read_ms = elapsed_ms(t);
-    let arm = match &options.template {
-        Some(p) => limbrig_template::TemplateArm::load(p)?,
-        None => limbrig_template::builtin(input.side)?,
-    };
-    let t = Instant::now();
-    let result = limbrig_fit::fit_with(&input, arm, &options.fit)?;
-    let fit_ms = elapsed_ms(t);
-    let mut timings: Vec<(String, f64)> = vec![("read".into(), read_ms)];
-    timings.extend(result.stages.iter().map(|s| (s.stage.clone(), s.ms)));
-    timings.push(("fit".into(), fit_ms));
-    let written = limbrig_fit::model_dir::write(
-        &result,
-        &input,
+    let run = limbrig_fit::fit_scan_dir_as(
+        scan_dir,
         scan_label,
         model_dir,
         options.stages,
-        &timings,
+        options.template.as_deref(),
+        &options.fit,
     )?;
-    let keypoints = limbrig_fit::model_dir::keypoints_json(&result, &input);
-    let from_template = keypoints
-        .get("keypoints")
-        .and_then(|k| k.as_array())
-        .map(|k| {
-            k.iter()
-                .filter(|e| e.get("source").and_then(|s| s.as_str()) == Some("template"))
-                .filter_map(|e| e.get("name").and_then(|n| n.as_str()).map(str::to_owned))
-                .collect()
-        })
-        .unwrap_or_default();
-    Ok((written, from_template))
+    Ok((run.written, run.from_template))
 }
 
 fn worst(c: &limbrig_report::Comparison) -> Option<Worst> {
@@ -562,23 +529,23 @@ fn refuse_inside(input: &Path, out: &Path) -> Result<(), PipelineError> {
 /// The demo's `truth/` beside a session, when it is this session's (its `session` field).
 #[must_use]
 pub fn truth_beside(session: &Path) -> Option<PathBuf> {
-    let dir = session.parent()?.join("truth");
-    let truth: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("truth.json")).ok()?).ok()?;
-    let manifest: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(session.join("manifest.json")).ok()?).ok()?;
-    let id = manifest.get("session")?.as_str()?;
-    (truth.get("session")?.as_str()? == id).then_some(dir)
+    truth_of(session, "manifest.json")
 }
 
 /// The demo's `truth/` beside a scan directory, when its session is the scan's.
 fn truth_beside_scan(scan: &Path) -> Option<PathBuf> {
-    let dir = scan.parent()?.join("truth");
-    let truth: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("truth.json")).ok()?).ok()?;
-    let reg: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(scan.join("registration.json")).ok()?).ok()?;
-    (truth.get("session")?.as_str()? == reg.get("session")?.as_str()?).then_some(dir)
+    truth_of(scan, "registration.json")
+}
+
+/// `dir/../truth` when its `truth.json` names the session that `dir/record`'s `session` does.
+fn truth_of(dir: &Path, record: &str) -> Option<PathBuf> {
+    let json = |p: PathBuf| -> Option<serde_json::Value> {
+        serde_json::from_slice(&std::fs::read(p).ok()?).ok()
+    };
+    let truth_dir = dir.parent()?.join("truth");
+    let truth = json(truth_dir.join("truth.json"))?;
+    let ours = json(dir.join(record))?;
+    (truth.get("session")?.as_str()? == ours.get("session")?.as_str()?).then_some(truth_dir)
 }
 
 #[cfg(test)]

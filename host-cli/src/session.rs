@@ -465,34 +465,11 @@ impl Session {
     /// # Errors
     /// [`SessionError::Manifest`], [`SessionError::Checksum`], I/O errors.
     pub fn open(dir: &Path) -> Result<Self, SessionError> {
-        let manifest = read_manifest(&dir.join("manifest.json"))?;
-        for a in &manifest.acquisitions {
-            if a.file.contains('/') || a.file.contains("..") || a.bytes > MAX_ACQUISITION_BYTES {
-                return Err(SessionError::Manifest {
-                    path: dir.join("manifest.json"),
-                    reason: format!("bad acquisition entry {:?}", a.file),
-                });
-            }
-            let path = dir.join(&a.file);
-            let data = fs::read(&path).map_err(io(&path, "reading"))?;
-            if data.len() as u64 != a.bytes {
-                return Err(SessionError::Checksum {
-                    path,
-                    reason: format!("{} bytes, manifest says {}", data.len(), a.bytes),
-                });
-            }
-            let sum = sha256_hex(&data);
-            if sum != a.sha256 {
-                return Err(SessionError::Checksum {
-                    path,
-                    reason: format!("SHA-256 {sum}, manifest says {}", a.sha256),
-                });
-            }
+        let (session, bad) = Self::open_lenient(dir)?;
+        match bad.into_iter().next() {
+            Some((_, e)) => Err(e),
+            None => Ok(session),
         }
-        Ok(Self {
-            dir: dir.to_owned(),
-            manifest,
-        })
     }
 
     /// Open a session, keeping the acquisitions whose files are present and match the manifest,
