@@ -274,6 +274,22 @@ pub fn overrides(
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
             return o;
         };
+        if let Some(w) = wrist_from_knuckles(arm, shape, keypoints, centre, axis) {
+            // The measured knuckles fix the wrist (the template's palm, as shaped, measured
+            // back along the forearm's line); the palm's rigid fit then places the hand when
+            // it has three points, else the scan's search turns it.
+            o.wrist = Some(w);
+            let mut with_wrist = *keypoints;
+            with_wrist[0] = Some(w);
+            if pose::palm_keypoints(&with_wrist).len() < 3
+                && let Some((q, _)) =
+                    fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None)
+            {
+                o.hand_rotation = Some(q);
+            }
+            digits(arm, rig, shape, keypoints, scan, &mut o);
+            return o;
+        }
         let rest_len = shape.points[usize::from(arm.keypoints()[0])]
             .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
         let mut best: Option<(f32, Vec3, Quat)> = None;
@@ -314,7 +330,19 @@ pub fn overrides(
             o.hand_rotation = Some(q);
         }
     }
-    // Phalanges with a missing distal keypoint, proximal to distal.
+    digits(arm, rig, shape, keypoints, scan, &mut o);
+    o
+}
+
+/// Phalanges with a missing distal keypoint, proximal to distal, posed on the scan.
+fn digits(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    o: &mut PoseOverrides,
+) {
     for f in 0..5 {
         for j in 0..3 {
             if keypoints[digit_keypoint(f, j + 1)].is_some() {
@@ -325,12 +353,56 @@ pub fn overrides(
             if own.len() < 8 {
                 continue;
             }
-            if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, &o, f, j, &own, scan) {
+            if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, o, f, j, &own, scan) {
                 o.digit_rotations[f][j] = Some(q);
             }
         }
     }
-    o
+}
+
+/// The wrist joint centre from the measured knuckles when the wrist itself was not found
+/// (wave 1's fusion misses it in some sessions, e.g. healthy left small seed 72, where the
+/// scan's length search put it 25-30 mm distal): the point of the forearm's centre line
+/// (`centre`, `axis` pointing away from the elbow) proximal of the measured finger MCPs (and
+/// thumb CMC) at the distance the template's palm, as shaped, has from its wrist to the same
+/// knuckles. The wrist lies on the forearm's line within ~2 mm (the simulator's truth on the
+/// twelve matrix patients), so one sphere-line intersection places it. None with fewer than
+/// two of those measured or when the line misses the sphere.
+fn wrist_from_knuckles(
+    arm: &TemplateArm,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    centre: Vec3,
+    axis: Vec3,
+) -> Option<Vec3> {
+    let measured = |ks: &[usize]| -> Vec<usize> {
+        ks.iter()
+            .copied()
+            .filter(|&k| keypoints[k].is_some())
+            .collect()
+    };
+    // Two knuckles at least: one alone (8 mm off on sports-injury right large seed 73) put the
+    // wrist 12 mm off. The PIPs cannot stand in: with them the wrist came out 15-18 mm distal
+    // on seeds 73 and 78 (the finger's flexion and the shaped template's finger lengths both
+    // enter the span).
+    let knuckles = measured(&[1, 5, 9, 13, 17]);
+    if knuckles.len() < 2 {
+        return None;
+    }
+    let tp = |k: usize| shape.points[usize::from(arm.keypoints()[k])];
+    let n = knuckles.len() as f32;
+    let c_meas = knuckles.iter().filter_map(|&k| keypoints[k]).sum::<Vec3>() / n;
+    let c_tmpl = knuckles.iter().map(|&k| tp(k)).sum::<Vec3>() / n;
+    let reach = c_tmpl.distance(tp(0));
+    // |centre + axis t - c| = reach, the root on the elbow's side of the knuckles.
+    let d = centre - c_meas;
+    let b = d.dot(axis);
+    let disc = b * b - (d.length_squared() - reach * reach);
+    if disc < 0.0 {
+        return None;
+    }
+    let t = -b - disc.sqrt();
+    Some(centre + axis * t)
 }
 
 /// The relative rotation of phalanx `j` of digit `f` that fits its own vertices best.
@@ -380,4 +452,40 @@ fn fit_phalanx(
         q = (Quat::from_scaled_axis(step) * q).normalize();
     }
     Some(q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The template's own hand moved rigidly: its knuckles put the wrist back where the move put
+    /// the template's wrist, on the elbow's side of them (the other root of the sphere-line
+    /// intersection lies past the knuckles), and one knuckle is not enough.
+    #[test]
+    fn the_knuckles_place_a_missing_wrist_on_the_forearm_line() {
+        let arm = limbrig_template::builtin(limbrig_template::Side::Right).expect("template");
+        let shape = arm.default_shape();
+        let tp = |k: usize| shape.points[usize::from(arm.keypoints()[k])];
+        let q = Quat::from_euler(glam::EulerRot::XYZ, 0.4, -0.9, 0.2);
+        let shift = Vec3::new(0.1, -0.05, 0.3);
+        let moved = |p: Vec3| q * p + shift;
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] = [None; KEYPOINT_COUNT];
+        for k in [5, 9, 13] {
+            kp[k] = Some(moved(tp(k)));
+        }
+        let (w, e) = (moved(tp(0)), moved(tp(ELBOW)));
+        let axis = (w - e).normalize();
+        let centre = e + axis * 0.1;
+        let est = wrist_from_knuckles(&arm, &shape, &kp, centre, axis).expect("a wrist");
+        // The template's wrist lies on its own elbow-wrist line, so the estimate is exact up to
+        // float rounding.
+        assert!(
+            est.distance(w) < 1e-4,
+            "{:.3} mm off",
+            est.distance(w) * 1e3
+        );
+        kp[9] = None;
+        kp[13] = None;
+        assert_eq!(wrist_from_knuckles(&arm, &shape, &kp, centre, axis), None);
+    }
 }
