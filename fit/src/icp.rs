@@ -366,8 +366,8 @@ fn digits(
 /// (`centre`, `axis` pointing away from the elbow) proximal of the measured finger MCPs (and
 /// thumb CMC) at the distance the template's palm, as shaped, has from its wrist to the same
 /// knuckles. The wrist lies on the forearm's line within ~2 mm (the simulator's truth on the
-/// twelve matrix patients), so one sphere-line intersection places it. None with fewer than
-/// two of those measured or when the line misses the sphere.
+/// twelve matrix patients), so one sphere-line intersection places it. None without a
+/// measured knuckle or when the line misses the sphere.
 fn wrist_from_knuckles(
     arm: &TemplateArm,
     shape: &Shape,
@@ -381,12 +381,14 @@ fn wrist_from_knuckles(
             .filter(|&k| keypoints[k].is_some())
             .collect()
     };
-    // Two knuckles at least: one alone (8 mm off on sports-injury right large seed 73) put the
-    // wrist 12 mm off. The PIPs cannot stand in: with them the wrist came out 15-18 mm distal
-    // on seeds 73 and 78 (the finger's flexion and the shaped template's finger lengths both
-    // enter the span).
+    // One knuckle is enough: the scan's length search it replaces can go 30 mm wrong (the
+    // little MCP alone on sports-injury left medium seed 74: wrist 8.8 -> 4.0 mm, the other
+    // MCPs 25-30 -> 6-7 mm), while one knuckle 8 mm off costs a few (seed 73: 8.2 -> 12.3 mm,
+    // hand RMS 0.76 -> 0.91 mm). The PIPs cannot stand in: with them the wrist came out 15-18 mm
+    // distal on seeds 73 and 78 (the finger's flexion and the shaped template's finger lengths
+    // both enter the span).
     let knuckles = measured(&[1, 5, 9, 13, 17]);
-    if knuckles.len() < 2 {
+    if knuckles.is_empty() {
         return None;
     }
     let tp = |k: usize| shape.points[usize::from(arm.keypoints()[k])];
@@ -460,7 +462,7 @@ mod tests {
 
     /// The template's own hand moved rigidly: its knuckles put the wrist back where the move put
     /// the template's wrist, on the elbow's side of them (the other root of the sphere-line
-    /// intersection lies past the knuckles), and one knuckle is not enough.
+    /// intersection lies past the knuckles), and none without a knuckle.
     #[test]
     fn the_knuckles_place_a_missing_wrist_on_the_forearm_line() {
         let arm = limbrig_template::builtin(limbrig_template::Side::Right).expect("template");
@@ -484,8 +486,9 @@ mod tests {
             "{:.3} mm off",
             est.distance(w) * 1e3
         );
-        kp[9] = None;
-        kp[13] = None;
+        for k in [5, 9, 13] {
+            kp[k] = None;
+        }
         assert_eq!(wrist_from_knuckles(&arm, &shape, &kp, centre, axis), None);
     }
 }
