@@ -12,6 +12,12 @@ mod score;
 use std::time::Instant;
 
 fn main() {
+    if std::env::var_os("RUST_LOG").is_some() {
+        tracing_subscriber::fmt()
+            .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+            .with_writer(std::io::stderr)
+            .init();
+    }
     let args: Vec<String> = std::env::args().collect();
     let root = std::path::PathBuf::from(&args[1]);
     let (dir, truth_dir) = if root.join("scan/scan.ply").exists() {
@@ -139,6 +145,62 @@ fn main() {
             })
             .collect();
         println!("keypoints vs truth mm: {}", d.join(" "));
+        if tk.iter().all(Option::is_some) {
+            let t: [glam::Vec3; 23] = std::array::from_fn(|k| tk[k].unwrap());
+            let frame = |kp: &[glam::Vec3; 23]| {
+                let d = (kp[9] - kp[0]).normalize();
+                let r = kp[5] - kp[17];
+                let r = (r - d * d.dot(r)).normalize();
+                (d, r, d.cross(r))
+            };
+            let (a, b) = (frame(&t), frame(&fit.pose.keypoints));
+            let ang = |x: glam::Vec3, y: glam::Vec3| x.dot(y).clamp(-1.0, 1.0).acos().to_degrees();
+            println!(
+                "hand frame vs truth deg: distal {:.0} radial {:.0} normal {:.0}",
+                ang(a.0, b.0),
+                ang(a.1, b.1),
+                ang(a.2, b.2)
+            );
+            // Finger flexion angles (bend between successive segments), truth vs fit.
+            let bends = |kp: &[glam::Vec3; 23]| -> Vec<String> {
+                (1..5)
+                    .map(|f| {
+                        let j = |i: usize| kp[1 + 4 * f + i];
+                        let seg0 = (j(0) - kp[0]).normalize();
+                        let segs: Vec<glam::Vec3> =
+                            (0..3).map(|i| (j(i + 1) - j(i)).normalize()).collect();
+                        format!(
+                            "{:.0}/{:.0}/{:.0}",
+                            ang(seg0, segs[0]),
+                            ang(segs[0], segs[1]),
+                            ang(segs[1], segs[2])
+                        )
+                    })
+                    .collect()
+            };
+            let offsets = |kp: &[glam::Vec3; 23]| -> Vec<String> {
+                let (d, _, n) = frame(kp);
+                let _ = d;
+                let palmar = if input.side == limbrig_template::Side::Left {
+                    n
+                } else {
+                    -n
+                };
+                (1..5)
+                    .map(|f| format!("{:.0}", (kp[4 + 4 * f] - kp[1 + 4 * f]).dot(palmar) * 1e3))
+                    .collect()
+            };
+            println!(
+                "tip palmar offsets mm truth {:?} fit {:?}",
+                offsets(&t),
+                offsets(&fit.pose.keypoints)
+            );
+            println!(
+                "finger bends truth {:?} fit {:?}",
+                bends(&t),
+                bends(&fit.pose.keypoints)
+            );
+        }
     }
     for (name, m) in [("posed", &fit.posed), ("model", &fit.model)] {
         let pairs = limbrig_fit::check::self_intersecting_pairs(&m.positions, &m.triangles);

@@ -16,7 +16,7 @@
 
 use glam::{Mat3, Quat, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
-use limbrig_template::{Shape, TemplateArm};
+use limbrig_template::{Shape, Side, TemplateArm};
 
 use crate::pose::{self, PoseOverrides, Rig, digit_keypoint};
 use crate::scan::ScanIndex;
@@ -48,16 +48,27 @@ fn residual(
     verts: &[usize],
     scan: &ScanIndex,
 ) -> (f32, Vec<(usize, Vec3, Vec3)>) {
+    residual_gated(posed, normals, verts, scan, GATE)
+}
+
+/// [`residual`] with another gate.
+fn residual_gated(
+    posed: &[Vec3],
+    normals: &[Vec3],
+    verts: &[usize],
+    scan: &ScanIndex,
+    gate: f32,
+) -> (f32, Vec<(usize, Vec3, Vec3)>) {
     let mut sum = 0.0;
     let mut matches = Vec::with_capacity(verts.len());
     for &v in verts {
-        match scan.nearest_compatible(posed[v], normals[v], GATE, 0.3) {
+        match scan.nearest_compatible(posed[v], normals[v], gate, 0.3) {
             Some(t) => {
                 let r = t.normal.dot(posed[v] - t.point);
                 sum += r * r;
                 matches.push((v, t.point, t.normal));
             }
-            None => sum += GATE * GATE,
+            None => sum += gate * gate,
         }
     }
     (sum / verts.len().max(1) as f32, matches)
@@ -262,6 +273,20 @@ pub fn overrides(
     keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
     scan: &ScanIndex,
 ) -> PoseOverrides {
+    overrides_from(arm, rig, shape, keypoints, scan, None)
+}
+
+/// [`overrides`], refining `previous` (an earlier answer, e.g. on the template before
+/// shaping) instead of searching from scratch.
+#[must_use]
+pub fn overrides_from(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&PoseOverrides>,
+) -> PoseOverrides {
     let mut o = PoseOverrides::default();
     let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
         return o;
@@ -269,53 +294,97 @@ pub fn overrides(
     let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
     let palm = region(arm, &palm_bones);
     let forearm = region(arm, &rig.lower);
+    let hand_bones: Vec<usize> = palm_bones
+        .iter()
+        .copied()
+        .chain(rig.digit.iter().flatten().copied())
+        .collect();
+    let hand = region(arm, &hand_bones);
     let palm_measured = pose::palm_keypoints(keypoints).len();
+    let start = previous.and_then(|p| p.hand_rotation);
+    let mut forearm_axis = None;
     if keypoints[0].is_none() {
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
             return o;
         };
+        forearm_axis = Some(axis);
         let rest_len = shape.points[usize::from(arm.keypoints()[0])]
             .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
-        let mut best: Option<(f32, Vec3, Quat)> = None;
-        let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
-        // The hand's way round at the template's forearm length, then the length with that.
-        o.wrist = Some(at(rest_len * 1.1));
-        let start = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None).map(|h| h.0);
-        for i in 0..=16 {
-            let len = rest_len * (0.8 + 0.025 * i as f32);
-            let w = at(len);
-            o.wrist = Some(w);
-            let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, false, start)
-            else {
-                continue;
-            };
-            let mut oq = o.clone();
-            oq.hand_rotation = Some(q);
-            let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
-                continue;
-            };
-            let (r, _) = residual(&x, &n, &both, scan);
-            tracing::debug!(
-                "wrist search: len {:.1} mm residual {:.3} mm",
-                len * 1e3,
-                r.sqrt() * 1e3
-            );
-            if best.is_none_or(|b| r < b.0) {
-                best = Some((r, w, q));
-            }
-        }
-        if let Some((_, w, q)) = best {
+        // The hand from its blob (rotation and the wrist's place together).
+        o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
+        if let Some((q, w, _)) = hand_from_blob(
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
+        ) {
             o.wrist = Some(w);
             o.hand_rotation = Some(q);
+        } else {
+            // No blob: the wrist's length along the forearm line by the palm's fit.
+            let mut best: Option<(f32, Vec3, Quat)> = None;
+            let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
+            for i in 0..=16 {
+                let len = rest_len * (0.8 + 0.025 * i as f32);
+                let w = at(len);
+                o.wrist = Some(w);
+                let Some((q, _)) =
+                    fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None)
+                else {
+                    continue;
+                };
+                let mut oq = o.clone();
+                oq.hand_rotation = Some(q);
+                let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
+                    continue;
+                };
+                let (r, _) = residual(&x, &n, &both, scan);
+                if best.is_none_or(|b| r < b.0) {
+                    best = Some((r, w, q));
+                }
+            }
+            if let Some((_, w, q)) = best {
+                o.wrist = Some(w);
+                o.hand_rotation = Some(q);
+            }
         }
     } else if palm_measured < 3 {
-        if let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None) {
+        let w = keypoints[0].unwrap_or(elbow);
+        let axis = (w - elbow).normalize_or(Vec3::X);
+        forearm_axis = Some(axis);
+        if let Some((q, _, _)) = hand_from_blob(
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
+        ) {
             o.hand_rotation = Some(q);
         }
     }
-    // Phalanges with a missing distal keypoint, proximal to distal.
+    // Fingers with none of PIP, DIP, tip measured: their flexion by a 1-D search.
+    let axes = rest_flex_axes(arm, rig, shape);
+    let w = keypoints[0].or(o.wrist).unwrap_or(elbow);
+    let axis = forearm_axis.unwrap_or_else(|| (w - elbow).normalize_or(Vec3::X));
+    let blob = sample(&blob_points(scan, w, axis));
+    let mut whole = [false; 5];
+    for f in 1..5 {
+        if (1..4).any(|j| keypoints[digit_keypoint(f, j)].is_some()) {
+            continue;
+        }
+        whole[f] = true;
+        let own = region(arm, &rig.digit[f]);
+        if own.len() < 8 {
+            continue;
+        }
+        if let Some(q) = fit_finger(
+            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan,
+        ) {
+            o.digit_rotations[f] = q.map(Some);
+        }
+    }
+    // A thumb with none of MCP, IP, tip measured keeps the template's pose: its phalanx
+    // searches on a fist's scan land in the fingers (30-100 mm off on the stroke demos).
+    whole[0] = (2..5).all(|k| keypoints[k].is_none());
+    // Other phalanges with a missing distal keypoint, proximal to distal.
     for f in 0..5 {
+        if whole[f] {
+            continue;
+        }
         for j in 0..3 {
             if keypoints[digit_keypoint(f, j + 1)].is_some() {
                 continue;
@@ -356,7 +425,9 @@ fn fit_phalanx(
         x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
     let axis = (across - dir * dir.dot(across)).normalize_or(Vec3::Z);
     let mut best: Option<(Quat, f32)> = None;
-    for a in [-30.0f32, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0] {
+    for a in [
+        -90.0f32, -75.0, -60.0, -45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0,
+    ] {
         let q = Quat::from_axis_angle(axis, a.to_radians());
         o.digit_rotations[f][j] = Some(q);
         let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
@@ -380,4 +451,591 @@ fn fit_phalanx(
         q = (Quat::from_scaled_axis(step) * q).normalize();
     }
     Some(q)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The hand without landmarks (the stroke fist): the rotation seeded from the hand blob's
+// principal axes, the fingers' flexion by 1-D searches.
+
+/// Trim of the hand's forward residual: the best this fraction of the vertices count (a fist's
+/// hidden palm and the fingers' gaps leave some vertices with no honest match).
+const HAND_TRIM: f32 = 0.8;
+/// Gates of the hand's ICP from a blob candidate, metres (wide first: a candidate can be
+/// 30 degrees off).
+const ICP_GATES: [f32; 10] = [
+    0.025, 0.025, 0.02, 0.02, 0.015, 0.015, 0.012, 0.01, 0.008, 0.008,
+];
+/// Gate of the candidates' score, metres.
+const SCORE_GATE: f32 = 0.015;
+/// Gate of the finger search, metres.
+const FINGER_GATE: f32 = 0.01;
+/// Blob points sampled for the scan-to-model term.
+const BLOB_SAMPLES: usize = 1500;
+/// Joint limits of the finger search, degrees: (MCP, PIP, DIP) lower and upper.
+const FINGER_MIN_DEG: [f32; 3] = [-20.0, 0.0, 0.0];
+const FINGER_MAX_DEG: [f32; 3] = [95.0, 110.0, 80.0];
+/// A finger joint proximal of its knuckle must lie at least this far palmar of the palm's
+/// joint plane (else it went through the palm), metres.
+const PALM_CLEARANCE_M: f32 = 0.012;
+/// A finger whose vertices match the scan fewer than this fraction keeps the template's pose.
+const FINGER_MIN_MATCHED: f32 = 0.3;
+
+/// The hand's frame of a pose: wrist, distal unit (wrist -> middle MCP), palmar unit normal
+/// (the template's convention: on the right hand radial x distal is palmar, on the left
+/// distal x radial).
+fn hand_frame(kp: &[Vec3; KEYPOINT_COUNT], side: Side) -> (Vec3, Vec3, Vec3) {
+    let w = kp[0];
+    let distal = (kp[9] - w).normalize_or(Vec3::Y);
+    let r = kp[5] - kp[17];
+    let radial = (r - distal * distal.dot(r)).normalize_or(Vec3::X);
+    let palmar = match side {
+        Side::Left => distal.cross(radial),
+        Side::Right => radial.cross(distal),
+    };
+    (w, distal, palmar.normalize_or(Vec3::Z))
+}
+
+/// A rotation taking the orthonormal frame of (`a0`, `b0`) onto that of (`a1`, `b1`).
+fn frame_onto(a0: Vec3, b0: Vec3, a1: Vec3, b1: Vec3) -> Quat {
+    let f = |a: Vec3, b: Vec3| {
+        let a = a.normalize();
+        let c = a.cross(b).normalize();
+        Mat3::from_cols(a, c.cross(a), c)
+    };
+    Quat::from_mat3(&(f(a1, b1) * f(a0, b0).transpose())).normalize()
+}
+
+/// The hand blob: scan points beyond the wrist `w` along the forearm, within a hand's reach.
+fn blob_points(scan: &ScanIndex, w: Vec3, forearm_axis: Vec3) -> Vec<Vec3> {
+    scan.points()
+        .iter()
+        .filter(|p| {
+            let d = **p - w;
+            d.dot(forearm_axis) > 0.005 && d.length() < 0.15
+        })
+        .copied()
+        .collect()
+}
+
+/// About [`BLOB_SAMPLES`] of `pts`, evenly by index.
+fn sample(pts: &[Vec3]) -> Vec<Vec3> {
+    let stride = (pts.len() / BLOB_SAMPLES).max(1);
+    pts.iter().step_by(stride).copied().collect()
+}
+
+/// Principal axes of `pts` (descending spread) and their centroid.
+fn principal_axes(pts: &[Vec3]) -> (Vec3, [Vec3; 3]) {
+    let c = pts.iter().sum::<Vec3>() / pts.len().max(1) as f32;
+    let mut m = [0.0f64; 6];
+    for p in pts {
+        let d = (*p - c).as_dvec3();
+        m[0] += d.x * d.x;
+        m[1] += d.x * d.y;
+        m[2] += d.x * d.z;
+        m[3] += d.y * d.y;
+        m[4] += d.y * d.z;
+        m[5] += d.z * d.z;
+    }
+    let thin = limbrig_geometry::normals::smallest_eigenvector(m).as_vec3();
+    let long = limbrig_geometry::normals::smallest_eigenvector(m.map(|v| -v)).as_vec3();
+    let long = (long - thin * thin.dot(long)).normalize_or(thin.any_orthonormal_vector());
+    (c, [long, thin.cross(long), thin])
+}
+
+/// Forward residual of `verts` trimmed to the best [`HAND_TRIM`], and the matched fraction.
+fn trimmed_residual(
+    posed: &[Vec3],
+    normals: &[Vec3],
+    verts: &[usize],
+    scan: &ScanIndex,
+    gate: f32,
+) -> (f32, f32) {
+    let mut r: Vec<f32> = verts
+        .iter()
+        .map(|&v| {
+            scan.nearest_compatible(posed[v], normals[v], gate, 0.3)
+                .map_or(gate * gate, |t| {
+                    let d = t.normal.dot(posed[v] - t.point);
+                    d * d
+                })
+        })
+        .collect();
+    let matched = r.iter().filter(|&&x| x < gate * gate).count() as f32 / r.len().max(1) as f32;
+    let keep = ((r.len() as f32 * HAND_TRIM) as usize).max(1).min(r.len());
+    if keep == 0 {
+        return (gate * gate, 0.0);
+    }
+    r.select_nth_unstable_by(keep - 1, f32::total_cmp);
+    (r[..keep].iter().sum::<f32>() / keep as f32, matched)
+}
+
+/// Scan-to-model term: mean clamped squared distance of the blob samples to the nearest of
+/// `verts` (posed).
+fn blob_residual(posed: &[Vec3], verts: &[usize], blob: &[Vec3], gate: f32) -> f32 {
+    let pts: Vec<Vec3> = verts.iter().map(|&v| posed[v]).collect();
+    let Ok(tree) = limbrig_geometry::KdTree::build(&pts) else {
+        return gate * gate;
+    };
+    blob.iter()
+        .map(|&q| {
+            tree.nearest_within(q, gate)
+                .map_or(gate * gate, |n| n.distance_squared)
+        })
+        .sum::<f32>()
+        / blob.len().max(1) as f32
+}
+
+/// Per finger (index..little): the lateral flexion axis in the rest frame (rotating the
+/// finger about it by a positive angle bends it toward the palm).
+fn rest_flex_axes(arm: &TemplateArm, rig: &Rig, shape: &Shape) -> [Vec3; 4] {
+    let kp: [Vec3; KEYPOINT_COUNT] =
+        std::array::from_fn(|k| shape.points[usize::from(arm.keypoints()[k])]);
+    let (_, distal, palmar) = hand_frame(&kp, arm.side());
+    let fa = distal.cross(palmar);
+    std::array::from_fn(|i| {
+        let b = &arm.bones()[rig.digit[i + 1][0]];
+        let dir = (shape.points[usize::from(b.tail)] - shape.points[usize::from(b.head)])
+            .normalize_or(distal);
+        (fa - dir * dir.dot(fa)).normalize_or(fa)
+    })
+}
+
+/// The digit rotations of fingers `fingers` (1..=4) flexed by `angles` (MCP, PIP, DIP,
+/// degrees) about their lateral axes under the metacarpal rotations `mc` (world).
+fn set_curl(o: &mut PoseOverrides, axes: &[Vec3; 4], mc: &[Quat; 4], f: usize, angles: [f32; 3]) {
+    let axis = (mc[f - 1] * axes[f - 1]).normalize_or(Vec3::X);
+    for (j, a) in angles.iter().enumerate() {
+        o.digit_rotations[f][j] = Some(Quat::from_axis_angle(axis, a.to_radians()));
+    }
+}
+
+/// The hand's rotation for a scan without hand landmarks (see the module docs): candidates
+/// from the blob's principal axes (each direction of the long and middle axes as wrist ->
+/// knuckles, both sides of the thinnest as the palm), plus the pronation x flexion x
+/// deviation grid's best, each refined by rotation-only ICP of the palm and scored on the whole
+/// hand (fingers at their best common curl) both ways. Returns (rotation, score).
+#[allow(clippy::too_many_arguments)]
+fn hand_from_blob(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    palm: &[usize],
+    hand: &[usize],
+    scan: &ScanIndex,
+    forearm_axis: Vec3,
+    start: Option<Quat>,
+    move_wrist: bool,
+) -> Option<(Quat, Vec3, f32)> {
+    let mut o = base.clone();
+    o.hand_rotation = None;
+    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let r0 = p0.bones[rig.wrist].rotation;
+    let (w, distal0, palmar0) = hand_frame(&p0.keypoints, arm.side());
+    let blob_all = blob_points(scan, w, forearm_axis);
+    if blob_all.len() < 200 {
+        return fit_hand(arm, rig, shape, kp, base, palm, scan, true, start).map(|h| (h.0, w, h.1));
+    }
+    let blob = sample(&blob_all);
+    let (c, [long, mid, thin]) = principal_axes(&blob_all);
+    let out = (c - w).normalize_or(forearm_axis);
+    let mut targets: Vec<Vec3> = Vec::new();
+    for a in [long, mid] {
+        for s in [1.0f32, -1.0] {
+            if (a * s).dot(out) > -0.2 {
+                targets.push(a * s);
+            }
+        }
+    }
+    let mut cands: Vec<Quat> = Vec::new();
+    if let Some(q) = start {
+        cands.push(q);
+    } else {
+        for d in targets {
+            for s in [1.0f32, -1.0] {
+                cands.push(frame_onto(distal0, palmar0, d, thin * s) * r0);
+            }
+        }
+        if let Some((q, _)) = fit_hand(arm, rig, shape, kp, base, palm, scan, true, None) {
+            cands.push(q);
+        }
+    }
+    let axes = rest_flex_axes(arm, rig, shape);
+    let missing_fingers: Vec<usize> = (1..5)
+        .filter(|&f| (1..4).all(|j| kp[digit_keypoint(f, j)].is_none()))
+        .collect();
+    let mut best: Option<(Quat, Vec3, f32, bool)> = None;
+    let curl = |o: &mut PoseOverrides, q: Quat, c: f32| {
+        for &f in &missing_fingers {
+            set_curl(o, &axes, &[q; 4], f, [c, c * 1.25, c * 0.6]);
+        }
+    };
+    // ICP of the whole hand (rotation about the wrist and a shift of the wrist), both ways
+    // (model to scan and the blob to the model), the gate closing in.
+    let icp = |o: &mut PoseOverrides, mut q: Quat, c: f32, gates: &[f32]| -> Option<Quat> {
+        let mut wrist = o.wrist.unwrap_or(w);
+        for &g in gates {
+            o.hand_rotation = Some(q);
+            o.wrist = Some(wrist);
+            curl(o, q, c);
+            let (_, x, n) = posed(arm, rig, shape, kp, o)?;
+            let (_, m) = residual_gated(&x, &n, hand, scan, g);
+            let mut rows: Vec<(Vec3, Vec3, f32)> = m
+                .iter()
+                .map(|&(v, t, tn)| ((x[v] - wrist).cross(tn), tn, tn.dot(x[v] - t)))
+                .collect();
+            let pts: Vec<Vec3> = hand.iter().map(|&v| x[v]).collect();
+            if let Ok(tree) = limbrig_geometry::KdTree::build(&pts) {
+                for &b in &blob {
+                    if let Some(nb) = tree.nearest_within(b, g) {
+                        let v = hand[nb.index as usize];
+                        rows.push(((x[v] - wrist).cross(n[v]), n[v], n[v].dot(x[v] - b)));
+                    }
+                }
+            }
+            if rows.len() < 20 {
+                break;
+            }
+            let Some((dw, dt)) = rigid_step(&rows) else {
+                break;
+            };
+            q = (Quat::from_scaled_axis(dw) * q).normalize();
+            wrist += dt;
+        }
+        o.wrist = base.wrist;
+        Some(q)
+    };
+    let score = |o: &mut PoseOverrides, q: Quat, c: f32| -> Option<f32> {
+        o.hand_rotation = Some(q);
+        curl(o, q, c);
+        let (_, x, n) = posed(arm, rig, shape, kp, o)?;
+        let (fwd, _) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
+        Some(fwd + blob_residual(&x, hand, &blob, SCORE_GATE))
+    };
+    if let Ok(v) = std::env::var("LIMBRIG_DEBUG_HAND") {
+        let f: Vec<f32> = v.split(',').filter_map(|x| x.parse().ok()).collect();
+        if f.len() == 9 {
+            let qt = frame_onto(
+                distal0,
+                palmar0,
+                Vec3::new(f[0], f[1], f[2]),
+                Vec3::new(f[3], f[4], f[5]),
+            ) * r0;
+            let wt = Vec3::new(f[6], f[7], f[8]);
+            for (wname, ww) in [("est", o.wrist.unwrap_or(w)), ("truth", wt)] {
+                let saved = o.wrist;
+                o.wrist = Some(ww);
+                for c in [0.0f32, 30.0, 45.0, 55.0, 70.0] {
+                    let s = score(&mut o, qt, c)?;
+                    let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+                    let (fwd, mf) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
+                    let (fwd8, mf8) = trimmed_residual(&x, &n, hand, scan, 0.004);
+                    let bw = blob_residual(&x, hand, &blob, SCORE_GATE);
+                    let bw4 = blob_residual(&x, hand, &blob, 0.004);
+                    let palm_r = trimmed_residual(&x, &n, palm, scan, 0.004);
+                    tracing::debug!(
+                        "truth frame, wrist {wname}, curl {c}: score {:.3} mm fwd {:.1} ({:.0}%) blob {:.1}; at 4 mm: fwd {:.2} ({:.0}%) blob {:.2} palm {:.2} ({:.0}%)",
+                        s.sqrt() * 1e3,
+                        fwd.sqrt() * 1e3,
+                        mf * 100.0,
+                        bw.sqrt() * 1e3,
+                        fwd8.sqrt() * 1e3,
+                        mf8 * 100.0,
+                        bw4.sqrt() * 1e3,
+                        palm_r.0.sqrt() * 1e3,
+                        palm_r.1 * 100.0
+                    );
+                }
+                o.hand_rotation = Some(qt);
+                let (pq, _, _) = posed(arm, rig, shape, kp, &o)?;
+                let (wq, dq, pal) = hand_frame(&pq.keypoints, arm.side());
+                let side = blob.iter().map(|b| (*b - wq).dot(pal)).sum::<f32>() / blob.len() as f32;
+                tracing::debug!(
+                    "  truth-frame blob palmar offset {:.1} mm, wrist {wq:.4} distal {dq:.2} palmar {pal:.2}",
+                    side * 1e3
+                );
+                let q2 = icp(&mut o, qt, 55.0, &ICP_GATES)?;
+                o.wrist = Some(ww);
+                let s = score(&mut o, q2, 55.0)?;
+                tracing::debug!(
+                    "  after icp: score {:.3} mm, distal {:.2}",
+                    s.sqrt() * 1e3,
+                    q2 * r0.inverse() * distal0
+                );
+                o.wrist = saved;
+            }
+        }
+    }
+    // Pattern search over the hand's rotation (about the wrist) and a shift of the wrist,
+    // scored both ways; from the best three candidates.
+    let w_est = o.wrist.unwrap_or(w);
+    let score_at = |o: &mut PoseOverrides, q: Quat, wr: Vec3, c: f32| -> Option<f32> {
+        o.wrist = Some(wr);
+        let s = score(o, q, c);
+        o.wrist = base.wrist;
+        s
+    };
+    let mut ranked: Vec<(Quat, f32)> = Vec::new();
+    for q0 in cands {
+        let s = score_at(&mut o, q0, w_est, 45.0)?;
+        ranked.push((q0, s));
+    }
+    ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let dirs: Vec<(Vec3, Vec3)> = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z]
+        .into_iter()
+        .map(|r| (r, Vec3::ZERO))
+        .chain(
+            // Along the forearm's centre line only (off it the forearm would bend).
+            [forearm_axis, -forearm_axis]
+                .into_iter()
+                .filter(|_| move_wrist)
+                .map(|t| (Vec3::ZERO, t)),
+        )
+        .collect();
+    for (i, &(q0, s0)) in ranked.iter().take(3).enumerate() {
+        let (mut q, mut wr, mut s) = (q0, w_est, s0);
+        let steps: &[(f32, f32)] = if start.is_some() {
+            &[(4.0, 2.0), (2.0, 1.0)]
+        } else {
+            &[(16.0, 8.0), (8.0, 4.0), (4.0, 2.0), (2.0, 1.0)]
+        };
+        for &(deg, mm) in steps {
+            let mut improved = true;
+            let mut guard = 0;
+            while improved && guard < 6 {
+                improved = false;
+                guard += 1;
+                for &(r, t) in &dirs {
+                    let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
+                    let wn = wr + t * (mm * 1e-3);
+                    let sn = score_at(&mut o, qn, wn, 45.0)?;
+                    if sn < s {
+                        (q, wr, s) = (qn, wn, sn);
+                        improved = true;
+                    }
+                }
+            }
+        }
+        let mut cb = (45.0f32, s);
+        for c in [15.0f32, 30.0, 60.0, 75.0] {
+            let sc = score_at(&mut o, q, wr, c)?;
+            if sc < cb.1 {
+                cb = (c, sc);
+            }
+        }
+        o.wrist = Some(wr);
+        o.hand_rotation = Some(q);
+        curl(&mut o, q, cb.0);
+        let (pq, _, _) = posed(arm, rig, shape, kp, &o)?;
+        o.wrist = base.wrist;
+        let (wq, _, pal) = hand_frame(&pq.keypoints, arm.side());
+        let side = blob.iter().map(|b| (*b - wq).dot(pal)).sum::<f32>() / blob.len() as f32;
+        tracing::debug!(
+            "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm, blob palmar offset {:.1} mm",
+            cb.0,
+            s0.sqrt() * 1e3,
+            cb.1.sqrt() * 1e3,
+            q * r0.inverse() * distal0,
+            q * r0.inverse() * palmar0,
+            (wr - w_est).length() * 1e3,
+            side * 1e3
+        );
+        let rank = false;
+        let _ = side;
+        if best.is_none_or(|b| rank < b.3 || (rank == b.3 && cb.1 < b.2)) {
+            best = Some((q, wr, cb.1, rank));
+        }
+    }
+    best.map(|b| (b.0, b.1, b.2))
+}
+
+/// Fit finger `f` (1..=4, all of PIP, DIP and tip missing): a common curl (MCP, 1.25x at the
+/// PIP, 0.6x at the DIP), then each joint on its own, within the joint limits and never
+/// through the palm. `None` when the finger does not match the scan (it keeps the template's
+/// pose).
+#[allow(clippy::too_many_arguments)]
+fn fit_finger(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    f: usize,
+    own: &[usize],
+    hand: &[usize],
+    blob: &[Vec3],
+    axes: &[Vec3; 4],
+    scan: &ScanIndex,
+) -> Option<[Quat; 3]> {
+    let mut o = base.clone();
+    o.digit_rotations[f] = [None; 3];
+    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let mc: [Quat; 4] = std::array::from_fn(|i| p0.bones[rig.metacarpal[i]].rotation);
+    let (w, distal, palmar) = hand_frame(&p0.keypoints, arm.side());
+    let knuckle = p0.keypoints[digit_keypoint(f, 0)];
+    tracing::debug!(
+        "finger {f}: axis . distal {:.2}, axis . palmar {:.2}",
+        (mc[f - 1] * axes[f - 1]).dot(distal),
+        (mc[f - 1] * axes[f - 1]).dot(palmar)
+    );
+    let eval = |o: &mut PoseOverrides, a: [f32; 3]| -> Option<(f32, f32)> {
+        if (0..3).any(|j| a[j] < FINGER_MIN_DEG[j] || a[j] > FINGER_MAX_DEG[j]) {
+            return Some((f32::INFINITY, 0.0));
+        }
+        set_curl(o, axes, &mc, f, a);
+        let (p, x, n) = posed(arm, rig, shape, kp, o)?;
+        for j in 1..4 {
+            let k = p.keypoints[digit_keypoint(f, j)];
+            let back = (k - knuckle).dot(distal) < 0.0;
+            let plane = (k - w).dot(palmar) - (knuckle - w).dot(palmar);
+            if back && plane < PALM_CLEARANCE_M {
+                return Some((f32::INFINITY, 0.0));
+            }
+        }
+        let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
+        Some((r + blob_residual(&x, hand, blob, FINGER_GATE), m))
+    };
+    let mut best = ([0.0f32; 3], f32::INFINITY, 0.0f32);
+    for i in 0..=18 {
+        let c = -10.0 + 5.0 * i as f32;
+        let a = [c, (c * 1.25).max(0.0), (c * 0.6).max(0.0)];
+        let (r, m) = eval(&mut o, a)?;
+        if r < best.1 {
+            best = (a, r, m);
+        }
+    }
+    for step in [8.0f32, 4.0, 2.0] {
+        for j in 0..3 {
+            for s in [-1.0f32, 1.0] {
+                loop {
+                    let mut a = best.0;
+                    a[j] += s * step;
+                    let (r, m) = eval(&mut o, a)?;
+                    if r < best.1 {
+                        best = (a, r, m);
+                    } else {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    tracing::debug!(
+        "finger {f}: flexion {:?} deg, residual {:.2} mm, matched {:.0} %",
+        best.0,
+        best.1.sqrt() * 1e3,
+        best.2 * 1e2
+    );
+    if !best.1.is_finite() || best.2 < FINGER_MIN_MATCHED {
+        return None;
+    }
+    set_curl(&mut o, axes, &mc, f, best.0);
+    Some(std::array::from_fn(|j| {
+        o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)
+    }))
+}
+
+/// The twist of hand rotation `q` relative to `r0` about the (world) forearm axis, degrees
+/// (swing-twist decomposition of `q r0^-1`).
+#[allow(dead_code)]
+fn twist_deg(r0: Quat, q: Quat, axis: Vec3) -> f32 {
+    let d = q * r0.inverse();
+    let v = Vec3::new(d.x, d.y, d.z);
+    let p = axis * v.dot(axis);
+    let t = Quat::from_xyzw(p.x, p.y, p.z, d.w);
+    if t.length_squared() < 1e-12 {
+        return 180.0;
+    }
+    let t = t.normalize();
+    let a = 2.0 * t.w.clamp(-1.0, 1.0).acos();
+    let a = if Vec3::new(t.x, t.y, t.z).dot(axis) < 0.0 {
+        -a
+    } else {
+        a
+    };
+    let a = (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
+    a.to_degrees()
+}
+
+/// One Gauss-Newton step of a rigid motion (small rotation vector, translation) from
+/// point-to-plane rows (rotation Jacobian, normal, residual); clamped to a few degrees and 5 mm.
+fn rigid_step(rows: &[(Vec3, Vec3, f32)]) -> Option<(Vec3, Vec3)> {
+    let mut a = [[0.0f64; 6]; 6];
+    let mut b = [0.0f64; 6];
+    for &(jr, jt, r) in rows {
+        let j = [jr.x, jr.y, jr.z, jt.x, jt.y, jt.z].map(f64::from);
+        for i in 0..6 {
+            for k in 0..6 {
+                a[i][k] += j[i] * j[k];
+            }
+            b[i] -= j[i] * f64::from(r);
+        }
+    }
+    for (i, row) in a.iter_mut().enumerate() {
+        row[i] += 1e-9;
+    }
+    // Gaussian elimination with partial pivoting.
+    for c in 0..6 {
+        let p = (c..6).max_by(|&x, &y| a[x][c].abs().total_cmp(&a[y][c].abs()))?;
+        if a[p][c].abs() < 1e-15 {
+            return None;
+        }
+        a.swap(c, p);
+        b.swap(c, p);
+        for r in c + 1..6 {
+            let f = a[r][c] / a[c][c];
+            for k in c..6 {
+                a[r][k] -= f * a[c][k];
+            }
+            b[r] -= f * b[c];
+        }
+    }
+    let mut x = [0.0f64; 6];
+    for c in (0..6).rev() {
+        let s: f64 = (c + 1..6).map(|k| a[c][k] * x[k]).sum();
+        x[c] = (b[c] - s) / a[c][c];
+    }
+    let mut w = Vec3::new(x[0] as f32, x[1] as f32, x[2] as f32);
+    let mut t = Vec3::new(x[3] as f32, x[4] as f32, x[5] as f32);
+    if w.length() > 0.1 {
+        w *= 0.1 / w.length();
+    }
+    if t.length() > 0.005 {
+        t *= 0.005 / t.length();
+    }
+    (w.is_finite() && t.is_finite()).then_some((w, t))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The palm-normal convention of [`hand_frame`] on the built-in templates: the rest
+    /// fingertips lie on the palmar side of their MCPs, and flexing a finger by a positive
+    /// angle about [`rest_flex_axes`] moves its tip further palmar.
+    #[test]
+    fn template_palmar_convention() {
+        for side in [Side::Left, Side::Right] {
+            let arm = limbrig_template::builtin(side).unwrap();
+            let rig = Rig::new(&arm).unwrap();
+            let shape = arm.default_shape();
+            let kp: [Vec3; KEYPOINT_COUNT] =
+                std::array::from_fn(|k| shape.points[usize::from(arm.keypoints()[k])]);
+            let (_, distal, palmar) = hand_frame(&kp, side);
+            let axes = rest_flex_axes(&arm, &rig, &shape);
+            for f in 1..5 {
+                let mcp = kp[digit_keypoint(f, 0)];
+                let tip = kp[digit_keypoint(f, 3)];
+                let flexed = mcp + Quat::from_axis_angle(axes[f - 1], 0.5) * (tip - mcp);
+                eprintln!(
+                    "{side:?} finger {f}: tip palmar {:.1} mm, flexed 0.5 rad {:.1} mm, distal {:.1}",
+                    (tip - mcp).dot(palmar) * 1e3,
+                    (flexed - mcp).dot(palmar) * 1e3,
+                    (tip - mcp).dot(distal) * 1e3
+                );
+                assert!((flexed - mcp).dot(palmar) > (tip - mcp).dot(palmar));
+            }
+        }
+    }
 }

@@ -314,7 +314,14 @@ pub fn fit_with(
         coeffs = c;
         shaped = coeffs.shape(&arm)?;
         if round + 1 == settings.shape_rounds / 2 + 1 {
-            overrides = icp::overrides(&arm, &rig, &shaped, &input.keypoints, &scan);
+            overrides = icp::overrides_from(
+                &arm,
+                &rig,
+                &shaped,
+                &input.keypoints,
+                &scan,
+                Some(&overrides),
+            );
         }
     }
     let p = pose::pose(&arm, &rig, &shaped, &input.keypoints, &overrides)?;
