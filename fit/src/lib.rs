@@ -10,6 +10,8 @@
 //!   fist, a finger the landmarks lost);
 //! - [`subdiv`]: Loop subdivision to the scan's resolution, carrying the skin;
 //! - [`surface`]: limbrig's regularised non-rigid fit, and the paper's shrinkwrap baseline;
+//! - [`repair`]: self-intersections left after `untangle` moved back toward the posed
+//!   template (a model is always written; what was done is a warning);
 //! - [`check`]: watertight, oriented, one component, no self-intersection, weights;
 //! - [`export`], [`model_dir`]: glTF 2.0 with skin, STL, PLY, JSON, picture; written atomically.
 //!
@@ -25,6 +27,7 @@ pub mod input;
 pub mod model_dir;
 pub mod pose;
 pub mod prior;
+pub mod repair;
 pub mod scan;
 pub mod shape;
 pub mod subdiv;
@@ -188,6 +191,10 @@ pub struct FitResult {
     pub rounds: Vec<surface::Round>,
     /// Method used.
     pub method: Method,
+    /// What the repair of self-intersections did ([`repair`]).
+    pub repair: repair::Repair,
+    /// Warnings for the user (the repair's, ...), also in `fit.json`.
+    pub warnings: Vec<String>,
 }
 
 /// The weight map: 1 on the arm, `hand` on the hand, blended by the hand bones' skin weights
@@ -381,7 +388,7 @@ pub fn fit_with(
         }
         subdiv::split_long_edges(&m, settings.max_edge, 12)
     };
-    let (model, rounds) = match settings.method {
+    let (model, rounds, reference) = match settings.method {
         Method::Limbrig => {
             // Coarse to fine: the stiff, far-reaching rows on one Loop level, then the long
             // edges split and the supple, close rows on the final mesh.
@@ -411,6 +418,7 @@ pub fn fit_with(
             for _ in 0..settings.max_levels {
                 m = subdiv::loop_once(&m);
             }
+            let mut reference: Option<Vec<Vec3>> = None;
             tracing::debug!("loop subdivision: {:.0} ms", ms(ts));
             let split = settings.coarse_rows.min(settings.surface.schedule.len());
             let mut rounds = Vec::new();
@@ -424,6 +432,7 @@ pub fn fit_with(
                 if i == 1 {
                     let ts = Instant::now();
                     m = subdiv::split_long_edges(&m, settings.max_edge, 12);
+                    reference = Some(m.positions.clone());
                     tracing::debug!("split long edges: {:.0} ms", ms(ts));
                 }
                 let s = surface::SurfaceSettings {
@@ -456,7 +465,8 @@ pub fn fit_with(
             let rim = cap_rim(&m);
             surface::untangle(&mut m.positions, &m.triangles, &rim, 2, 12);
             tracing::debug!("untangle: {:.0} ms", ms(ts));
-            (m, rounds)
+            let reference = reference.unwrap_or_else(|| smoothed(&m));
+            (m, rounds, reference)
         }
         Method::Shrinkwrap => {
             let mut m = posed.clone();
@@ -465,9 +475,46 @@ pub fn fit_with(
             flatten(&mut m);
             let rim = cap_rim(&m);
             surface::untangle(&mut m.positions, &m.triangles, &rim, 2, 12);
-            (m, Vec::new())
+            let reference = smoothed(&m);
+            (m, Vec::new(), reference)
         }
     };
+    let (mut model, rounds, mut reference) = (model, rounds, reference);
+    let ts = Instant::now();
+    // The reference keeps the cap's flatness too.
+    let mut refmesh = RigMesh {
+        positions: std::mem::take(&mut reference),
+        ..model.clone()
+    };
+    flatten(&mut refmesh);
+    let rim = cap_rim(&model);
+    let dominant: Vec<usize> = model
+        .skin
+        .iter()
+        .map(|(j, w)| {
+            let k = (0..4).max_by(|&a, &b| w[a].total_cmp(&w[b])).unwrap_or(0);
+            usize::from(j[k])
+        })
+        .collect();
+    let names: Vec<String> = arm.bones().iter().map(|b| b.name.clone()).collect();
+    let repair = repair::repair(
+        &mut model.positions,
+        &model.triangles,
+        &refmesh.positions,
+        &rim,
+        &dominant,
+        &names,
+    );
+    if repair.pairs_before > 0 {
+        tracing::warn!("self-intersections repaired: {repair:?}");
+        stages.push(StageRecord {
+            stage: "repair".into(),
+            rms_mm: 0.0,
+            matched: repair.relaxed_vertices + repair.replaced_vertices,
+            ms: ms(ts),
+        });
+    }
+    let warnings = repair.warnings();
     stages.push(StageRecord {
         stage: "surface".into(),
         rms_mm: rounds.last().map_or(0.0, |r| r.rms_mm),
@@ -491,7 +538,26 @@ pub fn fit_with(
         rounds,
         method: settings.method,
         template: arm,
+        repair,
+        warnings,
     })
+}
+
+/// A Laplacian-smoothed copy of `m`'s positions (the repair's reference where the posed
+/// template on the model's topology is not at hand).
+fn smoothed(m: &RigMesh) -> Vec<Vec3> {
+    let adj = surface::Adjacency::new(m.positions.len(), &m.triangles);
+    let mut x = m.positions.clone();
+    for _ in 0..10 {
+        x = (0..x.len())
+            .map(|v| {
+                let nb = adj.of(v);
+                let mean = nb.iter().map(|&u| x[u as usize]).sum::<Vec3>() / nb.len().max(1) as f32;
+                0.5 * (x[v] + mean)
+            })
+            .collect();
+    }
+    x
 }
 
 /// Number of keypoints (re-exported for callers).
@@ -528,6 +594,9 @@ pub struct RunReport {
     /// Names of the keypoints the fit posed from the template (neither measured nor found on
     /// the scan).
     pub from_template: Vec<String>,
+    /// What the fit had to do that the user should know (e.g. a repaired self-intersection:
+    /// part of the model follows the posed template there, not the scan); also in `fit.json`.
+    pub warnings: Vec<String>,
 }
 
 /// `limbrig fit SCAN_DIR --out DIR`: read a scan directory, fit, write the model directory
@@ -595,5 +664,6 @@ pub fn fit_scan_dir_as(
         read_ms,
         write_ms: ms(t),
         from_template,
+        warnings: result.warnings.clone(),
     })
 }

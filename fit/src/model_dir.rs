@@ -165,6 +165,8 @@ pub fn fit_json(
         "timings_ms": timings,
         "joints": joints,
         "checks": checks,
+        "repair": result.repair,
+        "warnings": result.warnings,
         "vertices": result.model.positions.len(),
         "triangles": result.model.triangles.len(),
     })
