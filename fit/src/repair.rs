@@ -17,6 +17,8 @@ use crate::surface::{Adjacency, untangle};
 pub const ROUNDS: usize = 4;
 /// Rings around the intersecting triangles moved in the first round (one more each round).
 pub const FIRST_RINGS: usize = 3;
+/// `untangle` rounds after each move.
+pub const UNTANGLE_ROUNDS: usize = 4;
 /// Outer rings over which the move toward the reference fades out.
 pub const FADE_RINGS: usize = 3;
 
@@ -143,7 +145,7 @@ pub fn repair(
             positions[v] = positions[v].lerp(reference[v], t);
             relaxed[v] = true;
         }
-        let left = untangle(positions, triangles, fixed, 2, 12);
+        let left = untangle(positions, triangles, fixed, 2, UNTANGLE_ROUNDS);
         rec.pairs_after_rounds.push(left);
         if left == 0 {
             rec.relaxed_vertices = relaxed.iter().filter(|&&r| r).count();
