@@ -386,3 +386,80 @@ fn the_hand_keypoints_tell_left_from_right() {
         "{e}"
     );
 }
+
+/// A folded hand (the stroke demos' failure before round 3: the posed fingers pushed into each
+/// other, 75-121 self-intersecting pairs, nothing written): the middle finger's distal half
+/// moved into the ring finger. The repair moves it back toward the posed template, the model
+/// passes every check, is written, and `fit.json` says what was done.
+#[test]
+fn a_folded_hand_is_repaired_and_written() {
+    let c = healthy();
+    let mut fit = c.fit.clone();
+    let rig = limbrig_fit::pose::Rig::new(&fit.template).unwrap();
+    let bones = [rig.digit[2][1], rig.digit[2][2]];
+    let shift = fit.pose.keypoints[16] - fit.pose.keypoints[12];
+    let mut moved = 0;
+    for (x, (j, w)) in fit.model.positions.iter_mut().zip(&fit.model.skin) {
+        let on: f32 = (0..4)
+            .filter(|&k| bones.contains(&usize::from(j[k])))
+            .map(|k| w[k])
+            .sum();
+        if on > 0.5 {
+            *x += shift * 0.8;
+            moved += 1;
+        }
+    }
+    assert!(moved > 100, "{moved}");
+    let before = limbrig_fit::check::self_intersections(&fit.model.positions, &fit.model.triangles);
+    assert!(before > 20, "the fold makes {before} pairs");
+    // The reference: the unfolded model (in the fit, the posed template on this topology).
+    let reference = c.fit.model.positions.clone();
+    let dominant: Vec<usize> = fit
+        .model
+        .skin
+        .iter()
+        .map(|(j, w)| usize::from(j[(0..4).max_by(|&a, &b| w[a].total_cmp(&w[b])).unwrap()]))
+        .collect();
+    let names: Vec<String> = fit
+        .template
+        .bones()
+        .iter()
+        .map(|b| b.name.clone())
+        .collect();
+    let fixed: Vec<bool> = fit.model.cap.clone();
+    let rec = limbrig_fit::repair::repair(
+        &mut fit.model.positions,
+        &fit.model.triangles,
+        &reference,
+        &fixed,
+        &dominant,
+        &names,
+    );
+    eprintln!("{rec:?}");
+    assert_eq!(rec.pairs_before, before);
+    assert_eq!(rec.pairs_left, 0, "{rec:?}");
+    fit.warnings = rec.warnings();
+    fit.repair = rec;
+    assert!(!fit.warnings.is_empty());
+    let k = limbrig_fit::check::check(&fit.model);
+    assert!(k.ok(), "{k:?}");
+    let root = tempfile::tempdir().unwrap();
+    let out = root.path().join("model");
+    let w = limbrig_fit::model_dir::write(&fit, &c.input, "scan", &out, false, &[]).unwrap();
+    assert!(w.checks.ok());
+    assert!(out.join("model.glb").is_file());
+    assert_eq!(w.fit_json["repair"]["pairs_before"], before);
+    assert_eq!(
+        w.fit_json["warnings"].as_array().unwrap().len(),
+        fit.warnings.len()
+    );
+    // The repaired finger is back near where the fit had it (not left in the ring finger).
+    let worst = fit
+        .model
+        .positions
+        .iter()
+        .zip(&reference)
+        .map(|(a, b)| a.distance(*b))
+        .fold(0.0f32, f32::max);
+    assert!(worst < shift.length() * 0.5, "{} mm", worst * 1e3);
+}
