@@ -276,10 +276,122 @@ pub fn overrides(
     overrides_from(arm, rig, shape, keypoints, scan, None)
 }
 
-/// [`overrides`], refining `previous` (an earlier answer, e.g. on the template before
-/// shaping) instead of searching from scratch.
+/// [`overrides`], refining `previous` (an earlier answer of the blob's search, e.g. on the
+/// template before shaping) instead of searching from scratch.
 #[must_use]
 pub fn overrides_from(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&PoseOverrides>,
+) -> PoseOverrides {
+    let prev = previous.map(|p| HandSearch {
+        overrides: p.clone(),
+        blob: Some(p.clone()),
+        source: None,
+    });
+    search(arm, rig, shape, keypoints, scan, prev.as_ref()).overrides
+}
+
+/// What [`search`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandSearch {
+    /// The poses to use.
+    pub overrides: PoseOverrides,
+    /// The blob search's own answer (to refine next time), when it ran.
+    pub blob: Option<PoseOverrides>,
+    /// Which search placed the hand (`"blob"` or `"grid"`), when the hand came from the scan.
+    pub source: Option<&'static str>,
+}
+
+/// Round 2's search is kept only when its whole-hand score (squared) is below this fraction
+/// of the blob search's (it fits the sim fixture's stroke hand, whose thumb it places, by 0.55-0.8;
+/// on stroke left medium 76 it scored 0.95 with the hand turned over).
+const GRID_MARGIN: f32 = 0.85;
+
+/// [`overrides`] with both hand searches where the hand's pose comes from the scan: the
+/// blob's ([`hand_from_blob`], fingers by [`fit_finger`]) and round 2's (the rotation grid,
+/// each phalanx on its own); round 2's is kept only when its whole hand fits the scan clearly
+/// better both ways ([`GRID_MARGIN`]). `previous`: the last answer, whose blob search is refined.
+#[must_use]
+pub fn search(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&HandSearch>,
+) -> HandSearch {
+    let blob = blob_overrides(
+        arm,
+        rig,
+        shape,
+        keypoints,
+        scan,
+        previous.and_then(|p| p.blob.as_ref()),
+    );
+    let searched = keypoints[0].is_none() || pose::palm_keypoints(keypoints).len() < 3;
+    let only_blob = |blob: PoseOverrides| HandSearch {
+        overrides: blob.clone(),
+        blob: Some(blob),
+        source: searched.then_some("blob"),
+    };
+    let (Some(elbow), true) = (keypoints[ELBOW], searched) else {
+        return only_blob(blob);
+    };
+    let legacy = legacy_overrides(arm, rig, shape, keypoints, scan);
+    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
+    let hand_bones: Vec<usize> = palm_bones
+        .iter()
+        .copied()
+        .chain(rig.digit.iter().flatten().copied())
+        .collect();
+    let hand = region(arm, &hand_bones);
+    let mut model = hand.clone();
+    model.extend(region(arm, &rig.lower));
+    // One blob for both: from 20 mm before the nearer wrist.
+    let wrists: Vec<Vec3> = [keypoints[0], blob.wrist, legacy.wrist]
+        .into_iter()
+        .flatten()
+        .collect();
+    let Some(&w0) = wrists.first() else {
+        return only_blob(blob);
+    };
+    let axis = (w0 - elbow).normalize_or(Vec3::X);
+    let near = wrists
+        .iter()
+        .map(|w| (*w - elbow).dot(axis))
+        .fold(f32::INFINITY, f32::min);
+    let w = elbow + axis * (near - 0.02);
+    let pts = sample(&blob_points(scan, w, axis));
+    let score = |o: &PoseOverrides| -> f32 {
+        let Some((_, x, n)) = posed(arm, rig, shape, keypoints, o) else {
+            return f32::INFINITY;
+        };
+        let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
+        fwd + blob_residual(&x, &model, &pts, SCORE_GATE)
+    };
+    let (sb, sl) = (score(&blob), score(&legacy));
+    tracing::debug!(
+        "hand: the blob's search {:.3} mm, round 2's {:.3} mm",
+        sb.sqrt() * 1e3,
+        sl.sqrt() * 1e3
+    );
+    if sl < GRID_MARGIN * sb {
+        HandSearch {
+            overrides: legacy,
+            blob: Some(blob),
+            source: Some("grid"),
+        }
+    } else {
+        only_blob(blob)
+    }
+}
+
+/// The blob's search (see [`overrides_from`]).
+fn blob_overrides(
     arm: &TemplateArm,
     rig: &Rig,
     shape: &Shape,
@@ -379,7 +491,7 @@ pub fn overrides_from(
     }
     // A thumb with none of MCP, IP, tip measured keeps the template's pose: its phalanx
     // searches on a fist's scan land in the fingers (30-100 mm off on the stroke demos).
-    whole[0] = (2..5).all(|k| keypoints[k].is_none());
+    whole[0] = false;
     // Other phalanges with a missing distal keypoint, proximal to distal.
     for f in 0..5 {
         if whole[f] {
@@ -425,9 +537,7 @@ fn fit_phalanx(
         x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
     let axis = (across - dir * dir.dot(across)).normalize_or(Vec3::Z);
     let mut best: Option<(Quat, f32)> = None;
-    for a in [
-        -90.0f32, -75.0, -60.0, -45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0,
-    ] {
+    for a in [-30.0f32, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0] {
         let q = Quat::from_axis_angle(axis, a.to_radians());
         o.digit_rotations[f][j] = Some(q);
         let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
@@ -956,6 +1066,88 @@ fn twist_deg(r0: Quat, q: Quat, axis: Vec3) -> f32 {
     };
     let a = (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
     a.to_degrees()
+}
+
+/// Round 2's search (kept as a second opinion; see [`overrides_from`]): the hand's rotation
+/// by the pronation x flexion x deviation grid and the wrist's length along the forearm line
+/// by the palm and forearm's fit, then each missing phalanx by its own flexion search.
+#[allow(clippy::too_many_lines)]
+fn legacy_overrides(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+) -> PoseOverrides {
+    let mut o = PoseOverrides::default();
+    let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
+        return o;
+    };
+    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
+    let palm = region(arm, &palm_bones);
+    let forearm = region(arm, &rig.lower);
+    let palm_measured = pose::palm_keypoints(keypoints).len();
+    if keypoints[0].is_none() {
+        let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
+            return o;
+        };
+        let rest_len = shape.points[usize::from(arm.keypoints()[0])]
+            .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
+        let mut best: Option<(f32, Vec3, Quat)> = None;
+        let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
+        let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
+        // The hand's way round at the template's forearm length, then the length with that.
+        o.wrist = Some(at(rest_len * 1.1));
+        let start = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None).map(|h| h.0);
+        for i in 0..=16 {
+            let len = rest_len * (0.8 + 0.025 * i as f32);
+            let w = at(len);
+            o.wrist = Some(w);
+            let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, false, start)
+            else {
+                continue;
+            };
+            let mut oq = o.clone();
+            oq.hand_rotation = Some(q);
+            let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
+                continue;
+            };
+            let (r, _) = residual(&x, &n, &both, scan);
+            tracing::debug!(
+                "wrist search: len {:.1} mm residual {:.3} mm",
+                len * 1e3,
+                r.sqrt() * 1e3
+            );
+            if best.is_none_or(|b| r < b.0) {
+                best = Some((r, w, q));
+            }
+        }
+        if let Some((_, w, q)) = best {
+            o.wrist = Some(w);
+            o.hand_rotation = Some(q);
+        }
+    } else if palm_measured < 3 {
+        if let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None) {
+            o.hand_rotation = Some(q);
+        }
+    }
+    // Phalanges with a missing distal keypoint, proximal to distal.
+    for f in 0..5 {
+        for j in 0..3 {
+            if keypoints[digit_keypoint(f, j + 1)].is_some() {
+                continue;
+            }
+            let b = rig.digit[f][j];
+            let own = region(arm, &[b]);
+            if own.len() < 8 {
+                continue;
+            }
+            if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, &o, f, j, &own, scan) {
+                o.digit_rotations[f][j] = Some(q);
+            }
+        }
+    }
+    o
 }
 
 /// One Gauss-Newton step of a rigid motion (small rotation vector, translation) from

@@ -193,6 +193,10 @@ pub struct FitResult {
     pub method: Method,
     /// What the repair of self-intersections did ([`repair`]).
     pub repair: repair::Repair,
+    /// Which search placed the hand where its keypoints were missing (`"blob"`: the hand
+    /// blob's principal axes and the fingers' curl; `"grid"`: round 2's rotation grid), `None`
+    /// when the keypoints placed it ([`icp::search`]).
+    pub hand_search: Option<&'static str>,
     /// Warnings for the user (the repair's, ...), also in `fit.json`.
     pub warnings: Vec<String>,
 }
@@ -281,7 +285,8 @@ pub fn fit_with(
     let t = Instant::now();
     let mut coeffs = shape::Coefficients::zero(&arm);
     let mut shaped = arm.default_shape();
-    let overrides = icp::overrides(&arm, &rig, &shaped, &input.keypoints, &scan);
+    let mut hand_search = icp::search(&arm, &rig, &shaped, &input.keypoints, &scan, None);
+    let overrides = hand_search.overrides.clone();
     stages.push(StageRecord {
         stage: "keypoints".into(),
         rms_mm: 0.0,
@@ -321,14 +326,15 @@ pub fn fit_with(
         coeffs = c;
         shaped = coeffs.shape(&arm)?;
         if round + 1 == settings.shape_rounds / 2 + 1 {
-            overrides = icp::overrides_from(
+            hand_search = icp::search(
                 &arm,
                 &rig,
                 &shaped,
                 &input.keypoints,
                 &scan,
-                Some(&overrides),
+                Some(&hand_search),
             );
+            overrides = hand_search.overrides.clone();
         }
     }
     let p = pose::pose(&arm, &rig, &shaped, &input.keypoints, &overrides)?;
@@ -540,6 +546,7 @@ pub fn fit_with(
         template: arm,
         repair,
         warnings,
+        hand_search: hand_search.source,
     })
 }
 

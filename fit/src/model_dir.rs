@@ -166,6 +166,7 @@ pub fn fit_json(
         "joints": joints,
         "checks": checks,
         "repair": result.repair,
+        "hand_search": result.hand_search,
         "warnings": result.warnings,
         "vertices": result.model.positions.len(),
         "triangles": result.model.triangles.len(),
