@@ -503,6 +503,31 @@ pub fn fit_with(
         })
         .collect();
     let names: Vec<String> = arm.bones().iter().map(|b| b.name.clone()).collect();
+    // The safe pose: the fitted one with every finger in the template's own angles.
+    let mut safe_overrides = overrides.clone();
+    safe_overrides.digit_rotations = Default::default();
+    let p_safe = pose::pose(&arm, &rig, &shaped, &input.keypoints, &safe_overrides)
+        .unwrap_or_else(|_| p.clone());
+    let safe = |v: usize, x: Vec3| -> Vec3 {
+        let (j, w) = model.skin[v];
+        let mut out = Vec3::ZERO;
+        let mut total = 0.0;
+        for k in 0..4 {
+            if w[k] > 0.0 {
+                let b = usize::from(j[k]);
+                let (cur, to) = (&p.bones[b], &p_safe.bones[b]);
+                let rest = cur.rest_head
+                    + cur.stretch.inverse() * (cur.rotation.inverse() * (x - cur.head));
+                out += w[k] * to.apply(rest);
+                total += w[k];
+            }
+        }
+        if total > 0.0 && out.is_finite() {
+            out / total
+        } else {
+            x
+        }
+    };
     let repair = repair::repair(
         &mut model.positions,
         &model.triangles,
@@ -510,6 +535,7 @@ pub fn fit_with(
         &rim,
         &dominant,
         &names,
+        &safe,
     );
     if repair.pairs_before > 0 {
         tracing::warn!("self-intersections repaired: {repair:?}");

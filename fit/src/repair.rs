@@ -6,7 +6,9 @@
 //! template on the model's own topology, before any scan pull; the scan's data term is off
 //! there), fully in the core and fading out over the outer rings, then `untangle` runs again.
 //! If pairs are still left, the last resort puts every vertex of the bones that carry them
-//! (and two rings more) on the reference, and untangles once more with wider rings. Each step
+//! (and two rings more) on the reference, and untangles once more with wider rings; if the
+//! reference folds there too, those vertices go to the safe pose (the fitted pose with the
+//! fingers in the template's own angles) and are untangled again. Each step
 //! is recorded ([`Repair`]) and said as a warning in `fit.json` and the run's report.
 
 use glam::Vec3;
@@ -35,7 +37,10 @@ pub struct Repair {
     pub replaced_bones: Vec<String>,
     /// Vertices put on the reference by the last resort.
     pub replaced_vertices: usize,
-    /// Pairs left at the end (0 unless the reference itself intersects there).
+    /// Whether the last resort had to use the safe pose (the fingers in the template's own
+    /// angles) because the posed template folded there too.
+    pub safe_pose: bool,
+    /// Pairs left at the end (0 unless even the safe pose intersects there).
     pub pairs_left: usize,
 }
 
@@ -54,9 +59,14 @@ impl Repair {
         ));
         if !self.replaced_bones.is_empty() {
             w.push(format!(
-                "{} vertices of {} are the posed template's surface, not the scan's",
+                "{} vertices of {} are the posed template's surface, not the scan's{}",
                 self.replaced_vertices,
-                self.replaced_bones.join(", ")
+                self.replaced_bones.join(", "),
+                if self.safe_pose {
+                    " (with the fingers in the template's own angles, not the fitted ones)"
+                } else {
+                    ""
+                }
             ));
         }
         if self.pairs_left > 0 {
@@ -107,7 +117,9 @@ fn grow(
 
 /// Repair `positions` (see the module docs). `reference`: the posed template on the same
 /// topology; `fixed`: vertices that never move (the cap's rim); `dominant_bone[v]`: the bone of
-/// `v`'s largest skin weight; `bone_names` for the record.
+/// `v`'s largest skin weight; `bone_names` for the record; `safe(v, x)`: where reference point
+/// `x` of vertex `v` goes in a pose that cannot fold (the fit's pose with the fingers in the
+/// template's own angles), used by the last resort when the reference itself folds there.
 #[must_use]
 pub fn repair(
     positions: &mut [Vec3],
@@ -116,6 +128,7 @@ pub fn repair(
     fixed: &[bool],
     dominant_bone: &[usize],
     bone_names: &[String],
+    safe: &dyn Fn(usize, Vec3) -> Vec3,
 ) -> Repair {
     let mut rec = Repair::default();
     let pairs = crate::check::self_intersecting_pairs(positions, triangles);
@@ -202,5 +215,16 @@ pub fn repair(
         })
         .collect();
     rec.pairs_left = untangle(positions, triangles, fixed, 4, 24);
+    if rec.pairs_left > 0 {
+        // The reference folds there too (the posed fingers cross): those vertices in the safe
+        // pose instead.
+        for v in 0..n {
+            if mark[v] && !fixed.get(v).copied().unwrap_or(false) {
+                positions[v] = safe(v, reference[v]);
+            }
+        }
+        rec.safe_pose = true;
+        rec.pairs_left = untangle(positions, triangles, fixed, 4, 24);
+    }
     rec
 }
