@@ -307,8 +307,13 @@ pub struct HandSearch {
 }
 
 /// Round 2's search is kept only when its whole-hand score (squared) is below this fraction
-/// of the blob search's (it fits the sim fixture's stroke hand, whose thumb it places, by 0.55-0.8;
-/// on stroke left medium 76 it scored 0.95 with the hand turned over).
+/// of the blob search's. Tuned on four cases: the sim fixture's stroke right 5 (truth poses;
+/// the grid's hand 2.7 mm vs the truth, the blob's 6-8; ratios 0.79 before shaping, 0.48
+/// after), stroke right small 77 (the grid's hand turned over, 16 mm, the blob's 8.5-9.3;
+/// ratios 0.76 / 0.76: 0.6 would take the blob's there but lose stroke right 5), stroke left
+/// medium 76 (grid turned over; 0.95 / 1.25) and stroke right
+/// medium 82 (blob better on both). The score does not tell a turned-over hand well enough
+/// for a finer rule (see the closing note).
 const GRID_MARGIN: f32 = 0.85;
 
 /// [`overrides`] with both hand searches where the hand's pose comes from the scan: the

@@ -503,6 +503,10 @@ pub fn fit_with(
         })
         .collect();
     let names: Vec<String> = arm.bones().iter().map(|b| b.name.clone()).collect();
+    let hand_bones: Vec<usize> = std::iter::once(rig.wrist)
+        .chain(rig.metacarpal)
+        .chain(rig.digit.iter().flatten().copied())
+        .collect();
     // The safe pose: the fitted one with every finger in the template's own angles.
     let mut safe_overrides = overrides.clone();
     safe_overrides.digit_rotations = Default::default();
@@ -536,6 +540,7 @@ pub fn fit_with(
         &dominant,
         &names,
         &safe,
+        &hand_bones,
     );
     if repair.pairs_before > 0 {
         tracing::warn!("self-intersections repaired: {repair:?}");

@@ -19,6 +19,8 @@ use crate::surface::{Adjacency, untangle};
 pub const ROUNDS: usize = 4;
 /// Rings around the intersecting triangles moved in the first round (one more each round).
 pub const FIRST_RINGS: usize = 3;
+/// Safe-pose steps grown by the pairs' bones before the whole `escalate` set is taken.
+pub const SAFE_STEPS: usize = 2;
 /// `untangle` rounds after each move.
 pub const UNTANGLE_ROUNDS: usize = 4;
 /// Outer rings over which the move toward the reference fades out.
@@ -119,7 +121,9 @@ fn grow(
 /// topology; `fixed`: vertices that never move (the cap's rim); `dominant_bone[v]`: the bone of
 /// `v`'s largest skin weight; `bone_names` for the record; `safe(v, x)`: where reference point
 /// `x` of vertex `v` goes in a pose that cannot fold (the fit's pose with the fingers in the
-/// template's own angles), used by the last resort when the reference itself folds there.
+/// template's own angles), used by the last resort when the reference itself folds there;
+/// `escalate`: the bones put in the safe pose when growing by the pairs' bones
+/// ([`SAFE_STEPS`] times) has not sufficed (the whole hand).
 #[must_use]
 pub fn repair(
     positions: &mut [Vec3],
@@ -129,6 +133,7 @@ pub fn repair(
     dominant_bone: &[usize],
     bone_names: &[String],
     safe: &dyn Fn(usize, Vec3) -> Vec3,
+    escalate: &[usize],
 ) -> Repair {
     let mut rec = Repair::default();
     let pairs = crate::check::self_intersecting_pairs(positions, triangles);
@@ -179,26 +184,7 @@ pub fn repair(
         .collect();
     bones.sort_unstable();
     bones.dedup();
-    let mut mark = vec![false; n];
-    let mut front = Vec::new();
-    for v in 0..n {
-        if dominant_bone.get(v).is_some_and(|b| bones.contains(b)) {
-            mark[v] = true;
-            front.push(v as u32);
-        }
-    }
-    for _ in 0..2 {
-        let mut next = Vec::new();
-        for &v in &front {
-            for &u in adj.of(v as usize) {
-                if !mark[u as usize] {
-                    mark[u as usize] = true;
-                    next.push(u);
-                }
-            }
-        }
-        front = next;
-    }
+    let mark = bone_rings(&bones, dominant_bone, &adj, n, 2);
     for v in 0..n {
         if mark[v] && !fixed.get(v).copied().unwrap_or(false) {
             positions[v] = reference[v];
@@ -215,16 +201,78 @@ pub fn repair(
         })
         .collect();
     rec.pairs_left = untangle(positions, triangles, fixed, 4, 24);
-    if rec.pairs_left > 0 {
-        // The reference folds there too (the posed fingers cross): those vertices in the safe
-        // pose instead.
+    // The reference folds there too (the posed fingers cross): those vertices in the safe pose
+    // instead, the bones of what is still left added each time, and at last every bone of
+    // `escalate` (the whole hand).
+    let mut step = 0;
+    while rec.pairs_left > 0 && step <= SAFE_STEPS {
+        rec.safe_pose = true;
+        let left = crate::check::self_intersecting_pairs(positions, triangles);
+        let mut more: Vec<usize> = if step == SAFE_STEPS {
+            escalate.to_vec()
+        } else {
+            left.iter()
+                .flat_map(|(a, b)| {
+                    triangles[*a as usize]
+                        .into_iter()
+                        .chain(triangles[*b as usize])
+                })
+                .filter_map(|v| dominant_bone.get(v as usize).copied())
+                .collect()
+        };
+        bones.append(&mut more);
+        bones.sort_unstable();
+        bones.dedup();
+        let mark = bone_rings(&bones, dominant_bone, &adj, n, 2);
+        rec.replaced_vertices = 0;
         for v in 0..n {
             if mark[v] && !fixed.get(v).copied().unwrap_or(false) {
                 positions[v] = safe(v, reference[v]);
+                rec.replaced_vertices += 1;
             }
         }
-        rec.safe_pose = true;
         rec.pairs_left = untangle(positions, triangles, fixed, 4, 24);
+        step += 1;
     }
+    rec.replaced_bones = bones
+        .iter()
+        .map(|&b| {
+            bone_names
+                .get(b)
+                .cloned()
+                .unwrap_or_else(|| format!("bone {b}"))
+        })
+        .collect();
     rec
+}
+
+/// Vertices whose dominant bone is in `bones`, grown by `rings`.
+fn bone_rings(
+    bones: &[usize],
+    dominant_bone: &[usize],
+    adj: &Adjacency,
+    n: usize,
+    rings: usize,
+) -> Vec<bool> {
+    let mut mark = vec![false; n];
+    let mut front = Vec::new();
+    for v in 0..n {
+        if dominant_bone.get(v).is_some_and(|b| bones.contains(b)) {
+            mark[v] = true;
+            front.push(v as u32);
+        }
+    }
+    for _ in 0..rings {
+        let mut next = Vec::new();
+        for &v in &front {
+            for &u in adj.of(v as usize) {
+                if !mark[u as usize] {
+                    mark[u as usize] = true;
+                    next.push(u);
+                }
+            }
+        }
+        front = next;
+    }
+    mark
 }

@@ -435,6 +435,7 @@ fn a_folded_hand_is_repaired_and_written() {
         &dominant,
         &names,
         &|_, x| x,
+        &[],
     );
     eprintln!("{rec:?}");
     assert_eq!(rec.pairs_before, before);
