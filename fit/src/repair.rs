@@ -191,15 +191,6 @@ pub fn repair(
             rec.replaced_vertices += 1;
         }
     }
-    rec.replaced_bones = bones
-        .iter()
-        .map(|&b| {
-            bone_names
-                .get(b)
-                .cloned()
-                .unwrap_or_else(|| format!("bone {b}"))
-        })
-        .collect();
     rec.pairs_left = untangle(positions, triangles, fixed, 4, 24);
     // The reference folds there too (the posed fingers cross): those vertices in the safe pose
     // instead, the bones of what is still left added each time, and at last every bone of
@@ -233,6 +224,10 @@ pub fn repair(
         }
         rec.pairs_left = untangle(positions, triangles, fixed, 4, 24);
         step += 1;
+    }
+    if rec.pairs_left > 0 {
+        // Even the safe pose touches itself: a wide, long untangle.
+        rec.pairs_left = untangle(positions, triangles, fixed, 6, 40);
     }
     rec.replaced_bones = bones
         .iter()
