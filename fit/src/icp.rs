@@ -575,11 +575,6 @@ fn fit_phalanx(
 /// Trim of the hand's forward residual: the best this fraction of the vertices count (a fist's
 /// hidden palm and the fingers' gaps leave some vertices with no honest match).
 const HAND_TRIM: f32 = 0.8;
-/// Gates of the hand's ICP from a blob candidate, metres (wide first: a candidate can be
-/// 30 degrees off).
-const ICP_GATES: [f32; 10] = [
-    0.025, 0.025, 0.02, 0.02, 0.015, 0.015, 0.012, 0.01, 0.008, 0.008,
-];
 /// Gate of the candidates' score, metres.
 const SCORE_GATE: f32 = 0.015;
 /// Gate of the finger search, metres.
@@ -780,46 +775,11 @@ fn hand_from_blob(
     let missing_fingers: Vec<usize> = (1..5)
         .filter(|&f| (1..4).all(|j| kp[digit_keypoint(f, j)].is_none()))
         .collect();
-    let mut best: Option<(Quat, Vec3, f32, bool)> = None;
+    let mut best: Option<(Quat, Vec3, f32)> = None;
     let curl = |o: &mut PoseOverrides, q: Quat, c: f32| {
         for &f in &missing_fingers {
             set_curl(o, &axes, &[q; 4], f, [c, c * 1.25, c * 0.6]);
         }
-    };
-    // ICP of the whole hand (rotation about the wrist and a shift of the wrist), both ways
-    // (model to scan and the blob to the model), the gate closing in.
-    let icp = |o: &mut PoseOverrides, mut q: Quat, c: f32, gates: &[f32]| -> Option<Quat> {
-        let mut wrist = o.wrist.unwrap_or(w);
-        for &g in gates {
-            o.hand_rotation = Some(q);
-            o.wrist = Some(wrist);
-            curl(o, q, c);
-            let (_, x, n) = posed(arm, rig, shape, kp, o)?;
-            let (_, m) = residual_gated(&x, &n, hand, scan, g);
-            let mut rows: Vec<(Vec3, Vec3, f32)> = m
-                .iter()
-                .map(|&(v, t, tn)| ((x[v] - wrist).cross(tn), tn, tn.dot(x[v] - t)))
-                .collect();
-            let pts: Vec<Vec3> = hand.iter().map(|&v| x[v]).collect();
-            if let Ok(tree) = limbrig_geometry::KdTree::build(&pts) {
-                for &b in &blob {
-                    if let Some(nb) = tree.nearest_within(b, g) {
-                        let v = hand[nb.index as usize];
-                        rows.push(((x[v] - wrist).cross(n[v]), n[v], n[v].dot(x[v] - b)));
-                    }
-                }
-            }
-            if rows.len() < 20 {
-                break;
-            }
-            let Some((dw, dt)) = rigid_step(&rows) else {
-                break;
-            };
-            q = (Quat::from_scaled_axis(dw) * q).normalize();
-            wrist += dt;
-        }
-        o.wrist = base.wrist;
-        Some(q)
     };
     let score = |o: &mut PoseOverrides, q: Quat, c: f32| -> Option<f32> {
         o.hand_rotation = Some(q);
@@ -828,60 +788,6 @@ fn hand_from_blob(
         let (fwd, _) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
         Some(fwd + blob_residual(&x, hand, &blob, SCORE_GATE))
     };
-    if let Ok(v) = std::env::var("LIMBRIG_DEBUG_HAND") {
-        let f: Vec<f32> = v.split(',').filter_map(|x| x.parse().ok()).collect();
-        if f.len() == 9 {
-            let qt = frame_onto(
-                distal0,
-                palmar0,
-                Vec3::new(f[0], f[1], f[2]),
-                Vec3::new(f[3], f[4], f[5]),
-            ) * r0;
-            let wt = Vec3::new(f[6], f[7], f[8]);
-            for (wname, ww) in [("est", o.wrist.unwrap_or(w)), ("truth", wt)] {
-                let saved = o.wrist;
-                o.wrist = Some(ww);
-                for c in [0.0f32, 30.0, 45.0, 55.0, 70.0] {
-                    let s = score(&mut o, qt, c)?;
-                    let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
-                    let (fwd, mf) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
-                    let (fwd8, mf8) = trimmed_residual(&x, &n, hand, scan, 0.004);
-                    let bw = blob_residual(&x, hand, &blob, SCORE_GATE);
-                    let bw4 = blob_residual(&x, hand, &blob, 0.004);
-                    let palm_r = trimmed_residual(&x, &n, palm, scan, 0.004);
-                    tracing::debug!(
-                        "truth frame, wrist {wname}, curl {c}: score {:.3} mm fwd {:.1} ({:.0}%) blob {:.1}; at 4 mm: fwd {:.2} ({:.0}%) blob {:.2} palm {:.2} ({:.0}%)",
-                        s.sqrt() * 1e3,
-                        fwd.sqrt() * 1e3,
-                        mf * 100.0,
-                        bw.sqrt() * 1e3,
-                        fwd8.sqrt() * 1e3,
-                        mf8 * 100.0,
-                        bw4.sqrt() * 1e3,
-                        palm_r.0.sqrt() * 1e3,
-                        palm_r.1 * 100.0
-                    );
-                }
-                o.hand_rotation = Some(qt);
-                let (pq, _, _) = posed(arm, rig, shape, kp, &o)?;
-                let (wq, dq, pal) = hand_frame(&pq.keypoints, arm.side());
-                let side = blob.iter().map(|b| (*b - wq).dot(pal)).sum::<f32>() / blob.len() as f32;
-                tracing::debug!(
-                    "  truth-frame blob palmar offset {:.1} mm, wrist {wq:.4} distal {dq:.2} palmar {pal:.2}",
-                    side * 1e3
-                );
-                let q2 = icp(&mut o, qt, 55.0, &ICP_GATES)?;
-                o.wrist = Some(ww);
-                let s = score(&mut o, q2, 55.0)?;
-                tracing::debug!(
-                    "  after icp: score {:.3} mm, distal {:.2}",
-                    s.sqrt() * 1e3,
-                    q2 * r0.inverse() * distal0
-                );
-                o.wrist = saved;
-            }
-        }
-    }
     // Pattern search over the hand's rotation (about the wrist) and a shift of the wrist,
     // scored both ways; from the best three candidates.
     let w_est = o.wrist.unwrap_or(w);
@@ -939,30 +845,20 @@ fn hand_from_blob(
                 cb = (c, sc);
             }
         }
-        o.wrist = Some(wr);
-        o.hand_rotation = Some(q);
-        curl(&mut o, q, cb.0);
-        let (pq, _, _) = posed(arm, rig, shape, kp, &o)?;
-        o.wrist = base.wrist;
-        let (wq, _, pal) = hand_frame(&pq.keypoints, arm.side());
-        let side = blob.iter().map(|b| (*b - wq).dot(pal)).sum::<f32>() / blob.len() as f32;
         tracing::debug!(
-            "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm, blob palmar offset {:.1} mm",
+            "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm",
             cb.0,
             s0.sqrt() * 1e3,
             cb.1.sqrt() * 1e3,
             q * r0.inverse() * distal0,
             q * r0.inverse() * palmar0,
             (wr - w_est).length() * 1e3,
-            side * 1e3
         );
-        let rank = false;
-        let _ = side;
-        if best.is_none_or(|b| rank < b.3 || (rank == b.3 && cb.1 < b.2)) {
-            best = Some((q, wr, cb.1, rank));
+        if best.is_none_or(|b| cb.1 < b.2) {
+            best = Some((q, wr, cb.1));
         }
     }
-    best.map(|b| (b.0, b.1, b.2))
+    best
 }
 
 /// Fit finger `f` (1..=4, all of PIP, DIP and tip missing): a common curl (MCP, 1.25x at the
@@ -1051,28 +947,6 @@ fn fit_finger(
     }))
 }
 
-/// The twist of hand rotation `q` relative to `r0` about the (world) forearm axis, degrees
-/// (swing-twist decomposition of `q r0^-1`).
-#[allow(dead_code)]
-fn twist_deg(r0: Quat, q: Quat, axis: Vec3) -> f32 {
-    let d = q * r0.inverse();
-    let v = Vec3::new(d.x, d.y, d.z);
-    let p = axis * v.dot(axis);
-    let t = Quat::from_xyzw(p.x, p.y, p.z, d.w);
-    if t.length_squared() < 1e-12 {
-        return 180.0;
-    }
-    let t = t.normalize();
-    let a = 2.0 * t.w.clamp(-1.0, 1.0).acos();
-    let a = if Vec3::new(t.x, t.y, t.z).dot(axis) < 0.0 {
-        -a
-    } else {
-        a
-    };
-    let a = (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
-    a.to_degrees()
-}
-
 /// Round 2's search (kept as a second opinion; see [`overrides_from`]): the hand's rotation
 /// by the pronation x flexion x deviation grid and the wrist's length along the forearm line
 /// by the palm and forearm's fit, then each missing phalanx by its own flexion search.
@@ -1153,55 +1027,6 @@ fn legacy_overrides(
         }
     }
     o
-}
-
-/// One Gauss-Newton step of a rigid motion (small rotation vector, translation) from
-/// point-to-plane rows (rotation Jacobian, normal, residual); clamped to a few degrees and 5 mm.
-fn rigid_step(rows: &[(Vec3, Vec3, f32)]) -> Option<(Vec3, Vec3)> {
-    let mut a = [[0.0f64; 6]; 6];
-    let mut b = [0.0f64; 6];
-    for &(jr, jt, r) in rows {
-        let j = [jr.x, jr.y, jr.z, jt.x, jt.y, jt.z].map(f64::from);
-        for i in 0..6 {
-            for k in 0..6 {
-                a[i][k] += j[i] * j[k];
-            }
-            b[i] -= j[i] * f64::from(r);
-        }
-    }
-    for (i, row) in a.iter_mut().enumerate() {
-        row[i] += 1e-9;
-    }
-    // Gaussian elimination with partial pivoting.
-    for c in 0..6 {
-        let p = (c..6).max_by(|&x, &y| a[x][c].abs().total_cmp(&a[y][c].abs()))?;
-        if a[p][c].abs() < 1e-15 {
-            return None;
-        }
-        a.swap(c, p);
-        b.swap(c, p);
-        for r in c + 1..6 {
-            let f = a[r][c] / a[c][c];
-            for k in c..6 {
-                a[r][k] -= f * a[c][k];
-            }
-            b[r] -= f * b[c];
-        }
-    }
-    let mut x = [0.0f64; 6];
-    for c in (0..6).rev() {
-        let s: f64 = (c + 1..6).map(|k| a[c][k] * x[k]).sum();
-        x[c] = (b[c] - s) / a[c][c];
-    }
-    let mut w = Vec3::new(x[0] as f32, x[1] as f32, x[2] as f32);
-    let mut t = Vec3::new(x[3] as f32, x[4] as f32, x[5] as f32);
-    if w.length() > 0.1 {
-        w *= 0.1 / w.length();
-    }
-    if t.length() > 0.005 {
-        t *= 0.005 / t.length();
-    }
-    (w.is_finite() && t.is_finite()).then_some((w, t))
 }
 
 #[cfg(test)]

@@ -249,14 +249,10 @@ fn bone_rings(
     n: usize,
     rings: usize,
 ) -> Vec<bool> {
-    let mut mark = vec![false; n];
-    let mut front = Vec::new();
-    for v in 0..n {
-        if dominant_bone.get(v).is_some_and(|b| bones.contains(b)) {
-            mark[v] = true;
-            front.push(v as u32);
-        }
-    }
+    let mut mark: Vec<bool> = (0..n)
+        .map(|v| dominant_bone.get(v).is_some_and(|b| bones.contains(b)))
+        .collect();
+    let mut front: Vec<u32> = (0..n as u32).filter(|&v| mark[v as usize]).collect();
     for _ in 0..rings {
         let mut next = Vec::new();
         for &v in &front {
