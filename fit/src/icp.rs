@@ -16,7 +16,7 @@
 
 use glam::{Mat3, Quat, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
-use limbrig_template::{Shape, TemplateArm};
+use limbrig_template::{Shape, Side, TemplateArm};
 
 use crate::pose::{self, PoseOverrides, Rig, digit_keypoint};
 use crate::scan::ScanIndex;
@@ -48,16 +48,27 @@ fn residual(
     verts: &[usize],
     scan: &ScanIndex,
 ) -> (f32, Vec<(usize, Vec3, Vec3)>) {
+    residual_gated(posed, normals, verts, scan, GATE)
+}
+
+/// [`residual`] with another gate.
+fn residual_gated(
+    posed: &[Vec3],
+    normals: &[Vec3],
+    verts: &[usize],
+    scan: &ScanIndex,
+    gate: f32,
+) -> (f32, Vec<(usize, Vec3, Vec3)>) {
     let mut sum = 0.0;
     let mut matches = Vec::with_capacity(verts.len());
     for &v in verts {
-        match scan.nearest_compatible(posed[v], normals[v], GATE, 0.3) {
+        match scan.nearest_compatible(posed[v], normals[v], gate, 0.3) {
             Some(t) => {
                 let r = t.normal.dot(posed[v] - t.point);
                 sum += r * r;
                 matches.push((v, t.point, t.normal));
             }
-            None => sum += GATE * GATE,
+            None => sum += gate * gate,
         }
     }
     (sum / verts.len().max(1) as f32, matches)
@@ -262,6 +273,691 @@ pub fn overrides(
     keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
     scan: &ScanIndex,
 ) -> PoseOverrides {
+    overrides_from(arm, rig, shape, keypoints, scan, None)
+}
+
+/// [`overrides`], refining `previous` (an earlier answer of the blob's search, e.g. on the
+/// template before shaping) instead of searching from scratch.
+#[must_use]
+pub fn overrides_from(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&PoseOverrides>,
+) -> PoseOverrides {
+    let prev = previous.map(|p| HandSearch {
+        overrides: p.clone(),
+        blob: Some(p.clone()),
+        source: None,
+    });
+    search(arm, rig, shape, keypoints, scan, prev.as_ref()).overrides
+}
+
+/// What [`search`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandSearch {
+    /// The poses to use.
+    pub overrides: PoseOverrides,
+    /// The blob search's own answer (to refine next time), when it ran.
+    pub blob: Option<PoseOverrides>,
+    /// Which search placed the hand (`"blob"` or `"grid"`), when the hand came from the scan.
+    pub source: Option<&'static str>,
+}
+
+/// Round 2's search is kept only when its whole-hand score (squared) is below this fraction
+/// of the blob search's. Tuned on four cases: the sim fixture's stroke right 5 (truth poses;
+/// the grid's hand 2.7 mm vs the truth, the blob's 6-8; ratios 0.79 before shaping, 0.48
+/// after), stroke right small 77 (the grid's hand turned over, 16 mm, the blob's 8.5-9.3;
+/// ratios 0.76 / 0.76: 0.6 would take the blob's there but lose stroke right 5), stroke left
+/// medium 76 (grid turned over; 0.95 / 1.25) and stroke right
+/// medium 82 (blob better on both). The score does not tell a turned-over hand well enough
+/// for a finer rule (see the closing note).
+const GRID_MARGIN: f32 = 0.85;
+
+/// [`overrides`] with both hand searches where the hand's pose comes from the scan: the
+/// blob's ([`hand_from_blob`], fingers by [`fit_finger`]) and round 2's (the rotation grid,
+/// each phalanx on its own); round 2's is kept only when its whole hand fits the scan clearly
+/// better both ways ([`GRID_MARGIN`]). `previous`: the last answer, whose blob search is refined.
+#[must_use]
+pub fn search(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&HandSearch>,
+) -> HandSearch {
+    let blob = blob_overrides(
+        arm,
+        rig,
+        shape,
+        keypoints,
+        scan,
+        previous.and_then(|p| p.blob.as_ref()),
+    );
+    let searched = keypoints[0].is_none() || pose::palm_keypoints(keypoints).len() < 3;
+    let only_blob = |blob: PoseOverrides| HandSearch {
+        overrides: blob.clone(),
+        blob: Some(blob),
+        source: searched.then_some("blob"),
+    };
+    let (Some(elbow), true) = (keypoints[ELBOW], searched) else {
+        return only_blob(blob);
+    };
+    let legacy = legacy_overrides(arm, rig, shape, keypoints, scan);
+    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
+    let hand_bones: Vec<usize> = palm_bones
+        .iter()
+        .copied()
+        .chain(rig.digit.iter().flatten().copied())
+        .collect();
+    let hand = region(arm, &hand_bones);
+    let mut model = hand.clone();
+    model.extend(region(arm, &rig.lower));
+    // One blob for both: from 20 mm before the nearer wrist.
+    let wrists: Vec<Vec3> = [keypoints[0], blob.wrist, legacy.wrist]
+        .into_iter()
+        .flatten()
+        .collect();
+    let Some(&w0) = wrists.first() else {
+        return only_blob(blob);
+    };
+    let axis = (w0 - elbow).normalize_or(Vec3::X);
+    let near = wrists
+        .iter()
+        .map(|w| (*w - elbow).dot(axis))
+        .fold(f32::INFINITY, f32::min);
+    let w = elbow + axis * (near - 0.02);
+    let pts = sample(&blob_points(scan, w, axis));
+    let score = |o: &PoseOverrides| -> f32 {
+        let Some((_, x, n)) = posed(arm, rig, shape, keypoints, o) else {
+            return f32::INFINITY;
+        };
+        let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
+        fwd + blob_residual(&x, &model, &pts, SCORE_GATE)
+    };
+    let (sb, sl) = (score(&blob), score(&legacy));
+    tracing::debug!(
+        "hand: the blob's search {:.3} mm, round 2's {:.3} mm",
+        sb.sqrt() * 1e3,
+        sl.sqrt() * 1e3
+    );
+    if sl < GRID_MARGIN * sb {
+        HandSearch {
+            overrides: legacy,
+            blob: Some(blob),
+            source: Some("grid"),
+        }
+    } else {
+        only_blob(blob)
+    }
+}
+
+/// The blob's search (see [`overrides_from`]).
+fn blob_overrides(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&PoseOverrides>,
+) -> PoseOverrides {
+    let mut o = PoseOverrides::default();
+    let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
+        return o;
+    };
+    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
+    let palm = region(arm, &palm_bones);
+    let forearm = region(arm, &rig.lower);
+    let hand_bones: Vec<usize> = palm_bones
+        .iter()
+        .copied()
+        .chain(rig.digit.iter().flatten().copied())
+        .collect();
+    let hand = region(arm, &hand_bones);
+    let palm_measured = pose::palm_keypoints(keypoints).len();
+    let start = previous.and_then(|p| p.hand_rotation);
+    let mut forearm_axis = None;
+    if keypoints[0].is_none() {
+        let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
+            return o;
+        };
+        forearm_axis = Some(axis);
+        let rest_len = shape.points[usize::from(arm.keypoints()[0])]
+            .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
+        let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
+        // The hand from its blob (rotation and the wrist's place together).
+        o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
+        if let Some((q, w, _)) = hand_from_blob(
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
+        ) {
+            o.wrist = Some(w);
+            o.hand_rotation = Some(q);
+        } else {
+            // No blob: the wrist's length along the forearm line by the palm's fit.
+            let mut best: Option<(f32, Vec3, Quat)> = None;
+            let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
+            for i in 0..=16 {
+                let len = rest_len * (0.8 + 0.025 * i as f32);
+                let w = at(len);
+                o.wrist = Some(w);
+                let Some((q, _)) =
+                    fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None)
+                else {
+                    continue;
+                };
+                let mut oq = o.clone();
+                oq.hand_rotation = Some(q);
+                let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
+                    continue;
+                };
+                let (r, _) = residual(&x, &n, &both, scan);
+                if best.is_none_or(|b| r < b.0) {
+                    best = Some((r, w, q));
+                }
+            }
+            if let Some((_, w, q)) = best {
+                o.wrist = Some(w);
+                o.hand_rotation = Some(q);
+            }
+        }
+    } else if palm_measured < 3 {
+        let w = keypoints[0].unwrap_or(elbow);
+        let axis = (w - elbow).normalize_or(Vec3::X);
+        forearm_axis = Some(axis);
+        if let Some((q, _, _)) = hand_from_blob(
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
+        ) {
+            o.hand_rotation = Some(q);
+        }
+    }
+    // Fingers with none of PIP, DIP, tip measured: their flexion by a 1-D search.
+    let axes = rest_flex_axes(arm, rig, shape);
+    let w = keypoints[0].or(o.wrist).unwrap_or(elbow);
+    let axis = forearm_axis.unwrap_or_else(|| (w - elbow).normalize_or(Vec3::X));
+    let blob = sample(&blob_points(scan, w, axis));
+    let mut whole = [false; 5];
+    for f in 1..5 {
+        if (1..4).any(|j| keypoints[digit_keypoint(f, j)].is_some()) {
+            continue;
+        }
+        whole[f] = true;
+        let own = region(arm, &rig.digit[f]);
+        if own.len() < 8 {
+            continue;
+        }
+        if let Some(q) = fit_finger(
+            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan,
+        ) {
+            o.digit_rotations[f] = q.map(Some);
+        }
+    }
+    // A thumb with none of MCP, IP, tip measured keeps the template's pose: its phalanx
+    // searches on a fist's scan land in the fingers (30-100 mm off on the stroke demos).
+    whole[0] = false;
+    // Other phalanges with a missing distal keypoint, proximal to distal.
+    for f in 0..5 {
+        if whole[f] {
+            continue;
+        }
+        for j in 0..3 {
+            if keypoints[digit_keypoint(f, j + 1)].is_some() {
+                continue;
+            }
+            let b = rig.digit[f][j];
+            let own = region(arm, &[b]);
+            if own.len() < 8 {
+                continue;
+            }
+            if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, &o, f, j, &own, scan) {
+                o.digit_rotations[f][j] = Some(q);
+            }
+        }
+    }
+    o
+}
+
+/// The relative rotation of phalanx `j` of digit `f` that fits its own vertices best.
+fn fit_phalanx(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    f: usize,
+    j: usize,
+    own: &[usize],
+    scan: &ScanIndex,
+) -> Option<Quat> {
+    let mut o = base.clone();
+    o.digit_rotations[f][j] = None;
+    let (p0, x0, _) = posed(arm, rig, shape, kp, &o)?;
+    let b = rig.digit[f][j];
+    let head = p0.joints[b].0;
+    let dir = (p0.joints[b].1 - head).normalize_or(Vec3::X);
+    // Flexion axis: across the hand (index to little MCP), square to the bone.
+    let across =
+        x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
+    let axis = (across - dir * dir.dot(across)).normalize_or(Vec3::Z);
+    let mut best: Option<(Quat, f32)> = None;
+    for a in [-30.0f32, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0] {
+        let q = Quat::from_axis_angle(axis, a.to_radians());
+        o.digit_rotations[f][j] = Some(q);
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let (r, _) = residual(&x, &n, own, scan);
+        if best.is_none_or(|bst| r < bst.1) {
+            best = Some((q, r));
+        }
+    }
+    let (mut q, _) = best?;
+    for _ in 0..6 {
+        o.digit_rotations[f][j] = Some(q);
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let (_, m) = residual(&x, &n, own, scan);
+        if m.len() < 6 {
+            break;
+        }
+        let step = rotation_step(&x, head, &m);
+        if step.length() < 1e-4 {
+            break;
+        }
+        q = (Quat::from_scaled_axis(step) * q).normalize();
+    }
+    Some(q)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The hand without landmarks (the stroke fist): the rotation seeded from the hand blob's
+// principal axes, the fingers' flexion by 1-D searches.
+
+/// Trim of the hand's forward residual: the best this fraction of the vertices count (a fist's
+/// hidden palm and the fingers' gaps leave some vertices with no honest match).
+const HAND_TRIM: f32 = 0.8;
+/// Gate of the candidates' score, metres.
+const SCORE_GATE: f32 = 0.015;
+/// Gate of the finger search, metres.
+const FINGER_GATE: f32 = 0.01;
+/// Blob points sampled for the scan-to-model term.
+const BLOB_SAMPLES: usize = 1500;
+/// Joint limits of the finger search, degrees: (MCP, PIP, DIP) lower and upper.
+const FINGER_MIN_DEG: [f32; 3] = [-20.0, 0.0, 0.0];
+const FINGER_MAX_DEG: [f32; 3] = [95.0, 110.0, 80.0];
+/// A finger joint proximal of its knuckle must lie at least this far palmar of the palm's
+/// joint plane (else it went through the palm), metres.
+const PALM_CLEARANCE_M: f32 = 0.012;
+/// A finger whose vertices match the scan fewer than this fraction keeps the template's pose.
+const FINGER_MIN_MATCHED: f32 = 0.3;
+
+/// The hand's frame of a pose: wrist, distal unit (wrist -> middle MCP), palmar unit normal
+/// (the template's convention: on the right hand radial x distal is palmar, on the left
+/// distal x radial).
+fn hand_frame(kp: &[Vec3; KEYPOINT_COUNT], side: Side) -> (Vec3, Vec3, Vec3) {
+    let w = kp[0];
+    let distal = (kp[9] - w).normalize_or(Vec3::Y);
+    let r = kp[5] - kp[17];
+    let radial = (r - distal * distal.dot(r)).normalize_or(Vec3::X);
+    let palmar = match side {
+        Side::Left => distal.cross(radial),
+        Side::Right => radial.cross(distal),
+    };
+    (w, distal, palmar.normalize_or(Vec3::Z))
+}
+
+/// A rotation taking the orthonormal frame of (`a0`, `b0`) onto that of (`a1`, `b1`).
+fn frame_onto(a0: Vec3, b0: Vec3, a1: Vec3, b1: Vec3) -> Quat {
+    let f = |a: Vec3, b: Vec3| {
+        let a = a.normalize();
+        let c = a.cross(b).normalize();
+        Mat3::from_cols(a, c.cross(a), c)
+    };
+    Quat::from_mat3(&(f(a1, b1) * f(a0, b0).transpose())).normalize()
+}
+
+/// The hand blob: scan points beyond the wrist `w` along the forearm, within a hand's reach.
+fn blob_points(scan: &ScanIndex, w: Vec3, forearm_axis: Vec3) -> Vec<Vec3> {
+    scan.points()
+        .iter()
+        .filter(|p| {
+            let d = **p - w;
+            d.dot(forearm_axis) > 0.005 && d.length() < 0.15
+        })
+        .copied()
+        .collect()
+}
+
+/// About [`BLOB_SAMPLES`] of `pts`, evenly by index.
+fn sample(pts: &[Vec3]) -> Vec<Vec3> {
+    let stride = (pts.len() / BLOB_SAMPLES).max(1);
+    pts.iter().step_by(stride).copied().collect()
+}
+
+/// Principal axes of `pts` (descending spread) and their centroid.
+fn principal_axes(pts: &[Vec3]) -> (Vec3, [Vec3; 3]) {
+    let c = pts.iter().sum::<Vec3>() / pts.len().max(1) as f32;
+    let mut m = [0.0f64; 6];
+    for p in pts {
+        let d = (*p - c).as_dvec3();
+        m[0] += d.x * d.x;
+        m[1] += d.x * d.y;
+        m[2] += d.x * d.z;
+        m[3] += d.y * d.y;
+        m[4] += d.y * d.z;
+        m[5] += d.z * d.z;
+    }
+    let thin = limbrig_geometry::normals::smallest_eigenvector(m).as_vec3();
+    let long = limbrig_geometry::normals::smallest_eigenvector(m.map(|v| -v)).as_vec3();
+    let long = (long - thin * thin.dot(long)).normalize_or(thin.any_orthonormal_vector());
+    (c, [long, thin.cross(long), thin])
+}
+
+/// Forward residual of `verts` trimmed to the best [`HAND_TRIM`], and the matched fraction.
+fn trimmed_residual(
+    posed: &[Vec3],
+    normals: &[Vec3],
+    verts: &[usize],
+    scan: &ScanIndex,
+    gate: f32,
+) -> (f32, f32) {
+    let mut r: Vec<f32> = verts
+        .iter()
+        .map(|&v| {
+            scan.nearest_compatible(posed[v], normals[v], gate, 0.3)
+                .map_or(gate * gate, |t| {
+                    let d = t.normal.dot(posed[v] - t.point);
+                    d * d
+                })
+        })
+        .collect();
+    let matched = r.iter().filter(|&&x| x < gate * gate).count() as f32 / r.len().max(1) as f32;
+    let keep = ((r.len() as f32 * HAND_TRIM) as usize).max(1).min(r.len());
+    if keep == 0 {
+        return (gate * gate, 0.0);
+    }
+    r.select_nth_unstable_by(keep - 1, f32::total_cmp);
+    (r[..keep].iter().sum::<f32>() / keep as f32, matched)
+}
+
+/// Scan-to-model term: mean clamped squared distance of the blob samples to the nearest of
+/// `verts` (posed).
+fn blob_residual(posed: &[Vec3], verts: &[usize], blob: &[Vec3], gate: f32) -> f32 {
+    let pts: Vec<Vec3> = verts.iter().map(|&v| posed[v]).collect();
+    let Ok(tree) = limbrig_geometry::KdTree::build(&pts) else {
+        return gate * gate;
+    };
+    blob.iter()
+        .map(|&q| {
+            tree.nearest_within(q, gate)
+                .map_or(gate * gate, |n| n.distance_squared)
+        })
+        .sum::<f32>()
+        / blob.len().max(1) as f32
+}
+
+/// Per finger (index..little): the lateral flexion axis in the rest frame (rotating the
+/// finger about it by a positive angle bends it toward the palm).
+fn rest_flex_axes(arm: &TemplateArm, rig: &Rig, shape: &Shape) -> [Vec3; 4] {
+    let kp: [Vec3; KEYPOINT_COUNT] =
+        std::array::from_fn(|k| shape.points[usize::from(arm.keypoints()[k])]);
+    let (_, distal, palmar) = hand_frame(&kp, arm.side());
+    let fa = distal.cross(palmar);
+    std::array::from_fn(|i| {
+        let b = &arm.bones()[rig.digit[i + 1][0]];
+        let dir = (shape.points[usize::from(b.tail)] - shape.points[usize::from(b.head)])
+            .normalize_or(distal);
+        (fa - dir * dir.dot(fa)).normalize_or(fa)
+    })
+}
+
+/// The digit rotations of fingers `fingers` (1..=4) flexed by `angles` (MCP, PIP, DIP,
+/// degrees) about their lateral axes under the metacarpal rotations `mc` (world).
+fn set_curl(o: &mut PoseOverrides, axes: &[Vec3; 4], mc: &[Quat; 4], f: usize, angles: [f32; 3]) {
+    let axis = (mc[f - 1] * axes[f - 1]).normalize_or(Vec3::X);
+    for (j, a) in angles.iter().enumerate() {
+        o.digit_rotations[f][j] = Some(Quat::from_axis_angle(axis, a.to_radians()));
+    }
+}
+
+/// The hand's rotation for a scan without hand landmarks (see the module docs): candidates
+/// from the blob's principal axes (each direction of the long and middle axes as wrist ->
+/// knuckles, both sides of the thinnest as the palm), plus the pronation x flexion x
+/// deviation grid's best, each refined by rotation-only ICP of the palm and scored on the whole
+/// hand (fingers at their best common curl) both ways. Returns (rotation, score).
+#[allow(clippy::too_many_arguments)]
+fn hand_from_blob(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    palm: &[usize],
+    hand: &[usize],
+    scan: &ScanIndex,
+    forearm_axis: Vec3,
+    start: Option<Quat>,
+    move_wrist: bool,
+) -> Option<(Quat, Vec3, f32)> {
+    let mut o = base.clone();
+    o.hand_rotation = None;
+    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let r0 = p0.bones[rig.wrist].rotation;
+    let (w, distal0, palmar0) = hand_frame(&p0.keypoints, arm.side());
+    let blob_all = blob_points(scan, w, forearm_axis);
+    if blob_all.len() < 200 {
+        return fit_hand(arm, rig, shape, kp, base, palm, scan, true, start).map(|h| (h.0, w, h.1));
+    }
+    let blob = sample(&blob_all);
+    let (c, [long, mid, thin]) = principal_axes(&blob_all);
+    let out = (c - w).normalize_or(forearm_axis);
+    let mut targets: Vec<Vec3> = Vec::new();
+    for a in [long, mid] {
+        for s in [1.0f32, -1.0] {
+            if (a * s).dot(out) > -0.2 {
+                targets.push(a * s);
+            }
+        }
+    }
+    let mut cands: Vec<Quat> = Vec::new();
+    if let Some(q) = start {
+        cands.push(q);
+    } else {
+        for d in targets {
+            for s in [1.0f32, -1.0] {
+                cands.push(frame_onto(distal0, palmar0, d, thin * s) * r0);
+            }
+        }
+        if let Some((q, _)) = fit_hand(arm, rig, shape, kp, base, palm, scan, true, None) {
+            cands.push(q);
+        }
+    }
+    let axes = rest_flex_axes(arm, rig, shape);
+    let missing_fingers: Vec<usize> = (1..5)
+        .filter(|&f| (1..4).all(|j| kp[digit_keypoint(f, j)].is_none()))
+        .collect();
+    let mut best: Option<(Quat, Vec3, f32)> = None;
+    let curl = |o: &mut PoseOverrides, q: Quat, c: f32| {
+        for &f in &missing_fingers {
+            set_curl(o, &axes, &[q; 4], f, [c, c * 1.25, c * 0.6]);
+        }
+    };
+    let score = |o: &mut PoseOverrides, q: Quat, c: f32| -> Option<f32> {
+        o.hand_rotation = Some(q);
+        curl(o, q, c);
+        let (_, x, n) = posed(arm, rig, shape, kp, o)?;
+        let (fwd, _) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
+        Some(fwd + blob_residual(&x, hand, &blob, SCORE_GATE))
+    };
+    // Pattern search over the hand's rotation (about the wrist) and a shift of the wrist,
+    // scored both ways; from the best three candidates.
+    let w_est = o.wrist.unwrap_or(w);
+    let score_at = |o: &mut PoseOverrides, q: Quat, wr: Vec3, c: f32| -> Option<f32> {
+        o.wrist = Some(wr);
+        let s = score(o, q, c);
+        o.wrist = base.wrist;
+        s
+    };
+    let mut ranked: Vec<(Quat, f32)> = Vec::new();
+    for q0 in cands {
+        let s = score_at(&mut o, q0, w_est, 45.0)?;
+        ranked.push((q0, s));
+    }
+    ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let dirs: Vec<(Vec3, Vec3)> = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z]
+        .into_iter()
+        .map(|r| (r, Vec3::ZERO))
+        .chain(
+            // Along the forearm's centre line only (off it the forearm would bend).
+            [forearm_axis, -forearm_axis]
+                .into_iter()
+                .filter(|_| move_wrist)
+                .map(|t| (Vec3::ZERO, t)),
+        )
+        .collect();
+    for (i, &(q0, s0)) in ranked.iter().take(3).enumerate() {
+        let (mut q, mut wr, mut s) = (q0, w_est, s0);
+        let steps: &[(f32, f32)] = if start.is_some() {
+            &[(4.0, 2.0), (2.0, 1.0)]
+        } else {
+            &[(16.0, 8.0), (8.0, 4.0), (4.0, 2.0), (2.0, 1.0)]
+        };
+        for &(deg, mm) in steps {
+            let mut improved = true;
+            let mut guard = 0;
+            while improved && guard < 6 {
+                improved = false;
+                guard += 1;
+                for &(r, t) in &dirs {
+                    let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
+                    let wn = wr + t * (mm * 1e-3);
+                    let sn = score_at(&mut o, qn, wn, 45.0)?;
+                    if sn < s {
+                        (q, wr, s) = (qn, wn, sn);
+                        improved = true;
+                    }
+                }
+            }
+        }
+        let mut cb = (45.0f32, s);
+        for c in [15.0f32, 30.0, 60.0, 75.0] {
+            let sc = score_at(&mut o, q, wr, c)?;
+            if sc < cb.1 {
+                cb = (c, sc);
+            }
+        }
+        tracing::debug!(
+            "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm",
+            cb.0,
+            s0.sqrt() * 1e3,
+            cb.1.sqrt() * 1e3,
+            q * r0.inverse() * distal0,
+            q * r0.inverse() * palmar0,
+            (wr - w_est).length() * 1e3,
+        );
+        if best.is_none_or(|b| cb.1 < b.2) {
+            best = Some((q, wr, cb.1));
+        }
+    }
+    best
+}
+
+/// Fit finger `f` (1..=4, all of PIP, DIP and tip missing): a common curl (MCP, 1.25x at the
+/// PIP, 0.6x at the DIP), then each joint on its own, within the joint limits and never
+/// through the palm. `None` when the finger does not match the scan (it keeps the template's
+/// pose).
+#[allow(clippy::too_many_arguments)]
+fn fit_finger(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    f: usize,
+    own: &[usize],
+    hand: &[usize],
+    blob: &[Vec3],
+    axes: &[Vec3; 4],
+    scan: &ScanIndex,
+) -> Option<[Quat; 3]> {
+    let mut o = base.clone();
+    o.digit_rotations[f] = [None; 3];
+    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let mc: [Quat; 4] = std::array::from_fn(|i| p0.bones[rig.metacarpal[i]].rotation);
+    let (w, distal, palmar) = hand_frame(&p0.keypoints, arm.side());
+    let knuckle = p0.keypoints[digit_keypoint(f, 0)];
+    tracing::debug!(
+        "finger {f}: axis . distal {:.2}, axis . palmar {:.2}",
+        (mc[f - 1] * axes[f - 1]).dot(distal),
+        (mc[f - 1] * axes[f - 1]).dot(palmar)
+    );
+    let eval = |o: &mut PoseOverrides, a: [f32; 3]| -> Option<(f32, f32)> {
+        if (0..3).any(|j| a[j] < FINGER_MIN_DEG[j] || a[j] > FINGER_MAX_DEG[j]) {
+            return Some((f32::INFINITY, 0.0));
+        }
+        set_curl(o, axes, &mc, f, a);
+        let (p, x, n) = posed(arm, rig, shape, kp, o)?;
+        for j in 1..4 {
+            let k = p.keypoints[digit_keypoint(f, j)];
+            let back = (k - knuckle).dot(distal) < 0.0;
+            let plane = (k - w).dot(palmar) - (knuckle - w).dot(palmar);
+            if back && plane < PALM_CLEARANCE_M {
+                return Some((f32::INFINITY, 0.0));
+            }
+        }
+        let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
+        Some((r + blob_residual(&x, hand, blob, FINGER_GATE), m))
+    };
+    let mut best = ([0.0f32; 3], f32::INFINITY, 0.0f32);
+    for i in 0..=18 {
+        let c = -10.0 + 5.0 * i as f32;
+        let a = [c, (c * 1.25).max(0.0), (c * 0.6).max(0.0)];
+        let (r, m) = eval(&mut o, a)?;
+        if r < best.1 {
+            best = (a, r, m);
+        }
+    }
+    for step in [8.0f32, 4.0, 2.0] {
+        for j in 0..3 {
+            for s in [-1.0f32, 1.0] {
+                loop {
+                    let mut a = best.0;
+                    a[j] += s * step;
+                    let (r, m) = eval(&mut o, a)?;
+                    if r < best.1 {
+                        best = (a, r, m);
+                    } else {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    tracing::debug!(
+        "finger {f}: flexion {:?} deg, residual {:.2} mm, matched {:.0} %",
+        best.0,
+        best.1.sqrt() * 1e3,
+        best.2 * 1e2
+    );
+    if !best.1.is_finite() || best.2 < FINGER_MIN_MATCHED {
+        return None;
+    }
+    set_curl(&mut o, axes, &mc, f, best.0);
+    Some(std::array::from_fn(|j| {
+        o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)
+    }))
+}
+
+/// Round 2's search (kept as a second opinion; see [`overrides_from`]): the hand's rotation
+/// by the pronation x flexion x deviation grid and the wrist's length along the forearm line
+/// by the palm and forearm's fit, then each missing phalanx by its own flexion search.
+#[allow(clippy::too_many_lines)]
+fn legacy_overrides(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+) -> PoseOverrides {
     let mut o = PoseOverrides::default();
     let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
         return o;
@@ -407,53 +1103,37 @@ fn wrist_from_knuckles(
     Some(centre + axis * t)
 }
 
-/// The relative rotation of phalanx `j` of digit `f` that fits its own vertices best.
-fn fit_phalanx(
-    arm: &TemplateArm,
-    rig: &Rig,
-    shape: &Shape,
-    kp: &[Option<Vec3>; KEYPOINT_COUNT],
-    base: &PoseOverrides,
-    f: usize,
-    j: usize,
-    own: &[usize],
-    scan: &ScanIndex,
-) -> Option<Quat> {
-    let mut o = base.clone();
-    o.digit_rotations[f][j] = None;
-    let (p0, x0, _) = posed(arm, rig, shape, kp, &o)?;
-    let b = rig.digit[f][j];
-    let head = p0.joints[b].0;
-    let dir = (p0.joints[b].1 - head).normalize_or(Vec3::X);
-    // Flexion axis: across the hand (index to little MCP), square to the bone.
-    let across =
-        x0[nearest_vertex(&x0, p0.keypoints[5])] - x0[nearest_vertex(&x0, p0.keypoints[17])];
-    let axis = (across - dir * dir.dot(across)).normalize_or(Vec3::Z);
-    let mut best: Option<(Quat, f32)> = None;
-    for a in [-30.0f32, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0] {
-        let q = Quat::from_axis_angle(axis, a.to_radians());
-        o.digit_rotations[f][j] = Some(q);
-        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
-        let (r, _) = residual(&x, &n, own, scan);
-        if best.is_none_or(|bst| r < bst.1) {
-            best = Some((q, r));
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The palm-normal convention of [`hand_frame`] on the built-in templates: the rest
+    /// fingertips lie on the palmar side of their MCPs, and flexing a finger by a positive
+    /// angle about [`rest_flex_axes`] moves its tip further palmar.
+    #[test]
+    fn template_palmar_convention() {
+        for side in [Side::Left, Side::Right] {
+            let arm = limbrig_template::builtin(side).unwrap();
+            let rig = Rig::new(&arm).unwrap();
+            let shape = arm.default_shape();
+            let kp: [Vec3; KEYPOINT_COUNT] =
+                std::array::from_fn(|k| shape.points[usize::from(arm.keypoints()[k])]);
+            let (_, distal, palmar) = hand_frame(&kp, side);
+            let axes = rest_flex_axes(&arm, &rig, &shape);
+            for f in 1..5 {
+                let mcp = kp[digit_keypoint(f, 0)];
+                let tip = kp[digit_keypoint(f, 3)];
+                let flexed = mcp + Quat::from_axis_angle(axes[f - 1], 0.5) * (tip - mcp);
+                eprintln!(
+                    "{side:?} finger {f}: tip palmar {:.1} mm, flexed 0.5 rad {:.1} mm, distal {:.1}",
+                    (tip - mcp).dot(palmar) * 1e3,
+                    (flexed - mcp).dot(palmar) * 1e3,
+                    (tip - mcp).dot(distal) * 1e3
+                );
+                assert!((flexed - mcp).dot(palmar) > (tip - mcp).dot(palmar));
+            }
         }
     }
-    let (mut q, _) = best?;
-    for _ in 0..6 {
-        o.digit_rotations[f][j] = Some(q);
-        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
-        let (_, m) = residual(&x, &n, own, scan);
-        if m.len() < 6 {
-            break;
-        }
-        let step = rotation_step(&x, head, &m);
-        if step.length() < 1e-4 {
-            break;
-        }
-        q = (Quat::from_scaled_axis(step) * q).normalize();
-    }
-    Some(q)
 }
 
 #[cfg(test)]

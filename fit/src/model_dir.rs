@@ -165,6 +165,9 @@ pub fn fit_json(
         "timings_ms": timings,
         "joints": joints,
         "checks": checks,
+        "repair": result.repair,
+        "hand_search": result.hand_search,
+        "warnings": result.warnings,
         "vertices": result.model.positions.len(),
         "triangles": result.model.triangles.len(),
     })
