@@ -365,9 +365,12 @@ fn fit_and_report(
     let model_dir = opts.out.join("model");
     let report_dir = opts.out.join("report");
     let started = std::time::Instant::now();
-    let (written, from_template) =
-        limbrig_host::pipeline::fit_stage(scan_dir, &model_dir, "../scan", &options)
-            .context("fitting the template to the scan")?;
+    let limbrig_host::pipeline::FitStage {
+        written,
+        from_template,
+        warnings,
+    } = limbrig_host::pipeline::fit_stage(scan_dir, &model_dir, "../scan", &options)
+        .context("fitting the template to the scan")?;
     let fit_ms = started.elapsed().as_secs_f64() * 1e3;
     let started = std::time::Instant::now();
     let report = limbrig_report::run(
@@ -415,6 +418,7 @@ fn fit_and_report(
         "checks": written.checks,
         "files": written.files,
         "keypoints_from_template": from_template,
+        "warnings": warnings,
         "vs_scan": j.deviation.as_ref().map(|c| serde_json::json!({"table1": table1(c), "regions": regions(c)})),
         "vs_truth": j.truth.as_ref().map(|t| serde_json::json!({"table1": table1(&t.deviation), "regions": regions(&t.deviation)})),
         "measurements_vs_truth": j.truth.as_ref().map(|t| t.measurements.iter().map(|m| serde_json::json!({
@@ -430,11 +434,8 @@ fn fit_and_report(
             "fit: {} vertices in {:.0} ms; report in {:.0} ms",
             written.checks.vertices, fit_ms, report_ms
         );
-        if !from_template.is_empty() {
-            println!(
-                "  keypoints posed from the template (not measured): {}",
-                from_template.join(", ")
-            );
+        for w in &warnings {
+            println!("  warning: {w}");
         }
         if let Some(c) = &j.deviation {
             println!(

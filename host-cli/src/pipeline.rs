@@ -394,15 +394,13 @@ fn stages(
             .display()
             .to_string(),
     };
-    let (written, from_template) = fit_stage(&scan_dir, &model_dir, &scan_label, options)?;
+    let FitStage {
+        written,
+        warnings: fit_warnings,
+        ..
+    } = fit_stage(&scan_dir, &model_dir, &scan_label, options)?;
     let ms = elapsed_ms(t);
-    if !from_template.is_empty() {
-        warnings.push(format!(
-            "{} keypoint(s) not measured, posed from the template: {}",
-            from_template.len(),
-            from_template.join(", ")
-        ));
-    }
+    warnings.extend(fit_warnings);
     progress(Event::Done {
         stage: Stage::Fit,
         ms,
@@ -484,7 +482,7 @@ pub fn fit_stage(
     model_dir: &Path,
     scan_label: &str,
     options: &Options,
-) -> Result<(limbrig_fit::model_dir::Written, Vec<String>), PipelineError> {
+) -> Result<FitStage, PipelineError> {
     let run = limbrig_fit::fit_scan_dir_as(
         scan_dir,
         scan_label,
@@ -493,7 +491,33 @@ pub fn fit_stage(
         options.template.as_deref(),
         &options.fit,
     )?;
-    Ok((run.written, run.from_template))
+    let mut warnings = Vec::new();
+    if !run.from_template.is_empty() {
+        warnings.push(format!(
+            "{} keypoint(s) not measured, posed from the template: {}",
+            run.from_template.len(),
+            run.from_template.join(", ")
+        ));
+    }
+    // The fit's own (a folded surface repaired from the posed template, a hand turned by the
+    // scan's search): the model passed its checks, but that region follows the template.
+    warnings.extend(run.warnings.iter().cloned());
+    Ok(FitStage {
+        written: run.written,
+        from_template: run.from_template,
+        warnings,
+    })
+}
+
+/// What the fit stage wrote and what it warns of.
+#[derive(Debug)]
+pub struct FitStage {
+    /// The model directory's files and checks.
+    pub written: limbrig_fit::model_dir::Written,
+    /// Keypoints posed from the template (not measured, not found on the scan).
+    pub from_template: Vec<String>,
+    /// Warnings for the summary: keypoints from the template, the fit's repairs.
+    pub warnings: Vec<String>,
 }
 
 fn worst(c: &limbrig_report::Comparison) -> Option<Worst> {
