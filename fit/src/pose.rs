@@ -125,6 +125,9 @@ pub struct Rig {
     pub digit: [[usize; 3]; 5],
     /// Vertices of the shoulder cap (on the cut plane).
     pub cap: Vec<u32>,
+    /// Per digit (thumb first): the template triangles with a corner whose largest skin weight
+    /// is on the distal phalanx (where [`tip_geometry`] cuts its sections).
+    pub tip_triangles: [Vec<u32>; 5],
 }
 
 impl Rig {
@@ -153,6 +156,28 @@ impl Rig {
                 *slot = b(&format!("finger{}-{}", f + 1, j + 1))?;
             }
         }
+        let dominant: Vec<u8> = arm
+            .joints()
+            .iter()
+            .zip(arm.weights())
+            .map(|(j, w)| {
+                (0..4)
+                    .max_by(|&a, &b| w[a].total_cmp(&w[b]))
+                    .map_or(u8::MAX, |k| j[k])
+            })
+            .collect();
+        let tip_triangles = std::array::from_fn(|f| {
+            let distal = digit[f][2];
+            arm.triangles()
+                .iter()
+                .enumerate()
+                .filter(|(_, t)| {
+                    t.iter()
+                        .any(|&v| usize::from(dominant[v as usize]) == distal)
+                })
+                .map(|(i, _)| i as u32)
+                .collect()
+        });
         Ok(Self {
             upper: [b("upperarm01")?, b("upperarm02")?],
             lower: [b("lowerarm01")?, b("lowerarm02")?],
@@ -165,8 +190,110 @@ impl Rig {
             ],
             digit,
             cap,
+            tip_triangles,
         })
     }
+}
+
+/// Where a digit's tip keypoint sits on a template shape.
+///
+/// The convention (one definition for the simulator, the landmark lifting and the fit; see
+/// the crate README): a tip keypoint is the centre of the fingertip's rounding, about one tip
+/// radius inside the skin's end, not the end of the finger. On the template that point is
+/// found from its own geometry: along the distal phalanx's axis (DIP -> the template's tip
+/// point), the skin ends at `end` (the farthest distal-phalanx vertex along the axis); the
+/// section square to the axis one local radius short of that end (the radius from the section's
+/// own perimeter, `P / 2 pi`, solved as a fixed point) is where a round tip starts; its
+/// centroid is `centre`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TipGeometry {
+    /// The template's own tip point (MakeHuman's `finger-N-4` joint cube).
+    pub template_tip: Vec3,
+    /// The centre of the tip's rounding: the point the measured tip keypoint maps onto.
+    pub centre: Vec3,
+    /// The local radius there (section perimeter / 2 pi), metres.
+    pub radius: f32,
+    /// How far the skin goes on past `template_tip` along the distal axis, metres (negative
+    /// if the joint cube lies outside the skin).
+    pub template_tip_depth: f32,
+    /// How far the skin goes on past `centre` along the distal axis, metres.
+    pub centre_depth: f32,
+}
+
+/// The section of `triangles` of `positions` by the plane through `o` with unit normal `n`:
+/// its perimeter and its centroid (the segments' midpoints weighted by their lengths).
+fn section_ring(
+    positions: &[Vec3],
+    triangles: &[[u32; 3]],
+    list: &[u32],
+    o: Vec3,
+    n: Vec3,
+) -> Option<(f32, Vec3)> {
+    let mut perimeter = 0.0f32;
+    let mut centroid = Vec3::ZERO;
+    for &t in list {
+        let tri = triangles[t as usize].map(|v| positions[v as usize]);
+        let d = tri.map(|p| (p - o).dot(n));
+        let mut ends = [Vec3::ZERO; 2];
+        let mut found = 0;
+        for i in 0..3 {
+            let (a, b) = (i, (i + 1) % 3);
+            if (d[a] < 0.0) != (d[b] < 0.0) && found < 2 {
+                let s = d[a] / (d[a] - d[b]);
+                ends[found] = tri[a] + (tri[b] - tri[a]) * s;
+                found += 1;
+            }
+        }
+        if found == 2 {
+            let l = ends[0].distance(ends[1]);
+            perimeter += l;
+            centroid += (ends[0] + ends[1]) * 0.5 * l;
+        }
+    }
+    (perimeter > 1e-5).then(|| (perimeter, centroid / perimeter))
+}
+
+/// The tip geometry of each digit (thumb first) of `shape` (see [`TipGeometry`]); `None` for
+/// a digit whose distal phalanx has no section (a broken template).
+#[must_use]
+pub fn tip_geometry(arm: &TemplateArm, rig: &Rig, shape: &Shape) -> [Option<TipGeometry>; 5] {
+    let rest = Rest { arm, shape };
+    std::array::from_fn(|f| {
+        let b = rig.digit[f][2];
+        let (h, t) = (rest.head(b), rest.tail(b));
+        let len = h.distance(t);
+        if len < 1e-4 {
+            return None;
+        }
+        let a = (t - h) / len;
+        let list = &rig.tip_triangles[f];
+        let tris = arm.triangles();
+        let end = list
+            .iter()
+            .flat_map(|&i| tris[i as usize])
+            .map(|v| (shape.positions[v as usize] - h).dot(a))
+            .fold(f32::MIN, f32::max);
+        if !end.is_finite() || end <= 0.0 {
+            return None;
+        }
+        let ring = |s: f32| section_ring(&shape.positions, tris, list, h + a * s, a);
+        let (mut p, mut c) = ring(0.5 * len.min(end))?;
+        for _ in 0..6 {
+            let r = p / std::f32::consts::TAU;
+            match ring((end - r).max(0.05 * end)) {
+                Some((p1, c1)) => (p, c) = (p1, c1),
+                None => break,
+            }
+        }
+        let radius = p / std::f32::consts::TAU;
+        Some(TipGeometry {
+            template_tip: t,
+            centre: c,
+            radius,
+            template_tip_depth: end - len,
+            centre_depth: end - (c - h).dot(a),
+        })
+    })
 }
 
 /// The rotation about unit `axis` that best turns `from` onto `to` (both projected
@@ -379,6 +506,7 @@ pub fn pose(
     } else {
         KeypointUse::Template
     };
+    let tips = tip_geometry(arm, rig, shape);
     let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
     kp_out[0] = w_m;
     kp_out[ELBOW] = e_m;
@@ -406,7 +534,13 @@ pub fn pose(
         for j in 0..3 {
             let b = rig.digit[f][j];
             let (kh, kt) = (digit_keypoint(f, j), digit_keypoint(f, j + 1));
-            let (rh, rt) = (rest.head(b), rest.tail(b));
+            // The distal phalanx ends, for the keypoint, at the centre of the tip's rounding
+            // (the convention of `TipGeometry`), so the model's finger goes on past a measured
+            // tip by its tip radius, as a finger does.
+            let (rh, rt) = match (j, tips[f]) {
+                (2, Some(g)) => (rest.head(b), g.centre),
+                _ => (rest.head(b), rest.tail(b)),
+            };
             let head = if j == 0 && f == 0 {
                 match keypoints[kh] {
                     Some(p) => p,
@@ -456,6 +590,11 @@ pub fn pose(
     let mid = a_m + (e_m - a_m) * (l1 / (l1 + l2).max(1e-6));
     joints[u1] = (a_m, mid);
     joints[u2] = (mid, e_m);
+    // A distal phalanx ends, as a joint, on its tip keypoint (the tip's centre), not at the
+    // template's joint cube that the tip's map carries past it.
+    for f in 0..5 {
+        joints[rig.digit[f][2]].1 = kp_out[digit_keypoint(f, 3)];
+    }
     let frames = (0..nb)
         .map(|b| {
             let rest_dir = (rest.tail(b) - rest.head(b)).normalize_or(Vec3::Y);
