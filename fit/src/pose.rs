@@ -705,3 +705,78 @@ pub fn skin_linear(arm: &TemplateArm, pose: &Pose) -> Vec<Mat3> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn template() -> (TemplateArm, Rig, Shape) {
+        let arm = limbrig_template::builtin(limbrig_template::Side::Right).unwrap();
+        let rig = Rig::new(&arm).unwrap();
+        let shape = arm.default_shape();
+        (arm, rig, shape)
+    }
+
+    #[test]
+    fn the_template_tip_centre_is_a_tip_radius_inside_the_skin() {
+        let (arm, rig, shape) = template();
+        for (f, g) in tip_geometry(&arm, &rig, &shape).iter().enumerate() {
+            let g = g.unwrap();
+            // MakeHuman's tip cube sits at the skin's end (measured -0.6..1.8 mm): a keypoint
+            // of the simulator's (and the lifting's) convention is not there.
+            assert!(g.template_tip_depth.abs() < 2.5e-3, "digit {f}: {g:?}");
+            // A fingertip's radius, and the centre that far inside the end.
+            assert!((4e-3..8e-3).contains(&g.radius), "digit {f}: {g:?}");
+            assert!((g.centre_depth - g.radius).abs() < 0.5e-3, "digit {f}: {g:?}");
+        }
+    }
+
+    /// Tips measured at the centres of the tips' rounding (the simulator's convention): the
+    /// posed fingers go on past them by about a tip radius. (With the tips mapped onto
+    /// MakeHuman's joint cubes, as before, the thumb ended 1.6 mm past its keypoint.)
+    #[test]
+    fn a_posed_finger_goes_on_past_its_tip_keypoint_by_the_tip_radius() {
+        let (arm, rig, shape) = template();
+        let tips = tip_geometry(&arm, &rig, &shape);
+        let rest = Rest {
+            arm: &arm,
+            shape: &shape,
+        };
+        // The template's own joints, the fingers 10 % longer (each phalanx stretches).
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] = std::array::from_fn(|k| Some(rest.kp(k)));
+        for f in 0..5 {
+            let base = rest.kp(digit_keypoint(f, 0));
+            for j in 1..4 {
+                let p = if j == 3 {
+                    tips[f].unwrap().centre
+                } else {
+                    rest.kp(digit_keypoint(f, j))
+                };
+                kp[digit_keypoint(f, j)] = Some(base + (p - base) * 1.1);
+            }
+        }
+        let p = pose(&arm, &rig, &shape, &kp, &PoseOverrides::default()).unwrap();
+        let posed = skin(&arm, &p, &shape.positions);
+        for f in 0..5 {
+            let (dip, tip) = (
+                kp[digit_keypoint(f, 2)].unwrap(),
+                kp[digit_keypoint(f, 3)].unwrap(),
+            );
+            let a = (tip - dip).normalize();
+            let past = rig.tip_triangles[f]
+                .iter()
+                .flat_map(|&t| arm.triangles()[t as usize])
+                .map(|v| (posed[v as usize] - tip).dot(a))
+                .fold(f32::MIN, f32::max);
+            let r = tips[f].unwrap().radius;
+            assert!(
+                (0.8 * r..1.5 * r).contains(&past),
+                "digit {f}: the skin ends {:.1} mm past the tip keypoint, radius {:.1} mm",
+                past * 1e3,
+                r * 1e3
+            );
+            assert!(p.joints[rig.digit[f][2]].1.distance(tip) < 1e-6);
+        }
+    }
+}
