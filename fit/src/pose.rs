@@ -728,7 +728,10 @@ mod tests {
             assert!(g.template_tip_depth.abs() < 2.5e-3, "digit {f}: {g:?}");
             // A fingertip's radius, and the centre that far inside the end.
             assert!((4e-3..8e-3).contains(&g.radius), "digit {f}: {g:?}");
-            assert!((g.centre_depth - g.radius).abs() < 0.5e-3, "digit {f}: {g:?}");
+            assert!(
+                (g.centre_depth - g.radius).abs() < 0.5e-3,
+                "digit {f}: {g:?}"
+            );
         }
     }
 

@@ -242,6 +242,13 @@ impl Page<'_> {
         Self::stats_header(s, "");
         Self::stats_row(s, "whole model", &c.whole);
         s.push_str("</table>");
+        if c.points_beyond_model_end > 0 {
+            let _ = write!(
+                s,
+                "<p class=\"note\">{} {tester} points beyond the model's proximal end (its flat cap) are left out.</p>",
+                c.points_beyond_model_end
+            );
+        }
         let _ = write!(s, "<p class=\"note\">{}</p>", esc(PAPER_FIGURES));
         s.push_str("<h3>Per region (from the rig's skin weights), mm</h3><table>");
         Self::stats_header(s, "region");

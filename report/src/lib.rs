@@ -171,6 +171,11 @@ pub struct Comparison {
     pub tester: &'static str,
     /// Tester points measured.
     pub points: usize,
+    /// Tester points left out beyond the model's proximal end ([`model_end`]: the plane square
+    /// to the model's elbow -> arm start axis through its farthest vertex along it; the model
+    /// is cut there, flat, by design, so a point beyond has no model surface to be measured
+    /// against).
+    pub points_beyond_model_end: usize,
     /// Table 1: every point.
     pub whole: Stats,
     /// Per region (points whose closest model point is in it).
@@ -375,6 +380,7 @@ fn compare_with(
         comparison: Comparison {
             tester,
             points: points.len(),
+            points_beyond_model_end: 0,
             whole,
             regions: rows,
             sections: section_rows,
@@ -425,6 +431,42 @@ fn scan_facts(scan: &ScanDir) -> ScanFacts {
             .and_then(|s| s.as_str())
             .map(str::to_owned),
         acquisitions,
+    }
+}
+
+/// The model's proximal end: its elbow, the unit axis elbow -> arm start (its keypoints) and
+/// the farthest model vertex along it, metres. A `limbrig fit` model ends there in a flat cap
+/// square to that axis through the arm start; the scan goes on (the simulated upper arm ends
+/// in a hemisphere past the arm start, ~10 mm of which the scan sees). `None` without both
+/// keypoints.
+#[must_use]
+pub fn model_end(mesh: &TriangleMesh, k: &Keypoints) -> Option<(Vec3, Vec3, f32)> {
+    use limbrig_geometry::keypoints::{ARM_START, ELBOW};
+    let (e, a) = (k.get(ELBOW)?, k.get(ARM_START)?);
+    let up = (a - e).try_normalize()?;
+    let l = mesh
+        .vertices()
+        .iter()
+        .map(|p| (*p - e).dot(up))
+        .filter(|d| d.is_finite())
+        .fold(f32::MIN, f32::max);
+    (l > f32::MIN).then_some((e, up, l))
+}
+
+/// `points` within the model's proximal end (all of them without one), and how many were
+/// left out.
+fn within_model_end(points: &[Vec3], end: Option<(Vec3, Vec3, f32)>) -> (Vec<Vec3>, usize) {
+    match end {
+        Some((e, up, l)) => {
+            let kept: Vec<Vec3> = points
+                .iter()
+                .copied()
+                .filter(|p| (*p - e).dot(up) <= l)
+                .collect();
+            let beyond = points.len() - kept.len();
+            (kept, beyond)
+        }
+        None => (points.to_vec(), 0),
     }
 }
 
@@ -490,9 +532,11 @@ fn truth_comparison(
                 None => all.clone(),
             };
             let beyond = all.len() - sample.len();
+            let (sample, beyond_model) = within_model_end(&sample, model_end(mesh, keypoints));
             let t_sample = ms(t);
             let t = Instant::now();
-            let m = compare_with("truth", &sample, surface, mesh, regions, keypoints);
+            let mut m = compare_with("truth", &sample, surface, mesh, regions, keypoints);
+            m.comparison.points_beyond_model_end = beyond_model;
             let at_true = measure::measure(mesh, surface.bvh(), &truth.keypoints, side);
             (
                 m,
@@ -605,14 +649,12 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
                 || {
                     let t = Instant::now();
                     let scan = inputs.scan.as_ref().map(|s| {
-                        compare_with(
-                            "scan",
-                            s.cloud.positions(),
-                            &surface,
-                            mesh,
-                            regions,
-                            keypoints,
-                        )
+                        let (points, beyond) =
+                            within_model_end(s.cloud.positions(), model_end(mesh, keypoints));
+                        let mut m =
+                            compare_with("scan", &points, &surface, mesh, regions, keypoints);
+                        m.comparison.points_beyond_model_end = beyond;
+                        m
                     });
                     (scan, ms(t))
                 },
