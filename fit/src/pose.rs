@@ -395,7 +395,7 @@ pub fn pose(
     let mut sources = [KeypointUse::Measured; KEYPOINT_COUNT];
     let (w_m, wrist_source) = match (keypoints[0], overrides.wrist) {
         (Some(w), _) => (w, KeypointUse::Measured),
-        (None, Some(w)) => (w, KeypointUse::Scan),
+        (None, Some(w)) => (slide_wrist(&rest, keypoints, e_m, w), KeypointUse::Scan),
         (None, None) => return Err(PoseError::Missing(0, names[0])),
     };
     sources[0] = wrist_source;
@@ -480,7 +480,16 @@ pub fn pose(
         })
         .unzip();
     let fitted = (src.len() >= 3).then(|| fit_rotation(&src, &dst)).flatten();
-    let r_hand = overrides.hand_rotation.or(fitted).unwrap_or(r_f0);
+    // Measured hand keypoints win over the scan's search for the hand's rotation (which
+    // matches the palm's surface only): with the wrist missing, the search's rotation put
+    // measured MCPs and PIPs 20-36 mm off the template's on sports-injury left medium seed 74.
+    let hand_measured = src.len() >= 3 + usize::from(keypoints[0].is_none());
+    let r_hand = if hand_measured {
+        fitted.or(overrides.hand_rotation)
+    } else {
+        overrides.hand_rotation.or(fitted)
+    }
+    .unwrap_or(r_f0);
     // Pronation: the hand's twist about the forearm, relative to the forearm's swing.
     let theta = twist_angle(r_f0.inverse() * r_hand, f_rest);
     let f_scale = f_meas.length() / (w - e).length().max(1e-3);
@@ -612,6 +621,45 @@ pub fn pose(
         joints,
         frames,
     })
+}
+
+/// The wrist found on the scan (`scan_wrist`, on the forearm's centre line), slid along the
+/// forearm (elbow -> that wrist) to where the measured hand puts it: the template's wrist under
+/// the rigid fit (rotation and translation) of its MCPs/CMC (or PIPs, as [`palm_keypoints`])
+/// onto the measured ones. Needs three of those; otherwise `scan_wrist` unchanged. The scan's
+/// search picks the wrist by the surface's residual along a smooth forearm, which barely
+/// changes over a few centimetres: on healthy left small seed 72 it put the wrist 27 mm off
+/// with all four MCPs measured within 6 mm.
+fn slide_wrist(
+    rest: &Rest<'_>,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    elbow: Vec3,
+    scan_wrist: Vec3,
+) -> Vec3 {
+    let (src, dst): (Vec<_>, Vec<_>) = palm_keypoints(keypoints)
+        .into_iter()
+        .filter(|&k| k != 0)
+        .filter_map(|k| keypoints[k].map(|m| (rest.kp(k).as_dvec3(), m.as_dvec3())))
+        .unzip();
+    if src.len() < 3 {
+        return scan_wrist;
+    }
+    let Ok(fit) = limbrig_geometry::kabsch(&src, &dst, None) else {
+        return scan_wrist;
+    };
+    let from_hand = fit
+        .target_from_source
+        .transform_point(rest.kp(0).as_dvec3())
+        .as_vec3();
+    let Some(axis) = (scan_wrist - elbow).try_normalize() else {
+        return scan_wrist;
+    };
+    let moved = scan_wrist + axis * (from_hand - scan_wrist).dot(axis);
+    if moved.is_finite() && (moved - elbow).dot(axis) > 0.02 {
+        moved
+    } else {
+        scan_wrist
+    }
 }
 
 /// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
