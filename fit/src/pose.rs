@@ -636,9 +636,8 @@ fn slide_wrist(
     elbow: Vec3,
     scan_wrist: Vec3,
 ) -> Vec3 {
-    let (src, dst): (Vec<_>, Vec<_>) = palm_keypoints(keypoints)
+    let (src, dst): (Vec<_>, Vec<_>) = [1usize, 5, 9, 13, 17]
         .into_iter()
-        .filter(|&k| k != 0)
         .filter_map(|k| keypoints[k].map(|m| (rest.kp(k).as_dvec3(), m.as_dvec3())))
         .unzip();
     if src.len() < 3 {
