@@ -165,6 +165,18 @@ def main():
     rep = json.load(open(f"{a.report}/report.json"))
     mesh = trimesh.load(f"{a.model}/model.glb", force="mesh", process=True)
     points = read_ply_points(f"{a.scan}/scan.ply")
+    # The report leaves out the scan beyond the model's proximal end (its flat cap): the plane
+    # square to the model's elbow -> arm start axis through its farthest vertex along it.
+    kp = {k["name"]: k["position_mm"] for k in rep["model"]["keypoints"]}
+    if kp.get("elbow") and kp.get("arm_start"):
+        e = np.array(kp["elbow"], float) / 1e3
+        up = np.array(kp["arm_start"], float) / 1e3 - e
+        up /= np.linalg.norm(up)
+        limit = float(np.max((np.asarray(mesh.vertices, float) - e) @ up))
+        before = len(points)
+        points = points[(points - e) @ up <= limit]
+        print(f"{before - len(points)} scan points beyond the model's proximal end left out "
+              f"(report: {rep['deviation'].get('points_beyond_model_end')})")
     worst = 0.0
     rows = []
     scene = o3d.t.geometry.RaycastingScene()

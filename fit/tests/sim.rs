@@ -123,7 +123,10 @@ fn bounds(preset: Preset) -> [f64; 6] {
     match preset {
         // Round 2 (upper-arm prior): arm 1.5-1.6, hidden 2.35-2.6 measured; were 3.5 / 4.5.
         Preset::Stroke => [2.2, 1.0, 3.5, 3.0, 0.6, 3.0],
-        _ => [2.2, 1.0, 1.0, 3.0, 0.3, 0.6],
+        // Round 3 (the fingertip convention): hand 0.16 / 0.19, scan std 0.14 / 0.16 measured
+        // (healthy right 3, sports-injury left 4); were 0.80 / 0.95 and 0.39 / 0.50 with the
+        // tips mapped onto the template's joint cubes, bounds 1.0 and 0.6.
+        _ => [2.2, 1.0, 0.4, 3.0, 0.3, 0.3],
     }
 }
 
