@@ -520,7 +520,7 @@ pub fn pose(
     kp_out[0] = w_m;
     kp_out[ELBOW] = e_m;
     kp_out[ARM_START] = a_m;
-    for f in 0..5 {
+    for (f, tip) in tips.iter().enumerate() {
         let parent = if f == 0 {
             rig.wrist
         } else {
@@ -546,7 +546,7 @@ pub fn pose(
             // The distal phalanx ends, for the keypoint, at the centre of the tip's rounding
             // (the convention of `TipGeometry`), so the model's finger goes on past a measured
             // tip by its tip radius, as a finger does.
-            let (rh, rt) = match (j, tips[f]) {
+            let (rh, rt) = match (j, tip) {
                 (2, Some(g)) => (rest.head(b), g.centre),
                 _ => (rest.head(b), rest.tail(b)),
             };
