@@ -970,3 +970,53 @@ pub fn run(
     report.write(out)?;
     Ok(report)
 }
+
+#[cfg(test)]
+mod model_end_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// A box from z = 0 to 0.3 m (a limb with a flat end), keypoints elbow -> arm start along +z.
+    #[test]
+    fn points_beyond_the_model_end_are_left_out_and_counted() {
+        let (a, h) = (0.05f32, 0.3f32);
+        let v: Vec<Vec3> = (0..8)
+            .map(|i| {
+                Vec3::new(
+                    if i & 1 == 0 { -a } else { a },
+                    if i & 2 == 0 { -a } else { a },
+                    if i & 4 == 0 { 0.0 } else { h },
+                )
+            })
+            .collect();
+        let t = vec![
+            [0, 2, 1],
+            [1, 2, 3],
+            [4, 5, 6],
+            [5, 7, 6],
+            [0, 1, 4],
+            [1, 5, 4],
+            [2, 6, 3],
+            [3, 6, 7],
+            [0, 4, 2],
+            [2, 4, 6],
+            [1, 3, 5],
+            [3, 7, 5],
+        ];
+        let mesh = TriangleMesh::new(v, t).unwrap();
+        let mut kp =
+            Keypoints::from_positions([Vec3::ZERO; limbrig_geometry::keypoints::KEYPOINT_COUNT]);
+        kp.positions[limbrig_geometry::keypoints::ELBOW] = Some(Vec3::new(0.0, 0.0, 0.05));
+        kp.positions[limbrig_geometry::keypoints::ARM_START] = Some(Vec3::new(0.0, 0.0, 0.29));
+        let end = model_end(&mesh, &kp).unwrap();
+        assert!((end.2 - 0.25).abs() < 1e-6, "{end:?}");
+        let points = [0.1f32, 0.299, 0.301, 0.4].map(|z| Vec3::new(0.01, 0.0, z));
+        let (kept, beyond) = within_model_end(&points, Some(end));
+        assert_eq!(beyond, 2);
+        assert_eq!(kept, points[..2].to_vec());
+        // Without an elbow there is no end: nothing is left out.
+        kp.positions[limbrig_geometry::keypoints::ELBOW] = None;
+        assert!(model_end(&mesh, &kp).is_none());
+        assert_eq!(within_model_end(&points, None).1, 0);
+    }
+}
