@@ -125,6 +125,9 @@ pub struct Rig {
     pub digit: [[usize; 3]; 5],
     /// Vertices of the shoulder cap (on the cut plane).
     pub cap: Vec<u32>,
+    /// Per digit (thumb first): the template triangles with a corner whose largest skin weight
+    /// is on the distal phalanx (where [`tip_geometry`] cuts its sections).
+    pub tip_triangles: [Vec<u32>; 5],
 }
 
 impl Rig {
@@ -153,6 +156,28 @@ impl Rig {
                 *slot = b(&format!("finger{}-{}", f + 1, j + 1))?;
             }
         }
+        let dominant: Vec<u8> = arm
+            .joints()
+            .iter()
+            .zip(arm.weights())
+            .map(|(j, w)| {
+                (0..4)
+                    .max_by(|&a, &b| w[a].total_cmp(&w[b]))
+                    .map_or(u8::MAX, |k| j[k])
+            })
+            .collect();
+        let tip_triangles = std::array::from_fn(|f| {
+            let distal = digit[f][2];
+            arm.triangles()
+                .iter()
+                .enumerate()
+                .filter(|(_, t)| {
+                    t.iter()
+                        .any(|&v| usize::from(dominant[v as usize]) == distal)
+                })
+                .map(|(i, _)| i as u32)
+                .collect()
+        });
         Ok(Self {
             upper: [b("upperarm01")?, b("upperarm02")?],
             lower: [b("lowerarm01")?, b("lowerarm02")?],
@@ -165,8 +190,110 @@ impl Rig {
             ],
             digit,
             cap,
+            tip_triangles,
         })
     }
+}
+
+/// Where a digit's tip keypoint sits on a template shape.
+///
+/// The convention (one definition for the simulator, the landmark lifting and the fit; see
+/// the crate README): a tip keypoint is the centre of the fingertip's rounding, about one tip
+/// radius inside the skin's end, not the end of the finger. On the template that point is
+/// found from its own geometry: along the distal phalanx's axis (DIP -> the template's tip
+/// point), the skin ends at `end` (the farthest distal-phalanx vertex along the axis); the
+/// section square to the axis one local radius short of that end (the radius from the section's
+/// own perimeter, `P / 2 pi`, solved as a fixed point) is where a round tip starts; its
+/// centroid is `centre`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TipGeometry {
+    /// The template's own tip point (MakeHuman's `finger-N-4` joint cube).
+    pub template_tip: Vec3,
+    /// The centre of the tip's rounding: the point the measured tip keypoint maps onto.
+    pub centre: Vec3,
+    /// The local radius there (section perimeter / 2 pi), metres.
+    pub radius: f32,
+    /// How far the skin goes on past `template_tip` along the distal axis, metres (negative
+    /// if the joint cube lies outside the skin).
+    pub template_tip_depth: f32,
+    /// How far the skin goes on past `centre` along the distal axis, metres.
+    pub centre_depth: f32,
+}
+
+/// The section of `triangles` of `positions` by the plane through `o` with unit normal `n`:
+/// its perimeter and its centroid (the segments' midpoints weighted by their lengths).
+fn section_ring(
+    positions: &[Vec3],
+    triangles: &[[u32; 3]],
+    list: &[u32],
+    o: Vec3,
+    n: Vec3,
+) -> Option<(f32, Vec3)> {
+    let mut perimeter = 0.0f32;
+    let mut centroid = Vec3::ZERO;
+    for &t in list {
+        let tri = triangles[t as usize].map(|v| positions[v as usize]);
+        let d = tri.map(|p| (p - o).dot(n));
+        let mut ends = [Vec3::ZERO; 2];
+        let mut found = 0;
+        for i in 0..3 {
+            let (a, b) = (i, (i + 1) % 3);
+            if (d[a] < 0.0) != (d[b] < 0.0) && found < 2 {
+                let s = d[a] / (d[a] - d[b]);
+                ends[found] = tri[a] + (tri[b] - tri[a]) * s;
+                found += 1;
+            }
+        }
+        if found == 2 {
+            let l = ends[0].distance(ends[1]);
+            perimeter += l;
+            centroid += (ends[0] + ends[1]) * 0.5 * l;
+        }
+    }
+    (perimeter > 1e-5).then(|| (perimeter, centroid / perimeter))
+}
+
+/// The tip geometry of each digit (thumb first) of `shape` (see [`TipGeometry`]); `None` for
+/// a digit whose distal phalanx has no section (a broken template).
+#[must_use]
+pub fn tip_geometry(arm: &TemplateArm, rig: &Rig, shape: &Shape) -> [Option<TipGeometry>; 5] {
+    let rest = Rest { arm, shape };
+    std::array::from_fn(|f| {
+        let b = rig.digit[f][2];
+        let (h, t) = (rest.head(b), rest.tail(b));
+        let len = h.distance(t);
+        if len < 1e-4 {
+            return None;
+        }
+        let a = (t - h) / len;
+        let list = &rig.tip_triangles[f];
+        let tris = arm.triangles();
+        let end = list
+            .iter()
+            .flat_map(|&i| tris[i as usize])
+            .map(|v| (shape.positions[v as usize] - h).dot(a))
+            .fold(f32::MIN, f32::max);
+        if !end.is_finite() || end <= 0.0 {
+            return None;
+        }
+        let ring = |s: f32| section_ring(&shape.positions, tris, list, h + a * s, a);
+        let (mut p, mut c) = ring(0.5 * len.min(end))?;
+        for _ in 0..6 {
+            let r = p / std::f32::consts::TAU;
+            match ring((end - r).max(0.05 * end)) {
+                Some((p1, c1)) => (p, c) = (p1, c1),
+                None => break,
+            }
+        }
+        let radius = p / std::f32::consts::TAU;
+        Some(TipGeometry {
+            template_tip: t,
+            centre: c,
+            radius,
+            template_tip_depth: end - len,
+            centre_depth: end - (c - h).dot(a),
+        })
+    })
 }
 
 /// The rotation about unit `axis` that best turns `from` onto `to` (both projected
@@ -268,7 +395,7 @@ pub fn pose(
     let mut sources = [KeypointUse::Measured; KEYPOINT_COUNT];
     let (w_m, wrist_source) = match (keypoints[0], overrides.wrist) {
         (Some(w), _) => (w, KeypointUse::Measured),
-        (None, Some(w)) => (w, KeypointUse::Scan),
+        (None, Some(w)) => (slide_wrist(&rest, keypoints, e_m, w), KeypointUse::Scan),
         (None, None) => return Err(PoseError::Missing(0, names[0])),
     };
     sources[0] = wrist_source;
@@ -353,7 +480,16 @@ pub fn pose(
         })
         .unzip();
     let fitted = (src.len() >= 3).then(|| fit_rotation(&src, &dst)).flatten();
-    let r_hand = overrides.hand_rotation.or(fitted).unwrap_or(r_f0);
+    // Measured hand keypoints win over the scan's search for the hand's rotation (which
+    // matches the palm's surface only): with the wrist missing, the search's rotation put
+    // measured MCPs and PIPs 20-36 mm off the template's on sports-injury left medium seed 74.
+    let hand_measured = src.len() >= 3 + usize::from(keypoints[0].is_none());
+    let r_hand = if hand_measured {
+        fitted.or(overrides.hand_rotation)
+    } else {
+        overrides.hand_rotation.or(fitted)
+    }
+    .unwrap_or(r_f0);
     // Pronation: the hand's twist about the forearm, relative to the forearm's swing.
     let theta = twist_angle(r_f0.inverse() * r_hand, f_rest);
     let f_scale = f_meas.length() / (w - e).length().max(1e-3);
@@ -379,11 +515,12 @@ pub fn pose(
     } else {
         KeypointUse::Template
     };
+    let tips = tip_geometry(arm, rig, shape);
     let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
     kp_out[0] = w_m;
     kp_out[ELBOW] = e_m;
     kp_out[ARM_START] = a_m;
-    for f in 0..5 {
+    for (f, tip) in tips.iter().enumerate() {
         let parent = if f == 0 {
             rig.wrist
         } else {
@@ -406,7 +543,13 @@ pub fn pose(
         for j in 0..3 {
             let b = rig.digit[f][j];
             let (kh, kt) = (digit_keypoint(f, j), digit_keypoint(f, j + 1));
-            let (rh, rt) = (rest.head(b), rest.tail(b));
+            // The distal phalanx ends, for the keypoint, at the centre of the tip's rounding
+            // (the convention of `TipGeometry`), so the model's finger goes on past a measured
+            // tip by its tip radius, as a finger does.
+            let (rh, rt) = match (j, tip) {
+                (2, Some(g)) => (rest.head(b), g.centre),
+                _ => (rest.head(b), rest.tail(b)),
+            };
             let head = if j == 0 && f == 0 {
                 match keypoints[kh] {
                     Some(p) => p,
@@ -456,6 +599,11 @@ pub fn pose(
     let mid = a_m + (e_m - a_m) * (l1 / (l1 + l2).max(1e-6));
     joints[u1] = (a_m, mid);
     joints[u2] = (mid, e_m);
+    // A distal phalanx ends, as a joint, on its tip keypoint (the tip's centre), not at the
+    // template's joint cube that the tip's map carries past it.
+    for f in 0..5 {
+        joints[rig.digit[f][2]].1 = kp_out[digit_keypoint(f, 3)];
+    }
     let frames = (0..nb)
         .map(|b| {
             let rest_dir = (rest.tail(b) - rest.head(b)).normalize_or(Vec3::Y);
@@ -473,6 +621,44 @@ pub fn pose(
         joints,
         frames,
     })
+}
+
+/// The wrist found on the scan (`scan_wrist`, on the forearm's centre line), slid along the
+/// forearm (elbow -> that wrist) to where the measured hand puts it: the template's wrist under
+/// the rigid fit (rotation and translation) of its MCPs/CMC (or PIPs, as [`palm_keypoints`])
+/// onto the measured ones. Needs three of those; otherwise `scan_wrist` unchanged. The scan's
+/// search picks the wrist by the surface's residual along a smooth forearm, which barely
+/// changes over a few centimetres: on healthy left small seed 72 it put the wrist 27 mm off
+/// with all four MCPs measured within 6 mm.
+fn slide_wrist(
+    rest: &Rest<'_>,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    elbow: Vec3,
+    scan_wrist: Vec3,
+) -> Vec3 {
+    let (src, dst): (Vec<_>, Vec<_>) = [1usize, 5, 9, 13, 17]
+        .into_iter()
+        .filter_map(|k| keypoints[k].map(|m| (rest.kp(k).as_dvec3(), m.as_dvec3())))
+        .unzip();
+    if src.len() < 3 {
+        return scan_wrist;
+    }
+    let Ok(fit) = limbrig_geometry::kabsch(&src, &dst, None) else {
+        return scan_wrist;
+    };
+    let from_hand = fit
+        .target_from_source
+        .transform_point(rest.kp(0).as_dvec3())
+        .as_vec3();
+    let Some(axis) = (scan_wrist - elbow).try_normalize() else {
+        return scan_wrist;
+    };
+    let moved = scan_wrist + axis * (from_hand - scan_wrist).dot(axis);
+    if moved.is_finite() && (moved - elbow).dot(axis) > 0.02 {
+        moved
+    } else {
+        scan_wrist
+    }
 }
 
 /// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
@@ -565,4 +751,82 @@ pub fn skin_linear(arm: &TemplateArm, pose: &Pose) -> Vec<Mat3> {
             m
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn template() -> (TemplateArm, Rig, Shape) {
+        let arm = limbrig_template::builtin(limbrig_template::Side::Right).unwrap();
+        let rig = Rig::new(&arm).unwrap();
+        let shape = arm.default_shape();
+        (arm, rig, shape)
+    }
+
+    #[test]
+    fn the_template_tip_centre_is_a_tip_radius_inside_the_skin() {
+        let (arm, rig, shape) = template();
+        for (f, g) in tip_geometry(&arm, &rig, &shape).iter().enumerate() {
+            let g = g.unwrap();
+            // MakeHuman's tip cube sits at the skin's end (measured -0.6..1.8 mm): a keypoint
+            // of the simulator's (and the lifting's) convention is not there.
+            assert!(g.template_tip_depth.abs() < 2.5e-3, "digit {f}: {g:?}");
+            // A fingertip's radius, and the centre that far inside the end.
+            assert!((4e-3..8e-3).contains(&g.radius), "digit {f}: {g:?}");
+            assert!(
+                (g.centre_depth - g.radius).abs() < 0.5e-3,
+                "digit {f}: {g:?}"
+            );
+        }
+    }
+
+    /// Tips measured at the centres of the tips' rounding (the simulator's convention): the
+    /// posed fingers go on past them by about a tip radius. (With the tips mapped onto
+    /// MakeHuman's joint cubes, as before, the thumb ended 1.6 mm past its keypoint.)
+    #[test]
+    fn a_posed_finger_goes_on_past_its_tip_keypoint_by_the_tip_radius() {
+        let (arm, rig, shape) = template();
+        let tips = tip_geometry(&arm, &rig, &shape);
+        let rest = Rest {
+            arm: &arm,
+            shape: &shape,
+        };
+        // The template's own joints, the fingers 10 % longer (each phalanx stretches).
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] = std::array::from_fn(|k| Some(rest.kp(k)));
+        for f in 0..5 {
+            let base = rest.kp(digit_keypoint(f, 0));
+            for j in 1..4 {
+                let p = if j == 3 {
+                    tips[f].unwrap().centre
+                } else {
+                    rest.kp(digit_keypoint(f, j))
+                };
+                kp[digit_keypoint(f, j)] = Some(base + (p - base) * 1.1);
+            }
+        }
+        let p = pose(&arm, &rig, &shape, &kp, &PoseOverrides::default()).unwrap();
+        let posed = skin(&arm, &p, &shape.positions);
+        for f in 0..5 {
+            let (dip, tip) = (
+                kp[digit_keypoint(f, 2)].unwrap(),
+                kp[digit_keypoint(f, 3)].unwrap(),
+            );
+            let a = (tip - dip).normalize();
+            let past = rig.tip_triangles[f]
+                .iter()
+                .flat_map(|&t| arm.triangles()[t as usize])
+                .map(|v| (posed[v as usize] - tip).dot(a))
+                .fold(f32::MIN, f32::max);
+            let r = tips[f].unwrap().radius;
+            assert!(
+                (0.8 * r..1.5 * r).contains(&past),
+                "digit {f}: the skin ends {:.1} mm past the tip keypoint, radius {:.1} mm",
+                past * 1e3,
+                r * 1e3
+            );
+            assert!(p.joints[rig.digit[f][2]].1.distance(tip) < 1e-6);
+        }
+    }
 }

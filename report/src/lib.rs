@@ -171,6 +171,11 @@ pub struct Comparison {
     pub tester: &'static str,
     /// Tester points measured.
     pub points: usize,
+    /// Tester points left out beyond the model's proximal end ([`model_end`]: the plane square
+    /// to the model's elbow -> arm start axis through its farthest vertex along it; the model
+    /// is cut there, flat, by design, so a point beyond has no model surface to be measured
+    /// against).
+    pub points_beyond_model_end: usize,
     /// Table 1: every point.
     pub whole: Stats,
     /// Per region (points whose closest model point is in it).
@@ -375,6 +380,7 @@ fn compare_with(
         comparison: Comparison {
             tester,
             points: points.len(),
+            points_beyond_model_end: 0,
             whole,
             regions: rows,
             sections: section_rows,
@@ -425,6 +431,42 @@ fn scan_facts(scan: &ScanDir) -> ScanFacts {
             .and_then(|s| s.as_str())
             .map(str::to_owned),
         acquisitions,
+    }
+}
+
+/// The model's proximal end: its elbow, the unit axis elbow -> arm start (its keypoints) and
+/// the farthest model vertex along it, metres. A `limbrig fit` model ends there in a flat cap
+/// square to that axis through the arm start; the scan goes on (the simulated upper arm ends
+/// in a hemisphere past the arm start, ~10 mm of which the scan sees). `None` without both
+/// keypoints.
+#[must_use]
+pub fn model_end(mesh: &TriangleMesh, k: &Keypoints) -> Option<(Vec3, Vec3, f32)> {
+    use limbrig_geometry::keypoints::{ARM_START, ELBOW};
+    let (e, a) = (k.get(ELBOW)?, k.get(ARM_START)?);
+    let up = (a - e).try_normalize()?;
+    let l = mesh
+        .vertices()
+        .iter()
+        .map(|p| (*p - e).dot(up))
+        .filter(|d| d.is_finite())
+        .fold(f32::MIN, f32::max);
+    (l > f32::MIN).then_some((e, up, l))
+}
+
+/// `points` within the model's proximal end (all of them without one), and how many were
+/// left out.
+fn within_model_end(points: &[Vec3], end: Option<(Vec3, Vec3, f32)>) -> (Vec<Vec3>, usize) {
+    match end {
+        Some((e, up, l)) => {
+            let kept: Vec<Vec3> = points
+                .iter()
+                .copied()
+                .filter(|p| (*p - e).dot(up) <= l)
+                .collect();
+            let beyond = points.len() - kept.len();
+            (kept, beyond)
+        }
+        None => (points.to_vec(), 0),
     }
 }
 
@@ -490,9 +532,11 @@ fn truth_comparison(
                 None => all.clone(),
             };
             let beyond = all.len() - sample.len();
+            let (sample, beyond_model) = within_model_end(&sample, model_end(mesh, keypoints));
             let t_sample = ms(t);
             let t = Instant::now();
-            let m = compare_with("truth", &sample, surface, mesh, regions, keypoints);
+            let mut m = compare_with("truth", &sample, surface, mesh, regions, keypoints);
+            m.comparison.points_beyond_model_end = beyond_model;
             let at_true = measure::measure(mesh, surface.bvh(), &truth.keypoints, side);
             (
                 m,
@@ -605,14 +649,12 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
                 || {
                     let t = Instant::now();
                     let scan = inputs.scan.as_ref().map(|s| {
-                        compare_with(
-                            "scan",
-                            s.cloud.positions(),
-                            &surface,
-                            mesh,
-                            regions,
-                            keypoints,
-                        )
+                        let (points, beyond) =
+                            within_model_end(s.cloud.positions(), model_end(mesh, keypoints));
+                        let mut m =
+                            compare_with("scan", &points, &surface, mesh, regions, keypoints);
+                        m.comparison.points_beyond_model_end = beyond;
+                        m
                     });
                     (scan, ms(t))
                 },
@@ -927,4 +969,54 @@ pub fn run(
     let report = build(&inputs, options)?;
     report.write(out)?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod model_end_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// A box from z = 0 to 0.3 m (a limb with a flat end), keypoints elbow -> arm start along +z.
+    #[test]
+    fn points_beyond_the_model_end_are_left_out_and_counted() {
+        let (a, h) = (0.05f32, 0.3f32);
+        let v: Vec<Vec3> = (0..8)
+            .map(|i| {
+                Vec3::new(
+                    if i & 1 == 0 { -a } else { a },
+                    if i & 2 == 0 { -a } else { a },
+                    if i & 4 == 0 { 0.0 } else { h },
+                )
+            })
+            .collect();
+        let t = vec![
+            [0, 2, 1],
+            [1, 2, 3],
+            [4, 5, 6],
+            [5, 7, 6],
+            [0, 1, 4],
+            [1, 5, 4],
+            [2, 6, 3],
+            [3, 6, 7],
+            [0, 4, 2],
+            [2, 4, 6],
+            [1, 3, 5],
+            [3, 7, 5],
+        ];
+        let mesh = TriangleMesh::new(v, t).unwrap();
+        let mut kp =
+            Keypoints::from_positions([Vec3::ZERO; limbrig_geometry::keypoints::KEYPOINT_COUNT]);
+        kp.positions[limbrig_geometry::keypoints::ELBOW] = Some(Vec3::new(0.0, 0.0, 0.05));
+        kp.positions[limbrig_geometry::keypoints::ARM_START] = Some(Vec3::new(0.0, 0.0, 0.29));
+        let end = model_end(&mesh, &kp).unwrap();
+        assert!((end.2 - 0.25).abs() < 1e-6, "{end:?}");
+        let points = [0.1f32, 0.299, 0.301, 0.4].map(|z| Vec3::new(0.01, 0.0, z));
+        let (kept, beyond) = within_model_end(&points, Some(end));
+        assert_eq!(beyond, 2);
+        assert_eq!(kept, points[..2].to_vec());
+        // Without an elbow there is no end: nothing is left out.
+        kp.positions[limbrig_geometry::keypoints::ELBOW] = None;
+        assert!(model_end(&mesh, &kp).is_none());
+        assert_eq!(within_model_end(&points, None).1, 0);
+    }
 }
