@@ -1134,11 +1134,6 @@ mod tests {
             }
         }
     }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
 
     /// The template's own hand moved rigidly: its knuckles put the wrist back where the move put
     /// the template's wrist, on the elbow's side of them (the other root of the sphere-line
