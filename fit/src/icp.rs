@@ -292,7 +292,28 @@ pub fn overrides_from(
         blob: Some(p.clone()),
         source: None,
     });
-    search(arm, rig, shape, keypoints, scan, prev.as_ref()).overrides
+    search(
+        arm,
+        rig,
+        shape,
+        keypoints,
+        scan,
+        prev.as_ref(),
+        HandChoice::Auto,
+    )
+    .overrides
+}
+
+/// Which of [`search`]'s two hand searches to keep where the hand's pose comes from the scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HandChoice {
+    /// By their scores ([`GRID_MARGIN`]).
+    #[default]
+    Auto,
+    /// The blob's.
+    Blob,
+    /// Round 2's grid.
+    Grid,
 }
 
 /// What [`search`] found.
@@ -328,6 +349,7 @@ pub fn search(
     keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
     scan: &ScanIndex,
     previous: Option<&HandSearch>,
+    choice: HandChoice,
 ) -> HandSearch {
     let blob = blob_overrides(
         arm,
@@ -384,7 +406,12 @@ pub fn search(
         sb.sqrt() * 1e3,
         sl.sqrt() * 1e3
     );
-    if sl < GRID_MARGIN * sb {
+    let grid = match choice {
+        HandChoice::Auto => sl < GRID_MARGIN * sb,
+        HandChoice::Blob => false,
+        HandChoice::Grid => true,
+    };
+    if grid {
         HandSearch {
             overrides: legacy,
             blob: Some(blob),

@@ -80,6 +80,10 @@ pub struct FitSettings {
     /// Map the posed template's upper arm onto the elliptic cone fitted through the scanned
     /// part of the upper arm before the surface fit ([`prior`]).
     pub upper_arm_prior: bool,
+    /// Which hand search to keep where the hand's pose comes from the scan
+    /// ([`icp::HandChoice::Auto`]: [`fit_with`] fits with both and keeps the model closer to
+    /// the scan).
+    pub hand_choice: icp::HandChoice,
 }
 
 impl Default for FitSettings {
@@ -96,6 +100,7 @@ impl Default for FitSettings {
             hand_weight: 0.6,
             shrinkwrap_hand_weight: 0.2,
             upper_arm_prior: true,
+            hand_choice: icp::HandChoice::Auto,
         }
     }
 }
@@ -243,6 +248,71 @@ pub fn fit_with(
     arm: TemplateArm,
     settings: &FitSettings,
 ) -> Result<FitResult, FitError> {
+    if settings.hand_choice != icp::HandChoice::Auto || settings.method != Method::Limbrig {
+        return fit_once(input, arm, settings);
+    }
+    let first = fit_once(input, arm.clone(), settings)?;
+    // A hand posed by the scan's search (no hand landmarks: the stroke fist): the two searches'
+    // scores on the posed template cannot tell a fist turned over from one the right way round
+    // (stroke right small seed 7: 10.5 vs 11.6 mm, and the one kept lay 11.5 mm from the truth,
+    // the other 7.9), so the whole fit runs with the other one too, and the model that passes
+    // its checks and lies closer to the scan is kept.
+    let other = match first.hand_search {
+        Some("grid") => icp::HandChoice::Blob,
+        Some("blob") => icp::HandChoice::Grid,
+        _ => return Ok(first),
+    };
+    let second_settings = FitSettings {
+        hand_choice: other,
+        ..settings.clone()
+    };
+    let second = fit_once(input, arm, &second_settings)?;
+    let (a, b) = (closeness(&first, input), closeness(&second, input));
+    tracing::debug!(
+        "hand searches: kept {:?} {a:?}, other {b:?}",
+        first.hand_search
+    );
+    Ok(if b < a { second } else { first })
+}
+
+/// How a fit ranks: a model failing its checks last, then by the RMS distance of the scan's
+/// points (every 4th, inside the cap plane) to the model's surface.
+fn closeness(fit: &FitResult, input: &FitInput) -> (bool, f64) {
+    let fails = !check::check(&fit.model).ok();
+    let Ok(mesh) = limbrig_geometry::TriangleMesh::new(
+        fit.model.positions.clone(),
+        fit.model.triangles.clone(),
+    ) else {
+        return (true, f64::INFINITY);
+    };
+    let Ok(bvh) = limbrig_geometry::Bvh::build(&mesh) else {
+        return (true, f64::INFINITY);
+    };
+    let (e, a) = (fit.pose.keypoints[ELBOW], fit.pose.keypoints[ARM_START]);
+    let axis = (a - e).normalize_or(Vec3::X);
+    let pts: Vec<Vec3> = input
+        .points
+        .iter()
+        .step_by(4)
+        .filter(|p| (**p - a).dot(axis) < 0.0)
+        .copied()
+        .collect();
+    let d: Vec<f64> = bvh
+        .closest_points(&pts)
+        .into_iter()
+        .flatten()
+        .map(|c| f64::from(c.distance()).powi(2))
+        .collect();
+    let rms = (d.iter().sum::<f64>() / d.len().max(1) as f64).sqrt();
+    (fails, rms)
+}
+
+/// One fit with the settings' hand search ([`fit_with`] may run two).
+fn fit_once(
+    input: &FitInput,
+    arm: TemplateArm,
+    settings: &FitSettings,
+) -> Result<FitResult, FitError> {
     input.validate()?;
     if arm.side() != input.side {
         return Err(InputError::TemplateSide {
@@ -285,7 +355,15 @@ pub fn fit_with(
     let t = Instant::now();
     let mut coeffs = shape::Coefficients::zero(&arm);
     let mut shaped = arm.default_shape();
-    let mut hand_search = icp::search(&arm, &rig, &shaped, &input.keypoints, &scan, None);
+    let mut hand_search = icp::search(
+        &arm,
+        &rig,
+        &shaped,
+        &input.keypoints,
+        &scan,
+        None,
+        settings.hand_choice,
+    );
     let overrides = hand_search.overrides.clone();
     stages.push(StageRecord {
         stage: "keypoints".into(),
@@ -333,6 +411,7 @@ pub fn fit_with(
                 &input.keypoints,
                 &scan,
                 Some(&hand_search),
+                settings.hand_choice,
             );
             overrides = hand_search.overrides.clone();
         }
