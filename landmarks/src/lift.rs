@@ -18,7 +18,7 @@ use crate::landmarker::{Hand2d, Handedness};
 /// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6).
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
     0.0255, // 0 wrist (see above)
-    0.012, 0.009, 0.008, 0.006, // thumb CMC, MCP, IP, tip
+    0.012, 0.0105, 0.008, 0.006, // thumb CMC, MCP, IP, tip
     0.010, 0.008, 0.007, 0.006, // index MCP, PIP, DIP, tip
     0.010, 0.008, 0.007, 0.006, // middle
     0.010, 0.008, 0.007, 0.006, // ring
@@ -33,14 +33,29 @@ pub const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
 /// (first metacarpal ~46 mm, proximal phalanx ~32 mm, joint centre to joint centre).
 pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
 
-/// How far (metres) MediaPipe's finger-base landmarks (the thumb MCP and the four finger MCPs)
-/// lie distal of the MCP joint centres along the metacarpal, seen from the palm and from the
-/// back of the hand. The network marks where the finger leaves the palm in the image: from the
-/// palm that is the finger's base crease, well distal of the joint; from the back it is the
-/// knuckle, nearer the joint. Measured on the simulated ring against the true joint centres
-/// (healthy preset, seeds 1-6, per camera, errors below 20 mm): the medians along the
-/// metacarpal were 4.4-9.8 mm from the palm and 2.0-4.6 mm from the back.
-pub const MCP_DISTAL_M: [f64; 2] = [0.007, 0.003];
+/// How far (metres) MediaPipe's finger MCP landmarks (index to pinky) lie distal of the MCP
+/// joint centres along the metacarpal, by the side of the hand the camera sees: the palm, edge
+/// on, the back (the facing cosine of [`back_facing_camera`] at -0.6, 0 and +0.6, linear between,
+/// constant beyond). The network marks where the finger leaves the palm in the image: from the
+/// back that is the knuckle, near the joint; from the palm the base crease, farther; edge on, the
+/// web between the fingers, farthest. Measured on the simulated ring (healthy preset, both arms,
+/// all sizes, 21 sessions of sim_ring's seeds 1-6; see the crate README): the network's pixel lay
+/// distal of the true joint's projection along the metacarpal by (median, mm at the joint)
+/// 6.3-9.8 from the palm (facing cosine below -0.6), 10-13 edge on (|c| < 0.3) and 3.4-6.2 from
+/// the back (above 0.6).
+pub const MCP_DISTAL_M: [f64; 3] = [0.008, 0.011, 0.0045];
+
+/// The same for the thumb MCP, along the first metacarpal (same measurement: 6.2 from the palm,
+/// 7-14 edge on, 3.4 from the back, after [`LiftConfig::anatomical_thumb_cmc`]).
+pub const THUMB_MCP_DISTAL_M: [f64; 3] = [0.0065, 0.010, 0.0035];
+
+/// How deep (metres, across the metacarpal) the finger MCP joint centres lie behind the skin the
+/// camera sees, from the palm, edge on and from the back (interpolated as [`MCP_DISTAL_M`]):
+/// replaces [`JOINT_DEPTH_M`] at the four finger MCPs. From the back the ray meets the knuckle
+/// (the metacarpal head's bump), from the palm the palmar pad, thicker. Measured as
+/// [`MCP_DISTAL_M`] where the 2D position was within 6 mm of the joint: 12.3 mm from the back
+/// (quartiles 11.3-13.6), 19 mm from the palm (15-28), 24-27 edge on.
+pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 
 /// How far (metres) MediaPipe's wrist landmark lies distal of the wrist joint centre along the
 /// hand's axis (wrist towards the middle MCP), seen from the palm and from the back of the
@@ -50,7 +65,8 @@ pub const MCP_DISTAL_M: [f64; 2] = [0.007, 0.003];
 /// the axis were 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm.
 pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
 
-/// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
+/// The finger-base landmarks [`MCP_DISTAL_M`] and [`THUMB_MCP_DISTAL_M`] move: thumb MCP, index,
+/// middle, ring, pinky MCP.
 pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
 
 /// Errors from lifting one camera's landmarks.
@@ -130,10 +146,15 @@ pub struct LiftConfig {
     /// trapeziometacarpal joint: move it proximally along the metacarpal to the joint, using
     /// [`THUMB_METACARPAL_OVER_PROXIMAL`] and the network's own 3D thumb.
     pub anatomical_thumb_cmc: bool,
-    /// Move the finger-base landmarks proximally along their metacarpals by this much (metres)
-    /// when the camera sees the palm (first) or the back of the hand (second), to the joint
-    /// centre ([`MCP_DISTAL_M`]); zeros turn it off.
-    pub mcp_distal_m: [f64; 2],
+    /// Move the finger MCP landmarks proximally along their metacarpals by this much (metres)
+    /// when the camera sees the palm, the hand edge on, or its back, to the joint centre
+    /// ([`MCP_DISTAL_M`]; interpolated in the facing cosine); zeros turn it off.
+    pub mcp_distal_m: [f64; 3],
+    /// The same for the thumb MCP ([`THUMB_MCP_DISTAL_M`]).
+    pub thumb_mcp_distal_m: [f64; 3],
+    /// Skin-to-joint depth at the four finger MCPs from the palm, edge on, the back
+    /// ([`MCP_JOINT_DEPTH_M`]), in place of `joint_depth_m` there.
+    pub mcp_joint_depth_m: [f64; 3],
     /// Move the wrist landmark proximally along the hand's axis by this much (metres) when the
     /// camera sees the palm (first) or the back of the hand (second), to the wrist joint centre
     /// ([`WRIST_DISTAL_M`]); zeros turn it off.
@@ -153,6 +174,8 @@ impl Default for LiftConfig {
             min_ray_bone_deg: 25.0,
             anatomical_thumb_cmc: true,
             mcp_distal_m: MCP_DISTAL_M,
+            thumb_mcp_distal_m: THUMB_MCP_DISTAL_M,
+            mcp_joint_depth_m: MCP_JOINT_DEPTH_M,
             wrist_distal_m: WRIST_DISTAL_M,
         }
     }
@@ -389,9 +412,12 @@ pub fn lift_with(
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
     }
-    // Which side of the hand the camera sees picks the palm or the back offsets.
-    let palm_side = back_facing_camera(hand, &geometry.colour).is_some_and(|c| c < 0.0);
+    // Which side of the hand faces the camera picks the palm or the back offsets (the MCPs'
+    // change gradually through edge on; a degenerate 3D hand counts as edge on).
+    let facing = back_facing_camera(hand, &geometry.colour);
+    let palm_side = facing.is_some_and(|c| c < 0.0);
     let by_side = |pair: [f64; 2]| if palm_side { pair[0] } else { pair[1] };
+    let c = facing.unwrap_or(0.0);
     // Both steps below take their directions from the network's pixels, so neither moves the
     // other's base (the MCPs step toward the network's wrist, the wrist away from the network's
     // middle MCP).
@@ -399,9 +425,14 @@ pub fn lift_with(
     if config.wrist_distal_m != [0.0, 0.0] {
         wrist_to_joint_centre(&mut px, &network, &world, by_side(config.wrist_distal_m));
     }
-    if config.mcp_distal_m != [0.0, 0.0] {
-        mcps_to_joint_centres(&mut px, &network, &world, by_side(config.mcp_distal_m));
+    let (finger_shift, thumb_shift) = (
+        by_facing(config.mcp_distal_m, c),
+        by_facing(config.thumb_mcp_distal_m, c),
+    );
+    if finger_shift != 0.0 || thumb_shift != 0.0 {
+        mcps_to_joint_centres(&mut px, &network, &world, finger_shift, thumb_shift);
     }
+    let mcp_depth = by_facing(config.mcp_joint_depth_m, c);
     // Hand scale in the image: the network's wrist to the middle MCP at its joint centre, ~90 mm
     // on an adult hand (the window radius was tuned with this span).
     let span_px = (px[9] - network[0]).length().max(1.0);
@@ -470,7 +501,11 @@ pub fn lift_with(
         }
         let skin = geometry.colour.deproject(*p, f64::from(z));
         let ray = skin.normalize_or_zero();
-        let step = f64::from(config.joint_depth_m[i]);
+        let step = if MCPS[1..].contains(&i) {
+            mcp_depth
+        } else {
+            f64::from(config.joint_depth_m[i])
+        };
         let step = if TIPS.contains(&i) {
             step
         } else {
@@ -534,19 +569,32 @@ pub fn back_facing_camera(hand: &Hand2d, colour: &Intrinsics) -> Option<f64> {
     c.is_finite().then_some(c)
 }
 
-/// Move the finger-base landmarks ([`MCPS`]) `shift` metres proximally along their metacarpals
-/// (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves along the
-/// image of the metacarpal by `shift` over the metacarpal's length in the network's 3D hand,
-/// so a metacarpal seen end on barely moves.
+/// A value given from the palm, edge on and from the back (facing cosine -0.6, 0, +0.6), at
+/// facing cosine `c`: linear between, constant beyond.
+#[must_use]
+pub fn by_facing([palm, edge, back]: [f64; 3], c: f64) -> f64 {
+    let t = (c / 0.6).clamp(-1.0, 1.0);
+    if t < 0.0 {
+        edge + (palm - edge) * -t
+    } else {
+        edge + (back - edge) * t
+    }
+}
+
+/// Move the finger MCPs `shift` and the thumb MCP `thumb_shift` metres proximally along their
+/// metacarpals (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves
+/// along the image of the metacarpal by the shift over the metacarpal's length in the network's
+/// 3D hand, so a metacarpal seen end on barely moves.
 fn mcps_to_joint_centres(
     px: &mut [DVec2],
     network: &[DVec2],
     world: &[[f32; 3]; NUM_LANDMARKS],
     shift: f64,
+    thumb_shift: f64,
 ) {
     for &i in &MCPS {
-        let base = if i == 2 { 1 } else { 0 };
-        step_along(px, network, world, i, [i, base], shift, 0.01, 0.5);
+        let (base, s) = if i == 2 { (1, thumb_shift) } else { (0, shift) };
+        step_along(px, network, world, i, [i, base], s, 0.01, 0.5);
     }
 }
 
@@ -688,7 +736,7 @@ mod tests {
         let hand = back_of_right_hand();
         let mut px = pixels(&hand);
         let before = px.clone();
-        mcps_to_joint_centres(&mut px, &before, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut px, &before, &hand.world, 0.007, 0.007);
         // 2000 px/m: 7 mm is 14 px toward the wrist (the thumb's: toward its CMC).
         for (i, base) in [(5, 0), (9, 0), (13, 0), (17, 0), (2, 1)] {
             let moved = px[i] - before[i];
@@ -707,7 +755,7 @@ mod tests {
         let network = pixels(&hand);
         let mut px = network.clone();
         wrist_to_joint_centre(&mut px, &network, &hand.world, 0.018);
-        mcps_to_joint_centres(&mut px, &network, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut px, &network, &hand.world, 0.007, 0.007);
         // Each step moves by its own shift along the network's own lines: the middle MCP 7 mm
         // (14 px at 2000 px/m) toward the network's wrist, not toward the moved one.
         let moved = px[9] - network[9];
@@ -717,7 +765,7 @@ mod tests {
         assert!(((px[0] - network[0]).length() - 36.0).abs() < 0.05);
         // Either order gives the same pixels.
         let mut other = network.clone();
-        mcps_to_joint_centres(&mut other, &network, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut other, &network, &hand.world, 0.007, 0.007);
         wrist_to_joint_centre(&mut other, &network, &hand.world, 0.018);
         assert_eq!(px, other);
     }

@@ -5,8 +5,8 @@
 
 use glam::DVec3;
 use limbrig_landmarks::{
-    CameraGeometry, Hand3d, HandLandmarker, LANDMARK_NAMES, LandmarkerConfig, NUM_LANDMARKS, fuse,
-    lift,
+    CameraGeometry, Hand3d, HandLandmarker, LANDMARK_NAMES, LandmarkerConfig, LiftConfig,
+    NUM_LANDMARKS, fuse, lift, lift_with,
 };
 use limbrig_sim::scene::Scene;
 use limbrig_sim::{BodySize, Patient, PatientParams, Preset, RingConfig, Side, SimRing, session};
@@ -31,7 +31,7 @@ fn run(preset: Preset, side: Side, acquisitions: usize, seed: u64) -> Outcome {
     let mut landmarker = HandLandmarker::new(LandmarkerConfig::default()).unwrap_or_else(|e| {
         panic!("cannot start the hand landmarker: {e}\nrun scripts/setup (it fetches ONNX Runtime)")
     });
-    let params = PatientParams::preset(preset, BodySize::Medium, side);
+    let params = PatientParams::preset(preset, size(), side);
     let patient = Patient::build(&params).expect("preset builds");
     let plan = session::plan(
         &session::SessionConfig {
@@ -97,6 +97,28 @@ fn run(preset: Preset, side: Side, acquisitions: usize, seed: u64) -> Outcome {
                 Some(hand) => {
                     let h3 = lift(&hand, &frame.depth, &geometry).expect("sizes match");
                     if let Some(path) = std::env::var_os("LIMBRIG_LANDMARKS_JSON") {
+                        // The skin points behind each step: at the network's own pixels, and
+                        // at the pixels after the 2D steps (MCPs, wrist), neither lifted.
+                        let skin_cfg = |steps: bool| {
+                            let d = LiftConfig::default();
+                            LiftConfig {
+                                joint_depth_m: [0.0; NUM_LANDMARKS],
+                                mcp_distal_m: if steps { d.mcp_distal_m } else { [0.0; 3] },
+                                thumb_mcp_distal_m: if steps {
+                                    d.thumb_mcp_distal_m
+                                } else {
+                                    [0.0; 3]
+                                },
+                                mcp_joint_depth_m: [0.0; 3],
+                                wrist_distal_m: if steps { d.wrist_distal_m } else { [0.0; 2] },
+                                anatomical_thumb_cmc: steps,
+                                ..d
+                            }
+                        };
+                        let skin_raw = lift_with(&hand, &frame.depth, &geometry, &skin_cfg(false))
+                            .expect("sizes match");
+                        let skin = lift_with(&hand, &frame.depth, &geometry, &skin_cfg(true))
+                            .expect("sizes match");
                         use std::io::Write as _;
                         let truth: Vec<[f64; 3]> = (0..NUM_LANDMARKS)
                             .map(|k| {
@@ -114,7 +136,8 @@ fn run(preset: Preset, side: Side, acquisitions: usize, seed: u64) -> Outcome {
                         let line = serde_json::json!({
                             "preset": format!("{preset:?}"), "seed": seed, "acq": acq.index,
                             "cam": i, "hand2d": hand, "lifted": h3, "truth": truth,
-                            "eye": eye.to_array(),
+                            "eye": eye.to_array(), "side": format!("{side:?}"),
+                            "size": format!("{:?}", size()), "skin_raw": skin_raw, "skin": skin,
                         });
                         let mut f = std::fs::OpenOptions::new()
                             .create(true)
@@ -177,6 +200,22 @@ fn run(preset: Preset, side: Side, acquisitions: usize, seed: u64) -> Outcome {
         }
         let fused = fuse(&hands);
         assert_eq!(fused.landmarks.len(), NUM_LANDMARKS);
+        if let Some(path) = std::env::var_os("LIMBRIG_LANDMARKS_JSON") {
+            use std::io::Write as _;
+            let truth: Vec<[f64; 3]> = (0..NUM_LANDMARKS)
+                .map(|k| truth_ring(k).to_array())
+                .collect();
+            let line = serde_json::json!({
+                "preset": format!("{preset:?}"), "seed": seed, "acq": acq.index, "fused": fused,
+                "truth": truth, "side": format!("{side:?}"), "size": format!("{:?}", size()),
+            });
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .expect("json dump");
+            writeln!(f, "{line}").expect("json dump");
+        }
         let ring_from_world = acq.world_from_ring.inverse();
         let truth_of = |k: usize| {
             ring_from_world.transform_point(
@@ -397,6 +436,26 @@ fn report(name: &str, o: &Outcome) -> (f64, f64, f64, usize, usize) {
     (median(&all), median(&tips), max, all.len(), total)
 }
 
+/// The body size of the scripted sessions: `LIMBRIG_SIM_SIZE=small|medium|large`, else medium.
+fn size() -> BodySize {
+    match std::env::var("LIMBRIG_SIM_SIZE").as_deref() {
+        Ok("small") => BodySize::Small,
+        Ok("large") => BodySize::Large,
+        Ok("medium") | Err(_) => BodySize::Medium,
+        Ok(other) => panic!("LIMBRIG_SIM_SIZE: small, medium or large, not {other}"),
+    }
+}
+
+/// The arm of the scripted sessions where a test does not fix it: `LIMBRIG_SIM_SIDE=left|right`.
+fn side_or(default: Side) -> Side {
+    match std::env::var("LIMBRIG_SIM_SIDE").as_deref() {
+        Ok("left") => Side::Left,
+        Ok("right") => Side::Right,
+        Err(_) => default,
+        Ok(other) => panic!("LIMBRIG_SIM_SIDE: left or right, not {other}"),
+    }
+}
+
 /// Seeds of the scripted sessions: `LIMBRIG_SIM_SEEDS=1,2,3`, else the test's default.
 fn seeds(default: &[u64]) -> Vec<u64> {
     std::env::var("LIMBRIG_SIM_SEEDS").map_or_else(
@@ -492,7 +551,7 @@ fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let o = run_seeds(
         Preset::Healthy,
-        Side::Right,
+        side_or(Side::Right),
         ACQUISITIONS,
         &seeds(&[1, 2, 3]),
     );

@@ -166,9 +166,10 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         if angle > 20f64.to_radians() && on_fa.distance(on_ua) < 0.03 {
             // On the forearm's axis: it is the longer, better determined of the two.
             out.elbow = Some(on_fa);
-            // Where the upper arm stops widening towards the shoulder (a scan's rounded end
-            // narrows again), or the scan's last slice on its axis when it never does.
-            out.arm_start = widest_end(&ua).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
+            // The proximal end of the scan on the upper arm's axis: where its slices stop
+            // holding the limb's whole skin.
+            out.arm_start =
+                scan_end(&ua, UPPER_SLICE_M).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
         }
         out.upper_arm = Some(ua);
     }
@@ -178,6 +179,9 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
     }
     Some(out)
 }
+
+/// Slice thickness along the upper arm's axis, metres.
+const UPPER_SLICE_M: f64 = 0.010;
 
 /// The upper arm's axis from the points proximal of the forearm and off its axis. A short
 /// scanned upper arm (100 mm of a limb 80 mm across) has no clear principal direction, so two
@@ -201,7 +205,7 @@ fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
         };
         let mut fit = None;
         for _ in 0..4 {
-            let Some(f) = fit_axis(upper, &axis, 0.010, 0.005) else {
+            let Some(f) = fit_axis(upper, &axis, UPPER_SLICE_M, 0.005) else {
                 break;
             };
             let turned = f.axis.direction.dot(axis.direction).clamp(-1.0, 1.0).acos();
@@ -225,33 +229,44 @@ fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
     best.map(|b| b.3)
 }
 
-/// Where the limb's round part ends along an axis fit's slices (sorted from the elbow outwards).
-/// A scan that reaches a rounded end (the slices narrow there) gives the end's centre: each end
-/// slice narrower than the limb (radius r < 0.97 R, R the median radius of the inner slices)
-/// lies sqrt(R^2 - r^2) beyond it. A scan that stops on the limb gives its last slice.
-fn widest_end(fit: &AxisFit) -> Option<DVec3> {
+/// Below this fraction of the limb's slice point count (the median of the inner slices) the
+/// scan is ending. The centreline's points are on a 2 mm grid, so a slice's count is the skin
+/// area seen in it: flat along the limb, falling where the skin rounds off out of the cameras'
+/// view or where the scan stops. Tuned on the twelve demo sessions of seeds 71-82 (the
+/// simulated upper arm ends in a round cap centred on the true arm start, and the scan runs
+/// 12-18 mm past it on the side the ring sees, narrowing too little to tell in the slices'
+/// radii): arm start errors along the axis -3.6..+6.0 mm with 0.85 (0.8: -1.4..+7.3, 0.9:
+/// -5.9..+2.5).
+const END_COUNT_FRACTION: f64 = 0.85;
+
+/// Where the scan ends along an axis fit's slices (sorted from the elbow outwards): where the
+/// slices' point counts fall below [`END_COUNT_FRACTION`] of the limb's, interpolated between
+/// slice centres; the far edge of the last slice when none falls (a scan cut off square).
+fn scan_end(fit: &AxisFit, slice_m: f64) -> Option<DVec3> {
     let s = &fit.slices;
     let last = s.last()?;
     if s.len() < 4 {
         return Some(fit.axis.at(last.along));
     }
-    let inner = &s[s.len() / 4..s.len() - s.len() / 4];
-    let mut radii: Vec<f64> = inner.iter().map(|x| x.radius).collect();
-    radii.sort_by(f64::total_cmp);
-    let r_limb = radii[radii.len() / 2];
-    let ends: Vec<f64> = s[s.len() / 2..]
+    let mut counts: Vec<usize> = s[s.len() / 4..s.len() - s.len() / 4]
         .iter()
-        .filter(|x| x.radius < 0.97 * r_limb)
-        .map(|x| x.along - (r_limb * r_limb - x.radius * x.radius).sqrt())
+        .map(|x| x.points)
         .collect();
-    let u = if ends.is_empty() {
-        last.along
-    } else {
-        let mut e = ends;
-        e.sort_by(f64::total_cmp);
-        e[e.len() / 2]
-    };
-    Some(fit.axis.at(u))
+    counts.sort_unstable();
+    let threshold = END_COUNT_FRACTION * counts[counts.len() / 2] as f64;
+    for w in s[s.len() / 2 - 1..].windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        let (na, nb) = (a.points as f64, b.points as f64);
+        if nb < threshold {
+            let u = if na >= threshold {
+                a.along + (na - threshold) / (na - nb) * (b.along - a.along)
+            } else {
+                a.along
+            };
+            return Some(fit.axis.at(u));
+        }
+    }
+    Some(fit.axis.at(last.along + 0.5 * slice_m))
 }
 
 /// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,
