@@ -34,8 +34,7 @@ pub use landmarker::{
 };
 pub use lift::{
     CameraGeometry, Hand3d, JOINT_DEPTH_M, Landmark3d, LiftConfig, LiftError, MCP_DISTAL_M,
-    MCP_JOINT_DEPTH_M, MCPS, THUMB_MCP_DISTAL_M, WRIST_DISTAL_M, back_facing_camera, by_facing,
-    lift, lift_with,
+    MCP_JOINT_DEPTH_M, MCPS, WRIST_DISTAL_M, back_facing_camera, by_facing, lift, lift_with,
 };
 pub use palm::PalmDetection;
 

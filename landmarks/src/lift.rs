@@ -33,21 +33,25 @@ pub const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
 /// (first metacarpal ~46 mm, proximal phalanx ~32 mm, joint centre to joint centre).
 pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
 
-/// How far (metres) MediaPipe's finger MCP landmarks (index to pinky) lie distal of the MCP
-/// joint centres along the metacarpal, by the side of the hand the camera sees: the palm, edge
-/// on, the back (the facing cosine of [`back_facing_camera`] at -0.6, 0 and +0.6, linear between,
-/// constant beyond). The network marks where the finger leaves the palm in the image: from the
-/// back that is the knuckle, near the joint; from the palm the base crease, farther; edge on, the
-/// web between the fingers, farthest. Measured on the simulated ring (healthy preset, both arms,
-/// all sizes, 21 sessions of sim_ring's seeds 1-6; see the crate README): the network's pixel lay
+/// How far (metres) MediaPipe's MCP landmarks (thumb, index, middle, ring, pinky) lie distal of
+/// the MCP joint centres along the metacarpal, by the side of the hand the camera sees: the
+/// palm, edge on, the back (the facing cosine of [`back_facing_camera`] at -0.6, 0 and +0.6,
+/// linear between, constant beyond; see [`by_facing`]). The network marks where the finger
+/// leaves the palm in the image: from the back that is the knuckle, near the joint; from the palm
+/// the base crease, farther; edge on, the web between the fingers, farthest; and farther for the
+/// border digits (index, pinky). Calibrated on the simulated ring (healthy preset, both arms,
+/// all sizes: sim_ring's seeds 1-6, 21 sessions; see the crate README): the network's pixel lay
 /// distal of the true joint's projection along the metacarpal by (median, mm at the joint)
-/// 6.3-9.8 from the palm (facing cosine below -0.6), 10-13 edge on (|c| < 0.3) and 3.4-6.2 from
-/// the back (above 0.6).
-pub const MCP_DISTAL_M: [f64; 3] = [0.008, 0.011, 0.0045];
-
-/// The same for the thumb MCP, along the first metacarpal (same measurement: 6.2 from the palm,
-/// 7-14 edge on, 3.4 from the back, after [`LiftConfig::anatomical_thumb_cmc`]).
-pub const THUMB_MCP_DISTAL_M: [f64; 3] = [0.0065, 0.010, 0.0035];
+/// 6.3-9.8 from the palm (facing cosine below -0.6), 10-13 edge on (|c| < 0.3) and 3.4-6.4 from
+/// the back (above 0.6); the values were then adjusted per digit until each side's residual
+/// there was within ~1 mm.
+pub const MCP_DISTAL_M: [[f64; 3]; 5] = [
+    [0.009, 0.010, 0.004], // thumb (along the first metacarpal, after the CMC's move)
+    [0.0115, 0.013, 0.005], // index
+    [0.008, 0.009, 0.0033], // middle
+    [0.0083, 0.011, 0.005], // ring
+    [0.0105, 0.012, 0.0055], // pinky
+];
 
 /// How deep (metres, across the metacarpal) the finger MCP joint centres lie behind the skin the
 /// camera sees, from the palm, edge on and from the back (interpolated as [`MCP_DISTAL_M`]):
@@ -65,8 +69,7 @@ pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 /// the axis were 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm.
 pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
 
-/// The finger-base landmarks [`MCP_DISTAL_M`] and [`THUMB_MCP_DISTAL_M`] move: thumb MCP, index,
-/// middle, ring, pinky MCP.
+/// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
 pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
 
 /// Errors from lifting one camera's landmarks.
@@ -146,12 +149,10 @@ pub struct LiftConfig {
     /// trapeziometacarpal joint: move it proximally along the metacarpal to the joint, using
     /// [`THUMB_METACARPAL_OVER_PROXIMAL`] and the network's own 3D thumb.
     pub anatomical_thumb_cmc: bool,
-    /// Move the finger MCP landmarks proximally along their metacarpals by this much (metres)
-    /// when the camera sees the palm, the hand edge on, or its back, to the joint centre
-    /// ([`MCP_DISTAL_M`]; interpolated in the facing cosine); zeros turn it off.
-    pub mcp_distal_m: [f64; 3],
-    /// The same for the thumb MCP ([`THUMB_MCP_DISTAL_M`]).
-    pub thumb_mcp_distal_m: [f64; 3],
+    /// Move each digit's MCP landmark (thumb to pinky) proximally along its metacarpal by this
+    /// much (metres) when the camera sees the palm, the hand edge on, or its back, to the joint
+    /// centre ([`MCP_DISTAL_M`]; interpolated in the facing cosine); zeros turn it off.
+    pub mcp_distal_m: [[f64; 3]; 5],
     /// Skin-to-joint depth at the four finger MCPs from the palm, edge on, the back
     /// ([`MCP_JOINT_DEPTH_M`]), in place of `joint_depth_m` there.
     pub mcp_joint_depth_m: [f64; 3],
@@ -174,7 +175,6 @@ impl Default for LiftConfig {
             min_ray_bone_deg: 25.0,
             anatomical_thumb_cmc: true,
             mcp_distal_m: MCP_DISTAL_M,
-            thumb_mcp_distal_m: THUMB_MCP_DISTAL_M,
             mcp_joint_depth_m: MCP_JOINT_DEPTH_M,
             wrist_distal_m: WRIST_DISTAL_M,
         }
@@ -425,12 +425,9 @@ pub fn lift_with(
     if config.wrist_distal_m != [0.0, 0.0] {
         wrist_to_joint_centre(&mut px, &network, &world, by_side(config.wrist_distal_m));
     }
-    let (finger_shift, thumb_shift) = (
-        by_facing(config.mcp_distal_m, c),
-        by_facing(config.thumb_mcp_distal_m, c),
-    );
-    if finger_shift != 0.0 || thumb_shift != 0.0 {
-        mcps_to_joint_centres(&mut px, &network, &world, finger_shift, thumb_shift);
+    let shifts = config.mcp_distal_m.map(|d| by_facing(d, c));
+    if shifts.iter().any(|&s| s != 0.0) {
+        mcps_to_joint_centres(&mut px, &network, &world, shifts);
     }
     let mcp_depth = by_facing(config.mcp_joint_depth_m, c);
     // Hand scale in the image: the network's wrist to the middle MCP at its joint centre, ~90 mm
@@ -581,20 +578,19 @@ pub fn by_facing([palm, edge, back]: [f64; 3], c: f64) -> f64 {
     }
 }
 
-/// Move the finger MCPs `shift` and the thumb MCP `thumb_shift` metres proximally along their
-/// metacarpals (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves
+/// Move each digit's MCP ([`MCPS`], thumb to pinky) `shifts[digit]` metres proximally along its
+/// metacarpal (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves
 /// along the image of the metacarpal by the shift over the metacarpal's length in the network's
 /// 3D hand, so a metacarpal seen end on barely moves.
 fn mcps_to_joint_centres(
     px: &mut [DVec2],
     network: &[DVec2],
     world: &[[f32; 3]; NUM_LANDMARKS],
-    shift: f64,
-    thumb_shift: f64,
+    shifts: [f64; 5],
 ) {
-    for &i in &MCPS {
-        let (base, s) = if i == 2 { (1, thumb_shift) } else { (0, shift) };
-        step_along(px, network, world, i, [i, base], s, 0.01, 0.5);
+    for (&i, shift) in MCPS.iter().zip(shifts) {
+        let base = if i == 2 { 1 } else { 0 };
+        step_along(px, network, world, i, [i, base], shift, 0.01, 0.5);
     }
 }
 
@@ -736,7 +732,7 @@ mod tests {
         let hand = back_of_right_hand();
         let mut px = pixels(&hand);
         let before = px.clone();
-        mcps_to_joint_centres(&mut px, &before, &hand.world, 0.007, 0.007);
+        mcps_to_joint_centres(&mut px, &before, &hand.world, [0.007; 5]);
         // 2000 px/m: 7 mm is 14 px toward the wrist (the thumb's: toward its CMC).
         for (i, base) in [(5, 0), (9, 0), (13, 0), (17, 0), (2, 1)] {
             let moved = px[i] - before[i];
@@ -755,7 +751,7 @@ mod tests {
         let network = pixels(&hand);
         let mut px = network.clone();
         wrist_to_joint_centre(&mut px, &network, &hand.world, 0.018);
-        mcps_to_joint_centres(&mut px, &network, &hand.world, 0.007, 0.007);
+        mcps_to_joint_centres(&mut px, &network, &hand.world, [0.007; 5]);
         // Each step moves by its own shift along the network's own lines: the middle MCP 7 mm
         // (14 px at 2000 px/m) toward the network's wrist, not toward the moved one.
         let moved = px[9] - network[9];
@@ -765,7 +761,7 @@ mod tests {
         assert!(((px[0] - network[0]).length() - 36.0).abs() < 0.05);
         // Either order gives the same pixels.
         let mut other = network.clone();
-        mcps_to_joint_centres(&mut other, &network, &hand.world, 0.007, 0.007);
+        mcps_to_joint_centres(&mut other, &network, &hand.world, [0.007; 5]);
         wrist_to_joint_centre(&mut other, &network, &hand.world, 0.018);
         assert_eq!(px, other);
     }

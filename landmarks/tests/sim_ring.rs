@@ -103,12 +103,7 @@ fn run(preset: Preset, side: Side, acquisitions: usize, seed: u64) -> Outcome {
                             let d = LiftConfig::default();
                             LiftConfig {
                                 joint_depth_m: [0.0; NUM_LANDMARKS],
-                                mcp_distal_m: if steps { d.mcp_distal_m } else { [0.0; 3] },
-                                thumb_mcp_distal_m: if steps {
-                                    d.thumb_mcp_distal_m
-                                } else {
-                                    [0.0; 3]
-                                },
+                                mcp_distal_m: if steps { d.mcp_distal_m } else { [[0.0; 3]; 5] },
                                 mcp_joint_depth_m: [0.0; 3],
                                 wrist_distal_m: if steps { d.wrist_distal_m } else { [0.0; 2] },
                                 anatomical_thumb_cmc: steps,
