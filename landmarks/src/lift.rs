@@ -784,4 +784,33 @@ mod tests {
         wrist_to_joint_centre(&mut flat, &before, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
         assert_eq!(flat, before);
     }
+
+    #[test]
+    fn by_facing_runs_from_the_palm_through_edge_on_to_the_back() {
+        let v = [8.0, 11.0, 4.0];
+        assert_eq!(by_facing(v, -1.0), 8.0);
+        assert_eq!(by_facing(v, -0.6), 8.0);
+        assert!((by_facing(v, -0.3) - 9.5).abs() < 1e-12);
+        assert_eq!(by_facing(v, 0.0), 11.0);
+        assert!((by_facing(v, 0.3) - 7.5).abs() < 1e-12);
+        assert_eq!(by_facing(v, 0.9), 4.0);
+    }
+
+    #[test]
+    fn each_digit_mcp_moves_by_its_own_shift() {
+        let hand = back_of_right_hand();
+        let network = pixels(&hand);
+        let mut px = network.clone();
+        mcps_to_joint_centres(
+            &mut px,
+            &network,
+            &hand.world,
+            [0.001, 0.002, 0.003, 0.004, 0.005],
+        );
+        // 2000 px/m: 1..5 mm are 2..10 px.
+        for (k, i) in MCPS.iter().enumerate() {
+            let moved = (px[*i] - network[*i]).length();
+            assert!((moved - 2.0 * (k + 1) as f64).abs() < 0.05, "{i}: {moved}");
+        }
+    }
 }

@@ -378,4 +378,38 @@ mod tests {
         let flex = c.flexion.expect("flexion").to_degrees();
         assert!((flex - 70.0).abs() < 5.0, "flexion {flex:.1} deg");
     }
+
+    /// The arm start is where the upper arm's slices stop holding the limb's whole skin: the
+    /// count crossing 0.85 of the limb's, between slice centres; a square end gives the last
+    /// slice's far edge.
+    #[test]
+    fn the_arm_start_is_where_the_slice_counts_fall() {
+        let axis = Axis {
+            origin: DVec3::ZERO,
+            direction: DVec3::X,
+        };
+        let fit = |counts: &[usize]| AxisFit {
+            axis,
+            slices: counts
+                .iter()
+                .enumerate()
+                .map(|(k, &points)| crate::axis::SliceCircle {
+                    along: 0.010 * k as f64,
+                    centre: DVec3::X * (0.010 * k as f64),
+                    radius: 0.04,
+                    points,
+                })
+                .collect(),
+            rms: 0.0,
+        };
+        // Limb 300 per slice; 300 -> 200 between the slices at 60 and 70 mm crosses 255 at 64.5.
+        let p = scan_end(&fit(&[250, 300, 300, 300, 300, 300, 300, 200, 60]), 0.010).unwrap();
+        assert!((p.x - 0.0645).abs() < 1e-9, "{}", p.x);
+        // Cut off square: the last slice is full, so the scan ends at its far edge.
+        let p = scan_end(&fit(&[250, 300, 300, 300, 300, 300]), 0.010).unwrap();
+        assert!((p.x - 0.055).abs() < 1e-9, "{}", p.x);
+        // A narrow slice near the elbow (the first) does not count.
+        let p = scan_end(&fit(&[100, 300, 300, 300, 300, 300, 100]), 0.010).unwrap();
+        assert!((p.x - 0.05225).abs() < 1e-9, "{}", p.x);
+    }
 }
