@@ -46,11 +46,11 @@ pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
 /// the back (above 0.6); the values were then adjusted per digit until each side's residual
 /// there was within ~1 mm.
 pub const MCP_DISTAL_M: [[f64; 3]; 5] = [
-    [0.009, 0.013, 0.004], // thumb (along the first metacarpal, after the CMC's move)
+    [0.012, 0.013, 0.004], // thumb (along the first metacarpal, after the CMC's move)
     [0.0115, 0.016, 0.005], // index
     [0.008, 0.012, 0.0033], // middle
     [0.0083, 0.014, 0.005], // ring
-    [0.0105, 0.015, 0.0055], // pinky
+    [0.012, 0.015, 0.0055], // pinky
 ];
 
 /// How deep (metres, across the metacarpal) the finger MCP joint centres lie behind the skin the
