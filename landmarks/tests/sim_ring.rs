@@ -542,6 +542,10 @@ fn assert_acceptance(name: &str, o: &Outcome, min_found: f64) {
 /// 410, where two cameras 10 and 14 mm off outvoted one 4 mm off), the wrist in 20 and 16 of
 /// 54 acquisitions, within 7.8 and 8.7 mm, in every session. The thumb CMC is NaN nearly
 /// always: the views do not agree on it closely enough.
+/// With the MCP steps per digit and by facing (issue 14, round 3): seeds 1-3: 134 of 378 found
+/// (was 123), median 2.85 mm, fingertips 2.85 mm, max 7.95 mm; the left arm's seed 1: 43 of 126,
+/// median 2.66, max 7.49 mm. Over the 21 tuning sessions (seeds 1-6, both arms, all sizes) the
+/// fused MCPs' mean error along the finger went from +0.9..+3.6 mm to -0.8..+0.9 mm.
 #[test]
 fn healthy_hand_landmarks_match_the_true_joint_centres() {
     let o = run_seeds(
