@@ -43,8 +43,11 @@ pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
 /// all sizes: sim_ring's seeds 1-6, 21 sessions; see the crate README): the network's pixel lay
 /// distal of the true joint's projection along the metacarpal by (median, mm at the joint)
 /// 6.3-9.8 from the palm (facing cosine below -0.6), 10-13 edge on (|c| < 0.3) and 3.4-6.4 from
-/// the back (above 0.6); the values were then adjusted per digit until each side's residual
-/// there was within ~1 mm.
+/// the back (above 0.6); the values were then adjusted per digit until the fused MCPs' mean
+/// error along the finger there was within 1 mm, and the edge-on values (and the thumb's and
+/// pinky's palm values) raised by 3 and 1.5-3 mm after `limbrig demo` sessions (seeds 71-82),
+/// whose fused MCPs come more often from edge-on views, stayed 2 mm distal. On unseen demo seeds
+/// 91-98 the MCPs' mean error along the finger is +1.1 mm (thumb +2.6, index +2.1).
 pub const MCP_DISTAL_M: [[f64; 3]; 5] = [
     [0.012, 0.013, 0.004], // thumb (along the first metacarpal, after the CMC's move)
     [0.0115, 0.016, 0.005], // index
