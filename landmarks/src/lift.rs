@@ -18,7 +18,7 @@ use crate::landmarker::{Hand2d, Handedness};
 /// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6).
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
     0.0255, // 0 wrist (see above)
-    0.012, 0.009, 0.008, 0.006, // thumb CMC, MCP, IP, tip
+    0.012, 0.0105, 0.008, 0.006, // thumb CMC, MCP, IP, tip
     0.010, 0.008, 0.007, 0.006, // index MCP, PIP, DIP, tip
     0.010, 0.008, 0.007, 0.006, // middle
     0.010, 0.008, 0.007, 0.006, // ring
@@ -33,14 +33,36 @@ pub const TIPS: [usize; 5] = [4, 8, 12, 16, 20];
 /// (first metacarpal ~46 mm, proximal phalanx ~32 mm, joint centre to joint centre).
 pub const THUMB_METACARPAL_OVER_PROXIMAL: f64 = 46.0 / 32.0;
 
-/// How far (metres) MediaPipe's finger-base landmarks (the thumb MCP and the four finger MCPs)
-/// lie distal of the MCP joint centres along the metacarpal, seen from the palm and from the
-/// back of the hand. The network marks where the finger leaves the palm in the image: from the
-/// palm that is the finger's base crease, well distal of the joint; from the back it is the
-/// knuckle, nearer the joint. Measured on the simulated ring against the true joint centres
-/// (healthy preset, seeds 1-6, per camera, errors below 20 mm): the medians along the
-/// metacarpal were 4.4-9.8 mm from the palm and 2.0-4.6 mm from the back.
-pub const MCP_DISTAL_M: [f64; 2] = [0.007, 0.003];
+/// How far (metres) MediaPipe's MCP landmarks (thumb, index, middle, ring, pinky) lie distal of
+/// the MCP joint centres along the metacarpal, by the side of the hand the camera sees: the
+/// palm, edge on, the back (the facing cosine of [`back_facing_camera`] at -0.6, 0 and +0.6,
+/// linear between, constant beyond; see [`by_facing`]). The network marks where the finger
+/// leaves the palm in the image: from the back that is the knuckle, near the joint; from the palm
+/// the base crease, farther; edge on, the web between the fingers, farthest; and farther for the
+/// border digits (index, pinky). Calibrated on the simulated ring (healthy preset, both arms,
+/// all sizes: sim_ring's seeds 1-6, 21 sessions; see the crate README): the network's pixel lay
+/// distal of the true joint's projection along the metacarpal by (median, mm at the joint)
+/// 6.3-9.8 from the palm (facing cosine below -0.6), 10-13 edge on (|c| < 0.3) and 3.4-6.4 from
+/// the back (above 0.6); the values were then adjusted per digit until the fused MCPs' mean
+/// error along the finger there was within 1 mm, and the edge-on values (and the thumb's and
+/// pinky's palm values) raised by 3 and 1.5-3 mm after `limbrig demo` sessions (seeds 71-82),
+/// whose fused MCPs come more often from edge-on views, stayed 2 mm distal. On unseen demo seeds
+/// 91-98 the MCPs' mean error along the finger is +1.1 mm (thumb +2.6, index +2.1).
+pub const MCP_DISTAL_M: [[f64; 3]; 5] = [
+    [0.012, 0.013, 0.004], // thumb (along the first metacarpal, after the CMC's move)
+    [0.0115, 0.016, 0.005], // index
+    [0.008, 0.012, 0.0033], // middle
+    [0.0083, 0.014, 0.005], // ring
+    [0.012, 0.015, 0.0055], // pinky
+];
+
+/// How deep (metres, across the metacarpal) the finger MCP joint centres lie behind the skin the
+/// camera sees, from the palm, edge on and from the back (interpolated as [`MCP_DISTAL_M`]):
+/// replaces [`JOINT_DEPTH_M`] at the four finger MCPs. From the back the ray meets the knuckle
+/// (the metacarpal head's bump), from the palm the palmar pad, thicker. Measured as
+/// [`MCP_DISTAL_M`] where the 2D position was within 6 mm of the joint: 12.3 mm from the back
+/// (quartiles 11.3-13.6), 19 mm from the palm (15-28), 24-27 edge on.
+pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 
 /// How far (metres) MediaPipe's wrist landmark lies distal of the wrist joint centre along the
 /// hand's axis (wrist towards the middle MCP), seen from the palm and from the back of the
@@ -130,10 +152,13 @@ pub struct LiftConfig {
     /// trapeziometacarpal joint: move it proximally along the metacarpal to the joint, using
     /// [`THUMB_METACARPAL_OVER_PROXIMAL`] and the network's own 3D thumb.
     pub anatomical_thumb_cmc: bool,
-    /// Move the finger-base landmarks proximally along their metacarpals by this much (metres)
-    /// when the camera sees the palm (first) or the back of the hand (second), to the joint
-    /// centre ([`MCP_DISTAL_M`]); zeros turn it off.
-    pub mcp_distal_m: [f64; 2],
+    /// Move each digit's MCP landmark (thumb to pinky) proximally along its metacarpal by this
+    /// much (metres) when the camera sees the palm, the hand edge on, or its back, to the joint
+    /// centre ([`MCP_DISTAL_M`]; interpolated in the facing cosine); zeros turn it off.
+    pub mcp_distal_m: [[f64; 3]; 5],
+    /// Skin-to-joint depth at the four finger MCPs from the palm, edge on, the back
+    /// ([`MCP_JOINT_DEPTH_M`]), in place of `joint_depth_m` there.
+    pub mcp_joint_depth_m: [f64; 3],
     /// Move the wrist landmark proximally along the hand's axis by this much (metres) when the
     /// camera sees the palm (first) or the back of the hand (second), to the wrist joint centre
     /// ([`WRIST_DISTAL_M`]); zeros turn it off.
@@ -153,6 +178,7 @@ impl Default for LiftConfig {
             min_ray_bone_deg: 25.0,
             anatomical_thumb_cmc: true,
             mcp_distal_m: MCP_DISTAL_M,
+            mcp_joint_depth_m: MCP_JOINT_DEPTH_M,
             wrist_distal_m: WRIST_DISTAL_M,
         }
     }
@@ -389,9 +415,12 @@ pub fn lift_with(
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
     }
-    // Which side of the hand the camera sees picks the palm or the back offsets.
-    let palm_side = back_facing_camera(hand, &geometry.colour).is_some_and(|c| c < 0.0);
+    // Which side of the hand faces the camera picks the palm or the back offsets (the MCPs'
+    // change gradually through edge on; a degenerate 3D hand counts as edge on).
+    let facing = back_facing_camera(hand, &geometry.colour);
+    let palm_side = facing.is_some_and(|c| c < 0.0);
     let by_side = |pair: [f64; 2]| if palm_side { pair[0] } else { pair[1] };
+    let c = facing.unwrap_or(0.0);
     // Both steps below take their directions from the network's pixels, so neither moves the
     // other's base (the MCPs step toward the network's wrist, the wrist away from the network's
     // middle MCP).
@@ -399,9 +428,11 @@ pub fn lift_with(
     if config.wrist_distal_m != [0.0, 0.0] {
         wrist_to_joint_centre(&mut px, &network, &world, by_side(config.wrist_distal_m));
     }
-    if config.mcp_distal_m != [0.0, 0.0] {
-        mcps_to_joint_centres(&mut px, &network, &world, by_side(config.mcp_distal_m));
+    let shifts = config.mcp_distal_m.map(|d| by_facing(d, c));
+    if shifts.iter().any(|&s| s != 0.0) {
+        mcps_to_joint_centres(&mut px, &network, &world, shifts);
     }
+    let mcp_depth = by_facing(config.mcp_joint_depth_m, c);
     // Hand scale in the image: the network's wrist to the middle MCP at its joint centre, ~90 mm
     // on an adult hand (the window radius was tuned with this span).
     let span_px = (px[9] - network[0]).length().max(1.0);
@@ -470,7 +501,11 @@ pub fn lift_with(
         }
         let skin = geometry.colour.deproject(*p, f64::from(z));
         let ray = skin.normalize_or_zero();
-        let step = f64::from(config.joint_depth_m[i]);
+        let step = if MCPS[1..].contains(&i) {
+            mcp_depth
+        } else {
+            f64::from(config.joint_depth_m[i])
+        };
         let step = if TIPS.contains(&i) {
             step
         } else {
@@ -534,17 +569,29 @@ pub fn back_facing_camera(hand: &Hand2d, colour: &Intrinsics) -> Option<f64> {
     c.is_finite().then_some(c)
 }
 
-/// Move the finger-base landmarks ([`MCPS`]) `shift` metres proximally along their metacarpals
-/// (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves along the
-/// image of the metacarpal by `shift` over the metacarpal's length in the network's 3D hand,
-/// so a metacarpal seen end on barely moves.
+/// A value given from the palm, edge on and from the back (facing cosine -0.6, 0, +0.6), at
+/// facing cosine `c`: linear between, constant beyond.
+#[must_use]
+pub fn by_facing([palm, edge, back]: [f64; 3], c: f64) -> f64 {
+    let t = (c / 0.6).clamp(-1.0, 1.0);
+    if t < 0.0 {
+        edge + (palm - edge) * -t
+    } else {
+        edge + (back - edge) * t
+    }
+}
+
+/// Move each digit's MCP ([`MCPS`], thumb to pinky) `shifts[digit]` metres proximally along its
+/// metacarpal (toward the wrist; the thumb's toward its CMC), in the image: the pixel moves
+/// along the image of the metacarpal by the shift over the metacarpal's length in the network's
+/// 3D hand, so a metacarpal seen end on barely moves.
 fn mcps_to_joint_centres(
     px: &mut [DVec2],
     network: &[DVec2],
     world: &[[f32; 3]; NUM_LANDMARKS],
-    shift: f64,
+    shifts: [f64; 5],
 ) {
-    for &i in &MCPS {
+    for (&i, shift) in MCPS.iter().zip(shifts) {
         let base = if i == 2 { 1 } else { 0 };
         step_along(px, network, world, i, [i, base], shift, 0.01, 0.5);
     }
@@ -688,7 +735,7 @@ mod tests {
         let hand = back_of_right_hand();
         let mut px = pixels(&hand);
         let before = px.clone();
-        mcps_to_joint_centres(&mut px, &before, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut px, &before, &hand.world, [0.007; 5]);
         // 2000 px/m: 7 mm is 14 px toward the wrist (the thumb's: toward its CMC).
         for (i, base) in [(5, 0), (9, 0), (13, 0), (17, 0), (2, 1)] {
             let moved = px[i] - before[i];
@@ -707,7 +754,7 @@ mod tests {
         let network = pixels(&hand);
         let mut px = network.clone();
         wrist_to_joint_centre(&mut px, &network, &hand.world, 0.018);
-        mcps_to_joint_centres(&mut px, &network, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut px, &network, &hand.world, [0.007; 5]);
         // Each step moves by its own shift along the network's own lines: the middle MCP 7 mm
         // (14 px at 2000 px/m) toward the network's wrist, not toward the moved one.
         let moved = px[9] - network[9];
@@ -717,7 +764,7 @@ mod tests {
         assert!(((px[0] - network[0]).length() - 36.0).abs() < 0.05);
         // Either order gives the same pixels.
         let mut other = network.clone();
-        mcps_to_joint_centres(&mut other, &network, &hand.world, 0.007);
+        mcps_to_joint_centres(&mut other, &network, &hand.world, [0.007; 5]);
         wrist_to_joint_centre(&mut other, &network, &hand.world, 0.018);
         assert_eq!(px, other);
     }
@@ -739,5 +786,34 @@ mod tests {
         let mut flat = before.clone();
         wrist_to_joint_centre(&mut flat, &before, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
         assert_eq!(flat, before);
+    }
+
+    #[test]
+    fn by_facing_runs_from_the_palm_through_edge_on_to_the_back() {
+        let v = [8.0, 11.0, 4.0];
+        assert_eq!(by_facing(v, -1.0), 8.0);
+        assert_eq!(by_facing(v, -0.6), 8.0);
+        assert!((by_facing(v, -0.3) - 9.5).abs() < 1e-12);
+        assert_eq!(by_facing(v, 0.0), 11.0);
+        assert!((by_facing(v, 0.3) - 7.5).abs() < 1e-12);
+        assert_eq!(by_facing(v, 0.9), 4.0);
+    }
+
+    #[test]
+    fn each_digit_mcp_moves_by_its_own_shift() {
+        let hand = back_of_right_hand();
+        let network = pixels(&hand);
+        let mut px = network.clone();
+        mcps_to_joint_centres(
+            &mut px,
+            &network,
+            &hand.world,
+            [0.001, 0.002, 0.003, 0.004, 0.005],
+        );
+        // 2000 px/m: 1..5 mm are 2..10 px.
+        for (k, i) in MCPS.iter().enumerate() {
+            let moved = (px[*i] - network[*i]).length();
+            assert!((moved - 2.0 * (k + 1) as f64).abs() < 0.05, "{i}: {moved}");
+        }
     }
 }
