@@ -464,28 +464,15 @@ fn blob_overrides(
             o.hand_rotation = Some(q);
         } else {
             // No blob: the wrist's length along the forearm line by the palm's fit.
-            let mut best: Option<(f32, Vec3, Quat)> = None;
             let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
-            for i in 0..=16 {
-                let len = rest_len * (0.8 + 0.025 * i as f32);
-                let w = at(len);
-                o.wrist = Some(w);
-                let Some((q, _)) =
-                    fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None)
-                else {
-                    continue;
-                };
-                let mut oq = o.clone();
-                oq.hand_rotation = Some(q);
-                let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
-                    continue;
-                };
-                let (r, _) = residual(&x, &n, &both, scan);
-                if best.is_none_or(|b| r < b.0) {
-                    best = Some((r, w, q));
-                }
-            }
-            if let Some((_, w, q)) = best {
+            let search = WristSearch {
+                palm: &palm,
+                both: &both,
+                rest_len,
+                coarse: true,
+                start: None,
+            };
+            if let Some((w, q)) = search.run(arm, rig, shape, keypoints, scan, &o, at) {
                 o.wrist = Some(w);
                 o.hand_rotation = Some(q);
             }
@@ -1015,36 +1002,19 @@ fn legacy_overrides(
         }
         let rest_len = shape.points[usize::from(arm.keypoints()[0])]
             .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
-        let mut best: Option<(f32, Vec3, Quat)> = None;
         let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
         // The hand's way round at the template's forearm length, then the length with that.
         o.wrist = Some(at(rest_len * 1.1));
         let start = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, true, None).map(|h| h.0);
-        for i in 0..=16 {
-            let len = rest_len * (0.8 + 0.025 * i as f32);
-            let w = at(len);
-            o.wrist = Some(w);
-            let Some((q, _)) = fit_hand(arm, rig, shape, keypoints, &o, &palm, scan, false, start)
-            else {
-                continue;
-            };
-            let mut oq = o.clone();
-            oq.hand_rotation = Some(q);
-            let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
-                continue;
-            };
-            let (r, _) = residual(&x, &n, &both, scan);
-            tracing::debug!(
-                "wrist search: len {:.1} mm residual {:.3} mm",
-                len * 1e3,
-                r.sqrt() * 1e3
-            );
-            if best.is_none_or(|b| r < b.0) {
-                best = Some((r, w, q));
-            }
-        }
-        if let Some((_, w, q)) = best {
+        let search = WristSearch {
+            palm: &palm,
+            both: &both,
+            rest_len,
+            coarse: false,
+            start,
+        };
+        if let Some((w, q)) = search.run(arm, rig, shape, keypoints, scan, &o, at) {
             o.wrist = Some(w);
             o.hand_rotation = Some(q);
         }
@@ -1055,6 +1025,69 @@ fn legacy_overrides(
     }
     digits(arm, rig, shape, keypoints, scan, &mut o);
     o
+}
+
+/// The wrist's length along the forearm's line when the wrist is missing: 0.8-1.2 times the
+/// template's forearm length in 2.5 % steps, the hand turned to the palm at each
+/// ([`fit_hand`], `coarse` and from `start`), the length whose palm and forearm fit the scan
+/// best kept.
+struct WristSearch<'a> {
+    palm: &'a [usize],
+    both: &'a [usize],
+    rest_len: f32,
+    coarse: bool,
+    start: Option<Quat>,
+}
+
+impl WristSearch<'_> {
+    /// The wrist and the hand's rotation, `at(length)` placing the wrist on the line.
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &self,
+        arm: &TemplateArm,
+        rig: &Rig,
+        shape: &Shape,
+        keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+        scan: &ScanIndex,
+        base: &PoseOverrides,
+        at: impl Fn(f32) -> Vec3,
+    ) -> Option<(Vec3, Quat)> {
+        let mut o = base.clone();
+        let mut best: Option<(f32, Vec3, Quat)> = None;
+        for i in 0..=16 {
+            let len = self.rest_len * (0.8 + 0.025 * i as f32);
+            let w = at(len);
+            o.wrist = Some(w);
+            let Some((q, _)) = fit_hand(
+                arm,
+                rig,
+                shape,
+                keypoints,
+                &o,
+                self.palm,
+                scan,
+                self.coarse,
+                self.start,
+            ) else {
+                continue;
+            };
+            let mut oq = o.clone();
+            oq.hand_rotation = Some(q);
+            let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oq) else {
+                continue;
+            };
+            let (r, _) = residual(&x, &n, self.both, scan);
+            tracing::debug!(
+                "wrist search: len {:.1} mm residual {:.3} mm",
+                len * 1e3,
+                r.sqrt() * 1e3
+            );
+            if best.is_none_or(|b| r < b.0) {
+                best = Some((r, w, q));
+            }
+        }
+        best.map(|(_, w, q)| (w, q))
+    }
 }
 
 /// Phalanges with a missing distal keypoint, proximal to distal, posed on the scan.
