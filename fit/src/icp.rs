@@ -18,7 +18,7 @@ use glam::{Mat3, Quat, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
 use limbrig_template::{Shape, Side, TemplateArm};
 
-use crate::pose::{self, PoseOverrides, Rig, digit_keypoint};
+use crate::pose::{self, PoseOverrides, Rig, digit_keypoint, frame_onto};
 use crate::scan::ScanIndex;
 
 /// Correspondence gate of the searches, metres.
@@ -617,16 +617,6 @@ fn hand_frame(kp: &[Vec3; KEYPOINT_COUNT], side: Side) -> (Vec3, Vec3, Vec3) {
         Side::Right => radial.cross(distal),
     };
     (w, distal, palmar.normalize_or(Vec3::Z))
-}
-
-/// A rotation taking the orthonormal frame of (`a0`, `b0`) onto that of (`a1`, `b1`).
-fn frame_onto(a0: Vec3, b0: Vec3, a1: Vec3, b1: Vec3) -> Quat {
-    let f = |a: Vec3, b: Vec3| {
-        let a = a.normalize();
-        let c = a.cross(b).normalize();
-        Mat3::from_cols(a, c.cross(a), c)
-    };
-    Quat::from_mat3(&(f(a1, b1) * f(a0, b0).transpose())).normalize()
 }
 
 /// The hand blob: scan points beyond the wrist `w` along the forearm, within a hand's reach.

@@ -330,7 +330,7 @@ fn twist_angle(q: Quat, axis: Vec3) -> f32 {
 
 /// A rotation taking the orthonormal frame of (`a0`, `b0`) onto that of (`a1`, `b1`)
 /// (first vectors exactly, second as nearly as possible).
-fn frame_onto(a0: Vec3, b0: Vec3, a1: Vec3, b1: Vec3) -> Quat {
+pub(crate) fn frame_onto(a0: Vec3, b0: Vec3, a1: Vec3, b1: Vec3) -> Quat {
     let f = |a: Vec3, b: Vec3| {
         let a = a.normalize();
         let c = a.cross(b).normalize();

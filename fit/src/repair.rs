@@ -13,7 +13,7 @@
 
 use glam::Vec3;
 
-use crate::surface::{Adjacency, untangle};
+use crate::surface::{self, Adjacency, untangle};
 
 /// Relax-and-untangle rounds before the last resort.
 pub const ROUNDS: usize = 4;
@@ -87,34 +87,9 @@ fn grow(
     pairs: &[(u32, u32)],
     triangles: &[[u32; 3]],
     adj: &Adjacency,
-    n: usize,
     rings: usize,
 ) -> Vec<Option<usize>> {
-    let mut ring = vec![None; n];
-    let mut front: Vec<u32> = pairs
-        .iter()
-        .flat_map(|(a, b)| {
-            triangles[*a as usize]
-                .into_iter()
-                .chain(triangles[*b as usize])
-        })
-        .collect();
-    for &v in &front {
-        ring[v as usize] = Some(0);
-    }
-    for r in 1..=rings {
-        let mut next = Vec::new();
-        for &v in &front {
-            for &u in adj.of(v as usize) {
-                if ring[u as usize].is_none() {
-                    ring[u as usize] = Some(r);
-                    next.push(u);
-                }
-            }
-        }
-        front = next;
-    }
-    ring
+    adj.rings(&surface::pair_vertices(pairs, triangles), rings)
 }
 
 /// Repair `positions` (see the module docs). `reference`: the posed template on the same
@@ -148,7 +123,7 @@ pub fn repair(
     let mut pairs = pairs;
     for round in 0..ROUNDS {
         let rings = FIRST_RINGS + round + FADE_RINGS;
-        let ring = grow(&pairs, triangles, &adj, n, rings);
+        let ring = grow(&pairs, triangles, &adj, rings);
         for v in 0..n {
             let Some(r) = ring[v] else { continue };
             if fixed.get(v).copied().unwrap_or(false) {
@@ -249,21 +224,15 @@ fn bone_rings(
     n: usize,
     rings: usize,
 ) -> Vec<bool> {
-    let mut mark: Vec<bool> = (0..n)
-        .map(|v| dominant_bone.get(v).is_some_and(|b| bones.contains(b)))
+    let seeds: Vec<u32> = (0..n as u32)
+        .filter(|&v| {
+            dominant_bone
+                .get(v as usize)
+                .is_some_and(|b| bones.contains(b))
+        })
         .collect();
-    let mut front: Vec<u32> = (0..n as u32).filter(|&v| mark[v as usize]).collect();
-    for _ in 0..rings {
-        let mut next = Vec::new();
-        for &v in &front {
-            for &u in adj.of(v as usize) {
-                if !mark[u as usize] {
-                    mark[u as usize] = true;
-                    next.push(u);
-                }
-            }
-        }
-        front = next;
-    }
-    mark
+    adj.rings(&seeds, rings)
+        .into_iter()
+        .map(|r| r.is_some())
+        .collect()
 }

@@ -145,6 +145,46 @@ impl Adjacency {
     pub fn of(&self, v: usize) -> &[u32] {
         &self.nbr[self.start[v] as usize..self.start[v + 1] as usize]
     }
+
+    /// The `seeds` grown by `rings` rings of neighbours: each reached vertex's ring (0 for a
+    /// seed), `None` for the others.
+    #[must_use]
+    pub fn rings(&self, seeds: &[u32], rings: usize) -> Vec<Option<usize>> {
+        let mut ring = vec![None; self.start.len().saturating_sub(1)];
+        let mut front: Vec<u32> = Vec::with_capacity(seeds.len());
+        for &v in seeds {
+            if ring[v as usize].is_none() {
+                ring[v as usize] = Some(0);
+                front.push(v);
+            }
+        }
+        for r in 1..=rings {
+            let mut next = Vec::new();
+            for &v in &front {
+                for &u in self.of(v as usize) {
+                    if ring[u as usize].is_none() {
+                        ring[u as usize] = Some(r);
+                        next.push(u);
+                    }
+                }
+            }
+            front = next;
+        }
+        ring
+    }
+}
+
+/// The vertices of the triangles of intersecting `pairs` (repeats kept).
+#[must_use]
+pub fn pair_vertices(pairs: &[(u32, u32)], triangles: &[[u32; 3]]) -> Vec<u32> {
+    pairs
+        .iter()
+        .flat_map(|(a, b)| {
+            triangles[*a as usize]
+                .into_iter()
+                .chain(triangles[*b as usize])
+        })
+        .collect()
 }
 
 pub use limbrig_template::gltf::vertex_normals;
@@ -505,32 +545,9 @@ pub fn untangle(
             break;
         }
         let adj = adj.get_or_insert_with(|| Adjacency::new(positions.len(), triangles));
-        let mut mark = vec![false; positions.len()];
-        let mut front: Vec<u32> = pairs
-            .iter()
-            .flat_map(|(a, b)| {
-                triangles[*a as usize]
-                    .into_iter()
-                    .chain(triangles[*b as usize])
-            })
-            .collect();
-        for &v in &front {
-            mark[v as usize] = true;
-        }
-        for _ in 0..rings + round {
-            let mut next = Vec::new();
-            for &v in &front {
-                for &u in adj.of(v as usize) {
-                    if !mark[u as usize] {
-                        mark[u as usize] = true;
-                        next.push(u);
-                    }
-                }
-            }
-            front = next;
-        }
+        let mark = adj.rings(&pair_vertices(&pairs, triangles), rings + round);
         let moving: Vec<usize> = (0..positions.len())
-            .filter(|&v| mark[v] && !fixed.get(v).copied().unwrap_or(false))
+            .filter(|&v| mark[v].is_some() && !fixed.get(v).copied().unwrap_or(false))
             .collect();
         for _ in 0..4 {
             let new: Vec<Vec3> = moving

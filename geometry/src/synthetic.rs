@@ -155,6 +155,36 @@ pub fn sphere(n: usize, centre: Vec3, r: f32, seed: u64) -> (Vec<Vec3>, Vec<Vec3
         .unzip()
 }
 
+/// The closed box from `lo` to `hi` as 8 corners (corner `i` takes `hi` on x when bit 0 of `i`
+/// is set, on y for bit 1, on z for bit 2) and 12 outward-facing triangles.
+#[must_use]
+pub fn cuboid(lo: Vec3, hi: Vec3) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+    let v = (0..8)
+        .map(|i| {
+            Vec3::new(
+                if i & 1 == 0 { lo.x } else { hi.x },
+                if i & 2 == 0 { lo.y } else { hi.y },
+                if i & 4 == 0 { lo.z } else { hi.z },
+            )
+        })
+        .collect();
+    let t = vec![
+        [0, 2, 1],
+        [1, 2, 3],
+        [4, 5, 6],
+        [5, 7, 6],
+        [0, 1, 4],
+        [1, 5, 4],
+        [2, 6, 3],
+        [3, 6, 7],
+        [0, 4, 2],
+        [2, 4, 6],
+        [1, 3, 5],
+        [3, 7, 5],
+    ];
+    (v, t)
+}
+
 /// `n` points uniform on the square `[-h, h]^2` of the plane z = 0, normals +z.
 #[must_use]
 pub fn plane(n: usize, h: f32, seed: u64) -> (Vec<Vec3>, Vec<Vec3>) {

@@ -980,29 +980,8 @@ mod model_end_tests {
     #[test]
     fn points_beyond_the_model_end_are_left_out_and_counted() {
         let (a, h) = (0.05f32, 0.3f32);
-        let v: Vec<Vec3> = (0..8)
-            .map(|i| {
-                Vec3::new(
-                    if i & 1 == 0 { -a } else { a },
-                    if i & 2 == 0 { -a } else { a },
-                    if i & 4 == 0 { 0.0 } else { h },
-                )
-            })
-            .collect();
-        let t = vec![
-            [0, 2, 1],
-            [1, 2, 3],
-            [4, 5, 6],
-            [5, 7, 6],
-            [0, 1, 4],
-            [1, 5, 4],
-            [2, 6, 3],
-            [3, 6, 7],
-            [0, 4, 2],
-            [2, 4, 6],
-            [1, 3, 5],
-            [3, 7, 5],
-        ];
+        let (v, t) =
+            limbrig_geometry::synthetic::cuboid(Vec3::new(-a, -a, 0.0), Vec3::new(a, a, h));
         let mesh = TriangleMesh::new(v, t).unwrap();
         let mut kp =
             Keypoints::from_positions([Vec3::ZERO; limbrig_geometry::keypoints::KEYPOINT_COUNT]);

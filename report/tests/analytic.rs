@@ -67,31 +67,8 @@ fn sphere_inside_a_sphere_gives_the_radius_difference_with_the_papers_sign() {
 
 /// A closed slab 400 x 400 mm, 40 mm thick, its top face at z = 0, 4 x 4 triangles per face.
 fn slab() -> TriangleMesh {
-    let (v, t) = {
-        let mut v = Vec::new();
-        for i in 0..8 {
-            v.push(Vec3::new(
-                if i & 1 == 0 { -0.2 } else { 0.2 },
-                if i & 2 == 0 { -0.2 } else { 0.2 },
-                if i & 4 == 0 { -0.04 } else { 0.0 },
-            ));
-        }
-        let t = vec![
-            [0, 2, 1],
-            [1, 2, 3],
-            [4, 5, 6],
-            [5, 7, 6],
-            [0, 1, 4],
-            [1, 5, 4],
-            [2, 6, 3],
-            [3, 6, 7],
-            [0, 4, 2],
-            [2, 4, 6],
-            [1, 3, 5],
-            [3, 7, 5],
-        ];
-        (v, t)
-    };
+    let (v, t) =
+        limbrig_geometry::synthetic::cuboid(Vec3::new(-0.2, -0.2, -0.04), Vec3::new(0.2, 0.2, 0.0));
     TriangleMesh::new(v, t).unwrap()
 }
 
