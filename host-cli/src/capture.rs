@@ -8,8 +8,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use limbrig_protocol::acquisition::Acquisition;
-use limbrig_protocol::control::Ack;
-use limbrig_protocol::handshake::{DeviceIdentity, HostHello, HostIdentity};
+use limbrig_protocol::control::{Ack, ErrorCode};
+use limbrig_protocol::handshake::{DeviceIdentity, HandshakeError, HostHello, HostIdentity};
 use limbrig_protocol::session::{ArmSide, SessionEnd, SessionId, SessionStart};
 use limbrig_protocol::transport::{self, TransportError};
 use limbrig_protocol::{Message, PairingKey, encode_message};
@@ -38,6 +38,11 @@ pub fn ring_addr(addr: &str) -> String {
         None => format!("{addr}:{DEFAULT_PORT}"),
     }
 }
+
+/// How long a refusal as busy is waited out: [`BUSY_RETRIES`] tries [`BUSY_WAIT`] apart.
+const BUSY_RETRIES: u32 = 25;
+/// See [`BUSY_RETRIES`].
+const BUSY_WAIT: Duration = Duration::from_millis(200);
 
 /// Errors from a capture.
 #[derive(Debug, thiserror::Error)]
@@ -272,6 +277,7 @@ async fn receive(
     let mut received = Vec::new();
     let mut connections = 0;
     let mut failures = 0;
+    let mut busy = 0;
     let mut last_progress = Instant::now();
     let hello = HostHello {
         host: HostIdentity {
@@ -307,9 +313,21 @@ async fn receive(
             addr: opts.daemon.clone(),
             source,
         };
-        let (mut conn, welcome) = transport::connect(stream, &opts.key, &hello)
-            .await
-            .map_err(transport_err)?;
+        let (mut conn, welcome) = match transport::connect(stream, &opts.key, &hello).await {
+            Ok(c) => c,
+            // The ring takes one host at a time and frees its slot a moment after a host hangs
+            // up (the demo's calibration link, or this capture's own previous connection): a
+            // refusal as busy is waited out for a few seconds before it is reported.
+            Err(TransportError::Handshake(HandshakeError::Refused(e)))
+                if e.code == ErrorCode::BUSY && busy < BUSY_RETRIES =>
+            {
+                busy += 1;
+                tokio::time::sleep(BUSY_WAIT).await;
+                continue;
+            }
+            Err(e) => return Err(transport_err(e)),
+        };
+        busy = 0;
         connections += 1;
         if welcome.device.calibration_id.is_none() {
             return Err(CaptureError::NotCalibrated {
@@ -489,6 +507,55 @@ pub fn verdict_line(a: &Acquisition) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A ring that refuses every host as busy: the capture waits it out ([`BUSY_RETRIES`] more
+    /// tries), then reports the refusal; nothing is stored.
+    #[tokio::test]
+    async fn a_busy_ring_is_waited_out_then_reported() {
+        let key = limbrig_protocol::pairing::generate_key().expect("key");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr").to_string();
+        let ring_key = key.clone();
+        let ring = tokio::spawn(async move {
+            let mut refused = 0u32;
+            while let Ok(Ok((stream, _))) =
+                tokio::time::timeout(Duration::from_secs(3), listener.accept()).await
+            {
+                let _ = transport::accept_with(stream, &ring_key, |_| {
+                    limbrig_protocol::handshake::busy_refusal()
+                })
+                .await;
+                refused += 1;
+            }
+            refused
+        });
+        let dir = tempfile::tempdir().expect("tempdir");
+        let opts = CaptureOptions {
+            daemon: addr,
+            key,
+            out: dir.path().join("session"),
+            count: 6,
+            side: ArmSide::Right,
+            session: Some(1),
+            reconnects: 3,
+            trigger: true,
+        };
+        let err = capture(&opts).await.expect_err("a busy ring refuses");
+        assert!(
+            matches!(
+                &err,
+                CaptureError::Transport {
+                    source: TransportError::Handshake(HandshakeError::Refused(e)),
+                    ..
+                } if e.code == ErrorCode::BUSY
+            ),
+            "{err}"
+        );
+        assert_eq!(ring.await.expect("ring"), BUSY_RETRIES + 1);
+        assert!(!opts.out.exists(), "nothing stored");
+    }
 
     #[test]
     fn an_address_without_a_port_gets_the_daemons() {
