@@ -25,7 +25,16 @@ fn main() {
     } else {
         (root.clone(), root.join("truth"))
     };
-    let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
+    let mut input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
+    let true_kp = true_keypoints(&truth_dir, &dir);
+    // `truekp`: the fit gets the true elbow and arm start (separates the keypoints' share of
+    // the upper arm's error from the surface's).
+    if args.iter().any(|a| a == "truekp") {
+        if let Some(tk) = true_kp {
+            input.keypoints[21] = tk[21];
+            input.keypoints[22] = tk[22];
+        }
+    }
     let truth = limbrig_geometry::read_ply_mesh(truth_dir.join("surface-scan.ply")).unwrap();
     let mut settings = limbrig_fit::FitSettings::default();
     if args.iter().any(|a| a == "shrinkwrap") {
@@ -33,6 +42,9 @@ fn main() {
     }
     if args.iter().any(|a| a == "noprior") {
         settings.upper_arm_prior = false;
+    }
+    if args.iter().any(|a| a == "noelbow") {
+        settings.elbow_prior = false;
     }
     // Tuning knobs: rounds=3,2,2,2,1,2 (per schedule row), cg=N, coarse=N, stride=N.
     for a in &args {
@@ -116,26 +128,12 @@ fn main() {
             fit.pose.keypoints[0],
         );
         println!("prior again: {r:?}");
+        PRIOR_CONE.with(|c| c.set(r.and_then(|r| r.cone)));
+        let el = r.and_then(|r| r.elbow);
+        println!("elbow prior: {el:?}");
+        ELBOW.with(|c| c.set(el));
     }
     let checks = limbrig_fit::check::check(&fit.model);
-    let true_kp: Option<[Option<glam::Vec3>; 23]> =
-        if let Ok(tk) = std::fs::read(truth_dir.join("keypoints.json")) {
-            let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
-            Some(limbrig_fit::input::parse_keypoints(&v, &dir).unwrap().0)
-        } else if let Ok(t) = std::fs::read(truth_dir.join("truth.json")) {
-            let v: serde_json::Value = serde_json::from_slice(&t).unwrap();
-            Some(std::array::from_fn(|k| {
-                v["keypoints_scan"][k].as_array().map(|a| {
-                    glam::Vec3::new(
-                        a[0].as_f64().unwrap() as f32,
-                        a[1].as_f64().unwrap() as f32,
-                        a[2].as_f64().unwrap() as f32,
-                    )
-                })
-            }))
-        } else {
-            None
-        };
     if let Some(tk) = true_kp {
         let d: Vec<String> = (0..23)
             .map(|k| {
@@ -241,6 +239,33 @@ fn main() {
     println!("checks: {checks:?}");
     let s = score::score(&fit, &truth, &input.points, &input.keypoints);
     println!("{s}");
+    if let Some(tk) = true_kp {
+        if let (Some(e), Some(a)) = (tk[21], tk[22]) {
+            bands(&fit, &truth, &input.points, e, a);
+            if std::env::var_os("SECTORS").is_some() {
+                sectors(
+                    &fit,
+                    &fit.model.positions,
+                    &truth,
+                    &input.points,
+                    e,
+                    a,
+                    "model",
+                );
+                sectors(
+                    &fit,
+                    &fit.posed.positions,
+                    &truth,
+                    &input.points,
+                    e,
+                    a,
+                    "posed",
+                );
+                sectors(&fit, &[], &truth, &input.points, e, a, "cone");
+                sectors(&fit, &[], &truth, &input.points, e, a, "union");
+            }
+        }
+    }
     let tb = limbrig_geometry::Bvh::build(&truth).unwrap();
     {
         use std::io::Write;
@@ -297,10 +322,9 @@ fn main() {
             &err,
         );
     }
-    if let Some(out) = args
-        .get(2)
-        .filter(|a| !a.contains('=') && !["shrinkwrap", "noprior"].contains(&a.as_str()))
-    {
+    if let Some(out) = args.get(2).filter(|a| {
+        !a.contains('=') && !["shrinkwrap", "noprior", "truekp", "noelbow"].contains(&a.as_str())
+    }) {
         let w = limbrig_fit::model_dir::write(
             &fit,
             &input,
@@ -337,4 +361,257 @@ pub fn debug_png(path: &str, scan: &[glam::Vec3], model: &[glam::Vec3], err_mm: 
     )
     .unwrap();
     limbrig_preview::write_png(std::path::Path::new(path), &img).unwrap();
+}
+
+thread_local! {
+    static PRIOR_CONE: std::cell::Cell<Option<limbrig_fit::prior::Cone>> = const { std::cell::Cell::new(None) };
+    static ELBOW: std::cell::Cell<Option<limbrig_fit::prior::Elbow>> = const { std::cell::Cell::new(None) };
+}
+
+/// The truth's keypoints (truth/keypoints.json of a `sim_scan` directory, or truth.json's
+/// `keypoints_scan` of a demo).
+fn true_keypoints(
+    truth_dir: &std::path::Path,
+    dir: &std::path::Path,
+) -> Option<[Option<glam::Vec3>; 23]> {
+    if let Ok(tk) = std::fs::read(truth_dir.join("keypoints.json")) {
+        let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
+        Some(limbrig_fit::input::parse_keypoints(&v, dir).unwrap().0)
+    } else if let Ok(t) = std::fs::read(truth_dir.join("truth.json")) {
+        let v: serde_json::Value = serde_json::from_slice(&t).unwrap();
+        Some(std::array::from_fn(|k| {
+            v["keypoints_scan"][k].as_array().map(|a| {
+                glam::Vec3::new(
+                    a[0].as_f64().unwrap() as f32,
+                    a[1].as_f64().unwrap() as f32,
+                    a[2].as_f64().unwrap() as f32,
+                )
+            })
+        }))
+    } else {
+        None
+    }
+}
+
+/// The upper arm in 20 mm bands from the true elbow toward the true arm start: RMS distance
+/// (both directions, area-weighted) of the upper arm's truth and model surface, seen (a scan
+/// point within 3 mm) and hidden, and the share of the truth seen. A point belongs to the
+/// upper arm when it lies nearer the elbow -> arm start axis than the forearm's (elbow ->
+/// wrist, taken from the fit) and between the elbow's plane and the arm start's.
+fn bands(
+    fit: &limbrig_fit::FitResult,
+    truth: &limbrig_geometry::TriangleMesh,
+    scan: &[glam::Vec3],
+    e: glam::Vec3,
+    a: glam::Vec3,
+) {
+    let len = e.distance(a);
+    let axis = (a - e) / len;
+    let fore = (fit.pose.keypoints[0] - e).normalize();
+    let band = |p: glam::Vec3| -> Option<usize> {
+        let d = p - e;
+        let t = d.dot(axis);
+        if t < 0.0 || t > len {
+            return None;
+        }
+        let du = (d - axis * t).length();
+        let tf = d.dot(fore).max(0.0);
+        let df = (d - fore * tf).length();
+        (du < df).then_some(((t / 0.02) as usize).min(7))
+    };
+    let st = limbrig_geometry::KdTree::build(scan).unwrap();
+    let model = limbrig_geometry::TriangleMesh::new(
+        fit.model.positions.clone(),
+        fit.model.triangles.clone(),
+    )
+    .unwrap();
+    let mb = limbrig_geometry::Bvh::build(&model).unwrap();
+    let tb = limbrig_geometry::Bvh::build(truth).unwrap();
+    // [band][seen 0 / hidden 1] = (sum w d^2, sum w)
+    let mut acc = [[(0.0f64, 0.0f64); 2]; 8];
+    let mut seen_area = [(0.0f64, 0.0f64); 8];
+    let areas = |p: &[glam::Vec3], t: &[[u32; 3]]| {
+        let mut out = vec![0.0f64; p.len()];
+        for tri in t {
+            let [x, y, z] = tri.map(|i| p[i as usize]);
+            let ar = f64::from((y - x).cross(z - x).length()) / 6.0;
+            for &i in tri {
+                out[i as usize] += ar;
+            }
+        }
+        out
+    };
+    let mut add = |pts: &[glam::Vec3],
+                   area: &[f64],
+                   other: &limbrig_geometry::Bvh,
+                   skip: &[bool],
+                   truth_side: bool| {
+        for ((p, c), (w, s)) in pts
+            .iter()
+            .zip(other.closest_points(pts))
+            .zip(area.iter().zip(skip))
+        {
+            let (Some(b), Some(c), false) = (band(*p), c, *s) else {
+                continue;
+            };
+            let h = usize::from(st.nearest_within(*p, 0.003).is_none());
+            let d = f64::from(c.distance());
+            acc[b][h].0 += w * d * d;
+            acc[b][h].1 += w;
+            if truth_side {
+                seen_area[b].1 += w;
+                if h == 0 {
+                    seen_area[b].0 += w;
+                }
+            }
+        }
+    };
+    let ta = areas(truth.vertices(), truth.triangles());
+    add(truth.vertices(), &ta, &mb, &vec![false; ta.len()], true);
+    let ma = areas(&fit.model.positions, &fit.model.triangles);
+    add(&fit.model.positions, &ma, &tb, &fit.model.cap, false);
+    let rms = |x: (f64, f64)| {
+        if x.1 > 0.0 {
+            format!("{:.2}", (x.0 / x.1).sqrt() * 1e3)
+        } else {
+            "-".into()
+        }
+    };
+    let mut line = String::new();
+    let mut all = [(0.0, 0.0); 2];
+    for b in 0..8 {
+        if seen_area[b].1 <= 0.0 {
+            continue;
+        }
+        for h in 0..2 {
+            all[h].0 += acc[b][h].0;
+            all[h].1 += acc[b][h].1;
+        }
+        line += &format!(
+            " [{}-{}: seen {} hidden {} ({:.0}% seen)]",
+            b * 20,
+            b * 20 + 20,
+            rms(acc[b][0]),
+            rms(acc[b][1]),
+            100.0 * seen_area[b].0 / seen_area[b].1
+        );
+    }
+    let tot = (all[0].0 + all[1].0, all[0].1 + all[1].1);
+    println!(
+        "upper-arm bands mm (true elbow -> arm start {:.0} mm): all {} seen {} hidden {} |{line}",
+        len * 1e3,
+        rms(tot),
+        rms(all[0]),
+        rms(all[1])
+    );
+}
+
+/// Around the upper arm near the elbow: per 20 mm band and 30 degree sector (0 = toward the
+/// forearm, the elbow's inside; 180 = the elbow's back), the truth's mean signed distance to
+/// `positions` (the model's triangles; + = the truth outside) and the share seen.
+fn sectors(
+    fit: &limbrig_fit::FitResult,
+    positions: &[glam::Vec3],
+    truth: &limbrig_geometry::TriangleMesh,
+    scan: &[glam::Vec3],
+    e: glam::Vec3,
+    a: glam::Vec3,
+    name: &str,
+) {
+    let len = e.distance(a);
+    let axis = (a - e) / len;
+    let fore = (fit.pose.keypoints[0] - e).normalize();
+    let u = (fore - axis * fore.dot(axis)).normalize();
+    let v = axis.cross(u);
+    let tri = if positions.len() == fit.model.positions.len() {
+        fit.model.triangles.clone()
+    } else {
+        fit.posed.triangles.clone()
+    };
+    let cone = PRIOR_CONE.with(std::cell::Cell::get);
+    let elbow = ELBOW.with(std::cell::Cell::get);
+    let signed: Vec<Option<f32>> = if name == "union" {
+        let (Some(c), Some(el)) = (cone, elbow) else {
+            return;
+        };
+        truth
+            .vertices()
+            .iter()
+            .map(|q| {
+                let m = el.target(&c, *q);
+                let s = if c.rho(*q) > 1.0 && el.rho(*q) > 1.0 {
+                    1.0
+                } else {
+                    -1.0
+                };
+                Some(s * m.distance(*q))
+            })
+            .collect()
+    } else if positions.is_empty() {
+        let Some(c) = cone else { return };
+        truth
+            .vertices()
+            .iter()
+            .map(|q| {
+                let m = c.project(*q);
+                let s = if c.rho(*q) > 1.0 { 1.0 } else { -1.0 };
+                Some(s * m.distance(*q))
+            })
+            .collect()
+    } else {
+        let mesh = limbrig_geometry::TriangleMesh::new(positions.to_vec(), tri).unwrap();
+        let sd = limbrig_geometry::SignedDistance::new(&mesh).unwrap();
+        sd.signed_distances(truth.vertices())
+            .into_iter()
+            .map(|s| s.map(|s| s.distance))
+            .collect()
+    };
+    let st = limbrig_geometry::KdTree::build(scan).unwrap();
+    let mut acc = vec![[(0.0f64, 0usize, 0usize); 12]; 4];
+    let tv = truth.vertices();
+    for (p, s) in tv.iter().zip(signed) {
+        let d = *p - e;
+        let t = d.dot(axis);
+        if !(-0.01..0.08).contains(&t) {
+            continue;
+        }
+        let r = d - axis * t;
+        let tf = d.dot(fore).max(0.0);
+        if r.length() > (d - fore * tf).length() && t > 0.0 {
+            continue;
+        }
+        if t < 0.0 && d.dot(fore) > 0.0 {
+            continue;
+        }
+        let ang = r.dot(v).atan2(r.dot(u)).to_degrees().rem_euclid(360.0);
+        let k = ((ang / 30.0) as usize).min(11);
+        let b = ((t.max(0.0) / 0.02) as usize).min(3);
+        let Some(s) = s else { continue };
+        let e = &mut acc[b][k];
+        e.0 += f64::from(s) * 1e3;
+        e.1 += 1;
+        e.2 += usize::from(st.nearest_within(*p, 0.003).is_some());
+    }
+    for (b, row) in acc.iter().enumerate() {
+        let cells: Vec<String> = row
+            .iter()
+            .map(|(s, n, seen)| {
+                if *n == 0 {
+                    "      -    ".into()
+                } else {
+                    format!(
+                        "{:+6.1}/{:3.0}%",
+                        s / *n as f64,
+                        100.0 * *seen as f64 / *n as f64
+                    )
+                }
+            })
+            .collect();
+        println!(
+            "sectors {name} {:>3}-{:<3} {}",
+            b * 20,
+            b * 20 + 20,
+            cells.join(" ")
+        );
+    }
 }

@@ -80,6 +80,10 @@ pub struct FitSettings {
     /// Map the posed template's upper arm onto the elliptic cone fitted through the scanned
     /// part of the upper arm before the surface fit ([`prior`]).
     pub upper_arm_prior: bool,
+    /// With [`FitSettings::upper_arm_prior`]: the elbow's prior near the joint too
+    /// ([`prior::Elbow`]: the forearm's and the upper arm's cones' union with the widening the
+    /// scan sees on the seen arc, on the elbow's back and sides).
+    pub elbow_prior: bool,
     /// Which hand search to keep where the hand's pose comes from the scan
     /// ([`icp::HandChoice::Auto`]: [`fit_with`] fits with both and keeps the model closer to
     /// the scan).
@@ -100,6 +104,7 @@ impl Default for FitSettings {
             hand_weight: 0.6,
             shrinkwrap_hand_weight: 0.2,
             upper_arm_prior: true,
+            elbow_prior: true,
             hand_choice: icp::HandChoice::Auto,
         }
     }
@@ -482,7 +487,7 @@ fn fit_once(
             if settings.upper_arm_prior {
                 let t = Instant::now();
                 let upper = upper_weights(&m.skin, &rig);
-                record = prior::apply(
+                record = prior::apply_with(
                     &mut m.positions,
                     &upper,
                     &m.cap,
@@ -490,6 +495,7 @@ fn fit_once(
                     p.keypoints[ELBOW],
                     p.keypoints[ARM_START],
                     p.keypoints[0],
+                    settings.elbow_prior,
                 );
                 tracing::debug!("upper-arm prior: {record:?}");
                 stages.push(StageRecord {
@@ -525,13 +531,18 @@ fn fit_once(
                     ..settings.surface.clone()
                 };
                 let cone = record.and_then(|r: prior::PriorRecord| r.cone);
+                let elbow = record.and_then(|r: prior::PriorRecord| r.elbow);
                 let weights = cone.map(|c| {
                     let upper = upper_weights(&m.skin, &rig);
-                    prior::vertex_weights(&c, &m.positions, &upper, &m.cap)
+                    prior::vertex_weights_with(&c, elbow.as_ref(), &m.positions, &upper, &m.cap)
                 });
                 let sp = cone
                     .zip(weights.as_deref())
-                    .map(|(cone, weight)| surface::SurfacePrior { cone, weight });
+                    .map(|(cone, weight)| surface::SurfacePrior {
+                        cone,
+                        elbow,
+                        weight,
+                    });
                 let (fitted, r) = surface::nonrigid_with_prior(
                     &m.positions,
                     &m.triangles,

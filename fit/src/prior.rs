@@ -247,6 +247,227 @@ impl Cone {
     }
 }
 
+/// The forearm's proximal part closed behind the joint: an elliptic cone about the elbow ->
+/// wrist axis fitted (as [`Cone`]) to the scan's forearm from [`FORE_FROM`] to [`FORE_TO`] of
+/// its length, where the ring sees it well, continued to the joint and closed there by half an
+/// ellipsoid about the joint centre (the end section's semi-axes, and their mean along the
+/// axis). That is the elbow's back: the ulna's posterior surface runs subcutaneously from the
+/// forearm up to the olecranon, which lies behind the joint centre, and the elbow is about as
+/// wide as the forearm just below it. The hidden back of the upper arm near the elbow follows
+/// the union of this and the upper arm's cone ([`Elbow::target`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Elbow {
+    /// The forearm's cone (origin the elbow, axis toward the wrist).
+    pub fore: Cone,
+    /// The scan's mean excess over that union on the seen arc, per [`SLICE_M`] slice of the
+    /// upper arm from the elbow (metres; 0 where the slice has too few points): the elbow's
+    /// widening (condyles, olecranon, the muscles' origins), which neither cone has, carried
+    /// around to the hidden side of its slice.
+    pub excess: [f32; SLICES],
+    /// Unit vector square to the upper arm's axis toward the forearm (the elbow's inside).
+    pub inside: Vec3,
+}
+
+/// Slices of the elbow's excess profile...
+pub const SLICES: usize = 12;
+/// ...each this long (metres), from the elbow along the upper arm.
+pub const SLICE_M: f32 = 0.005;
+/// Fewest seen scan points in a slice for its excess to count.
+pub const SLICE_MIN_POINTS: usize = 40;
+
+/// The forearm's share (of elbow -> wrist) the elbow's cone is fitted from...
+pub const FORE_FROM: f32 = 0.12;
+/// ...and to.
+pub const FORE_TO: f32 = 0.4;
+
+impl Elbow {
+    /// The elliptic radius of `q` in the closed forearm (1 on its surface).
+    #[must_use]
+    pub fn rho(&self, q: Vec3) -> f64 {
+        let (t, xy) = self.fore.local(q);
+        let (c, a, b, u) = Cone::section(&self.fore.p, t.max(0.0));
+        let d = xy - c;
+        let r2 = (d.dot(u) / a).powi(2) + (d.dot(u.perp()) / b).powi(2);
+        if t >= 0.0 {
+            r2.sqrt()
+        } else {
+            (r2 + (t / (0.5 * (a + b))).powi(2)).sqrt()
+        }
+    }
+
+    /// Fit to the scan's forearm near the elbow; `None` with too few points or a fit the
+    /// points do not support.
+    #[must_use]
+    pub fn fit(scan: &[Vec3], elbow: Vec3, wrist: Vec3, arm_start: Vec3) -> Option<Self> {
+        let len = elbow.distance(wrist);
+        if len < 0.05 {
+            return None;
+        }
+        let axis = (wrist - elbow) / len;
+        let up = (arm_start - elbow).normalize_or_zero();
+        let sample: Vec<Vec3> = scan
+            .iter()
+            .copied()
+            .filter(|&q| {
+                let d = q - elbow;
+                let t = d.dot(axis);
+                if t < FORE_FROM * len || t > FORE_TO * len {
+                    return false;
+                }
+                let df = (d - axis * t).length();
+                let tu = d.dot(up).max(0.0);
+                df < (d - up * tu).length() && df < 0.08
+            })
+            .collect();
+        if sample.len() < MIN_POINTS {
+            return None;
+        }
+        let step = (sample.len() / 2000).max(1);
+        let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
+        let mut fore = Cone::frame(elbow, axis);
+        fore.length = len;
+        let r0 = sample
+            .iter()
+            .map(|&q| f64::from((q - elbow - axis * (q - elbow).dot(axis)).length()))
+            .sum::<f64>()
+            / sample.len() as f64;
+        fore.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
+        let rms = fore.fit(&sample, None, 40);
+        if !fore.p.iter().all(|v| v.is_finite()) || rms > 0.002 {
+            return None;
+        }
+        let (_, a, b, _) = Cone::section(&fore.p, 0.0);
+        if !(0.6 * r0..=1.6 * r0).contains(&a) || !(0.6 * r0..=1.6 * r0).contains(&b) {
+            return None;
+        }
+        Some(Self {
+            fore,
+            excess: [0.0; SLICES],
+            inside: Vec3::ZERO,
+        })
+    }
+
+    /// The excess at `t` metres from the elbow along the upper arm (linear between slice
+    /// centres, fading to 0 over the last slice).
+    #[must_use]
+    pub fn excess_at(&self, t: f32) -> f32 {
+        let x = (t / SLICE_M - 0.5).max(0.0);
+        let k = x.floor() as usize;
+        let f = x - k as f32;
+        let at = |i: usize| self.excess.get(i).copied().unwrap_or(0.0);
+        at(k) * (1.0 - f) + at(k + 1) * f
+    }
+
+    /// Measure the seen excess per slice over the union of `upper` and the closed forearm;
+    /// `pts` the scan's upper-arm points near the elbow.
+    fn measure(&mut self, upper: &Cone, pts: &[Vec3]) {
+        let mut acc = [(0.0f64, 0usize); SLICES];
+        for &q in pts {
+            let t = (q - upper.origin).dot(upper.axis);
+            if t < 0.0 {
+                continue;
+            }
+            let k = (t / SLICE_M) as usize;
+            if k >= SLICES {
+                continue;
+            }
+            let m = self.union_target(upper, q);
+            let (_, xy) = upper.local(q);
+            let (c, _, _, _) = Cone::section(&upper.p, f64::from(t));
+            let r = (xy - c).length();
+            let (_, mxy) = upper.local(m);
+            let rm = (mxy - c).length();
+            let e = r - rm;
+            if e.abs() < 0.012 {
+                acc[k].0 += e;
+                acc[k].1 += 1;
+            }
+        }
+        for (x, (s, n)) in self.excess.iter_mut().zip(acc) {
+            *x = if n >= SLICE_MIN_POINTS {
+                ((s / n as f64) as f32).clamp(0.0, 0.01)
+            } else {
+                0.0
+            };
+        }
+        // A slice with too few points takes its nearer neighbour's value toward the elbow.
+        for k in (0..SLICES - 1).rev() {
+            if self.excess[k] == 0.0 {
+                self.excess[k] = self.excess[k + 1];
+            }
+        }
+    }
+
+    /// How much of the elbow prior applies to `q`: 0 on the elbow's inside (within 60 degrees
+    /// of the forearm's direction, where the forearm folds against the upper arm), 1 from 100
+    /// degrees round.
+    #[must_use]
+    pub fn angular_weight(&self, upper: &Cone, q: Vec3) -> f32 {
+        let d = q - upper.origin;
+        let r = (d - upper.axis * d.dot(upper.axis)).normalize_or_zero();
+        let c = r.dot(self.inside);
+        // cos 60 = 0.5, cos 100 = -0.17
+        ((0.5 - c) / (0.5 + 0.17)).clamp(0.0, 1.0)
+    }
+
+    /// `q` (near the upper arm's end at the elbow) moved along the ray from its section's
+    /// centre on `upper` onto the union of `upper` and this closed forearm: the farther of the
+    /// two surfaces along that ray.
+    #[must_use]
+    pub fn target(&self, upper: &Cone, q: Vec3) -> Vec3 {
+        let m = self.union_target(upper, q);
+        let t = (q - upper.origin).dot(upper.axis);
+        let e = self.excess_at(t);
+        if e <= 0.0 {
+            return m;
+        }
+        let (t, _) = upper.local(q);
+        let (c, _, _, _) = Cone::section(&upper.p, t);
+        let centre =
+            upper.origin + upper.axis * t as f32 + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
+        m + (m - centre).normalize_or_zero() * e
+    }
+
+    /// The union's surface along `q`'s ray (see [`Elbow::target`], without the excess).
+    fn union_target(&self, upper: &Cone, q: Vec3) -> Vec3 {
+        let (t, _) = upper.local(q);
+        let (c, _, _, _) = Cone::section(&upper.p, t);
+        let centre =
+            upper.origin + upper.axis * t as f32 + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
+        let on_upper = upper.project(q);
+        let r = q.distance(centre);
+        if r < 1e-6 {
+            return on_upper;
+        }
+        let dir = (q - centre) / r;
+        let su = on_upper.distance(centre);
+        // The forearm's last crossing along the ray within twice the upper arm's radius.
+        let far = 2.0 * su;
+        let n = 48;
+        let mut last_in = None;
+        for k in (0..=n).rev() {
+            let s = far * k as f32 / n as f32;
+            if self.rho(centre + dir * s) <= 1.0 {
+                last_in = Some(s);
+                break;
+            }
+        }
+        let Some(s_in) = last_in else {
+            return on_upper;
+        };
+        let (mut lo, mut hi) = (s_in, (s_in + far / n as f32).min(far));
+        for _ in 0..20 {
+            let mid = 0.5 * (lo + hi);
+            if self.rho(centre + dir * mid) <= 1.0 {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        if lo > su { centre + dir * lo } else { on_upper }
+    }
+}
+
 /// Per-parameter scale of the prior pull (metres, metres per metre; the orientation is free:
 /// the frame's `e1` is arbitrary).
 fn prior_scale() -> [f64; 9] {
@@ -302,12 +523,31 @@ pub struct PriorRecord {
     /// The cone fitted to the scan.
     #[serde(skip)]
     pub cone: Option<Cone>,
+    /// The elbow's prior near the joint ([`Elbow`]), when the forearm's cone could be fitted.
+    #[serde(skip)]
+    pub elbow: Option<Elbow>,
+    /// Its largest seen excess over the two cones' union, mm (0 without it).
+    pub elbow_excess_mm: f32,
 }
 
 /// Per vertex: how strongly the prior holds it (its upper-arm skin weight `upper[v]`, ramped
 /// in from [`START`] to [`FULL`] of the way from the elbow to the arm start; 0 on `fixed`).
 #[must_use]
 pub fn vertex_weights(cone: &Cone, positions: &[Vec3], upper: &[f32], fixed: &[bool]) -> Vec<f32> {
+    vertex_weights_with(cone, None, positions, upper, fixed)
+}
+
+/// [`vertex_weights`] with the elbow's prior: nearer the elbow than [`FULL`], a vertex is
+/// also held by it as far as its [`Elbow::angular_weight`] says (the elbow's back and sides,
+/// not its inside).
+#[must_use]
+pub fn vertex_weights_with(
+    cone: &Cone,
+    elbow: Option<&Elbow>,
+    positions: &[Vec3],
+    upper: &[f32],
+    fixed: &[bool],
+) -> Vec<f32> {
     let len = cone.length;
     positions
         .iter()
@@ -322,9 +562,27 @@ pub fn vertex_weights(cone: &Cone, positions: &[Vec3], upper: &[f32], fixed: &[b
                 return 0.0;
             }
             let s = ((t - START) / (FULL - START)).clamp(0.0, 1.0);
-            s * s * (3.0 - 2.0 * s) * w
+            let ramp = s * s * (3.0 - 2.0 * s);
+            let near = elbow.map_or(0.0, |e| {
+                if t < 0.0 {
+                    0.0
+                } else {
+                    e.angular_weight(cone, *q)
+                }
+            });
+            ramp.max(near) * w
         })
         .collect()
+}
+
+/// Where the prior puts `q`: onto the elbow's prior when there is one ([`Elbow::target`]),
+/// else onto the cone.
+#[must_use]
+pub fn target(cone: &Cone, elbow: Option<&Elbow>, q: Vec3) -> Vec3 {
+    match elbow {
+        Some(e) if (q - cone.origin).dot(cone.axis) < FULL * cone.length => e.target(cone, q),
+        _ => cone.project(q),
+    }
 }
 
 /// Map the posed template's upper arm onto the elliptic cone of the scan's upper arm (see the
@@ -341,6 +599,23 @@ pub fn apply(
     elbow: Vec3,
     arm_start: Vec3,
     wrist: Vec3,
+) -> Option<PriorRecord> {
+    apply_with(positions, upper, fixed, scan, elbow, arm_start, wrist, true)
+}
+
+/// [`apply`], with the elbow's prior ([`Elbow`]) or without (`with_elbow` false: the cone
+/// alone, from [`START`]).
+#[must_use]
+#[allow(clippy::too_many_arguments)]
+pub fn apply_with(
+    positions: &mut [Vec3],
+    upper: &[f32],
+    fixed: &[bool],
+    scan: &[Vec3],
+    elbow: Vec3,
+    arm_start: Vec3,
+    wrist: Vec3,
+    with_elbow: bool,
 ) -> Option<PriorRecord> {
     let len = elbow.distance(arm_start);
     if len < 0.03 {
@@ -388,12 +663,14 @@ pub fn apply(
             ((p[6] + p[7] * mid) * 1e3) as f32,
         ]
     };
-    let record = PriorRecord {
+    let mut record = PriorRecord {
         points: sample.len(),
         rms_mm: (rms * 1e3) as f32,
         start_radius_mm: (r0 * 1e3) as f32,
         scan_axes_mm: axes(&sc.p),
         cone: Some(sc),
+        elbow: None,
+        elbow_excess_mm: 0.0,
     };
     // A cone the scan cannot support (a degenerate fit, a section off by more than a template's
     // plausible range) is not used.
@@ -406,10 +683,36 @@ pub fn apply(
     {
         return None;
     }
-    let weights = vertex_weights(&sc, positions, upper, fixed);
+    if with_elbow {
+        record.elbow = Elbow::fit(scan, elbow, wrist, arm_start).map(|mut e| {
+            e.inside = (fore - axis * fore.dot(axis)).normalize_or_zero();
+            let reach = SLICE_M * SLICES as f32;
+            let near: Vec<Vec3> = scan
+                .iter()
+                .copied()
+                .filter(|&q| {
+                    let d = q - elbow;
+                    let t = d.dot(axis);
+                    if !(0.0..reach).contains(&t) {
+                        return false;
+                    }
+                    let du = (d - axis * t).length();
+                    let tf = d.dot(fore).max(0.0);
+                    du < (d - fore * tf).length() && du < 0.09 && e.angular_weight(&sc, q) >= 0.5
+                })
+                .collect();
+            e.measure(&sc, &near);
+            e
+        });
+        record.elbow_excess_mm = record.elbow.map_or(0.0, |e| {
+            e.excess.iter().fold(0.0f32, |a, b| a.max(*b)) * 1e3
+        });
+    }
+    let el = record.elbow;
+    let weights = vertex_weights_with(&sc, el.as_ref(), positions, upper, fixed);
     for ((q, s), f) in positions.iter_mut().zip(weights).zip(fixed) {
         if s > 0.0 {
-            let m = sc.project(*q);
+            let m = target(&sc, el.as_ref(), *q);
             *q += (m - *q) * s;
         } else if *f && sc.rho(*q) > 0.5 {
             // The cap's rim goes onto the cone's last section (the cap plane: square to the

@@ -237,6 +237,8 @@ pub fn nonrigid(
 pub struct SurfacePrior<'a> {
     /// The upper arm's cone.
     pub cone: crate::prior::Cone,
+    /// The elbow's prior near the joint ([`crate::prior::Elbow`]).
+    pub elbow: Option<crate::prior::Elbow>,
     /// Per vertex, 0 = no prior.
     pub weight: &'a [f32],
 }
@@ -311,7 +313,7 @@ pub fn nonrigid_with_prior(
                         let Some(pr) = prior.filter(|_| pw > 0.0) else {
                             return (Mat3::ZERO, Vec3::ZERO, f32::NAN);
                         };
-                        let q = pr.cone.project(p);
+                        let q = crate::prior::target(&pr.cone, pr.elbow.as_ref(), p);
                         let m = (Mat3::from_cols(nrm * nrm.x, nrm * nrm.y, nrm * nrm.z)
                             + Mat3::IDENTITY * beta)
                             * (w * pw);
