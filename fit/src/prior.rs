@@ -776,4 +776,78 @@ mod tests {
             }
         }
     }
+
+    /// A flexed elbow (110 degrees between the segments) whose upper arm widens by 3 mm at the
+    /// joint, fading over 30 mm: the scan sees half of the upper arm (away from its inside)
+    /// and all of the forearm's proximal part. The elbow's prior puts a hidden vertex on the
+    /// elbow's back onto the widened surface; the cone alone leaves it where it was.
+    #[test]
+    fn the_elbow_prior_carries_the_seen_widening_to_the_hidden_back() {
+        let elbow = Vec3::ZERO;
+        let arm_start = Vec3::new(0.0, 0.11, 0.0);
+        let a = 110f32.to_radians();
+        let fore = Vec3::new(a.sin(), a.cos(), 0.0);
+        let wrist = fore * 0.25;
+        let radius = |t: f32| 0.045 + 0.003 * (1.0 - t / 0.03).max(0.0);
+        // Round the upper arm: angle 0 toward the forearm's side (+X), then +Z.
+        let around = |t: f32, deg: f32, r: f32| {
+            let th = deg.to_radians();
+            Vec3::new(th.cos() * r, t, th.sin() * r)
+        };
+        let mut scan = Vec::new();
+        for i in 0..=110 {
+            let t = i as f32 * 1e-3;
+            for k in 0..90 {
+                scan.push(around(t, 180.0 + 2.0 * k as f32, radius(t)));
+            }
+        }
+        let side = fore.cross(Vec3::Z).normalize();
+        for i in 30..=100 {
+            let t = i as f32 * 1e-3;
+            for k in 0..180 {
+                let th = (2.0 * k as f32).to_radians();
+                scan.push(fore * t + (side * th.cos() + Vec3::Z * th.sin()) * 0.04);
+            }
+        }
+        // A hidden vertex on the elbow's back, 10 mm up the arm, 8 mm inside the truth.
+        let hidden = around(0.01, 120.0, 0.04);
+        let truth = radius(0.01);
+        for with_elbow in [true, false] {
+            let mut x = vec![hidden];
+            let r = apply_with(
+                &mut x,
+                &[1.0],
+                &[false],
+                &scan,
+                elbow,
+                arm_start,
+                wrist,
+                with_elbow,
+            )
+            .unwrap();
+            let got = (x[0] - Vec3::Y * x[0].y).length();
+            if with_elbow {
+                let e = r.elbow.unwrap();
+                assert!(
+                    (r.elbow_excess_mm - 3.0).abs() < 0.5,
+                    "{}",
+                    r.elbow_excess_mm
+                );
+                assert!(
+                    (e.excess_at(0.01) - 0.002).abs() < 4e-4,
+                    "{}",
+                    e.excess_at(0.01)
+                );
+                assert!(
+                    (got - truth).abs() < 6e-4,
+                    "{} vs {}",
+                    got * 1e3,
+                    truth * 1e3
+                );
+            } else {
+                assert!(r.elbow.is_none());
+                assert!((got - 0.04).abs() < 1e-6, "{}", got * 1e3);
+            }
+        }
+    }
 }
