@@ -1,6 +1,6 @@
 //! Time the fit alone (no scoring) on a scan directory, for profiling and quick wall-time
 //! figures: `cargo run --release -p limbrig-fit --example fit_time -- DIR [RUNS]` (DIR a scan
-//! directory or a `limbrig demo` directory). Prints each run's wall and CPU time and the stages.
+//! directory or a `limbrig demo` directory; `-- DIR RUNS noelbow` without the elbow's prior). Prints each run's wall and CPU time and the stages.
 
 #![allow(clippy::unwrap_used, clippy::print_stdout)]
 
@@ -29,7 +29,11 @@ fn main() {
     let t = Instant::now();
     let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
     println!("read {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
-    let settings = limbrig_fit::FitSettings::default();
+    // A third argument `noelbow`: without the elbow's prior (for a before/after figure).
+    let settings = limbrig_fit::FitSettings {
+        elbow_prior: args.get(3).is_none_or(|a| a != "noelbow"),
+        ..Default::default()
+    };
     for _ in 0..runs {
         let c0 = cpu_ms();
         let t = Instant::now();
