@@ -128,6 +128,19 @@ fn main() {
             fit.pose.keypoints[0],
         );
         println!("prior again: {r:?}");
+        if std::env::var_os("TRUTH_CONE").is_some() {
+            let mut y = fit.posed.positions.clone();
+            let rt = limbrig_fit::prior::apply(
+                &mut y,
+                &upper,
+                &fit.posed.cap,
+                truth.vertices(),
+                fit.pose.keypoints[21],
+                fit.pose.keypoints[22],
+                fit.pose.keypoints[0],
+            );
+            println!("prior on the truth: {rt:?}");
+        }
         PRIOR_CONE.with(|c| c.set(r.and_then(|r| r.cone)));
         let el = r.and_then(|r| r.elbow);
         println!("elbow prior: {el:?}");

@@ -95,8 +95,32 @@ impl Cone {
 
     /// Gauss-Newton (Levenberg-damped) from `self.p` on `pts`, pulled toward `prior` when given.
     fn fit(&mut self, pts: &[Vec3], prior: Option<&[f64; 9]>, iterations: usize) -> f64 {
+        self.fit_tied(pts, prior, iterations, false)
+    }
+
+    /// `p` with the `b` semi-axis' slope tied to `a`'s: both semi-axes taper in proportion
+    /// (the section keeps its shape along the segment, only its size changes).
+    fn tie(p: &mut [f64; 9]) {
+        if p[4].abs() > 1e-6 {
+            p[7] = p[5] * p[6] / p[4];
+        }
+    }
+
+    /// [`Cone::fit`], with `tied` the semi-axes tapering in proportion ([`Cone::tie`]): the
+    /// ring sees mostly one side of the hinge on the upper arm, and the semi-axis along the
+    /// hinge, its slope and the centre along it trade off there.
+    fn fit_tied(
+        &mut self,
+        pts: &[Vec3],
+        prior: Option<&[f64; 9]>,
+        iterations: usize,
+        tied: bool,
+    ) -> f64 {
         let local: Vec<(f64, DVec2)> = pts.iter().map(|&q| self.local(q)).collect();
         let mut p = self.p;
+        if tied {
+            Self::tie(&mut p);
+        }
         let mut mu = 1e-6;
         let cost = |p: &[f64; 9], gate: f64| -> f64 {
             let mut s = 0.0;
@@ -123,11 +147,18 @@ impl Cone {
                 }
                 let mut j = [0.0f64; 9];
                 for (k, jk) in j.iter_mut().enumerate() {
+                    if tied && k == 7 {
+                        continue;
+                    }
                     let h = if k == 8 { 1e-5 } else { 1e-6 };
                     let mut pp = p;
                     pp[k] += h;
                     let mut pm = p;
                     pm[k] -= h;
+                    if tied {
+                        Self::tie(&mut pp);
+                        Self::tie(&mut pm);
+                    }
                     *jk = (Self::residual(&pp, t, xy) - Self::residual(&pm, t, xy)) / (2.0 * h);
                 }
                 for a in 0..9 {
@@ -145,6 +176,14 @@ impl Cone {
                     jtr[k] += w * (p[k] - q[k]) / (s[k] * s[k]);
                 }
             }
+            if tied {
+                for k in 0..9 {
+                    jtj[7][k] = 0.0;
+                    jtj[k][7] = 0.0;
+                }
+                jtj[7][7] = 1.0;
+                jtr[7] = 0.0;
+            }
             let before = cost(&p, gate);
             let mut accepted = false;
             for _ in 0..8 {
@@ -156,6 +195,9 @@ impl Cone {
                 let mut cand = p;
                 for k in 0..9 {
                     cand[k] -= step[k];
+                }
+                if tied {
+                    Self::tie(&mut cand);
                 }
                 if cost(&cand, gate) < before {
                     p = cand;
@@ -652,7 +694,7 @@ pub fn apply_with(
         .sum::<f64>()
         / sample.len() as f64;
     sc.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
-    let rms = sc.fit(&sample, None, 40);
+    let rms = sc.fit_tied(&sample, None, 40, with_elbow);
     if !sc.p.iter().all(|v| v.is_finite()) {
         return None;
     }
