@@ -122,13 +122,13 @@ fn the_shoulder_cap_is_closed_and_flat() {
 fn bounds(preset: Preset) -> [f64; 6] {
     match preset {
         // Round 2 (upper-arm prior): arm 1.5-1.6, hidden 2.35-2.6 measured; were 3.5 / 4.5.
-        // Round 4 (the elbow's prior): arm 0.85, hidden 1.95 measured (without it 1.52 / 2.46);
+        // Round 4 (the elbow's prior): arm 0.95, hidden 2.02 measured (without it 1.52 / 2.46);
         // were 2.2 / 3.0.
         Preset::Stroke => [1.3, 1.0, 3.5, 2.3, 0.6, 3.0],
         // Round 3 (the fingertip convention): hand 0.16 / 0.19, scan std 0.14 / 0.16 measured
         // (healthy right 3, sports-injury left 4); were 0.80 / 0.95 and 0.39 / 0.50 with the
         // tips mapped onto the template's joint cubes, bounds 1.0 and 0.6.
-        // Round 4 (the elbow's prior): arm 1.04 / 0.86, hidden 1.49 / 1.32 measured; without
+        // Round 4 (the elbow's prior): arm 1.13 / 0.95, hidden 1.62 / 1.43 measured; without
         // it (`FitSettings::elbow_prior` false) arm 1.65 / 1.52, hidden 2.36 / 2.29; were 2.2 / 3.0.
         _ => [1.3, 1.0, 0.4, 1.8, 0.3, 0.3],
     }
