@@ -177,9 +177,9 @@ impl Cone {
                 }
             }
             if tied {
-                for k in 0..9 {
-                    jtj[7][k] = 0.0;
-                    jtj[k][7] = 0.0;
+                jtj[7] = [0.0; 9];
+                for row in &mut jtj {
+                    row[7] = 0.0;
                 }
                 jtj[7][7] = 1.0;
                 jtr[7] = 0.0;
