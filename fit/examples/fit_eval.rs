@@ -145,6 +145,54 @@ fn main() {
         let el = r.and_then(|r| r.elbow);
         println!("elbow prior: {el:?}");
         ELBOW.with(|c| c.set(el));
+        if let (Some(el), true) = (el, std::env::var_os("FORE_SECTORS").is_some()) {
+            // The forearm's side of the elbow: excess over the closed forearm, by sector round
+            // the forearm's axis (0 = toward the upper arm) and 10 mm band along it from the joint.
+            let f = el.fore;
+            let up = (fit.pose.keypoints[22] - fit.pose.keypoints[21]).normalize();
+            let u0 = (up - f.axis * up.dot(f.axis)).normalize();
+            let v0 = f.axis.cross(u0);
+            for (name, pts) in [("scan", &input.points[..]), ("truth", truth.vertices())] {
+                let mut acc = [[(0.0f64, 0usize); 12]; 4];
+                for &q in pts {
+                    let d = q - f.origin;
+                    let t = d.dot(f.axis);
+                    if !(-0.01..0.03).contains(&t) {
+                        continue;
+                    }
+                    let r = d - f.axis * t;
+                    let tu = d.dot(up).max(0.0);
+                    if r.length() > (d - up * tu).length() || r.length() > 0.08 {
+                        continue;
+                    }
+                    let rho = el.rho(q) as f32;
+                    let e = r.length() * (1.0 - 1.0 / rho.max(1e-3));
+                    let ang = r.dot(v0).atan2(r.dot(u0)).to_degrees().rem_euclid(360.0);
+                    let k = ((ang / 30.0) as usize).min(11);
+                    let b = (((t + 0.01) / 0.01) as usize).min(3);
+                    acc[b][k].0 += f64::from(e) * 1e3;
+                    acc[b][k].1 += 1;
+                }
+                for (b, row) in acc.iter().enumerate() {
+                    let cells: Vec<String> = row
+                        .iter()
+                        .map(|(s, n)| {
+                            if *n < 20 {
+                                "    -   ".into()
+                            } else {
+                                format!("{:+5.1}/{:<3}", s / *n as f64, n.min(&999))
+                            }
+                        })
+                        .collect();
+                    println!(
+                        "fore {name:5} {:>3}..{:<3} {}",
+                        b as i32 * 10 - 10,
+                        b as i32 * 10,
+                        cells.join(" ")
+                    );
+                }
+            }
+        }
     }
     let checks = limbrig_fit::check::check(&fit.model);
     if let Some(tk) = true_kp {
