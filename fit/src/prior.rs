@@ -310,6 +310,10 @@ pub struct Elbow {
     pub inside: Vec3,
 }
 
+/// An elbow whose segments' axes make a smaller sine than this (flexed less than about 12
+/// degrees) counts as straight: no inside ([`Elbow::angular_weight`]).
+pub const STRAIGHT_SIN: f32 = 0.2;
+
 /// Slices of the elbow's excess profile...
 pub const SLICES: usize = 12;
 /// ...each this long (metres), from the elbow along the upper arm.
@@ -425,26 +429,26 @@ impl Elbow {
                 acc[k].1 += 1;
             }
         }
-        for (x, (s, n)) in self.excess.iter_mut().zip(acc) {
-            *x = if n >= SLICE_MIN_POINTS {
-                ((s / n as f64) as f32).clamp(0.0, 0.01)
-            } else {
-                0.0
-            };
-        }
-        // A slice with too few points takes its nearer neighbour's value toward the elbow.
-        for k in (0..SLICES - 1).rev() {
-            if self.excess[k] == 0.0 {
-                self.excess[k] = self.excess[k + 1];
+        // A slice with too few points takes its distal neighbour's value (0 past the last).
+        let mut next = 0.0;
+        for k in (0..SLICES).rev() {
+            let (s, n) = acc[k];
+            if n >= SLICE_MIN_POINTS {
+                next = ((s / n as f64) as f32).clamp(0.0, 0.01);
             }
+            self.excess[k] = next;
         }
     }
 
     /// How much of the elbow prior applies to `q`: 0 on the elbow's inside (within 60 degrees
     /// of the forearm's direction, where the forearm folds against the upper arm), 1 from 100
-    /// degrees round.
+    /// degrees round; 1 everywhere on a straight elbow (`inside` zero).
     #[must_use]
     pub fn angular_weight(&self, upper: &Cone, q: Vec3) -> f32 {
+        if self.inside == Vec3::ZERO {
+            // A straight elbow has no inside to fold into.
+            return 1.0;
+        }
         let d = q - upper.origin;
         let r = (d - upper.axis * d.dot(upper.axis)).normalize_or_zero();
         let c = r.dot(self.inside);
@@ -727,7 +731,12 @@ pub fn apply_with(
     }
     if with_elbow {
         record.elbow = Elbow::fit(scan, elbow, wrist, arm_start).map(|mut e| {
-            e.inside = (fore - axis * fore.dot(axis)).normalize_or_zero();
+            let side = fore - axis * fore.dot(axis);
+            e.inside = if side.length() > STRAIGHT_SIN {
+                side.normalize()
+            } else {
+                Vec3::ZERO
+            };
             let reach = SLICE_M * SLICES as f32;
             let near: Vec<Vec3> = scan
                 .iter()
