@@ -98,8 +98,9 @@ enum Command {
     /// and landmarks as PLY and JSON files for a viewer.
     #[command(subcommand)]
     Session(SessionCommand),
-    /// Run the ring in-process on the simulated ring: a scripted operator presses ~6 times, the
-    /// host captures the session and writes the merged scan.
+    /// The whole mission on the simulated ring, no hardware: calibrate the ring, capture ~6
+    /// acquisitions (a scripted operator presses the button), register them, fit the rigged model
+    /// and write its report, printing every stage's accuracy against the simulator's truth.
     Demo {
         /// Patient: a preset (healthy, sports-injury, stroke) or a patient TOML file.
         #[arg(long, default_value = "healthy")]
