@@ -26,7 +26,37 @@ fn main() {
         (root.clone(), root.join("truth"))
     };
     let input = limbrig_fit::input::read_scan_dir(&dir).unwrap();
-    let truth = limbrig_geometry::read_ply_mesh(truth_dir.join("surface-scan.ply")).unwrap();
+    // The truth of the pose the scan shows: `surface-scan.ply` when truth.json names that pose
+    // (`scan_pose_seq`, demos since round 4); for older demo directories the surface of the
+    // acquisition whose hand the registration kept (registration.json's first "registered").
+    let truth_json: Option<serde_json::Value> = std::fs::read(truth_dir.join("truth.json"))
+        .ok()
+        .and_then(|t| serde_json::from_slice(&t).ok());
+    let old_pose_seq: Option<u64> = if truth_json
+        .as_ref()
+        .is_some_and(|t| t.get("scan_pose_seq").is_some())
+    {
+        None
+    } else {
+        std::fs::read(dir.join("registration.json"))
+            .ok()
+            .and_then(|r| serde_json::from_slice::<serde_json::Value>(&r).ok())
+            .and_then(|r| {
+                r["acquisitions"].as_array()?.iter().find_map(|a| {
+                    (a["hand"].as_str() == Some("registered")).then(|| a["seq"].as_u64())?
+                })
+            })
+            .filter(|&s| {
+                truth_dir
+                    .join(format!("surface-acq-{s:04}-scan.ply"))
+                    .exists()
+            })
+    };
+    let truth_file = old_pose_seq.map_or("surface-scan.ply".to_owned(), |s| {
+        format!("surface-acq-{s:04}-scan.ply")
+    });
+    println!("truth: {truth_file} (the pose the scan shows)");
+    let truth = limbrig_geometry::read_ply_mesh(truth_dir.join(&truth_file)).unwrap();
     let mut settings = limbrig_fit::FitSettings::default();
     if args.iter().any(|a| a == "shrinkwrap") {
         settings.method = limbrig_fit::Method::Shrinkwrap;
@@ -122,16 +152,25 @@ fn main() {
         if let Ok(tk) = std::fs::read(truth_dir.join("keypoints.json")) {
             let v: serde_json::Value = serde_json::from_slice(&tk).unwrap();
             Some(limbrig_fit::input::parse_keypoints(&v, &dir).unwrap().0)
-        } else if let Ok(t) = std::fs::read(truth_dir.join("truth.json")) {
-            let v: serde_json::Value = serde_json::from_slice(&t).unwrap();
-            Some(std::array::from_fn(|k| {
-                v["keypoints_scan"][k].as_array().map(|a| {
-                    glam::Vec3::new(
-                        a[0].as_f64().unwrap() as f32,
-                        a[1].as_f64().unwrap() as f32,
-                        a[2].as_f64().unwrap() as f32,
+        } else if let Some(v) = &truth_json {
+            let v3 = |a: &serde_json::Value| {
+                a.as_array().map(|a| {
+                    glam::DVec3::new(
+                        a[0].as_f64().unwrap(),
+                        a[1].as_f64().unwrap(),
+                        a[2].as_f64().unwrap(),
                     )
                 })
+            };
+            // Older directories: the kept hand's acquisition's keypoints, world -> scan.
+            let scan_from_world = limbrig_geometry::RigidTransform::from_rows(
+                serde_json::from_value(v["scan_from_world"].clone()).unwrap(),
+            )
+            .unwrap();
+            Some(std::array::from_fn(|k| match old_pose_seq {
+                Some(s) => v3(&v["acquisitions"][(s - 1) as usize]["keypoints_world"][k])
+                    .map(|p| scan_from_world.transform_point(p).as_vec3()),
+                None => v3(&v["keypoints_scan"][k]).map(|p| p.as_vec3()),
             }))
         } else {
             None
@@ -241,6 +280,20 @@ fn main() {
     println!("checks: {checks:?}");
     let s = score::score(&fit, &truth, &input.points, &input.keypoints);
     println!("{s}");
+    // The old scorer's truth (acquisition 1's pose) when the scan shows another one.
+    let first = truth_dir.join("surface-acq-0001-scan.ply");
+    if truth_file != "surface-acq-0001-scan.ply"
+        && truth_json
+            .as_ref()
+            .and_then(|t| t.get("scan_pose_seq"))
+            .and_then(serde_json::Value::as_u64)
+            != Some(1)
+        && first.exists()
+    {
+        let t1 = limbrig_geometry::read_ply_mesh(&first).unwrap();
+        let s1 = score::score(&fit, &t1, &input.points, &input.keypoints);
+        println!("vs acquisition 1's truth (before round 4): {s1}");
+    }
     let tb = limbrig_geometry::Bvh::build(&truth).unwrap();
     {
         use std::io::Write;

@@ -296,7 +296,9 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
     let score = limbrig_sim::truth::score(&truth, &estimate(&reg, &clouds))?;
     let seqs: Vec<u32> = reg.acquisitions.iter().map(|a| a.seq).collect();
     let truth_dir = opts.out.join("truth");
-    limbrig_sim::truth::write(
+    // The truth of the pose the merged scan shows (its hand's acquisition: a tremor re-poses
+    // the hand per acquisition), so the model fitted to the scan is scored against that pose.
+    limbrig_sim::truth::write_posed(
         &truth_dir,
         &truth,
         &sim.patient,
@@ -304,6 +306,7 @@ async fn demo(sim: Arc<SimSession>, opts: &DemoOptions) -> anyhow::Result<()> {
         &session.manifest.session,
         &score.world_from_scan,
         &seqs,
+        reg.acquisitions.get(reg.hand_reference()).map(|a| a.seq),
     )?;
     let registration_json = serde_json::json!({"wall_ms": register_ms, "vs_truth": score.json, "warnings": reg.warnings});
     record.insert("registration".into(), registration_json.clone());

@@ -446,6 +446,7 @@ fn write_mesh(path: &Path, mesh: &TriangleMesh, t: &RigidTransform) -> Result<()
 
 /// Write `truth/` (see the module docs) into `dir` (created; must not exist). `session` is the
 /// session id the truth belongs to (`limbrig fit` uses the truth only for that session).
+/// The scan's pose is taken as acquisition 1's; [`write_posed`] names it.
 ///
 /// # Errors
 /// [`TruthError::Write`].
@@ -458,6 +459,43 @@ pub fn write(
     world_from_scan: &RigidTransform,
     seqs: &[u32],
 ) -> Result<(), TruthError> {
+    write_posed(
+        dir,
+        truth,
+        patient,
+        seed,
+        session,
+        world_from_scan,
+        seqs,
+        None,
+    )
+}
+
+/// [`write`], with the acquisition whose pose the merged scan shows (`scan_pose_seq`: the one
+/// its hand came from, `limbrig_register::Registration::hand_reference`; `None` = the first).
+///
+/// A tremor re-poses the wrist and fingers per acquisition (the arm stays), and the
+/// registration keeps one acquisition's hand when the others moved, so the merged scan's hand
+/// is that acquisition's (~2.5 mm from acquisition 1's on the stroke preset). The top-level
+/// truth (`surface-scan.ply`, `surface-world.ply`, `keypoints_scan`, `keypoints_world`) is of
+/// that acquisition, so whoever scores a model fitted to the scan scores it against the pose it
+/// was scanned in; `truth.json`'s `scan_pose_seq` says which one it is, and every acquisition's
+/// own surface and keypoints are still written (`acquisitions[]`). Without a re-pose every
+/// acquisition's truth is the same and this changes nothing.
+///
+/// # Errors
+/// [`TruthError::Write`].
+#[allow(clippy::too_many_arguments)]
+pub fn write_posed(
+    dir: &Path,
+    truth: &Truth,
+    patient: &Patient,
+    seed: u64,
+    session: &str,
+    world_from_scan: &RigidTransform,
+    seqs: &[u32],
+    scan_pose_seq: Option<u32>,
+) -> Result<(), TruthError> {
     let werr = |path: &Path| {
         let path = path.to_owned();
         move |e: std::io::Error| TruthError::Write {
@@ -467,14 +505,20 @@ pub fn write(
     };
     std::fs::create_dir(dir).map_err(werr(dir))?;
     let scan_from_world = world_from_scan.inverse();
+    // The acquisition whose pose the scan shows (its plan index; the first when unnamed or
+    // not in the plan).
+    let posed_seq = scan_pose_seq
+        .filter(|&s| truth.acquisitions.get(plan_index(s)).is_some())
+        .unwrap_or(1);
+    let posed = plan_index(posed_seq);
     write_mesh(
         &dir.join("surface-world.ply"),
-        truth.mesh(0),
+        truth.mesh(posed),
         &RigidTransform::IDENTITY,
     )?;
     write_mesh(
         &dir.join("surface-scan.ply"),
-        truth.mesh(0),
+        truth.mesh(posed),
         &scan_from_world,
     )?;
     let mut acqs = Vec::new();
@@ -498,11 +542,12 @@ pub fn write(
             "keypoints_world": t.keypoints_world.iter().map(|p| p.as_dvec3().to_array()).collect::<Vec<_>>(),
         }));
     }
-    let kw = truth.acquisitions[0].keypoints_world;
+    let kw = truth.acquisitions[posed].keypoints_world;
     let params = &patient.params;
     let doc = serde_json::json!({
         "format": "limbrig-truth/1",
-        "note": "world = the sim's world frame with the patient where it stood at acquisition 1; scan = the registration's scan frame; world_from_scan links them (points: p_world = world_from_scan * p_scan). Ring poses are of the demo's own (estimated-calibration) ring frame, in which the session's clouds are.",
+        "note": "world = the sim's world frame with the patient where it stood at acquisition 1; scan = the registration's scan frame; world_from_scan links them (points: p_world = world_from_scan * p_scan). Ring poses are of the demo's own (estimated-calibration) ring frame, in which the session's clouds are. surface-scan.ply, surface-world.ply, keypoints_scan and keypoints_world are of the pose the merged scan shows: acquisition scan_pose_seq's (the one its hand came from; a tremor re-poses the wrist and fingers per acquisition, each acquisition's own truth is under acquisitions).",
+        "scan_pose_seq": posed_seq,
         "session": session,
         "patient_name": params.name,
         "side": match params.side { crate::Side::Left => "left", crate::Side::Right => "right" },
