@@ -229,6 +229,30 @@ fn main() {
                     .map(|f| format!("{:.0}", (kp[4 + 4 * f] - kp[1 + 4 * f]).dot(palmar) * 1e3))
                     .collect()
             };
+            // Thumb and finger keypoints in each one's own hand frame (distal, radial,
+            // palmar from the wrist, mm).
+            let local = |kp: &[glam::Vec3; 23], ks: &[usize]| -> Vec<String> {
+                let (d, r, n) = frame(kp);
+                let n = if input.side == limbrig_template::Side::Left {
+                    n
+                } else {
+                    -n
+                };
+                ks.iter()
+                    .map(|&k| {
+                        let v = kp[k] - kp[0];
+                        format!(
+                            "{k}:({:.0},{:.0},{:.0})",
+                            v.dot(d) * 1e3,
+                            v.dot(r) * 1e3,
+                            v.dot(n) * 1e3
+                        )
+                    })
+                    .collect()
+            };
+            let ks = [1, 2, 3, 4, 5, 9, 13, 17, 8, 12];
+            println!("hand-frame truth {:?}", local(&t, &ks));
+            println!("hand-frame fit   {:?}", local(&fit.pose.keypoints, &ks));
             println!(
                 "tip palmar offsets mm truth {:?} fit {:?}",
                 offsets(&t),

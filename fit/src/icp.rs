@@ -508,9 +508,19 @@ fn blob_overrides(
             o.digit_rotations[f] = q.map(Some);
         }
     }
-    // A thumb with none of MCP, IP, tip measured keeps the template's pose: its phalanx
-    // searches on a fist's scan land in the fingers (30-100 mm off on the stroke demos).
-    whole[0] = false;
+    // A thumb with none of MCP, IP, tip measured: the whole thumb by its own search, the
+    // fingers already in place (round 3's per-phalanx searches, the fallback below, landed in
+    // the fingers or stayed near the template's open thumb: 40-120 mm off at the tip on the
+    // stroke demos).
+    let thumb_missing = (2..5).all(|k| keypoints[k].is_none());
+    let own_thumb = region(arm, &rig.digit[0]);
+    let mut thumb: Option<([Quat; 3], f32)> = None;
+    if thumb_missing && own_thumb.len() >= 8 {
+        let prev = previous.map(|p| p.digit_rotations[0]);
+        thumb = fit_thumb(
+            arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan, prev,
+        );
+    }
     // Other phalanges with a missing distal keypoint, proximal to distal.
     for f in 0..5 {
         if whole[f] {
@@ -528,6 +538,20 @@ fn blob_overrides(
             if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, &o, f, j, &own, scan) {
                 o.digit_rotations[f][j] = Some(q);
             }
+        }
+    }
+    // The thumb's own search against the per-phalanx one, on the same score.
+    if let Some((q, s)) = thumb {
+        let phalanx = thumb_score(
+            arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan,
+        );
+        tracing::debug!(
+            "thumb: its search {:.2} mm, the phalanx searches {:.2} mm",
+            s.sqrt() * 1e3,
+            phalanx.map_or(f32::INFINITY, |p| p.0.sqrt() * 1e3)
+        );
+        if phalanx.is_none_or(|p| s < p.0) {
+            o.digit_rotations[0] = q.map(Some);
         }
     }
     o
@@ -949,6 +973,172 @@ fn fit_finger(
     Some(std::array::from_fn(|j| {
         o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)
     }))
+}
+
+/// Thumb search limits, degrees: the whole thumb about the CMC toward the palm (opposition,
+/// about the hand's distal axis) and across it (about the palmar axis), then the MCP and IP
+/// flexion toward the palm's centre.
+const THUMB_MIN_DEG: [f32; 4] = [-30.0, -40.0, -10.0, -10.0];
+const THUMB_MAX_DEG: [f32; 4] = [130.0, 50.0, 80.0, 90.0];
+/// The thumb's joints and tip (and the midpoints between them) must keep this far from every
+/// finger's centre line (a thumb and a finger side by side: their radii, 8-11 mm each, less a
+/// little for the skin's give), metres.
+const THUMB_FINGER_CLEARANCE_M: f32 = 0.015;
+
+/// The thumb's score under a pose (the fingers as in it): the thumb's trimmed residual, the
+/// blob's distance to the hand, and a penalty for thumb joints (and the midpoints between them)
+/// closer than [`THUMB_FINGER_CLEARANCE_M`] to a finger's centre line. With the matched
+/// fraction of the thumb's vertices.
+#[allow(clippy::too_many_arguments)]
+fn thumb_score(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    o: &PoseOverrides,
+    own: &[usize],
+    hand: &[usize],
+    blob: &[Vec3],
+    scan: &ScanIndex,
+) -> Option<(f32, f32)> {
+    let (p, x, n) = posed(arm, rig, shape, kp, o)?;
+    let seg_dist = |q: Vec3| -> f32 {
+        (1..5)
+            .flat_map(|f| (0..3).map(move |j| (f, j)))
+            .map(|(f, j)| {
+                let a = p.keypoints[digit_keypoint(f, j)];
+                let ab = p.keypoints[digit_keypoint(f, j + 1)] - a;
+                let t = ((q - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
+                q.distance(a + ab * t)
+            })
+            .fold(f32::INFINITY, f32::min)
+    };
+    let k = [p.keypoints[2], p.keypoints[3], p.keypoints[4]];
+    let probes = [k[0], (k[0] + k[1]) * 0.5, k[1], (k[1] + k[2]) * 0.5, k[2]];
+    let clash: f32 = probes
+        .iter()
+        .map(|&q| (THUMB_FINGER_CLEARANCE_M - seg_dist(q)).max(0.0).powi(2))
+        .sum();
+    let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
+    Some((r + blob_residual(&x, hand, blob, FINGER_GATE) + clash, m))
+}
+
+/// Fit the thumb (MCP, IP and tip all missing) with the fingers already posed: the whole thumb
+/// turned about its CMC (toward the palm and across it) and its MCP and IP flexed toward the
+/// palm's centre, by a coarse grid then coordinate descent on [`thumb_score`]; `previous` (the
+/// last answer) is a candidate too. `None` when nothing matches the scan; else the rotations
+/// and their score.
+#[allow(clippy::too_many_arguments)]
+fn fit_thumb(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    own: &[usize],
+    hand: &[usize],
+    blob: &[Vec3],
+    scan: &ScanIndex,
+    previous: Option<[Option<Quat>; 3]>,
+) -> Option<([Quat; 3], f32)> {
+    let mut o = base.clone();
+    o.digit_rotations[0] = [None; 3];
+    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let (w, distal, palmar) = hand_frame(&p0.keypoints, arm.side());
+    let cmc = p0.keypoints[1];
+    let mcp = p0.keypoints[2];
+    let tip0 = p0.keypoints[4];
+    // The palm's centre, a little palmar of the joints' plane: what a fist's thumb curls to.
+    let centre = (w + p0.keypoints[9]) * 0.5 + palmar * 0.01;
+    // Signs from the rest thumb: + opposition moves the tip palmar, + across moves it toward
+    // the middle knuckle.
+    let turn = |axis: Vec3, deg: f32, p: Vec3| {
+        cmc + Quat::from_axis_angle(axis, deg.to_radians()) * (p - cmc)
+    };
+    let opp_axis = if (turn(distal, 20.0, tip0) - tip0).dot(palmar) >= 0.0 {
+        distal
+    } else {
+        -distal
+    };
+    let middle = p0.keypoints[9];
+    let across_axis = if turn(palmar, 20.0, tip0).distance(middle) <= tip0.distance(middle) {
+        palmar
+    } else {
+        -palmar
+    };
+    let t_dir = (tip0 - mcp).normalize_or(distal);
+    let flex0 = t_dir.cross(centre - mcp).normalize_or(opp_axis);
+    let set = |o: &mut PoseOverrides, a: [f32; 4]| {
+        let q0 = (Quat::from_axis_angle(opp_axis, a[0].to_radians())
+            * Quat::from_axis_angle(across_axis, a[1].to_radians()))
+        .normalize();
+        let flex = (q0 * flex0).normalize_or(flex0);
+        o.digit_rotations[0] = [
+            Some(q0),
+            Some(Quat::from_axis_angle(flex, a[2].to_radians())),
+            Some(Quat::from_axis_angle(flex, a[3].to_radians())),
+        ];
+    };
+    let mut eval = |a: [f32; 4]| -> Option<(f32, f32)> {
+        if (0..4).any(|j| a[j] < THUMB_MIN_DEG[j] || a[j] > THUMB_MAX_DEG[j]) {
+            return Some((f32::INFINITY, 0.0));
+        }
+        set(&mut o, a);
+        thumb_score(arm, rig, shape, kp, &o, own, hand, blob, scan)
+    };
+    let mut best = ([0.0f32; 4], f32::INFINITY, 0.0f32);
+    for a0 in [-20.0f32, 10.0, 40.0, 70.0, 100.0] {
+        for a1 in [-30.0f32, -10.0, 10.0, 30.0] {
+            for c in [0.0f32, 30.0, 60.0] {
+                let a = [a0, a1, c, c];
+                let (r, m) = eval(a)?;
+                if r < best.1 {
+                    best = (a, r, m);
+                }
+            }
+        }
+    }
+    for step in [8.0f32, 4.0, 2.0] {
+        for j in 0..4 {
+            for s in [-1.0f32, 1.0] {
+                loop {
+                    let mut a = best.0;
+                    a[j] += s * step;
+                    let (r, m) = eval(a)?;
+                    if r < best.1 {
+                        best = (a, r, m);
+                    } else {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    tracing::debug!(
+        "thumb: opposition {:.0}, across {:.0}, MCP {:.0}, IP {:.0} deg, score {:.2} mm, matched {:.0} %",
+        best.0[0],
+        best.0[1],
+        best.0[2],
+        best.0[3],
+        best.1.sqrt() * 1e3,
+        best.2 * 1e2
+    );
+    set(&mut o, best.0);
+    let mut out: [Quat; 3] =
+        std::array::from_fn(|j| o.digit_rotations[0][j].unwrap_or(Quat::IDENTITY));
+    let mut score = best.1;
+    let mut matched = best.2;
+    if let Some(prev) = previous.filter(|p| p.iter().all(Option::is_some)) {
+        o.digit_rotations[0] = prev;
+        if let Some((r, m)) = thumb_score(arm, rig, shape, kp, &o, own, hand, blob, scan)
+            && r < score
+        {
+            tracing::debug!("thumb: the last answer kept, {:.2} mm", r.sqrt() * 1e3);
+            out = prev.map(|q| q.unwrap_or(Quat::IDENTITY));
+            (score, matched) = (r, m);
+        }
+    }
+    (score.is_finite() && matched >= FINGER_MIN_MATCHED).then_some((out, score))
 }
 
 /// Round 2's search (kept as a second opinion; see [`overrides_from`]): the hand's rotation
