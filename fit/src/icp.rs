@@ -493,6 +493,7 @@ fn blob_overrides(
     let axis = forearm_axis.unwrap_or_else(|| (w - elbow).normalize_or(Vec3::X));
     let blob = sample(&blob_points(scan, w, axis));
     let mut whole = [false; 5];
+    let mut fits: [Option<FingerFit>; 5] = [None; 5];
     for f in 1..5 {
         if (1..4).any(|j| keypoints[digit_keypoint(f, j)].is_some()) {
             continue;
@@ -502,12 +503,43 @@ fn blob_overrides(
         if own.len() < 8 {
             continue;
         }
-        if let Some(q) = fit_finger(
-            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan,
-        ) {
-            o.digit_rotations[f] = q.map(Some);
+        fits[f] = fit_finger(
+            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan, None, true,
+        );
+        if let Some(ff) = fits[f].filter(FingerFit::accepted) {
+            o.digit_rotations[f] = ff.rotations.map(Some);
         }
     }
+    let unseen = |fits: &[Option<FingerFit>; 5], o: &mut PoseOverrides| {
+        for f in 1..5 {
+            if !whole[f] || fits[f].is_some_and(|ff| ff.seen()) {
+                continue;
+            }
+            let Some(a) = neighbour_curl(fits, f) else {
+                continue;
+            };
+            let own = region(arm, &rig.digit[f]);
+            if let Some(ff) = fit_finger(
+                arm,
+                rig,
+                shape,
+                keypoints,
+                o,
+                f,
+                &own,
+                &hand,
+                &blob,
+                &axes,
+                scan,
+                Some(a),
+                false,
+            ) {
+                tracing::debug!("finger {f}: not seen, the nearest seen finger's curl {a:?}");
+                o.digit_rotations[f] = ff.rotations.map(Some);
+            }
+        }
+    };
+    unseen(&fits, &mut o);
     // A thumb with none of MCP, IP, tip measured: the whole thumb by its own search, the
     // fingers already in place (round 3's per-phalanx searches, the fallback below, landed in
     // the fingers or stayed near the template's open thumb: 40-120 mm off at the tip on the
@@ -552,6 +584,34 @@ fn blob_overrides(
         );
         if phalanx.is_none_or(|p| s < p.0) {
             o.digit_rotations[0] = q.map(Some);
+            // The fingers again with the thumb in place (it lies over them in a fist), each
+            // from its answer.
+            let mut again = fits;
+            for f in 1..5 {
+                let Some(a) = fits[f].filter(FingerFit::seen).map(|ff| ff.angles) else {
+                    continue;
+                };
+                let own = region(arm, &rig.digit[f]);
+                again[f] = fit_finger(
+                    arm,
+                    rig,
+                    shape,
+                    keypoints,
+                    &o,
+                    f,
+                    &own,
+                    &hand,
+                    &blob,
+                    &axes,
+                    scan,
+                    Some(a),
+                    true,
+                );
+                if let Some(ff) = again[f].filter(FingerFit::seen) {
+                    o.digit_rotations[f] = ff.rotations.map(Some);
+                }
+            }
+            unseen(&again, &mut o);
         }
     }
     o
@@ -625,8 +685,21 @@ const FINGER_MAX_DEG: [f32; 3] = [95.0, 110.0, 80.0];
 /// A finger joint proximal of its knuckle must lie at least this far palmar of the palm's
 /// joint plane (else it went through the palm), metres.
 const PALM_CLEARANCE_M: f32 = 0.012;
-/// A finger whose vertices match the scan fewer than this fraction keeps the template's pose.
+/// A finger whose vertices match the scan fewer than this fraction keeps the template's pose,
+/// unless its score is below [`FINGER_CLEARLY_BETTER`] times the template pose's.
 const FINGER_MIN_MATCHED: f32 = 0.3;
+/// See [`FINGER_MIN_MATCHED`].
+const FINGER_CLEARLY_BETTER: f32 = 0.8;
+/// A finger counts as seen when at least this fraction of its middle and distal phalanges'
+/// vertices match the scan; else it takes its nearest seen neighbour's curl
+/// ([`neighbour_curl`]). Stroke right medium 82: the scan has no point near the index, middle
+/// and ring fingers' middle and distal phalanges (hidden in the fist), the little finger's are
+/// seen.
+const FINGER_SEEN: f32 = 0.5;
+/// A finger's joints and tip (and the midpoints between them) must keep this far from the other
+/// digits' centre lines (neighbours in a fist touch at about two finger radii, 16-18 mm),
+/// metres.
+const FINGER_CLEARANCE_M: f32 = 0.012;
 
 /// The hand's frame of a pose: wrist, distal unit (wrist -> middle MCP), palmar unit normal
 /// (the template's convention: on the right hand radial x distal is palmar, on the left
@@ -906,7 +979,9 @@ fn fit_finger(
     blob: &[Vec3],
     axes: &[Vec3; 4],
     scan: &ScanIndex,
-) -> Option<[Quat; 3]> {
+    start: Option<[f32; 3]>,
+    descend: bool,
+) -> Option<FingerFit> {
     let mut o = base.clone();
     o.digit_rotations[f] = [None; 3];
     let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
@@ -932,19 +1007,55 @@ fn fit_finger(
                 return Some((f32::INFINITY, 0.0));
             }
         }
+        // Clear of the other digits' centre lines (the fist's fingers lie side by side).
+        let probes = [
+            p.keypoints[digit_keypoint(f, 1)],
+            (p.keypoints[digit_keypoint(f, 1)] + p.keypoints[digit_keypoint(f, 2)]) * 0.5,
+            p.keypoints[digit_keypoint(f, 2)],
+            (p.keypoints[digit_keypoint(f, 2)] + p.keypoints[digit_keypoint(f, 3)]) * 0.5,
+            p.keypoints[digit_keypoint(f, 3)],
+        ];
+        let clash: f32 = probes
+            .iter()
+            .map(|&q| {
+                let d = (0..5)
+                    .filter(|&g| g != f)
+                    .flat_map(|g| (usize::from(g == 0)..3).map(move |j| (g, j)))
+                    .map(|(g, j)| {
+                        segment_distance(
+                            q,
+                            p.keypoints[digit_keypoint(g, j)],
+                            p.keypoints[digit_keypoint(g, j + 1)],
+                        )
+                    })
+                    .fold(f32::INFINITY, f32::min);
+                (FINGER_CLEARANCE_M - d).max(0.0).powi(2)
+            })
+            .sum();
         let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
-        Some((r + blob_residual(&x, hand, blob, FINGER_GATE), m))
+        Some((r + blob_residual(&x, hand, blob, FINGER_GATE) + clash, m))
     };
+    let (rest_score, _) = eval(&mut o, [0.0; 3])?;
     let mut best = ([0.0f32; 3], f32::INFINITY, 0.0f32);
-    for i in 0..=18 {
-        let c = -10.0 + 5.0 * i as f32;
-        let a = [c, (c * 1.25).max(0.0), (c * 0.6).max(0.0)];
+    let mut starts: Vec<[f32; 3]> = (0..=18)
+        .map(|i| {
+            let c = -10.0 + 5.0 * i as f32;
+            [c, (c * 1.25).max(0.0), (c * 0.6).max(0.0)]
+        })
+        .collect();
+    if let Some(a) = start {
+        starts = vec![a];
+    }
+    let mut profile = Vec::new();
+    for a in starts {
         let (r, m) = eval(&mut o, a)?;
+        profile.push(format!("{:.0}:{:.1}/{:.0}", a[0], r.sqrt() * 1e3, m * 1e2));
         if r < best.1 {
             best = (a, r, m);
         }
     }
-    for step in [8.0f32, 4.0, 2.0] {
+    tracing::trace!("finger {f} curl profile {}", profile.join(" "));
+    for step in [8.0f32, 4.0, 2.0].into_iter().filter(|_| descend) {
         for j in 0..3 {
             for s in [-1.0f32, 1.0] {
                 loop {
@@ -966,13 +1077,72 @@ fn fit_finger(
         best.1.sqrt() * 1e3,
         best.2 * 1e2
     );
-    if !best.1.is_finite() || best.2 < FINGER_MIN_MATCHED {
+    if !best.1.is_finite() {
         return None;
     }
     set_curl(&mut o, axes, &mc, f, best.0);
-    Some(std::array::from_fn(|j| {
-        o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)
-    }))
+    // How much of the finger beyond its proximal phalanx the scan sees (a fist's middle
+    // fingers often not at all: then the search's curl is a guess).
+    let distal_matched = {
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let far = region(arm, &rig.digit[f][1..]);
+        trimmed_residual(&x, &n, &far, scan, FINGER_GATE).1
+    };
+    Some(FingerFit {
+        rotations: std::array::from_fn(|j| o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)),
+        angles: best.0,
+        score: best.1,
+        matched: best.2,
+        distal_matched,
+        rest_score,
+    })
+}
+
+/// What [`fit_finger`] found.
+#[derive(Debug, Clone, Copy)]
+struct FingerFit {
+    rotations: [Quat; 3],
+    /// MCP, PIP, DIP flexion, degrees.
+    angles: [f32; 3],
+    score: f32,
+    /// Fraction of the finger's vertices matched.
+    matched: f32,
+    /// ... of its middle and distal phalanges' vertices.
+    distal_matched: f32,
+    /// The score in the template's own pose.
+    rest_score: f32,
+}
+
+impl FingerFit {
+    /// Whether the search's answer is used: enough of the finger matched, or it scores clearly
+    /// below the template's pose (a fist's finger half hidden by its neighbours and the thumb:
+    /// stroke right medium 82's middle finger matched 26 % and went back to the template's
+    /// straight finger, 100 mm off at the tip).
+    fn accepted(&self) -> bool {
+        self.matched >= FINGER_MIN_MATCHED || self.score < FINGER_CLEARLY_BETTER * self.rest_score
+    }
+
+    /// Whether the scan sees enough of the finger to set its curl.
+    fn seen(&self) -> bool {
+        self.accepted() && self.distal_matched >= FINGER_SEEN
+    }
+}
+
+/// The curl a finger the scan does not see ([`FingerFit::seen`]) takes: the nearest seen
+/// finger's (a fist's fingers curl together; the simulator's stroke fists: 48-62 / 61-73 /
+/// 29-38 degrees at MCP / PIP / DIP across the four). `None` when no finger is seen.
+fn neighbour_curl(fits: &[Option<FingerFit>; 5], f: usize) -> Option<[f32; 3]> {
+    (1..5)
+        .filter_map(|g| fits[g].filter(FingerFit::seen).map(|ff| (g, ff)))
+        .min_by_key(|(g, _)| g.abs_diff(f))
+        .map(|(_, ff)| ff.angles)
+}
+
+/// The distance of `q` from the segment `a`-`b`.
+fn segment_distance(q: Vec3, a: Vec3, b: Vec3) -> f32 {
+    let ab = b - a;
+    let t = ((q - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
+    q.distance(a + ab * t)
 }
 
 /// Thumb search limits, degrees: the whole thumb about the CMC toward the palm (opposition,
@@ -1006,10 +1176,11 @@ fn thumb_score(
         (1..5)
             .flat_map(|f| (0..3).map(move |j| (f, j)))
             .map(|(f, j)| {
-                let a = p.keypoints[digit_keypoint(f, j)];
-                let ab = p.keypoints[digit_keypoint(f, j + 1)] - a;
-                let t = ((q - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
-                q.distance(a + ab * t)
+                segment_distance(
+                    q,
+                    p.keypoints[digit_keypoint(f, j)],
+                    p.keypoints[digit_keypoint(f, j + 1)],
+                )
             })
             .fold(f32::INFINITY, f32::min)
     };
