@@ -512,7 +512,7 @@ fn blob_overrides(
     }
     let unseen = |fits: &[Option<FingerFit>; 5], o: &mut PoseOverrides| {
         for f in 1..5 {
-            if !whole[f] || fits[f].is_some_and(|ff| ff.seen()) {
+            if !whole[f] || trusted(fits)[f] {
                 continue;
             }
             let Some(a) = neighbour_curl(fits, f) else {
@@ -587,8 +587,9 @@ fn blob_overrides(
             // The fingers again with the thumb in place (it lies over them in a fist), each
             // from its answer.
             let mut again = fits;
+            let t = trusted(&fits);
             for f in 1..5 {
-                let Some(a) = fits[f].filter(FingerFit::seen).map(|ff| ff.angles) else {
+                let Some(a) = fits[f].filter(|_| t[f]).map(|ff| ff.angles) else {
                     continue;
                 };
                 let own = region(arm, &rig.digit[f]);
@@ -609,6 +610,8 @@ fn blob_overrides(
                 );
                 if let Some(ff) = again[f].filter(FingerFit::seen) {
                     o.digit_rotations[f] = ff.rotations.map(Some);
+                } else {
+                    again[f] = fits[f];
                 }
             }
             unseen(&again, &mut o);
@@ -696,6 +699,8 @@ const FINGER_CLEARLY_BETTER: f32 = 0.8;
 /// and ring fingers' middle and distal phalanges (hidden in the fist), the little finger's are
 /// seen.
 const FINGER_SEEN: f32 = 0.5;
+/// See [`trusted`], degrees.
+const FINGER_CURL_SPREAD_DEG: f32 = 30.0;
 /// A finger's joints and tip (and the midpoints between them) must keep this far from the other
 /// digits' centre lines (neighbours in a fist touch at about two finger radii, 16-18 mm),
 /// metres.
@@ -1128,12 +1133,30 @@ impl FingerFit {
     }
 }
 
-/// The curl a finger the scan does not see ([`FingerFit::seen`]) takes: the nearest seen
-/// finger's (a fist's fingers curl together; the simulator's stroke fists: 48-62 / 61-73 /
-/// 29-38 degrees at MCP / PIP / DIP across the four). `None` when no finger is seen.
+/// The fingers whose curl the scan sets: seen ([`FingerFit::seen`]) and, but for the best
+/// seen one (most of its middle and distal phalanges matched), within
+/// [`FINGER_CURL_SPREAD_DEG`] of its PIP flexion (a fist's fingers curl together: the
+/// simulator's stroke fists 48-62 / 61-74 / 29-38 degrees at MCP / PIP / DIP across the four;
+/// on stroke right medium 82 the index, its middle and distal phalanges unseen but 50 %
+/// matched on other points, came out at PIP 95 degrees, the seen little finger at 46).
+fn trusted(fits: &[Option<FingerFit>; 5]) -> [bool; 5] {
+    let best = (1..5)
+        .filter_map(|g| fits[g].filter(FingerFit::seen))
+        .max_by(|a, b| a.distal_matched.total_cmp(&b.distal_matched));
+    std::array::from_fn(|f| {
+        fits[f].filter(FingerFit::seen).is_some_and(|ff| {
+            best.is_some_and(|b| (ff.angles[1] - b.angles[1]).abs() <= FINGER_CURL_SPREAD_DEG)
+        })
+    })
+}
+
+/// The curl a finger whose curl the scan does not set ([`trusted`]) takes: the nearest trusted
+/// finger's. `None` when none is.
 fn neighbour_curl(fits: &[Option<FingerFit>; 5], f: usize) -> Option<[f32; 3]> {
+    let t = trusted(fits);
     (1..5)
-        .filter_map(|g| fits[g].filter(FingerFit::seen).map(|ff| (g, ff)))
+        .filter(|&g| t[g])
+        .filter_map(|g| fits[g].map(|ff| (g, ff)))
         .min_by_key(|(g, _)| g.abs_diff(f))
         .map(|(_, ff)| ff.angles)
 }
