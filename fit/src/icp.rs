@@ -572,7 +572,8 @@ fn blob_overrides(
             }
         }
     }
-    // The thumb's own search against the per-phalanx one, on the same score.
+    // The thumb's own search against the per-phalanx one, on the same score
+    // ([`THUMB_PHALANX_MARGIN`]).
     if let Some((q, s)) = thumb {
         let phalanx = thumb_score(
             arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan,
@@ -582,7 +583,7 @@ fn blob_overrides(
             s.sqrt() * 1e3,
             phalanx.map_or(f32::INFINITY, |p| p.0.sqrt() * 1e3)
         );
-        if phalanx.is_none_or(|p| s < p.0) {
+        if phalanx.is_none_or(|p| p.0 >= THUMB_PHALANX_MARGIN * s) {
             o.digit_rotations[0] = q.map(Some);
             // The fingers again with the thumb in place (it lies over them in a fist), each
             // from its answer.
@@ -699,6 +700,11 @@ const FINGER_CLEARLY_BETTER: f32 = 0.8;
 /// and ring fingers' middle and distal phalanges (hidden in the fist), the little finger's are
 /// seen.
 const FINGER_SEEN: f32 = 0.5;
+/// The thumb's own search is kept unless the per-phalanx searches score below this fraction of
+/// it (squared scores): both can fit the thumb's seen side, and the per-phalanx answer has no
+/// notion of a thumb (stroke right medium 82 before shaping: 7.23 vs 7.57 mm, its thumb tip
+/// 61 mm off the truth, the thumb search's 15 mm).
+const THUMB_PHALANX_MARGIN: f32 = 0.85;
 /// See [`trusted`], degrees.
 const FINGER_CURL_SPREAD_DEG: f32 = 30.0;
 /// A finger's joints and tip (and the midpoints between them) must keep this far from the other
