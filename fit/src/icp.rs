@@ -511,10 +511,8 @@ fn blob_overrides(
         }
     }
     let unseen = |fits: &[Option<FingerFit>; 5], o: &mut PoseOverrides| {
-        for f in 1..5 {
-            if !whole[f] || trusted(fits)[f] {
-                continue;
-            }
+        let t = trusted(fits);
+        for f in (1..5).filter(|&f| whole[f] && !t[f]) {
             let Some(a) = neighbour_curl(fits, f) else {
                 continue;
             };
