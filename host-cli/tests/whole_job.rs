@@ -146,8 +146,10 @@ fn assert_goals(d: &Demo) {
     // bound; where it is not yet met the bound is the level reached, so a regression fails, and
     // the goal is named (issue 15's notes say why each is missed):
     // - forearm: goal 0.5 mm, met except the sports-injury's bandaged forearm (1.2 mm on s6);
-    // - palm: goal 1.0 mm, met except the stroke fist, posed from the scan without any hand
-    //   landmark (4.3 mm on s7).
+    // - palm: goal 1.0 mm, met (the stroke fist, posed from the scan without any hand
+    //   landmark: 0.52 mm on s7 since the thumb and finger searches of round 4, 4.3 before);
+    // - hand (the stroke fist): goal 1.0 mm, not met (3.0 mm on s7: the fingers' curl; the
+    //   rigid presets' hands are measured in fit's own tests).
     let forearm = truth_region_rms(d, "forearm").expect("forearm vs truth");
     let forearm_bound = if d.name.starts_with("sports") {
         1.5
@@ -159,17 +161,15 @@ fn assert_goals(d: &Demo) {
         "forearm RMS {forearm} mm vs the truth"
     );
     let palm = truth_region_rms(d, "palm").expect("palm vs truth");
-    assert!(
-        palm <= if d.stroke { 5.0 } else { 1.0 },
-        "palm RMS {palm} mm"
-    );
-    // Against the scan, the paper's way (issue 15's goal |mean| <= 0.3 mm; the stroke fist's
-    // folded fingers leave it at -0.45 mm on s7).
+    assert!(palm <= 1.0, "palm RMS {palm} mm");
+    if d.stroke {
+        let hand = truth_region_rms(d, "hand").expect("hand vs truth");
+        assert!(hand <= 4.0, "stroke hand RMS {hand} mm vs the truth");
+    }
+    // Against the scan, the paper's way (issue 15's goal |mean| <= 0.3 mm; the stroke fist:
+    // -0.05 mm on s7 since round 4, -0.45 before).
     let mean = f(r, "/model/vs_scan/table1/mean_mm");
-    assert!(
-        mean.abs() <= if d.stroke { 0.6 } else { 0.3 },
-        "mean vs scan {mean} mm"
-    );
+    assert!(mean.abs() <= 0.3, "mean vs scan {mean} mm");
     // Measurements (issue 16's goals: circumferences 2 mm, angles 3 deg): the wrist's tape
     // (the stroke's flexed wrist: -6.4 mm on s7, the fit's hand, not the report's tape) and the
     // elbow's angle.
