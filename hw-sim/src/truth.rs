@@ -566,3 +566,88 @@ pub fn write_posed(
     let path = dir.join("truth.json");
     limbrig_geometry::fsio::write_atomic(&path, text.as_bytes()).map_err(werr(&path))
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::{BodySize, Measurements, PatientParams, Preset, Side};
+
+    /// A 10 mm cube with its low corner at `x` on every axis.
+    fn cube(x: f32) -> TriangleMesh {
+        let (v, t) = limbrig_geometry::synthetic::cuboid(Vec3::splat(x), Vec3::splat(x + 0.01));
+        TriangleMesh::new(v, t).unwrap()
+    }
+
+    fn patient() -> Patient {
+        Patient {
+            params: PatientParams::preset(Preset::Stroke, BodySize::Medium, Side::Left),
+            mesh: cube(0.0),
+            vertex_rgb: Vec::new(),
+            render_mesh: cube(0.0),
+            render_rgb: Vec::new(),
+            keypoints: [Vec3::ZERO; KEYPOINT_COUNT],
+            measurements: Measurements {
+                forearm_length_mm: 0.0,
+                wrist_circumference_mm: 0.0,
+                forearm_circumference_mm: 0.0,
+                hand_length_mm: 0.0,
+                hand_breadth_mm: 0.0,
+                area_cm2: 0.0,
+                volume_cm3: 0.0,
+            },
+            defect_edges: 0,
+            max_surface_error_m: 0.0,
+        }
+    }
+
+    /// A re-posed patient (two acquisitions, different surfaces and keypoints): the top-level
+    /// truth is the named acquisition's, in the scan frame, and `truth.json` names it; without
+    /// a name, acquisition 1's, as before.
+    #[test]
+    fn the_truth_written_is_of_the_pose_the_scan_shows() {
+        let acq = |x: f32| AcqTruth {
+            world_from_ring: RigidTransform::IDENTITY,
+            mesh_world: cube(x),
+            keypoints_world: [Vec3::splat(x); KEYPOINT_COUNT],
+        };
+        let truth = Truth {
+            acquisitions: vec![acq(0.0), acq(0.1)],
+            reposed: true,
+        };
+        let world_from_scan = RigidTransform::from_translation(DVec3::new(0.0, 0.0, 0.5));
+        let d = tempfile::tempdir().unwrap();
+        for (name, seq, x) in [("posed", Some(2), 0.1f32), ("first", None, 0.0)] {
+            let dir = d.path().join(name);
+            write_posed(
+                &dir,
+                &truth,
+                &patient(),
+                1,
+                "s",
+                &world_from_scan,
+                &[1, 2],
+                seq,
+            )
+            .unwrap();
+            let scan = limbrig_geometry::read_ply_mesh(dir.join("surface-scan.ply")).unwrap();
+            let want = cube(x);
+            assert_eq!(scan.vertices().len(), want.vertices().len());
+            for (p, q) in scan.vertices().iter().zip(want.vertices()) {
+                // scan = scan_from_world * world: 0.5 m lower in z.
+                assert!(
+                    p.distance(*q - Vec3::new(0.0, 0.0, 0.5)) < 1e-6,
+                    "{name}: {p} {q}"
+                );
+            }
+            let j: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(dir.join("truth.json")).unwrap()).unwrap();
+            assert_eq!(j["scan_pose_seq"], seq.unwrap_or(1), "{name}");
+            let k = j["keypoints_scan"][0][2].as_f64().unwrap();
+            assert!((k - (f64::from(x) - 0.5)).abs() < 1e-6, "{name}: {k}");
+            // Each acquisition's own surface is still there.
+            assert!(dir.join("surface-acq-0001-scan.ply").is_file());
+            assert!(dir.join("surface-acq-0002-scan.ply").is_file());
+        }
+    }
+}
