@@ -11,6 +11,11 @@
 //!   hand's radial axis, then rotation-only ICP of its own vertices about its proximal joint,
 //!   proximal to distal so each child starts from its parent's answer.
 //!
+//! - A hand without landmarks (the stroke fist, blob path): the fingers with none of PIP, DIP,
+//!   tip by a coupled-curl search, kept apart from the other digits; a finger the scan does not
+//!   see beyond its proximal phalanx takes the nearest trusted finger's curl; a thumb with none
+//!   of MCP, IP, tip by its own search about the CMC ([`fit_thumb`]), then the fingers again.
+//!
 //! Correspondences are the fit's own (nearest scan point within a gate, normal-compatible);
 //! an unmatched vertex costs the gate squared, so a region pushed off the scan scores badly.
 
