@@ -11,6 +11,11 @@
 //!   hand's radial axis, then rotation-only ICP of its own vertices about its proximal joint,
 //!   proximal to distal so each child starts from its parent's answer.
 //!
+//! - A hand without landmarks (the stroke fist, blob path): the fingers with none of PIP, DIP,
+//!   tip by a coupled-curl search, kept apart from the other digits; a finger the scan does not
+//!   see beyond its proximal phalanx takes the nearest trusted finger's curl; a thumb with none
+//!   of MCP, IP, tip by its own search about the CMC ([`fit_thumb`]), then the fingers again.
+//!
 //! Correspondences are the fit's own (nearest scan point within a gate, normal-compatible);
 //! an unmatched vertex costs the gate squared, so a region pushed off the scan scores badly.
 
@@ -493,6 +498,7 @@ fn blob_overrides(
     let axis = forearm_axis.unwrap_or_else(|| (w - elbow).normalize_or(Vec3::X));
     let blob = sample(&blob_points(scan, w, axis));
     let mut whole = [false; 5];
+    let mut fits: [Option<FingerFit>; 5] = [None; 5];
     for f in 1..5 {
         if (1..4).any(|j| keypoints[digit_keypoint(f, j)].is_some()) {
             continue;
@@ -502,15 +508,54 @@ fn blob_overrides(
         if own.len() < 8 {
             continue;
         }
-        if let Some(q) = fit_finger(
-            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan,
-        ) {
-            o.digit_rotations[f] = q.map(Some);
+        fits[f] = fit_finger(
+            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan, None, true,
+        );
+        if let Some(ff) = fits[f].filter(FingerFit::accepted) {
+            o.digit_rotations[f] = ff.rotations.map(Some);
         }
     }
-    // A thumb with none of MCP, IP, tip measured keeps the template's pose: its phalanx
-    // searches on a fist's scan land in the fingers (30-100 mm off on the stroke demos).
-    whole[0] = false;
+    let unseen = |fits: &[Option<FingerFit>; 5], o: &mut PoseOverrides| {
+        let t = trusted(fits);
+        for f in (1..5).filter(|&f| whole[f] && !t[f]) {
+            let Some(a) = neighbour_curl(fits, f) else {
+                continue;
+            };
+            let own = region(arm, &rig.digit[f]);
+            if let Some(ff) = fit_finger(
+                arm,
+                rig,
+                shape,
+                keypoints,
+                o,
+                f,
+                &own,
+                &hand,
+                &blob,
+                &axes,
+                scan,
+                Some(a),
+                false,
+            ) {
+                tracing::debug!("finger {f}: not seen, the nearest seen finger's curl {a:?}");
+                o.digit_rotations[f] = ff.rotations.map(Some);
+            }
+        }
+    };
+    unseen(&fits, &mut o);
+    // A thumb with none of MCP, IP, tip measured: the whole thumb by its own search, the
+    // fingers already in place (round 3's per-phalanx searches, the fallback below, landed in
+    // the fingers or stayed near the template's open thumb: 40-120 mm off at the tip on the
+    // stroke demos).
+    let thumb_missing = (2..5).all(|k| keypoints[k].is_none());
+    let own_thumb = region(arm, &rig.digit[0]);
+    let mut thumb: Option<([Quat; 3], f32)> = None;
+    if thumb_missing && own_thumb.len() >= 8 {
+        let prev = previous.map(|p| p.digit_rotations[0]);
+        thumb = fit_thumb(
+            arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan, prev,
+        );
+    }
     // Other phalanges with a missing distal keypoint, proximal to distal.
     for f in 0..5 {
         if whole[f] {
@@ -528,6 +573,52 @@ fn blob_overrides(
             if let Some(q) = fit_phalanx(arm, rig, shape, keypoints, &o, f, j, &own, scan) {
                 o.digit_rotations[f][j] = Some(q);
             }
+        }
+    }
+    // The thumb's own search against the per-phalanx one, on the same score
+    // ([`THUMB_PHALANX_MARGIN`]).
+    if let Some((q, s)) = thumb {
+        let phalanx = thumb_score(
+            arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan,
+        );
+        tracing::debug!(
+            "thumb: its search {:.2} mm, the phalanx searches {:.2} mm",
+            s.sqrt() * 1e3,
+            phalanx.map_or(f32::INFINITY, |p| p.0.sqrt() * 1e3)
+        );
+        if phalanx.is_none_or(|p| p.0 >= THUMB_PHALANX_MARGIN * s) {
+            o.digit_rotations[0] = q.map(Some);
+            // The fingers again with the thumb in place (it lies over them in a fist), each
+            // from its answer.
+            let mut again = fits;
+            let t = trusted(&fits);
+            for f in 1..5 {
+                let Some(a) = fits[f].filter(|_| t[f]).map(|ff| ff.angles) else {
+                    continue;
+                };
+                let own = region(arm, &rig.digit[f]);
+                again[f] = fit_finger(
+                    arm,
+                    rig,
+                    shape,
+                    keypoints,
+                    &o,
+                    f,
+                    &own,
+                    &hand,
+                    &blob,
+                    &axes,
+                    scan,
+                    Some(a),
+                    true,
+                );
+                if let Some(ff) = again[f].filter(FingerFit::seen) {
+                    o.digit_rotations[f] = ff.rotations.map(Some);
+                } else {
+                    again[f] = fits[f];
+                }
+            }
+            unseen(&again, &mut o);
         }
     }
     o
@@ -601,8 +692,28 @@ const FINGER_MAX_DEG: [f32; 3] = [95.0, 110.0, 80.0];
 /// A finger joint proximal of its knuckle must lie at least this far palmar of the palm's
 /// joint plane (else it went through the palm), metres.
 const PALM_CLEARANCE_M: f32 = 0.012;
-/// A finger whose vertices match the scan fewer than this fraction keeps the template's pose.
+/// A finger whose vertices match the scan fewer than this fraction keeps the template's pose,
+/// unless its score is below [`FINGER_CLEARLY_BETTER`] times the template pose's.
 const FINGER_MIN_MATCHED: f32 = 0.3;
+/// See [`FINGER_MIN_MATCHED`].
+const FINGER_CLEARLY_BETTER: f32 = 0.8;
+/// A finger counts as seen when at least this fraction of its middle and distal phalanges'
+/// vertices match the scan; else it takes its nearest seen neighbour's curl
+/// ([`neighbour_curl`]). Stroke right medium 82: the scan has no point near the index, middle
+/// and ring fingers' middle and distal phalanges (hidden in the fist), the little finger's are
+/// seen.
+const FINGER_SEEN: f32 = 0.5;
+/// The thumb's own search is kept unless the per-phalanx searches score below this fraction of
+/// it (squared scores): both can fit the thumb's seen side, and the per-phalanx answer has no
+/// notion of a thumb (stroke right medium 82 before shaping: 7.23 vs 7.57 mm, its thumb tip
+/// 61 mm off the truth, the thumb search's 15 mm).
+const THUMB_PHALANX_MARGIN: f32 = 0.85;
+/// See [`trusted`], degrees.
+const FINGER_CURL_SPREAD_DEG: f32 = 30.0;
+/// A finger's joints and tip (and the midpoints between them) must keep this far from the other
+/// digits' centre lines (neighbours in a fist touch at about two finger radii, 16-18 mm),
+/// metres.
+const FINGER_CLEARANCE_M: f32 = 0.012;
 
 /// The hand's frame of a pose: wrist, distal unit (wrist -> middle MCP), palmar unit normal
 /// (the template's convention: on the right hand radial x distal is palmar, on the left
@@ -882,7 +993,9 @@ fn fit_finger(
     blob: &[Vec3],
     axes: &[Vec3; 4],
     scan: &ScanIndex,
-) -> Option<[Quat; 3]> {
+    start: Option<[f32; 3]>,
+    descend: bool,
+) -> Option<FingerFit> {
     let mut o = base.clone();
     o.digit_rotations[f] = [None; 3];
     let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
@@ -908,19 +1021,55 @@ fn fit_finger(
                 return Some((f32::INFINITY, 0.0));
             }
         }
+        // Clear of the other digits' centre lines (the fist's fingers lie side by side).
+        let probes = [
+            p.keypoints[digit_keypoint(f, 1)],
+            (p.keypoints[digit_keypoint(f, 1)] + p.keypoints[digit_keypoint(f, 2)]) * 0.5,
+            p.keypoints[digit_keypoint(f, 2)],
+            (p.keypoints[digit_keypoint(f, 2)] + p.keypoints[digit_keypoint(f, 3)]) * 0.5,
+            p.keypoints[digit_keypoint(f, 3)],
+        ];
+        let clash: f32 = probes
+            .iter()
+            .map(|&q| {
+                let d = (0..5)
+                    .filter(|&g| g != f)
+                    .flat_map(|g| (usize::from(g == 0)..3).map(move |j| (g, j)))
+                    .map(|(g, j)| {
+                        segment_distance(
+                            q,
+                            p.keypoints[digit_keypoint(g, j)],
+                            p.keypoints[digit_keypoint(g, j + 1)],
+                        )
+                    })
+                    .fold(f32::INFINITY, f32::min);
+                (FINGER_CLEARANCE_M - d).max(0.0).powi(2)
+            })
+            .sum();
         let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
-        Some((r + blob_residual(&x, hand, blob, FINGER_GATE), m))
+        Some((r + blob_residual(&x, hand, blob, FINGER_GATE) + clash, m))
     };
+    let (rest_score, _) = eval(&mut o, [0.0; 3])?;
     let mut best = ([0.0f32; 3], f32::INFINITY, 0.0f32);
-    for i in 0..=18 {
-        let c = -10.0 + 5.0 * i as f32;
-        let a = [c, (c * 1.25).max(0.0), (c * 0.6).max(0.0)];
+    let mut starts: Vec<[f32; 3]> = (0..=18)
+        .map(|i| {
+            let c = -10.0 + 5.0 * i as f32;
+            [c, (c * 1.25).max(0.0), (c * 0.6).max(0.0)]
+        })
+        .collect();
+    if let Some(a) = start {
+        starts = vec![a];
+    }
+    let mut profile = Vec::new();
+    for a in starts {
         let (r, m) = eval(&mut o, a)?;
+        profile.push(format!("{:.0}:{:.1}/{:.0}", a[0], r.sqrt() * 1e3, m * 1e2));
         if r < best.1 {
             best = (a, r, m);
         }
     }
-    for step in [8.0f32, 4.0, 2.0] {
+    tracing::trace!("finger {f} curl profile {}", profile.join(" "));
+    for step in [8.0f32, 4.0, 2.0].into_iter().filter(|_| descend) {
         for j in 0..3 {
             for s in [-1.0f32, 1.0] {
                 loop {
@@ -942,13 +1091,257 @@ fn fit_finger(
         best.1.sqrt() * 1e3,
         best.2 * 1e2
     );
-    if !best.1.is_finite() || best.2 < FINGER_MIN_MATCHED {
+    if !best.1.is_finite() {
         return None;
     }
     set_curl(&mut o, axes, &mc, f, best.0);
-    Some(std::array::from_fn(|j| {
-        o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)
-    }))
+    // How much of the finger beyond its proximal phalanx the scan sees (a fist's middle
+    // fingers often not at all: then the search's curl is a guess).
+    let distal_matched = {
+        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let far = region(arm, &rig.digit[f][1..]);
+        trimmed_residual(&x, &n, &far, scan, FINGER_GATE).1
+    };
+    Some(FingerFit {
+        rotations: std::array::from_fn(|j| o.digit_rotations[f][j].unwrap_or(Quat::IDENTITY)),
+        angles: best.0,
+        score: best.1,
+        matched: best.2,
+        distal_matched,
+        rest_score,
+    })
+}
+
+/// What [`fit_finger`] found.
+#[derive(Debug, Clone, Copy)]
+struct FingerFit {
+    rotations: [Quat; 3],
+    /// MCP, PIP, DIP flexion, degrees.
+    angles: [f32; 3],
+    score: f32,
+    /// Fraction of the finger's vertices matched.
+    matched: f32,
+    /// ... of its middle and distal phalanges' vertices.
+    distal_matched: f32,
+    /// The score in the template's own pose.
+    rest_score: f32,
+}
+
+impl FingerFit {
+    /// Whether the search's answer is used: enough of the finger matched, or it scores clearly
+    /// below the template's pose (a fist's finger half hidden by its neighbours and the thumb:
+    /// stroke right medium 82's middle finger matched 26 % and went back to the template's
+    /// straight finger, 100 mm off at the tip).
+    fn accepted(&self) -> bool {
+        self.matched >= FINGER_MIN_MATCHED || self.score < FINGER_CLEARLY_BETTER * self.rest_score
+    }
+
+    /// Whether the scan sees enough of the finger to set its curl.
+    fn seen(&self) -> bool {
+        self.accepted() && self.distal_matched >= FINGER_SEEN
+    }
+}
+
+/// The fingers whose curl the scan sets: seen ([`FingerFit::seen`]) and, but for the best
+/// seen one (most of its middle and distal phalanges matched), within
+/// [`FINGER_CURL_SPREAD_DEG`] of its PIP flexion (a fist's fingers curl together: the
+/// simulator's stroke fists 48-62 / 61-74 / 29-38 degrees at MCP / PIP / DIP across the four;
+/// on stroke right medium 82 the index, its middle and distal phalanges unseen but 50 %
+/// matched on other points, came out at PIP 95 degrees, the seen little finger at 46).
+fn trusted(fits: &[Option<FingerFit>; 5]) -> [bool; 5] {
+    let best = (1..5)
+        .filter_map(|g| fits[g].filter(FingerFit::seen))
+        .max_by(|a, b| a.distal_matched.total_cmp(&b.distal_matched));
+    std::array::from_fn(|f| {
+        fits[f].filter(FingerFit::seen).is_some_and(|ff| {
+            best.is_some_and(|b| (ff.angles[1] - b.angles[1]).abs() <= FINGER_CURL_SPREAD_DEG)
+        })
+    })
+}
+
+/// The curl a finger whose curl the scan does not set ([`trusted`]) takes: the nearest trusted
+/// finger's. `None` when none is.
+fn neighbour_curl(fits: &[Option<FingerFit>; 5], f: usize) -> Option<[f32; 3]> {
+    let t = trusted(fits);
+    (1..5)
+        .filter(|&g| t[g])
+        .filter_map(|g| fits[g].map(|ff| (g, ff)))
+        .min_by_key(|(g, _)| g.abs_diff(f))
+        .map(|(_, ff)| ff.angles)
+}
+
+/// The distance of `q` from the segment `a`-`b`.
+fn segment_distance(q: Vec3, a: Vec3, b: Vec3) -> f32 {
+    let ab = b - a;
+    let t = ((q - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
+    q.distance(a + ab * t)
+}
+
+/// Thumb search limits, degrees: the whole thumb about the CMC toward the palm (opposition,
+/// about the hand's distal axis) and across it (about the palmar axis), then the MCP and IP
+/// flexion toward the palm's centre.
+const THUMB_MIN_DEG: [f32; 4] = [-30.0, -40.0, -10.0, -10.0];
+const THUMB_MAX_DEG: [f32; 4] = [130.0, 50.0, 80.0, 90.0];
+/// The thumb's joints and tip (and the midpoints between them) must keep this far from every
+/// finger's centre line (a thumb and a finger side by side: their radii, 8-11 mm each, less a
+/// little for the skin's give), metres.
+const THUMB_FINGER_CLEARANCE_M: f32 = 0.015;
+
+/// The thumb's score under a pose (the fingers as in it): the thumb's trimmed residual, the
+/// blob's distance to the hand, and a penalty for thumb joints (and the midpoints between them)
+/// closer than [`THUMB_FINGER_CLEARANCE_M`] to a finger's centre line. With the matched
+/// fraction of the thumb's vertices.
+#[allow(clippy::too_many_arguments)]
+fn thumb_score(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    o: &PoseOverrides,
+    own: &[usize],
+    hand: &[usize],
+    blob: &[Vec3],
+    scan: &ScanIndex,
+) -> Option<(f32, f32)> {
+    let (p, x, n) = posed(arm, rig, shape, kp, o)?;
+    let seg_dist = |q: Vec3| -> f32 {
+        (1..5)
+            .flat_map(|f| (0..3).map(move |j| (f, j)))
+            .map(|(f, j)| {
+                segment_distance(
+                    q,
+                    p.keypoints[digit_keypoint(f, j)],
+                    p.keypoints[digit_keypoint(f, j + 1)],
+                )
+            })
+            .fold(f32::INFINITY, f32::min)
+    };
+    let k = [p.keypoints[2], p.keypoints[3], p.keypoints[4]];
+    let probes = [k[0], (k[0] + k[1]) * 0.5, k[1], (k[1] + k[2]) * 0.5, k[2]];
+    let clash: f32 = probes
+        .iter()
+        .map(|&q| (THUMB_FINGER_CLEARANCE_M - seg_dist(q)).max(0.0).powi(2))
+        .sum();
+    let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
+    Some((r + blob_residual(&x, hand, blob, FINGER_GATE) + clash, m))
+}
+
+/// Fit the thumb (MCP, IP and tip all missing) with the fingers already posed: the whole thumb
+/// turned about its CMC (toward the palm and across it) and its MCP and IP flexed toward the
+/// palm's centre, by a coarse grid then coordinate descent on [`thumb_score`]; `previous` (the
+/// last answer) is a candidate too. `None` when nothing matches the scan; else the rotations
+/// and their score.
+#[allow(clippy::too_many_arguments)]
+fn fit_thumb(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    own: &[usize],
+    hand: &[usize],
+    blob: &[Vec3],
+    scan: &ScanIndex,
+    previous: Option<[Option<Quat>; 3]>,
+) -> Option<([Quat; 3], f32)> {
+    let mut o = base.clone();
+    o.digit_rotations[0] = [None; 3];
+    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let (w, distal, palmar) = hand_frame(&p0.keypoints, arm.side());
+    let cmc = p0.keypoints[1];
+    let mcp = p0.keypoints[2];
+    let tip0 = p0.keypoints[4];
+    // The palm's centre, a little palmar of the joints' plane: what a fist's thumb curls to.
+    let centre = (w + p0.keypoints[9]) * 0.5 + palmar * 0.01;
+    // Signs from the rest thumb: + opposition moves the tip palmar, + across moves it toward
+    // the middle knuckle.
+    let turn = |axis: Vec3, deg: f32, p: Vec3| {
+        cmc + Quat::from_axis_angle(axis, deg.to_radians()) * (p - cmc)
+    };
+    let opp_axis = if (turn(distal, 20.0, tip0) - tip0).dot(palmar) >= 0.0 {
+        distal
+    } else {
+        -distal
+    };
+    let middle = p0.keypoints[9];
+    let across_axis = if turn(palmar, 20.0, tip0).distance(middle) <= tip0.distance(middle) {
+        palmar
+    } else {
+        -palmar
+    };
+    let t_dir = (tip0 - mcp).normalize_or(distal);
+    let flex0 = t_dir.cross(centre - mcp).normalize_or(opp_axis);
+    let set = |o: &mut PoseOverrides, a: [f32; 4]| {
+        let q0 = (Quat::from_axis_angle(opp_axis, a[0].to_radians())
+            * Quat::from_axis_angle(across_axis, a[1].to_radians()))
+        .normalize();
+        let flex = (q0 * flex0).normalize_or(flex0);
+        o.digit_rotations[0] = [
+            Some(q0),
+            Some(Quat::from_axis_angle(flex, a[2].to_radians())),
+            Some(Quat::from_axis_angle(flex, a[3].to_radians())),
+        ];
+    };
+    let mut eval = |a: [f32; 4]| -> Option<(f32, f32)> {
+        if (0..4).any(|j| a[j] < THUMB_MIN_DEG[j] || a[j] > THUMB_MAX_DEG[j]) {
+            return Some((f32::INFINITY, 0.0));
+        }
+        set(&mut o, a);
+        thumb_score(arm, rig, shape, kp, &o, own, hand, blob, scan)
+    };
+    let mut best = ([0.0f32; 4], f32::INFINITY, 0.0f32);
+    for a0 in [-20.0f32, 10.0, 40.0, 70.0, 100.0] {
+        for a1 in [-30.0f32, -10.0, 10.0, 30.0] {
+            for c in [0.0f32, 30.0, 60.0] {
+                let a = [a0, a1, c, c];
+                let (r, m) = eval(a)?;
+                if r < best.1 {
+                    best = (a, r, m);
+                }
+            }
+        }
+    }
+    for step in [8.0f32, 4.0, 2.0] {
+        for j in 0..4 {
+            for s in [-1.0f32, 1.0] {
+                loop {
+                    let mut a = best.0;
+                    a[j] += s * step;
+                    let (r, m) = eval(a)?;
+                    if r < best.1 {
+                        best = (a, r, m);
+                    } else {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    tracing::debug!(
+        "thumb: opposition {:.0}, across {:.0}, MCP {:.0}, IP {:.0} deg, score {:.2} mm, matched {:.0} %",
+        best.0[0],
+        best.0[1],
+        best.0[2],
+        best.0[3],
+        best.1.sqrt() * 1e3,
+        best.2 * 1e2
+    );
+    set(&mut o, best.0);
+    let mut out: [Quat; 3] =
+        std::array::from_fn(|j| o.digit_rotations[0][j].unwrap_or(Quat::IDENTITY));
+    let mut score = best.1;
+    let mut matched = best.2;
+    if let Some(prev) = previous.filter(|p| p.iter().all(Option::is_some)) {
+        o.digit_rotations[0] = prev;
+        if let Some((r, m)) = thumb_score(arm, rig, shape, kp, &o, own, hand, blob, scan)
+            && r < score
+        {
+            tracing::debug!("thumb: the last answer kept, {:.2} mm", r.sqrt() * 1e3);
+            out = prev.map(|q| q.unwrap_or(Quat::IDENTITY));
+            (score, matched) = (r, m);
+        }
+    }
+    (score.is_finite() && matched >= FINGER_MIN_MATCHED).then_some((out, score))
 }
 
 /// Round 2's search (kept as a second opinion; see [`overrides_from`]): the hand's rotation
