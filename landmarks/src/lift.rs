@@ -15,9 +15,11 @@ use crate::landmarker::{Hand2d, Handedness};
 /// 55 x 38 mm, and the ring's cameras look at it from round the arm, so a ray through its
 /// centre meets the skin 19-27 mm from the joint: on the simulated ring the wrist lifted with
 /// half the thickness (17.5 mm) lay 6 mm (back) to 10 mm (palm) in front of the joint centre,
-/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6).
+/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6). On `limbrig demo`
+/// sessions (issue 14 round 4, seeds 71-82 and 101-102, per camera) 25.5 mm put the wrist
+/// 2-4 mm (palm) and 3-7 mm (back) too deep along the ray: 23 mm.
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
-    0.0255, // 0 wrist (see above)
+    0.023, // 0 wrist (see above)
     0.012, 0.0105, 0.008, 0.006, // thumb CMC, MCP, IP, tip
     0.010, 0.008, 0.007, 0.006, // index MCP, PIP, DIP, tip
     0.010, 0.008, 0.007, 0.006, // middle
@@ -67,10 +69,22 @@ pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 /// How far (metres) MediaPipe's wrist landmark lies distal of the wrist joint centre along the
 /// hand's axis (wrist towards the middle MCP), seen from the palm and from the back of the
 /// hand. The network marks the wrist at the heel of the hand in the image, where the palm
-/// meets the forearm, not at the radiocarpal joint. Measured on the simulated ring against the
-/// true joint centres (healthy and stroke presets, seeds 1-6, per camera): the medians along
-/// the axis were 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm.
-pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
+/// meets the forearm, not at the radiocarpal joint. First measured on the simulated ring
+/// against the true joint centres (healthy and stroke presets, seeds 1-6, per camera): medians
+/// along the axis 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm. Then
+/// (issue 14 round 4) on `limbrig demo` sessions (seeds 71-82 and 101-102, 10 healthy /
+/// sports sessions, 60 acquisitions, per camera against the truth in the ring frame) the
+/// lifted wrists still lay distal along the forearm by a median +1.3 mm from the palm (true
+/// facing cosine < -0.6) and +6.1 mm from the back (> 0.6; +4.6 at 0.3-0.6): hence 20 and
+/// 23 mm. Edge-on views are dropped ([`WRIST_MIN_FACING`]).
+pub const WRIST_DISTAL_M: [f64; 2] = [0.020, 0.023];
+
+/// A camera that sees the hand edge on (the network's facing cosine, [`back_facing_camera`],
+/// within this of zero) gives no wrist: there the network's wrist lay a median 18.6 mm distal
+/// of the joint (quartiles +7..+31 mm) and 10 mm off across the forearm on the demo sessions
+/// above (28 views), against 1-6 mm along and 4-5 across from the palm or the back; such a
+/// view agreeing with another by chance made most of the merged wrists that were 6-14 mm off.
+pub const WRIST_MIN_FACING: f64 = 0.3;
 
 /// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
 pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
@@ -163,6 +177,9 @@ pub struct LiftConfig {
     /// camera sees the palm (first) or the back of the hand (second), to the wrist joint centre
     /// ([`WRIST_DISTAL_M`]); zeros turn it off.
     pub wrist_distal_m: [f64; 2],
+    /// Drop the wrist when the network's facing cosine is within this of zero (edge on, or a
+    /// degenerate 3D hand), [`WRIST_MIN_FACING`]; 0 keeps every view's wrist.
+    pub wrist_min_facing: f64,
 }
 
 impl Default for LiftConfig {
@@ -180,6 +197,7 @@ impl Default for LiftConfig {
             mcp_distal_m: MCP_DISTAL_M,
             mcp_joint_depth_m: MCP_JOINT_DEPTH_M,
             wrist_distal_m: WRIST_DISTAL_M,
+            wrist_min_facing: WRIST_MIN_FACING,
         }
     }
 }
@@ -412,12 +430,13 @@ pub fn lift_with(
     }
     let mut px = pixels(hand);
     let mut world = hand.world;
+    let facing = back_facing_camera(hand, &geometry.colour);
+    let drop_wrist = !keeps_wrist(facing, config.wrist_min_facing);
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
     }
     // Which side of the hand faces the camera picks the palm or the back offsets (the MCPs'
     // change gradually through edge on; a degenerate 3D hand counts as edge on).
-    let facing = back_facing_camera(hand, &geometry.colour);
     let palm_side = facing.is_some_and(|c| c < 0.0);
     let by_side = |pair: [f64; 2]| if palm_side { pair[0] } else { pair[1] };
     let c = facing.unwrap_or(0.0);
@@ -437,6 +456,10 @@ pub fn lift_with(
     // on an adult hand (the window radius was tuned with this span).
     let span_px = (px[9] - network[0]).length().max(1.0);
     let radius = (span_px / 90.0 * config.window_radius_mm).max(config.min_window_px);
+    if drop_wrist {
+        // Edge on: no wrist from this view (the steps above still used the network's).
+        px[0] = DVec2::NAN;
+    }
     let r = radius.ceil() as i64;
     let (mut bx0, mut by0, mut bx1, mut by1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
     for p in &px {
@@ -567,6 +590,13 @@ pub fn back_facing_camera(hand: &Hand2d, colour: &Intrinsics) -> Option<f64> {
     let back = back.try_normalize()?;
     let c = back.dot(to_camera);
     c.is_finite().then_some(c)
+}
+
+/// Whether a view with facing cosine `facing` ([`back_facing_camera`]) gives a wrist: not edge
+/// on (|cosine| below `min_facing`) and not from a degenerate 3D hand; `min_facing` 0 keeps all.
+#[must_use]
+pub fn keeps_wrist(facing: Option<f64>, min_facing: f64) -> bool {
+    min_facing <= 0.0 || facing.is_some_and(|c| c.abs() >= min_facing)
 }
 
 /// A value given from the palm, edge on and from the back (facing cosine -0.6, 0, +0.6), at
@@ -786,6 +816,28 @@ mod tests {
         let mut flat = before.clone();
         wrist_to_joint_centre(&mut flat, &before, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
         assert_eq!(flat, before);
+    }
+
+    /// The back of the hand seen face on keeps its wrist; the same hand turned edge on to the
+    /// camera (its back's normal square to the view) loses it, as does a degenerate 3D hand.
+    #[test]
+    fn an_edge_on_view_gives_no_wrist() {
+        let colour = Intrinsics::pinhole(1920, 1080, 1380.0, 1380.0);
+        let mut hand = back_of_right_hand();
+        assert!(keeps_wrist(
+            back_facing_camera(&hand, &colour),
+            WRIST_MIN_FACING
+        ));
+        // Turn the 3D hand 80 degrees about its own long axis (image y): edge on.
+        let (s, c) = 80f32.to_radians().sin_cos();
+        for w in &mut hand.world {
+            *w = [w[0] * c + w[2] * s, w[1], -w[0] * s + w[2] * c];
+        }
+        let f = back_facing_camera(&hand, &colour).expect("a hand");
+        assert!(f.abs() < WRIST_MIN_FACING, "{f}");
+        assert!(!keeps_wrist(Some(f), WRIST_MIN_FACING));
+        assert!(keeps_wrist(Some(f), 0.0));
+        assert!(!keeps_wrist(None, WRIST_MIN_FACING));
     }
 
     #[test]

@@ -211,6 +211,25 @@ pub struct AxisFit {
 /// inliers. The direction keeps the sign of `initial.direction`.
 #[must_use]
 pub fn fit_axis(points: &[Vec3], initial: &Axis, slice_m: f64, inlier_m: f64) -> Option<AxisFit> {
+    fit_axis_tight(points, initial, slice_m, inlier_m, inlier_m)
+}
+
+/// [`fit_axis`], then the line refitted (up to six times) to the slices within `tight_m` of it,
+/// as long as at least four and half of the first inliers remain: the limb's ends bend away
+/// gradually (the hand flexed past the wrist, the elbow's blend into the upper arm), so their
+/// first slices lie within `inlier_m` of the line and tilt it. On the demo sessions of seeds
+/// 71-82 the forearm's axis fitted with 4 mm alone passed 1.2-2.3 mm from the true wrist and
+/// elbow (a 0.6-1 degree tilt from the slices 0-30 mm past the wrist and next to the elbow,
+/// whose centres lay 1-4 mm off the true axis while the ones between lay within 0.6 mm); with
+/// 1.4 mm it passes 0.1-0.7 mm from both. `tight_m >= inlier_m` is [`fit_axis`].
+#[must_use]
+pub fn fit_axis_tight(
+    points: &[Vec3],
+    initial: &Axis,
+    slice_m: f64,
+    inlier_m: f64,
+    tight_m: f64,
+) -> Option<AxisFit> {
     let slices: Vec<SliceCircle> = slice_circles(points, initial, slice_m, 25)
         .into_iter()
         .filter(|s| s.radius < 0.12)
@@ -247,22 +266,38 @@ pub fn fit_axis(points: &[Vec3], initial: &Axis, slice_m: f64, inlier_m: f64) ->
             }
         }
     }
-    let (_, _, inliers) = best?;
+    let (_, _, mut inliers) = best?;
     if inliers.len() < 3 {
         return None;
     }
-    let centres: Vec<Vec3> = inliers
-        .iter()
-        .map(|&k| slices[k].centre.as_vec3())
-        .collect();
-    let (c, mut d) = principal_direction(&centres)?;
-    if d.dot(initial.direction) < 0.0 {
-        d = -d;
-    }
-    let axis = Axis {
-        origin: c,
-        direction: d,
+    let line_through = |ks: &[usize]| -> Option<Axis> {
+        let centres: Vec<Vec3> = ks.iter().map(|&k| slices[k].centre.as_vec3()).collect();
+        let (c, mut d) = principal_direction(&centres)?;
+        if d.dot(initial.direction) < 0.0 {
+            d = -d;
+        }
+        Some(Axis {
+            origin: c,
+            direction: d,
+        })
     };
+    let mut axis = line_through(&inliers)?;
+    if tight_m < inlier_m {
+        let keep_at_least = 4.max(inliers.len() / 2);
+        for _ in 0..6 {
+            let tight: Vec<usize> = (0..slices.len())
+                .filter(|&k| axis.distance(slices[k].centre) < tight_m)
+                .collect();
+            if tight.len() < keep_at_least || tight == inliers {
+                break;
+            }
+            let Some(refit) = line_through(&tight) else {
+                break;
+            };
+            axis = refit;
+            inliers = tight;
+        }
+    }
     let mut inlier_slices: Vec<SliceCircle> = inliers.iter().map(|&k| slices[k]).collect();
     for s in &mut inlier_slices {
         s.along = axis.along(s.centre);
@@ -460,4 +495,53 @@ pub fn match_transform(axis_a: &Axis, axis_b: &Axis, m: &MapMatch) -> RigidTrans
     let roll = RigidTransform::from_axis_angle(DVec3::Z, m.roll, DVec3::new(0.0, 0.0, m.shift))
         .unwrap_or(RigidTransform::IDENTITY);
     axis_b.frame_from_axis() * roll * axis_a.frame_from_axis().inverse()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A straight tube along z (radius 40 mm, z 0..200 mm) whose two ends bend away gradually
+    /// (past z = 200 mm the centre drifts 1.5 mm per 10 mm, as a flexed hand; below z = 0 it
+    /// drifts 1.2 mm per 10 mm the other way, as the elbow's blend): the loose fit's first
+    /// inliers include the bent ends and tilt the line; the tight fit passes within 0.5 mm of
+    /// the true axis at both ends of the straight part.
+    #[test]
+    fn the_tight_fit_keeps_the_bent_ends_from_tilting_the_axis() {
+        let mut points = Vec::new();
+        for i in 0..=150 {
+            let z = -0.05 + 0.002 * i as f64;
+            let drift = if z > 0.2 {
+                0.15 * (z - 0.2)
+            } else if z < 0.0 {
+                0.12 * z
+            } else {
+                0.0
+            };
+            for k in 0..90 {
+                let t = k as f64 / 90.0 * std::f64::consts::TAU;
+                points.push(Vec3::new(
+                    (drift + 0.04 * t.cos()) as f32,
+                    (0.04 * t.sin()) as f32,
+                    z as f32,
+                ));
+            }
+        }
+        let initial = Axis {
+            origin: DVec3::new(0.0, 0.0, 0.1),
+            direction: DVec3::new(0.02, 0.0, 1.0).normalize(),
+        };
+        let off = |fit: &AxisFit| [0.0, 0.2].map(|z| fit.axis.distance(DVec3::new(0.0, 0.0, z)));
+        let loose = fit_axis(&points, &initial, 0.010, 0.004).expect("loose fit");
+        let tight = fit_axis_tight(&points, &initial, 0.010, 0.004, 0.0014).expect("tight fit");
+        let (lo, ti) = (off(&loose), off(&tight));
+        assert!(lo.iter().any(|d| *d > 0.0008), "loose {lo:?}");
+        assert!(ti.iter().all(|d| *d < 0.0005), "tight {ti:?}");
+        assert!(
+            lo[0].max(lo[1]) > 2.0 * ti[0].max(ti[1]),
+            "loose {lo:?} tight {ti:?}"
+        );
+        // The tight fit never keeps fewer than half the loose inliers.
+        assert!(2 * tight.slices.len() >= loose.slices.len());
+    }
 }

@@ -7,7 +7,7 @@
 use glam::{DVec3, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, HAND_LANDMARK_COUNT, KEYPOINT_NAMES};
 
-use crate::axis::{Axis, AxisFit, fit_axis, principal_direction};
+use crate::axis::{Axis, AxisFit, fit_axis, fit_axis_tight, principal_direction};
 use crate::scandir::{Keypoint, KeypointSource, Keypoints};
 
 /// An estimate farther than this from the others' median is an outlier, metres (unless the
@@ -76,6 +76,8 @@ fn merge_one(i: usize, c: &[DVec3]) -> Keypoint {
         spread_mm: Some(spread * 1e3),
         agreed: inl.len(),
         seen: c.len(),
+        note: None,
+        note_mm: None,
     }
 }
 
@@ -128,18 +130,33 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         0.010,
         0.004,
     )?;
-    let fa = forearm.axis;
+    let loose = forearm.axis;
     let first = forearm.slices.first()?;
     let r_prox = first.radius;
+    let near_elbow = loose.at(first.along);
     // Upper-arm points: proximal of the forearm's straight part and well off its axis.
     let upper: Vec<Vec3> = points
         .iter()
         .copied()
         .filter(|p| {
             let q = p.as_dvec3();
-            fa.along(q) < first.along + 0.03 && fa.distance(q) > r_prox + 0.012
+            loose.along(q) < first.along + 0.03 && loose.distance(q) > r_prox + 0.012
         })
         .collect();
+    // The axis itself from the slices that hold to a straight line (the wrist and elbow lie on
+    // it: see `FOREARM_TIGHT_M`).
+    let forearm = fit_axis_tight(
+        points,
+        &Axis {
+            origin: c,
+            direction: d,
+        },
+        0.010,
+        0.004,
+        FOREARM_TIGHT_M,
+    )
+    .unwrap_or(forearm);
+    let fa = forearm.axis;
     let mut out = Centreline {
         forearm: forearm.clone(),
         upper_arm: None,
@@ -158,7 +175,7 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         u.get(k).map(|&v| axis.at(sign * v))
     };
     if upper.len() >= 400
-        && let Some(ua) = upper_axis(&upper, &fa, fa.at(first.along))
+        && let Some(ua) = upper_axis(&upper, &fa, near_elbow)
         && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
     {
         out.flexion = Some(angle);
@@ -179,6 +196,13 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
     }
     Some(out)
 }
+
+/// The forearm's axis is refitted to the slice centres within this of it, metres
+/// ([`fit_axis_tight`]): the centres of the straight part lie within 0.6 mm of the true axis on
+/// the demo sessions (seeds 71-82), the first slices past the wrist and next to the elbow 1-4 mm
+/// off. With it the axis passes 0.1-0.7 mm from the true wrist and elbow (was 1.2-2.3 mm), and
+/// the elbow's error across the forearm fell from 1.2-2.4 mm to 0.1-0.7 mm.
+pub const FOREARM_TIGHT_M: f64 = 0.0014;
 
 /// Slice thickness along the upper arm's axis, metres.
 const UPPER_SLICE_M: f64 = 0.010;
@@ -269,6 +293,75 @@ fn scan_end(fit: &AxisFit, slice_m: f64) -> Option<DVec3> {
     Some(fit.axis.at(last.along + 0.5 * slice_m))
 }
 
+/// A merged wrist farther than this from the forearm's centreline is wrong and nulled, metres.
+/// The wrist joint centre lies on the forearm's axis (the radiocarpal joint is the forearm's
+/// end, whatever the hand's flexion or deviation; so in the simulator too, whose forearm is
+/// built on the elbow-wrist line), which the scan gives to 0.1-0.7 mm there
+/// ([`FOREARM_TIGHT_M`]); the lifted wrists scatter 2-5 mm across it when right, 10 mm and
+/// more when the network misread the hand.
+pub const WRIST_OFF_AXIS_M: f64 = 0.008;
+
+/// The plausible span from the wrist joint centre to the middle finger's MCP over the
+/// knuckles' width (index MCP to little finger MCP, joint centres). Adult hands measure about
+/// 1.5-1.8 (the simulator's 1.60-1.64 on every size); a wrist outside this band lies 15 mm or
+/// more along the hand from where its knuckles put it and is nulled.
+pub const WRIST_SPAN_OVER_KNUCKLES: [f64; 2] = [1.35, 1.95];
+
+/// `keypoints.json` note: the merged wrist was moved onto the forearm's centreline.
+pub const WRIST_MOVED_ONTO_CENTRELINE: &str = "wrist moved onto the forearm's centreline";
+/// `keypoints.json` note: the merged wrist lay off the forearm's centreline and was nulled.
+pub const WRIST_OFF_CENTRELINE: &str = "wrist nulled: off the forearm's centreline";
+/// `keypoints.json` note: the merged wrist's span to the knuckles was implausible; nulled.
+pub const WRIST_SPAN_IMPLAUSIBLE: &str =
+    "wrist nulled: its span to the middle MCP does not fit the knuckles' width";
+
+/// The host's check of the merged wrist against the scan and the hand: a wrist farther than
+/// [`WRIST_OFF_AXIS_M`] from the forearm's centreline, or at a span from the middle MCP outside
+/// [`WRIST_SPAN_OVER_KNUCKLES`] times the knuckles' width (when the index, middle and little
+/// finger MCPs are measured), is nulled; otherwise it is moved onto the centreline (the
+/// landmark's error across the forearm is the lift's depth; the centreline's is a fraction of a
+/// millimetre). The keypoint's `note` says which.
+pub fn check_wrist(k: &mut Keypoints, forearm: &Axis) {
+    let Some(w) = k.0[0].point() else { return };
+    if k.0[0].source != KeypointSource::Landmarks {
+        return;
+    }
+    let off = forearm.distance(w);
+    let null = |kp: &mut Keypoint, note: &'static str, mm: f64| {
+        *kp = Keypoint {
+            seen: kp.seen,
+            agreed: kp.agreed,
+            note: Some(note),
+            note_mm: Some(mm),
+            ..Keypoint::missing(0)
+        };
+    };
+    if off > WRIST_OFF_AXIS_M {
+        null(&mut k.0[0], WRIST_OFF_CENTRELINE, off * 1e3);
+        return;
+    }
+    let on = forearm.at(forearm.along(w));
+    if let (Some(i), Some(m), Some(p)) = (k.0[5].point(), k.0[9].point(), k.0[17].point()) {
+        let width = i.distance(p);
+        let ratio = on.distance(m) / width.max(1e-6);
+        if width > 0.02
+            && !(WRIST_SPAN_OVER_KNUCKLES[0]..=WRIST_SPAN_OVER_KNUCKLES[1]).contains(&ratio)
+        {
+            let expected =
+                0.5 * (WRIST_SPAN_OVER_KNUCKLES[0] + WRIST_SPAN_OVER_KNUCKLES[1]) * width;
+            null(
+                &mut k.0[0],
+                WRIST_SPAN_IMPLAUSIBLE,
+                (on.distance(m) - expected).abs() * 1e3,
+            );
+            return;
+        }
+    }
+    k.0[0].position = Some(on.to_array());
+    k.0[0].note = Some(WRIST_MOVED_ONTO_CENTRELINE);
+    k.0[0].note_mm = Some(off * 1e3);
+}
+
 /// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,
 /// scan frame, metres; an override wins and is marked so).
 #[must_use]
@@ -282,6 +375,7 @@ pub fn assemble(
         k.0[i] = l;
     }
     if let Some(c) = centreline {
+        check_wrist(&mut k, &c.forearm.axis);
         for (idx, p) in [(ELBOW, c.elbow), (ARM_START, c.arm_start)] {
             if let Some(p) = p {
                 k.0[idx] = Keypoint {
@@ -292,6 +386,8 @@ pub fn assemble(
                     spread_mm: None,
                     agreed: 1,
                     seen: 1,
+                    note: None,
+                    note_mm: None,
                 };
             }
         }
@@ -306,6 +402,8 @@ pub fn assemble(
                 spread_mm: None,
                 agreed: 1,
                 seen: 1,
+                note: None,
+                note_mm: None,
             };
         }
     }
@@ -411,5 +509,61 @@ mod tests {
         // A narrow slice near the elbow (the first) does not count.
         let p = scan_end(&fit(&[100, 300, 300, 300, 300, 300, 100]), 0.010).unwrap();
         assert!((p.x - 0.05225).abs() < 1e-9, "{}", p.x);
+    }
+
+    fn hand_keypoints(wrist: DVec3) -> Keypoints {
+        let mut k = Keypoints::default();
+        let put = |k: &mut Keypoints, i: usize, p: DVec3| {
+            k.0[i] = Keypoint {
+                position: Some(p.to_array()),
+                source: KeypointSource::Landmarks,
+                agreed: 2,
+                seen: 2,
+                ..Keypoint::missing(i)
+            };
+        };
+        put(&mut k, 0, wrist);
+        // Knuckles 56 mm wide, the middle MCP 92 mm distal of the true wrist (ratio 1.64).
+        put(&mut k, 5, DVec3::new(0.028, 0.0, 0.30));
+        put(&mut k, 9, DVec3::new(0.005, 0.0, 0.292));
+        put(&mut k, 17, DVec3::new(-0.028, 0.0, 0.285));
+        k
+    }
+
+    /// The forearm's centreline along z; the true wrist at z = 0.2 on it.
+    #[test]
+    fn a_wrist_near_the_centreline_moves_onto_it_and_one_off_it_is_nulled() {
+        let axis = Axis {
+            origin: DVec3::ZERO,
+            direction: DVec3::Z,
+        };
+        let mut k = hand_keypoints(DVec3::new(0.003, -0.002, 0.2));
+        check_wrist(&mut k, &axis);
+        let w = k.0[0].point().expect("kept");
+        assert!(w.distance(DVec3::new(0.0, 0.0, 0.2)) < 1e-12, "{w}");
+        assert_eq!(k.0[0].note, Some(WRIST_MOVED_ONTO_CENTRELINE));
+        assert!((k.0[0].note_mm.unwrap() - 13f64.sqrt()).abs() < 1e-9);
+        // 11 mm off the centreline: a misread hand.
+        let mut k = hand_keypoints(DVec3::new(0.011, 0.0, 0.2));
+        check_wrist(&mut k, &axis);
+        assert!(k.0[0].position.is_none());
+        assert_eq!(k.0[0].source, KeypointSource::Missing);
+        assert_eq!(k.0[0].note, Some(WRIST_OFF_CENTRELINE));
+        assert_eq!(k.0[0].seen, 2);
+        // On the centreline but 40 mm distal: 52 mm from the middle MCP over 56 mm of knuckles.
+        let mut k = hand_keypoints(DVec3::new(0.0, 0.0, 0.24));
+        check_wrist(&mut k, &axis);
+        assert!(k.0[0].position.is_none());
+        assert_eq!(k.0[0].note, Some(WRIST_SPAN_IMPLAUSIBLE));
+        // An override is left alone, and the JSON round trip keeps the note.
+        let mut k = hand_keypoints(DVec3::new(0.011, 0.0, 0.2));
+        k.0[0].source = KeypointSource::Override;
+        check_wrist(&mut k, &axis);
+        assert!(k.0[0].position.is_some());
+        let mut k = hand_keypoints(DVec3::new(0.011, 0.0, 0.2));
+        check_wrist(&mut k, &axis);
+        let text = k.to_json().to_string();
+        let back = Keypoints::from_json(&text, std::path::Path::new("k.json")).expect("parses");
+        assert_eq!(back.0[0].note, Some(WRIST_OFF_CENTRELINE));
     }
 }

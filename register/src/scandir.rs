@@ -142,6 +142,13 @@ pub struct Keypoint {
     pub agreed: usize,
     /// Estimates seen (before outliers were rejected).
     pub seen: usize,
+    /// What a consistency check did to it, if anything (e.g. the wrist moved onto the forearm's
+    /// centreline, or nulled for lying off it); `None`: taken as merged.
+    #[serde(default)]
+    pub note: Option<&'static str>,
+    /// The distance behind `note`, millimetres (how far it was moved, or how far off it lay).
+    #[serde(default)]
+    pub note_mm: Option<f64>,
 }
 
 impl Keypoint {
@@ -156,6 +163,8 @@ impl Keypoint {
             spread_mm: None,
             agreed: 0,
             seen: 0,
+            note: None,
+            note_mm: None,
         }
     }
 
@@ -204,6 +213,8 @@ impl Keypoints {
                 "spread_mm": k.spread_mm.map(round3),
                 "agreed": k.agreed,
                 "seen": k.seen,
+                "note": k.note,
+                "note_mm": k.note_mm.map(round3),
             })).collect::<Vec<_>>(),
         })
     }
@@ -233,6 +244,10 @@ impl Keypoints {
             agreed: usize,
             #[serde(default)]
             seen: usize,
+            #[serde(default)]
+            note: Option<String>,
+            #[serde(default)]
+            note_mm: Option<f64>,
         }
         let doc: Doc =
             serde_json::from_str(text).map_err(|e| bad(format!("not keypoints JSON: {e}")))?;
@@ -281,10 +296,24 @@ impl Keypoints {
                 spread_mm: e.spread_mm,
                 agreed: e.agreed,
                 seen: e.seen,
+                note: e.note.as_deref().and_then(known_note),
+                note_mm: e.note_mm,
             };
         }
         Ok(out)
     }
+}
+
+/// The notes a consistency check writes (`keypoints.json` stores them as text; reading one
+/// back gives the same `&'static str`, an unknown one is dropped).
+pub const KEYPOINT_NOTES: [&str; 3] = [
+    crate::keypoints::WRIST_MOVED_ONTO_CENTRELINE,
+    crate::keypoints::WRIST_OFF_CENTRELINE,
+    crate::keypoints::WRIST_SPAN_IMPLAUSIBLE,
+];
+
+fn known_note(text: &str) -> Option<&'static str> {
+    KEYPOINT_NOTES.iter().copied().find(|n| *n == text)
 }
 
 /// Round to 0.001.
