@@ -100,7 +100,7 @@ fn ply_bytes(m: &RigMesh, path: &Path) -> Result<Vec<u8>, ModelDirError> {
 }
 
 /// `keypoints.json` of the model: the keypoints used, each marked measured, overridden,
-/// from the scan, or from the template.
+/// from the scan, derived from the measured neighbours, or from the template.
 #[must_use]
 pub fn keypoints_json(result: &FitResult, input: &FitInput) -> serde_json::Value {
     let entries: Vec<serde_json::Value> = (0..KEYPOINT_COUNT)
@@ -111,6 +111,7 @@ pub fn keypoints_json(result: &FitResult, input: &FitInput) -> serde_json::Value
                 (KeypointUse::Override, _) => "override",
                 (KeypointUse::Scan, _) => "scan",
                 (KeypointUse::Template, _) => "template",
+                (KeypointUse::Derived, _) => "derived",
             };
             serde_json::json!({
                 "index": i,

@@ -31,6 +31,10 @@ pub enum KeypointUse {
     Scan,
     /// The template's own joint under its parent's pose (missing and not found on the scan).
     Template,
+    /// Missing on the scan, placed from the measured neighbours: a thumb CMC or finger MCP from
+    /// the template's palm fitted (rotation, translation and scale) onto the measured knuckles
+    /// and wrist (`derive_palm_joints`).
+    Derived,
 }
 
 /// One bone's map from the rest (shaped) template to the scan.
@@ -516,6 +520,7 @@ pub fn pose(
         KeypointUse::Template
     };
     let tips = tip_geometry(arm, rig, shape);
+    let derived = derive_palm_joints(&rest, keypoints, w_m);
     let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
     kp_out[0] = w_m;
     kp_out[ELBOW] = e_m;
@@ -531,9 +536,10 @@ pub fn pose(
             let k = digit_keypoint(f, 0);
             let (hm, tm) = (rest.head(mc), rest.tail(mc));
             let head = bones[rig.wrist].apply(hm);
-            let (tail, src) = match keypoints[k] {
-                Some(t) => (t, KeypointUse::Measured),
-                None => (bones[rig.wrist].apply(tm), hand_guess),
+            let (tail, src) = match (keypoints[k], derived[k]) {
+                (Some(t), _) => (t, KeypointUse::Measured),
+                (None, Some(d)) => (d, KeypointUse::Derived),
+                (None, None) => (bones[rig.wrist].apply(tm), hand_guess),
             };
             sources[k] = src;
             bones[mc] = stretch_onto(r_hand, hm, tm, head, tail);
@@ -551,9 +557,13 @@ pub fn pose(
                 _ => (rest.head(b), rest.tail(b)),
             };
             let head = if j == 0 && f == 0 {
-                match keypoints[kh] {
-                    Some(p) => p,
-                    None => {
+                match (keypoints[kh], derived[kh]) {
+                    (Some(p), _) => p,
+                    (None, Some(d)) => {
+                        sources[kh] = KeypointUse::Derived;
+                        d
+                    }
+                    (None, None) => {
                         sources[kh] = hand_guess;
                         bones[parent].apply(rh)
                     }
@@ -659,6 +669,67 @@ fn slide_wrist(
     } else {
         scan_wrist
     }
+}
+
+/// The palm joints a fit derives when they are missing: the thumb CMC and the four finger MCPs.
+pub const DERIVED_PALM_JOINTS: [usize; 5] = [1, 5, 9, 13, 17];
+
+/// Weight of the wrist against a measured knuckle in [`derive_palm_joints`]'s fit: the merged
+/// wrist lies 2-6 mm off along the forearm when right (a knuckle 1-3 mm), and it is the one point
+/// far from the knuckle line that fixes the palm's plane and scale.
+const DERIVE_WRIST_WEIGHT: f64 = 0.5;
+
+/// The missing thumb CMC and finger MCPs placed from the measured neighbours: the template's
+/// palm (wrist, the four MCPs, the CMC at rest on the shaped template) fitted by a similarity
+/// (rotation, translation, uniform scale; weighted least squares, the wrist at
+/// [`DERIVE_WRIST_WEIGHT`]) onto the measured wrist and the measured MCPs / CMC, then each
+/// missing joint is the template's under that map. Needs the wrist and two measured MCPs (the
+/// knuckle line; with the wrist, the palm's plane); `None` elsewhere. Unlike the hand's rigid
+/// fit (which carries the template's own palm size and is tilted by the wrist's error), the
+/// scale follows the measured knuckles' spacing. The thumb MCP is left out of the fit (its
+/// place depends on the thumb's pose, not on the palm).
+#[must_use]
+fn derive_palm_joints(
+    rest: &Rest<'_>,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    wrist: Vec3,
+) -> [Option<Vec3>; KEYPOINT_COUNT] {
+    let mut out = [None; KEYPOINT_COUNT];
+    let measured: Vec<usize> = DERIVED_PALM_JOINTS
+        .into_iter()
+        .filter(|&k| keypoints[k].is_some_and(|p| p.is_finite()))
+        .collect();
+    let mcps = measured.iter().filter(|&&k| k != 1).count();
+    if mcps < 2 || measured.len() == DERIVED_PALM_JOINTS.len() || !wrist.is_finite() {
+        return out;
+    }
+    let mut src = vec![rest.kp(0).as_dvec3()];
+    let mut dst = vec![wrist.as_dvec3()];
+    let mut weights = vec![DERIVE_WRIST_WEIGHT];
+    for &k in &measured {
+        if let Some(p) = keypoints[k] {
+            src.push(rest.kp(k).as_dvec3());
+            dst.push(p.as_dvec3());
+            weights.push(1.0);
+        }
+    }
+    let Ok(fit) = limbrig_geometry::kabsch::umeyama(&src, &dst, Some(&weights)) else {
+        return out;
+    };
+    // A fit that has to shrink or grow the palm by more than a third is not a palm.
+    if !(0.67..=1.5).contains(&fit.similarity.scale) {
+        return out;
+    }
+    for k in DERIVED_PALM_JOINTS {
+        if keypoints[k].is_none() {
+            let p = fit
+                .similarity
+                .transform_point(rest.kp(k).as_dvec3())
+                .as_vec3();
+            out[k] = p.is_finite().then_some(p);
+        }
+    }
+    out
 }
 
 /// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
@@ -828,5 +899,50 @@ mod tests {
             );
             assert!(p.joints[rig.digit[f][2]].1.distance(tip) < 1e-6);
         }
+    }
+
+    /// A hand that is the template's palm turned, moved and 8 % larger, with its thumb CMC and
+    /// ring MCP missing: both are derived exactly where that map puts the template's, and the
+    /// pose marks them derived; with one MCP measured nothing is derived.
+    #[test]
+    fn missing_palm_joints_come_from_the_measured_knuckles_and_wrist() {
+        let (arm, rig, shape) = template();
+        let rest = Rest {
+            arm: &arm,
+            shape: &shape,
+        };
+        let q = Quat::from_axis_angle(Vec3::new(0.3, -0.5, 0.8).normalize(), 0.6);
+        let map = |p: Vec3| q * (p * 1.08) + Vec3::new(0.02, -0.01, 0.05);
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] = std::array::from_fn(|k| Some(map(rest.kp(k))));
+        kp[1] = None;
+        kp[13] = None;
+        let d = derive_palm_joints(&rest, &kp, map(rest.kp(0)));
+        for k in [1, 13] {
+            let got = d[k].unwrap();
+            assert!(
+                got.distance(map(rest.kp(k))) < 1e-4,
+                "{k}: {got} vs {}",
+                map(rest.kp(k))
+            );
+        }
+        assert!(
+            d.iter()
+                .enumerate()
+                .all(|(k, p)| p.is_none() || [1, 13].contains(&k))
+        );
+        let posed = pose(&arm, &rig, &shape, &kp, &PoseOverrides::default()).unwrap();
+        assert_eq!(posed.sources[1], KeypointUse::Derived);
+        assert_eq!(posed.sources[13], KeypointUse::Derived);
+        assert!(posed.keypoints[13].distance(map(rest.kp(13))) < 1e-4);
+        assert!(posed.keypoints[1].distance(map(rest.kp(1))) < 1e-4);
+        // One knuckle (and the wrist) cannot place a palm.
+        for k in [9, 17] {
+            kp[k] = None;
+        }
+        assert!(
+            derive_palm_joints(&rest, &kp, map(rest.kp(0)))
+                .iter()
+                .all(Option::is_none)
+        );
     }
 }
