@@ -687,7 +687,9 @@ const DERIVE_WRIST_WEIGHT: f64 = 0.5;
 /// knuckle line; with the wrist, the palm's plane); `None` elsewhere. Unlike the hand's rigid
 /// fit (which carries the template's own palm size and is tilted by the wrist's error), the
 /// scale follows the measured knuckles' spacing. The thumb MCP is left out of the fit (its
-/// place depends on the thumb's pose, not on the palm).
+/// place depends on the thumb's pose, not on the palm). A missing thumb CMC is then placed by
+/// [`thumb_cmc_from_palm`] from the wrist and the (measured or derived) index, middle and little
+/// finger MCPs, the template's CMC only when that fails.
 #[must_use]
 fn derive_palm_joints(
     rest: &Rest<'_>,
@@ -729,7 +731,55 @@ fn derive_palm_joints(
             out[k] = p.is_finite().then_some(p);
         }
     }
+    if keypoints[1].is_none() {
+        let mcp = |k: usize| keypoints[k].or(out[k]);
+        if let (Some(i), Some(m), Some(p)) = (mcp(5), mcp(9), mcp(17))
+            && let Some(c) = thumb_cmc_from_palm(wrist, i, m, p, rest.arm.side())
+        {
+            out[1] = Some(c);
+        }
+    }
     out
+}
+
+/// Where the thumb's trapeziometacarpal joint lies in the palm's frame (x from the wrist to the
+/// middle MCP, y radial, z palmar): x as a fraction of the wrist-to-middle-MCP span, y and z of
+/// the knuckles' width (index MCP to little finger MCP). The trapezium's saddle sits on the
+/// radial-palmar edge of the carpus's distal row, a quarter of the way to the knuckles: the
+/// simulator's hand model puts it at 0.24 of the span, 0.39 and 0.06 of the width (hw-sim's
+/// patient.rs). The template's own thumb base (MakeHuman's) sits at 0.44 of the span, about
+/// 10 mm distal of that, which left the template-placed CMC 11-26 mm off; with this rule and
+/// the true wrist and knuckles it is 2.4-3.1 mm off on the simulator's hands of every size
+/// (the rest: the middle finger's MCP is not exactly on the hand's axis). These are the
+/// simulator's proportions, to be checked on real hands (radiographs) before they are trusted.
+pub const THUMB_CMC_IN_PALM: [f32; 3] = [0.25, 0.40, 0.06];
+
+/// The thumb CMC from the wrist and the index, middle and little finger MCPs
+/// ([`THUMB_CMC_IN_PALM`]); `None` for a degenerate palm.
+#[must_use]
+pub fn thumb_cmc_from_palm(
+    wrist: Vec3,
+    index: Vec3,
+    middle: Vec3,
+    little: Vec3,
+    side: limbrig_template::Side,
+) -> Option<Vec3> {
+    let span = wrist.distance(middle);
+    let x = (middle - wrist).try_normalize()?;
+    let across = index - little;
+    let width = across.length();
+    let y = (across - x * across.dot(x)).try_normalize()?;
+    if span < 0.02 || width < 0.01 {
+        return None;
+    }
+    // x cross radial points out of the back of a right hand; a left hand is its mirror image.
+    let palmar = match side {
+        limbrig_template::Side::Right => -x.cross(y),
+        limbrig_template::Side::Left => x.cross(y),
+    };
+    let [a, b, c] = THUMB_CMC_IN_PALM;
+    let p = wrist + x * (a * span) + y * (b * width) + palmar * (c * width);
+    p.is_finite().then_some(p)
 }
 
 /// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
@@ -917,14 +967,21 @@ mod tests {
         kp[1] = None;
         kp[13] = None;
         let d = derive_palm_joints(&rest, &kp, map(rest.kp(0)));
-        for k in [1, 13] {
-            let got = d[k].unwrap();
-            assert!(
-                got.distance(map(rest.kp(k))) < 1e-4,
-                "{k}: {got} vs {}",
-                map(rest.kp(k))
-            );
-        }
+        let got = d[13].unwrap();
+        assert!(
+            got.distance(map(rest.kp(13))) < 1e-4,
+            "{got} vs {}",
+            map(rest.kp(13))
+        );
+        let cmc = thumb_cmc_from_palm(
+            map(rest.kp(0)),
+            map(rest.kp(5)),
+            map(rest.kp(9)),
+            map(rest.kp(17)),
+            limbrig_template::Side::Right,
+        )
+        .unwrap();
+        assert!(d[1].unwrap().distance(cmc) < 1e-6);
         assert!(
             d.iter()
                 .enumerate()
@@ -934,7 +991,7 @@ mod tests {
         assert_eq!(posed.sources[1], KeypointUse::Derived);
         assert_eq!(posed.sources[13], KeypointUse::Derived);
         assert!(posed.keypoints[13].distance(map(rest.kp(13))) < 1e-4);
-        assert!(posed.keypoints[1].distance(map(rest.kp(1))) < 1e-4);
+        assert!(posed.keypoints[1].distance(cmc) < 1e-4);
         // One knuckle (and the wrist) cannot place a palm.
         for k in [9, 17] {
             kp[k] = None;
@@ -943,6 +1000,39 @@ mod tests {
             derive_palm_joints(&rest, &kp, map(rest.kp(0)))
                 .iter()
                 .all(Option::is_none)
+        );
+    }
+
+    /// A right hand built as the simulator builds one (hand frame x distal, y radial, z dorsal;
+    /// palm 92 mm, breadth 85, thickness 30; MCP and CMC positions from hw-sim's patient.rs):
+    /// the CMC from its wrist and knuckles lies within 3.5 mm of its own; its mirror image as a
+    /// left hand gives the mirror image.
+    #[test]
+    fn the_thumb_cmc_from_the_palm_lands_on_an_anatomical_hand() {
+        let (palm, hb, th) = (0.092f32, 0.0425f32, 0.030f32);
+        let v = |x: f32, y: f32, z: f32| Vec3::new(x, y, z);
+        let wrist = Vec3::ZERO;
+        let index = v(0.97 * palm, 0.64 * hb, 0.05 * th);
+        let middle = v(palm, 0.17 * hb, 0.05 * th);
+        let little = v(0.86 * palm, -0.70 * hb, 0.05 * th);
+        let truth = v(0.24 * palm, 0.52 * hb, -0.12 * th);
+        let right =
+            thumb_cmc_from_palm(wrist, index, middle, little, limbrig_template::Side::Right)
+                .unwrap();
+        assert!(right.distance(truth) < 0.0035, "{right} vs {truth}");
+        let m = |p: Vec3| v(p.x, -p.y, p.z);
+        let left = thumb_cmc_from_palm(
+            m(wrist),
+            m(index),
+            m(middle),
+            m(little),
+            limbrig_template::Side::Left,
+        )
+        .unwrap();
+        assert!(left.distance(m(right)) < 1e-6, "{left} vs {}", m(right));
+        assert!(
+            thumb_cmc_from_palm(wrist, index, wrist, little, limbrig_template::Side::Right)
+                .is_none()
         );
     }
 }
