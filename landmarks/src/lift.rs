@@ -15,11 +15,11 @@ use crate::landmarker::{Hand2d, Handedness};
 /// 55 x 38 mm, and the ring's cameras look at it from round the arm, so a ray through its
 /// centre meets the skin 19-27 mm from the joint: on the simulated ring the wrist lifted with
 /// half the thickness (17.5 mm) lay 6 mm (back) to 10 mm (palm) in front of the joint centre,
-/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6). On `limbrig demo`
-/// sessions (issue 14 round 4, seeds 71-82 and 101-102, per camera) 25.5 mm put the wrist
-/// 2-4 mm (palm) and 3-7 mm (back) too deep along the ray: 23 mm.
+/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6). (On `limbrig demo`
+/// sessions the same depth lies -15..+8 mm off along the ray by session, deeper on the sports
+/// preset's swollen wrist: the host puts the merged wrist on the forearm's centreline.)
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
-    0.023, // 0 wrist (see above)
+    0.0255, // 0 wrist (see above)
     0.012, 0.0105, 0.008, 0.006, // thumb CMC, MCP, IP, tip
     0.010, 0.008, 0.007, 0.006, // index MCP, PIP, DIP, tip
     0.010, 0.008, 0.007, 0.006, // middle
@@ -69,21 +69,28 @@ pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 /// How far (metres) MediaPipe's wrist landmark lies distal of the wrist joint centre along the
 /// hand's axis (wrist towards the middle MCP), seen from the palm and from the back of the
 /// hand. The network marks the wrist at the heel of the hand in the image, where the palm
-/// meets the forearm, not at the radiocarpal joint. First measured on the simulated ring
-/// against the true joint centres (healthy and stroke presets, seeds 1-6, per camera): medians
-/// along the axis 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm. Then
-/// (issue 14 round 4) on `limbrig demo` sessions (seeds 71-82 and 101-102, 10 healthy /
-/// sports sessions, 60 acquisitions, per camera against the truth in the ring frame) the
-/// lifted wrists still lay distal along the forearm by a median +1.3 mm from the palm (true
-/// facing cosine < -0.6) and +6.1 mm from the back (> 0.6; +4.6 at 0.3-0.6): hence 20 and
-/// 23 mm. Edge-on views are dropped ([`WRIST_MIN_FACING`]).
-pub const WRIST_DISTAL_M: [f64; 2] = [0.020, 0.023];
+/// meets the forearm, not at the radiocarpal joint. Measured on the simulated ring against
+/// the true joint centres (healthy and stroke presets, seeds 1-6, per camera): medians along
+/// the axis 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm. On
+/// `limbrig demo` sessions (issue 14 round 4: seeds 71-82 and 101-108, per camera against the
+/// truth in the ring frame) the back views' wrists lay a median +6 mm distal along the forearm
+/// (palm views +0.1..+1.3); a 23 mm back step (20 from the palm) brought those to +1 mm but
+/// moved sim_ring's back views 6 mm proximal, where they stopped agreeing with its palm views
+/// (a session lost its only wrist) and a camera's skeleton that had failed the anatomy checks
+/// passed them with a thumb tip 15.6 mm off; 20 mm from the back still lost that wrist. The
+/// two beds disagree (the demo's ring sees the wrist more obliquely along the arm), so the
+/// steps stay at the sim_ring values; the host checks the merged wrist
+/// (`limbrig_register::keypoints::check_wrist`).
+pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
 
 /// A camera that sees the hand edge on (the network's facing cosine, [`back_facing_camera`],
-/// within this of zero) gives no wrist: there the network's wrist lay a median 18.6 mm distal
+/// within this of zero) gives no wrist to fusion: its wrist keeps score 0, so the camera's own
+/// bone checks still have it (dropped outright, a thumb tip 13 mm off passed them on
+/// sim_ring). Edge on (true facing |c| < 0.3), the network's wrist lay a median 18.6 mm distal
 /// of the joint (quartiles +7..+31 mm) and 10 mm off across the forearm on the demo sessions
-/// above (28 views), against 1-6 mm along and 4-5 across from the palm or the back; such a
-/// view agreeing with another by chance made most of the merged wrists that were 6-14 mm off.
+/// above (28 views), against 0-6 mm along and 4-5 across from the palm or the back. On
+/// sim_ring (seeds 1-3, right) the fused wrists go from 6 of 18 (median 4.6, max 7.8 mm) to 7
+/// of 18 (4.6, 7.8).
 pub const WRIST_MIN_FACING: f64 = 0.3;
 
 /// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
@@ -177,8 +184,9 @@ pub struct LiftConfig {
     /// camera sees the palm (first) or the back of the hand (second), to the wrist joint centre
     /// ([`WRIST_DISTAL_M`]); zeros turn it off.
     pub wrist_distal_m: [f64; 2],
-    /// Drop the wrist when the network's facing cosine is within this of zero (edge on, or a
-    /// degenerate 3D hand), [`WRIST_MIN_FACING`]; 0 keeps every view's wrist.
+    /// Give the wrist no weight (score 0: kept for the anatomy checks, never fused) when the
+    /// network's facing cosine is within this of zero (edge on, or a degenerate 3D hand),
+    /// [`WRIST_MIN_FACING`]; 0 keeps every view's wrist.
     pub wrist_min_facing: f64,
 }
 
@@ -207,7 +215,9 @@ impl Default for LiftConfig {
 pub struct Landmark3d {
     /// Joint centre in the ring frame, metres; NaN when there was no usable depth.
     pub position: [f32; 3],
-    /// Confidence 0..1 (hand presence x depth support); 0 when NaN.
+    /// Confidence 0..1 (hand presence x depth support); 0 when NaN, and 0 for a landmark kept
+    /// only as part of the camera's skeleton (an edge-on view's wrist, [`WRIST_MIN_FACING`]):
+    /// fusion checks bones with it but never averages it in.
     pub score: f32,
 }
 
@@ -456,10 +466,6 @@ pub fn lift_with(
     // on an adult hand (the window radius was tuned with this span).
     let span_px = (px[9] - network[0]).length().max(1.0);
     let radius = (span_px / 90.0 * config.window_radius_mm).max(config.min_window_px);
-    if drop_wrist {
-        // Edge on: no wrist from this view (the steps above still used the network's).
-        px[0] = DVec2::NAN;
-    }
     let r = radius.ceil() as i64;
     let (mut bx0, mut by0, mut bx1, mut by1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
     for p in &px {
@@ -549,7 +555,9 @@ pub fn lift_with(
             let ring = ring_from_colour.transform_point(*joint);
             out.landmarks[i] = Landmark3d {
                 position: [ring.x as f32, ring.y as f32, ring.z as f32],
-                score: *score,
+                // Edge on, the wrist stays in the camera's skeleton (fusion checks each
+                // camera's bones against anatomy with it) but with no weight: never fused.
+                score: if i == 0 && drop_wrist { 0.0 } else { *score },
             };
         }
     }
