@@ -83,15 +83,16 @@ pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 /// (`limbrig_register::keypoints::check_wrist`).
 pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
 
-/// A camera that sees the hand edge on (the network's facing cosine, [`back_facing_camera`],
-/// within this of zero) gives no wrist to fusion: its wrist keeps score 0, so the camera's own
-/// bone checks still have it (dropped outright, a thumb tip 13 mm off passed them on
-/// sim_ring). Edge on (true facing |c| < 0.3), the network's wrist lay a median 18.6 mm distal
-/// of the joint (quartiles +7..+31 mm) and 10 mm off across the forearm on the demo sessions
-/// above (28 views), against 0-6 mm along and 4-5 across from the palm or the back. On
-/// sim_ring (seeds 1-3, right) the fused wrists go from 6 of 18 (median 4.6, max 7.8 mm) to 7
-/// of 18 (4.6, 7.8).
-pub const WRIST_MIN_FACING: f64 = 0.3;
+/// Off by default (0): with it at 0.3, a camera that sees the hand edge on (the network's facing
+/// cosine, [`back_facing_camera`], within this of zero) gives no wrist to fusion (its wrist keeps
+/// score 0, so the camera's own bone checks still have it; dropped outright, a thumb tip 13 mm
+/// off passed them on sim_ring). Edge on (true facing |c| < 0.3) the network's wrist lay a median
+/// 18.6 mm distal of the joint (quartiles +7..+31 mm) and 10 mm off across the forearm on the
+/// demo sessions above (28 views), against 0-6 mm along and 4-5 across from the palm or the
+/// back; but the network's facing is not the true one, and on the demo seeds 101-108 the
+/// setting lost two merged wrists (0.7 and 5.9 mm off with the host's check; one fit then
+/// failed its self-intersection check) and helped none; on sim_ring it found one more (7 of 18).
+pub const WRIST_MIN_FACING: f64 = 0.0;
 
 /// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
 pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
@@ -826,26 +827,25 @@ mod tests {
         assert_eq!(flat, before);
     }
 
-    /// The back of the hand seen face on keeps its wrist; the same hand turned edge on to the
-    /// camera (its back's normal square to the view) loses it, as does a degenerate 3D hand.
+    /// With the edge-on rule on (0.3): the back of the hand seen face on keeps its wrist; the
+    /// same hand turned edge on to the camera (its back's normal square to the view) loses it,
+    /// as does a degenerate 3D hand; off (the default, 0) every view keeps it.
     #[test]
     fn an_edge_on_view_gives_no_wrist() {
         let colour = Intrinsics::pinhole(1920, 1080, 1380.0, 1380.0);
         let mut hand = back_of_right_hand();
-        assert!(keeps_wrist(
-            back_facing_camera(&hand, &colour),
-            WRIST_MIN_FACING
-        ));
+        assert!(keeps_wrist(back_facing_camera(&hand, &colour), 0.3));
         // Turn the 3D hand 80 degrees about its own long axis (image y): edge on.
         let (s, c) = 80f32.to_radians().sin_cos();
         for w in &mut hand.world {
             *w = [w[0] * c + w[2] * s, w[1], -w[0] * s + w[2] * c];
         }
         let f = back_facing_camera(&hand, &colour).expect("a hand");
-        assert!(f.abs() < WRIST_MIN_FACING, "{f}");
-        assert!(!keeps_wrist(Some(f), WRIST_MIN_FACING));
+        assert!(f.abs() < 0.3, "{f}");
+        assert!(!keeps_wrist(Some(f), 0.3));
         assert!(keeps_wrist(Some(f), 0.0));
-        assert!(!keeps_wrist(None, WRIST_MIN_FACING));
+        assert!(!keeps_wrist(None, 0.3));
+        assert!(keeps_wrist(None, WRIST_MIN_FACING));
     }
 
     #[test]
