@@ -31,6 +31,10 @@ pub enum KeypointUse {
     Scan,
     /// The template's own joint under its parent's pose (missing and not found on the scan).
     Template,
+    /// Missing on the scan, placed from the measured neighbours: a thumb CMC or finger MCP from
+    /// the template's palm fitted (rotation, translation and scale) onto the measured knuckles
+    /// and wrist (`derive_palm_joints`).
+    Derived,
 }
 
 /// One bone's map from the rest (shaped) template to the scan.
@@ -516,6 +520,7 @@ pub fn pose(
         KeypointUse::Template
     };
     let tips = tip_geometry(arm, rig, shape);
+    let derived = derive_palm_joints(&rest, keypoints, w_m);
     let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
     kp_out[0] = w_m;
     kp_out[ELBOW] = e_m;
@@ -531,9 +536,10 @@ pub fn pose(
             let k = digit_keypoint(f, 0);
             let (hm, tm) = (rest.head(mc), rest.tail(mc));
             let head = bones[rig.wrist].apply(hm);
-            let (tail, src) = match keypoints[k] {
-                Some(t) => (t, KeypointUse::Measured),
-                None => (bones[rig.wrist].apply(tm), hand_guess),
+            let (tail, src) = match (keypoints[k], derived[k]) {
+                (Some(t), _) => (t, KeypointUse::Measured),
+                (None, Some(d)) => (d, KeypointUse::Derived),
+                (None, None) => (bones[rig.wrist].apply(tm), hand_guess),
             };
             sources[k] = src;
             bones[mc] = stretch_onto(r_hand, hm, tm, head, tail);
@@ -551,9 +557,13 @@ pub fn pose(
                 _ => (rest.head(b), rest.tail(b)),
             };
             let head = if j == 0 && f == 0 {
-                match keypoints[kh] {
-                    Some(p) => p,
-                    None => {
+                match (keypoints[kh], derived[kh]) {
+                    (Some(p), _) => p,
+                    (None, Some(d)) => {
+                        sources[kh] = KeypointUse::Derived;
+                        d
+                    }
+                    (None, None) => {
                         sources[kh] = hand_guess;
                         bones[parent].apply(rh)
                     }
@@ -659,6 +669,117 @@ fn slide_wrist(
     } else {
         scan_wrist
     }
+}
+
+/// The palm joints a fit derives when they are missing: the thumb CMC and the four finger MCPs.
+pub const DERIVED_PALM_JOINTS: [usize; 5] = [1, 5, 9, 13, 17];
+
+/// Weight of the wrist against a measured knuckle in [`derive_palm_joints`]'s fit: the merged
+/// wrist lies 2-6 mm off along the forearm when right (a knuckle 1-3 mm), and it is the one point
+/// far from the knuckle line that fixes the palm's plane and scale.
+const DERIVE_WRIST_WEIGHT: f64 = 0.5;
+
+/// The missing thumb CMC and finger MCPs placed from the measured neighbours: the template's
+/// palm (wrist, the four MCPs, the CMC at rest on the shaped template) fitted by a similarity
+/// (rotation, translation, uniform scale; weighted least squares, the wrist at
+/// [`DERIVE_WRIST_WEIGHT`]) onto the measured wrist and the measured MCPs / CMC, then each
+/// missing joint is the template's under that map. Needs the wrist and two measured MCPs (the
+/// knuckle line; with the wrist, the palm's plane); `None` elsewhere. Unlike the hand's rigid
+/// fit (which carries the template's own palm size and is tilted by the wrist's error), the
+/// scale follows the measured knuckles' spacing. The thumb MCP is left out of the fit (its
+/// place depends on the thumb's pose, not on the palm). A missing thumb CMC is then placed by
+/// [`thumb_cmc_from_palm`] from the wrist and the (measured or derived) index, middle and little
+/// finger MCPs, the template's CMC only when that fails.
+#[must_use]
+fn derive_palm_joints(
+    rest: &Rest<'_>,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    wrist: Vec3,
+) -> [Option<Vec3>; KEYPOINT_COUNT] {
+    let mut out = [None; KEYPOINT_COUNT];
+    let measured: Vec<usize> = DERIVED_PALM_JOINTS
+        .into_iter()
+        .filter(|&k| keypoints[k].is_some_and(|p| p.is_finite()))
+        .collect();
+    let mcps = measured.iter().filter(|&&k| k != 1).count();
+    if mcps < 2 || measured.len() == DERIVED_PALM_JOINTS.len() || !wrist.is_finite() {
+        return out;
+    }
+    let mut src = vec![rest.kp(0).as_dvec3()];
+    let mut dst = vec![wrist.as_dvec3()];
+    let mut weights = vec![DERIVE_WRIST_WEIGHT];
+    for &k in &measured {
+        if let Some(p) = keypoints[k] {
+            src.push(rest.kp(k).as_dvec3());
+            dst.push(p.as_dvec3());
+            weights.push(1.0);
+        }
+    }
+    let Ok(fit) = limbrig_geometry::kabsch::umeyama(&src, &dst, Some(&weights)) else {
+        return out;
+    };
+    // A fit that has to shrink or grow the palm by more than a third is not a palm.
+    if !(0.67..=1.5).contains(&fit.similarity.scale) {
+        return out;
+    }
+    for k in DERIVED_PALM_JOINTS {
+        if keypoints[k].is_none() {
+            let p = fit
+                .similarity
+                .transform_point(rest.kp(k).as_dvec3())
+                .as_vec3();
+            out[k] = p.is_finite().then_some(p);
+        }
+    }
+    if keypoints[1].is_none() {
+        let mcp = |k: usize| keypoints[k].or(out[k]);
+        if let (Some(i), Some(m), Some(p)) = (mcp(5), mcp(9), mcp(17))
+            && let Some(c) = thumb_cmc_from_palm(wrist, i, m, p, rest.arm.side())
+        {
+            out[1] = Some(c);
+        }
+    }
+    out
+}
+
+/// Where the thumb's trapeziometacarpal joint lies in the palm's frame (x from the wrist to the
+/// middle MCP, y radial, z palmar): x as a fraction of the wrist-to-middle-MCP span, y and z of
+/// the knuckles' width (index MCP to little finger MCP). The trapezium's saddle sits on the
+/// radial-palmar edge of the carpus's distal row, a quarter of the way to the knuckles: the
+/// simulator's hand model puts it at 0.24 of the span, 0.39 and 0.06 of the width (hw-sim's
+/// patient.rs). The template's own thumb base (MakeHuman's) sits at 0.44 of the span, about
+/// 10 mm distal of that, which left the template-placed CMC 11-26 mm off; with this rule and
+/// the true wrist and knuckles it is 2.4-3.1 mm off on the simulator's hands of every size
+/// (the rest: the middle finger's MCP is not exactly on the hand's axis). These are the
+/// simulator's proportions, to be checked on real hands (radiographs) before they are trusted.
+pub const THUMB_CMC_IN_PALM: [f32; 3] = [0.25, 0.40, 0.06];
+
+/// The thumb CMC from the wrist and the index, middle and little finger MCPs
+/// ([`THUMB_CMC_IN_PALM`]); `None` for a degenerate palm.
+#[must_use]
+pub fn thumb_cmc_from_palm(
+    wrist: Vec3,
+    index: Vec3,
+    middle: Vec3,
+    little: Vec3,
+    side: limbrig_template::Side,
+) -> Option<Vec3> {
+    let span = wrist.distance(middle);
+    let x = (middle - wrist).try_normalize()?;
+    let across = index - little;
+    let width = across.length();
+    let y = (across - x * across.dot(x)).try_normalize()?;
+    if span < 0.02 || width < 0.01 {
+        return None;
+    }
+    // x cross radial points out of the back of a right hand; a left hand is its mirror image.
+    let palmar = match side {
+        limbrig_template::Side::Right => -x.cross(y),
+        limbrig_template::Side::Left => x.cross(y),
+    };
+    let [a, b, c] = THUMB_CMC_IN_PALM;
+    let p = wrist + x * (a * span) + y * (b * width) + palmar * (c * width);
+    p.is_finite().then_some(p)
 }
 
 /// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
@@ -828,5 +949,90 @@ mod tests {
             );
             assert!(p.joints[rig.digit[f][2]].1.distance(tip) < 1e-6);
         }
+    }
+
+    /// A hand that is the template's palm turned, moved and 8 % larger, with its thumb CMC and
+    /// ring MCP missing: both are derived exactly where that map puts the template's, and the
+    /// pose marks them derived; with one MCP measured nothing is derived.
+    #[test]
+    fn missing_palm_joints_come_from_the_measured_knuckles_and_wrist() {
+        let (arm, rig, shape) = template();
+        let rest = Rest {
+            arm: &arm,
+            shape: &shape,
+        };
+        let q = Quat::from_axis_angle(Vec3::new(0.3, -0.5, 0.8).normalize(), 0.6);
+        let map = |p: Vec3| q * (p * 1.08) + Vec3::new(0.02, -0.01, 0.05);
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] = std::array::from_fn(|k| Some(map(rest.kp(k))));
+        kp[1] = None;
+        kp[13] = None;
+        let d = derive_palm_joints(&rest, &kp, map(rest.kp(0)));
+        let got = d[13].unwrap();
+        assert!(
+            got.distance(map(rest.kp(13))) < 1e-4,
+            "{got} vs {}",
+            map(rest.kp(13))
+        );
+        let cmc = thumb_cmc_from_palm(
+            map(rest.kp(0)),
+            map(rest.kp(5)),
+            map(rest.kp(9)),
+            map(rest.kp(17)),
+            limbrig_template::Side::Right,
+        )
+        .unwrap();
+        assert!(d[1].unwrap().distance(cmc) < 1e-6);
+        assert!(
+            d.iter()
+                .enumerate()
+                .all(|(k, p)| p.is_none() || [1, 13].contains(&k))
+        );
+        let posed = pose(&arm, &rig, &shape, &kp, &PoseOverrides::default()).unwrap();
+        assert_eq!(posed.sources[1], KeypointUse::Derived);
+        assert_eq!(posed.sources[13], KeypointUse::Derived);
+        assert!(posed.keypoints[13].distance(map(rest.kp(13))) < 1e-4);
+        assert!(posed.keypoints[1].distance(cmc) < 1e-4);
+        // One knuckle (and the wrist) cannot place a palm.
+        for k in [9, 17] {
+            kp[k] = None;
+        }
+        assert!(
+            derive_palm_joints(&rest, &kp, map(rest.kp(0)))
+                .iter()
+                .all(Option::is_none)
+        );
+    }
+
+    /// A right hand built as the simulator builds one (hand frame x distal, y radial, z dorsal;
+    /// palm 92 mm, breadth 85, thickness 30; MCP and CMC positions from hw-sim's patient.rs):
+    /// the CMC from its wrist and knuckles lies within 3.5 mm of its own; its mirror image as a
+    /// left hand gives the mirror image.
+    #[test]
+    fn the_thumb_cmc_from_the_palm_lands_on_an_anatomical_hand() {
+        let (palm, hb, th) = (0.092f32, 0.0425f32, 0.030f32);
+        let v = |x: f32, y: f32, z: f32| Vec3::new(x, y, z);
+        let wrist = Vec3::ZERO;
+        let index = v(0.97 * palm, 0.64 * hb, 0.05 * th);
+        let middle = v(palm, 0.17 * hb, 0.05 * th);
+        let little = v(0.86 * palm, -0.70 * hb, 0.05 * th);
+        let truth = v(0.24 * palm, 0.52 * hb, -0.12 * th);
+        let right =
+            thumb_cmc_from_palm(wrist, index, middle, little, limbrig_template::Side::Right)
+                .unwrap();
+        assert!(right.distance(truth) < 0.0035, "{right} vs {truth}");
+        let m = |p: Vec3| v(p.x, -p.y, p.z);
+        let left = thumb_cmc_from_palm(
+            m(wrist),
+            m(index),
+            m(middle),
+            m(little),
+            limbrig_template::Side::Left,
+        )
+        .unwrap();
+        assert!(left.distance(m(right)) < 1e-6, "{left} vs {}", m(right));
+        assert!(
+            thumb_cmc_from_palm(wrist, index, wrist, little, limbrig_template::Side::Right)
+                .is_none()
+        );
     }
 }

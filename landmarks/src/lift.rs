@@ -15,7 +15,9 @@ use crate::landmarker::{Hand2d, Handedness};
 /// 55 x 38 mm, and the ring's cameras look at it from round the arm, so a ray through its
 /// centre meets the skin 19-27 mm from the joint: on the simulated ring the wrist lifted with
 /// half the thickness (17.5 mm) lay 6 mm (back) to 10 mm (palm) in front of the joint centre,
-/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6).
+/// and with 25.5 mm within 2 mm along the ray (medians over seeds 1-6). (On `limbrig demo`
+/// sessions the same depth lies -15..+8 mm off along the ray by session, deeper on the sports
+/// preset's swollen wrist: the host puts the merged wrist on the forearm's centreline.)
 pub const JOINT_DEPTH_M: [f32; NUM_LANDMARKS] = [
     0.0255, // 0 wrist (see above)
     0.012, 0.0105, 0.008, 0.006, // thumb CMC, MCP, IP, tip
@@ -67,10 +69,30 @@ pub const MCP_JOINT_DEPTH_M: [f64; 3] = [0.019, 0.019, 0.0123];
 /// How far (metres) MediaPipe's wrist landmark lies distal of the wrist joint centre along the
 /// hand's axis (wrist towards the middle MCP), seen from the palm and from the back of the
 /// hand. The network marks the wrist at the heel of the hand in the image, where the palm
-/// meets the forearm, not at the radiocarpal joint. Measured on the simulated ring against the
-/// true joint centres (healthy and stroke presets, seeds 1-6, per camera): the medians along
-/// the axis were 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm.
+/// meets the forearm, not at the radiocarpal joint. Measured on the simulated ring against
+/// the true joint centres (healthy and stroke presets, seeds 1-6, per camera): medians along
+/// the axis 19.1 mm from the palm and 17.2 mm from the back, quartiles 14-22 mm. On
+/// `limbrig demo` sessions (issue 14 round 4: seeds 71-82 and 101-108, per camera against the
+/// truth in the ring frame) the back views' wrists lay a median +6 mm distal along the forearm
+/// (palm views +0.1..+1.3); a 23 mm back step (20 from the palm) brought those to +1 mm but
+/// moved sim_ring's back views 6 mm proximal, where they stopped agreeing with its palm views
+/// (a session lost its only wrist) and a camera's skeleton that had failed the anatomy checks
+/// passed them with a thumb tip 15.6 mm off; 20 mm from the back still lost that wrist. The
+/// two beds disagree (the demo's ring sees the wrist more obliquely along the arm), so the
+/// steps stay at the sim_ring values; the host checks the merged wrist
+/// (`limbrig_register::keypoints::check_wrist`).
 pub const WRIST_DISTAL_M: [f64; 2] = [0.019, 0.017];
+
+/// Off by default (0): with it at 0.3, a camera that sees the hand edge on (the network's facing
+/// cosine, [`back_facing_camera`], within this of zero) gives no wrist to fusion (its wrist keeps
+/// score 0, so the camera's own bone checks still have it; dropped outright, a thumb tip 13 mm
+/// off passed them on sim_ring). Edge on (true facing |c| < 0.3) the network's wrist lay a median
+/// 18.6 mm distal of the joint (quartiles +7..+31 mm) and 10 mm off across the forearm on the
+/// demo sessions above (28 views), against 0-6 mm along and 4-5 across from the palm or the
+/// back; but the network's facing is not the true one, and on the demo seeds 101-108 the
+/// setting lost two merged wrists (0.7 and 5.9 mm off with the host's check; one fit then
+/// failed its self-intersection check) and helped none; on sim_ring it found one more (7 of 18).
+pub const WRIST_MIN_FACING: f64 = 0.0;
 
 /// The finger-base landmarks [`MCP_DISTAL_M`] moves: thumb MCP, index, middle, ring, pinky MCP.
 pub const MCPS: [usize; 5] = [2, 5, 9, 13, 17];
@@ -163,6 +185,10 @@ pub struct LiftConfig {
     /// camera sees the palm (first) or the back of the hand (second), to the wrist joint centre
     /// ([`WRIST_DISTAL_M`]); zeros turn it off.
     pub wrist_distal_m: [f64; 2],
+    /// Give the wrist no weight (score 0: kept for the anatomy checks, never fused) when the
+    /// network's facing cosine is within this of zero (edge on, or a degenerate 3D hand),
+    /// [`WRIST_MIN_FACING`]; 0 keeps every view's wrist.
+    pub wrist_min_facing: f64,
 }
 
 impl Default for LiftConfig {
@@ -180,6 +206,7 @@ impl Default for LiftConfig {
             mcp_distal_m: MCP_DISTAL_M,
             mcp_joint_depth_m: MCP_JOINT_DEPTH_M,
             wrist_distal_m: WRIST_DISTAL_M,
+            wrist_min_facing: WRIST_MIN_FACING,
         }
     }
 }
@@ -189,7 +216,9 @@ impl Default for LiftConfig {
 pub struct Landmark3d {
     /// Joint centre in the ring frame, metres; NaN when there was no usable depth.
     pub position: [f32; 3],
-    /// Confidence 0..1 (hand presence x depth support); 0 when NaN.
+    /// Confidence 0..1 (hand presence x depth support); 0 when NaN, and 0 for a landmark kept
+    /// only as part of the camera's skeleton (an edge-on view's wrist, [`WRIST_MIN_FACING`]):
+    /// fusion checks bones with it but never averages it in.
     pub score: f32,
 }
 
@@ -412,12 +441,13 @@ pub fn lift_with(
     }
     let mut px = pixels(hand);
     let mut world = hand.world;
+    let facing = back_facing_camera(hand, &geometry.colour);
+    let drop_wrist = !keeps_wrist(facing, config.wrist_min_facing);
     if config.anatomical_thumb_cmc {
         anatomical_thumb_cmc(&mut px, &mut world);
     }
     // Which side of the hand faces the camera picks the palm or the back offsets (the MCPs'
     // change gradually through edge on; a degenerate 3D hand counts as edge on).
-    let facing = back_facing_camera(hand, &geometry.colour);
     let palm_side = facing.is_some_and(|c| c < 0.0);
     let by_side = |pair: [f64; 2]| if palm_side { pair[0] } else { pair[1] };
     let c = facing.unwrap_or(0.0);
@@ -526,7 +556,9 @@ pub fn lift_with(
             let ring = ring_from_colour.transform_point(*joint);
             out.landmarks[i] = Landmark3d {
                 position: [ring.x as f32, ring.y as f32, ring.z as f32],
-                score: *score,
+                // Edge on, the wrist stays in the camera's skeleton (fusion checks each
+                // camera's bones against anatomy with it) but with no weight: never fused.
+                score: if i == 0 && drop_wrist { 0.0 } else { *score },
             };
         }
     }
@@ -567,6 +599,13 @@ pub fn back_facing_camera(hand: &Hand2d, colour: &Intrinsics) -> Option<f64> {
     let back = back.try_normalize()?;
     let c = back.dot(to_camera);
     c.is_finite().then_some(c)
+}
+
+/// Whether a view with facing cosine `facing` ([`back_facing_camera`]) gives a wrist: not edge
+/// on (|cosine| below `min_facing`) and not from a degenerate 3D hand; `min_facing` 0 keeps all.
+#[must_use]
+pub fn keeps_wrist(facing: Option<f64>, min_facing: f64) -> bool {
+    min_facing <= 0.0 || facing.is_some_and(|c| c.abs() >= min_facing)
 }
 
 /// A value given from the palm, edge on and from the back (facing cosine -0.6, 0, +0.6), at
@@ -786,6 +825,27 @@ mod tests {
         let mut flat = before.clone();
         wrist_to_joint_centre(&mut flat, &before, &[[0.0; 3]; NUM_LANDMARKS], 0.018);
         assert_eq!(flat, before);
+    }
+
+    /// With the edge-on rule on (0.3): the back of the hand seen face on keeps its wrist; the
+    /// same hand turned edge on to the camera (its back's normal square to the view) loses it,
+    /// as does a degenerate 3D hand; off (the default, 0) every view keeps it.
+    #[test]
+    fn an_edge_on_view_gives_no_wrist() {
+        let colour = Intrinsics::pinhole(1920, 1080, 1380.0, 1380.0);
+        let mut hand = back_of_right_hand();
+        assert!(keeps_wrist(back_facing_camera(&hand, &colour), 0.3));
+        // Turn the 3D hand 80 degrees about its own long axis (image y): edge on.
+        let (s, c) = 80f32.to_radians().sin_cos();
+        for w in &mut hand.world {
+            *w = [w[0] * c + w[2] * s, w[1], -w[0] * s + w[2] * c];
+        }
+        let f = back_facing_camera(&hand, &colour).expect("a hand");
+        assert!(f.abs() < 0.3, "{f}");
+        assert!(!keeps_wrist(Some(f), 0.3));
+        assert!(keeps_wrist(Some(f), 0.0));
+        assert!(!keeps_wrist(None, 0.3));
+        assert!(keeps_wrist(None, WRIST_MIN_FACING));
     }
 
     #[test]
