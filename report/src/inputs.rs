@@ -424,7 +424,7 @@ impl ScanDir {
 pub struct TruthDir {
     /// Where it is.
     pub dir: PathBuf,
-    /// The true skin at acquisition 1's pose, scan frame (`surface-scan.ply`).
+    /// The true skin at the pose the scan shows (`surface-scan.ply`: the acquisition the merged hand came from, `truth.json`'s `scan_pose_seq`), scan frame.
     pub surface: TriangleMesh,
     /// The true keypoints in the scan frame (`keypoints_scan`).
     pub keypoints: Keypoints,
