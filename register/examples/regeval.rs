@@ -43,6 +43,59 @@ fn cpu_ms() -> f64 {
         .unwrap_or(0.0)
 }
 
+/// One acquisition's relative translation error split along the true forearm axis and across.
+struct AlongSplit {
+    seq: u32,
+    /// The ring's true offset from the reference acquisition's along the arm, mm.
+    separation_mm: f64,
+    /// How much longer the estimated offset along the arm is than the true one, mm (positive:
+    /// the registration stretched the arm).
+    stretch_mm: f64,
+    /// The error across the arm, mm.
+    across_mm: f64,
+}
+
+/// The gauge-free relative translation error (truth minus estimate, in the reference
+/// acquisition's true ring frame), split along the true elbow-to-wrist axis and across it.
+fn along_split(
+    truth: &Truth,
+    reg: &limbrig_register::Registration,
+    wrist: DVec3,
+    elbow: DVec3,
+) -> Vec<AlongSplit> {
+    let Some(a0) = reg.acquisitions.first() else {
+        return Vec::new();
+    };
+    let ring = |seq: u32| {
+        truth
+            .acquisitions
+            .get(seq.saturating_sub(1) as usize)
+            .map(|t| t.world_from_ring)
+    };
+    let Some(t0) = ring(a0.seq) else {
+        return Vec::new();
+    };
+    let axis0 = t0
+        .inverse()
+        .transform_vector((wrist - elbow).normalize_or(DVec3::X));
+    reg.acquisitions
+        .iter()
+        .filter_map(|a| {
+            let e_true = t0.inverse() * ring(a.seq)?;
+            let e_est = a0.scan_from_ring.inverse() * a.scan_from_ring;
+            let dv = e_true.translation() - e_est.translation();
+            let sep = e_true.translation().dot(axis0);
+            let along = dv.dot(axis0);
+            Some(AlongSplit {
+                seq: a.seq,
+                separation_mm: sep * 1e3,
+                stretch_mm: -along * sep.signum() * 1e3,
+                across_mm: (dv - along * axis0).length() * 1e3,
+            })
+        })
+        .collect()
+}
+
 fn main() -> Res<()> {
     let args: Vec<String> = std::env::args().collect();
     let usage = "usage: regeval EXPORT_DIR TRUTH_DIR [--json]";
@@ -119,12 +172,22 @@ fn main() -> Res<()> {
         hand_reference: reg.hand_reference(),
     };
     let s = score(&truth, &est)?;
+    let split = along_split(&truth, &reg, kps[0].as_dvec3(), kps[21].as_dvec3());
     if json_out {
         let mut j = s.json.clone();
         j["wall_ms"] = serde_json::json!(wall);
         j["cpu_ms"] = serde_json::json!(cpu);
         j["timings_ms"] = serde_json::json!(reg.timings_ms);
         j["warnings"] = serde_json::json!(reg.warnings);
+        j["along_split"] = serde_json::json!(
+            split
+                .iter()
+                .map(
+                    |a| serde_json::json!({"seq": a.seq, "separation_mm": a.separation_mm,
+                    "stretch_mm": a.stretch_mm, "across_mm": a.across_mm})
+                )
+                .collect::<Vec<_>>()
+        );
         j["seeds"] = serde_json::json!(
             reg.to_json("eval", limbrig_register::scandir::Side::Right)["acquisitions"]
                 .as_array()
@@ -144,6 +207,36 @@ fn main() -> Res<()> {
         for l in &s.lines {
             println!("{l}");
         }
+        for a in &split {
+            println!(
+                "along the arm {}: separation {:.1} mm, stretch {:+.3} mm ({:+.2} %), across {:.3} mm",
+                a.seq,
+                a.separation_mm,
+                a.stretch_mm,
+                if a.separation_mm.abs() > 1.0 {
+                    100.0 * a.stretch_mm / a.separation_mm.abs()
+                } else {
+                    f64::NAN
+                },
+                a.across_mm
+            );
+        }
+        let worst = |f: &dyn Fn(&limbrig_sim::truth::AcqScore) -> f64| {
+            s.acquisitions.iter().map(f).fold(0.0, f64::max)
+        };
+        println!(
+            "summary: worst {:.3} deg / {:.3} mm; stretch {:+.3} mm, across {:.3} mm; median {:.3} p95 {:.3} arm p95 {:.3} mm; cpu {cpu:.0} ms",
+            worst(&|a| a.rotation_deg),
+            worst(&|a| a.translation_mm),
+            split
+                .iter()
+                .map(|a| a.stretch_mm)
+                .fold(0.0, |m: f64, v| if v.abs() > m.abs() { v } else { m }),
+            split.iter().map(|a| a.across_mm).fold(0.0, f64::max),
+            worst(&|a| a.median_mm),
+            worst(&|a| a.p95_mm),
+            worst(&|a| a.arm_p95_mm),
+        );
         for w in &reg.warnings {
             println!("warning: {w}");
         }

@@ -237,6 +237,75 @@ struct Prepared {
     axis: Option<Axis>,
 }
 
+/// The global step's samples of an acquisition (ring frame): one per `voxel`, each the centroid
+/// of the voxel's points moved along the skin's normal onto the skin.
+///
+/// A voxel's centroid lies under a convex skin (by ~0.02 mm for 4 mm voxels on a forearm, more
+/// on the hand). Matched against another acquisition's full-resolution surface, that offset is a
+/// bias across the skin, which a nearly cylindrical limb can only absorb by sliding along its
+/// taper: 0.02 mm across became ~0.6 mm along over five presses on a synthetic forearm
+/// (`tests/along_axis.rs`). A quadric fitted to the points within half a voxel of the centroid
+/// gives the skin's height under it.
+///
+/// # Errors
+/// The voxel grid's error (a bad size, a cloud too large for it, a non-finite point).
+pub fn global_samples(
+    points: &[Vec3],
+    normals: &[Vec3],
+    tree: &KdTree,
+    voxel: f32,
+) -> Result<Vec<Vec3>, limbrig_geometry::voxel::VoxelError> {
+    let cloud = PointCloud::new(points.to_vec());
+    let c = limbrig_geometry::voxel::voxel_downsample(&cloud, voxel)?;
+    let radius = 0.5 * voxel;
+    Ok(c.positions()
+        .par_iter()
+        .map(|&c| onto_skin(c, points, normals, tree, radius))
+        .collect())
+}
+
+/// `c` moved along the mean normal of the points within `radius` onto the quadric
+/// `h = a + b x + c y + d x^2 + e x y + f y^2` they fit (unchanged when they are too few).
+fn onto_skin(c: Vec3, points: &[Vec3], normals: &[Vec3], tree: &KdTree, radius: f32) -> Vec3 {
+    let nbs = tree.within_radius(c, radius);
+    if nbs.len() < 12 {
+        return c;
+    }
+    let n: DVec3 = nbs
+        .iter()
+        .map(|nb| normals[nb.index as usize].as_dvec3())
+        .sum::<DVec3>()
+        .normalize_or_zero();
+    if n == DVec3::ZERO {
+        return c;
+    }
+    let (e1, e2) = n.any_orthonormal_pair();
+    let cd = c.as_dvec3();
+    let mut ata = nalgebra::Matrix6::<f64>::zeros();
+    let mut atb = nalgebra::Vector6::<f64>::zeros();
+    let s = 1.0 / f64::from(radius);
+    for nb in &nbs {
+        let d = points[nb.index as usize].as_dvec3() - cd;
+        // Scaled to the radius, so the normal equations are well conditioned.
+        let (x, y, h) = (e1.dot(d) * s, e2.dot(d) * s, n.dot(d) * s);
+        let row = nalgebra::Vector6::new(1.0, x, y, x * x, x * y, y * y);
+        ata += row * row.transpose();
+        atb += row * h;
+    }
+    match ata.cholesky() {
+        Some(ch) => {
+            let a = ch.solve(&atb)[0] / s;
+            // A height beyond the radius is no fit of a skin.
+            if a.abs() < f64::from(radius) {
+                (cd + n * a).as_vec3()
+            } else {
+                c
+            }
+        }
+        None => c,
+    }
+}
+
 fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, RegisterError> {
     let fail = |reason: String| RegisterError::Cloud { seq: a.seq, reason };
     let normals = a
@@ -263,7 +332,8 @@ fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, Reg
             .map(|c| c.positions().to_vec())
             .map_err(|e| fail(e.to_string()))
     };
-    let samples = sparse(opts.sample_voxel_m)?;
+    let samples = global_samples(&points, &normals, &tree, opts.sample_voxel_m)
+        .map_err(|e| fail(e.to_string()))?;
     let coarse = sparse(0.005)?;
     let axis = principal_direction(&samples).and_then(|(c, mut d)| {
         // The ring's axis (+z) runs along the arm towards the hand.
