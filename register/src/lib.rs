@@ -237,73 +237,85 @@ struct Prepared {
     axis: Option<Axis>,
 }
 
-/// The global step's samples of an acquisition (ring frame): one per `voxel`, each the centroid
-/// of the voxel's points moved along the skin's normal onto the skin.
+/// The global step's samples of an acquisition (ring frame): one per `voxel` (at least 12
+/// points), each its points' centroid moved along their mean normal onto the skin.
 ///
 /// A voxel's centroid lies under a convex skin (by ~0.02 mm for 4 mm voxels on a forearm, more
 /// on the hand). Matched against another acquisition's full-resolution surface, that offset is a
 /// bias across the skin, which a nearly cylindrical limb can only absorb by sliding along its
-/// taper: 0.02 mm across became ~0.6 mm along over five presses on a synthetic forearm
-/// (`tests/along_axis.rs`). A quadric fitted to the points within half a voxel of the centroid
-/// gives the skin's height under it.
+/// taper: 0.02 mm across became ~0.7 mm along over five presses on a synthetic forearm
+/// (`tests/along_axis.rs`). A quadric `h = a + b x + c y + d x^2 + e x y + f y^2` fitted to the
+/// voxel's points (heights along the normal over the tangent plane through the centroid) gives
+/// the skin's height `a` under it. Voxels of fewer points keep their centroid.
 ///
 /// # Errors
-/// The voxel grid's error (a bad size, a cloud too large for it, a non-finite point).
+/// [`limbrig_geometry::voxel::VoxelError`]: `voxel` not a positive size, a non-finite point.
 pub fn global_samples(
     points: &[Vec3],
     normals: &[Vec3],
-    tree: &KdTree,
     voxel: f32,
 ) -> Result<Vec<Vec3>, limbrig_geometry::voxel::VoxelError> {
-    let cloud = PointCloud::new(points.to_vec());
-    let c = limbrig_geometry::voxel::voxel_downsample(&cloud, voxel)?;
-    let radius = 0.5 * voxel;
-    Ok(c.positions()
-        .par_iter()
-        .map(|&c| onto_skin(c, points, normals, tree, radius))
-        .collect())
-}
-
-/// `c` moved along the mean normal of the points within `radius` onto the quadric
-/// `h = a + b x + c y + d x^2 + e x y + f y^2` they fit (unchanged when they are too few).
-fn onto_skin(c: Vec3, points: &[Vec3], normals: &[Vec3], tree: &KdTree, radius: f32) -> Vec3 {
-    let nbs = tree.within_radius(c, radius);
-    if nbs.len() < 12 {
-        return c;
+    use std::collections::HashMap;
+    if !(voxel > 0.0 && voxel.is_finite()) {
+        return Err(limbrig_geometry::voxel::VoxelError::BadSize(voxel));
     }
-    let n: DVec3 = nbs
+    if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+        return Err(limbrig_geometry::voxel::VoxelError::NonFinite(i));
+    }
+    let min = points.iter().fold(Vec3::splat(f32::MAX), |m, p| m.min(*p));
+    let inv = 1.0 / f64::from(voxel);
+    let origin = min.as_dvec3() - DVec3::splat(0.5 * f64::from(voxel));
+    let mut slot: HashMap<[i64; 3], usize> = HashMap::with_capacity(points.len() / 16 + 16);
+    let mut of = Vec::with_capacity(points.len());
+    for p in points {
+        let g = ((p.as_dvec3() - origin) * inv).floor();
+        let key = [g.x as i64, g.y as i64, g.z as i64];
+        let next = slot.len();
+        of.push(*slot.entry(key).or_insert(next));
+    }
+    let m = slot.len();
+    // Pass 1: centroid and mean normal per voxel.
+    let mut sum = vec![(DVec3::ZERO, DVec3::ZERO, 0usize); m];
+    for ((p, n), &s) in points.iter().zip(normals).zip(&of) {
+        sum[s].0 += p.as_dvec3();
+        sum[s].1 += n.as_dvec3();
+        sum[s].2 += 1;
+    }
+    let frames: Vec<(DVec3, DVec3, DVec3, DVec3)> = sum
         .iter()
-        .map(|nb| normals[nb.index as usize].as_dvec3())
-        .sum::<DVec3>()
-        .normalize_or_zero();
-    if n == DVec3::ZERO {
-        return c;
-    }
-    let (e1, e2) = n.any_orthonormal_pair();
-    let cd = c.as_dvec3();
-    let mut ata = nalgebra::Matrix6::<f64>::zeros();
-    let mut atb = nalgebra::Vector6::<f64>::zeros();
-    let s = 1.0 / f64::from(radius);
-    for nb in &nbs {
-        let d = points[nb.index as usize].as_dvec3() - cd;
-        // Scaled to the radius, so the normal equations are well conditioned.
-        let (x, y, h) = (e1.dot(d) * s, e2.dot(d) * s, n.dot(d) * s);
+        .map(|(p, n, c)| {
+            let n = n.normalize_or(DVec3::Z);
+            let (e1, e2) = n.any_orthonormal_pair();
+            (*p / (*c).max(1) as f64, n, e1, e2)
+        })
+        .collect();
+    // Pass 2: the quadric's normal equations per voxel (scaled to the voxel: well conditioned).
+    let scale = inv;
+    let mut ata = vec![nalgebra::Matrix6::<f64>::zeros(); m];
+    let mut atb = vec![nalgebra::Vector6::<f64>::zeros(); m];
+    for (p, &s) in points.iter().zip(&of) {
+        let (c, n, e1, e2) = frames[s];
+        let d = (p.as_dvec3() - c) * scale;
+        let (x, y, h) = (e1.dot(d), e2.dot(d), n.dot(d));
         let row = nalgebra::Vector6::new(1.0, x, y, x * x, x * y, y * y);
-        ata += row * row.transpose();
-        atb += row * h;
+        ata[s] += row * row.transpose();
+        atb[s] += row * h;
     }
-    match ata.cholesky() {
-        Some(ch) => {
-            let a = ch.solve(&atb)[0] / s;
-            // A height beyond the radius is no fit of a skin.
-            if a.abs() < f64::from(radius) {
-                (cd + n * a).as_vec3()
+    Ok((0..m)
+        .map(|s| {
+            let (c, n, _, _) = frames[s];
+            let height = if sum[s].2 >= 12 {
+                ata[s]
+                    .cholesky()
+                    .map(|ch| ch.solve(&atb[s])[0] / scale)
+                    .filter(|a| a.abs() < 0.5 / scale)
+                    .unwrap_or(0.0)
             } else {
-                c
-            }
-        }
-        None => c,
-    }
+                0.0
+            };
+            (c + n * height).as_vec3()
+        })
+        .collect())
 }
 
 fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, RegisterError> {
@@ -332,8 +344,8 @@ fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, Reg
             .map(|c| c.positions().to_vec())
             .map_err(|e| fail(e.to_string()))
     };
-    let samples = global_samples(&points, &normals, &tree, opts.sample_voxel_m)
-        .map_err(|e| fail(e.to_string()))?;
+    let samples =
+        global_samples(&points, &normals, opts.sample_voxel_m).map_err(|e| fail(e.to_string()))?;
     let coarse = sparse(0.005)?;
     let axis = principal_direction(&samples).and_then(|(c, mut d)| {
         // The ring's axis (+z) runs along the arm towards the hand.

@@ -124,7 +124,6 @@ fn the_global_step_does_not_stretch_a_tapered_limb() {
             samples: limbrig_register::global_samples(
                 a.cloud.positions(),
                 a.cloud.normals().expect("normals"),
-                tree,
                 voxel,
             )
             .expect("samples"),
@@ -161,7 +160,7 @@ fn the_global_step_does_not_stretch_a_tapered_limb() {
     let out = optimise(&views, &mut poses, &edges, 0, &SCHEDULE);
     assert!(!out.diverged);
     // Voxel centroids as samples stretched it by 0.73 mm over the 125 mm; the samples on the
-    // skin leave 0.04 mm (the target's tangent planes lie outside a convex skin by ~1.5 um).
+    // skin leave 0.05 mm (the target's tangent planes lie outside a convex skin by ~1.5 um).
     let worst = stretch_of(&truth, &poses);
     assert!(worst.abs() < 0.1e-3, "stretch {:.4} mm", worst * 1e3);
 }
