@@ -256,20 +256,32 @@ pub fn global_samples(
     voxel: f32,
 ) -> Result<Vec<Vec3>, limbrig_geometry::voxel::VoxelError> {
     use std::collections::HashMap;
+    use std::hash::BuildHasherDefault;
     if !(voxel > 0.0 && voxel.is_finite()) {
         return Err(limbrig_geometry::voxel::VoxelError::BadSize(voxel));
     }
     if let Some(i) = points.iter().position(|p| !p.is_finite()) {
         return Err(limbrig_geometry::voxel::VoxelError::NonFinite(i));
     }
-    let min = points.iter().fold(Vec3::splat(f32::MAX), |m, p| m.min(*p));
+    let (min, max) = points.iter().fold(
+        (Vec3::splat(f32::MAX), Vec3::splat(f32::MIN)),
+        |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+    );
     let inv = 1.0 / f64::from(voxel);
+    let extent = (max - min).max_element().max(0.0);
+    if f64::from(extent) * inv + 2.0 >= f64::from(1u32 << 21) {
+        return Err(limbrig_geometry::voxel::VoxelError::GridTooLarge {
+            size: voxel,
+            extent,
+        });
+    }
     let origin = min.as_dvec3() - DVec3::splat(0.5 * f64::from(voxel));
-    let mut slot: HashMap<[i64; 3], usize> = HashMap::with_capacity(points.len() / 16 + 16);
+    let mut slot: HashMap<u64, usize, BuildHasherDefault<KeyHasher>> =
+        HashMap::with_capacity_and_hasher(points.len() / 16 + 16, BuildHasherDefault::default());
     let mut of = Vec::with_capacity(points.len());
     for p in points {
         let g = ((p.as_dvec3() - origin) * inv).floor();
-        let key = [g.x as i64, g.y as i64, g.z as i64];
+        let key = (g.x as u64) | ((g.y as u64) << 21) | ((g.z as u64) << 42);
         let next = slot.len();
         of.push(*slot.entry(key).or_insert(next));
     }
@@ -316,6 +328,26 @@ pub fn global_samples(
             (c + n * height).as_vec3()
         })
         .collect())
+}
+
+/// A multiplicative hasher for packed voxel keys (one `u64` each).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl std::hash::Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_u64(&mut self, k: u64) {
+        self.0 = (self.0 ^ k)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .rotate_left(29);
+    }
 }
 
 fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, RegisterError> {
