@@ -237,6 +237,119 @@ struct Prepared {
     axis: Option<Axis>,
 }
 
+/// The global step's samples of an acquisition (ring frame): one per `voxel` (at least 12
+/// points), each its points' centroid moved along their mean normal onto the skin.
+///
+/// A voxel's centroid lies under a convex skin (by ~0.02 mm for 4 mm voxels on a forearm, more
+/// on the hand). Matched against another acquisition's full-resolution surface, that offset is a
+/// bias across the skin, which a nearly cylindrical limb can only absorb by sliding along its
+/// taper: 0.02 mm across became ~0.7 mm along over five presses on a synthetic forearm
+/// (`tests/along_axis.rs`). A quadric `h = a + b x + c y + d x^2 + e x y + f y^2` fitted to the
+/// voxel's points (heights along the normal over the tangent plane through the centroid) gives
+/// the skin's height `a` under it. Voxels of fewer points keep their centroid.
+///
+/// # Errors
+/// [`limbrig_geometry::voxel::VoxelError`]: `voxel` not a positive size, a non-finite point.
+pub fn global_samples(
+    points: &[Vec3],
+    normals: &[Vec3],
+    voxel: f32,
+) -> Result<Vec<Vec3>, limbrig_geometry::voxel::VoxelError> {
+    use std::collections::HashMap;
+    use std::hash::BuildHasherDefault;
+    if !(voxel > 0.0 && voxel.is_finite()) {
+        return Err(limbrig_geometry::voxel::VoxelError::BadSize(voxel));
+    }
+    if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+        return Err(limbrig_geometry::voxel::VoxelError::NonFinite(i));
+    }
+    let (min, max) = points.iter().fold(
+        (Vec3::splat(f32::MAX), Vec3::splat(f32::MIN)),
+        |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+    );
+    let inv = 1.0 / f64::from(voxel);
+    let extent = (max - min).max_element().max(0.0);
+    if f64::from(extent) * inv + 2.0 >= f64::from(1u32 << 21) {
+        return Err(limbrig_geometry::voxel::VoxelError::GridTooLarge {
+            size: voxel,
+            extent,
+        });
+    }
+    let origin = min.as_dvec3() - DVec3::splat(0.5 * f64::from(voxel));
+    let mut slot: HashMap<u64, usize, BuildHasherDefault<KeyHasher>> =
+        HashMap::with_capacity_and_hasher(points.len() / 16 + 16, BuildHasherDefault::default());
+    let mut of = Vec::with_capacity(points.len());
+    for p in points {
+        let g = ((p.as_dvec3() - origin) * inv).floor();
+        let key = (g.x as u64) | ((g.y as u64) << 21) | ((g.z as u64) << 42);
+        let next = slot.len();
+        of.push(*slot.entry(key).or_insert(next));
+    }
+    let m = slot.len();
+    // Pass 1: centroid and mean normal per voxel.
+    let mut sum = vec![(DVec3::ZERO, DVec3::ZERO, 0usize); m];
+    for ((p, n), &s) in points.iter().zip(normals).zip(&of) {
+        sum[s].0 += p.as_dvec3();
+        sum[s].1 += n.as_dvec3();
+        sum[s].2 += 1;
+    }
+    let frames: Vec<(DVec3, DVec3, DVec3, DVec3)> = sum
+        .iter()
+        .map(|(p, n, c)| {
+            let n = n.normalize_or(DVec3::Z);
+            let (e1, e2) = n.any_orthonormal_pair();
+            (*p / (*c).max(1) as f64, n, e1, e2)
+        })
+        .collect();
+    // Pass 2: the quadric's normal equations per voxel (scaled to the voxel: well conditioned).
+    let scale = inv;
+    let mut ata = vec![nalgebra::Matrix6::<f64>::zeros(); m];
+    let mut atb = vec![nalgebra::Vector6::<f64>::zeros(); m];
+    for (p, &s) in points.iter().zip(&of) {
+        let (c, n, e1, e2) = frames[s];
+        let d = (p.as_dvec3() - c) * scale;
+        let (x, y, h) = (e1.dot(d), e2.dot(d), n.dot(d));
+        let row = nalgebra::Vector6::new(1.0, x, y, x * x, x * y, y * y);
+        ata[s] += row * row.transpose();
+        atb[s] += row * h;
+    }
+    Ok((0..m)
+        .map(|s| {
+            let (c, n, _, _) = frames[s];
+            let height = if sum[s].2 >= 12 {
+                ata[s]
+                    .cholesky()
+                    .map(|ch| ch.solve(&atb[s])[0] / scale)
+                    .filter(|a| a.abs() < 0.5 / scale)
+                    .unwrap_or(0.0)
+            } else {
+                0.0
+            };
+            (c + n * height).as_vec3()
+        })
+        .collect())
+}
+
+/// A multiplicative hasher for packed voxel keys (one `u64` each).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl std::hash::Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_u64(&mut self, k: u64) {
+        self.0 = (self.0 ^ k)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .rotate_left(29);
+    }
+}
+
 fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, RegisterError> {
     let fail = |reason: String| RegisterError::Cloud { seq: a.seq, reason };
     let normals = a
@@ -263,7 +376,8 @@ fn prepare(a: &AcquisitionInput, opts: &RegisterOptions) -> Result<Prepared, Reg
             .map(|c| c.positions().to_vec())
             .map_err(|e| fail(e.to_string()))
     };
-    let samples = sparse(opts.sample_voxel_m)?;
+    let samples =
+        global_samples(&points, &normals, opts.sample_voxel_m).map_err(|e| fail(e.to_string()))?;
     let coarse = sparse(0.005)?;
     let axis = principal_direction(&samples).and_then(|(c, mut d)| {
         // The ring's axis (+z) runs along the arm towards the hand.
