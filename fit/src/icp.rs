@@ -1069,21 +1069,8 @@ fn fit_finger(
         }
     }
     tracing::trace!("finger {f} curl profile {}", profile.join(" "));
-    for step in [8.0f32, 4.0, 2.0].into_iter().filter(|_| descend) {
-        for j in 0..3 {
-            for s in [-1.0f32, 1.0] {
-                loop {
-                    let mut a = best.0;
-                    a[j] += s * step;
-                    let (r, m) = eval(&mut o, a)?;
-                    if r < best.1 {
-                        best = (a, r, m);
-                    } else {
-                        break;
-                    }
-                }
-            }
-        }
+    if descend {
+        coordinate_descent(&mut best, |a| eval(&mut o, a))?;
     }
     tracing::debug!(
         "finger {f}: flexion {:?} deg, residual {:.2} mm, matched {:.0} %",
@@ -1301,22 +1288,7 @@ fn fit_thumb(
             }
         }
     }
-    for step in [8.0f32, 4.0, 2.0] {
-        for j in 0..4 {
-            for s in [-1.0f32, 1.0] {
-                loop {
-                    let mut a = best.0;
-                    a[j] += s * step;
-                    let (r, m) = eval(a)?;
-                    if r < best.1 {
-                        best = (a, r, m);
-                    } else {
-                        break;
-                    }
-                }
-            }
-        }
-    }
+    coordinate_descent(&mut best, &mut eval)?;
     tracing::debug!(
         "thumb: opposition {:.0}, across {:.0}, MCP {:.0}, IP {:.0} deg, score {:.2} mm, matched {:.0} %",
         best.0[0],
@@ -1544,6 +1516,32 @@ fn wrist_from_knuckles(
     }
     let t = -b - disc.sqrt();
     Some(centre + axis * t)
+}
+
+/// Coordinate descent over joint angles (degrees) in steps of 8, 4 and 2 degrees from `best`
+/// (angles, score, matched fraction), each angle walked both ways while the score `eval` gives
+/// falls; `None` when `eval` fails.
+fn coordinate_descent<const N: usize>(
+    best: &mut ([f32; N], f32, f32),
+    mut eval: impl FnMut([f32; N]) -> Option<(f32, f32)>,
+) -> Option<()> {
+    for step in [8.0f32, 4.0, 2.0] {
+        for j in 0..N {
+            for s in [-1.0f32, 1.0] {
+                loop {
+                    let mut a = best.0;
+                    a[j] += s * step;
+                    let (r, m) = eval(a)?;
+                    if r < best.1 {
+                        *best = (a, r, m);
+                    } else {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    Some(())
 }
 
 #[cfg(test)]

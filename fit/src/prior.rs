@@ -66,6 +66,22 @@ impl Cone {
         }
     }
 
+    /// A straight round start about `axis` from `origin`, `length` long, with the mean radius of
+    /// `sample` (thinned to about 2000 points, which it returns for the fit).
+    fn round_start(origin: Vec3, axis: Vec3, length: f32, sample: Vec<Vec3>) -> (Self, Vec<Vec3>) {
+        let step = (sample.len() / 2000).max(1);
+        let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
+        let mut c = Self::frame(origin, axis);
+        c.length = length;
+        let r0 = sample
+            .iter()
+            .map(|&q| f64::from((q - origin - axis * (q - origin).dot(axis)).length()))
+            .sum::<f64>()
+            / sample.len().max(1) as f64;
+        c.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
+        (c, sample)
+    }
+
     /// `(t, x, y)` of a point.
     fn local(&self, q: Vec3) -> (f64, DVec2) {
         let d = q - self.origin;
@@ -368,16 +384,8 @@ impl Elbow {
         if sample.len() < MIN_POINTS {
             return None;
         }
-        let step = (sample.len() / 2000).max(1);
-        let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
-        let mut fore = Cone::frame(elbow, axis);
-        fore.length = len;
-        let r0 = sample
-            .iter()
-            .map(|&q| f64::from((q - elbow - axis * (q - elbow).dot(axis)).length()))
-            .sum::<f64>()
-            / sample.len() as f64;
-        fore.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
+        let (mut fore, sample) = Cone::round_start(elbow, axis, len, sample);
+        let r0 = fore.p[4];
         let rms = fore.fit(&sample, None, 40);
         if !fore.p.iter().all(|v| v.is_finite()) || rms > 0.002 {
             return None;
@@ -685,19 +693,11 @@ pub fn apply_with(
     if sample.len() < MIN_POINTS {
         return None;
     }
-    let step = (sample.len() / 2000).max(1);
-    let sample: Vec<Vec3> = sample.into_iter().step_by(step).collect();
     // Start from a straight round cylinder about the keypoints' axis (registration's
     // centreline) with the points' mean radius, and fit freely: a pull toward that start
     // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
-    let mut sc = Cone::frame(elbow, axis);
-    sc.length = len;
-    let r0 = sample
-        .iter()
-        .map(|&q| f64::from((q - elbow - axis * (q - elbow).dot(axis)).length()))
-        .sum::<f64>()
-        / sample.len() as f64;
-    sc.p = [0.0, 0.0, 0.0, 0.0, r0, 0.0, r0 * 0.95, 0.0, 0.0];
+    let (mut sc, sample) = Cone::round_start(elbow, axis, len, sample);
+    let r0 = sc.p[4];
     let rms = sc.fit_tied(&sample, None, 40, with_elbow);
     if !sc.p.iter().all(|v| v.is_finite()) {
         return None;
