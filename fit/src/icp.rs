@@ -427,6 +427,14 @@ pub fn search(
     }
 }
 
+/// The palm's bones (the hand bone and the metacarpals), the palm's vertices and the forearm's.
+fn palm_and_forearm(arm: &TemplateArm, rig: &Rig) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
+    let palm = region(arm, &palm_bones);
+    let forearm = region(arm, &rig.lower);
+    (palm_bones, palm, forearm)
+}
+
 /// The blob's search (see [`overrides_from`]).
 fn blob_overrides(
     arm: &TemplateArm,
@@ -440,9 +448,7 @@ fn blob_overrides(
     let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
         return o;
     };
-    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
-    let palm = region(arm, &palm_bones);
-    let forearm = region(arm, &rig.lower);
+    let (palm_bones, palm, forearm) = palm_and_forearm(arm, rig);
     let hand_bones: Vec<usize> = palm_bones
         .iter()
         .copied()
@@ -751,16 +757,10 @@ fn sample(pts: &[Vec3]) -> Vec<Vec3> {
 /// Principal axes of `pts` (descending spread) and their centroid.
 fn principal_axes(pts: &[Vec3]) -> (Vec3, [Vec3; 3]) {
     let c = pts.iter().sum::<Vec3>() / pts.len().max(1) as f32;
-    let mut m = [0.0f64; 6];
-    for p in pts {
-        let d = (*p - c).as_dvec3();
-        m[0] += d.x * d.x;
-        m[1] += d.x * d.y;
-        m[2] += d.x * d.z;
-        m[3] += d.y * d.y;
-        m[4] += d.y * d.z;
-        m[5] += d.z * d.z;
-    }
+    let m = limbrig_geometry::normals::scatter(
+        pts.iter().map(|p| (*p - c).as_dvec3()),
+        glam::DVec3::ZERO,
+    );
     let thin = limbrig_geometry::normals::smallest_eigenvector(m).as_vec3();
     let long = limbrig_geometry::normals::smallest_eigenvector(m.map(|v| -v)).as_vec3();
     let long = (long - thin * thin.dot(long)).normalize_or(thin.any_orthonormal_vector());
@@ -1331,9 +1331,7 @@ fn legacy_overrides(
     let (Some(elbow), Some(arm_start)) = (keypoints[ELBOW], keypoints[ARM_START]) else {
         return o;
     };
-    let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
-    let palm = region(arm, &palm_bones);
-    let forearm = region(arm, &rig.lower);
+    let (_, palm, forearm) = palm_and_forearm(arm, rig);
     let palm_measured = pose::palm_keypoints(keypoints).len();
     if keypoints[0].is_none() {
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {

@@ -183,9 +183,20 @@ fn pca_normal(points: &[Vec3], nbrs: &[Neighbour]) -> Vec3 {
         mean += points[nb.index as usize].as_dvec3();
     }
     mean /= n;
-    let mut c = [0.0f64; 6]; // xx xy xz yy yz zz
-    for nb in nbrs {
-        let d = points[nb.index as usize].as_dvec3() - mean;
+    let c = scatter(
+        nbrs.iter().map(|nb| points[nb.index as usize].as_dvec3()),
+        mean,
+    );
+    smallest_eigenvector(c).as_vec3()
+}
+
+/// The scatter matrix of `points` about `centre`, as `[xx, xy, xz, yy, yz, zz]` (the input of
+/// [`smallest_eigenvector`]).
+#[must_use]
+pub fn scatter(points: impl IntoIterator<Item = DVec3>, centre: DVec3) -> [f64; 6] {
+    let mut c = [0.0f64; 6];
+    for p in points {
+        let d = p - centre;
         c[0] += d.x * d.x;
         c[1] += d.x * d.y;
         c[2] += d.x * d.z;
@@ -193,7 +204,7 @@ fn pca_normal(points: &[Vec3], nbrs: &[Neighbour]) -> Vec3 {
         c[4] += d.y * d.z;
         c[5] += d.z * d.z;
     }
-    smallest_eigenvector(c).as_vec3()
+    c
 }
 
 /// Unit eigenvector of the smallest eigenvalue of the symmetric matrix

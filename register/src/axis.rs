@@ -230,6 +230,18 @@ pub fn fit_axis_tight(
     inlier_m: f64,
     tight_m: f64,
 ) -> Option<AxisFit> {
+    fit_axis_loose_and_tight(points, initial, slice_m, inlier_m, tight_m).map(|(_, tight)| tight)
+}
+
+/// [`fit_axis`] and [`fit_axis_tight`] from one slicing of `points`: `(loose, tight)`.
+#[must_use]
+pub fn fit_axis_loose_and_tight(
+    points: &[Vec3],
+    initial: &Axis,
+    slice_m: f64,
+    inlier_m: f64,
+    tight_m: f64,
+) -> Option<(AxisFit, AxisFit)> {
     let slices: Vec<SliceCircle> = slice_circles(points, initial, slice_m, 25)
         .into_iter()
         .filter(|s| s.radius < 0.12)
@@ -281,7 +293,26 @@ pub fn fit_axis_tight(
             direction: d,
         })
     };
+    let finish = |axis: Axis, inliers: &[usize]| -> AxisFit {
+        let mut inlier_slices: Vec<SliceCircle> = inliers.iter().map(|&k| slices[k]).collect();
+        for s in &mut inlier_slices {
+            s.along = axis.along(s.centre);
+        }
+        inlier_slices.sort_by(|a, b| a.along.total_cmp(&b.along));
+        let rms = (inlier_slices
+            .iter()
+            .map(|s| axis.distance(s.centre).powi(2))
+            .sum::<f64>()
+            / inlier_slices.len() as f64)
+            .sqrt();
+        AxisFit {
+            axis,
+            slices: inlier_slices,
+            rms,
+        }
+    };
     let mut axis = line_through(&inliers)?;
+    let loose = finish(axis, &inliers);
     if tight_m < inlier_m {
         let keep_at_least = 4.max(inliers.len() / 2);
         for _ in 0..6 {
@@ -298,22 +329,7 @@ pub fn fit_axis_tight(
             inliers = tight;
         }
     }
-    let mut inlier_slices: Vec<SliceCircle> = inliers.iter().map(|&k| slices[k]).collect();
-    for s in &mut inlier_slices {
-        s.along = axis.along(s.centre);
-    }
-    inlier_slices.sort_by(|a, b| a.along.total_cmp(&b.along));
-    let rms = (inlier_slices
-        .iter()
-        .map(|s| axis.distance(s.centre).powi(2))
-        .sum::<f64>()
-        / inlier_slices.len() as f64)
-        .sqrt();
-    Some(AxisFit {
-        axis,
-        slices: inlier_slices,
-        rms,
-    })
+    Some((loose, finish(axis, &inliers)))
 }
 
 /// Radius against position along and angle round an axis: the mean distance from the axis of

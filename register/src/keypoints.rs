@@ -7,7 +7,7 @@
 use glam::{DVec3, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, HAND_LANDMARK_COUNT, KEYPOINT_NAMES};
 
-use crate::axis::{Axis, AxisFit, fit_axis, fit_axis_tight, principal_direction};
+use crate::axis::{Axis, AxisFit, fit_axis, fit_axis_loose_and_tight, principal_direction};
 use crate::scandir::{Keypoint, KeypointSource, Keypoints};
 
 /// An estimate farther than this from the others' median is an outlier, metres (unless the
@@ -121,7 +121,10 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
     if d.dot(hint) < 0.0 {
         d = -d;
     }
-    let forearm = fit_axis(
+    // The loose axis (the slices within 4 mm) picks the upper arm's points; the axis itself is
+    // the one from the slices that hold to a straight line (the wrist and elbow lie on it: see
+    // `FOREARM_TIGHT_M`).
+    let (forearm, tight) = fit_axis_loose_and_tight(
         points,
         &Axis {
             origin: c,
@@ -129,6 +132,7 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         },
         0.010,
         0.004,
+        FOREARM_TIGHT_M,
     )?;
     let loose = forearm.axis;
     let first = forearm.slices.first()?;
@@ -143,19 +147,7 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
             loose.along(q) < first.along + 0.03 && loose.distance(q) > r_prox + 0.012
         })
         .collect();
-    // The axis itself from the slices that hold to a straight line (the wrist and elbow lie on
-    // it: see `FOREARM_TIGHT_M`).
-    let forearm = fit_axis_tight(
-        points,
-        &Axis {
-            origin: c,
-            direction: d,
-        },
-        0.010,
-        0.004,
-        FOREARM_TIGHT_M,
-    )
-    .unwrap_or(forearm);
+    let forearm = tight;
     let fa = forearm.axis;
     let mut out = Centreline {
         forearm: forearm.clone(),
@@ -198,8 +190,8 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
 }
 
 /// The forearm's axis is refitted to the slice centres within this of it, metres
-/// ([`fit_axis_tight`]): the centres of the straight part lie within 0.6 mm of the true axis on
-/// the demo sessions (seeds 71-82), the first slices past the wrist and next to the elbow 1-4 mm
+/// ([`crate::axis::fit_axis_tight`]): the centres of the straight part lie within 0.6 mm of the
+/// true axis on the demo sessions (seeds 71-82), the first slices past the wrist and next to the elbow 1-4 mm
 /// off. With it the axis passes 0.1-0.7 mm from the true wrist and elbow (was 1.2-2.3 mm), and
 /// the elbow's error across the forearm fell from 1.2-2.4 mm to 0.1-0.7 mm.
 pub const FOREARM_TIGHT_M: f64 = 0.0014;
