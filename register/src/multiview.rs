@@ -118,6 +118,9 @@ struct Acc {
     stats: (usize, usize, f64, f64),
 }
 
+/// `hints`: per sample of view `i`, the leaf of view `j`'s tree its last search ended in (or
+/// [`KdTree::NO_HINT`]); a sample moves little between iterations, so its next search starts
+/// there (same answers, a fraction of the descent). `None`: search from the root.
 fn accumulate(
     views: &[View<'_>],
     poses: &[RigidTransform],
@@ -125,6 +128,7 @@ fn accumulate(
     max_distance: f64,
     kernel: RobustKernel,
     stride: usize,
+    mut hints: Option<&mut [u32]>,
 ) -> Acc {
     let j_from_i = (poses[j].inverse() * poses[i]).to_f32();
     let scan_from_j = poses[j].to_f32();
@@ -135,10 +139,21 @@ fn accumulate(
         stats: (0, 0, 0.0, 0.0),
     };
     let target = &views[j];
-    for &p in views[i].samples.iter().step_by(stride.max(1)) {
+    for (s, &p) in views[i].samples.iter().enumerate().step_by(stride.max(1)) {
         acc.stats.1 += 1;
         let x = j_from_i.transform_point(p);
-        let Some(nb) = target.tree.nearest_within(x, max_distance as f32) else {
+        let found = match hints.as_deref_mut().and_then(|h| h.get_mut(s)) {
+            Some(hint) => {
+                let (found, next) =
+                    target
+                        .tree
+                        .nearest_within_hinted(x, max_distance as f32, *hint);
+                *hint = next;
+                found
+            }
+            None => target.tree.nearest_within(x, max_distance as f32),
+        };
+        let Some(nb) = found else {
             continue;
         };
         let k = nb.index as usize;
@@ -178,7 +193,7 @@ pub fn pair_stats(
     pairs
         .par_iter()
         .map(|&pair| {
-            let a = accumulate(views, poses, pair, max_distance, RobustKernel::L2, 1);
+            let a = accumulate(views, poses, pair, max_distance, RobustKernel::L2, 1, None);
             stats_of(&a)
         })
         .collect()
@@ -233,11 +248,16 @@ pub fn optimise(
     if dim == 0 {
         return out;
     }
+    let mut hints: Vec<Vec<u32>> = pairs
+        .iter()
+        .map(|&(i, _)| vec![KdTree::NO_HINT; views[i].samples.len()])
+        .collect();
     for stage in schedule {
         for _ in 0..stage.iterations {
             let accs: Vec<Acc> = pairs
                 .par_iter()
-                .map(|&pair| {
+                .zip(hints.par_iter_mut())
+                .map(|(&pair, hints)| {
                     accumulate(
                         views,
                         poses,
@@ -245,6 +265,7 @@ pub fn optimise(
                         stage.max_distance,
                         stage.kernel,
                         stage.stride,
+                        Some(hints),
                     )
                 })
                 .collect();
