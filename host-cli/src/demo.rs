@@ -423,7 +423,11 @@ fn fit_and_report(
         "keypoints_from_template": from_template,
         "warnings": warnings,
         "vs_scan": j.deviation.as_ref().map(|c| serde_json::json!({"table1": table1(c), "regions": regions(c)})),
-        "vs_truth": j.truth.as_ref().map(|t| serde_json::json!({"table1": table1(&t.deviation), "regions": regions(&t.deviation)})),
+        "vs_truth": j.truth.as_ref().map(|t| serde_json::json!({
+            "table1": table1(&t.deviation),
+            "regions": regions(&t.deviation),
+            "coverage": t.coverage.as_ref().map(coverage_json),
+        })),
         "measurements_vs_truth": j.truth.as_ref().map(|t| t.measurements.iter().map(|m| serde_json::json!({
             "name": m.name, "unit": m.unit, "model": m.model.map(mm), "truth": m.truth.map(mm), "difference": m.difference.map(mm),
         })).collect::<Vec<_>>()),
@@ -469,6 +473,29 @@ fn fit_and_report(
                 .iter()
                 .filter_map(|m| Some(format!("{} {:+.1} {}", m.name, m.difference?, m.unit)))
                 .collect();
+            if let Some(cov) = &t.coverage {
+                println!(
+                    "  where the scan saw the skin (a scan point within {:.0} mm) RMS {:.2} mm, where it did not {:.2} mm; per region seen / unseen: {}",
+                    cov.gap_mm,
+                    cov.seen.rms_mm,
+                    cov.unseen.rms_mm,
+                    cov.regions
+                        .iter()
+                        .filter(|r| r.seen.count + r.unseen.count > 0)
+                        .map(|r| {
+                            let v = |s: &limbrig_report::stats::Stats| {
+                                if s.count == 0 {
+                                    "-".to_string()
+                                } else {
+                                    format!("{:.2}", s.rms_mm)
+                                }
+                            };
+                            format!("{} {} / {}", r.region, v(&r.seen), v(&r.unseen))
+                        })
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
             println!("  measurements, model minus truth: {}", diffs.join(", "));
         }
     }
@@ -712,4 +739,17 @@ async fn calibrate(
         std::path::Path::new("<calibration from the ring>"),
     )
     .context("reading the ring's calibration")
+}
+
+/// demo.json's seen / unseen split of the model-vs-truth deviations.
+fn coverage_json(c: &limbrig_report::Coverage) -> serde_json::Value {
+    let st = |s: &limbrig_report::stats::Stats| serde_json::json!({"points": s.count, "mean_mm": mm(s.mean_mm), "rms_mm": mm(s.rms_mm)});
+    serde_json::json!({
+        "gap_mm": c.gap_mm,
+        "seen": st(&c.seen),
+        "unseen": st(&c.unseen),
+        "regions": c.regions.iter().map(|r| serde_json::json!({
+            "region": r.region, "seen": st(&r.seen), "unseen": st(&r.unseen),
+        })).collect::<Vec<_>>(),
+    })
 }

@@ -139,6 +139,9 @@ impl Page<'_> {
                 self.truth_sections,
                 "truth",
             );
+            if let Some(c) = &t.coverage {
+                Self::coverage(&mut s, c);
+            }
         }
         self.keypoints(&mut s);
         let _ = write!(
@@ -220,6 +223,43 @@ impl Page<'_> {
             f2(st.min_mm),
             f2(st.max_mm)
         );
+    }
+
+    /// The truth comparison where the scan saw the surface and where the model had to guess.
+    fn coverage(s: &mut String, c: &crate::Coverage) {
+        let _ = write!(
+            s,
+            "<h3>Where the scan saw the surface, and where it did not</h3><p class=\"note\">A true-surface point is unseen when no scan point lies within {:.0} mm of it: there the model follows the template and the priors, not the scan.</p><table><tr><th class=\"l\">region</th><th>seen points</th><th>seen RMS</th><th>seen Avg</th><th>unseen points</th><th>unseen RMS</th><th>unseen Avg</th></tr>",
+            c.gap_mm
+        );
+        let row = |s: &mut String,
+                   label: &str,
+                   seen: &crate::stats::Stats,
+                   unseen: &crate::stats::Stats| {
+            let cell = |st: &crate::stats::Stats, v: f64| {
+                if st.count == 0 {
+                    "-".to_string()
+                } else {
+                    f2(v)
+                }
+            };
+            let _ = write!(
+                s,
+                "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                esc(label),
+                seen.count,
+                cell(seen, seen.rms_mm),
+                cell(seen, seen.mean_mm),
+                unseen.count,
+                cell(unseen, unseen.rms_mm),
+                cell(unseen, unseen.mean_mm)
+            );
+        };
+        row(s, "whole model", &c.seen, &c.unseen);
+        for r in &c.regions {
+            row(s, r.region, &r.seen, &r.unseen);
+        }
+        s.push_str("</table>");
     }
 
     fn comparison(

@@ -34,6 +34,7 @@ use std::time::Instant;
 use glam::{DVec3, Vec3};
 use limbrig_geometry::TriangleMesh;
 use limbrig_template::Side;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::deviation::{ModelSurface, PointDeviation, SignMethod};
@@ -49,6 +50,11 @@ pub const REPORT_FORMAT: &str = "limbrig-report/1";
 
 /// Default half-range of the colour map, mm (+-3 mm spans the paper's figures).
 pub const DEFAULT_COLOUR_RANGE_MM: f64 = 3.0;
+
+/// A true-surface point with no scan point within this distance is "unseen", metres (issue 15's
+/// acceptance: the model's RMS where the scan had no point within 3 mm is held to its own bound,
+/// the seen surface to the tighter one).
+pub const UNSEEN_GAP_M: f32 = 0.003;
 
 /// Spacing of the points sampled on the true surface for the truth comparison, metres: area
 /// uniform, a fixed seed, so the figures repeat (the truth mesh's own vertices are 0.5 mm apart,
@@ -250,6 +256,80 @@ pub struct TruthReport {
     pub proximal_limit_mm: Option<f64>,
     /// True-surface points left out beyond that plane.
     pub points_beyond_limit: usize,
+    /// The same model-vs-truth deviations split by whether the scan saw the place (a scan point
+    /// within [`UNSEEN_GAP_M`]) or not, when there is a scan.
+    pub coverage: Option<Coverage>,
+}
+
+/// The truth comparison split into where the scan saw the surface and where it did not.
+#[derive(Debug, Clone, Serialize)]
+pub struct Coverage {
+    /// The gap that makes a true-surface point unseen, mm.
+    pub gap_mm: f64,
+    /// Every point the scan saw.
+    pub seen: Stats,
+    /// Every point it did not.
+    pub unseen: Stats,
+    /// Per region (as in [`Comparison::regions`]).
+    pub regions: Vec<CoverageRow>,
+}
+
+/// One region's seen and unseen deviations.
+#[derive(Debug, Clone, Serialize)]
+pub struct CoverageRow {
+    /// Region name.
+    pub region: &'static str,
+    /// Where the scan saw the surface.
+    pub seen: Stats,
+    /// Where it did not.
+    pub unseen: Stats,
+}
+
+impl Coverage {
+    /// Split per-point deviations (mm, NaN: none) with their regions by `seen`.
+    fn of(point_mm: &[f64], regions: &[Option<Region>], seen: &[bool], gap_m: f32) -> Self {
+        let n = Region::ALL.len();
+        let (mut s, mut u) = (Vec::new(), Vec::new());
+        let (mut rs, mut ru) = (vec![Vec::new(); n + 1], vec![Vec::new(); n + 1]);
+        for ((&mm, r), &v) in point_mm.iter().zip(regions).zip(seen) {
+            if !mm.is_finite() {
+                continue;
+            }
+            let (all, per) = if v {
+                (&mut s, &mut rs)
+            } else {
+                (&mut u, &mut ru)
+            };
+            all.push(mm);
+            if let Some(r) = r {
+                per[*r as usize].push(mm);
+                if r.is_hand() {
+                    per[n].push(mm);
+                }
+            }
+        }
+        let mut rows = Vec::new();
+        for r in Region::ALL {
+            rows.push(CoverageRow {
+                region: r.name(),
+                seen: Stats::of(&rs[r as usize]),
+                unseen: Stats::of(&ru[r as usize]),
+            });
+            if r == Region::Wrist {
+                rows.push(CoverageRow {
+                    region: "hand",
+                    seen: Stats::of(&rs[n]),
+                    unseen: Stats::of(&ru[n]),
+                });
+            }
+        }
+        Self {
+            gap_mm: f64::from(gap_m) * 1e3,
+            seen: Stats::of(&s),
+            unseen: Stats::of(&u),
+            regions: rows,
+        }
+    }
 }
 
 /// `report.json`: every figure of the page, mm and degrees, with the sign rule.
@@ -294,6 +374,9 @@ struct Measured {
     /// Per model vertex, mm (NaN: no data).
     vertex_mm: Vec<f32>,
     sections: Vec<Section>,
+    /// Per tester point: its deviation, mm (NaN: none), and its region.
+    point_mm: Vec<f64>,
+    point_region: Vec<Option<Region>>,
 }
 
 fn region_of(
@@ -324,9 +407,12 @@ fn compare_with(
     let whole = Stats::of(&point_mm);
     let mut per: Vec<Vec<f64>> = vec![Vec::new(); Region::ALL.len()];
     let mut hand = Vec::new();
-    for (d, &mm) in devs.iter().zip(&point_mm) {
-        let Some(d) = d else { continue };
-        if let Some(r) = region_of(regions, mesh, d) {
+    let point_region: Vec<Option<Region>> = devs
+        .iter()
+        .map(|d| d.as_ref().and_then(|d| region_of(regions, mesh, d)))
+        .collect();
+    for (r, &mm) in point_region.iter().zip(&point_mm) {
+        if let Some(r) = *r {
             per[r as usize].push(mm);
             if r.is_hand() {
                 hand.push(mm);
@@ -387,6 +473,8 @@ fn compare_with(
         },
         vertex_mm,
         sections,
+        point_mm,
+        point_region,
     }
 }
 
@@ -495,6 +583,7 @@ struct TruthParts {
     dir: String,
     proximal_limit_mm: Option<f64>,
     points_beyond_limit: usize,
+    coverage: Option<Coverage>,
     patient: serde_json::Value,
     scan_deviation: Option<Stats>,
     measurements: Vec<Measure>,
@@ -537,12 +626,26 @@ fn truth_comparison(
             let t = Instant::now();
             let mut m = compare_with("truth", &sample, surface, mesh, regions, keypoints);
             m.comparison.points_beyond_model_end = beyond_model;
+            let coverage = scan.and_then(|s| {
+                let tree = limbrig_geometry::KdTree::build(s.cloud.positions()).ok()?;
+                let seen: Vec<bool> = sample
+                    .par_iter()
+                    .map(|p| tree.nearest_within(*p, UNSEEN_GAP_M).is_some())
+                    .collect();
+                Some(Coverage::of(
+                    &m.point_mm,
+                    &m.point_region,
+                    &seen,
+                    UNSEEN_GAP_M,
+                ))
+            });
             let at_true = measure::measure(mesh, surface.bvh(), &truth.keypoints, side);
             (
                 m,
                 at_true,
                 limit.map(|l| f64::from(l.2) * 1e3),
                 beyond,
+                coverage,
                 t_sample,
                 ms(t),
             )
@@ -578,7 +681,7 @@ fn truth_comparison(
             Ok((t_index, measures, scan_deviation))
         },
     );
-    let (m, at_true, proximal_limit_mm, points_beyond_limit, t_sample, t_deviation) =
+    let (m, at_true, proximal_limit_mm, points_beyond_limit, coverage, t_sample, t_deviation) =
         model_vs_truth;
     let (t_index, (measurements, t_measure), (scan_deviation, t_scan)) = own?;
     let patient = serde_json::json!({
@@ -596,6 +699,7 @@ fn truth_comparison(
             dir: truth.dir.display().to_string(),
             proximal_limit_mm,
             points_beyond_limit,
+            coverage,
             at_true_keypoints: at_true,
             patient,
             scan_deviation,
@@ -709,6 +813,7 @@ pub fn build(inputs: &ReportInputs, options: &ReportOptions) -> Result<Report, R
                     ),
                     proximal_limit_mm: parts.proximal_limit_mm,
                     points_beyond_limit: parts.points_beyond_limit,
+                    coverage: parts.coverage,
                 },
                 m,
             ))

@@ -107,6 +107,48 @@ fn healthy_right_arm_report_end_to_end() {
         truth.deviation.whole.mean_mm
     );
     assert!(truth.deviation.whole.std_mm < 0.1);
+    // The scan's six 12 mm holes leave discs of ~9 mm radius with no scan point within 3 mm:
+    // those true-surface points are the unseen ones (the model is 0.4 mm off everywhere, so
+    // both halves give the offset).
+    let cov = truth.coverage.as_ref().unwrap();
+    assert_eq!(
+        cov.seen.count + cov.unseen.count,
+        truth.deviation.whole.count
+    );
+    let hole_share = 6.0 * std::f64::consts::PI * 9.0f64.powi(2)
+        / (truth.deviation.whole.count as f64
+            * (f64::from(limbrig_report::TRUTH_SAMPLE_SPACING_M) * 1e3).powi(2));
+    let share = cov.unseen.count as f64 / truth.deviation.whole.count as f64;
+    assert!(
+        share > 0.3 * hole_share && share < 3.0 * hole_share,
+        "unseen share {share:.4}, holes {hole_share:.4}"
+    );
+    for s in [&cov.seen, &cov.unseen] {
+        assert!((s.mean_mm - off_mm).abs() < 0.05, "{}", s.mean_mm);
+    }
+    assert_eq!(
+        cov.regions
+            .iter()
+            .map(|r| r.seen.count + r.unseen.count)
+            .sum::<usize>()
+            - cov
+                .regions
+                .iter()
+                .find(|r| r.region == "hand")
+                .map_or(0, |r| r.seen.count + r.unseen.count),
+        truth
+            .deviation
+            .regions
+            .iter()
+            .map(|r| r.stats.count)
+            .sum::<usize>()
+            - truth
+                .deviation
+                .regions
+                .iter()
+                .find(|r| r.region == "hand")
+                .map_or(0, |r| r.stats.count),
+    );
     assert!(
         (dev.whole.mean_mm - off_mm).abs() < 0.04,
         "{}",
