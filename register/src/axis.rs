@@ -195,6 +195,34 @@ pub fn fit_circle(pts: &[(f64, f64)]) -> Option<(f64, f64, f64)> {
     (r2 > 0.0 && r2.is_finite()).then(|| (cx + mx, cy + my, r2.sqrt()))
 }
 
+/// Algebraic fit of an ellipse whose axes lie along the slice's two coordinates:
+/// `alpha u^2 + beta v^2 + gamma v + delta u = 1` (the origin must lie inside it). Returns the
+/// centre `(u, v)` and the semi-axes `(a along u, b along v)`; `None` when degenerate or not an
+/// ellipse. Unlike a circle fit it is not pulled off centre by an arc of an oval section seen from
+/// one side (a circle through a flat arc centres too far from it, through a round one too near).
+#[must_use]
+pub fn fit_aligned_ellipse(pts: &[(f64, f64)]) -> Option<(f64, f64, f64, f64)> {
+    if pts.len() < 8 {
+        return None;
+    }
+    let mut m = nalgebra::Matrix4::<f64>::zeros();
+    let mut r = nalgebra::Vector4::<f64>::zeros();
+    for &(u, v) in pts {
+        let row = nalgebra::Vector4::new(u * u, v * v, v, u);
+        m += row * row.transpose();
+        r += row;
+    }
+    let s = m.cholesky()?.solve(&r);
+    let (alpha, beta, gamma, delta) = (s[0], s[1], s[2], s[3]);
+    if !(alpha > 0.0 && beta > 0.0) {
+        return None;
+    }
+    let (uc, vc) = (-delta / (2.0 * alpha), -gamma / (2.0 * beta));
+    let g = 1.0 + alpha * uc * uc + beta * vc * vc;
+    let (a, b) = ((g / alpha).sqrt(), (g / beta).sqrt());
+    (a.is_finite() && b.is_finite()).then_some((uc, vc, a, b))
+}
+
 /// The arm's axis found from its slices.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AxisFit {

@@ -7,7 +7,10 @@
 use glam::{DVec3, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, HAND_LANDMARK_COUNT, KEYPOINT_NAMES};
 
-use crate::axis::{Axis, AxisFit, fit_axis, fit_axis_loose_and_tight, principal_direction};
+use crate::axis::{
+    Axis, AxisFit, SliceCircle, fit_aligned_ellipse, fit_axis, fit_axis_loose_and_tight,
+    principal_direction,
+};
 use crate::scandir::{Keypoint, KeypointSource, Keypoints};
 
 /// An estimate farther than this from the others' median is an outlier, metres (unless the
@@ -168,6 +171,7 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
     };
     if upper.len() >= 400
         && let Some(ua) = upper_axis(&upper, &fa, near_elbow)
+        && let ua = refine_upper_axis(points, &fa, &ua).unwrap_or(ua)
         && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
     {
         out.flexion = Some(angle);
@@ -243,6 +247,121 @@ fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
         }
     }
     best.map(|b| b.3)
+}
+
+/// The upper arm's slices nearer the elbow than this (along its axis) are left out of
+/// [`refine_upper_axis`], metres: there the skin blends into the forearm and the olecranon.
+const UPPER_REFINE_FROM_M: f64 = 0.03;
+
+/// Points farther than this from the upper arm's axis are not its skin, metres (the simulated
+/// and the template's upper arms are 80-100 mm across).
+const UPPER_REFINE_RADIUS_M: f64 = 0.07;
+
+/// A slice of the upper arm needs this many points of the centreline's 2 mm grid (a 10 mm slice
+/// of the 140 degrees of skin the ring sees holds ~250).
+const UPPER_REFINE_MIN_POINTS: usize = 40;
+
+/// The upper arm's axis refitted to the centres of ellipses whose axes lie along the elbow's
+/// flexion axis (the normal of the plane of the two axes) and across it, one per 10 mm slice.
+///
+/// The ring sees the upper arm over ~140 degrees only (the side towards the forearm and one
+/// flank), and its section is oval (in the simulator 0.88 deep for its width, wider along the
+/// flexion axis): a circle through such an arc centres 2-6 mm off the true axis (too far from the
+/// flat side, too near the round one), the line through those centres was tilted 1-6 degrees, and
+/// the elbow where it meets the forearm's axis lay 0.2-7 mm proximal of the truth (seeds 71-82).
+/// An oval section is mirror-symmetric about the plane of flexion and about the plane across it,
+/// so its axes lie along those two directions; an ellipse with its axes fixed along them fits a
+/// one-sided arc without that pull (on seeds 71-82 the elbow along the forearm -1.1..-0.2 mm,
+/// the axis within 0.2-2.9 degrees of the truth). Each pass re-cuts the slices square to the
+/// last line; it stops when the line turns less than 0.05 degrees. `None` when fewer than four
+/// slices fit (the old circle-centre axis is kept).
+fn refine_upper_axis(points: &[Vec3], fa: &Axis, ua: &AxisFit) -> Option<AxisFit> {
+    let (elbow, _, _) = fa.closest_points(&ua.axis)?;
+    let mut axis = Axis {
+        origin: elbow,
+        direction: ua.axis.direction,
+    };
+    let cut = |axis: &Axis| -> Option<AxisFit> {
+        let n = fa.direction.cross(axis.direction).try_normalize()?;
+        let m = axis.direction.cross(n);
+        let mut bins: std::collections::BTreeMap<i64, Vec<(f64, f64)>> = Default::default();
+        for p in points {
+            let d = p.as_dvec3() - axis.origin;
+            let x = d.dot(axis.direction);
+            let (u, v) = (d.dot(n), d.dot(m));
+            if x >= UPPER_REFINE_FROM_M && u * u + v * v <= UPPER_REFINE_RADIUS_M.powi(2) {
+                bins.entry((x / UPPER_SLICE_M).floor() as i64)
+                    .or_default()
+                    .push((u, v));
+            }
+        }
+        let slices: Vec<SliceCircle> = bins
+            .into_iter()
+            .filter(|(_, v)| v.len() >= UPPER_REFINE_MIN_POINTS)
+            .filter_map(|(k, v)| {
+                let (uc, vc, a, b) = fit_aligned_ellipse(&v)?;
+                let plausible =
+                    (0.015..0.1).contains(&a) && (0.015..0.1).contains(&b) && uc.hypot(vc) < 0.03;
+                let along = (k as f64 + 0.5) * UPPER_SLICE_M;
+                plausible.then(|| SliceCircle {
+                    along,
+                    centre: axis.at(along) + n * uc + m * vc,
+                    radius: (a * b).sqrt(),
+                    points: v.len(),
+                })
+            })
+            .collect();
+        if slices.len() < 4 {
+            return None;
+        }
+        let centres: Vec<Vec3> = slices.iter().map(|s| s.centre.as_vec3()).collect();
+        let (c, mut d) = principal_direction(&centres)?;
+        if d.dot(axis.direction) < 0.0 {
+            d = -d;
+        }
+        let line = Axis {
+            origin: c,
+            direction: d,
+        };
+        let rms = (slices
+            .iter()
+            .map(|s| line.distance(s.centre).powi(2))
+            .sum::<f64>()
+            / slices.len() as f64)
+            .sqrt();
+        Some(AxisFit {
+            axis: line,
+            slices,
+            rms,
+        })
+    };
+    for _ in 0..8 {
+        let fit = cut(&axis)?;
+        let turned = fit
+            .axis
+            .direction
+            .dot(axis.direction)
+            .clamp(-1.0, 1.0)
+            .acos();
+        let (on_fa, _, _) = fa.closest_points(&fit.axis)?;
+        let next = Axis {
+            origin: fit.axis.at(fit.axis.along(on_fa)),
+            direction: fit.axis.direction,
+        };
+        let shift = next.origin.distance(axis.origin);
+        axis = next;
+        if turned < 0.05f64.to_radians() && shift < 5e-5 {
+            break;
+        }
+    }
+    // The slices cut square to the final line, measured from its point nearest the elbow.
+    cut(&axis).map(|f| AxisFit {
+        axis: Axis {
+            origin: f.axis.at(f.axis.along(axis.origin)),
+            direction: f.axis.direction,
+        },
+        ..f
+    })
 }
 
 /// Below this fraction of the limb's slice point count (the median of the inner slices) the
