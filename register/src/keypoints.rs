@@ -588,6 +588,62 @@ mod tests {
         assert!((flex - 70.0).abs() < 5.0, "flexion {flex:.1} deg");
     }
 
+    /// An oval upper arm (0.88 deep for its width, wider along the flexion axis) seen over 140
+    /// degrees only, the side towards the forearm and one flank, as the ring sees it: circles
+    /// through that arc centre millimetres off its axis (the circle-centre axis passes 2.8 mm
+    /// off the arm start here); the axis-aligned ellipses keep the axis within 2 mm there and the
+    /// elbow within 1.5 mm of the truth along the forearm.
+    #[test]
+    fn a_one_sided_oval_upper_arm_keeps_its_axis_and_the_elbow() {
+        let flexion = 70f64.to_radians();
+        let up_dir = DVec3::new(
+            (std::f64::consts::PI - flexion).sin(),
+            0.0,
+            (std::f64::consts::PI - flexion).cos(),
+        );
+        let (ra, rb) = (0.043, 0.043 * 0.88);
+        let fore = tube(DVec3::ZERO, DVec3::Z, DVec3::X, 0.23, 0.042, 0.034);
+        // The upper arm's skin from the elbow to 110 mm, seen between -30 and 110 degrees from
+        // the flexion axis (+y) towards the forearm's side.
+        let e2 = up_dir.cross(DVec3::Y);
+        let mut upper = Vec::new();
+        for i in 0..=55 {
+            let u = 0.11 * f64::from(i) / 55.0;
+            for k in 0..=70 {
+                let t = (-30.0 + 2.0 * f64::from(k)).to_radians();
+                upper.push(up_dir * u + DVec3::Y * (ra * t.cos()) + e2 * (rb * t.sin()));
+            }
+        }
+        let inside_fore = |p: DVec3| {
+            p.z > 0.0 && p.z < 0.23 && (p.x / 0.042).powi(2) + (p.y / 0.034).powi(2) < 1.0
+        };
+        let inside_upper = |p: DVec3| {
+            let u = p.dot(up_dir);
+            let (y, w) = (p.y, p.dot(e2));
+            u > 0.0 && u < 0.11 && (y / ra).powi(2) + (w / rb).powi(2) < 1.0
+        };
+        let points: Vec<Vec3> = fore
+            .into_iter()
+            .filter(|p| !inside_upper(*p))
+            .chain(upper.into_iter().filter(|p| !inside_fore(*p)))
+            .map(|p| p.as_vec3())
+            .collect();
+        let c = centreline(&points, DVec3::Z).expect("centreline");
+        let elbow = c.elbow.expect("elbow found");
+        assert!(
+            elbow.z.abs() < 0.0015,
+            "elbow {:.1} mm along the forearm",
+            elbow.z * 1e3
+        );
+        let ua = c.upper_arm.expect("upper arm");
+        let across = ua.axis.distance(up_dir * 0.11);
+        assert!(
+            across < 0.002,
+            "upper arm's axis {:.1} mm off at the arm start",
+            across * 1e3
+        );
+    }
+
     /// The arm start is where the upper arm's slices stop holding the limb's whole skin: the
     /// count crossing 0.85 of the limb's, between slice centres; a square end gives the last
     /// slice's far edge.
