@@ -170,8 +170,8 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         u.get(k).map(|&v| axis.at(sign * v))
     };
     if upper.len() >= 400
-        && let Some(ua) = upper_axis(&upper, &fa, near_elbow)
-        && let ua = refine_upper_axis(points, &fa, &ua).unwrap_or(ua)
+        && let Some(circles) = upper_axis(&upper, &fa, near_elbow)
+        && let ua = refine_upper_axis(points, &fa, &circles).unwrap_or_else(|| circles.clone())
         && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
     {
         out.flexion = Some(angle);
@@ -180,9 +180,13 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
             // On the forearm's axis: it is the longer, better determined of the two.
             out.elbow = Some(on_fa);
             // The proximal end of the scan on the upper arm's axis: where its slices stop
-            // holding the limb's whole skin.
-            out.arm_start =
-                scan_end(&ua, UPPER_SLICE_M).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
+            // holding the limb's whole skin. The slice counts are those of the circle fit's
+            // slices, which `END_COUNT_FRACTION` was tuned on (the ellipses' slices, cut from
+            // 30 mm past the elbow, ended 8-15 mm short on two unseen sports sessions whose
+            // counts fall steadily along the arm); the point goes onto the refitted axis.
+            out.arm_start = scan_end(&circles, UPPER_SLICE_M)
+                .map(|p| ua.axis.at(ua.axis.along(p)))
+                .or_else(|| proximal_end(&ua.axis, &upper, 1.0));
         }
         out.upper_arm = Some(ua);
     }
