@@ -173,12 +173,37 @@ fn input_of(
         let l = &a.fused_landmarks.points[i];
         l.is_found().then(|| Vec3::new(l.x, l.y, l.z))
     });
+    let views = a
+        .cameras
+        .iter()
+        .map(|c| limbrig_register::CameraView {
+            eye: colour_eye_in_ring(c),
+            landmarks: std::array::from_fn(|i| {
+                let l = &c.landmarks.points[i];
+                l.is_found().then(|| Vec3::new(l.x, l.y, l.z))
+            }),
+        })
+        .collect();
     Ok(AcquisitionInput {
         seq,
         file: entry.file.clone(),
         cloud,
         landmarks,
+        views,
     })
+}
+
+/// The colour camera's centre in the ring frame (its landmarks were found in the colour image):
+/// `ring_from_depth * depth_from_colour * 0`.
+fn colour_eye_in_ring(c: &limbrig_protocol::acquisition::CameraFrameMeta) -> Vec3 {
+    let rot = |p: &limbrig_protocol::calibration::Pose| {
+        let [w, x, y, z] = p.rotation_wxyz;
+        glam::DQuat::from_xyzw(x, y, z, w).normalize()
+    };
+    let cd = &c.colour_from_depth;
+    let eye_depth = -(rot(cd).inverse() * glam::DVec3::from(cd.translation_m));
+    let rd = &c.ring_from_depth;
+    (rot(rd) * eye_depth + glam::DVec3::from(rd.translation_m)).as_vec3()
 }
 
 /// The session's arm side.
@@ -240,7 +265,11 @@ pub fn register_session(
         reason: error_chain(&e),
     }));
     skipped.sort_by_key(|s| s.seq);
-    let mut reg = limbrig_register::register(&inputs, opts)?;
+    let opts = limbrig_register::RegisterOptions {
+        side: Some(side),
+        ..opts.clone()
+    };
+    let mut reg = limbrig_register::register(&inputs, &opts)?;
     for s in skipped.iter().rev() {
         reg.warnings.insert(0, s.warning());
     }

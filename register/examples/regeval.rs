@@ -120,6 +120,7 @@ fn main() -> Res<()> {
             file,
             cloud,
             landmarks,
+            views: Vec::new(),
         });
     }
     let t: serde_json::Value =

@@ -11,7 +11,7 @@ use crate::axis::{
     Axis, AxisFit, SliceCircle, fit_aligned_ellipse, fit_axis, fit_axis_loose_and_tight,
     principal_direction,
 };
-use crate::scandir::{Keypoint, KeypointSource, Keypoints};
+use crate::scandir::{Keypoint, KeypointSource, Keypoints, Side};
 
 /// An estimate farther than this from the others' median is an outlier, metres (unless the
 /// estimates scatter more: then 2.5 times their median distance).
@@ -475,6 +475,121 @@ pub fn check_wrist(k: &mut Keypoints, forearm: &Axis) {
     k.0[0].position = Some(on.to_array());
     k.0[0].note = Some(WRIST_MOVED_ONTO_CENTRELINE);
     k.0[0].note_mm = Some(off * 1e3);
+}
+
+/// `keypoints.json` note: the wrist is the median, along the forearm's centreline, of the
+/// cameras' own wrists seen from the palm's side (`note_mm`: how far it moved the merged one).
+pub const WRIST_FROM_PALM_VIEWS: &str = "wrist from the palm-side camera views";
+
+/// A camera faces the palm when its ray to the wrist runs at least this far along the back of
+/// the hand's normal (cosine; the ray enters through the palm).
+pub const PALM_FACING_COS: f64 = 0.6;
+
+/// A camera's wrist farther than this from the forearm's centreline is a misread, metres. A
+/// palm-side view looks along the back of the hand's normal, so its depth error (the lift's,
+/// -15..+8 mm by session in round 4) lies across the forearm: on seeds 71-82 the palm-side
+/// wrists lay 4-13 mm off the centreline, within 2-7 mm of the true wrist along it.
+pub const WRIST_VIEW_OFF_AXIS_M: f64 = 0.02;
+
+/// The palm-side views needed for [`wrist_from_palm_views`].
+pub const PALM_VIEWS_MIN: usize = 2;
+
+/// The wrist from the palm-side views.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PalmWrist {
+    /// On the forearm's centreline, scan frame, metres.
+    pub position: DVec3,
+    /// Palm-side views used.
+    pub views: usize,
+    /// Views with a wrist in all (every facing).
+    pub seen: usize,
+    /// Median distance of the used views from the median along the axis, mm.
+    pub spread_mm: f64,
+}
+
+impl PalmWrist {
+    /// The keypoint; `moved_mm` is how far it lies from the merged wrist, if there was one.
+    #[must_use]
+    pub fn keypoint(&self, moved_mm: Option<f64>) -> Keypoint {
+        Keypoint {
+            index: 0,
+            name: KEYPOINT_NAMES[0],
+            position: Some(self.position.to_array()),
+            source: KeypointSource::Landmarks,
+            spread_mm: Some(self.spread_mm),
+            agreed: self.views,
+            seen: self.seen,
+            note: Some(WRIST_FROM_PALM_VIEWS),
+            note_mm: moved_mm,
+        }
+    }
+}
+
+/// The wrist from every camera's own wrist (`(eye, wrist)` pairs in the scan frame), using only
+/// the views that face the palm: the median of their places along the forearm's centreline, put
+/// on it. Round 4 measured each view's error along the forearm against the simulator's truth by
+/// its facing (60 acquisitions): from the palm +1.3 mm median, from the back +6.1 (quartiles
+/// +1.6..+11.8), edge on +18.6; on seeds 71-82 the palm-side views (cosine beyond 0.6, 3-4 per
+/// rigid session) give -4.7..+3.2 mm on all eight rigid sessions, where the merged wrist was
+/// found on four (-2.0..+5.7). From the palm the wrist's crease is in sight; from the back the
+/// network guesses the joint under the carpus. The back of the hand's normal comes from the
+/// forearm's axis (distal) and the line through the two farthest apart finger MCPs found
+/// (radial), mirrored on a left arm; views farther than [`WRIST_VIEW_OFF_AXIS_M`] from the
+/// centreline are dropped. `None` without two finger MCPs 15 mm apart or with fewer than
+/// [`PALM_VIEWS_MIN`] palm-side views.
+#[must_use]
+pub fn wrist_from_palm_views(
+    views: &[(DVec3, DVec3)],
+    forearm: &Axis,
+    landmarks: &[Keypoint],
+    side: Side,
+) -> Option<PalmWrist> {
+    // The radial direction from the two farthest apart of the finger MCPs found (index, middle,
+    // ring, little: radial to ulnar).
+    let mcps: Vec<(usize, DVec3)> = [5, 9, 13, 17]
+        .iter()
+        .filter_map(|&i| landmarks.get(i).and_then(Keypoint::point).map(|p| (i, p)))
+        .collect();
+    let (radial, ulnar) = mcps
+        .iter()
+        .flat_map(|a| {
+            mcps.iter()
+                .filter(move |b| b.0 > a.0)
+                .map(move |b| (a.1, b.1))
+        })
+        .max_by(|a, b| a.0.distance(a.1).total_cmp(&b.0.distance(b.1)))?;
+    if radial.distance(ulnar) < 0.015 {
+        return None;
+    }
+    let mut x = forearm.direction;
+    if (radial - forearm.origin).dot(x) < 0.0 {
+        x = -x;
+    }
+    let y = (radial - ulnar) - x * (radial - ulnar).dot(x);
+    let y = y.try_normalize()?;
+    let back = match side {
+        Side::Right => x.cross(y),
+        Side::Left => -x.cross(y),
+    };
+    let along: Vec<f64> = views
+        .iter()
+        .filter(|(eye, w)| {
+            let ray = (*w - *eye).normalize_or_zero();
+            ray.dot(back) > PALM_FACING_COS && forearm.distance(*w) <= WRIST_VIEW_OFF_AXIS_M
+        })
+        .map(|(_, w)| forearm.along(*w))
+        .collect();
+    if along.len() < PALM_VIEWS_MIN {
+        return None;
+    }
+    let m = median(along.clone());
+    let spread = median(along.iter().map(|u| (u - m).abs()).collect());
+    Some(PalmWrist {
+        position: forearm.at(m),
+        views: along.len(),
+        seen: views.len(),
+        spread_mm: spread * 1e3,
+    })
 }
 
 /// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,

@@ -36,7 +36,7 @@ use crate::axis::{Axis, fit_axis, principal_direction};
 use crate::coarse::{PairFit, SeedKind};
 use crate::keypoints::Centreline;
 use crate::multiview::{PairStats, SCHEDULE, View};
-use crate::scandir::{Keypoints, REGISTRATION_FORMAT, ScanDir, Side, round3};
+use crate::scandir::{KeypointSource, Keypoints, REGISTRATION_FORMAT, ScanDir, Side, round3};
 
 /// One acquisition as registration takes it.
 #[derive(Debug, Clone)]
@@ -48,6 +48,19 @@ pub struct AcquisitionInput {
     /// The merged cloud in its ring frame, with outward unit normals (and colours, if any).
     pub cloud: PointCloud,
     /// The fused hand landmarks in its ring frame (`None` where not found).
+    pub landmarks: [Option<Vec3>; HAND_LANDMARK_COUNT],
+    /// Each camera's own landmarks and where it looked from (may be empty: then only the fused
+    /// landmarks are used). The wrist is taken from the views that face the palm
+    /// ([`keypoints::wrist_from_palm_views`]).
+    pub views: Vec<CameraView>,
+}
+
+/// One camera's hand landmarks in an acquisition, lifted to 3D from that camera alone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraView {
+    /// The colour camera's centre in the acquisition's ring frame, metres.
+    pub eye: Vec3,
+    /// Its landmarks in the ring frame (`None` where not found).
     pub landmarks: [Option<Vec3>; HAND_LANDMARK_COUNT],
 }
 
@@ -63,6 +76,9 @@ pub struct RegisterOptions {
     pub sample_voxel_m: f32,
     /// Keypoints given by the user: index and position (scan frame, metres).
     pub overrides: Vec<(usize, DVec3)>,
+    /// The arm's side (which way the back of the hand faces); without it the per-camera views
+    /// do not give the wrist.
+    pub side: Option<Side>,
 }
 
 impl Default for RegisterOptions {
@@ -72,6 +88,7 @@ impl Default for RegisterOptions {
             icp_voxel_m: 0.002,
             sample_voxel_m: 0.004,
             overrides: Vec::new(),
+            side: None,
         }
     }
 }
@@ -812,7 +829,33 @@ pub fn register(
     let wrist_final = centreline
         .as_ref()
         .and_then(|c| wrist_along(&merged_final, &c.forearm.axis, landmarks[0].point()));
-    let kps = keypoints::assemble(landmarks, centreline.as_ref(), &opts.overrides);
+    let palm_wrist = match (centreline.as_ref(), opts.side) {
+        (Some(c), Some(side)) => {
+            let views: Vec<(DVec3, DVec3)> = lm_from
+                .iter()
+                .flat_map(|&k| {
+                    let t = &scan_from_ring[k];
+                    order[k].views.iter().filter_map(move |v| {
+                        v.landmarks[0].map(|w| {
+                            (
+                                t.transform_point(v.eye.as_dvec3()),
+                                t.transform_point(w.as_dvec3()),
+                            )
+                        })
+                    })
+                })
+                .collect();
+            keypoints::wrist_from_palm_views(&views, &c.forearm.axis, &landmarks, side)
+        }
+        _ => None,
+    };
+    let mut kps = keypoints::assemble(landmarks, centreline.as_ref(), &opts.overrides);
+    if let Some(w) = palm_wrist
+        && kps.0[0].source != KeypointSource::Override
+    {
+        let moved = kps.0[0].point().map(|p| p.distance(w.position) * 1e3);
+        kps.0[0] = w.keypoint(moved);
+    }
     timings.push(("keypoints", ms(t5)));
 
     let acquisitions = (0..n)

@@ -306,8 +306,9 @@ impl Keypoints {
 
 /// The notes a consistency check writes (`keypoints.json` stores them as text; reading one
 /// back gives the same `&'static str`, an unknown one is dropped).
-pub const KEYPOINT_NOTES: [&str; 3] = [
+pub const KEYPOINT_NOTES: [&str; 4] = [
     crate::keypoints::WRIST_MOVED_ONTO_CENTRELINE,
+    crate::keypoints::WRIST_FROM_PALM_VIEWS,
     crate::keypoints::WRIST_OFF_CENTRELINE,
     crate::keypoints::WRIST_SPAN_IMPLAUSIBLE,
 ];

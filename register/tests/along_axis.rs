@@ -72,6 +72,7 @@ fn acquisition(k: usize, rng: &mut Lcg) -> (RigidTransform, AcquisitionInput) {
             file: format!("acq-{k}.ply"),
             cloud,
             landmarks: [None::<Vec3>; limbrig_geometry::keypoints::HAND_LANDMARK_COUNT],
+            views: Vec::new(),
         },
     )
 }
