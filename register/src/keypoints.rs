@@ -533,9 +533,10 @@ impl PalmWrist {
 /// rigid session) give -4.7..+3.2 mm on all eight rigid sessions, where the merged wrist was
 /// found on four (-2.0..+5.7). From the palm the wrist's crease is in sight; from the back the
 /// network guesses the joint under the carpus. The back of the hand's normal comes from the
-/// forearm's axis (distal) and the line through the two farthest apart finger MCPs found
-/// (radial), mirrored on a left arm; views farther than [`WRIST_VIEW_OFF_AXIS_M`] from the
-/// centreline are dropped. `None` without two finger MCPs 15 mm apart or with fewer than
+/// forearm's axis (distal) and the line through the two farthest apart joints of one level
+/// (MCP, PIP or DIP) on different fingers (radial), mirrored on a left arm; views farther than
+/// [`WRIST_VIEW_OFF_AXIS_M`] from the centreline are dropped. `None` without two such joints
+/// 15 mm apart or with fewer than
 /// [`PALM_VIEWS_MIN`] palm-side views.
 #[must_use]
 pub fn wrist_from_palm_views(
@@ -544,18 +545,25 @@ pub fn wrist_from_palm_views(
     landmarks: &[Keypoint],
     side: Side,
 ) -> Option<PalmWrist> {
-    // The radial direction from the two farthest apart of the finger MCPs found (index, middle,
-    // ring, little: radial to ulnar).
-    let mcps: Vec<(usize, DVec3)> = [5, 9, 13, 17]
-        .iter()
-        .filter_map(|&i| landmarks.get(i).and_then(Keypoint::point).map(|p| (i, p)))
+    // The radial direction from the two farthest apart joints of one level (MCP, PIP or DIP) on
+    // different fingers (index, middle, ring, little: radial to ulnar).
+    let joints: Vec<(usize, usize, DVec3)> = (0..4)
+        .flat_map(|finger| (0..3).map(move |level| (finger, level)))
+        .filter_map(|(finger, level)| {
+            let i = 5 + 4 * finger + level;
+            landmarks
+                .get(i)
+                .and_then(Keypoint::point)
+                .map(|p| (finger, level, p))
+        })
         .collect();
-    let (radial, ulnar) = mcps
+    let (radial, ulnar) = joints
         .iter()
         .flat_map(|a| {
-            mcps.iter()
-                .filter(move |b| b.0 > a.0)
-                .map(move |b| (a.1, b.1))
+            joints
+                .iter()
+                .filter(move |b| b.1 == a.1 && b.0 > a.0)
+                .map(move |b| (a.2, b.2))
         })
         .max_by(|a, b| a.0.distance(a.1).total_cmp(&b.0.distance(b.1)))?;
     if radial.distance(ulnar) < 0.015 {
