@@ -824,6 +824,52 @@ mod tests {
         k
     }
 
+    /// Six cameras' wrists around a right hand held palm down (the forearm along z, the thumb
+    /// towards +x, so the back of the hand faces +y): the three that look from the palm's side
+    /// (from -y) give the wrist, their median along the centreline, on it; the same views on a
+    /// left arm (the back towards -y) take the other three; one palm-side view is not enough,
+    /// and a wrist 25 mm off the centreline is dropped.
+    #[test]
+    fn the_wrist_comes_from_the_views_facing_the_palm() {
+        let axis = Axis {
+            origin: DVec3::ZERO,
+            direction: DVec3::Z,
+        };
+        let k = hand_keypoints(DVec3::new(0.0, 0.0, 0.2));
+        let palm_eye = DVec3::new(0.02, -0.3, 0.15);
+        let back_eye = DVec3::new(-0.02, 0.3, 0.15);
+        let mut views = vec![
+            (palm_eye, DVec3::new(0.002, 0.010, 0.200)),
+            (palm_eye, DVec3::new(-0.003, -0.006, 0.203)),
+            (palm_eye, DVec3::new(0.0, 0.012, 0.198)),
+            (back_eye, DVec3::new(0.001, 0.004, 0.215)),
+            (back_eye, DVec3::new(0.0, -0.003, 0.221)),
+            (back_eye, DVec3::new(-0.002, 0.002, 0.217)),
+        ];
+        let w = wrist_from_palm_views(&views, &axis, &k.0, Side::Right).expect("palm views");
+        assert_eq!((w.views, w.seen), (3, 6));
+        assert!(
+            w.position.distance(DVec3::new(0.0, 0.0, 0.2)) < 1e-12,
+            "{}",
+            w.position
+        );
+        let kp = w.keypoint(Some(1.5));
+        assert_eq!(kp.note, Some(WRIST_FROM_PALM_VIEWS));
+        assert_eq!(kp.source, KeypointSource::Landmarks);
+        let w = wrist_from_palm_views(&views, &axis, &k.0, Side::Left).expect("left");
+        assert!((w.position.z - 0.217).abs() < 1e-12, "{}", w.position);
+        // A palm-side wrist 25 mm off the centreline is a misread; one view is not enough.
+        views[0].1 = DVec3::new(0.0, 0.025, 0.200);
+        views[1].1 = DVec3::new(0.0, 0.0, 0.26);
+        views[2].0 = back_eye;
+        assert!(wrist_from_palm_views(&views, &axis, &k.0, Side::Right).is_none());
+        // Without two finger joints of one level there is no radial direction.
+        let mut lone = k.clone();
+        lone.0[17] = Keypoint::missing(17);
+        lone.0[9] = Keypoint::missing(9);
+        assert!(wrist_from_palm_views(&views, &axis, &lone.0, Side::Right).is_none());
+    }
+
     /// The forearm's centreline along z; the true wrist at z = 0.2 on it.
     #[test]
     fn a_wrist_near_the_centreline_moves_onto_it_and_one_off_it_is_nulled() {
