@@ -7,8 +7,11 @@
 use glam::{DVec3, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, HAND_LANDMARK_COUNT, KEYPOINT_NAMES};
 
-use crate::axis::{Axis, AxisFit, fit_axis, fit_axis_loose_and_tight, principal_direction};
-use crate::scandir::{Keypoint, KeypointSource, Keypoints};
+use crate::axis::{
+    Axis, AxisFit, SliceCircle, fit_aligned_ellipse, fit_axis, fit_axis_loose_and_tight,
+    principal_direction,
+};
+use crate::scandir::{Keypoint, KeypointSource, Keypoints, Side};
 
 /// An estimate farther than this from the others' median is an outlier, metres (unless the
 /// estimates scatter more: then 2.5 times their median distance).
@@ -167,7 +170,8 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
         u.get(k).map(|&v| axis.at(sign * v))
     };
     if upper.len() >= 400
-        && let Some(ua) = upper_axis(&upper, &fa, near_elbow)
+        && let Some(circles) = upper_axis(&upper, &fa, near_elbow)
+        && let ua = refine_upper_axis(points, &fa, &circles).unwrap_or_else(|| circles.clone())
         && let Some((on_fa, on_ua, angle)) = fa.closest_points(&ua.axis)
     {
         out.flexion = Some(angle);
@@ -176,9 +180,13 @@ pub fn centreline(points: &[Vec3], hint: DVec3) -> Option<Centreline> {
             // On the forearm's axis: it is the longer, better determined of the two.
             out.elbow = Some(on_fa);
             // The proximal end of the scan on the upper arm's axis: where its slices stop
-            // holding the limb's whole skin.
-            out.arm_start =
-                scan_end(&ua, UPPER_SLICE_M).or_else(|| proximal_end(&ua.axis, &upper, 1.0));
+            // holding the limb's whole skin. The slice counts are those of the circle fit's
+            // slices, which `END_COUNT_FRACTION` was tuned on (the ellipses' slices, cut from
+            // 30 mm past the elbow, ended 8-15 mm short on two unseen sports sessions whose
+            // counts fall steadily along the arm); the point goes onto the refitted axis.
+            out.arm_start = scan_end(&circles, UPPER_SLICE_M)
+                .map(|p| ua.axis.at(ua.axis.along(p)))
+                .or_else(|| proximal_end(&ua.axis, &upper, 1.0));
         }
         out.upper_arm = Some(ua);
     }
@@ -243,6 +251,121 @@ fn upper_axis(upper: &[Vec3], fa: &Axis, near_elbow: DVec3) -> Option<AxisFit> {
         }
     }
     best.map(|b| b.3)
+}
+
+/// The upper arm's slices nearer the elbow than this (along its axis) are left out of
+/// [`refine_upper_axis`], metres: there the skin blends into the forearm and the olecranon.
+const UPPER_REFINE_FROM_M: f64 = 0.03;
+
+/// Points farther than this from the upper arm's axis are not its skin, metres (the simulated
+/// and the template's upper arms are 80-100 mm across).
+const UPPER_REFINE_RADIUS_M: f64 = 0.07;
+
+/// A slice of the upper arm needs this many points of the centreline's 2 mm grid (a 10 mm slice
+/// of the 140 degrees of skin the ring sees holds ~250).
+const UPPER_REFINE_MIN_POINTS: usize = 40;
+
+/// The upper arm's axis refitted to the centres of ellipses whose axes lie along the elbow's
+/// flexion axis (the normal of the plane of the two axes) and across it, one per 10 mm slice.
+///
+/// The ring sees the upper arm over ~140 degrees only (the side towards the forearm and one
+/// flank), and its section is oval (in the simulator 0.88 deep for its width, wider along the
+/// flexion axis): a circle through such an arc centres 2-6 mm off the true axis (too far from the
+/// flat side, too near the round one), the line through those centres was tilted 1-6 degrees, and
+/// the elbow where it meets the forearm's axis lay 0.2-7 mm proximal of the truth (seeds 71-82).
+/// An oval section is mirror-symmetric about the plane of flexion and about the plane across it,
+/// so its axes lie along those two directions; an ellipse with its axes fixed along them fits a
+/// one-sided arc without that pull (on seeds 71-82 the elbow along the forearm -1.1..-0.2 mm,
+/// the axis within 0.2-2.9 degrees of the truth). Each pass re-cuts the slices square to the
+/// last line; it stops when the line turns less than 0.05 degrees. `None` when fewer than four
+/// slices fit (the old circle-centre axis is kept).
+fn refine_upper_axis(points: &[Vec3], fa: &Axis, ua: &AxisFit) -> Option<AxisFit> {
+    let (elbow, _, _) = fa.closest_points(&ua.axis)?;
+    let mut axis = Axis {
+        origin: elbow,
+        direction: ua.axis.direction,
+    };
+    let cut = |axis: &Axis| -> Option<AxisFit> {
+        let n = fa.direction.cross(axis.direction).try_normalize()?;
+        let m = axis.direction.cross(n);
+        let mut bins: std::collections::BTreeMap<i64, Vec<(f64, f64)>> = Default::default();
+        for p in points {
+            let d = p.as_dvec3() - axis.origin;
+            let x = d.dot(axis.direction);
+            let (u, v) = (d.dot(n), d.dot(m));
+            if x >= UPPER_REFINE_FROM_M && u * u + v * v <= UPPER_REFINE_RADIUS_M.powi(2) {
+                bins.entry((x / UPPER_SLICE_M).floor() as i64)
+                    .or_default()
+                    .push((u, v));
+            }
+        }
+        let slices: Vec<SliceCircle> = bins
+            .into_iter()
+            .filter(|(_, v)| v.len() >= UPPER_REFINE_MIN_POINTS)
+            .filter_map(|(k, v)| {
+                let (uc, vc, a, b) = fit_aligned_ellipse(&v)?;
+                let plausible =
+                    (0.015..0.1).contains(&a) && (0.015..0.1).contains(&b) && uc.hypot(vc) < 0.03;
+                let along = (k as f64 + 0.5) * UPPER_SLICE_M;
+                plausible.then(|| SliceCircle {
+                    along,
+                    centre: axis.at(along) + n * uc + m * vc,
+                    radius: (a * b).sqrt(),
+                    points: v.len(),
+                })
+            })
+            .collect();
+        if slices.len() < 4 {
+            return None;
+        }
+        let centres: Vec<Vec3> = slices.iter().map(|s| s.centre.as_vec3()).collect();
+        let (c, mut d) = principal_direction(&centres)?;
+        if d.dot(axis.direction) < 0.0 {
+            d = -d;
+        }
+        let line = Axis {
+            origin: c,
+            direction: d,
+        };
+        let rms = (slices
+            .iter()
+            .map(|s| line.distance(s.centre).powi(2))
+            .sum::<f64>()
+            / slices.len() as f64)
+            .sqrt();
+        Some(AxisFit {
+            axis: line,
+            slices,
+            rms,
+        })
+    };
+    for _ in 0..8 {
+        let fit = cut(&axis)?;
+        let turned = fit
+            .axis
+            .direction
+            .dot(axis.direction)
+            .clamp(-1.0, 1.0)
+            .acos();
+        let (on_fa, _, _) = fa.closest_points(&fit.axis)?;
+        let next = Axis {
+            origin: fit.axis.at(fit.axis.along(on_fa)),
+            direction: fit.axis.direction,
+        };
+        let shift = next.origin.distance(axis.origin);
+        axis = next;
+        if turned < 0.05f64.to_radians() && shift < 5e-5 {
+            break;
+        }
+    }
+    // The slices cut square to the final line, measured from its point nearest the elbow.
+    cut(&axis).map(|f| AxisFit {
+        axis: Axis {
+            origin: f.axis.at(f.axis.along(axis.origin)),
+            direction: f.axis.direction,
+        },
+        ..f
+    })
 }
 
 /// Below this fraction of the limb's slice point count (the median of the inner slices) the
@@ -352,6 +475,129 @@ pub fn check_wrist(k: &mut Keypoints, forearm: &Axis) {
     k.0[0].position = Some(on.to_array());
     k.0[0].note = Some(WRIST_MOVED_ONTO_CENTRELINE);
     k.0[0].note_mm = Some(off * 1e3);
+}
+
+/// `keypoints.json` note: the wrist is the median, along the forearm's centreline, of the
+/// cameras' own wrists seen from the palm's side (`note_mm`: how far it moved the merged one).
+pub const WRIST_FROM_PALM_VIEWS: &str = "wrist from the palm-side camera views";
+
+/// A camera faces the palm when its ray to the wrist runs at least this far along the back of
+/// the hand's normal (cosine; the ray enters through the palm).
+pub const PALM_FACING_COS: f64 = 0.6;
+
+/// A camera's wrist farther than this from the forearm's centreline is a misread, metres. A
+/// palm-side view looks along the back of the hand's normal, so its depth error (the lift's,
+/// -15..+8 mm by session in round 4) lies across the forearm: on seeds 71-82 the palm-side
+/// wrists lay 4-13 mm off the centreline, within 2-7 mm of the true wrist along it.
+pub const WRIST_VIEW_OFF_AXIS_M: f64 = 0.02;
+
+/// The palm-side views needed for [`wrist_from_palm_views`].
+pub const PALM_VIEWS_MIN: usize = 2;
+
+/// The wrist from the palm-side views.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PalmWrist {
+    /// On the forearm's centreline, scan frame, metres.
+    pub position: DVec3,
+    /// Palm-side views used.
+    pub views: usize,
+    /// Views with a wrist in all (every facing).
+    pub seen: usize,
+    /// Median distance of the used views from the median along the axis, mm.
+    pub spread_mm: f64,
+}
+
+impl PalmWrist {
+    /// The keypoint; `moved_mm` is how far it lies from the merged wrist, if there was one.
+    #[must_use]
+    pub fn keypoint(&self, moved_mm: Option<f64>) -> Keypoint {
+        Keypoint {
+            index: 0,
+            name: KEYPOINT_NAMES[0],
+            position: Some(self.position.to_array()),
+            source: KeypointSource::Landmarks,
+            spread_mm: Some(self.spread_mm),
+            agreed: self.views,
+            seen: self.seen,
+            note: Some(WRIST_FROM_PALM_VIEWS),
+            note_mm: moved_mm,
+        }
+    }
+}
+
+/// The wrist from every camera's own wrist (`(eye, wrist)` pairs in the scan frame), using only
+/// the views that face the palm: the median of their places along the forearm's centreline, put
+/// on it. Round 4 measured each view's error along the forearm against the simulator's truth by
+/// its facing (60 acquisitions): from the palm +1.3 mm median, from the back +6.1 (quartiles
+/// +1.6..+11.8), edge on +18.6; on seeds 71-82 the palm-side views (cosine beyond 0.6, 3-4 per
+/// rigid session) give -4.7..+3.2 mm on all eight rigid sessions, where the merged wrist was
+/// found on four (-2.0..+5.7). From the palm the wrist's crease is in sight; from the back the
+/// network guesses the joint under the carpus. The back of the hand's normal comes from the
+/// forearm's axis (distal) and the line through the two farthest apart joints of one level
+/// (MCP, PIP or DIP) on different fingers (radial), mirrored on a left arm; views farther than
+/// [`WRIST_VIEW_OFF_AXIS_M`] from the centreline are dropped. `None` without two such joints
+/// 15 mm apart or with fewer than
+/// [`PALM_VIEWS_MIN`] palm-side views.
+#[must_use]
+pub fn wrist_from_palm_views(
+    views: &[(DVec3, DVec3)],
+    forearm: &Axis,
+    landmarks: &[Keypoint],
+    side: Side,
+) -> Option<PalmWrist> {
+    // The radial direction from the two farthest apart joints of one level (MCP, PIP or DIP) on
+    // different fingers (index, middle, ring, little: radial to ulnar).
+    let joints: Vec<(usize, usize, DVec3)> = (0..4)
+        .flat_map(|finger| (0..3).map(move |level| (finger, level)))
+        .filter_map(|(finger, level)| {
+            let i = 5 + 4 * finger + level;
+            landmarks
+                .get(i)
+                .and_then(Keypoint::point)
+                .map(|p| (finger, level, p))
+        })
+        .collect();
+    let (radial, ulnar) = joints
+        .iter()
+        .flat_map(|a| {
+            joints
+                .iter()
+                .filter(move |b| b.1 == a.1 && b.0 > a.0)
+                .map(move |b| (a.2, b.2))
+        })
+        .max_by(|a, b| a.0.distance(a.1).total_cmp(&b.0.distance(b.1)))?;
+    if radial.distance(ulnar) < 0.015 {
+        return None;
+    }
+    let mut x = forearm.direction;
+    if (radial - forearm.origin).dot(x) < 0.0 {
+        x = -x;
+    }
+    let y = (radial - ulnar) - x * (radial - ulnar).dot(x);
+    let y = y.try_normalize()?;
+    let back = match side {
+        Side::Right => x.cross(y),
+        Side::Left => -x.cross(y),
+    };
+    let along: Vec<f64> = views
+        .iter()
+        .filter(|(eye, w)| {
+            let ray = (*w - *eye).normalize_or_zero();
+            ray.dot(back) > PALM_FACING_COS && forearm.distance(*w) <= WRIST_VIEW_OFF_AXIS_M
+        })
+        .map(|(_, w)| forearm.along(*w))
+        .collect();
+    if along.len() < PALM_VIEWS_MIN {
+        return None;
+    }
+    let m = median(along.clone());
+    let spread = median(along.iter().map(|u| (u - m).abs()).collect());
+    Some(PalmWrist {
+        position: forearm.at(m),
+        views: along.len(),
+        seen: views.len(),
+        spread_mm: spread * 1e3,
+    })
 }
 
 /// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,
@@ -469,6 +715,62 @@ mod tests {
         assert!((flex - 70.0).abs() < 5.0, "flexion {flex:.1} deg");
     }
 
+    /// An oval upper arm (0.88 deep for its width, wider along the flexion axis) seen over 140
+    /// degrees only, the side towards the forearm and one flank, as the ring sees it: circles
+    /// through that arc centre millimetres off its axis (the circle-centre axis passes 2.8 mm
+    /// off the arm start here); the axis-aligned ellipses keep the axis within 2 mm there and the
+    /// elbow within 1.5 mm of the truth along the forearm.
+    #[test]
+    fn a_one_sided_oval_upper_arm_keeps_its_axis_and_the_elbow() {
+        let flexion = 70f64.to_radians();
+        let up_dir = DVec3::new(
+            (std::f64::consts::PI - flexion).sin(),
+            0.0,
+            (std::f64::consts::PI - flexion).cos(),
+        );
+        let (ra, rb) = (0.043, 0.043 * 0.88);
+        let fore = tube(DVec3::ZERO, DVec3::Z, DVec3::X, 0.23, 0.042, 0.034);
+        // The upper arm's skin from the elbow to 110 mm, seen between -30 and 110 degrees from
+        // the flexion axis (+y) towards the forearm's side.
+        let e2 = up_dir.cross(DVec3::Y);
+        let mut upper = Vec::new();
+        for i in 0..=55 {
+            let u = 0.11 * f64::from(i) / 55.0;
+            for k in 0..=70 {
+                let t = (-30.0 + 2.0 * f64::from(k)).to_radians();
+                upper.push(up_dir * u + DVec3::Y * (ra * t.cos()) + e2 * (rb * t.sin()));
+            }
+        }
+        let inside_fore = |p: DVec3| {
+            p.z > 0.0 && p.z < 0.23 && (p.x / 0.042).powi(2) + (p.y / 0.034).powi(2) < 1.0
+        };
+        let inside_upper = |p: DVec3| {
+            let u = p.dot(up_dir);
+            let (y, w) = (p.y, p.dot(e2));
+            u > 0.0 && u < 0.11 && (y / ra).powi(2) + (w / rb).powi(2) < 1.0
+        };
+        let points: Vec<Vec3> = fore
+            .into_iter()
+            .filter(|p| !inside_upper(*p))
+            .chain(upper.into_iter().filter(|p| !inside_fore(*p)))
+            .map(|p| p.as_vec3())
+            .collect();
+        let c = centreline(&points, DVec3::Z).expect("centreline");
+        let elbow = c.elbow.expect("elbow found");
+        assert!(
+            elbow.z.abs() < 0.0015,
+            "elbow {:.1} mm along the forearm",
+            elbow.z * 1e3
+        );
+        let ua = c.upper_arm.expect("upper arm");
+        let across = ua.axis.distance(up_dir * 0.11);
+        assert!(
+            across < 0.002,
+            "upper arm's axis {:.1} mm off at the arm start",
+            across * 1e3
+        );
+    }
+
     /// The arm start is where the upper arm's slices stop holding the limb's whole skin: the
     /// count crossing 0.85 of the limb's, between slice centres; a square end gives the last
     /// slice's far edge.
@@ -520,6 +822,52 @@ mod tests {
         put(&mut k, 9, DVec3::new(0.005, 0.0, 0.292));
         put(&mut k, 17, DVec3::new(-0.028, 0.0, 0.285));
         k
+    }
+
+    /// Six cameras' wrists around a right hand held palm down (the forearm along z, the thumb
+    /// towards +x, so the back of the hand faces +y): the three that look from the palm's side
+    /// (from -y) give the wrist, their median along the centreline, on it; the same views on a
+    /// left arm (the back towards -y) take the other three; one palm-side view is not enough,
+    /// and a wrist 25 mm off the centreline is dropped.
+    #[test]
+    fn the_wrist_comes_from_the_views_facing_the_palm() {
+        let axis = Axis {
+            origin: DVec3::ZERO,
+            direction: DVec3::Z,
+        };
+        let k = hand_keypoints(DVec3::new(0.0, 0.0, 0.2));
+        let palm_eye = DVec3::new(0.02, -0.3, 0.15);
+        let back_eye = DVec3::new(-0.02, 0.3, 0.15);
+        let mut views = vec![
+            (palm_eye, DVec3::new(0.002, 0.010, 0.200)),
+            (palm_eye, DVec3::new(-0.003, -0.006, 0.203)),
+            (palm_eye, DVec3::new(0.0, 0.012, 0.198)),
+            (back_eye, DVec3::new(0.001, 0.004, 0.215)),
+            (back_eye, DVec3::new(0.0, -0.003, 0.221)),
+            (back_eye, DVec3::new(-0.002, 0.002, 0.217)),
+        ];
+        let w = wrist_from_palm_views(&views, &axis, &k.0, Side::Right).expect("palm views");
+        assert_eq!((w.views, w.seen), (3, 6));
+        assert!(
+            w.position.distance(DVec3::new(0.0, 0.0, 0.2)) < 1e-12,
+            "{}",
+            w.position
+        );
+        let kp = w.keypoint(Some(1.5));
+        assert_eq!(kp.note, Some(WRIST_FROM_PALM_VIEWS));
+        assert_eq!(kp.source, KeypointSource::Landmarks);
+        let w = wrist_from_palm_views(&views, &axis, &k.0, Side::Left).expect("left");
+        assert!((w.position.z - 0.217).abs() < 1e-12, "{}", w.position);
+        // A palm-side wrist 25 mm off the centreline is a misread; one view is not enough.
+        views[0].1 = DVec3::new(0.0, 0.025, 0.200);
+        views[1].1 = DVec3::new(0.0, 0.0, 0.26);
+        views[2].0 = back_eye;
+        assert!(wrist_from_palm_views(&views, &axis, &k.0, Side::Right).is_none());
+        // Without two finger joints of one level there is no radial direction.
+        let mut lone = k.clone();
+        lone.0[17] = Keypoint::missing(17);
+        lone.0[9] = Keypoint::missing(9);
+        assert!(wrist_from_palm_views(&views, &axis, &lone.0, Side::Right).is_none());
     }
 
     /// The forearm's centreline along z; the true wrist at z = 0.2 on it.
