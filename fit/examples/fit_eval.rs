@@ -196,6 +196,12 @@ fn main() {
                 fit.pose.keypoints[0],
             );
             println!("prior on the truth: {rt:?}");
+            let fore = (fit.pose.keypoints[0] - fit.pose.keypoints[21]).normalize();
+            for (name, c) in [("scan", r.and_then(|r| r.cone)), ("truth", rt.and_then(|r| r.cone))] {
+                if let Some(c) = c {
+                    println!("cone {name:5} {}", describe_cone(&c, fore));
+                }
+            }
         }
         PRIOR_CONE.with(|c| c.set(r.and_then(|r| r.cone)));
         let el = r.and_then(|r| r.elbow);
@@ -380,6 +386,7 @@ fn main() {
     println!("checks: {checks:?}");
     let s = score::score(&fit, &truth, &input.points, &input.keypoints);
     println!("{s}");
+    hidden_by_region(&fit, &truth, &input.points);
     if let Some(tk) = true_kp {
         if let (Some(e), Some(a)) = (tk[21], tk[22]) {
             bands(&fit, &truth, &input.points, e, a);
@@ -697,12 +704,12 @@ fn sectors(
             .collect()
     };
     let st = limbrig_geometry::KdTree::build(scan).unwrap();
-    let mut acc = vec![[(0.0f64, 0usize, 0usize); 12]; 4];
+    let mut acc = vec![[(0.0f64, 0usize, 0usize); 12]; 6];
     let tv = truth.vertices();
     for (p, s) in tv.iter().zip(signed) {
         let d = *p - e;
         let t = d.dot(axis);
-        if !(-0.01..0.08).contains(&t) {
+        if !(-0.01..0.12).contains(&t) {
             continue;
         }
         let r = d - axis * t;
@@ -715,7 +722,7 @@ fn sectors(
         }
         let ang = r.dot(v).atan2(r.dot(u)).to_degrees().rem_euclid(360.0);
         let k = ((ang / 30.0) as usize).min(11);
-        let b = ((t.max(0.0) / 0.02) as usize).min(3);
+        let b = ((t.max(0.0) / 0.02) as usize).min(5);
         let Some(s) = s else { continue };
         let e = &mut acc[b][k];
         e.0 += f64::from(s) * 1e3;
@@ -744,4 +751,117 @@ fn sectors(
             cells.join(" ")
         );
     }
+}
+
+/// A cone's sections at 35 %, 65 % and 100 % of its length in the elbow's frame: centre
+/// (toward the forearm, along the hinge) mm, semi-axes (major, minor) mm, the major axis'
+/// angle from the hinge (degrees).
+fn describe_cone(c: &limbrig_fit::prior::Cone, fore: glam::Vec3) -> String {
+    let u = (fore - c.axis * fore.dot(c.axis)).normalize();
+    let v = c.axis.cross(u);
+    let p = c.p;
+    let mut out = String::new();
+    for f in [0.35f64, 0.65, 1.0] {
+        let t = f * f64::from(c.length);
+        let cx = p[0] + p[1] * t;
+        let cy = p[2] + p[3] * t;
+        let centre = c.e1 * cx as f32 + c.e2 * cy as f32;
+        let a = p[4] + p[5] * t;
+        let b = p[6] + p[7] * t;
+        let dir_a = c.e1 * p[8].cos() as f32 + c.e2 * p[8].sin() as f32;
+        let (maj, min, dmaj) = if a >= b { (a, b, dir_a) } else { (b, a, c.axis.cross(dir_a)) };
+        let ang = dmaj.dot(u).atan2(dmaj.dot(v)).to_degrees();
+        let ang = (ang + 90.0).rem_euclid(180.0) - 90.0;
+        out += &format!(
+            " [{:.0}%: c ({:+.1},{:+.1}) ax {:.1}/{:.1} asp {:.3} ang {:+.0}]",
+            f * 100.0,
+            centre.dot(u) * 1e3,
+            centre.dot(v) * 1e3,
+            maj * 1e3,
+            min * 1e3,
+            min / maj,
+            ang
+        );
+    }
+    out
+}
+
+/// The hidden figure (no scan point within 3 mm) split by region (arm, forearm, hand), both
+/// directions, area-weighted, as `score` (truth and model beyond the cap plane left out).
+fn hidden_by_region(
+    fit: &limbrig_fit::FitResult,
+    truth: &limbrig_geometry::TriangleMesh,
+    scan: &[glam::Vec3],
+) {
+    let region = |v: usize| {
+        let (j, w) = fit.model.skin[v];
+        let mut s = [0.0f32; 3];
+        for k in 0..4 {
+            let name = &fit.template.bones()[usize::from(j[k])].name;
+            let r = if name.starts_with("upperarm") {
+                0
+            } else if name.starts_with("lowerarm") {
+                1
+            } else {
+                2
+            };
+            s[r] += w[k];
+        }
+        (0..3).max_by(|&a, &b| s[a].total_cmp(&s[b])).unwrap_or(0)
+    };
+    let mv = &fit.model.positions;
+    let mt = &fit.model.triangles;
+    let model = limbrig_geometry::TriangleMesh::new(mv.clone(), mt.clone()).unwrap();
+    let mb = limbrig_geometry::Bvh::build(&model).unwrap();
+    let tb = limbrig_geometry::Bvh::build(truth).unwrap();
+    let st = limbrig_geometry::KdTree::build(scan).unwrap();
+    let kp = fit.pose.keypoints;
+    let axis = (kp[22] - kp[21]).normalize();
+    let beyond = |p: glam::Vec3| (p - kp[22]).dot(axis) > 0.0;
+    let areas = |p: &[glam::Vec3], t: &[[u32; 3]]| {
+        let mut out = vec![0.0f64; p.len()];
+        for tri in t {
+            let [x, y, z] = tri.map(|i| p[i as usize]);
+            let ar = f64::from((y - x).cross(z - x).length()) / 6.0;
+            for &i in tri {
+                out[i as usize] += ar;
+            }
+        }
+        out
+    };
+    let mut acc = [(0.0f64, 0.0f64); 3];
+    let ma = areas(mv, mt);
+    for (v, c) in tb.closest_points(mv).into_iter().enumerate() {
+        let Some(c) = c else { continue };
+        if fit.model.cap[v] || beyond(mv[v]) || st.nearest_within(mv[v], 0.003).is_some() {
+            continue;
+        }
+        let d = f64::from(c.distance());
+        let r = region(v);
+        acc[r].0 += ma[v] * d * d;
+        acc[r].1 += ma[v];
+    }
+    let tv = truth.vertices();
+    let ta = areas(tv, truth.triangles());
+    for (i, c) in mb.closest_points(tv).into_iter().enumerate() {
+        let Some(c) = c else { continue };
+        if beyond(tv[i]) || st.nearest_within(tv[i], 0.003).is_some() {
+            continue;
+        }
+        let tri = mt[c.triangle as usize];
+        let corner = (0..3)
+            .max_by(|&x, &y| c.barycentric[x].total_cmp(&c.barycentric[y]))
+            .unwrap_or(0);
+        let r = region(tri[corner] as usize);
+        let d = f64::from(c.distance());
+        acc[r].0 += ta[i] * d * d;
+        acc[r].1 += ta[i];
+    }
+    let f = |x: (f64, f64)| (x.0 / x.1.max(1e-30)).sqrt() * 1e3;
+    println!(
+        "hidden by region mm: arm {:.3} forearm {:.3} hand {:.3}",
+        f(acc[0]),
+        f(acc[1]),
+        f(acc[2])
+    );
 }
