@@ -132,6 +132,19 @@ impl Cone {
         iterations: usize,
         tied: bool,
     ) -> f64 {
+        self.fit_penalised(pts, prior, iterations, tied, &|_| [0.0; PENALTIES])
+    }
+
+    /// [`Cone::fit_tied`] with extra residuals `penalty(p)` (metres, as if that many points
+    /// were off by that much: already scaled) added to the least squares.
+    fn fit_penalised(
+        &mut self,
+        pts: &[Vec3],
+        prior: Option<&[f64; 9]>,
+        iterations: usize,
+        tied: bool,
+        penalty: &dyn Fn(&[f64; 9]) -> [f64; PENALTIES],
+    ) -> f64 {
         let local: Vec<(f64, DVec2)> = pts.iter().map(|&q| self.local(q)).collect();
         let mut p = self.p;
         if tied {
@@ -147,7 +160,7 @@ impl Cone {
             if let Some(q) = prior {
                 s += PRIOR_SIGMA * PRIOR_SIGMA * local.len() as f64 * prior_term(p, q);
             }
-            s
+            s + penalty(p).iter().map(|r| r * r).sum::<f64>()
         };
         let mut gate = 0.01;
         for it in 0..iterations {
@@ -181,6 +194,37 @@ impl Cone {
                     jtr[a] += j[a] * r;
                     for b in 0..9 {
                         jtj[a][b] += j[a] * j[b];
+                    }
+                }
+            }
+            {
+                // The penalties' rows, by central differences as the points'.
+                let r0 = penalty(&p);
+                let mut jp = [[0.0f64; 9]; PENALTIES];
+                for k in 0..9 {
+                    if tied && k == 7 {
+                        continue;
+                    }
+                    let h = if k == 8 { 1e-5 } else { 1e-6 };
+                    let mut pp = p;
+                    pp[k] += h;
+                    let mut pm = p;
+                    pm[k] -= h;
+                    if tied {
+                        Self::tie(&mut pp);
+                        Self::tie(&mut pm);
+                    }
+                    let (rp, rm) = (penalty(&pp), penalty(&pm));
+                    for i in 0..PENALTIES {
+                        jp[i][k] = (rp[i] - rm[i]) / (2.0 * h);
+                    }
+                }
+                for (row, r) in jp.iter().zip(r0) {
+                    for a in 0..9 {
+                        jtr[a] += row[a] * r;
+                        for b in 0..9 {
+                            jtj[a][b] += row[a] * row[b];
+                        }
                     }
                 }
             }
@@ -563,6 +607,154 @@ fn solve9(mut m: [[f64; 9]; 9], mut r: [f64; 9]) -> Option<[f64; 9]> {
     Some(x)
 }
 
+/// What the upper arm's cone fit assumes beyond the scan's points (see [`fit_upper_cone`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConeShape {
+    /// The semi-axes taper in proportion ([`Cone::tie`]).
+    pub tied: bool,
+    /// The section's aspect (minor over major semi-axis) pulled toward `.0` with spread `.1`.
+    pub aspect: Option<(f64, f64)>,
+    /// The section's major axis pulled toward the elbow's hinge, spread in radians.
+    pub hinge_sigma: Option<f64>,
+    /// The semi-axes' taper (metres per metre along the axis) pulled toward `.0` with spread
+    /// `.1`.
+    pub taper: Option<(f64, f64)>,
+    /// A pull of one spread weighs as much as every fitted point off by this much (metres).
+    pub strength_m: f64,
+}
+
+impl ConeShape {
+    /// The cone as fitted before round 5: free, untied.
+    pub const FREE: Self = Self {
+        tied: false,
+        aspect: None,
+        hinge_sigma: None,
+        taper: None,
+        strength_m: 0.0,
+    };
+}
+
+impl ConeShape {
+    /// Round 4's cone: the semi-axes tied, nothing else assumed.
+    pub const TIED: Self = Self {
+        tied: true,
+        ..Self::FREE
+    };
+}
+
+/// The spread of the section's orientation about the elbow's hinge, radians (about 6
+/// degrees): the upper arm's section near the elbow is widest across the epicondyles, along
+/// the hinge; fitted to the whole true skin (`TRUTH_CONE=1 fit_eval`) its major axis lies 0-2
+/// degrees off the hinge on all eight rigid tuning demos.
+pub const HINGE_SIGMA: f64 = 0.1;
+/// The semi-axes' taper toward the arm start (metres per metre) and its spread: an adult's
+/// arm widens from the elbow (~265 mm round) to the middle of the upper arm (~290 mm), about
+/// 0.03 m/m of radius; the spread lets it be anything from flat to twice that.
+pub const TAPER: (f64, f64) = (0.03, 0.03);
+/// A pull of one spread weighs as much as every fitted point off by this much (metres).
+pub const SHAPE_STRENGTH_M: f64 = 3e-4;
+
+impl Default for ConeShape {
+    /// The semi-axes tied, the section's orientation pulled toward the elbow's hinge
+    /// ([`HINGE_SIGMA`]) and its taper toward an arm's ([`TAPER`]).
+    fn default() -> Self {
+        Self {
+            tied: true,
+            aspect: None,
+            hinge_sigma: Some(HINGE_SIGMA),
+            taper: Some(TAPER),
+            strength_m: SHAPE_STRENGTH_M,
+        }
+    }
+}
+
+/// Penalty rows in [`Cone::fit_penalised`] (aspect, orientation, taper).
+const PENALTIES: usize = 3;
+
+/// Fit the upper arm's elliptic cone to the scan's upper-arm points (from [`START`] of
+/// elbow -> arm start to the arm start, nearer the upper arm's axis than the forearm's):
+/// the cone, the points' RMS distance to it (within 3 mm), the start radius and the points
+/// used. `None` with too few points or a fit the points do not support.
+#[must_use]
+pub fn fit_upper_cone(
+    scan: &[Vec3],
+    elbow: Vec3,
+    arm_start: Vec3,
+    wrist: Vec3,
+    shape: &ConeShape,
+) -> Option<(Cone, f64, f64, usize)> {
+    let len = elbow.distance(arm_start);
+    if len < 0.03 {
+        return None;
+    }
+    let axis = (arm_start - elbow) / len;
+    let fore = (wrist - elbow).normalize_or_zero();
+    let in_range = |q: Vec3| {
+        let d = q - elbow;
+        let t = d.dot(axis);
+        if t < START * len || t > len {
+            return false;
+        }
+        // Nearer the upper arm's axis than the forearm's (a flexed forearm reaches in here).
+        let du = (d - axis * t).length();
+        let tf = d.dot(fore).max(0.0);
+        let df = (d - fore * tf).length();
+        du < df && du < 0.09
+    };
+    let sample: Vec<Vec3> = scan.iter().copied().filter(|q| in_range(*q)).collect();
+    if sample.len() < MIN_POINTS {
+        return None;
+    }
+    // Start from a straight round cylinder about the keypoints' axis (registration's
+    // centreline) with the points' mean radius, and fit freely: a pull toward that start
+    // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
+    let (mut sc, sample) = Cone::round_start(elbow, axis, len, sample);
+    let r0 = sc.p[4];
+    let hinge = axis.cross(fore);
+    let phi_h = if hinge.length() > STRAIGHT_SIN {
+        Some(f64::from(hinge.dot(sc.e2)).atan2(f64::from(hinge.dot(sc.e1))))
+    } else {
+        None
+    };
+    if let (Some(ph), Some(_)) = (phi_h, shape.hinge_sigma) {
+        sc.p[8] = ph;
+    }
+    if let Some((m, _)) = shape.aspect {
+        sc.p[4] = r0 / m.sqrt();
+        sc.p[6] = r0 * m.sqrt();
+    }
+    let w = (sample.len() as f64).sqrt() * shape.strength_m;
+    let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
+    let penalty = |p: &[f64; 9]| -> [f64; PENALTIES] {
+        let mut out = [0.0; PENALTIES];
+        if let Some((m, sd)) = shape.aspect {
+            let a = p[4] + p[5] * mid;
+            let b = p[6] + p[7] * mid;
+            out[0] = w * (b / a.max(1e-3) - m) / sd;
+        }
+        if let (Some(ph), Some(sd)) = (phi_h, shape.hinge_sigma) {
+            let d = (p[8] - ph + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI)
+                - std::f64::consts::FRAC_PI_2;
+            out[1] = w * d / sd;
+        }
+        if let Some((m, sd)) = shape.taper {
+            out[2] = w * (p[5] - m) / sd;
+        }
+        out
+    };
+    let rms = sc.fit_penalised(&sample, None, 40, shape.tied, &penalty);
+    if !sc.p.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    // A cone the scan cannot support (a degenerate fit, a section off by more than a template's
+    // plausible range) is not used.
+    let axes = [sc.p[4] + sc.p[5] * mid, sc.p[6] + sc.p[7] * mid];
+    if axes.iter().any(|s| !(0.6 * r0..=1.6 * r0).contains(s)) || rms > 0.002 {
+        return None;
+    }
+    Some((sc, rms, r0, sample.len()))
+}
+
 /// What the prior did.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PriorRecord {
@@ -677,31 +869,12 @@ pub fn apply_with(
     }
     let axis = (arm_start - elbow) / len;
     let fore = (wrist - elbow).normalize_or_zero();
-    let in_range = |q: Vec3| {
-        let d = q - elbow;
-        let t = d.dot(axis);
-        if t < START * len || t > len {
-            return false;
-        }
-        // Nearer the upper arm's axis than the forearm's (a flexed forearm reaches in here).
-        let du = (d - axis * t).length();
-        let tf = d.dot(fore).max(0.0);
-        let df = (d - fore * tf).length();
-        du < df && du < 0.09
+    let shape = if with_elbow {
+        ConeShape::default()
+    } else {
+        ConeShape::FREE
     };
-    let sample: Vec<Vec3> = scan.iter().copied().filter(|q| in_range(*q)).collect();
-    if sample.len() < MIN_POINTS {
-        return None;
-    }
-    // Start from a straight round cylinder about the keypoints' axis (registration's
-    // centreline) with the points' mean radius, and fit freely: a pull toward that start
-    // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
-    let (mut sc, sample) = Cone::round_start(elbow, axis, len, sample);
-    let r0 = sc.p[4];
-    let rms = sc.fit_tied(&sample, None, 40, with_elbow);
-    if !sc.p.iter().all(|v| v.is_finite()) {
-        return None;
-    }
+    let (sc, rms, r0, points) = fit_upper_cone(scan, elbow, arm_start, wrist, &shape)?;
     let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
     let axes = |p: &[f64; 9]| {
         [
@@ -710,7 +883,7 @@ pub fn apply_with(
         ]
     };
     let mut record = PriorRecord {
-        points: sample.len(),
+        points,
         rms_mm: (rms * 1e3) as f32,
         start_radius_mm: (r0 * 1e3) as f32,
         scan_axes_mm: axes(&sc.p),
@@ -718,17 +891,6 @@ pub fn apply_with(
         elbow: None,
         elbow_excess_mm: 0.0,
     };
-    // A cone the scan cannot support (a degenerate fit, a section off by more than a template's
-    // plausible range) is not used.
-    let r = record.start_radius_mm;
-    if record
-        .scan_axes_mm
-        .iter()
-        .any(|s| !(0.6 * r..=1.6 * r).contains(s))
-        || record.rms_mm > 2.0
-    {
-        return None;
-    }
     if with_elbow {
         record.elbow = Elbow::fit(scan, elbow, wrist, arm_start).map(|mut e| {
             let side = fore - axis * fore.dot(axis);
