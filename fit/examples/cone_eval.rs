@@ -4,7 +4,7 @@
 //! perimeter halfway up against the report's true upper-arm circumference.
 //!
 //! `cargo run --release -p limbrig-fit --example cone_eval -- DEMO_DIR... -- VARIANT...`
-//! VARIANT: comma-free knobs joined by `+`: `free`, `tied`, `asp=M/SD`, `hinge=SD`
+//! VARIANT: knobs joined by `+` on round 4's tied cone: `free`, `default` (this round's), `asp=M/SD`, `hinge=SD`
 //! (radians), `taper=M/SD` (m/m), `str=METRES`.
 
 #![allow(clippy::unwrap_used, clippy::print_stdout)]
@@ -13,7 +13,7 @@ use glam::Vec3;
 use limbrig_fit::prior::{self, ConeShape};
 
 fn parse(v: &str) -> ConeShape {
-    let mut s = ConeShape::default();
+    let mut s = ConeShape::TIED;
     for k in v.split('+') {
         let two = |x: &str| {
             let (a, b) = x.split_once('/').unwrap();
@@ -21,6 +21,8 @@ fn parse(v: &str) -> ConeShape {
         };
         if k == "free" {
             s = ConeShape::FREE;
+        } else if k == "default" {
+            s = ConeShape::default();
         } else if k == "tied" {
             s.tied = true;
         } else if let Some(x) = k.strip_prefix("asp=") {
@@ -62,12 +64,13 @@ fn main() {
             })
             .unwrap_or(f64::NAN);
         let kp = input.keypoints;
-        // A wrist the registration missed: the truth's (only the forearm's direction counts).
+        // A wrist the registration missed: the model's (the fit's search found it; only the
+        // forearm's direction counts).
         let w = kp[0].unwrap_or_else(|| {
             let t: serde_json::Value =
-                serde_json::from_slice(&std::fs::read(root.join("truth/truth.json")).unwrap())
+                serde_json::from_slice(&std::fs::read(root.join("model/keypoints.json")).unwrap())
                     .unwrap();
-            let v = t["keypoints_scan"][0].as_array().unwrap();
+            let v = t["keypoints"][0]["position"].as_array().unwrap();
             Vec3::new(
                 v[0].as_f64().unwrap() as f32,
                 v[1].as_f64().unwrap() as f32,

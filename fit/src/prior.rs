@@ -82,6 +82,12 @@ impl Cone {
         (c, sample)
     }
 
+    /// The direction of the cone's centre line (its axis tilted by the centre's slopes).
+    #[must_use]
+    pub fn centre_direction(&self) -> Vec3 {
+        (self.axis + self.e1 * self.p[1] as f32 + self.e2 * self.p[3] as f32).normalize_or(self.axis)
+    }
+
     /// `(t, x, y)` of a point.
     fn local(&self, q: Vec3) -> (f64, DVec2) {
         let d = q - self.origin;
@@ -683,6 +689,25 @@ pub fn fit_upper_cone(
     wrist: Vec3,
     shape: &ConeShape,
 ) -> Option<(Cone, f64, f64, usize)> {
+    let fore = shape
+        .hinge_sigma
+        .and_then(|_| Elbow::fit(scan, elbow, wrist, arm_start));
+    fit_upper_cone_with(scan, elbow, arm_start, wrist, shape, fore.as_ref().map(|e| &e.fore))
+}
+
+/// [`fit_upper_cone`] with the forearm's proximal cone ([`Elbow::fore`]) when it was fitted:
+/// the elbow's hinge is then square to the upper arm's axis and that cone's centre line (the
+/// forearm as the scan shows it; the wrist keypoint may come from a search, 10+ mm off),
+/// else to the elbow -> wrist line.
+#[must_use]
+pub fn fit_upper_cone_with(
+    scan: &[Vec3],
+    elbow: Vec3,
+    arm_start: Vec3,
+    wrist: Vec3,
+    shape: &ConeShape,
+    fore_cone: Option<&Cone>,
+) -> Option<(Cone, f64, f64, usize)> {
     let len = elbow.distance(arm_start);
     if len < 0.03 {
         return None;
@@ -710,7 +735,7 @@ pub fn fit_upper_cone(
     // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
     let (mut sc, sample) = Cone::round_start(elbow, axis, len, sample);
     let r0 = sc.p[4];
-    let hinge = axis.cross(fore);
+    let hinge = axis.cross(fore_cone.map_or(fore, Cone::centre_direction));
     let phi_h = if hinge.length() > STRAIGHT_SIN {
         Some(f64::from(hinge.dot(sc.e2)).atan2(f64::from(hinge.dot(sc.e1))))
     } else {
@@ -874,7 +899,19 @@ pub fn apply_with(
     } else {
         ConeShape::FREE
     };
-    let (sc, rms, r0, points) = fit_upper_cone(scan, elbow, arm_start, wrist, &shape)?;
+    let elbow_fit = if with_elbow {
+        Elbow::fit(scan, elbow, wrist, arm_start)
+    } else {
+        None
+    };
+    let (sc, rms, r0, points) = fit_upper_cone_with(
+        scan,
+        elbow,
+        arm_start,
+        wrist,
+        &shape,
+        elbow_fit.as_ref().map(|e| &e.fore),
+    )?;
     let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
     let axes = |p: &[f64; 9]| {
         [
@@ -892,7 +929,7 @@ pub fn apply_with(
         elbow_excess_mm: 0.0,
     };
     if with_elbow {
-        record.elbow = Elbow::fit(scan, elbow, wrist, arm_start).map(|mut e| {
+        record.elbow = elbow_fit.map(|mut e| {
             let side = fore - axis * fore.dot(axis);
             e.inside = if side.length() > STRAIGHT_SIN {
                 side.normalize()
