@@ -9,7 +9,10 @@
 //! cone about the elbow -> arm start axis (centre and both semi-axes linear along the axis, one
 //! orientation) is fitted by Levenberg-damped Gauss-Newton to the scan's upper-arm points (the
 //! Sampson distance to the ellipse of each point's section), started from a straight round
-//! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull). Then
+//! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull toward it).
+//! The scan's arc (a third of the circumference) lets the section's size, its centre across
+//! the hinge and a small turn trade off, so the fit pulls the section's major axis toward the
+//! elbow's hinge and its taper toward an arm's ([`ConeShape`], [`HINGE_SIGMA`], [`TAPER`]). Then
 //! ([`apply`]) the posed template's upper arm is moved onto the cone (radially within each
 //! section, ramped in from the elbow), and the surface
 //! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
@@ -1025,6 +1028,69 @@ mod tests {
                 assert!(r.abs() < 3e-4, "{r}");
             }
         }
+    }
+
+    /// The ring's view of an upper arm: a third of its circumference (the elbow's inside and
+    /// one side of the hinge), 0.3 mm noise. The truth is an elliptic cone (aspect 0.88, the
+    /// major axis along the hinge, tapering 0.03 m/m, its centre 3 mm off the keypoints' line
+    /// across the hinge). Fitted with the hinge and taper pulls ([`ConeShape::default`]) the
+    /// hidden two thirds land within a few tenths of a millimetre; round 4's tied cone, free
+    /// to trade its size against its centre and a turn, lands farther.
+    #[test]
+    fn the_hinge_and_taper_pulls_hold_the_hidden_side_of_a_one_sided_arc() {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let elbow = Vec3::ZERO;
+        let arm_start = Vec3::new(0.0, 0.11, 0.0);
+        let a = 110f32.to_radians();
+        let fore = Vec3::new(a.sin(), a.cos(), 0.0);
+        let wrist = fore * 0.25;
+        // Round the upper arm: u toward the forearm (+X), v along the hinge (-Z).
+        let (u, v) = (Vec3::X, -Vec3::Z);
+        let surface = |t: f32, deg: f32| {
+            let th = deg.to_radians();
+            let major = 0.046 + 0.03 * t;
+            let minor = 0.88 * major;
+            Vec3::Y * t + u * (0.002 + minor * th.cos()) + v * (0.003 + major * th.sin())
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+        let noise = rand_distr::Normal::new(0.0f32, 3e-4).unwrap();
+        let mut scan = Vec::new();
+        for i in 0..=110 {
+            let t = i as f32 * 1e-3;
+            for k in 0..40 {
+                let q = surface(t, 240.0 + 3.0 * k as f32);
+                let r = (q - Vec3::Y * t).normalize();
+                scan.push(q + r * noise.sample(&mut rng));
+            }
+        }
+        // The forearm's proximal part, seen all round.
+        let side = fore.cross(Vec3::Z).normalize();
+        for i in 30..=100 {
+            let t = i as f32 * 1e-3;
+            for k in 0..120 {
+                let th = (3.0 * k as f32).to_radians();
+                scan.push(fore * t + (side * th.cos() + Vec3::Z * th.sin()) * 0.04);
+            }
+        }
+        let hidden_rms = |shape: &ConeShape| {
+            let (c, _, _, _) = fit_upper_cone(&scan, elbow, arm_start, wrist, shape).unwrap();
+            let mut s = 0.0f64;
+            let mut n = 0usize;
+            for i in 0..=14 {
+                let t = 0.04 + 0.005 * i as f32;
+                for k in 0..48 {
+                    let q = surface(t, 5.0 * k as f32);
+                    s += f64::from(c.project(q).distance(q)).powi(2);
+                    n += 1;
+                }
+            }
+            (s / n as f64).sqrt() * 1e3
+        };
+        let shaped = hidden_rms(&ConeShape::default());
+        let tied = hidden_rms(&ConeShape::TIED);
+        assert!(shaped < 0.5, "shaped {shaped:.2} mm (tied {tied:.2})");
+        assert!(shaped < tied, "shaped {shaped:.2} mm, tied {tied:.2}");
     }
 
     /// A flexed elbow (110 degrees between the segments) whose upper arm widens by 3 mm at the
