@@ -377,16 +377,7 @@ pub struct Elbow {
     pub excess: [f32; SLICES],
     /// Unit vector square to the upper arm's axis toward the forearm (the elbow's inside).
     pub inside: Vec3,
-    /// The fillet's radius (metres) by which the skin bridges the upper arm's cone and the
-    /// closed forearm ([`Elbow::union_target`]'s smooth minimum), read off the seen side
-    /// ([`Elbow::measure`]); 0 = the plain union.
-    pub fillet: f32,
 }
-
-/// Fillet radii tried on the seen side ([`Elbow::measure`]), metres, this far apart...
-pub const FILLET_STEP_M: f32 = 0.004;
-/// ...up to this.
-pub const FILLET_MAX_M: f32 = 0.04;
 
 /// An elbow whose segments' axes make a smaller sine than this (flexed less than about 12
 /// degrees) counts as straight: no inside ([`Elbow::angular_weight`]).
@@ -460,7 +451,6 @@ impl Elbow {
             fore,
             excess: [0.0; SLICES],
             inside: Vec3::ZERO,
-            fillet: 0.0,
         })
     }
 
@@ -478,40 +468,6 @@ impl Elbow {
     /// Measure the seen excess per slice over the union of `upper` and the closed forearm;
     /// `pts` the scan's upper-arm points near the elbow.
     fn measure(&mut self, upper: &Cone, pts: &[Vec3]) {
-        // The fillet first: the radius whose bridged union the seen points lie closest to
-        // (every fourth point, within 12 mm of it).
-        let excess_of = |e: &Self, q: Vec3| -> Option<f64> {
-            let t = (q - upper.origin).dot(upper.axis);
-            if !(0.0..SLICE_M * SLICES as f32).contains(&t) {
-                return None;
-            }
-            let m = e.union_target(upper, q);
-            let (_, xy) = upper.local(q);
-            let (c, _, _, _) = Cone::section(&upper.p, f64::from(t));
-            let (_, mxy) = upper.local(m);
-            let d = (xy - c).length() - (mxy - c).length();
-            (d.abs() < 0.012).then_some(d)
-        };
-        let steps = (FILLET_MAX_M / FILLET_STEP_M).round() as usize;
-        let mut best = (f64::INFINITY, 0.0f32);
-        for i in 0..=steps {
-            let mut e = *self;
-            e.fillet = FILLET_STEP_M * i as f32;
-            let (mut s, mut n) = (0.0f64, 0usize);
-            for &q in pts.iter().step_by(4) {
-                if let Some(d) = excess_of(&e, q) {
-                    s += d * d;
-                    n += 1;
-                }
-            }
-            if n >= SLICE_MIN_POINTS {
-                let ms = s / n as f64;
-                if ms < best.0 {
-                    best = (ms, e.fillet);
-                }
-            }
-        }
-        self.fillet = best.1;
         let mut acc = [(0.0f64, 0usize); SLICES];
         for &q in pts {
             let t = (q - upper.origin).dot(upper.axis);
@@ -579,10 +535,7 @@ impl Elbow {
         m + (m - centre).normalize_or_zero() * e
     }
 
-    /// The union's surface along `q`'s ray (see [`Elbow::target`], without the excess): the
-    /// last point along the ray from `q`'s section centre on `upper` inside the upper arm's
-    /// cone or the closed forearm, the two bridged by a fillet of radius [`Elbow::fillet`]
-    /// (a polynomial smooth minimum of their distances).
+    /// The union's surface along `q`'s ray (see [`Elbow::target`], without the excess).
     fn union_target(&self, upper: &Cone, q: Vec3) -> Vec3 {
         let (t, _) = upper.local(q);
         let (c, _, _, _) = Cone::section(&upper.p, t);
@@ -595,25 +548,13 @@ impl Elbow {
         }
         let dir = (q - centre) / r;
         let su = on_upper.distance(centre);
-        let k = self.fillet;
-        let inside = |s: f32| {
-            let x = centre + dir * s;
-            let du = s - su;
-            if k <= 0.0 {
-                return du <= 0.0 || self.rho(x) <= 1.0;
-            }
-            let df = self.distance(x);
-            let h = (k - (du - df).abs()).max(0.0) / k;
-            du.min(df) - h * h * k * 0.25 <= 0.0
-        };
-        // The last crossing along the ray within twice the upper arm's radius (everything up
-        // to the upper arm's own surface is inside).
+        // The forearm's last crossing along the ray within twice the upper arm's radius.
         let far = 2.0 * su;
         let n = 48;
         let mut last_in = None;
-        for i in (0..=n).rev() {
-            let s = su + (far - su) * i as f32 / n as f32;
-            if inside(s) {
+        for k in (0..=n).rev() {
+            let s = far * k as f32 / n as f32;
+            if self.rho(centre + dir * s) <= 1.0 {
                 last_in = Some(s);
                 break;
             }
@@ -621,24 +562,16 @@ impl Elbow {
         let Some(s_in) = last_in else {
             return on_upper;
         };
-        let (mut lo, mut hi) = (s_in, (s_in + (far - su) / n as f32).min(far));
+        let (mut lo, mut hi) = (s_in, (s_in + far / n as f32).min(far));
         for _ in 0..20 {
             let mid = 0.5 * (lo + hi);
-            if inside(mid) {
+            if self.rho(centre + dir * mid) <= 1.0 {
                 lo = mid;
             } else {
                 hi = mid;
             }
         }
         if lo > su { centre + dir * lo } else { on_upper }
-    }
-
-    /// Approximate signed distance of `x` to the closed forearm (metres, + outside): the
-    /// elliptic radius' excess over 1 times the section's mean semi-axis.
-    fn distance(&self, x: Vec3) -> f32 {
-        let (t, _) = self.fore.local(x);
-        let (_, a, b, _) = Cone::section(&self.fore.p, t.max(0.0));
-        ((self.rho(x) - 1.0) * 0.5 * (a + b)) as f32
     }
 }
 
@@ -1211,13 +1144,15 @@ mod tests {
             let got = (x[0] - Vec3::Y * x[0].y).length();
             if with_elbow {
                 let e = r.elbow.unwrap();
-                eprintln!(
-                    "fillet {} mm, excess {} mm, at 10 mm {} mm; got {} vs {}",
-                    e.fillet * 1e3,
-                    r.elbow_excess_mm,
-                    e.excess_at(0.01) * 1e3,
-                    got * 1e3,
-                    truth * 1e3
+                assert!(
+                    (r.elbow_excess_mm - 3.0).abs() < 0.5,
+                    "{}",
+                    r.elbow_excess_mm
+                );
+                assert!(
+                    (e.excess_at(0.01) - 0.002).abs() < 4e-4,
+                    "{}",
+                    e.excess_at(0.01)
                 );
                 assert!(
                     (got - truth).abs() < 6e-4,
