@@ -661,7 +661,7 @@ pub const HINGE_SIGMA: f64 = 0.1;
 /// 0.03 m/m of radius; the spread lets it be anything from flat to twice that.
 pub const TAPER: (f64, f64) = (0.03, 0.03);
 /// A pull of one spread weighs as much as every fitted point off by this much (metres).
-pub const SHAPE_STRENGTH_M: f64 = 3e-4;
+pub const SHAPE_STRENGTH_M: f64 = 1e-4;
 
 impl Default for ConeShape {
     /// The semi-axes tied, the section's orientation pulled toward the elbow's hinge
@@ -1089,6 +1089,7 @@ mod tests {
         };
         let shaped = hidden_rms(&ConeShape::default());
         let tied = hidden_rms(&ConeShape::TIED);
+        eprintln!("hidden RMS: shaped {shaped:.3} mm, tied {tied:.3} mm");
         assert!(shaped < 0.5, "shaped {shaped:.2} mm (tied {tied:.2})");
         assert!(shaped < tied, "shaped {shaped:.2} mm, tied {tied:.2}");
     }
@@ -1142,6 +1143,7 @@ mod tests {
             )
             .unwrap();
             let got = (x[0] - Vec3::Y * x[0].y).length();
+            eprintln!("with_elbow {with_elbow}: {} vs {} mm", got * 1e3, truth * 1e3);
             if with_elbow {
                 let e = r.elbow.unwrap();
                 assert!(
