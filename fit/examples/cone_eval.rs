@@ -98,7 +98,13 @@ fn main() {
                     return None;
                 }
                 let f = t / len;
-                let b = if f < 0.55 { 0 } else if f < 0.8 { 1 } else { 2 };
+                let b = if f < 0.55 {
+                    0
+                } else if f < 0.8 {
+                    1
+                } else {
+                    2
+                };
                 Some((q, b, st.nearest_within(q, 0.003).is_some()))
             })
             .collect();

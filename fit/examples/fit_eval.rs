@@ -197,7 +197,10 @@ fn main() {
             );
             println!("prior on the truth: {rt:?}");
             let fore = (fit.pose.keypoints[0] - fit.pose.keypoints[21]).normalize();
-            for (name, c) in [("scan", r.and_then(|r| r.cone)), ("truth", rt.and_then(|r| r.cone))] {
+            for (name, c) in [
+                ("scan", r.and_then(|r| r.cone)),
+                ("truth", rt.and_then(|r| r.cone)),
+            ] {
                 if let Some(c) = c {
                     println!("cone {name:5} {}", describe_cone(&c, fore));
                 }
@@ -769,7 +772,11 @@ fn describe_cone(c: &limbrig_fit::prior::Cone, fore: glam::Vec3) -> String {
         let a = p[4] + p[5] * t;
         let b = p[6] + p[7] * t;
         let dir_a = c.e1 * p[8].cos() as f32 + c.e2 * p[8].sin() as f32;
-        let (maj, min, dmaj) = if a >= b { (a, b, dir_a) } else { (b, a, c.axis.cross(dir_a)) };
+        let (maj, min, dmaj) = if a >= b {
+            (a, b, dir_a)
+        } else {
+            (b, a, c.axis.cross(dir_a))
+        };
         let ang = dmaj.dot(u).atan2(dmaj.dot(v)).to_degrees();
         let ang = (ang + 90.0).rem_euclid(180.0) - 90.0;
         out += &format!(

@@ -88,7 +88,8 @@ impl Cone {
     /// The direction of the cone's centre line (its axis tilted by the centre's slopes).
     #[must_use]
     pub fn centre_direction(&self) -> Vec3 {
-        (self.axis + self.e1 * self.p[1] as f32 + self.e2 * self.p[3] as f32).normalize_or(self.axis)
+        (self.axis + self.e1 * self.p[1] as f32 + self.e2 * self.p[3] as f32)
+            .normalize_or(self.axis)
     }
 
     /// `(t, x, y)` of a point.
@@ -695,7 +696,14 @@ pub fn fit_upper_cone(
     let fore = shape
         .hinge_sigma
         .and_then(|_| Elbow::fit(scan, elbow, wrist, arm_start));
-    fit_upper_cone_with(scan, elbow, arm_start, wrist, shape, fore.as_ref().map(|e| &e.fore))
+    fit_upper_cone_with(
+        scan,
+        elbow,
+        arm_start,
+        wrist,
+        shape,
+        fore.as_ref().map(|e| &e.fore),
+    )
 }
 
 /// [`fit_upper_cone`] with the forearm's proximal cone ([`Elbow::fore`]) when it was fitted:
@@ -1143,7 +1151,11 @@ mod tests {
             )
             .unwrap();
             let got = (x[0] - Vec3::Y * x[0].y).length();
-            eprintln!("with_elbow {with_elbow}: {} vs {} mm", got * 1e3, truth * 1e3);
+            eprintln!(
+                "with_elbow {with_elbow}: {} vs {} mm",
+                got * 1e3,
+                truth * 1e3
+            );
             if with_elbow {
                 let e = r.elbow.unwrap();
                 assert!(
