@@ -109,6 +109,34 @@ fn main() {
             })
             .collect();
         let name = root.file_name().unwrap().to_string_lossy().to_string();
+        if std::env::var_os("TIME").is_some() {
+            // CPU per cone fit (the forearm's cone given, as `prior::apply_with` has it).
+            let cpu = || -> f64 {
+                let s = std::fs::read_to_string("/proc/self/stat").unwrap();
+                let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
+                (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) * 10.0
+            };
+            let fore = prior::Elbow::fit(&input.points, e, w, a);
+            for v in &variants {
+                let shape = parse(v);
+                let c0 = cpu();
+                let reps = 50;
+                for _ in 0..reps {
+                    std::hint::black_box(prior::fit_upper_cone_with(
+                        &input.points,
+                        e,
+                        a,
+                        w,
+                        &shape,
+                        fore.as_ref().map(|f| &f.fore),
+                    ));
+                }
+                println!(
+                    "{name:32} {v:28} cpu {:.1} ms per fit",
+                    (cpu() - c0) / f64::from(reps)
+                );
+            }
+        }
         for (vi, v) in variants.iter().enumerate() {
             let shape = parse(v);
             let Some((c, rms, _, n)) = prior::fit_upper_cone(&input.points, e, a, w, &shape) else {
