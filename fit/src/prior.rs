@@ -9,7 +9,10 @@
 //! cone about the elbow -> arm start axis (centre and both semi-axes linear along the axis, one
 //! orientation) is fitted by Levenberg-damped Gauss-Newton to the scan's upper-arm points (the
 //! Sampson distance to the ellipse of each point's section), started from a straight round
-//! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull). Then
+//! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull toward it).
+//! The scan's arc (a third of the circumference) lets the section's size, its centre across
+//! the hinge and a small turn trade off, so the fit pulls the section's major axis toward the
+//! elbow's hinge and its taper toward an arm's ([`ConeShape`], [`HINGE_SIGMA`], [`TAPER`]). Then
 //! ([`apply`]) the posed template's upper arm is moved onto the cone (radially within each
 //! section, ramped in from the elbow), and the surface
 //! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
@@ -82,6 +85,13 @@ impl Cone {
         (c, sample)
     }
 
+    /// The direction of the cone's centre line (its axis tilted by the centre's slopes).
+    #[must_use]
+    pub fn centre_direction(&self) -> Vec3 {
+        (self.axis + self.e1 * self.p[1] as f32 + self.e2 * self.p[3] as f32)
+            .normalize_or(self.axis)
+    }
+
     /// `(t, x, y)` of a point.
     fn local(&self, q: Vec3) -> (f64, DVec2) {
         let d = q - self.origin;
@@ -132,6 +142,19 @@ impl Cone {
         iterations: usize,
         tied: bool,
     ) -> f64 {
+        self.fit_penalised(pts, prior, iterations, tied, &|_| [0.0; PENALTIES])
+    }
+
+    /// [`Cone::fit_tied`] with extra residuals `penalty(p)` (metres, as if that many points
+    /// were off by that much: already scaled) added to the least squares.
+    fn fit_penalised(
+        &mut self,
+        pts: &[Vec3],
+        prior: Option<&[f64; 9]>,
+        iterations: usize,
+        tied: bool,
+        penalty: &dyn Fn(&[f64; 9]) -> [f64; PENALTIES],
+    ) -> f64 {
         let local: Vec<(f64, DVec2)> = pts.iter().map(|&q| self.local(q)).collect();
         let mut p = self.p;
         if tied {
@@ -147,7 +170,7 @@ impl Cone {
             if let Some(q) = prior {
                 s += PRIOR_SIGMA * PRIOR_SIGMA * local.len() as f64 * prior_term(p, q);
             }
-            s
+            s + penalty(p).iter().map(|r| r * r).sum::<f64>()
         };
         let mut gate = 0.01;
         for it in 0..iterations {
@@ -181,6 +204,37 @@ impl Cone {
                     jtr[a] += j[a] * r;
                     for b in 0..9 {
                         jtj[a][b] += j[a] * j[b];
+                    }
+                }
+            }
+            {
+                // The penalties' rows, by central differences as the points'.
+                let r0 = penalty(&p);
+                let mut jp = [[0.0f64; 9]; PENALTIES];
+                for k in 0..9 {
+                    if tied && k == 7 {
+                        continue;
+                    }
+                    let h = if k == 8 { 1e-5 } else { 1e-6 };
+                    let mut pp = p;
+                    pp[k] += h;
+                    let mut pm = p;
+                    pm[k] -= h;
+                    if tied {
+                        Self::tie(&mut pp);
+                        Self::tie(&mut pm);
+                    }
+                    let (rp, rm) = (penalty(&pp), penalty(&pm));
+                    for i in 0..PENALTIES {
+                        jp[i][k] = (rp[i] - rm[i]) / (2.0 * h);
+                    }
+                }
+                for (row, r) in jp.iter().zip(r0) {
+                    for a in 0..9 {
+                        jtr[a] += row[a] * r;
+                        for b in 0..9 {
+                            jtj[a][b] += row[a] * row[b];
+                        }
                     }
                 }
             }
@@ -563,6 +617,180 @@ fn solve9(mut m: [[f64; 9]; 9], mut r: [f64; 9]) -> Option<[f64; 9]> {
     Some(x)
 }
 
+/// What the upper arm's cone fit assumes beyond the scan's points (see [`fit_upper_cone`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConeShape {
+    /// The semi-axes taper in proportion ([`Cone::tie`]).
+    pub tied: bool,
+    /// The section's aspect (minor over major semi-axis) pulled toward `.0` with spread `.1`.
+    pub aspect: Option<(f64, f64)>,
+    /// The section's major axis pulled toward the elbow's hinge, spread in radians.
+    pub hinge_sigma: Option<f64>,
+    /// The semi-axes' taper (metres per metre along the axis) pulled toward `.0` with spread
+    /// `.1`.
+    pub taper: Option<(f64, f64)>,
+    /// A pull of one spread weighs as much as every fitted point off by this much (metres).
+    pub strength_m: f64,
+}
+
+impl ConeShape {
+    /// The cone as fitted before round 5: free, untied.
+    pub const FREE: Self = Self {
+        tied: false,
+        aspect: None,
+        hinge_sigma: None,
+        taper: None,
+        strength_m: 0.0,
+    };
+}
+
+impl ConeShape {
+    /// Round 4's cone: the semi-axes tied, nothing else assumed.
+    pub const TIED: Self = Self {
+        tied: true,
+        ..Self::FREE
+    };
+}
+
+/// The spread of the section's orientation about the elbow's hinge, radians (about 6
+/// degrees): the upper arm's section near the elbow is widest across the epicondyles, along
+/// the hinge; fitted to the whole true skin (`TRUTH_CONE=1 fit_eval`) its major axis lies 0-2
+/// degrees off the hinge on all eight rigid tuning demos.
+pub const HINGE_SIGMA: f64 = 0.1;
+/// The semi-axes' taper toward the arm start (metres per metre) and its spread: an adult's
+/// arm widens from the elbow (~265 mm round) to the middle of the upper arm (~290 mm), about
+/// 0.03 m/m of radius; the spread lets it be anything from flat to twice that.
+pub const TAPER: (f64, f64) = (0.03, 0.03);
+/// A pull of one spread weighs as much as every fitted point off by this much (metres).
+pub const SHAPE_STRENGTH_M: f64 = 1e-4;
+
+impl Default for ConeShape {
+    /// The semi-axes tied, the section's orientation pulled toward the elbow's hinge
+    /// ([`HINGE_SIGMA`]) and its taper toward an arm's ([`TAPER`]).
+    fn default() -> Self {
+        Self {
+            tied: true,
+            aspect: None,
+            hinge_sigma: Some(HINGE_SIGMA),
+            taper: Some(TAPER),
+            strength_m: SHAPE_STRENGTH_M,
+        }
+    }
+}
+
+/// Penalty rows in [`Cone::fit_penalised`] (aspect, orientation, taper).
+const PENALTIES: usize = 3;
+
+/// Fit the upper arm's elliptic cone to the scan's upper-arm points (from [`START`] of
+/// elbow -> arm start to the arm start, nearer the upper arm's axis than the forearm's):
+/// the cone, the points' RMS distance to it (within 3 mm), the start radius and the points
+/// used. `None` with too few points or a fit the points do not support.
+#[must_use]
+pub fn fit_upper_cone(
+    scan: &[Vec3],
+    elbow: Vec3,
+    arm_start: Vec3,
+    wrist: Vec3,
+    shape: &ConeShape,
+) -> Option<(Cone, f64, f64, usize)> {
+    let fore = shape
+        .hinge_sigma
+        .and_then(|_| Elbow::fit(scan, elbow, wrist, arm_start));
+    fit_upper_cone_with(
+        scan,
+        elbow,
+        arm_start,
+        wrist,
+        shape,
+        fore.as_ref().map(|e| &e.fore),
+    )
+}
+
+/// [`fit_upper_cone`] with the forearm's proximal cone ([`Elbow::fore`]) when it was fitted:
+/// the elbow's hinge is then square to the upper arm's axis and that cone's centre line (the
+/// forearm as the scan shows it; the wrist keypoint may come from a search, 10+ mm off),
+/// else to the elbow -> wrist line.
+#[must_use]
+pub fn fit_upper_cone_with(
+    scan: &[Vec3],
+    elbow: Vec3,
+    arm_start: Vec3,
+    wrist: Vec3,
+    shape: &ConeShape,
+    fore_cone: Option<&Cone>,
+) -> Option<(Cone, f64, f64, usize)> {
+    let len = elbow.distance(arm_start);
+    if len < 0.03 {
+        return None;
+    }
+    let axis = (arm_start - elbow) / len;
+    let fore = (wrist - elbow).normalize_or_zero();
+    let in_range = |q: Vec3| {
+        let d = q - elbow;
+        let t = d.dot(axis);
+        if t < START * len || t > len {
+            return false;
+        }
+        // Nearer the upper arm's axis than the forearm's (a flexed forearm reaches in here).
+        let du = (d - axis * t).length();
+        let tf = d.dot(fore).max(0.0);
+        let df = (d - fore * tf).length();
+        du < df && du < 0.09
+    };
+    let sample: Vec<Vec3> = scan.iter().copied().filter(|q| in_range(*q)).collect();
+    if sample.len() < MIN_POINTS {
+        return None;
+    }
+    // Start from a straight round cylinder about the keypoints' axis (registration's
+    // centreline) with the points' mean radius, and fit freely: a pull toward that start
+    // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
+    let (mut sc, sample) = Cone::round_start(elbow, axis, len, sample);
+    let r0 = sc.p[4];
+    let hinge = axis.cross(fore_cone.map_or(fore, Cone::centre_direction));
+    let phi_h = if hinge.length() > STRAIGHT_SIN {
+        Some(f64::from(hinge.dot(sc.e2)).atan2(f64::from(hinge.dot(sc.e1))))
+    } else {
+        None
+    };
+    if let (Some(ph), Some(_)) = (phi_h, shape.hinge_sigma) {
+        sc.p[8] = ph;
+    }
+    if let Some((m, _)) = shape.aspect {
+        sc.p[4] = r0 / m.sqrt();
+        sc.p[6] = r0 * m.sqrt();
+    }
+    let w = (sample.len() as f64).sqrt() * shape.strength_m;
+    let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
+    let penalty = |p: &[f64; 9]| -> [f64; PENALTIES] {
+        let mut out = [0.0; PENALTIES];
+        if let Some((m, sd)) = shape.aspect {
+            let a = p[4] + p[5] * mid;
+            let b = p[6] + p[7] * mid;
+            out[0] = w * (b / a.max(1e-3) - m) / sd;
+        }
+        if let (Some(ph), Some(sd)) = (phi_h, shape.hinge_sigma) {
+            let d = (p[8] - ph + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI)
+                - std::f64::consts::FRAC_PI_2;
+            out[1] = w * d / sd;
+        }
+        if let Some((m, sd)) = shape.taper {
+            out[2] = w * (p[5] - m) / sd;
+        }
+        out
+    };
+    let rms = sc.fit_penalised(&sample, None, 40, shape.tied, &penalty);
+    if !sc.p.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    // A cone the scan cannot support (a degenerate fit, a section off by more than a template's
+    // plausible range) is not used.
+    let axes = [sc.p[4] + sc.p[5] * mid, sc.p[6] + sc.p[7] * mid];
+    if axes.iter().any(|s| !(0.6 * r0..=1.6 * r0).contains(s)) || rms > 0.002 {
+        return None;
+    }
+    Some((sc, rms, r0, sample.len()))
+}
+
 /// What the prior did.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PriorRecord {
@@ -677,31 +905,24 @@ pub fn apply_with(
     }
     let axis = (arm_start - elbow) / len;
     let fore = (wrist - elbow).normalize_or_zero();
-    let in_range = |q: Vec3| {
-        let d = q - elbow;
-        let t = d.dot(axis);
-        if t < START * len || t > len {
-            return false;
-        }
-        // Nearer the upper arm's axis than the forearm's (a flexed forearm reaches in here).
-        let du = (d - axis * t).length();
-        let tf = d.dot(fore).max(0.0);
-        let df = (d - fore * tf).length();
-        du < df && du < 0.09
+    let shape = if with_elbow {
+        ConeShape::default()
+    } else {
+        ConeShape::FREE
     };
-    let sample: Vec<Vec3> = scan.iter().copied().filter(|q| in_range(*q)).collect();
-    if sample.len() < MIN_POINTS {
-        return None;
-    }
-    // Start from a straight round cylinder about the keypoints' axis (registration's
-    // centreline) with the points' mean radius, and fit freely: a pull toward that start
-    // ([`PRIOR_SIGMA`]) was better on two scans and 15x worse on a third (see its docs).
-    let (mut sc, sample) = Cone::round_start(elbow, axis, len, sample);
-    let r0 = sc.p[4];
-    let rms = sc.fit_tied(&sample, None, 40, with_elbow);
-    if !sc.p.iter().all(|v| v.is_finite()) {
-        return None;
-    }
+    let elbow_fit = if with_elbow {
+        Elbow::fit(scan, elbow, wrist, arm_start)
+    } else {
+        None
+    };
+    let (sc, rms, r0, points) = fit_upper_cone_with(
+        scan,
+        elbow,
+        arm_start,
+        wrist,
+        &shape,
+        elbow_fit.as_ref().map(|e| &e.fore),
+    )?;
     let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
     let axes = |p: &[f64; 9]| {
         [
@@ -710,7 +931,7 @@ pub fn apply_with(
         ]
     };
     let mut record = PriorRecord {
-        points: sample.len(),
+        points,
         rms_mm: (rms * 1e3) as f32,
         start_radius_mm: (r0 * 1e3) as f32,
         scan_axes_mm: axes(&sc.p),
@@ -718,19 +939,8 @@ pub fn apply_with(
         elbow: None,
         elbow_excess_mm: 0.0,
     };
-    // A cone the scan cannot support (a degenerate fit, a section off by more than a template's
-    // plausible range) is not used.
-    let r = record.start_radius_mm;
-    if record
-        .scan_axes_mm
-        .iter()
-        .any(|s| !(0.6 * r..=1.6 * r).contains(s))
-        || record.rms_mm > 2.0
-    {
-        return None;
-    }
     if with_elbow {
-        record.elbow = Elbow::fit(scan, elbow, wrist, arm_start).map(|mut e| {
+        record.elbow = elbow_fit.map(|mut e| {
             let side = fore - axis * fore.dot(axis);
             e.inside = if side.length() > STRAIGHT_SIN {
                 side.normalize()
@@ -828,6 +1038,70 @@ mod tests {
         }
     }
 
+    /// The ring's view of an upper arm: a third of its circumference (the elbow's inside and
+    /// one side of the hinge), 0.3 mm noise. The truth is an elliptic cone (aspect 0.88, the
+    /// major axis along the hinge, tapering 0.03 m/m, its centre 3 mm off the keypoints' line
+    /// across the hinge). Fitted with the hinge and taper pulls ([`ConeShape::default`]) the
+    /// hidden two thirds land within a few tenths of a millimetre; round 4's tied cone, free
+    /// to trade its size against its centre and a turn, lands farther.
+    #[test]
+    fn the_hinge_and_taper_pulls_hold_the_hidden_side_of_a_one_sided_arc() {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let elbow = Vec3::ZERO;
+        let arm_start = Vec3::new(0.0, 0.11, 0.0);
+        let a = 110f32.to_radians();
+        let fore = Vec3::new(a.sin(), a.cos(), 0.0);
+        let wrist = fore * 0.25;
+        // Round the upper arm: u toward the forearm (+X), v along the hinge (-Z).
+        let (u, v) = (Vec3::X, -Vec3::Z);
+        let surface = |t: f32, deg: f32| {
+            let th = deg.to_radians();
+            let major = 0.046 + 0.03 * t;
+            let minor = 0.88 * major;
+            Vec3::Y * t + u * (0.002 + minor * th.cos()) + v * (0.003 + major * th.sin())
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+        let noise = rand_distr::Normal::new(0.0f32, 3e-4).unwrap();
+        let mut scan = Vec::new();
+        for i in 0..=110 {
+            let t = i as f32 * 1e-3;
+            for k in 0..40 {
+                let q = surface(t, 240.0 + 3.0 * k as f32);
+                let r = (q - Vec3::Y * t).normalize();
+                scan.push(q + r * noise.sample(&mut rng));
+            }
+        }
+        // The forearm's proximal part, seen all round.
+        let side = fore.cross(Vec3::Z).normalize();
+        for i in 30..=100 {
+            let t = i as f32 * 1e-3;
+            for k in 0..120 {
+                let th = (3.0 * k as f32).to_radians();
+                scan.push(fore * t + (side * th.cos() + Vec3::Z * th.sin()) * 0.04);
+            }
+        }
+        let hidden_rms = |shape: &ConeShape| {
+            let (c, _, _, _) = fit_upper_cone(&scan, elbow, arm_start, wrist, shape).unwrap();
+            let mut s = 0.0f64;
+            let mut n = 0usize;
+            for i in 0..=14 {
+                let t = 0.04 + 0.005 * i as f32;
+                for k in 0..48 {
+                    let q = surface(t, 5.0 * k as f32);
+                    s += f64::from(c.project(q).distance(q)).powi(2);
+                    n += 1;
+                }
+            }
+            (s / n as f64).sqrt() * 1e3
+        };
+        let shaped = hidden_rms(&ConeShape::default());
+        let tied = hidden_rms(&ConeShape::TIED);
+        eprintln!("hidden RMS: shaped {shaped:.3} mm, tied {tied:.3} mm");
+        assert!(shaped < 0.5, "shaped {shaped:.2} mm (tied {tied:.2})");
+        assert!(shaped < tied, "shaped {shaped:.2} mm, tied {tied:.2}");
+    }
+
     /// A flexed elbow (110 degrees between the segments) whose upper arm widens by 3 mm at the
     /// joint, fading over 30 mm: the scan sees half of the upper arm (away from its inside)
     /// and all of the forearm's proximal part. The elbow's prior puts a hidden vertex on the
@@ -877,6 +1151,11 @@ mod tests {
             )
             .unwrap();
             let got = (x[0] - Vec3::Y * x[0].y).length();
+            eprintln!(
+                "with_elbow {with_elbow}: {} vs {} mm",
+                got * 1e3,
+                truth * 1e3
+            );
             if with_elbow {
                 let e = r.elbow.unwrap();
                 assert!(
