@@ -20,6 +20,7 @@
 
 pub mod axis;
 pub mod coarse;
+pub mod fingers;
 pub mod keypoints;
 pub mod multiview;
 pub mod scandir;

@@ -1,0 +1,389 @@
+//! The fingers' joints from the scan: each phalanx's axis from the scan's own finger surface,
+//! the merged landmarks moved across onto those axes, and each fingertip from where the scan's
+//! finger ends.
+//!
+//! The landmark network places a joint 1-2 mm off its phalanx's axis (across) and 2-8 mm along
+//! it; the ring sees the fingers all round (18 views), so the skin of one phalanx fixes its axis
+//! to a fraction of a millimetre. Per phalanx (between two merged landmarks): the scan points
+//! nearest that segment of all the hand's known segments (so not a neighbour finger's), whose
+//! normals face away from it, in the segment's middle (clear of the joints' bulges and the
+//! palm's web). Each such point's normal line passes through the axis of a surface of revolution
+//! (a round cone, a cylinder), whatever part of the round the views covered, so the axis is the
+//! line through the points where the normal lines pass closest to the current axis (iterated
+//! from the landmarks' segment, outliers dropped). A joint then moves to the point nearest the
+//! axes of the phalanges it joins, held along them by its landmark (two nearly straight
+//! phalanges do not fix where along them the joint lies; a bent one does). A fingertip keypoint
+//! (the distal phalanx's end, the centre of the tip's round cap) moves to where the scan's cap
+//! puts it: one cap radius inside the skin's end along the distal axis. A finger the scan does
+//! not show, or whose fit does not hold together, keeps its landmarks.
+
+use glam::{DVec3, Vec3};
+use limbrig_geometry::keypoints::HAND_LANDMARK_COUNT;
+use rayon::prelude::*;
+
+use crate::axis::{Axis, principal_direction};
+use crate::scandir::{KeypointSource, Keypoints};
+
+/// `keypoints.json` note: a joint moved onto the scan's phalanx axes.
+pub const MOVED_ONTO_PHALANX_AXES: &str = "moved onto the scan's phalanx axes";
+/// `keypoints.json` note: a fingertip placed from where the scan's finger ends.
+pub const TIP_FROM_SCAN: &str = "fingertip from the scan's finger end";
+
+/// Scan points farther than this from every finger segment are not a finger's, metres.
+const NEAR_SEGMENT_M: f64 = 0.016;
+/// Where along a phalanx (fractions of the landmarks' segment) its skin is taken for the axis:
+/// past the proximal joint's bulge (and, on the proximal phalanx, the palm's web) and short of
+/// the distal one's.
+const AXIS_SPAN: [[f64; 2]; 3] = [[0.40, 0.80], [0.20, 0.80], [0.15, 0.75]];
+/// A normal line's closest point to the axis is a centre estimate when it lies this deep under
+/// its skin point, metres (finger radii are 5-12 mm).
+const DEPTH_M: [f64; 2] = [0.003, 0.016];
+/// Fewest centre estimates for a phalanx's axis.
+const MIN_POINTS: usize = 60;
+/// An axis that turned more than this from its landmarks' segment is not trusted, radians.
+const MAX_TURN: f64 = 0.44; // 25 deg
+/// A joint that would move farther than this is left where the landmarks put it, metres.
+const MAX_MOVE_M: f64 = 0.008;
+/// The landmark's weight along the axes (against 1 per axis across): with two phalanges bent by
+/// theta the intersection weighs sin^2(theta) against it, so a bend of 13 degrees or more decides.
+const LANDMARK_WEIGHT: f64 = 0.05;
+
+/// One phalanx's axis from the scan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhalanxAxis {
+    /// The axis (origin at the proximal landmark's foot, direction proximal to distal).
+    pub axis: Axis,
+    /// Median distance of its skin points from the axis, metres.
+    pub radius: f64,
+    /// Centre estimates the axis was fitted to.
+    pub points: usize,
+    /// RMS distance of those from the axis, metres.
+    pub rms: f64,
+}
+
+/// What the refinement did per landmark.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FingerRefinement {
+    /// Per digit (thumb, index, middle, ring, little) and phalanx (proximal, middle, distal; the
+    /// thumb's metacarpal slot is empty) the fitted axis.
+    pub axes: [[Option<PhalanxAxis>; 3]; 5],
+    /// Per hand landmark how far it moved, metres (`None`: kept).
+    pub moved: [Option<f64>; HAND_LANDMARK_COUNT],
+}
+
+impl FingerRefinement {
+    /// Landmarks moved.
+    #[must_use]
+    pub fn count(&self) -> usize {
+        self.moved.iter().flatten().count()
+    }
+}
+
+/// The landmark indices of digit `d`'s phalanges `(proximal joint, distal joint)`, by slot
+/// (proximal, middle, distal phalanx); the thumb's first slot (its metacarpal, inside the
+/// thenar's soft tissue) is not fitted.
+fn phalanx(d: usize, s: usize) -> Option<(usize, usize)> {
+    let base = 1 + 4 * d;
+    if d == 0 {
+        // Thumb: CMC, MCP, IP, TIP; its proximal phalanx MCP -> IP sits in slot 1.
+        return match s {
+            1 => Some((base + 1, base + 2)),
+            2 => Some((base + 2, base + 3)),
+            _ => None,
+        };
+    }
+    Some((base + s, base + s + 1))
+}
+
+/// A finger segment between two landmarks (its index in digit/slot order).
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    digit: usize,
+    slot: usize,
+    a: DVec3,
+    b: DVec3,
+}
+
+impl Segment {
+    fn length(&self) -> f64 {
+        self.a.distance(self.b)
+    }
+    /// Distance of `p` from the segment, the distal phalanx's running on beyond its tip
+    /// landmark by `extend` (the skin beyond the tip keypoint).
+    fn distance(&self, p: DVec3, extend: f64) -> f64 {
+        let d = self.b - self.a;
+        let l2 = d.length_squared().max(1e-12);
+        let hi = 1.0 + extend / l2.sqrt();
+        let t = ((p - self.a).dot(d) / l2).clamp(0.0, hi);
+        p.distance(self.a + d * t)
+    }
+}
+
+/// Skin beyond the tip landmark the distal segment claims, metres.
+const TIP_EXTEND_M: f64 = 0.014;
+
+/// Refine the hand landmarks of `k` (indices 1-20; the wrist is the centreline's) from the
+/// merged scan `points` with outward `normals`. Only landmarks from the network
+/// ([`KeypointSource::Landmarks`]) move; each moved one gets a note and how far it moved.
+#[must_use]
+pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRefinement {
+    let mut out = FingerRefinement::default();
+    if points.len() != normals.len() || points.is_empty() {
+        return out;
+    }
+    let lm = |i: usize| {
+        let kp = &k.0[i];
+        if kp.source == KeypointSource::Landmarks {
+            kp.point()
+        } else {
+            None
+        }
+    };
+    let mut segments = Vec::new();
+    for d in 0..5 {
+        for s in 0..3 {
+            if let Some((i, j)) = phalanx(d, s)
+                && let (Some(a), Some(b)) = (lm(i), lm(j))
+                && a.distance(b) > 0.008
+            {
+                segments.push(Segment {
+                    digit: d,
+                    slot: s,
+                    a,
+                    b,
+                });
+            }
+        }
+    }
+    if segments.is_empty() {
+        return out;
+    }
+    // Each scan point to its nearest segment (none beyond NEAR_SEGMENT_M); the box round the
+    // segments first (most of the scan is the arm).
+    let margin = DVec3::splat(NEAR_SEGMENT_M + TIP_EXTEND_M);
+    let (lo, hi) = segments.iter().fold(
+        (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+        |(lo, hi), s| (lo.min(s.a).min(s.b), hi.max(s.a).max(s.b)),
+    );
+    let (lo, hi) = ((lo - margin).as_vec3(), (hi + margin).as_vec3());
+    let owner: Vec<(usize, u8)> = points
+        .par_iter()
+        .enumerate()
+        .filter_map(|(pi, p)| {
+            if p.cmplt(lo).any() || p.cmpgt(hi).any() {
+                return None;
+            }
+            let p = p.as_dvec3();
+            let mut best = (NEAR_SEGMENT_M, None);
+            for (i, s) in segments.iter().enumerate() {
+                let ext = if s.slot == 2 { TIP_EXTEND_M } else { 0.0 };
+                let d = s.distance(p, ext);
+                if d < best.0 {
+                    best = (d, Some(i as u8));
+                }
+            }
+            best.1.map(|o| (pi, o))
+        })
+        .collect();
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); segments.len()];
+    for &(pi, o) in &owner {
+        members[usize::from(o)].push(pi);
+    }
+    let fits: Vec<Option<PhalanxAxis>> = segments
+        .par_iter()
+        .zip(members.par_iter())
+        .map(|(s, m)| fit_phalanx(s, m, points, normals))
+        .collect();
+    for (s, f) in segments.iter().zip(&fits) {
+        out.axes[s.digit][s.slot] = *f;
+    }
+    // Joints: the point nearest the axes of the phalanges they join, held along by the landmark.
+    let mut new_pos: Vec<(usize, DVec3, &'static str)> = Vec::new();
+    for d in 0..5 {
+        let base = 1 + 4 * d;
+        let first = if d == 0 { 1 } else { 0 };
+        for j in first..3 {
+            let idx = base + j;
+            let Some(l) = lm(idx) else { continue };
+            let axes: Vec<Axis> = [j.checked_sub(1), Some(j)]
+                .into_iter()
+                .flatten()
+                .filter(|&s| s < 3)
+                .filter_map(|s| out.axes[d][s].map(|a| a.axis))
+                .collect();
+            if axes.is_empty() {
+                continue;
+            }
+            let p = nearest_to_lines(l, &axes);
+            new_pos.push((idx, p, MOVED_ONTO_PHALANX_AXES));
+        }
+        // The tip: the distal phalanx's cap centre from the scan.
+        if let Some(dist) = out.axes[d][2]
+            && let Some(seg) = segments
+                .iter()
+                .zip(&members)
+                .find(|(s, _)| s.digit == d && s.slot == 2)
+            && let Some(p) = tip_from_cap(&dist, seg.0, seg.1, points)
+        {
+            new_pos.push((base + 3, p, TIP_FROM_SCAN));
+        }
+    }
+    for (idx, p, note) in new_pos {
+        let kp = &mut k.0[idx];
+        let Some(old) = kp.point() else { continue };
+        let moved = old.distance(p);
+        if moved > MAX_MOVE_M || !p.is_finite() {
+            continue;
+        }
+        kp.position = Some(p.to_array());
+        kp.note = Some(note);
+        kp.note_mm = Some(moved * 1e3);
+        out.moved[idx] = Some(moved);
+    }
+    out
+}
+
+/// The point minimising the squared distances to `axes` plus [`LANDMARK_WEIGHT`] times its
+/// squared distance from the landmark `l`.
+fn nearest_to_lines(l: DVec3, axes: &[Axis]) -> DVec3 {
+    let mut m = nalgebra::Matrix3::<f64>::identity() * LANDMARK_WEIGHT;
+    let mut r = nalgebra::Vector3::new(l.x, l.y, l.z) * LANDMARK_WEIGHT;
+    for a in axes {
+        let u = nalgebra::Vector3::new(a.direction.x, a.direction.y, a.direction.z);
+        let o = nalgebra::Vector3::new(a.origin.x, a.origin.y, a.origin.z);
+        let proj = nalgebra::Matrix3::<f64>::identity() - u * u.transpose();
+        m += proj;
+        r += proj * o;
+    }
+    match m.try_inverse() {
+        Some(inv) => {
+            let p = inv * r;
+            DVec3::new(p.x, p.y, p.z)
+        }
+        None => l,
+    }
+}
+
+/// Fit one phalanx's axis from its member points.
+fn fit_phalanx(
+    s: &Segment,
+    members: &[usize],
+    points: &[Vec3],
+    normals: &[Vec3],
+) -> Option<PhalanxAxis> {
+    let len = s.length();
+    let u0 = (s.b - s.a).normalize();
+    let mut axis = Axis {
+        origin: s.a,
+        direction: u0,
+    };
+    let [lo, hi] = AXIS_SPAN[s.slot];
+    let mut result = None;
+    let mut max_off = 0.004;
+    for _ in 0..4 {
+        let mut centres = Vec::with_capacity(members.len());
+        let mut radii = Vec::with_capacity(members.len());
+        for &pi in members {
+            let p = points[pi].as_dvec3();
+            let n = normals[pi].as_dvec3();
+            let t = axis.along(p) / len;
+            if !(lo..=hi).contains(&t) {
+                continue;
+            }
+            let foot = axis.at(axis.along(p));
+            let radial = p - foot;
+            let rho = radial.length();
+            if rho < DEPTH_M[0] || rho > DEPTH_M[1] {
+                continue;
+            }
+            // The normal faces away from the axis, and mostly across it.
+            if n.dot(radial / rho) < 0.6 || n.dot(axis.direction).abs() > 0.6 {
+                continue;
+            }
+            let Some(c) = closest_on_line_to_axis(p, n, &axis) else {
+                continue;
+            };
+            let depth = (p - c).dot(n);
+            if !(DEPTH_M[0]..=DEPTH_M[1]).contains(&depth) || axis.distance(c) > max_off {
+                continue;
+            }
+            centres.push(c.as_vec3());
+            radii.push(rho);
+        }
+        if centres.len() < MIN_POINTS {
+            return None;
+        }
+        let (c, mut dir) = principal_direction(&centres)?;
+        if dir.dot(u0) < 0.0 {
+            dir = -dir;
+        }
+        if dir.dot(u0).clamp(-1.0, 1.0).acos() > MAX_TURN {
+            return None;
+        }
+        let fitted = Axis {
+            origin: c,
+            direction: dir,
+        };
+        // Origin at the proximal landmark's foot.
+        let fitted = Axis {
+            origin: fitted.at(fitted.along(s.a)),
+            direction: dir,
+        };
+        let d2: Vec<f64> = centres
+            .iter()
+            .map(|q| fitted.distance(q.as_dvec3()).powi(2))
+            .collect();
+        let rms = (d2.iter().sum::<f64>() / d2.len() as f64).sqrt();
+        radii.sort_by(f64::total_cmp);
+        result = Some(PhalanxAxis {
+            axis: fitted,
+            radius: radii[radii.len() / 2],
+            points: centres.len(),
+            rms,
+        });
+        axis = fitted;
+        max_off = (3.0 * rms).clamp(0.0015, 0.004);
+    }
+    result
+}
+
+/// The point of the line `p + s n` closest to the axis.
+fn closest_on_line_to_axis(p: DVec3, n: DVec3, axis: &Axis) -> Option<DVec3> {
+    let u = axis.direction;
+    let w = p - axis.origin;
+    let b = n.dot(u);
+    let denom = 1.0 - b * b;
+    if denom < 1e-6 {
+        return None;
+    }
+    let s = (b * w.dot(u) - w.dot(n)) / denom;
+    Some(p + n * s)
+}
+
+/// The fingertip keypoint (the distal phalanx's end, the centre of its round cap) from the
+/// scan's cap: each skin point of the cap (within 0.75 radius of the axis, beyond the middle of
+/// the phalanx) puts the cap's centre `sqrt(r^2 - rho^2)` behind it along the axis.
+fn tip_from_cap(
+    dist: &PhalanxAxis,
+    seg: &Segment,
+    members: &[usize],
+    points: &[Vec3],
+) -> Option<DVec3> {
+    let a = &dist.axis;
+    let r = dist.radius;
+    let half = a.along(seg.a.lerp(seg.b, 0.5));
+    let mut centres: Vec<f64> = members
+        .iter()
+        .filter_map(|&pi| {
+            let p = points[pi].as_dvec3();
+            let t = a.along(p);
+            let rho = a.distance(p);
+            (t > half && rho < 0.75 * r).then(|| t - (r * r - rho * rho).max(0.0).sqrt())
+        })
+        .collect();
+    if centres.len() < 10 {
+        return None;
+    }
+    centres.sort_by(f64::total_cmp);
+    Some(a.at(centres[centres.len() / 2]))
+}
