@@ -119,6 +119,116 @@ impl Segment {
     }
 }
 
+/// The knuckle's dorsal crest is sought this far along the proximal phalanx's axis from the
+/// MCP landmark, metres (the network's MCPs lie 0-8 mm distal of the joint).
+const KNUCKLE_SEARCH_M: [f64; 2] = [-0.024, 0.012];
+/// Half-width of the dorsal sector whose skin gives the knuckle's profile, radians.
+const KNUCKLE_SECTOR: f64 = 0.35;
+/// The crest must stand this much above the skin 10 mm on either side of it, metres.
+const KNUCKLE_PROMINENCE_M: f64 = 0.0005;
+/// The MCP joint centre lies this far distal of the knuckle's crest along the proximal phalanx,
+/// metres, per finger (index, middle, ring, little): the crest is the metacarpal head's dorsal
+/// top, over the joint centre. On the demo sessions of seeds 71-82 (true axes, 1 mm bins) the
+/// crest of the skin's distance from the axis lay 2.0 / 1.3 / 1.6 / 0.0 mm proximal of the true
+/// MCP (scatter 0.8 mm); with the scan's axes the little finger's MCPs still came out 0.9-1.6 mm
+/// distal with 1.2 mm, so its 0.0 stands.
+pub const MCP_DISTAL_OF_KNUCKLE_M: [f64; 4] = [0.0020, 0.0013, 0.0016, 0.0];
+/// `keypoints.json` note: an MCP placed on its phalanx's axis under the knuckle's crest.
+pub const MCP_FROM_KNUCKLE: &str = "MCP on the scan's phalanx axis under the knuckle";
+/// An MCP moves at most this far (the network's are up to 8 mm distal), metres.
+const MAX_MCP_MOVE_M: f64 = 0.011;
+
+/// Where along the proximal phalanx's `axis` (coordinate) the knuckle's dorsal crest lies: the
+/// skin's distance from the axis in a narrow dorsal sector, 1 mm bins (the 10th percentile:
+/// a neighbour finger's skin lies farther out), smoothed over 3 bins; the largest interior
+/// value standing [`KNUCKLE_PROMINENCE_M`] above the skin 10 mm either side. The dorsal side
+/// is the one whose skin stays low proximally (the palm's pad rises on the palmar side).
+fn knuckle(
+    axis: &Axis,
+    lateral: DVec3,
+    l: DVec3,
+    in_box: &[usize],
+    points: &[Vec3],
+) -> Option<f64> {
+    let u = axis.direction;
+    let e1 = u.cross(lateral).try_normalize()?;
+    let e2 = u.cross(e1);
+    let t0 = axis.along(l) + KNUCKLE_SEARCH_M[0];
+    let bins = ((KNUCKLE_SEARCH_M[1] - KNUCKLE_SEARCH_M[0]) / 0.001).round() as usize;
+    let mut sides = [vec![Vec::new(); bins], vec![Vec::new(); bins]];
+    for &pi in in_box {
+        let p = points[pi].as_dvec3();
+        let t = axis.along(p);
+        let b = ((t - t0) / 0.001).floor();
+        if b < 0.0 || b >= bins as f64 {
+            continue;
+        }
+        let w = p - axis.at(t);
+        let rho = w.length();
+        if rho > 0.025 || rho < 1e-4 {
+            continue;
+        }
+        let (x, y) = (w.dot(e1), w.dot(e2));
+        let ang = y.atan2(x);
+        let side = if ang.abs() < KNUCKLE_SECTOR {
+            0
+        } else if ang.abs() > std::f64::consts::PI - KNUCKLE_SECTOR {
+            1
+        } else {
+            continue;
+        };
+        sides[side][b as usize].push(rho);
+    }
+    let profile = |v: &mut Vec<Vec<f64>>| -> Vec<Option<f64>> {
+        v.iter_mut()
+            .map(|b| {
+                if b.len() < 3 {
+                    return None;
+                }
+                b.sort_by(f64::total_cmp);
+                Some(b[b.len() / 10])
+            })
+            .collect()
+    };
+    let [mut s0, mut s1] = sides;
+    let (p0, p1) = (profile(&mut s0), profile(&mut s1));
+    // The dorsal side: lower over the first 6 mm (proximal).
+    let far = |p: &[Option<f64>]| p[..6].iter().flatten().copied().fold(f64::NAN, f64::max);
+    let (f0, f1) = (far(&p0), far(&p1));
+    let prof = match (f0.is_nan(), f1.is_nan()) {
+        (false, false) if f0 <= f1 => p0,
+        (false, false) => p1,
+        _ => return None,
+    };
+    let smooth: Vec<Option<f64>> = (0..bins)
+        .map(|i| {
+            if i == 0 || i + 1 >= bins {
+                return None;
+            }
+            Some((prof[i - 1]? + prof[i]? + prof[i + 1]?) / 3.0)
+        })
+        .collect();
+    let (k, peak) = smooth
+        .iter()
+        .enumerate()
+        .filter_map(|(i, v)| v.map(|v| (i, v)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))?;
+    let low = |i: Option<usize>| i.and_then(|i| smooth.get(i).copied().flatten());
+    let (before, after) = (low(k.checked_sub(10)), low(Some(k + 10)));
+    if !(before? < peak - KNUCKLE_PROMINENCE_M && after? < peak - KNUCKLE_PROMINENCE_M) {
+        return None;
+    }
+    // Sub-bin: the parabola through the crest and its neighbours.
+    let (a, c) = (low(Some(k - 1))?, low(Some(k + 1))?);
+    let den = a - 2.0 * peak + c;
+    let frac = if den < -1e-9 {
+        (0.5 * (a - c) / den).clamp(-0.5, 0.5)
+    } else {
+        0.0
+    };
+    Some(t0 + (k as f64 + 0.5 + frac) * 0.001)
+}
+
 /// Skin beyond the tip landmark the distal segment claims, metres.
 const TIP_EXTEND_M: f64 = 0.014;
 
@@ -166,14 +276,14 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         |(lo, hi), s| (lo.min(s.a).min(s.b), hi.max(s.a).max(s.b)),
     );
     let (lo, hi) = ((lo - margin).as_vec3(), (hi + margin).as_vec3());
-    let owner: Vec<(usize, u8)> = points
+    let in_box: Vec<usize> = (0..points.len())
+        .into_par_iter()
+        .filter(|&pi| !(points[pi].cmplt(lo).any() || points[pi].cmpgt(hi).any()))
+        .collect();
+    let owner: Vec<(usize, u8)> = in_box
         .par_iter()
-        .enumerate()
-        .filter_map(|(pi, p)| {
-            if p.cmplt(lo).any() || p.cmpgt(hi).any() {
-                return None;
-            }
-            let p = p.as_dvec3();
+        .filter_map(|&pi| {
+            let p = points[pi].as_dvec3();
             let mut best = (NEAR_SEGMENT_M, None);
             for (i, s) in segments.iter().enumerate() {
                 let ext = if s.slot == 2 { TIP_EXTEND_M } else { 0.0 };
@@ -197,7 +307,13 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
     for (s, f) in segments.iter().zip(&fits) {
         out.axes[s.digit][s.slot] = *f;
     }
-    // Joints: the point nearest the axes of the phalanges they join, held along by the landmark.
+    // Across the hand (index towards little finger): the MCPs' or PIPs' landmarks.
+    let lateral = [(5, 17), (6, 18), (5, 13), (9, 17), (6, 14), (10, 18)]
+        .into_iter()
+        .find_map(|(i, j)| Some(lm(j)? - lm(i)?))
+        .and_then(DVec3::try_normalize);
+    // Joints: the point nearest the axes of the phalanges they join, held along by the landmark;
+    // a finger's MCP along its proximal phalanx under the knuckle's crest.
     let mut new_pos: Vec<(usize, DVec3, &'static str)> = Vec::new();
     for d in 0..5 {
         let base = 1 + 4 * d;
@@ -212,6 +328,18 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 .filter_map(|s| out.axes[d][s].map(|a| a.axis))
                 .collect();
             if axes.is_empty() {
+                continue;
+            }
+            if j == 0
+                && d > 0
+                && let (Some(prox), Some(lat)) = (out.axes[d][0], lateral)
+                && let Some(t) = knuckle(&prox.axis, lat, l, &in_box, points)
+            {
+                new_pos.push((
+                    idx,
+                    prox.axis.at(t + MCP_DISTAL_OF_KNUCKLE_M[d - 1]),
+                    MCP_FROM_KNUCKLE,
+                ));
                 continue;
             }
             let p = nearest_to_lines(l, &axes);
@@ -232,7 +360,12 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         let kp = &mut k.0[idx];
         let Some(old) = kp.point() else { continue };
         let moved = old.distance(p);
-        if moved > MAX_MOVE_M || !p.is_finite() {
+        let limit = if note == MCP_FROM_KNUCKLE {
+            MAX_MCP_MOVE_M
+        } else {
+            MAX_MOVE_M
+        };
+        if moved > limit || !p.is_finite() {
             continue;
         }
         kp.position = Some(p.to_array());
