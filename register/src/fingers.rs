@@ -29,6 +29,9 @@ pub const MOVED_ONTO_PHALANX_AXES: &str = "moved onto the scan's phalanx axes";
 /// `keypoints.json` note: a fingertip placed from where the scan's finger ends.
 pub const TIP_FROM_SCAN: &str = "fingertip from the scan's finger end";
 
+/// The notes the refinement writes (read back by `keypoints.json`'s reader).
+pub const NOTES: [&str; 3] = [MOVED_ONTO_PHALANX_AXES, TIP_FROM_SCAN, MCP_FROM_KNUCKLE];
+
 /// Scan points farther than this from every finger segment are not a finger's, metres.
 const NEAR_SEGMENT_M: f64 = 0.016;
 /// Where along a phalanx (fractions of the landmarks' segment) its skin is taken for the axis:
@@ -519,4 +522,175 @@ fn tip_from_cap(
     }
     centres.sort_by(f64::total_cmp);
     Some(a.at(centres[centres.len() / 2]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scandir::Keypoint;
+    use limbrig_sim::patient::{BodySize, Patient, PatientParams, Preset, Side};
+
+    /// The simulated patient's skin (vertices, outward normals) and true keypoints.
+    fn sim_hand() -> (Vec<Vec3>, Vec<Vec3>, Vec<DVec3>) {
+        let params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
+        let patient = Patient::build(&params).expect("patient");
+        let normals = patient.mesh.compute_vertex_normals();
+        let truth = patient.keypoints.iter().map(|p| p.as_dvec3()).collect();
+        (patient.mesh.vertices().to_vec(), normals, truth)
+    }
+
+    /// The network's kind of errors on every hand landmark but the wrist: 1.5 mm across the
+    /// phalanx (alternating sides), MCPs 5 mm distal, PIPs/DIPs 1.5 mm along (alternating), tips
+    /// 2.5 mm short.
+    fn perturbed(truth: &[DVec3]) -> Keypoints {
+        let mut k = Keypoints::default();
+        let put = |k: &mut Keypoints, i: usize, p: DVec3| {
+            k.0[i] = Keypoint {
+                position: Some(p.to_array()),
+                source: KeypointSource::Landmarks,
+                agreed: 2,
+                seen: 2,
+                ..Keypoint::missing(i)
+            };
+        };
+        put(&mut k, 0, truth[0]);
+        for i in 1..21 {
+            let d = (i - 1) / 4;
+            let j = (i - 1) % 4;
+            let base = 1 + 4 * d;
+            let (a, b) = if j < 3 {
+                (base + j, base + j + 1)
+            } else {
+                (base + 2, base + 3)
+            };
+            let u = (truth[b] - truth[a]).normalize();
+            let across = u.any_orthonormal_vector() * if i % 2 == 0 { 1.5e-3 } else { -1.5e-3 };
+            let along = match j {
+                0 => 5e-3,
+                3 => -2.5e-3,
+                _ if i % 2 == 0 => 1.5e-3,
+                _ => -1.5e-3,
+            };
+            put(&mut k, i, truth[i] + across + u * along);
+        }
+        k
+    }
+
+    fn errors(k: &Keypoints, truth: &[DVec3], which: &[usize]) -> Vec<f64> {
+        which
+            .iter()
+            .map(|&i| k.0[i].point().expect("kept").distance(truth[i]))
+            .collect()
+    }
+
+    fn median(mut v: Vec<f64>) -> f64 {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    }
+
+    /// On the simulated patient's skin the refinement brings the perturbed landmarks back to
+    /// the true joints: the fingers' MCPs under the knuckles, the joints onto the phalanx axes,
+    /// the tips from the caps; and a finger the scan does not show keeps its landmarks.
+    #[test]
+    fn the_scan_brings_a_sim_hands_landmarks_to_the_true_joints() {
+        let (points, normals, truth) = sim_hand();
+        let start = perturbed(&truth);
+        // All but the thumb's CMC (never refined) and MCP (no knuckle: kept along).
+        let scored: Vec<usize> = (1..21).filter(|&i| i != 1 && i != 2).collect();
+        let mut k = start.clone();
+        let r = refine(&mut k, &points, &normals);
+        let before = errors(&start, &truth, &scored);
+        let after = errors(&k, &truth, &scored);
+        let (mb, ma) = (median(before.clone()), median(after.clone()));
+        let worst = after.iter().copied().fold(0.0, f64::max);
+        eprintln!(
+            "refined {}: median {:.2} -> {:.2} mm, max {:.2} -> {:.2} mm",
+            r.count(),
+            mb * 1e3,
+            ma * 1e3,
+            before.iter().copied().fold(0.0, f64::max) * 1e3,
+            worst * 1e3
+        );
+        for (&i, e) in scored.iter().zip(&after) {
+            eprintln!("  {:12} {:.2} mm", k.0[i].name, e * 1e3);
+        }
+        assert_eq!(r.count(), 19, "every landmark but the thumb's CMC moved");
+        assert!(
+            ma < 0.5 * mb,
+            "median {:.2} -> {:.2} mm",
+            mb * 1e3,
+            ma * 1e3
+        );
+        assert!(ma < 1.0e-3, "median {:.2} mm", ma * 1e3);
+        assert!(worst < 2.0e-3, "worst {:.2} mm", worst * 1e3);
+        for tip in [8, 12, 16, 20] {
+            let e = k.0[tip].point().expect("tip").distance(truth[tip]);
+            assert!(e < 1.0e-3, "{} {:.2} mm", k.0[tip].name, e * 1e3);
+            assert_eq!(k.0[tip].note, Some(TIP_FROM_SCAN));
+        }
+        for mcp in [5, 9, 13, 17] {
+            assert_eq!(k.0[mcp].note, Some(MCP_FROM_KNUCKLE));
+        }
+
+        // The ring finger out of the scan (every point within 20 mm of its joints or its tip's
+        // skin): its landmarks stay as they were, the others still move.
+        let ring: Vec<DVec3> = (13..17).map(|i| truth[i]).collect();
+        let keep: Vec<bool> = points
+            .iter()
+            .map(|p| {
+                let p = p.as_dvec3();
+                !ring.windows(2).any(|w| {
+                    Segment {
+                        digit: 3,
+                        slot: 0,
+                        a: w[0],
+                        b: w[1],
+                    }
+                    .distance(p, 0.012)
+                        < 0.02
+                })
+            })
+            .collect();
+        let pts: Vec<Vec3> = points
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(p, _)| *p)
+            .collect();
+        let nrm: Vec<Vec3> = normals
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(n, _)| *n)
+            .collect();
+        assert!(pts.len() < points.len());
+        let mut k = start.clone();
+        let r = refine(&mut k, &pts, &nrm);
+        for i in 13..17 {
+            assert_eq!(k.0[i], start.0[i], "{} kept", k.0[i].name);
+            assert!(r.moved[i].is_none());
+        }
+        assert!(r.axes[3].iter().all(Option::is_none));
+        assert!(
+            r.count() >= 14,
+            "the other fingers still refined: {}",
+            r.count()
+        );
+    }
+
+    /// No scan, no normals or no landmarks: nothing moves.
+    #[test]
+    fn nothing_to_refine_from_leaves_the_keypoints() {
+        let truth: Vec<DVec3> = (0..23)
+            .map(|i| DVec3::new(0.01 * i as f64, 0.0, 0.0))
+            .collect();
+        let start = perturbed(&truth);
+        let mut k = start.clone();
+        assert_eq!(refine(&mut k, &[], &[]).count(), 0);
+        assert_eq!(k, start);
+        let pts = vec![Vec3::ZERO; 10];
+        assert_eq!(refine(&mut k, &pts, &pts[..5]).count(), 0);
+        let mut none = Keypoints::default();
+        assert_eq!(refine(&mut none, &pts, &pts).count(), 0);
+    }
 }

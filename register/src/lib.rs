@@ -813,8 +813,14 @@ pub fn register(
     let wrist_final = centreline
         .as_ref()
         .and_then(|c| wrist_along(&merged_final, &c.forearm.axis, landmarks[0].point()));
-    let kps = keypoints::assemble(landmarks, centreline.as_ref(), &opts.overrides);
+    let mut kps = keypoints::assemble(landmarks, centreline.as_ref(), &opts.overrides);
     timings.push(("keypoints", ms(t5)));
+    // The fingers' joints and tips from the scan's finger skin (overrides are left alone).
+    let t6 = Instant::now();
+    if let Some(normals) = scan.normals() {
+        let _ = fingers::refine(&mut kps, scan.positions(), normals);
+    }
+    timings.push(("fingers", ms(t6)));
 
     let acquisitions = (0..n)
         .map(|k| {

@@ -313,7 +313,11 @@ pub const KEYPOINT_NOTES: [&str; 3] = [
 ];
 
 fn known_note(text: &str) -> Option<&'static str> {
-    KEYPOINT_NOTES.iter().copied().find(|n| *n == text)
+    KEYPOINT_NOTES
+        .iter()
+        .chain(crate::fingers::NOTES.iter())
+        .copied()
+        .find(|n| *n == text)
 }
 
 /// Round to 0.001.
