@@ -48,8 +48,11 @@ const MAX_TURN: f64 = 0.44; // 25 deg
 /// A joint that would move farther than this is left where the landmarks put it, metres.
 const MAX_MOVE_M: f64 = 0.008;
 /// The landmark's weight along the axes (against 1 per axis across): with two phalanges bent by
-/// theta the intersection weighs sin^2(theta) against it, so a bend of 13 degrees or more decides.
-const LANDMARK_WEIGHT: f64 = 0.05;
+/// theta the intersection weighs sin^2(theta) against it, so a bend of 8 degrees or more decides.
+/// On seeds 71-82 (68 PIPs, DIPs, thumb IPs) the median error went 1.90 mm -> 1.22 / 1.01 /
+/// 0.84 mm with 0.05 / 0.02 / 0.005, none / two / three of them 0.3 mm or more worse than the
+/// landmark.
+const LANDMARK_WEIGHT: f64 = 0.02;
 
 /// One phalanx's axis from the scan.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -135,7 +138,7 @@ const KNUCKLE_PROMINENCE_M: f64 = 0.0005;
 /// crest of the skin's distance from the axis lay 2.0 / 1.3 / 1.6 / 0.0 mm proximal of the true
 /// MCP (scatter 0.8 mm); with the scan's axes the little finger's MCPs still came out 0.9-1.6 mm
 /// distal with 1.2 mm, so its 0.0 stands.
-pub const MCP_DISTAL_OF_KNUCKLE_M: [f64; 4] = [0.0020, 0.0013, 0.0016, 0.0];
+pub const MCP_DISTAL_OF_KNUCKLE_M: [f64; 5] = [0.0, 0.0020, 0.0013, 0.0016, 0.0];
 /// `keypoints.json` note: an MCP placed on its phalanx's axis under the knuckle's crest.
 pub const MCP_FROM_KNUCKLE: &str = "MCP on the scan's phalanx axis under the knuckle";
 /// An MCP moves at most this far (the network's are up to 8 mm distal), metres.
@@ -333,17 +336,20 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             if axes.is_empty() {
                 continue;
             }
-            if j == 0
-                && d > 0
-                && let (Some(prox), Some(lat)) = (out.axes[d][0], lateral)
-                && let Some(t) = knuckle(&prox.axis, lat, l, &in_box, points)
-            {
-                new_pos.push((
-                    idx,
-                    prox.axis.at(t + MCP_DISTAL_OF_KNUCKLE_M[d - 1]),
-                    MCP_FROM_KNUCKLE,
-                ));
-                continue;
+            // The MCP: a finger's (j 0) under its dorsal crest; the thumb's (j 1) under the
+            // crest on its radial side (away from the fingers).
+            let is_mcp = (j == 0 && d > 0) || (j == 1 && d == 0);
+            if is_mcp && let (Some(prox), Some(lat)) = (out.axes[d][j], lateral) {
+                let u = prox.axis.direction;
+                let side = if d == 0 { u.cross(lat) } else { lat };
+                if let Some(t) = knuckle(&prox.axis, side, l, &in_box, points) {
+                    new_pos.push((
+                        idx,
+                        prox.axis.at(t + MCP_DISTAL_OF_KNUCKLE_M[d]),
+                        MCP_FROM_KNUCKLE,
+                    ));
+                    continue;
+                }
             }
             let p = nearest_to_lines(l, &axes);
             new_pos.push((idx, p, MOVED_ONTO_PHALANX_AXES));
