@@ -22,8 +22,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let normals = scan.cloud.normals().ok_or("scan without normals")?;
     let mut k = scan.keypoints.clone();
     let before = k.clone();
-    // Once to warm the thread pool, then timed.
+    // Once to warm the thread pool, then timed; FINGERS_REPS=N runs it N more times (for the
+    // CPU time, which the shared machine's load does not inflate: `time` it against N=0).
     let _ = limbrig_register::fingers::refine(&mut k.clone(), scan.cloud.positions(), normals);
+    let reps: usize = std::env::var("FINGERS_REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    for _ in 0..reps {
+        let _ = limbrig_register::fingers::refine(&mut k.clone(), scan.cloud.positions(), normals);
+    }
     let start = std::time::Instant::now();
     let r = limbrig_register::fingers::refine(&mut k, scan.cloud.positions(), normals);
     let ms = start.elapsed().as_secs_f64() * 1e3;
