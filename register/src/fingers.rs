@@ -171,7 +171,7 @@ fn knuckle(
         }
         let w = p - axis.at(t);
         let rho = w.length();
-        if rho > 0.025 || rho < 1e-4 {
+        if !(1e-4..=0.025).contains(&rho) {
             continue;
         }
         let (x, y) = (w.dot(e1), w.dot(e2));
@@ -321,7 +321,7 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
     // Joints: the point nearest the axes of the phalanges they join, held along by the landmark;
     // a finger's MCP along its proximal phalanx under the knuckle's crest.
     let mut new_pos: Vec<(usize, DVec3, &'static str)> = Vec::new();
-    for d in 0..5 {
+    for (d, &crest_offset) in MCP_DISTAL_OF_KNUCKLE_M.iter().enumerate() {
         let base = 1 + 4 * d;
         let first = if d == 0 { 1 } else { 0 };
         for j in first..3 {
@@ -345,7 +345,7 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 if let Some(t) = knuckle(&prox.axis, side, l, &in_box, points) {
                     new_pos.push((
                         idx,
-                        prox.axis.at(t + MCP_DISTAL_OF_KNUCKLE_M[d]),
+                        prox.axis.at(t + crest_offset),
                         MCP_FROM_KNUCKLE,
                     ));
                     continue;
@@ -435,7 +435,7 @@ fn fit_phalanx(
             let foot = axis.at(axis.along(p));
             let radial = p - foot;
             let rho = radial.length();
-            if rho < DEPTH_M[0] || rho > DEPTH_M[1] {
+            if !(DEPTH_M[0]..=DEPTH_M[1]).contains(&rho) {
                 continue;
             }
             // The normal faces away from the axis, and mostly across it.
