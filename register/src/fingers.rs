@@ -343,11 +343,7 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 let u = prox.axis.direction;
                 let side = if d == 0 { u.cross(lat) } else { lat };
                 if let Some(t) = knuckle(&prox.axis, side, l, &in_box, points) {
-                    new_pos.push((
-                        idx,
-                        prox.axis.at(t + crest_offset),
-                        MCP_FROM_KNUCKLE,
-                    ));
+                    new_pos.push((idx, prox.axis.at(t + crest_offset), MCP_FROM_KNUCKLE));
                     continue;
                 }
             }
