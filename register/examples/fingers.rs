@@ -55,7 +55,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         (e.length(), al, (e - u * al).length())
     };
     let mut rows = Vec::new();
+    let mut found = Vec::new();
     for i in 1..21 {
+        if before.0[i].point().is_none()
+            && let Some(p) = k.0[i].point()
+        {
+            found.push((i, split(p, i)));
+        }
         let (Some(p0), Some(p1)) = (before.0[i].point(), k.0[i].point()) else {
             continue;
         };
@@ -87,6 +93,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "ms": ms,
             "moved": r.count(),
             "rows": rows.iter().map(|r| serde_json::json!([r.0, r.1, r.2, r.3, r.4, r.5, r.6])).collect::<Vec<_>>(),
+            "found": found.iter().map(|(i, e)| serde_json::json!([i, e.0, e.1, e.2])).collect::<Vec<_>>(),
             "angles": angles.iter().map(|a| serde_json::json!([a.0, a.1, a.2, a.3])).collect::<Vec<_>>(),
         });
         println!("{j}");
@@ -108,6 +115,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for (i, e0, a0, c0, e1, a1, c1) in &rows {
         println!(
             "  {:12} {e0:4.1} ({a0:+4.1} | {c0:3.1})  ->  {e1:4.1} ({a1:+4.1} | {c1:3.1}) mm",
+            limbrig_geometry::keypoints::KEYPOINT_NAMES[*i]
+        );
+    }
+    for (i, (e, a, c)) in &found {
+        println!(
+            "  {:12} found: {e:4.1} ({a:+4.1} | {c:3.1}) mm",
             limbrig_geometry::keypoints::KEYPOINT_NAMES[*i]
         );
     }

@@ -30,7 +30,12 @@ pub const MOVED_ONTO_PHALANX_AXES: &str = "moved onto the scan's phalanx axes";
 pub const TIP_FROM_SCAN: &str = "fingertip from the scan's finger end";
 
 /// The notes the refinement writes (read back by `keypoints.json`'s reader).
-pub const NOTES: [&str; 3] = [MOVED_ONTO_PHALANX_AXES, TIP_FROM_SCAN, MCP_FROM_KNUCKLE];
+pub const NOTES: [&str; 4] = [
+    MOVED_ONTO_PHALANX_AXES,
+    TIP_FROM_SCAN,
+    MCP_FROM_KNUCKLE,
+    MCP_FOUND_AT_KNUCKLE,
+];
 
 /// Scan points farther than this from every finger segment are not a finger's, metres.
 const NEAR_SEGMENT_M: f64 = 0.016;
@@ -128,6 +133,8 @@ impl Segment {
 /// The knuckle's dorsal crest is sought this far along the proximal phalanx's axis from the
 /// MCP landmark, metres (the network's MCPs lie 0-8 mm distal of the joint).
 const KNUCKLE_SEARCH_M: [f64; 2] = [-0.024, 0.012];
+/// The same for a provisional proximal phalanx (an MCP the network missed), metres.
+const PROVISIONAL_SEARCH_M: [f64; 2] = [-0.034, 0.012];
 /// Half-width of the dorsal sector whose skin gives the knuckle's profile, radians.
 const KNUCKLE_SECTOR: f64 = 0.35;
 /// The crest must stand this much above the skin 10 mm on either side of it, metres.
@@ -141,6 +148,15 @@ const KNUCKLE_PROMINENCE_M: f64 = 0.0005;
 pub const MCP_DISTAL_OF_KNUCKLE_M: [f64; 5] = [0.0, 0.0020, 0.0013, 0.0016, 0.0];
 /// `keypoints.json` note: an MCP placed on its phalanx's axis under the knuckle's crest.
 pub const MCP_FROM_KNUCKLE: &str = "MCP on the scan's phalanx axis under the knuckle";
+/// `keypoints.json` note: an MCP the network missed, found at the knuckle on the scan.
+pub const MCP_FOUND_AT_KNUCKLE: &str =
+    "MCP found on the scan under the knuckle (no landmark): its finger's PIP and DIP were measured";
+/// A found MCP lies at most this far from its provisional place (the knuckle's search window
+/// reaches 24 mm proximal of it), metres.
+const MAX_FOUND_MCP_M: f64 = 0.025;
+/// A found MCP's proximal phalanx over its middle one (joint centres): hands measure 1.5-1.9
+/// (the simulator's 1.59-1.74).
+const PROXIMAL_OVER_MIDDLE: [f64; 2] = [1.3, 2.2];
 /// An MCP moves at most this far (the network's are up to 8 mm distal), metres.
 const MAX_MCP_MOVE_M: f64 = 0.011;
 
@@ -153,14 +169,15 @@ fn knuckle(
     axis: &Axis,
     lateral: DVec3,
     l: DVec3,
+    search: [f64; 2],
     in_box: &[usize],
     points: &[Vec3],
 ) -> Option<f64> {
     let u = axis.direction;
     let e1 = u.cross(lateral).try_normalize()?;
     let e2 = u.cross(e1);
-    let t0 = axis.along(l) + KNUCKLE_SEARCH_M[0];
-    let bins = ((KNUCKLE_SEARCH_M[1] - KNUCKLE_SEARCH_M[0]) / 0.001).round() as usize;
+    let t0 = axis.along(l) + search[0];
+    let bins = ((search[1] - search[0]) / 0.001).round() as usize;
     let mut sides = [vec![Vec::new(); bins], vec![Vec::new(); bins]];
     for &pi in in_box {
         let p = points[pi].as_dvec3();
@@ -198,13 +215,19 @@ fn knuckle(
     };
     let [mut s0, mut s1] = sides;
     let (p0, p1) = (profile(&mut s0), profile(&mut s1));
-    // The dorsal side: lower over the first 6 mm (proximal).
-    let far = |p: &[Option<f64>]| p[..6].iter().flatten().copied().fold(f64::NAN, f64::max);
+    // The dorsal side: lower over the first 6 mm (proximal); a side with no skin there within
+    // 25 mm of the axis is the palm's.
+    let far = |p: &[Option<f64>]| {
+        let v = p[..6].iter().flatten().copied().fold(f64::NAN, f64::max);
+        if v.is_nan() { f64::INFINITY } else { v }
+    };
     let (f0, f1) = (far(&p0), far(&p1));
-    let prof = match (f0.is_nan(), f1.is_nan()) {
-        (false, false) if f0 <= f1 => p0,
-        (false, false) => p1,
-        _ => return None,
+    let prof = if f0.is_infinite() && f1.is_infinite() {
+        return None;
+    } else if f0 <= f1 {
+        p0
+    } else {
+        p1
     };
     let smooth: Vec<Option<f64>> = (0..bins)
         .map(|i| {
@@ -271,6 +294,38 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             }
         }
     }
+    // A finger whose MCP the network missed but whose PIP and DIP it found: a provisional
+    // proximal phalanx from its PIP back along the measured fingers' proximal phalanges (their
+    // mean direction and length), whose fitted axis then finds the knuckle.
+    let measured: Vec<&Segment> = segments
+        .iter()
+        .filter(|s| s.slot == 0 && s.digit > 0)
+        .collect();
+    let mut provisional = [None; 5];
+    if !measured.is_empty() {
+        let dir = measured
+            .iter()
+            .map(|s| (s.b - s.a).normalize())
+            .sum::<DVec3>()
+            .normalize_or_zero();
+        let len = measured.iter().map(|s| s.length()).sum::<f64>() / measured.len() as f64;
+        for (d, slot) in provisional.iter_mut().enumerate().skip(1) {
+            let base = 1 + 4 * d;
+            if k.0[base].source == KeypointSource::Missing
+                && dir != DVec3::ZERO
+                && let (Some(pip), Some(_)) = (lm(base + 1), lm(base + 2))
+            {
+                let a = pip - dir * len;
+                *slot = Some(a);
+                segments.push(Segment {
+                    digit: d,
+                    slot: 0,
+                    a,
+                    b: pip,
+                });
+            }
+        }
+    }
     if segments.is_empty() {
         return out;
     }
@@ -326,7 +381,9 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         let first = if d == 0 { 1 } else { 0 };
         for j in first..3 {
             let idx = base + j;
-            let Some(l) = lm(idx) else { continue };
+            let Some(l) = lm(idx).or(if j == 0 { provisional[d] } else { None }) else {
+                continue;
+            };
             let axes: Vec<Axis> = [j.checked_sub(1), Some(j)]
                 .into_iter()
                 .flatten()
@@ -342,8 +399,35 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             if is_mcp && let (Some(prox), Some(lat)) = (out.axes[d][j], lateral) {
                 let u = prox.axis.direction;
                 let side = if d == 0 { u.cross(lat) } else { lat };
-                if let Some(t) = knuckle(&prox.axis, side, l, &in_box, points) {
-                    new_pos.push((idx, prox.axis.at(t + crest_offset), MCP_FROM_KNUCKLE));
+                // A provisional phalanx's MCP may lie farther back.
+                let search = if lm(idx).is_some() {
+                    KNUCKLE_SEARCH_M
+                } else {
+                    PROVISIONAL_SEARCH_M
+                };
+                if let Some(t) = knuckle(&prox.axis, side, l, search, &in_box, points) {
+                    let mut at = prox.axis.at(t + crest_offset);
+                    // A provisional phalanx: refitted between the MCP found and the PIP, and
+                    // its knuckle sought again on that axis.
+                    if let (Some(_), Some(pip), Some(si)) = (
+                        provisional[d].filter(|_| lm(idx).is_none()),
+                        lm(idx + 1),
+                        segments.iter().position(|s| s.digit == d && s.slot == 0),
+                    ) {
+                        let seg = Segment {
+                            a: at,
+                            ..segments[si]
+                        };
+                        let seg = Segment { b: pip, ..seg };
+                        if let Some(refit) = fit_phalanx(&seg, &members[si], points, normals)
+                            && let Some(t) =
+                                knuckle(&refit.axis, side, at, KNUCKLE_SEARCH_M, &in_box, points)
+                        {
+                            at = refit.axis.at(t + crest_offset);
+                            out.axes[d][0] = Some(refit);
+                        }
+                    }
+                    new_pos.push((idx, at, MCP_FROM_KNUCKLE));
                     continue;
                 }
             }
@@ -362,8 +446,29 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         }
     }
     for (idx, p, note) in new_pos {
+        let (pip, dip) = (k.0[idx + 1].point(), k.0[idx + 2].point());
         let kp = &mut k.0[idx];
-        let Some(old) = kp.point() else { continue };
+        let Some(old) = kp.point() else {
+            // A missing MCP found at the knuckle of its provisional phalanx: kept when its
+            // proximal phalanx is as long as a finger's is against its middle one.
+            let d = (idx - 1) / 4;
+            if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
+                && note == MCP_FROM_KNUCKLE
+                && a.distance(p) <= MAX_FOUND_MCP_M
+                && (PROXIMAL_OVER_MIDDLE[0]..=PROXIMAL_OVER_MIDDLE[1])
+                    .contains(&(p.distance(pip) / pip.distance(dip).max(1e-6)))
+            {
+                *kp = crate::scandir::Keypoint {
+                    position: Some(p.to_array()),
+                    source: KeypointSource::Landmarks,
+                    note: Some(MCP_FOUND_AT_KNUCKLE),
+                    note_mm: None,
+                    ..*kp
+                };
+                out.moved[idx] = Some(0.0);
+            }
+            continue;
+        };
         let moved = old.distance(p);
         let limit = if note == MCP_FROM_KNUCKLE {
             MAX_MCP_MOVE_M
@@ -633,6 +738,18 @@ mod tests {
         for mcp in [5, 9, 13, 17] {
             assert_eq!(k.0[mcp].note, Some(MCP_FROM_KNUCKLE));
         }
+
+        // The middle finger's MCP missed by the network: found at its knuckle.
+        let mut k = start.clone();
+        k.0[9] = Keypoint::missing(9);
+        let _ = refine(&mut k, &points, &normals);
+        let found = k.0[9].point().expect("found");
+        assert_eq!(k.0[9].note, Some(MCP_FOUND_AT_KNUCKLE));
+        assert!(
+            found.distance(truth[9]) < 1.5e-3,
+            "found {:.2} mm off",
+            found.distance(truth[9]) * 1e3
+        );
 
         // The ring finger out of the scan (every point within 20 mm of its joints or its tip's
         // skin): its landmarks stay as they were, the others still move.
