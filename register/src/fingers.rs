@@ -301,8 +301,11 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         .iter()
         .filter(|s| s.slot == 0 && s.digit > 0)
         .collect();
+    // Only with a wrist: without one the fit places the wrist from the measured knuckles and
+    // the template's palm, and on seeds 73/74 (wrists missing) found middle/ring MCPs put it
+    // 17-21 mm off (6-7 mm from the template's MCPs), the hand's length with it.
     let mut provisional = [None; 5];
-    if !measured.is_empty() {
+    if !measured.is_empty() && k.0[0].point().is_some() {
         let dir = measured
             .iter()
             .map(|s| (s.b - s.a).normalize())
