@@ -12,10 +12,15 @@
 //! line through the points where the normal lines pass closest to the current axis (iterated
 //! from the landmarks' segment, outliers dropped). A joint then moves to the point nearest the
 //! axes of the phalanges it joins, held along them by its landmark (two nearly straight
-//! phalanges do not fix where along them the joint lies; a bent one does). A fingertip keypoint
-//! (the distal phalanx's end, the centre of the tip's round cap) moves to where the scan's cap
-//! puts it: one cap radius inside the skin's end along the distal axis. A finger the scan does
-//! not show, or whose fit does not hold together, keeps its landmarks.
+//! phalanges do not fix where along them the joint lies; a bent one does). An MCP (the thumb's
+//! too) goes onto its proximal phalanx's axis under the knuckle's crest (the network's lay 2-8
+//! mm distal); a finger MCP the network missed is found the same way on a provisional proximal
+//! phalanx when its PIP, DIP and the wrist were measured. A fingertip keypoint (the distal
+//! phalanx's end, the centre of the tip's round cap) moves to where the scan's cap puts it: one
+//! cap radius inside the skin's end along the distal axis. A finger the scan does not show, or
+//! whose fit does not hold together, keeps its landmarks; so does everything when the scan has
+//! no normals or its normals do not match its points (nothing here fails: what cannot be
+//! refined is left as merged, and `keypoints.json`'s notes say what moved).
 
 use glam::{DVec3, Vec3};
 use limbrig_geometry::keypoints::HAND_LANDMARK_COUNT;
