@@ -20,6 +20,7 @@
 
 pub mod axis;
 pub mod coarse;
+pub mod fingers;
 pub mod keypoints;
 pub mod multiview;
 pub mod scandir;
@@ -857,6 +858,12 @@ pub fn register(
         kps.0[0] = w.keypoint(moved);
     }
     timings.push(("keypoints", ms(t5)));
+    // The fingers' joints and tips from the scan's finger skin (overrides are left alone).
+    let t6 = Instant::now();
+    if let Some(normals) = scan.normals() {
+        let _ = fingers::refine(&mut kps, scan.positions(), normals);
+    }
+    timings.push(("fingers", ms(t6)));
 
     let acquisitions = (0..n)
         .map(|k| {

@@ -1,0 +1,823 @@
+//! The fingers' joints from the scan: each phalanx's axis from the scan's own finger surface,
+//! the merged landmarks moved across onto those axes, and each fingertip from where the scan's
+//! finger ends.
+//!
+//! The landmark network places a joint 1-2 mm off its phalanx's axis (across) and 2-8 mm along
+//! it; the ring sees the fingers all round (18 views), so the skin of one phalanx fixes its axis
+//! to a fraction of a millimetre. Per phalanx (between two merged landmarks): the scan points
+//! nearest that segment of all the hand's known segments (so not a neighbour finger's), whose
+//! normals face away from it, in the segment's middle (clear of the joints' bulges and the
+//! palm's web). Each such point's normal line passes through the axis of a surface of revolution
+//! (a round cone, a cylinder), whatever part of the round the views covered, so the axis is the
+//! line through the points where the normal lines pass closest to the current axis (iterated
+//! from the landmarks' segment, outliers dropped). A joint then moves to the point nearest the
+//! axes of the phalanges it joins, held along them by its landmark (two nearly straight
+//! phalanges do not fix where along them the joint lies; a bent one does). An MCP (the thumb's
+//! too) goes onto its proximal phalanx's axis under the knuckle's crest (the network's lay 2-8
+//! mm distal); a finger MCP the network missed is found the same way on a provisional proximal
+//! phalanx when its PIP, DIP and the wrist were measured. A fingertip keypoint (the distal
+//! phalanx's end, the centre of the tip's round cap) moves to where the scan's cap puts it: one
+//! cap radius inside the skin's end along the distal axis. A finger the scan does not show, or
+//! whose fit does not hold together, keeps its landmarks; so does everything when the scan has
+//! no normals or its normals do not match its points (nothing here fails: what cannot be
+//! refined is left as merged, and `keypoints.json`'s notes say what moved).
+
+use glam::{DVec3, Vec3};
+use limbrig_geometry::keypoints::HAND_LANDMARK_COUNT;
+use rayon::prelude::*;
+
+use crate::axis::{Axis, principal_direction};
+use crate::scandir::{KeypointSource, Keypoints};
+
+/// `keypoints.json` note: a joint moved onto the scan's phalanx axes.
+pub const MOVED_ONTO_PHALANX_AXES: &str = "moved onto the scan's phalanx axes";
+/// `keypoints.json` note: a fingertip placed from where the scan's finger ends.
+pub const TIP_FROM_SCAN: &str = "fingertip from the scan's finger end";
+
+/// The notes the refinement writes (read back by `keypoints.json`'s reader).
+pub const NOTES: [&str; 4] = [
+    MOVED_ONTO_PHALANX_AXES,
+    TIP_FROM_SCAN,
+    MCP_FROM_KNUCKLE,
+    MCP_FOUND_AT_KNUCKLE,
+];
+
+/// Scan points farther than this from every finger segment are not a finger's, metres.
+const NEAR_SEGMENT_M: f64 = 0.016;
+/// Where along a phalanx (fractions of the landmarks' segment) its skin is taken for the axis:
+/// past the proximal joint's bulge (and, on the proximal phalanx, the palm's web) and short of
+/// the distal one's.
+const AXIS_SPAN: [[f64; 2]; 3] = [[0.40, 0.80], [0.20, 0.80], [0.15, 0.75]];
+/// A normal line's closest point to the axis is a centre estimate when it lies this deep under
+/// its skin point, metres (finger radii are 5-12 mm).
+const DEPTH_M: [f64; 2] = [0.003, 0.016];
+/// Fewest centre estimates for a phalanx's axis.
+const MIN_POINTS: usize = 60;
+/// An axis that turned more than this from its landmarks' segment is not trusted, radians.
+const MAX_TURN: f64 = 0.44; // 25 deg
+/// A joint that would move farther than this is left where the landmarks put it, metres.
+const MAX_MOVE_M: f64 = 0.008;
+/// The landmark's weight along the axes (against 1 per axis across): with two phalanges bent by
+/// theta the intersection weighs sin^2(theta) against it, so a bend of 8 degrees or more decides.
+/// On seeds 71-82 (68 PIPs, DIPs, thumb IPs) the median error went 1.90 mm -> 1.22 / 1.01 /
+/// 0.84 mm with 0.05 / 0.02 / 0.005, none / two / three of them 0.3 mm or more worse than the
+/// landmark.
+const LANDMARK_WEIGHT: f64 = 0.02;
+
+/// One phalanx's axis from the scan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhalanxAxis {
+    /// The axis (origin at the proximal landmark's foot, direction proximal to distal).
+    pub axis: Axis,
+    /// Median distance of its skin points from the axis, metres.
+    pub radius: f64,
+    /// Centre estimates the axis was fitted to.
+    pub points: usize,
+    /// RMS distance of those from the axis, metres.
+    pub rms: f64,
+}
+
+/// What the refinement did per landmark.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FingerRefinement {
+    /// Per digit (thumb, index, middle, ring, little) and phalanx (proximal, middle, distal; the
+    /// thumb's metacarpal slot is empty) the fitted axis.
+    pub axes: [[Option<PhalanxAxis>; 3]; 5],
+    /// Per hand landmark how far it moved, metres (`None`: kept).
+    pub moved: [Option<f64>; HAND_LANDMARK_COUNT],
+}
+
+impl FingerRefinement {
+    /// Landmarks moved.
+    #[must_use]
+    pub fn count(&self) -> usize {
+        self.moved.iter().flatten().count()
+    }
+}
+
+/// The landmark indices of digit `d`'s phalanges `(proximal joint, distal joint)`, by slot
+/// (proximal, middle, distal phalanx); the thumb's first slot (its metacarpal, inside the
+/// thenar's soft tissue) is not fitted.
+fn phalanx(d: usize, s: usize) -> Option<(usize, usize)> {
+    let base = 1 + 4 * d;
+    if d == 0 {
+        // Thumb: CMC, MCP, IP, TIP; its proximal phalanx MCP -> IP sits in slot 1.
+        return match s {
+            1 => Some((base + 1, base + 2)),
+            2 => Some((base + 2, base + 3)),
+            _ => None,
+        };
+    }
+    Some((base + s, base + s + 1))
+}
+
+/// A finger segment between two landmarks (its index in digit/slot order).
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    digit: usize,
+    slot: usize,
+    a: DVec3,
+    b: DVec3,
+}
+
+impl Segment {
+    fn length(&self) -> f64 {
+        self.a.distance(self.b)
+    }
+    /// Distance of `p` from the segment, the distal phalanx's running on beyond its tip
+    /// landmark by `extend` (the skin beyond the tip keypoint).
+    fn distance(&self, p: DVec3, extend: f64) -> f64 {
+        let d = self.b - self.a;
+        let l2 = d.length_squared().max(1e-12);
+        let hi = 1.0 + extend / l2.sqrt();
+        let t = ((p - self.a).dot(d) / l2).clamp(0.0, hi);
+        p.distance(self.a + d * t)
+    }
+}
+
+/// The knuckle's dorsal crest is sought this far along the proximal phalanx's axis from the
+/// MCP landmark, metres (the network's MCPs lie 0-8 mm distal of the joint).
+const KNUCKLE_SEARCH_M: [f64; 2] = [-0.024, 0.012];
+/// The same for a provisional proximal phalanx (an MCP the network missed), metres.
+const PROVISIONAL_SEARCH_M: [f64; 2] = [-0.034, 0.012];
+/// Half-width of the dorsal sector whose skin gives the knuckle's profile, radians.
+const KNUCKLE_SECTOR: f64 = 0.35;
+/// The crest must stand this much above the skin 10 mm on either side of it, metres.
+const KNUCKLE_PROMINENCE_M: f64 = 0.0005;
+/// The MCP joint centre lies this far distal of the knuckle's crest along the proximal phalanx,
+/// metres, per finger (index, middle, ring, little): the crest is the metacarpal head's dorsal
+/// top, over the joint centre. On the demo sessions of seeds 71-82 (true axes, 1 mm bins) the
+/// crest of the skin's distance from the axis lay 2.0 / 1.3 / 1.6 / 0.0 mm proximal of the true
+/// MCP (scatter 0.8 mm); with the scan's axes the little finger's MCPs still came out 0.9-1.6 mm
+/// distal with 1.2 mm, so its 0.0 stands.
+pub const MCP_DISTAL_OF_KNUCKLE_M: [f64; 5] = [0.0, 0.0020, 0.0013, 0.0016, 0.0];
+/// `keypoints.json` note: an MCP placed on its phalanx's axis under the knuckle's crest.
+pub const MCP_FROM_KNUCKLE: &str = "MCP on the scan's phalanx axis under the knuckle";
+/// `keypoints.json` note: an MCP the network missed, found at the knuckle on the scan.
+pub const MCP_FOUND_AT_KNUCKLE: &str =
+    "MCP found on the scan under the knuckle (no landmark): its finger's PIP and DIP were measured";
+/// A found MCP lies at most this far from its provisional place (the knuckle's search window
+/// reaches 24 mm proximal of it), metres.
+const MAX_FOUND_MCP_M: f64 = 0.025;
+/// A found MCP's proximal phalanx over its middle one (joint centres): hands measure 1.5-1.9
+/// (the simulator's 1.59-1.74).
+const PROXIMAL_OVER_MIDDLE: [f64; 2] = [1.3, 2.2];
+/// An MCP moves at most this far (the network's are up to 8 mm distal), metres.
+const MAX_MCP_MOVE_M: f64 = 0.011;
+
+/// Where along the proximal phalanx's `axis` (coordinate) the knuckle's dorsal crest lies: the
+/// skin's distance from the axis in a narrow dorsal sector, 1 mm bins (the 10th percentile:
+/// a neighbour finger's skin lies farther out), smoothed over 3 bins; the largest interior
+/// value standing [`KNUCKLE_PROMINENCE_M`] above the skin 10 mm either side. The dorsal side
+/// is the one whose skin stays low proximally (the palm's pad rises on the palmar side).
+fn knuckle(
+    axis: &Axis,
+    lateral: DVec3,
+    l: DVec3,
+    search: [f64; 2],
+    in_box: &[usize],
+    points: &[Vec3],
+) -> Option<f64> {
+    let u = axis.direction;
+    let e1 = u.cross(lateral).try_normalize()?;
+    let e2 = u.cross(e1);
+    let t0 = axis.along(l) + search[0];
+    let bins = ((search[1] - search[0]) / 0.001).round() as usize;
+    let mut sides = [vec![Vec::new(); bins], vec![Vec::new(); bins]];
+    for &pi in in_box {
+        let p = points[pi].as_dvec3();
+        let t = axis.along(p);
+        let b = ((t - t0) / 0.001).floor();
+        if b < 0.0 || b >= bins as f64 {
+            continue;
+        }
+        let w = p - axis.at(t);
+        let rho = w.length();
+        if !(1e-4..=0.025).contains(&rho) {
+            continue;
+        }
+        let (x, y) = (w.dot(e1), w.dot(e2));
+        let ang = y.atan2(x);
+        let side = if ang.abs() < KNUCKLE_SECTOR {
+            0
+        } else if ang.abs() > std::f64::consts::PI - KNUCKLE_SECTOR {
+            1
+        } else {
+            continue;
+        };
+        sides[side][b as usize].push(rho);
+    }
+    let profile = |v: &mut Vec<Vec<f64>>| -> Vec<Option<f64>> {
+        v.iter_mut()
+            .map(|b| {
+                if b.len() < 3 {
+                    return None;
+                }
+                b.sort_by(f64::total_cmp);
+                Some(b[b.len() / 10])
+            })
+            .collect()
+    };
+    let [mut s0, mut s1] = sides;
+    let (p0, p1) = (profile(&mut s0), profile(&mut s1));
+    // The dorsal side: lower over the first 6 mm (proximal); a side with no skin there within
+    // 25 mm of the axis is the palm's.
+    let far = |p: &[Option<f64>]| {
+        let v = p[..6].iter().flatten().copied().fold(f64::NAN, f64::max);
+        if v.is_nan() { f64::INFINITY } else { v }
+    };
+    let (f0, f1) = (far(&p0), far(&p1));
+    let prof = if f0.is_infinite() && f1.is_infinite() {
+        return None;
+    } else if f0 <= f1 {
+        p0
+    } else {
+        p1
+    };
+    let smooth: Vec<Option<f64>> = (0..bins)
+        .map(|i| {
+            if i == 0 || i + 1 >= bins {
+                return None;
+            }
+            Some((prof[i - 1]? + prof[i]? + prof[i + 1]?) / 3.0)
+        })
+        .collect();
+    let (k, peak) = smooth
+        .iter()
+        .enumerate()
+        .filter_map(|(i, v)| v.map(|v| (i, v)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))?;
+    let low = |i: Option<usize>| i.and_then(|i| smooth.get(i).copied().flatten());
+    let (before, after) = (low(k.checked_sub(10)), low(Some(k + 10)));
+    if !(before? < peak - KNUCKLE_PROMINENCE_M && after? < peak - KNUCKLE_PROMINENCE_M) {
+        return None;
+    }
+    // Sub-bin: the parabola through the crest and its neighbours.
+    let (a, c) = (low(Some(k - 1))?, low(Some(k + 1))?);
+    let den = a - 2.0 * peak + c;
+    let frac = if den < -1e-9 {
+        (0.5 * (a - c) / den).clamp(-0.5, 0.5)
+    } else {
+        0.0
+    };
+    Some(t0 + (k as f64 + 0.5 + frac) * 0.001)
+}
+
+/// Skin beyond the tip landmark the distal segment claims, metres.
+const TIP_EXTEND_M: f64 = 0.014;
+
+/// Refine the hand landmarks of `k` (indices 1-20; the wrist is the centreline's) from the
+/// merged scan `points` with outward `normals`. Only landmarks from the network
+/// ([`KeypointSource::Landmarks`]) move; each moved one gets a note and how far it moved.
+#[must_use]
+pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRefinement {
+    let mut out = FingerRefinement::default();
+    if points.len() != normals.len() || points.is_empty() {
+        return out;
+    }
+    let lm = |i: usize| {
+        let kp = &k.0[i];
+        if kp.source == KeypointSource::Landmarks {
+            kp.point()
+        } else {
+            None
+        }
+    };
+    let mut segments = Vec::new();
+    for d in 0..5 {
+        for s in 0..3 {
+            if let Some((i, j)) = phalanx(d, s)
+                && let (Some(a), Some(b)) = (lm(i), lm(j))
+                && a.distance(b) > 0.008
+            {
+                segments.push(Segment {
+                    digit: d,
+                    slot: s,
+                    a,
+                    b,
+                });
+            }
+        }
+    }
+    // A finger whose MCP the network missed but whose PIP and DIP it found: a provisional
+    // proximal phalanx from its PIP back along the measured fingers' proximal phalanges (their
+    // mean direction and length), whose fitted axis then finds the knuckle.
+    let measured: Vec<&Segment> = segments
+        .iter()
+        .filter(|s| s.slot == 0 && s.digit > 0)
+        .collect();
+    // Only with a wrist: without one the fit places the wrist from the measured knuckles and
+    // the template's palm, and on seeds 73/74 (wrists missing) found middle/ring MCPs put it
+    // 17-21 mm off (6-7 mm from the template's MCPs), the hand's length with it.
+    let mut provisional = [None; 5];
+    if !measured.is_empty() && k.0[0].point().is_some() {
+        let dir = measured
+            .iter()
+            .map(|s| (s.b - s.a).normalize())
+            .sum::<DVec3>()
+            .normalize_or_zero();
+        let len = measured.iter().map(|s| s.length()).sum::<f64>() / measured.len() as f64;
+        for (d, slot) in provisional.iter_mut().enumerate().skip(1) {
+            let base = 1 + 4 * d;
+            if k.0[base].source == KeypointSource::Missing
+                && dir != DVec3::ZERO
+                && let (Some(pip), Some(_)) = (lm(base + 1), lm(base + 2))
+            {
+                let a = pip - dir * len;
+                *slot = Some(a);
+                segments.push(Segment {
+                    digit: d,
+                    slot: 0,
+                    a,
+                    b: pip,
+                });
+            }
+        }
+    }
+    if segments.is_empty() {
+        return out;
+    }
+    // Each scan point to its nearest segment (none beyond NEAR_SEGMENT_M); the box round the
+    // segments first (most of the scan is the arm).
+    let margin = DVec3::splat(NEAR_SEGMENT_M + TIP_EXTEND_M);
+    let (lo, hi) = segments.iter().fold(
+        (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+        |(lo, hi), s| (lo.min(s.a).min(s.b), hi.max(s.a).max(s.b)),
+    );
+    let (lo, hi) = ((lo - margin).as_vec3(), (hi + margin).as_vec3());
+    let in_box: Vec<usize> = (0..points.len())
+        .into_par_iter()
+        .filter(|&pi| !(points[pi].cmplt(lo).any() || points[pi].cmpgt(hi).any()))
+        .collect();
+    let owner: Vec<(usize, u8)> = in_box
+        .par_iter()
+        .filter_map(|&pi| {
+            let p = points[pi].as_dvec3();
+            let mut best = (NEAR_SEGMENT_M, None);
+            for (i, s) in segments.iter().enumerate() {
+                let ext = if s.slot == 2 { TIP_EXTEND_M } else { 0.0 };
+                let d = s.distance(p, ext);
+                if d < best.0 {
+                    best = (d, Some(i as u8));
+                }
+            }
+            best.1.map(|o| (pi, o))
+        })
+        .collect();
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); segments.len()];
+    for &(pi, o) in &owner {
+        members[usize::from(o)].push(pi);
+    }
+    let fits: Vec<Option<PhalanxAxis>> = segments
+        .par_iter()
+        .zip(members.par_iter())
+        .map(|(s, m)| fit_phalanx(s, m, points, normals))
+        .collect();
+    for (s, f) in segments.iter().zip(&fits) {
+        out.axes[s.digit][s.slot] = *f;
+    }
+    // Across the hand (index towards little finger): the MCPs' or PIPs' landmarks.
+    let lateral = [(5, 17), (6, 18), (5, 13), (9, 17), (6, 14), (10, 18)]
+        .into_iter()
+        .find_map(|(i, j)| Some(lm(j)? - lm(i)?))
+        .and_then(DVec3::try_normalize);
+    // Joints: the point nearest the axes of the phalanges they join, held along by the landmark;
+    // a finger's MCP along its proximal phalanx under the knuckle's crest.
+    let mut new_pos: Vec<(usize, DVec3, &'static str)> = Vec::new();
+    for (d, &crest_offset) in MCP_DISTAL_OF_KNUCKLE_M.iter().enumerate() {
+        let base = 1 + 4 * d;
+        let first = if d == 0 { 1 } else { 0 };
+        for j in first..3 {
+            let idx = base + j;
+            let Some(l) = lm(idx).or(if j == 0 { provisional[d] } else { None }) else {
+                continue;
+            };
+            let axes: Vec<Axis> = [j.checked_sub(1), Some(j)]
+                .into_iter()
+                .flatten()
+                .filter(|&s| s < 3)
+                .filter_map(|s| out.axes[d][s].map(|a| a.axis))
+                .collect();
+            if axes.is_empty() {
+                continue;
+            }
+            // The MCP: a finger's (j 0) under its dorsal crest; the thumb's (j 1) under the
+            // crest on its radial side (away from the fingers).
+            let is_mcp = (j == 0 && d > 0) || (j == 1 && d == 0);
+            if is_mcp && let (Some(prox), Some(lat)) = (out.axes[d][j], lateral) {
+                let u = prox.axis.direction;
+                let side = if d == 0 { u.cross(lat) } else { lat };
+                // A provisional phalanx's MCP may lie farther back.
+                let search = if lm(idx).is_some() {
+                    KNUCKLE_SEARCH_M
+                } else {
+                    PROVISIONAL_SEARCH_M
+                };
+                if let Some(t) = knuckle(&prox.axis, side, l, search, &in_box, points) {
+                    let mut at = prox.axis.at(t + crest_offset);
+                    // A provisional phalanx: refitted between the MCP found and the PIP, and
+                    // its knuckle sought again on that axis.
+                    if let (Some(_), Some(pip), Some(si)) = (
+                        provisional[d].filter(|_| lm(idx).is_none()),
+                        lm(idx + 1),
+                        segments.iter().position(|s| s.digit == d && s.slot == 0),
+                    ) {
+                        let seg = Segment {
+                            a: at,
+                            ..segments[si]
+                        };
+                        let seg = Segment { b: pip, ..seg };
+                        if let Some(refit) = fit_phalanx(&seg, &members[si], points, normals)
+                            && let Some(t) =
+                                knuckle(&refit.axis, side, at, KNUCKLE_SEARCH_M, &in_box, points)
+                        {
+                            at = refit.axis.at(t + crest_offset);
+                            out.axes[d][0] = Some(refit);
+                        }
+                    }
+                    new_pos.push((idx, at, MCP_FROM_KNUCKLE));
+                    continue;
+                }
+            }
+            let p = nearest_to_lines(l, &axes);
+            new_pos.push((idx, p, MOVED_ONTO_PHALANX_AXES));
+        }
+        // The tip: the distal phalanx's cap centre from the scan.
+        if let Some(dist) = out.axes[d][2]
+            && let Some(seg) = segments
+                .iter()
+                .zip(&members)
+                .find(|(s, _)| s.digit == d && s.slot == 2)
+            && let Some(p) = tip_from_cap(&dist, seg.0, seg.1, points)
+        {
+            new_pos.push((base + 3, p, TIP_FROM_SCAN));
+        }
+    }
+    for (idx, p, note) in new_pos {
+        let (pip, dip) = (k.0[idx + 1].point(), k.0[idx + 2].point());
+        let kp = &mut k.0[idx];
+        let Some(old) = kp.point() else {
+            // A missing MCP found at the knuckle of its provisional phalanx: kept when its
+            // proximal phalanx is as long as a finger's is against its middle one.
+            let d = (idx - 1) / 4;
+            if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
+                && note == MCP_FROM_KNUCKLE
+                && a.distance(p) <= MAX_FOUND_MCP_M
+                && (PROXIMAL_OVER_MIDDLE[0]..=PROXIMAL_OVER_MIDDLE[1])
+                    .contains(&(p.distance(pip) / pip.distance(dip).max(1e-6)))
+            {
+                *kp = crate::scandir::Keypoint {
+                    position: Some(p.to_array()),
+                    source: KeypointSource::Landmarks,
+                    note: Some(MCP_FOUND_AT_KNUCKLE),
+                    note_mm: None,
+                    ..*kp
+                };
+                out.moved[idx] = Some(0.0);
+            }
+            continue;
+        };
+        let moved = old.distance(p);
+        let limit = if note == MCP_FROM_KNUCKLE {
+            MAX_MCP_MOVE_M
+        } else {
+            MAX_MOVE_M
+        };
+        if moved > limit || !p.is_finite() {
+            continue;
+        }
+        kp.position = Some(p.to_array());
+        kp.note = Some(note);
+        kp.note_mm = Some(moved * 1e3);
+        out.moved[idx] = Some(moved);
+    }
+    out
+}
+
+/// The point minimising the squared distances to `axes` plus [`LANDMARK_WEIGHT`] times its
+/// squared distance from the landmark `l`.
+fn nearest_to_lines(l: DVec3, axes: &[Axis]) -> DVec3 {
+    let mut m = nalgebra::Matrix3::<f64>::identity() * LANDMARK_WEIGHT;
+    let mut r = nalgebra::Vector3::new(l.x, l.y, l.z) * LANDMARK_WEIGHT;
+    for a in axes {
+        let u = nalgebra::Vector3::new(a.direction.x, a.direction.y, a.direction.z);
+        let o = nalgebra::Vector3::new(a.origin.x, a.origin.y, a.origin.z);
+        let proj = nalgebra::Matrix3::<f64>::identity() - u * u.transpose();
+        m += proj;
+        r += proj * o;
+    }
+    match m.try_inverse() {
+        Some(inv) => {
+            let p = inv * r;
+            DVec3::new(p.x, p.y, p.z)
+        }
+        None => l,
+    }
+}
+
+/// Fit one phalanx's axis from its member points.
+fn fit_phalanx(
+    s: &Segment,
+    members: &[usize],
+    points: &[Vec3],
+    normals: &[Vec3],
+) -> Option<PhalanxAxis> {
+    let len = s.length();
+    let u0 = (s.b - s.a).normalize();
+    let mut axis = Axis {
+        origin: s.a,
+        direction: u0,
+    };
+    let [lo, hi] = AXIS_SPAN[s.slot];
+    let mut result = None;
+    let mut max_off = 0.004;
+    for _ in 0..4 {
+        let mut centres = Vec::with_capacity(members.len());
+        let mut radii = Vec::with_capacity(members.len());
+        for &pi in members {
+            let p = points[pi].as_dvec3();
+            let n = normals[pi].as_dvec3();
+            let t = axis.along(p) / len;
+            if !(lo..=hi).contains(&t) {
+                continue;
+            }
+            let foot = axis.at(axis.along(p));
+            let radial = p - foot;
+            let rho = radial.length();
+            if !(DEPTH_M[0]..=DEPTH_M[1]).contains(&rho) {
+                continue;
+            }
+            // The normal faces away from the axis, and mostly across it.
+            if n.dot(radial / rho) < 0.6 || n.dot(axis.direction).abs() > 0.6 {
+                continue;
+            }
+            let Some(c) = closest_on_line_to_axis(p, n, &axis) else {
+                continue;
+            };
+            let depth = (p - c).dot(n);
+            if !(DEPTH_M[0]..=DEPTH_M[1]).contains(&depth) || axis.distance(c) > max_off {
+                continue;
+            }
+            centres.push(c.as_vec3());
+            radii.push(rho);
+        }
+        if centres.len() < MIN_POINTS {
+            return None;
+        }
+        let (c, mut dir) = principal_direction(&centres)?;
+        if dir.dot(u0) < 0.0 {
+            dir = -dir;
+        }
+        if dir.dot(u0).clamp(-1.0, 1.0).acos() > MAX_TURN {
+            return None;
+        }
+        let fitted = Axis {
+            origin: c,
+            direction: dir,
+        };
+        // Origin at the proximal landmark's foot.
+        let fitted = Axis {
+            origin: fitted.at(fitted.along(s.a)),
+            direction: dir,
+        };
+        let d2: Vec<f64> = centres
+            .iter()
+            .map(|q| fitted.distance(q.as_dvec3()).powi(2))
+            .collect();
+        let rms = (d2.iter().sum::<f64>() / d2.len() as f64).sqrt();
+        radii.sort_by(f64::total_cmp);
+        result = Some(PhalanxAxis {
+            axis: fitted,
+            radius: radii[radii.len() / 2],
+            points: centres.len(),
+            rms,
+        });
+        axis = fitted;
+        max_off = (3.0 * rms).clamp(0.0015, 0.004);
+    }
+    result
+}
+
+/// The point of the line `p + s n` closest to the axis.
+fn closest_on_line_to_axis(p: DVec3, n: DVec3, axis: &Axis) -> Option<DVec3> {
+    let u = axis.direction;
+    let w = p - axis.origin;
+    let b = n.dot(u);
+    let denom = 1.0 - b * b;
+    if denom < 1e-6 {
+        return None;
+    }
+    let s = (b * w.dot(u) - w.dot(n)) / denom;
+    Some(p + n * s)
+}
+
+/// The fingertip keypoint (the distal phalanx's end, the centre of its round cap) from the
+/// scan's cap: each skin point of the cap (within 0.75 radius of the axis, beyond the middle of
+/// the phalanx) puts the cap's centre `sqrt(r^2 - rho^2)` behind it along the axis.
+fn tip_from_cap(
+    dist: &PhalanxAxis,
+    seg: &Segment,
+    members: &[usize],
+    points: &[Vec3],
+) -> Option<DVec3> {
+    let a = &dist.axis;
+    let r = dist.radius;
+    let half = a.along(seg.a.lerp(seg.b, 0.5));
+    let mut centres: Vec<f64> = members
+        .iter()
+        .filter_map(|&pi| {
+            let p = points[pi].as_dvec3();
+            let t = a.along(p);
+            let rho = a.distance(p);
+            (t > half && rho < 0.75 * r).then(|| t - (r * r - rho * rho).max(0.0).sqrt())
+        })
+        .collect();
+    if centres.len() < 10 {
+        return None;
+    }
+    centres.sort_by(f64::total_cmp);
+    Some(a.at(centres[centres.len() / 2]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scandir::Keypoint;
+    use limbrig_sim::patient::{BodySize, Patient, PatientParams, Preset, Side};
+
+    /// The simulated patient's skin (vertices, outward normals) and true keypoints.
+    fn sim_hand() -> (Vec<Vec3>, Vec<Vec3>, Vec<DVec3>) {
+        let params = PatientParams::preset(Preset::Healthy, BodySize::Medium, Side::Right);
+        let patient = Patient::build(&params).expect("patient");
+        let normals = patient.mesh.compute_vertex_normals();
+        let truth = patient.keypoints.iter().map(|p| p.as_dvec3()).collect();
+        (patient.mesh.vertices().to_vec(), normals, truth)
+    }
+
+    /// The network's kind of errors on every hand landmark but the wrist: 1.5 mm across the
+    /// phalanx (alternating sides), MCPs 5 mm distal, PIPs/DIPs 1.5 mm along (alternating), tips
+    /// 2.5 mm short.
+    fn perturbed(truth: &[DVec3]) -> Keypoints {
+        let mut k = Keypoints::default();
+        let put = |k: &mut Keypoints, i: usize, p: DVec3| {
+            k.0[i] = Keypoint {
+                position: Some(p.to_array()),
+                source: KeypointSource::Landmarks,
+                agreed: 2,
+                seen: 2,
+                ..Keypoint::missing(i)
+            };
+        };
+        put(&mut k, 0, truth[0]);
+        for i in 1..21 {
+            let d = (i - 1) / 4;
+            let j = (i - 1) % 4;
+            let base = 1 + 4 * d;
+            let (a, b) = if j < 3 {
+                (base + j, base + j + 1)
+            } else {
+                (base + 2, base + 3)
+            };
+            let u = (truth[b] - truth[a]).normalize();
+            let across = u.any_orthonormal_vector() * if i % 2 == 0 { 1.5e-3 } else { -1.5e-3 };
+            let along = match j {
+                0 => 5e-3,
+                3 => -2.5e-3,
+                _ if i % 2 == 0 => 1.5e-3,
+                _ => -1.5e-3,
+            };
+            put(&mut k, i, truth[i] + across + u * along);
+        }
+        k
+    }
+
+    fn errors(k: &Keypoints, truth: &[DVec3], which: &[usize]) -> Vec<f64> {
+        which
+            .iter()
+            .map(|&i| k.0[i].point().expect("kept").distance(truth[i]))
+            .collect()
+    }
+
+    fn median(mut v: Vec<f64>) -> f64 {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    }
+
+    /// On the simulated patient's skin the refinement brings the perturbed landmarks back to
+    /// the true joints: the fingers' MCPs under the knuckles, the joints onto the phalanx axes,
+    /// the tips from the caps; and a finger the scan does not show keeps its landmarks.
+    #[test]
+    fn the_scan_brings_a_sim_hands_landmarks_to_the_true_joints() {
+        let (points, normals, truth) = sim_hand();
+        let start = perturbed(&truth);
+        // All but the thumb's CMC (never refined) and MCP (no knuckle: kept along).
+        let scored: Vec<usize> = (1..21).filter(|&i| i != 1 && i != 2).collect();
+        let mut k = start.clone();
+        let r = refine(&mut k, &points, &normals);
+        let before = errors(&start, &truth, &scored);
+        let after = errors(&k, &truth, &scored);
+        let (mb, ma) = (median(before.clone()), median(after.clone()));
+        let worst = after.iter().copied().fold(0.0, f64::max);
+        eprintln!(
+            "refined {}: median {:.2} -> {:.2} mm, max {:.2} -> {:.2} mm",
+            r.count(),
+            mb * 1e3,
+            ma * 1e3,
+            before.iter().copied().fold(0.0, f64::max) * 1e3,
+            worst * 1e3
+        );
+        for (&i, e) in scored.iter().zip(&after) {
+            eprintln!("  {:12} {:.2} mm", k.0[i].name, e * 1e3);
+        }
+        assert_eq!(r.count(), 19, "every landmark but the thumb's CMC moved");
+        assert!(
+            ma < 0.5 * mb,
+            "median {:.2} -> {:.2} mm",
+            mb * 1e3,
+            ma * 1e3
+        );
+        assert!(ma < 1.0e-3, "median {:.2} mm", ma * 1e3);
+        assert!(worst < 2.0e-3, "worst {:.2} mm", worst * 1e3);
+        for tip in [8, 12, 16, 20] {
+            let e = k.0[tip].point().expect("tip").distance(truth[tip]);
+            assert!(e < 1.0e-3, "{} {:.2} mm", k.0[tip].name, e * 1e3);
+            assert_eq!(k.0[tip].note, Some(TIP_FROM_SCAN));
+        }
+        for mcp in [5, 9, 13, 17] {
+            assert_eq!(k.0[mcp].note, Some(MCP_FROM_KNUCKLE));
+        }
+
+        // The middle finger's MCP missed by the network: found at its knuckle.
+        let mut k = start.clone();
+        k.0[9] = Keypoint::missing(9);
+        let _ = refine(&mut k, &points, &normals);
+        let found = k.0[9].point().expect("found");
+        assert_eq!(k.0[9].note, Some(MCP_FOUND_AT_KNUCKLE));
+        assert!(
+            found.distance(truth[9]) < 1.5e-3,
+            "found {:.2} mm off",
+            found.distance(truth[9]) * 1e3
+        );
+
+        // The ring finger out of the scan (every point within 20 mm of its joints or its tip's
+        // skin): its landmarks stay as they were, the others still move.
+        let ring: Vec<DVec3> = (13..17).map(|i| truth[i]).collect();
+        let keep: Vec<bool> = points
+            .iter()
+            .map(|p| {
+                let p = p.as_dvec3();
+                !ring.windows(2).any(|w| {
+                    Segment {
+                        digit: 3,
+                        slot: 0,
+                        a: w[0],
+                        b: w[1],
+                    }
+                    .distance(p, 0.012)
+                        < 0.02
+                })
+            })
+            .collect();
+        let pts: Vec<Vec3> = points
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(p, _)| *p)
+            .collect();
+        let nrm: Vec<Vec3> = normals
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(n, _)| *n)
+            .collect();
+        assert!(pts.len() < points.len());
+        let mut k = start.clone();
+        let r = refine(&mut k, &pts, &nrm);
+        for i in 13..17 {
+            assert_eq!(k.0[i], start.0[i], "{} kept", k.0[i].name);
+            assert!(r.moved[i].is_none());
+        }
+        assert!(r.axes[3].iter().all(Option::is_none));
+        assert!(
+            r.count() >= 14,
+            "the other fingers still refined: {}",
+            r.count()
+        );
+    }
+
+    /// No scan, no normals or no landmarks: nothing moves.
+    #[test]
+    fn nothing_to_refine_from_leaves_the_keypoints() {
+        let truth: Vec<DVec3> = (0..23)
+            .map(|i| DVec3::new(0.01 * i as f64, 0.0, 0.0))
+            .collect();
+        let start = perturbed(&truth);
+        let mut k = start.clone();
+        assert_eq!(refine(&mut k, &[], &[]).count(), 0);
+        assert_eq!(k, start);
+        let pts = vec![Vec3::ZERO; 10];
+        assert_eq!(refine(&mut k, &pts, &pts[..5]).count(), 0);
+        let mut none = Keypoints::default();
+        assert_eq!(refine(&mut none, &pts, &pts).count(), 0);
+    }
+}
