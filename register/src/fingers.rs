@@ -159,6 +159,11 @@ pub const MCP_FOUND_AT_KNUCKLE: &str =
 /// A found MCP lies at most this far from its provisional place (the knuckle's search window
 /// reaches 24 mm proximal of it), metres.
 const MAX_FOUND_MCP_M: f64 = 0.025;
+/// A found MCP lies this far from each measured neighbouring MCP, metres: the knuckles' joint
+/// centres lie 16-22 mm apart on the simulator's hands (small to large), about 17-24 mm on
+/// adults'. Healthy right large s408 (seed 408, after the round's tuning) found an index MCP 11
+/// mm too proximal, 31 mm from the middle MCP, that the phalanx ratio let through.
+const MCP_SPACING_M: [f64; 2] = [0.012, 0.026];
 /// A found MCP's proximal phalanx over its middle one (joint centres): hands measure 1.5-1.9
 /// (the simulator's 1.59-1.74).
 const PROXIMAL_OVER_MIDDLE: [f64; 2] = [1.3, 2.2];
@@ -455,6 +460,12 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
     }
     for (idx, p, note) in new_pos {
         let (pip, dip) = (k.0[idx + 1].point(), k.0[idx + 2].point());
+        let spaced = [idx.checked_sub(4), Some(idx + 4)]
+            .into_iter()
+            .flatten()
+            .filter(|&j| (5..=17).contains(&j))
+            .filter_map(|j| k.0[j].point())
+            .all(|q| (MCP_SPACING_M[0]..=MCP_SPACING_M[1]).contains(&q.distance(p)));
         let kp = &mut k.0[idx];
         let Some(old) = kp.point() else {
             // A missing MCP found at the knuckle of its provisional phalanx: kept when its
@@ -462,6 +473,7 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             let d = (idx - 1) / 4;
             if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
                 && note == MCP_FROM_KNUCKLE
+                && spaced
                 && a.distance(p) <= MAX_FOUND_MCP_M
                 && (PROXIMAL_OVER_MIDDLE[0]..=PROXIMAL_OVER_MIDDLE[1])
                     .contains(&(p.distance(pip) / pip.distance(dip).max(1e-6)))
@@ -758,6 +770,15 @@ mod tests {
             "found {:.2} mm off",
             found.distance(truth[9]) * 1e3
         );
+
+        // ... but not when it would lie implausibly far from a measured neighbouring knuckle
+        // (the index MCP measured 12 mm off, away from the middle finger): left missing.
+        let mut k = start.clone();
+        k.0[9] = Keypoint::missing(9);
+        let toward_little = (truth[17] - truth[5]).normalize();
+        k.0[5].position = Some((truth[5] - toward_little * 0.012).to_array());
+        let _ = refine(&mut k, &points, &normals);
+        assert!(k.0[9].point().is_none(), "{:?}", k.0[9]);
 
         // The ring finger out of the scan (every point within 20 mm of its joints or its tip's
         // skin): its landmarks stay as they were, the others still move.
