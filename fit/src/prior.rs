@@ -132,6 +132,23 @@ impl Cone {
         }
     }
 
+    /// `p` moved by `+h` and `-h` in parameter `k` (re-tied when `tied`), and `h`: one central
+    /// difference of the Gauss-Newton Jacobian. `None` for the tied slope, which is not free.
+    fn nudged(p: &[f64; 9], k: usize, tied: bool) -> Option<([f64; 9], [f64; 9], f64)> {
+        if tied && k == 7 {
+            return None;
+        }
+        let h = if k == 8 { 1e-5 } else { 1e-6 };
+        let (mut pp, mut pm) = (*p, *p);
+        pp[k] += h;
+        pm[k] -= h;
+        if tied {
+            Self::tie(&mut pp);
+            Self::tie(&mut pm);
+        }
+        Some((pp, pm, h))
+    }
+
     /// [`Cone::fit`], with `tied` the semi-axes tapering in proportion ([`Cone::tie`]): the
     /// ring sees mostly one side of the hinge on the upper arm, and the semi-axis along the
     /// hinge, its slope and the centre along it trade off there.
@@ -186,19 +203,9 @@ impl Cone {
                 }
                 let mut j = [0.0f64; 9];
                 for (k, jk) in j.iter_mut().enumerate() {
-                    if tied && k == 7 {
-                        continue;
+                    if let Some((pp, pm, h)) = Self::nudged(&p, k, tied) {
+                        *jk = (Self::residual(&pp, t, xy) - Self::residual(&pm, t, xy)) / (2.0 * h);
                     }
-                    let h = if k == 8 { 1e-5 } else { 1e-6 };
-                    let mut pp = p;
-                    pp[k] += h;
-                    let mut pm = p;
-                    pm[k] -= h;
-                    if tied {
-                        Self::tie(&mut pp);
-                        Self::tie(&mut pm);
-                    }
-                    *jk = (Self::residual(&pp, t, xy) - Self::residual(&pm, t, xy)) / (2.0 * h);
                 }
                 for a in 0..9 {
                     jtr[a] += j[a] * r;
@@ -212,21 +219,12 @@ impl Cone {
                 let r0 = penalty(&p);
                 let mut jp = [[0.0f64; 9]; PENALTIES];
                 for k in 0..9 {
-                    if tied && k == 7 {
+                    let Some((pp, pm, h)) = Self::nudged(&p, k, tied) else {
                         continue;
-                    }
-                    let h = if k == 8 { 1e-5 } else { 1e-6 };
-                    let mut pp = p;
-                    pp[k] += h;
-                    let mut pm = p;
-                    pm[k] -= h;
-                    if tied {
-                        Self::tie(&mut pp);
-                        Self::tie(&mut pm);
-                    }
+                    };
                     let (rp, rm) = (penalty(&pp), penalty(&pm));
-                    for i in 0..PENALTIES {
-                        jp[i][k] = (rp[i] - rm[i]) / (2.0 * h);
+                    for (row, (a, b)) in jp.iter_mut().zip(rp.iter().zip(&rm)) {
+                        row[k] = (a - b) / (2.0 * h);
                     }
                 }
                 for (row, r) in jp.iter().zip(r0) {
