@@ -31,8 +31,12 @@ fn f(v: &Value, path: &str) -> f64 {
 }
 
 /// One demo's output directory and its `demo.json`.
+///
+/// The shared demos live in statics, which are never dropped, so a `TempDir` would leak
+/// ~200 MB into /tmp on every run (a CI machine ran out of disk that way). They go under
+/// Cargo's per-target scratch directory instead, one fixed directory per demo, cleared
+/// before it is written: at most one copy each, removed with `target/`.
 struct Demo {
-    _tmp: tempfile::TempDir,
     dir: PathBuf,
     record: Value,
     name: String,
@@ -40,8 +44,13 @@ struct Demo {
 }
 
 fn demo(patient: &str, side: &str, size: &str, seed: u64) -> Demo {
-    let tmp = tempfile::tempdir().expect("tempdir");
-    let dir = tmp.path().join("demo");
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("whole_job")
+        .join(format!("{patient}-{side}-{size}-s{seed}"));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).expect("clearing the last run's demo");
+    }
+    std::fs::create_dir_all(dir.parent().expect("a parent")).expect("scratch directory");
     let out = run(Command::new(limbrig())
         .args(["demo", "--patient", patient, "--side", side, "--size", size])
         .args(["--seed", &seed.to_string(), "--json", "--out"])
@@ -49,7 +58,6 @@ fn demo(patient: &str, side: &str, size: &str, seed: u64) -> Demo {
     assert!(out.status.success(), "demo failed: {}", text(&out));
     let record = read_json(&dir.join("demo.json"));
     Demo {
-        _tmp: tmp,
         dir,
         record,
         name: patient.to_owned(),
