@@ -34,13 +34,41 @@ pub const MOVED_ONTO_PHALANX_AXES: &str = "moved onto the scan's phalanx axes";
 /// `keypoints.json` note: a fingertip placed from where the scan's finger ends.
 pub const TIP_FROM_SCAN: &str = "fingertip from the scan's finger end";
 
+/// `keypoints.json` note: a PIP the network missed, found where the scan's proximal and middle
+/// phalanx axes meet.
+pub const PIP_FOUND_ON_AXES: &str =
+    "PIP found on the scan's phalanx axes (no landmark): its finger's MCP and DIP were measured";
+/// `keypoints.json` note: a fingertip the network missed, found where the scan's finger ends.
+pub const TIP_FOUND_AT_END: &str = "fingertip found at the scan's finger end (no landmark): its distal phalanx's axis from the scan";
+
 /// The notes the refinement writes (read back by `keypoints.json`'s reader).
-pub const NOTES: [&str; 4] = [
+pub const NOTES: [&str; 6] = [
     MOVED_ONTO_PHALANX_AXES,
     TIP_FROM_SCAN,
     MCP_FROM_KNUCKLE,
     MCP_FOUND_AT_KNUCKLE,
+    PIP_FOUND_ON_AXES,
+    TIP_FOUND_AT_END,
 ];
+
+/// A missing PIP's provisional place on the MCP-DIP line (proximal phalanx over proximal plus
+/// middle, joint centres): hands measure 0.60-0.64 (the simulator's 0.614-0.636 for the four
+/// fingers); the scan's axes then move it across, and along where the finger is bent.
+const PIP_FRACTION: f64 = 0.62;
+/// A found PIP lies at most this far from its provisional place, metres.
+const MAX_FOUND_PIP_M: f64 = 0.008;
+/// A found PIP's fraction of the MCP-DIP path must lie in this range.
+const FOUND_PIP_FRACTION: [f64; 2] = [0.54, 0.70];
+/// A missing tip's provisional distal phalanx over the middle one (the thumb: distal over
+/// proximal): hands 0.7-1.0 (the simulator's 0.74-0.95, the thumb's 0.84).
+const DISTAL_OVER_MIDDLE: f64 = 0.8;
+/// A found tip's distal phalanx over its middle one must lie in this range.
+const FOUND_DISTAL_OVER_MIDDLE: [f64; 2] = [0.55, 1.15];
+/// A found tip's cap: the scan's skin ends between these many cap radii beyond its centre
+/// (a round cap ends one radius beyond; skin running on is not a finger's end).
+const FOUND_TIP_END_RADII: [f64; 2] = [0.5, 1.6];
+/// Refits of a found PIP's two phalanges.
+const PIP_ROUNDS: usize = 3;
 
 /// Scan points farther than this from every finger segment are not a finger's, metres.
 const NEAR_SEGMENT_M: f64 = 0.016;
@@ -339,6 +367,47 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             }
         }
     }
+    // A finger PIP the network missed between a measured MCP and DIP: a provisional one on
+    // their line; a tip missed beyond a measured middle phalanx (the thumb's proximal one): a
+    // provisional distal phalanx straight on. The scan's axes then place them (below).
+    let mut provisional_pip = [None; 5];
+    let mut provisional_tip = [None; 5];
+    for d in 0..5 {
+        let base = 1 + 4 * d;
+        if d > 0
+            && k.0[base + 1].source == KeypointSource::Missing
+            && let (Some(mcp), Some(dip)) = (lm(base), lm(base + 2))
+            && mcp.distance(dip) > 0.02
+        {
+            let pip = mcp.lerp(dip, PIP_FRACTION);
+            provisional_pip[d] = Some(pip);
+            segments.push(Segment {
+                digit: d,
+                slot: 0,
+                a: mcp,
+                b: pip,
+            });
+            segments.push(Segment {
+                digit: d,
+                slot: 1,
+                a: pip,
+                b: dip,
+            });
+        }
+        if k.0[base + 3].source == KeypointSource::Missing
+            && let (Some(a), Some(b)) = (lm(base + 1), lm(base + 2))
+            && a.distance(b) > 0.008
+        {
+            let tip = b + (b - a) * DISTAL_OVER_MIDDLE;
+            provisional_tip[d] = Some(tip);
+            segments.push(Segment {
+                digit: d,
+                slot: 2,
+                a: b,
+                b: tip,
+            });
+        }
+    }
     if segments.is_empty() {
         return out;
     }
@@ -381,6 +450,46 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
     for (s, f) in segments.iter().zip(&fits) {
         out.axes[s.digit][s.slot] = *f;
     }
+    // A provisional PIP: where the two phalanges' axes meet (held along by its provisional
+    // place), the two refitted on the skin nearer each, a few rounds.
+    let mut found_pip = [None; 5];
+    for (d, p0) in provisional_pip.iter().enumerate() {
+        let Some(p0) = *p0 else { continue };
+        let (Some(i0), Some(i1)) = (
+            segments.iter().position(|s| s.digit == d && s.slot == 0),
+            segments.iter().position(|s| s.digit == d && s.slot == 1),
+        ) else {
+            continue;
+        };
+        let pool: Vec<usize> = members[i0].iter().chain(&members[i1]).copied().collect();
+        let mut pip = None;
+        for _ in 0..PIP_ROUNDS {
+            let (Some(a0), Some(a1)) = (out.axes[d][0], out.axes[d][1]) else {
+                break;
+            };
+            let p = nearest_to_lines(p0, &[a0.axis, a1.axis]);
+            if !p.is_finite() || p.distance(p0) > MAX_FOUND_PIP_M {
+                pip = None;
+                break;
+            }
+            pip = Some(p);
+            segments[i0].b = p;
+            segments[i1].a = p;
+            let (s0, s1) = (segments[i0], segments[i1]);
+            let (m0, m1): (Vec<usize>, Vec<usize>) = pool.iter().partition(|&&pi| {
+                let q = points[pi].as_dvec3();
+                s0.distance(q, 0.0) <= s1.distance(q, 0.0)
+            });
+            out.axes[d][0] = fit_phalanx(&s0, &m0, points, normals);
+            out.axes[d][1] = fit_phalanx(&s1, &m1, points, normals);
+            members[i0] = m0;
+            members[i1] = m1;
+        }
+        if out.axes[d][0].is_none() || out.axes[d][1].is_none() {
+            pip = None;
+        }
+        found_pip[d] = pip;
+    }
     // Across the hand (index towards little finger): the MCPs' or PIPs' landmarks.
     let lateral = [(5, 17), (6, 18), (5, 13), (9, 17), (6, 14), (10, 18)]
         .into_iter()
@@ -394,7 +503,11 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         let first = if d == 0 { 1 } else { 0 };
         for j in first..3 {
             let idx = base + j;
-            let Some(l) = lm(idx).or(if j == 0 { provisional[d] } else { None }) else {
+            let Some(l) = lm(idx).or(match j {
+                0 => provisional[d],
+                1 => found_pip[d],
+                _ => None,
+            }) else {
                 continue;
             };
             let axes: Vec<Axis> = [j.checked_sub(1), Some(j)]
@@ -445,7 +558,12 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 }
             }
             let p = nearest_to_lines(l, &axes);
-            new_pos.push((idx, p, MOVED_ONTO_PHALANX_AXES));
+            let note = if lm(idx).is_none() {
+                PIP_FOUND_ON_AXES
+            } else {
+                MOVED_ONTO_PHALANX_AXES
+            };
+            new_pos.push((idx, p, note));
         }
         // The tip: the distal phalanx's cap centre from the scan.
         if let Some(dist) = out.axes[d][2]
@@ -453,9 +571,15 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 .iter()
                 .zip(&members)
                 .find(|(s, _)| s.digit == d && s.slot == 2)
-            && let Some(p) = tip_from_cap(&dist, seg.0, seg.1, points)
+            && let Some((p, beyond)) = tip_from_cap(&dist, seg.0, seg.1, points)
         {
-            new_pos.push((base + 3, p, TIP_FROM_SCAN));
+            if lm(base + 3).is_some() {
+                new_pos.push((base + 3, p, TIP_FROM_SCAN));
+            } else if (FOUND_TIP_END_RADII[0] * dist.radius..=FOUND_TIP_END_RADII[1] * dist.radius)
+                .contains(&beyond)
+            {
+                new_pos.push((base + 3, p, TIP_FOUND_AT_END));
+            }
         }
     }
     for (idx, p, note) in new_pos {
@@ -466,22 +590,50 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             .filter(|&j| (5..=17).contains(&j))
             .filter_map(|j| k.0[j].point())
             .all(|q| (MCP_SPACING_M[0]..=MCP_SPACING_M[1]).contains(&q.distance(p)));
+        let d = (idx - 1) / 4;
+        let base = 1 + 4 * d;
+        // The found PIP's and tip's plausibility (their neighbours as measured).
+        let pt = |i: usize| k.0[i].point();
+        let pip_ok = note == PIP_FOUND_ON_AXES
+            && match (provisional_pip[d], pt(base), pt(base + 2)) {
+                (Some(p0), Some(mcp), Some(dip)) => {
+                    let (a, b) = (mcp.distance(p), p.distance(dip));
+                    p.distance(p0) <= MAX_FOUND_PIP_M
+                        && (FOUND_PIP_FRACTION[0]..=FOUND_PIP_FRACTION[1]).contains(&(a / (a + b)))
+                }
+                _ => false,
+            };
+        let tip_ok = note == TIP_FOUND_AT_END
+            && match (provisional_tip[d], pt(base + 1), pt(base + 2)) {
+                (Some(_), Some(a), Some(b)) => (FOUND_DISTAL_OVER_MIDDLE[0]
+                    ..=FOUND_DISTAL_OVER_MIDDLE[1])
+                    .contains(&(b.distance(p) / a.distance(b).max(1e-6))),
+                _ => false,
+            };
         let kp = &mut k.0[idx];
         let Some(old) = kp.point() else {
             // A missing MCP found at the knuckle of its provisional phalanx: kept when its
             // proximal phalanx is as long as a finger's is against its middle one.
-            let d = (idx - 1) / 4;
-            if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
+            let found = if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
                 && note == MCP_FROM_KNUCKLE
                 && spaced
                 && a.distance(p) <= MAX_FOUND_MCP_M
                 && (PROXIMAL_OVER_MIDDLE[0]..=PROXIMAL_OVER_MIDDLE[1])
                     .contains(&(p.distance(pip) / pip.distance(dip).max(1e-6)))
             {
+                Some(MCP_FOUND_AT_KNUCKLE)
+            } else if pip_ok || tip_ok {
+                Some(note)
+            } else {
+                None
+            };
+            if let Some(note) = found
+                && p.is_finite()
+            {
                 *kp = crate::scandir::Keypoint {
                     position: Some(p.to_array()),
                     source: KeypointSource::Landmarks,
-                    note: Some(MCP_FOUND_AT_KNUCKLE),
+                    note: Some(note),
                     note_mm: None,
                     ..*kp
                 };
@@ -625,30 +777,36 @@ fn closest_on_line_to_axis(p: DVec3, n: DVec3, axis: &Axis) -> Option<DVec3> {
 
 /// The fingertip keypoint (the distal phalanx's end, the centre of its round cap) from the
 /// scan's cap: each skin point of the cap (within 0.75 radius of the axis, beyond the middle of
-/// the phalanx) puts the cap's centre `sqrt(r^2 - rho^2)` behind it along the axis.
+/// the phalanx) puts the cap's centre `sqrt(r^2 - rho^2)` behind it along the axis. Also how
+/// far beyond that centre the cap's farthest skin lies (a round cap: one radius), metres.
 fn tip_from_cap(
     dist: &PhalanxAxis,
     seg: &Segment,
     members: &[usize],
     points: &[Vec3],
-) -> Option<DVec3> {
+) -> Option<(DVec3, f64)> {
     let a = &dist.axis;
     let r = dist.radius;
     let half = a.along(seg.a.lerp(seg.b, 0.5));
+    let mut far = f64::NEG_INFINITY;
     let mut centres: Vec<f64> = members
         .iter()
         .filter_map(|&pi| {
             let p = points[pi].as_dvec3();
             let t = a.along(p);
             let rho = a.distance(p);
-            (t > half && rho < 0.75 * r).then(|| t - (r * r - rho * rho).max(0.0).sqrt())
+            (t > half && rho < 0.75 * r).then(|| {
+                far = far.max(t);
+                t - (r * r - rho * rho).max(0.0).sqrt()
+            })
         })
         .collect();
     if centres.len() < 10 {
         return None;
     }
     centres.sort_by(f64::total_cmp);
-    Some(a.at(centres[centres.len() / 2]))
+    let c = centres[centres.len() / 2];
+    Some((a.at(c), far - c))
 }
 
 #[cfg(test)]
