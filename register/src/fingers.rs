@@ -69,6 +69,10 @@ const FOUND_DISTAL_OVER_MIDDLE: [f64; 2] = [0.55, 1.15];
 const FOUND_TIP_END_RADII: [f64; 2] = [0.5, 1.6];
 /// Refits of a found PIP's two phalanges.
 const PIP_ROUNDS: usize = 3;
+/// Reclaims of a found tip's distal phalanx.
+const TIP_ROUNDS: usize = 4;
+/// A found tip's skin must end this far short of its claimed part's end, metres.
+const TIP_CLAIM_MARGIN_M: f64 = 0.003;
 
 /// Scan points farther than this from every finger segment are not a finger's, metres.
 const NEAR_SEGMENT_M: f64 = 0.016;
@@ -490,6 +494,33 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         }
         found_pip[d] = pip;
     }
+    // A provisional tip: the scan's cap on the fitted distal axis, the phalanx reclaimed out to
+    // that cap (plus the skin beyond) while the skin still reaches the claimed part's end (the
+    // provisional phalanx was too short to hold the whole cap); kept only once the skin ends
+    // inside the claim.
+    let mut tip_ends = [false; 5];
+    for (d, ends) in tip_ends.iter_mut().enumerate() {
+        if provisional_tip[d].is_none() {
+            continue;
+        }
+        let Some(i2) = segments.iter().position(|s| s.digit == d && s.slot == 2) else {
+            continue;
+        };
+        for _ in 0..TIP_ROUNDS {
+            let Some(dist) = out.axes[d][2] else { break };
+            let Some((p, beyond)) = tip_from_cap(&dist, &segments[i2], &members[i2], points) else {
+                break;
+            };
+            let claim_end = dist.axis.along(segments[i2].b) + TIP_EXTEND_M;
+            if dist.axis.along(p) + beyond < claim_end - TIP_CLAIM_MARGIN_M {
+                *ends = true;
+                break;
+            }
+            segments[i2].b = p;
+            members[i2] = claim(i2, &segments, &in_box, points);
+            out.axes[d][2] = fit_phalanx(&segments[i2], &members[i2], points, normals);
+        }
+    }
     // Across the hand (index towards little finger): the MCPs' or PIPs' landmarks.
     let lateral = [(5, 17), (6, 18), (5, 13), (9, 17), (6, 14), (10, 18)]
         .into_iter()
@@ -575,8 +606,9 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         {
             if lm(base + 3).is_some() {
                 new_pos.push((base + 3, p, TIP_FROM_SCAN));
-            } else if (FOUND_TIP_END_RADII[0] * dist.radius..=FOUND_TIP_END_RADII[1] * dist.radius)
-                .contains(&beyond)
+            } else if tip_ends[d]
+                && (FOUND_TIP_END_RADII[0] * dist.radius..=FOUND_TIP_END_RADII[1] * dist.radius)
+                    .contains(&beyond)
             {
                 new_pos.push((base + 3, p, TIP_FOUND_AT_END));
             }
@@ -656,6 +688,25 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         out.moved[idx] = Some(moved);
     }
     out
+}
+
+/// The scan points (of `in_box`) nearer segment `i` than every other of `segments` and within
+/// [`NEAR_SEGMENT_M`] of it (the distal phalanges running on by [`TIP_EXTEND_M`]).
+fn claim(i: usize, segments: &[Segment], in_box: &[usize], points: &[Vec3]) -> Vec<usize> {
+    let ext = |s: &Segment| if s.slot == 2 { TIP_EXTEND_M } else { 0.0 };
+    in_box
+        .par_iter()
+        .copied()
+        .filter(|&pi| {
+            let p = points[pi].as_dvec3();
+            let own = segments[i].distance(p, ext(&segments[i]));
+            own < NEAR_SEGMENT_M
+                && segments
+                    .iter()
+                    .enumerate()
+                    .all(|(j, s)| j == i || s.distance(p, ext(s)) > own)
+        })
+        .collect()
 }
 
 /// The point minimising the squared distances to `axes` plus [`LANDMARK_WEIGHT`] times its
@@ -982,6 +1033,67 @@ mod tests {
             "the other fingers still refined: {}",
             r.count()
         );
+    }
+
+    /// A PIP the network missed (its MCP and DIP measured: the ring and little fingers') is
+    /// found where the scan's proximal and middle phalanx axes meet, a fingertip it missed (the
+    /// thumb's and the middle finger's) where the scan's finger ends; a finger whose distal phalanx the scan does not
+    /// show keeps its tip missing.
+    #[test]
+    fn a_missing_pip_and_missing_tips_are_found_on_the_scan() {
+        let (points, normals, truth) = sim_hand();
+        let start = perturbed(&truth);
+        let mut k = start.clone();
+        for i in [4, 12, 14, 18] {
+            k.0[i] = Keypoint::missing(i);
+        }
+        let _ = refine(&mut k, &points, &normals);
+        for (i, note, within) in [
+            (14, PIP_FOUND_ON_AXES, 1.5e-3),
+            (18, PIP_FOUND_ON_AXES, 1.5e-3),
+            (4, TIP_FOUND_AT_END, 1.5e-3),
+            (12, TIP_FOUND_AT_END, 1.0e-3),
+        ] {
+            let found = k.0[i].point().expect("found");
+            let e = found.distance(truth[i]);
+            let u = (truth[i] - truth[i - 1]).normalize();
+            eprintln!(
+                "{} found {:.2} mm off ({:+.2} along)",
+                k.0[i].name,
+                e * 1e3,
+                (found - truth[i]).dot(u) * 1e3
+            );
+            assert_eq!(k.0[i].note, Some(note), "{}", k.0[i].name);
+            assert_eq!(k.0[i].source, KeypointSource::Landmarks);
+            assert!(e < within, "{} found {:.2} mm off", k.0[i].name, e * 1e3);
+        }
+        // The start's PIP error along (1.5 mm) is not what a found PIP is measured against:
+        // the found one must also beat the provisional MCP-DIP line's place.
+        let line = truth[13].lerp(truth[15], PIP_FRACTION);
+        assert!(k.0[14].point().expect("found").distance(truth[14]) < line.distance(truth[14]));
+
+        // The middle finger's distal phalanx out of the scan (all skin within 12 mm of its DIP
+        // and tip): its tip stays missing, the thumb's is still found.
+        let cut = Segment {
+            digit: 2,
+            slot: 2,
+            a: truth[11],
+            b: truth[12],
+        };
+        let (pts, nrm): (Vec<Vec3>, Vec<Vec3>) = points
+            .iter()
+            .zip(&normals)
+            .filter(|(p, _)| cut.distance(p.as_dvec3(), 0.012) > 0.012)
+            .map(|(p, n)| (*p, *n))
+            .unzip();
+        assert!(pts.len() < points.len());
+        let mut k = start.clone();
+        for i in [4, 12] {
+            k.0[i] = Keypoint::missing(i);
+        }
+        let _ = refine(&mut k, &pts, &nrm);
+        assert!(k.0[12].point().is_none(), "{:?}", k.0[12]);
+        assert_eq!(k.0[4].note, Some(TIP_FOUND_AT_END));
     }
 
     /// No scan, no normals or no landmarks: nothing moves.
