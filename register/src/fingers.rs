@@ -489,8 +489,21 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             members[i0] = m0;
             members[i1] = m1;
         }
-        if out.axes[d][0].is_none() || out.axes[d][1].is_none() {
+        let base = 1 + 4 * d;
+        let plausible = |p: DVec3| match (lm(base), lm(base + 2)) {
+            (Some(mcp), Some(dip)) => {
+                let (a, b) = (mcp.distance(p), p.distance(dip));
+                (FOUND_PIP_FRACTION[0]..=FOUND_PIP_FRACTION[1]).contains(&(a / (a + b)))
+            }
+            _ => false,
+        };
+        if out.axes[d][0].is_none() || out.axes[d][1].is_none() || !pip.is_some_and(plausible) {
             pip = None;
+        }
+        // Provisional phalanges whose PIP was not found move nothing.
+        if pip.is_none() {
+            out.axes[d][0] = None;
+            out.axes[d][1] = None;
         }
         found_pip[d] = pip;
     }
@@ -513,12 +526,26 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             };
             let claim_end = dist.axis.along(segments[i2].b) + TIP_EXTEND_M;
             if dist.axis.along(p) + beyond < claim_end - TIP_CLAIM_MARGIN_M {
-                *ends = true;
+                let base = 1 + 4 * d;
+                let ratio = match (lm(base + 1), lm(base + 2)) {
+                    (Some(a), Some(b)) => b.distance(p) / a.distance(b).max(1e-6),
+                    _ => f64::NAN,
+                };
+                *ends = (FOUND_DISTAL_OVER_MIDDLE[0]..=FOUND_DISTAL_OVER_MIDDLE[1])
+                    .contains(&ratio)
+                    && (FOUND_TIP_END_RADII[0] * dist.radius
+                        ..=FOUND_TIP_END_RADII[1] * dist.radius)
+                        .contains(&beyond);
                 break;
             }
             segments[i2].b = p;
             members[i2] = claim(i2, &segments, &in_box, points);
             out.axes[d][2] = fit_phalanx(&segments[i2], &members[i2], points, normals);
+        }
+        // A provisional phalanx whose tip was not kept moves nothing (its DIP stays as the
+        // other phalanx puts it).
+        if !*ends {
+            out.axes[d][2] = None;
         }
     }
     // Across the hand (index towards little finger): the MCPs' or PIPs' landmarks.
