@@ -17,7 +17,12 @@
 //! mm distal); a finger MCP the network missed is found the same way on a provisional proximal
 //! phalanx when its PIP, DIP and the wrist were measured. A fingertip keypoint (the distal
 //! phalanx's end, the centre of the tip's round cap) moves to where the scan's cap puts it: one
-//! cap radius inside the skin's end along the distal axis. A finger the scan does not show, or
+//! cap radius inside the skin's end along the distal axis. A PIP the network missed between a
+//! measured MCP and DIP is found where the two phalanges' axes meet (fitted from a provisional
+//! PIP on the MCP-DIP line); a tip it missed beyond a measured middle phalanx (the thumb's
+//! proximal one) at the scan's cap on a provisional distal phalanx run on straight, reclaimed
+//! out to the cap until the skin ends inside it; each kept only when its phalanges' proportions
+//! are a hand's (else the provisional axes move nothing). A finger the scan does not show, or
 //! whose fit does not hold together, keeps its landmarks; so does everything when the scan has
 //! no normals or its normals do not match its points (nothing here fails: what cannot be
 //! refined is left as merged, and `keypoints.json`'s notes say what moved).
