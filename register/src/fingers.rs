@@ -621,7 +621,7 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 }
             }
             let p = nearest_to_lines(l, &axes);
-            let note = if lm(idx).is_none() {
+            let note = if j == 1 && d > 0 && lm(idx).is_none() {
                 PIP_FOUND_ON_AXES
             } else {
                 MOVED_ONTO_PHALANX_AXES
