@@ -17,7 +17,12 @@
 //! mm distal); a finger MCP the network missed is found the same way on a provisional proximal
 //! phalanx when its PIP, DIP and the wrist were measured. A fingertip keypoint (the distal
 //! phalanx's end, the centre of the tip's round cap) moves to where the scan's cap puts it: one
-//! cap radius inside the skin's end along the distal axis. A finger the scan does not show, or
+//! cap radius inside the skin's end along the distal axis. A PIP the network missed between a
+//! measured MCP and DIP is found where the two phalanges' axes meet (fitted from a provisional
+//! PIP on the MCP-DIP line); a tip it missed beyond a measured middle phalanx (the thumb's
+//! proximal one) at the scan's cap on a provisional distal phalanx run on straight, reclaimed
+//! out to the cap until the skin ends inside it; each kept only when its phalanges' proportions
+//! are a hand's (else the provisional axes move nothing). A finger the scan does not show, or
 //! whose fit does not hold together, keeps its landmarks; so does everything when the scan has
 //! no normals or its normals do not match its points (nothing here fails: what cannot be
 //! refined is left as merged, and `keypoints.json`'s notes say what moved).
@@ -34,13 +39,45 @@ pub const MOVED_ONTO_PHALANX_AXES: &str = "moved onto the scan's phalanx axes";
 /// `keypoints.json` note: a fingertip placed from where the scan's finger ends.
 pub const TIP_FROM_SCAN: &str = "fingertip from the scan's finger end";
 
+/// `keypoints.json` note: a PIP the network missed, found where the scan's proximal and middle
+/// phalanx axes meet.
+pub const PIP_FOUND_ON_AXES: &str =
+    "PIP found on the scan's phalanx axes (no landmark): its finger's MCP and DIP were measured";
+/// `keypoints.json` note: a fingertip the network missed, found where the scan's finger ends.
+pub const TIP_FOUND_AT_END: &str = "fingertip found at the scan's finger end (no landmark): its distal phalanx's axis from the scan";
+
 /// The notes the refinement writes (read back by `keypoints.json`'s reader).
-pub const NOTES: [&str; 4] = [
+pub const NOTES: [&str; 6] = [
     MOVED_ONTO_PHALANX_AXES,
     TIP_FROM_SCAN,
     MCP_FROM_KNUCKLE,
     MCP_FOUND_AT_KNUCKLE,
+    PIP_FOUND_ON_AXES,
+    TIP_FOUND_AT_END,
 ];
+
+/// A missing PIP's provisional place on the MCP-DIP line (proximal phalanx over proximal plus
+/// middle, joint centres): hands measure 0.60-0.64 (the simulator's 0.614-0.636 for the four
+/// fingers); the scan's axes then move it across, and along where the finger is bent.
+const PIP_FRACTION: f64 = 0.62;
+/// A found PIP lies at most this far from its provisional place, metres.
+const MAX_FOUND_PIP_M: f64 = 0.008;
+/// A found PIP's fraction of the MCP-DIP path must lie in this range.
+const FOUND_PIP_FRACTION: [f64; 2] = [0.54, 0.70];
+/// A missing tip's provisional distal phalanx over the middle one (the thumb: distal over
+/// proximal): hands 0.7-1.0 (the simulator's 0.74-0.95, the thumb's 0.84).
+const DISTAL_OVER_MIDDLE: f64 = 0.8;
+/// A found tip's distal phalanx over its middle one must lie in this range.
+const FOUND_DISTAL_OVER_MIDDLE: [f64; 2] = [0.55, 1.15];
+/// A found tip's cap: the scan's skin ends between these many cap radii beyond its centre
+/// (a round cap ends one radius beyond; skin running on is not a finger's end).
+const FOUND_TIP_END_RADII: [f64; 2] = [0.5, 1.6];
+/// Refits of a found PIP's two phalanges.
+const PIP_ROUNDS: usize = 3;
+/// Reclaims of a found tip's distal phalanx.
+const TIP_ROUNDS: usize = 4;
+/// A found tip's skin must end this far short of its claimed part's end, metres.
+const TIP_CLAIM_MARGIN_M: f64 = 0.003;
 
 /// Scan points farther than this from every finger segment are not a finger's, metres.
 const NEAR_SEGMENT_M: f64 = 0.016;
@@ -339,6 +376,47 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             }
         }
     }
+    // A finger PIP the network missed between a measured MCP and DIP: a provisional one on
+    // their line; a tip missed beyond a measured middle phalanx (the thumb's proximal one): a
+    // provisional distal phalanx straight on. The scan's axes then place them (below).
+    let mut provisional_pip = [None; 5];
+    let mut provisional_tip = [None; 5];
+    for d in 0..5 {
+        let base = 1 + 4 * d;
+        if d > 0
+            && k.0[base + 1].source == KeypointSource::Missing
+            && let (Some(mcp), Some(dip)) = (lm(base), lm(base + 2))
+            && mcp.distance(dip) > 0.02
+        {
+            let pip = mcp.lerp(dip, PIP_FRACTION);
+            provisional_pip[d] = Some(pip);
+            segments.push(Segment {
+                digit: d,
+                slot: 0,
+                a: mcp,
+                b: pip,
+            });
+            segments.push(Segment {
+                digit: d,
+                slot: 1,
+                a: pip,
+                b: dip,
+            });
+        }
+        if k.0[base + 3].source == KeypointSource::Missing
+            && let (Some(a), Some(b)) = (lm(base + 1), lm(base + 2))
+            && a.distance(b) > 0.008
+        {
+            let tip = b + (b - a) * DISTAL_OVER_MIDDLE;
+            provisional_tip[d] = Some(tip);
+            segments.push(Segment {
+                digit: d,
+                slot: 2,
+                a: b,
+                b: tip,
+            });
+        }
+    }
     if segments.is_empty() {
         return out;
     }
@@ -381,6 +459,100 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
     for (s, f) in segments.iter().zip(&fits) {
         out.axes[s.digit][s.slot] = *f;
     }
+    // A provisional PIP: where the two phalanges' axes meet (held along by its provisional
+    // place), the two refitted on the skin nearer each, a few rounds.
+    let mut found_pip = [None; 5];
+    for (d, p0) in provisional_pip.iter().enumerate() {
+        let Some(p0) = *p0 else { continue };
+        let (Some(i0), Some(i1)) = (
+            segments.iter().position(|s| s.digit == d && s.slot == 0),
+            segments.iter().position(|s| s.digit == d && s.slot == 1),
+        ) else {
+            continue;
+        };
+        let pool: Vec<usize> = members[i0].iter().chain(&members[i1]).copied().collect();
+        let mut pip = None;
+        for _ in 0..PIP_ROUNDS {
+            let (Some(a0), Some(a1)) = (out.axes[d][0], out.axes[d][1]) else {
+                break;
+            };
+            let p = nearest_to_lines(p0, &[a0.axis, a1.axis]);
+            if !p.is_finite() || p.distance(p0) > MAX_FOUND_PIP_M {
+                pip = None;
+                break;
+            }
+            pip = Some(p);
+            segments[i0].b = p;
+            segments[i1].a = p;
+            let (s0, s1) = (segments[i0], segments[i1]);
+            let (m0, m1): (Vec<usize>, Vec<usize>) = pool.iter().partition(|&&pi| {
+                let q = points[pi].as_dvec3();
+                s0.distance(q, 0.0) <= s1.distance(q, 0.0)
+            });
+            out.axes[d][0] = fit_phalanx(&s0, &m0, points, normals);
+            out.axes[d][1] = fit_phalanx(&s1, &m1, points, normals);
+            members[i0] = m0;
+            members[i1] = m1;
+        }
+        let base = 1 + 4 * d;
+        let plausible = |p: DVec3| match (lm(base), lm(base + 2)) {
+            (Some(mcp), Some(dip)) => {
+                let (a, b) = (mcp.distance(p), p.distance(dip));
+                (FOUND_PIP_FRACTION[0]..=FOUND_PIP_FRACTION[1]).contains(&(a / (a + b)))
+            }
+            _ => false,
+        };
+        if out.axes[d][0].is_none() || out.axes[d][1].is_none() || !pip.is_some_and(plausible) {
+            pip = None;
+        }
+        // Provisional phalanges whose PIP was not found move nothing.
+        if pip.is_none() {
+            out.axes[d][0] = None;
+            out.axes[d][1] = None;
+        }
+        found_pip[d] = pip;
+    }
+    // A provisional tip: the scan's cap on the fitted distal axis, the phalanx reclaimed out to
+    // that cap (plus the skin beyond) while the skin still reaches the claimed part's end (the
+    // provisional phalanx was too short to hold the whole cap); kept only once the skin ends
+    // inside the claim.
+    let mut tip_ends = [false; 5];
+    for (d, ends) in tip_ends.iter_mut().enumerate() {
+        if provisional_tip[d].is_none() {
+            continue;
+        }
+        let Some(i2) = segments.iter().position(|s| s.digit == d && s.slot == 2) else {
+            continue;
+        };
+        for _ in 0..TIP_ROUNDS {
+            let Some(dist) = out.axes[d][2] else { break };
+            let Some((p, beyond)) = tip_from_cap(&dist, &segments[i2], &members[i2], points) else {
+                break;
+            };
+            let claim_end = dist.axis.along(segments[i2].b) + TIP_EXTEND_M;
+            if dist.axis.along(p) + beyond < claim_end - TIP_CLAIM_MARGIN_M {
+                let base = 1 + 4 * d;
+                let ratio = match (lm(base + 1), lm(base + 2)) {
+                    (Some(a), Some(b)) => b.distance(p) / a.distance(b).max(1e-6),
+                    _ => f64::NAN,
+                };
+                *ends = (FOUND_DISTAL_OVER_MIDDLE[0]..=FOUND_DISTAL_OVER_MIDDLE[1])
+                    .contains(&ratio)
+                    && (FOUND_TIP_END_RADII[0] * dist.radius
+                        ..=FOUND_TIP_END_RADII[1] * dist.radius)
+                        .contains(&beyond);
+                break;
+            }
+            segments[i2].b = p;
+            members[i2] = claim(i2, &segments, &in_box, points);
+            out.axes[d][2] = fit_phalanx(&segments[i2], &members[i2], points, normals);
+        }
+        // A provisional phalanx whose tip was not kept moves nothing (its DIP stays as the
+        // other phalanx puts it).
+        if !*ends {
+            out.axes[d][2] = None;
+        }
+    }
     // Across the hand (index towards little finger): the MCPs' or PIPs' landmarks.
     let lateral = [(5, 17), (6, 18), (5, 13), (9, 17), (6, 14), (10, 18)]
         .into_iter()
@@ -394,7 +566,11 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         let first = if d == 0 { 1 } else { 0 };
         for j in first..3 {
             let idx = base + j;
-            let Some(l) = lm(idx).or(if j == 0 { provisional[d] } else { None }) else {
+            let Some(l) = lm(idx).or(match j {
+                0 => provisional[d],
+                1 => found_pip[d],
+                _ => None,
+            }) else {
                 continue;
             };
             let axes: Vec<Axis> = [j.checked_sub(1), Some(j)]
@@ -445,7 +621,12 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 }
             }
             let p = nearest_to_lines(l, &axes);
-            new_pos.push((idx, p, MOVED_ONTO_PHALANX_AXES));
+            let note = if j == 1 && d > 0 && lm(idx).is_none() {
+                PIP_FOUND_ON_AXES
+            } else {
+                MOVED_ONTO_PHALANX_AXES
+            };
+            new_pos.push((idx, p, note));
         }
         // The tip: the distal phalanx's cap centre from the scan.
         if let Some(dist) = out.axes[d][2]
@@ -453,9 +634,16 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 .iter()
                 .zip(&members)
                 .find(|(s, _)| s.digit == d && s.slot == 2)
-            && let Some(p) = tip_from_cap(&dist, seg.0, seg.1, points)
+            && let Some((p, beyond)) = tip_from_cap(&dist, seg.0, seg.1, points)
         {
-            new_pos.push((base + 3, p, TIP_FROM_SCAN));
+            if lm(base + 3).is_some() {
+                new_pos.push((base + 3, p, TIP_FROM_SCAN));
+            } else if tip_ends[d]
+                && (FOUND_TIP_END_RADII[0] * dist.radius..=FOUND_TIP_END_RADII[1] * dist.radius)
+                    .contains(&beyond)
+            {
+                new_pos.push((base + 3, p, TIP_FOUND_AT_END));
+            }
         }
     }
     for (idx, p, note) in new_pos {
@@ -466,22 +654,50 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
             .filter(|&j| (5..=17).contains(&j))
             .filter_map(|j| k.0[j].point())
             .all(|q| (MCP_SPACING_M[0]..=MCP_SPACING_M[1]).contains(&q.distance(p)));
+        let d = (idx - 1) / 4;
+        let base = 1 + 4 * d;
+        // The found PIP's and tip's plausibility (their neighbours as measured).
+        let pt = |i: usize| k.0[i].point();
+        let pip_ok = note == PIP_FOUND_ON_AXES
+            && match (provisional_pip[d], pt(base), pt(base + 2)) {
+                (Some(p0), Some(mcp), Some(dip)) => {
+                    let (a, b) = (mcp.distance(p), p.distance(dip));
+                    p.distance(p0) <= MAX_FOUND_PIP_M
+                        && (FOUND_PIP_FRACTION[0]..=FOUND_PIP_FRACTION[1]).contains(&(a / (a + b)))
+                }
+                _ => false,
+            };
+        let tip_ok = note == TIP_FOUND_AT_END
+            && match (provisional_tip[d], pt(base + 1), pt(base + 2)) {
+                (Some(_), Some(a), Some(b)) => (FOUND_DISTAL_OVER_MIDDLE[0]
+                    ..=FOUND_DISTAL_OVER_MIDDLE[1])
+                    .contains(&(b.distance(p) / a.distance(b).max(1e-6))),
+                _ => false,
+            };
         let kp = &mut k.0[idx];
         let Some(old) = kp.point() else {
             // A missing MCP found at the knuckle of its provisional phalanx: kept when its
             // proximal phalanx is as long as a finger's is against its middle one.
-            let d = (idx - 1) / 4;
-            if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
+            let found = if let (Some(a), Some(pip), Some(dip)) = (provisional[d], pip, dip)
                 && note == MCP_FROM_KNUCKLE
                 && spaced
                 && a.distance(p) <= MAX_FOUND_MCP_M
                 && (PROXIMAL_OVER_MIDDLE[0]..=PROXIMAL_OVER_MIDDLE[1])
                     .contains(&(p.distance(pip) / pip.distance(dip).max(1e-6)))
             {
+                Some(MCP_FOUND_AT_KNUCKLE)
+            } else if pip_ok || tip_ok {
+                Some(note)
+            } else {
+                None
+            };
+            if let Some(note) = found
+                && p.is_finite()
+            {
                 *kp = crate::scandir::Keypoint {
                     position: Some(p.to_array()),
                     source: KeypointSource::Landmarks,
-                    note: Some(MCP_FOUND_AT_KNUCKLE),
+                    note: Some(note),
                     note_mm: None,
                     ..*kp
                 };
@@ -504,6 +720,25 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
         out.moved[idx] = Some(moved);
     }
     out
+}
+
+/// The scan points (of `in_box`) nearer segment `i` than every other of `segments` and within
+/// [`NEAR_SEGMENT_M`] of it (the distal phalanges running on by [`TIP_EXTEND_M`]).
+fn claim(i: usize, segments: &[Segment], in_box: &[usize], points: &[Vec3]) -> Vec<usize> {
+    let ext = |s: &Segment| if s.slot == 2 { TIP_EXTEND_M } else { 0.0 };
+    in_box
+        .par_iter()
+        .copied()
+        .filter(|&pi| {
+            let p = points[pi].as_dvec3();
+            let own = segments[i].distance(p, ext(&segments[i]));
+            own < NEAR_SEGMENT_M
+                && segments
+                    .iter()
+                    .enumerate()
+                    .all(|(j, s)| j == i || s.distance(p, ext(s)) > own)
+        })
+        .collect()
 }
 
 /// The point minimising the squared distances to `axes` plus [`LANDMARK_WEIGHT`] times its
@@ -625,30 +860,36 @@ fn closest_on_line_to_axis(p: DVec3, n: DVec3, axis: &Axis) -> Option<DVec3> {
 
 /// The fingertip keypoint (the distal phalanx's end, the centre of its round cap) from the
 /// scan's cap: each skin point of the cap (within 0.75 radius of the axis, beyond the middle of
-/// the phalanx) puts the cap's centre `sqrt(r^2 - rho^2)` behind it along the axis.
+/// the phalanx) puts the cap's centre `sqrt(r^2 - rho^2)` behind it along the axis. Also how
+/// far beyond that centre the cap's farthest skin lies (a round cap: one radius), metres.
 fn tip_from_cap(
     dist: &PhalanxAxis,
     seg: &Segment,
     members: &[usize],
     points: &[Vec3],
-) -> Option<DVec3> {
+) -> Option<(DVec3, f64)> {
     let a = &dist.axis;
     let r = dist.radius;
     let half = a.along(seg.a.lerp(seg.b, 0.5));
+    let mut far = f64::NEG_INFINITY;
     let mut centres: Vec<f64> = members
         .iter()
         .filter_map(|&pi| {
             let p = points[pi].as_dvec3();
             let t = a.along(p);
             let rho = a.distance(p);
-            (t > half && rho < 0.75 * r).then(|| t - (r * r - rho * rho).max(0.0).sqrt())
+            (t > half && rho < 0.75 * r).then(|| {
+                far = far.max(t);
+                t - (r * r - rho * rho).max(0.0).sqrt()
+            })
         })
         .collect();
     if centres.len() < 10 {
         return None;
     }
     centres.sort_by(f64::total_cmp);
-    Some(a.at(centres[centres.len() / 2]))
+    let c = centres[centres.len() / 2];
+    Some((a.at(c), far - c))
 }
 
 #[cfg(test)]
@@ -824,6 +1065,67 @@ mod tests {
             "the other fingers still refined: {}",
             r.count()
         );
+    }
+
+    /// A PIP the network missed (its MCP and DIP measured: the ring and little fingers') is
+    /// found where the scan's proximal and middle phalanx axes meet, a fingertip it missed (the
+    /// thumb's and the middle finger's) where the scan's finger ends; a finger whose distal phalanx the scan does not
+    /// show keeps its tip missing.
+    #[test]
+    fn a_missing_pip_and_missing_tips_are_found_on_the_scan() {
+        let (points, normals, truth) = sim_hand();
+        let start = perturbed(&truth);
+        let mut k = start.clone();
+        for i in [4, 12, 14, 18] {
+            k.0[i] = Keypoint::missing(i);
+        }
+        let _ = refine(&mut k, &points, &normals);
+        for (i, note, within) in [
+            (14, PIP_FOUND_ON_AXES, 1.5e-3),
+            (18, PIP_FOUND_ON_AXES, 1.5e-3),
+            (4, TIP_FOUND_AT_END, 1.5e-3),
+            (12, TIP_FOUND_AT_END, 1.0e-3),
+        ] {
+            let found = k.0[i].point().expect("found");
+            let e = found.distance(truth[i]);
+            let u = (truth[i] - truth[i - 1]).normalize();
+            eprintln!(
+                "{} found {:.2} mm off ({:+.2} along)",
+                k.0[i].name,
+                e * 1e3,
+                (found - truth[i]).dot(u) * 1e3
+            );
+            assert_eq!(k.0[i].note, Some(note), "{}", k.0[i].name);
+            assert_eq!(k.0[i].source, KeypointSource::Landmarks);
+            assert!(e < within, "{} found {:.2} mm off", k.0[i].name, e * 1e3);
+        }
+        // The start's PIP error along (1.5 mm) is not what a found PIP is measured against:
+        // the found one must also beat the provisional MCP-DIP line's place.
+        let line = truth[13].lerp(truth[15], PIP_FRACTION);
+        assert!(k.0[14].point().expect("found").distance(truth[14]) < line.distance(truth[14]));
+
+        // The middle finger's distal phalanx out of the scan (all skin within 12 mm of its DIP
+        // and tip): its tip stays missing, the thumb's is still found.
+        let cut = Segment {
+            digit: 2,
+            slot: 2,
+            a: truth[11],
+            b: truth[12],
+        };
+        let (pts, nrm): (Vec<Vec3>, Vec<Vec3>) = points
+            .iter()
+            .zip(&normals)
+            .filter(|(p, _)| cut.distance(p.as_dvec3(), 0.012) > 0.012)
+            .map(|(p, n)| (*p, *n))
+            .unzip();
+        assert!(pts.len() < points.len());
+        let mut k = start.clone();
+        for i in [4, 12] {
+            k.0[i] = Keypoint::missing(i);
+        }
+        let _ = refine(&mut k, &pts, &nrm);
+        assert!(k.0[12].point().is_none(), "{:?}", k.0[12]);
+        assert_eq!(k.0[4].note, Some(TIP_FOUND_AT_END));
     }
 
     /// No scan, no normals or no landmarks: nothing moves.
