@@ -600,8 +600,19 @@ pub fn wrist_from_palm_views(
     })
 }
 
+/// Fewest hand landmarks a hand needs before a landmark seen by a single acquisition is kept.
+/// On a fist the network now and then fires once: stroke right small seed 407 fused one
+/// little-finger DIP, in one acquisition, 5.4 mm off, the hand's only landmark. Alone it poses
+/// nothing (the palm needs three) and pulls one finger of the fit's fist toward a guess.
+pub const MIN_HAND_LANDMARKS: usize = 3;
+
+/// Note on a landmark dropped by [`MIN_HAND_LANDMARKS`].
+pub const LONE_NOTE: &str =
+    "dropped: seen by one acquisition on a hand with fewer than 3 landmarks";
+
 /// The 23 keypoints from merged landmarks, the centreline and overrides (`(index, position)`,
-/// scan frame, metres; an override wins and is marked so).
+/// scan frame, metres; an override wins and is marked so). A hand with fewer than
+/// [`MIN_HAND_LANDMARKS`] landmarks keeps only those two acquisitions or more agreed on.
 #[must_use]
 pub fn assemble(
     landmarks: Vec<Keypoint>,
@@ -611,6 +622,21 @@ pub fn assemble(
     let mut k = Keypoints::default();
     for (i, l) in landmarks.into_iter().enumerate().take(HAND_LANDMARK_COUNT) {
         k.0[i] = l;
+    }
+    let found = k.0[..HAND_LANDMARK_COUNT]
+        .iter()
+        .filter(|l| l.position.is_some())
+        .count();
+    if found < MIN_HAND_LANDMARKS {
+        for l in &mut k.0[..HAND_LANDMARK_COUNT] {
+            if l.position.is_some() && l.agreed <= 1 {
+                *l = Keypoint {
+                    note: Some(LONE_NOTE),
+                    seen: l.seen,
+                    ..Keypoint::missing(l.index)
+                };
+            }
+        }
     }
     if let Some(c) = centreline {
         check_wrist(&mut k, &c.forearm.axis);
@@ -666,6 +692,39 @@ mod tests {
             }
         }
         out
+    }
+
+    fn landmark(index: usize, agreed: usize) -> Keypoint {
+        Keypoint {
+            position: Some([0.01 * index as f64, 0.0, 0.0]),
+            source: KeypointSource::Landmarks,
+            agreed,
+            seen: agreed,
+            ..Keypoint::missing(index)
+        }
+    }
+
+    /// A hand's lone landmark from one acquisition is dropped (and says so); one that two
+    /// acquisitions agreed on stays; on a hand with three landmarks, single sightings stay.
+    #[test]
+    fn a_lone_landmark_seen_once_is_dropped() {
+        let mut lm: Vec<Keypoint> = (0..HAND_LANDMARK_COUNT).map(Keypoint::missing).collect();
+        lm[19] = landmark(19, 1);
+        let k = assemble(lm.clone(), None, &[]);
+        assert_eq!(k.0[19].position, None);
+        assert_eq!(k.0[19].source, KeypointSource::Missing);
+        assert_eq!(k.0[19].note, Some(LONE_NOTE));
+        lm[19] = landmark(19, 2);
+        let k = assemble(lm.clone(), None, &[]);
+        assert!(k.0[19].position.is_some());
+        lm[19] = landmark(19, 1);
+        lm[5] = landmark(5, 1);
+        lm[9] = landmark(9, 1);
+        let k = assemble(lm, None, &[]);
+        for i in [5, 9, 19] {
+            assert!(k.0[i].position.is_some(), "landmark {i} dropped");
+            assert_eq!(k.0[i].note, None);
+        }
     }
 
     /// A bent arm whose scanned upper arm is short (100 mm of a limb 82 mm across, so its points
