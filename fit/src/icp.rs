@@ -688,6 +688,11 @@ fn fit_phalanx(
 const HAND_TRIM: f32 = 0.8;
 /// Gate of the candidates' score, metres.
 const SCORE_GATE: f32 = 0.015;
+/// Shifts of the first wrist guess along the forearm's line tried for every hand candidate,
+/// mm.
+const WRIST_SHIFTS_MM: [f32; 7] = [-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0];
+/// Common curls (MCP, degrees; PIP 1.25x, DIP 0.6x) tried for every hand candidate.
+const CURL_GRID_DEG: [f32; 4] = [15.0, 35.0, 55.0, 75.0];
 /// Gate of the finger search, metres.
 const FINGER_GATE: f32 = 0.01;
 /// Blob points sampled for the scan-to-model term.
@@ -903,8 +908,6 @@ fn hand_from_blob(
         let (fwd, _) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
         Some(fwd + blob_residual(&x, hand, &blob, SCORE_GATE))
     };
-    // Pattern search over the hand's rotation (about the wrist) and a shift of the wrist,
-    // scored both ways; from the best three candidates.
     let w_est = o.wrist.unwrap_or(w);
     let score_at = |o: &mut PoseOverrides, q: Quat, wr: Vec3, c: f32| -> Option<f32> {
         o.wrist = Some(wr);
@@ -912,25 +915,53 @@ fn hand_from_blob(
         o.wrist = base.wrist;
         s
     };
-    let mut ranked: Vec<(Quat, f32)> = Vec::new();
-    for q0 in cands {
-        let s = score_at(&mut o, q0, w_est, 45.0)?;
-        ranked.push((q0, s));
+    // Every candidate at every wrist place along the forearm's line and every common curl
+    // (the first wrist guess lies 25-30 mm off on large hands, and a candidate scored there
+    // at one curl loses to a turned-over one that fits the wrong place better).
+    let shifts: &[f32] = if move_wrist && start.is_none() {
+        &WRIST_SHIFTS_MM
+    } else {
+        &[0.0]
+    };
+    let curls: &[f32] = if start.is_none() {
+        &CURL_GRID_DEG
+    } else {
+        &[45.0]
+    };
+    let mut ranked: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
+    for &q0 in &cands {
+        let mut cb: Option<(Vec3, f32, f32)> = None;
+        for &t in shifts {
+            let wr = w_est + forearm_axis * (t * 1e-3);
+            for &c in curls {
+                let s = score_at(&mut o, q0, wr, c)?;
+                if cb.is_none_or(|b| s < b.2) {
+                    cb = Some((wr, c, s));
+                }
+            }
+        }
+        if let Some((wr, c, s)) = cb {
+            ranked.push((q0, wr, c, s));
+        }
     }
-    ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let dirs: Vec<(Vec3, Vec3)> = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z]
+    ranked.sort_by(|a, b| a.3.total_cmp(&b.3));
+    // Pattern search over the hand's rotation (about the wrist), a shift of the wrist along
+    // the forearm's line and the common curl, scored both ways; from the best three
+    // candidates.
+    let dirs: Vec<(Vec3, Vec3, f32)> = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z]
         .into_iter()
-        .map(|r| (r, Vec3::ZERO))
+        .map(|r| (r, Vec3::ZERO, 0.0))
         .chain(
             // Along the forearm's centre line only (off it the forearm would bend).
             [forearm_axis, -forearm_axis]
                 .into_iter()
                 .filter(|_| move_wrist)
-                .map(|t| (Vec3::ZERO, t)),
+                .map(|t| (Vec3::ZERO, t, 0.0)),
         )
+        .chain([1.0f32, -1.0].map(|c| (Vec3::ZERO, Vec3::ZERO, c)))
         .collect();
-    for (i, &(q0, s0)) in ranked.iter().take(3).enumerate() {
-        let (mut q, mut wr, mut s) = (q0, w_est, s0);
+    for (i, &(q0, w0, c0, s0)) in ranked.iter().take(3).enumerate() {
+        let (mut q, mut wr, mut c, mut s) = (q0, w0, c0, s0);
         let steps: &[(f32, f32)] = if start.is_some() {
             &[(4.0, 2.0), (2.0, 1.0)]
         } else {
@@ -942,35 +973,32 @@ fn hand_from_blob(
             while improved && guard < 6 {
                 improved = false;
                 guard += 1;
-                for &(r, t) in &dirs {
+                for &(r, t, dc) in &dirs {
                     let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
                     let wn = wr + t * (mm * 1e-3);
-                    let sn = score_at(&mut o, qn, wn, 45.0)?;
+                    let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], 90.0);
+                    if dc != 0.0 && cn == c {
+                        continue;
+                    }
+                    let sn = score_at(&mut o, qn, wn, cn)?;
                     if sn < s {
-                        (q, wr, s) = (qn, wn, sn);
+                        (q, wr, c, s) = (qn, wn, cn, sn);
                         improved = true;
                     }
                 }
             }
         }
-        let mut cb = (45.0f32, s);
-        for c in [15.0f32, 30.0, 60.0, 75.0] {
-            let sc = score_at(&mut o, q, wr, c)?;
-            if sc < cb.1 {
-                cb = (c, sc);
-            }
-        }
         tracing::debug!(
             "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm",
-            cb.0,
+            c,
             s0.sqrt() * 1e3,
-            cb.1.sqrt() * 1e3,
+            s.sqrt() * 1e3,
             q * r0.inverse() * distal0,
             q * r0.inverse() * palmar0,
             (wr - w_est).length() * 1e3,
         );
-        if best.is_none_or(|b| cb.1 < b.2) {
-            best = Some((q, wr, cb.1));
+        if best.is_none_or(|b| s < b.2) {
+            best = Some((q, wr, s));
         }
     }
     best
