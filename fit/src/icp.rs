@@ -458,6 +458,7 @@ fn blob_overrides(
     let palm_measured = pose::palm_keypoints(keypoints).len();
     let start = previous.and_then(|p| p.hand_rotation);
     let mut forearm_axis = None;
+    let mut placements: Vec<(Option<Vec3>, Option<Quat>)> = Vec::new();
     if keypoints[0].is_none() {
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
             return o;
@@ -468,11 +469,14 @@ fn blob_overrides(
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
         // The hand from its blob (rotation and the wrist's place together).
         o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
-        if let Some((q, w, _)) = hand_from_blob(
+        let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
-        ) {
-            o.wrist = Some(w);
-            o.hand_rotation = Some(q);
+        );
+        if !found.is_empty() {
+            placements = turned_alternatives(&found)
+                .into_iter()
+                .map(|(q, w)| (Some(w), Some(q)))
+                .collect();
         } else {
             // No blob: the wrist's length along the forearm line by the palm's fit.
             let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
@@ -484,20 +488,118 @@ fn blob_overrides(
                 start: None,
             };
             if let Some((w, q)) = search.run(arm, rig, shape, keypoints, scan, &o, at) {
-                o.wrist = Some(w);
-                o.hand_rotation = Some(q);
+                placements.push((Some(w), Some(q)));
             }
         }
     } else if palm_measured < 3 {
         let w = keypoints[0].unwrap_or(elbow);
         let axis = (w - elbow).normalize_or(Vec3::X);
         forearm_axis = Some(axis);
-        if let Some((q, _, _)) = hand_from_blob(
+        let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
-        ) {
-            o.hand_rotation = Some(q);
+        );
+        placements = turned_alternatives(&found)
+            .into_iter()
+            .map(|(q, _)| (None, Some(q)))
+            .collect();
+    }
+    if placements.len() < 2 {
+        if let Some(&(w, q)) = placements.first() {
+            o.wrist = w.or(o.wrist);
+            o.hand_rotation = q;
+        }
+        return blob_digits(
+            arm,
+            rig,
+            shape,
+            keypoints,
+            scan,
+            previous,
+            o,
+            forearm_axis,
+            elbow,
+            &hand,
+        );
+    }
+    // The hand placed two ways round (one turned over the other): each with its digits
+    // fitted, the one whose whole hand fits the scan better both ways kept.
+    let wrists: Vec<Vec3> = placements
+        .iter()
+        .filter_map(|p| p.0.or(keypoints[0]))
+        .collect();
+    let axis = forearm_axis.unwrap_or(Vec3::X);
+    let near = wrists
+        .iter()
+        .map(|w| (*w - elbow).dot(axis))
+        .fold(f32::INFINITY, f32::min);
+    let pts = sample(&blob_points(scan, elbow + axis * (near - 0.02), axis));
+    let mut model = hand.clone();
+    model.extend(&forearm);
+    let mut best: Option<(f32, PoseOverrides)> = None;
+    for (i, &(w, q)) in placements.iter().enumerate() {
+        let mut oi = o.clone();
+        oi.wrist = w.or(o.wrist);
+        oi.hand_rotation = q;
+        let oi = blob_digits(
+            arm,
+            rig,
+            shape,
+            keypoints,
+            scan,
+            previous,
+            oi,
+            forearm_axis,
+            elbow,
+            &hand,
+        );
+        let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oi) else {
+            continue;
+        };
+        let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
+        let sc = fwd + blob_residual(&x, &model, &pts, SCORE_GATE);
+        tracing::debug!(
+            "hand placement {i} with its digits: {:.3} mm",
+            sc.sqrt() * 1e3
+        );
+        if best.as_ref().is_none_or(|b| sc < b.0) {
+            best = Some((sc, oi));
         }
     }
+    best.map_or(o, |b| b.1)
+}
+
+/// Of the placements [`hand_from_blob`] found (best first): the best, and the best of those
+/// turned more than 90 degrees from it when it scores within [`TURNED_MARGIN`] of the best.
+fn turned_alternatives(found: &[(Quat, Vec3, f32)]) -> Vec<(Quat, Vec3)> {
+    let Some(&(q0, w0, s0)) = found.first() else {
+        return Vec::new();
+    };
+    let mut out = vec![(q0, w0)];
+    if let Some(&(q, w, _)) = found.iter().skip(1).find(|c| {
+        (c.0 * q0.inverse()).angle_between(Quat::IDENTITY) > std::f32::consts::FRAC_PI_2
+            && c.2 < TURNED_MARGIN * s0
+    }) {
+        out.push((q, w));
+    }
+    out
+}
+
+/// [`blob_overrides`]' digits with the hand placed (`o`): the fingers, the thumb, the other
+/// phalanges with a missing distal keypoint.
+#[allow(clippy::too_many_arguments, clippy::too_many_lines)]
+fn blob_digits(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&PoseOverrides>,
+    mut o: PoseOverrides,
+    forearm_axis: Option<Vec3>,
+    elbow: Vec3,
+    hand: &[usize],
+) -> PoseOverrides {
+    let hand = hand.to_vec();
     // Fingers with none of PIP, DIP, tip measured: their flexion by a 1-D search.
     let axes = rest_flex_axes(arm, rig, shape);
     let w = keypoints[0].or(o.wrist).unwrap_or(elbow);
@@ -693,6 +795,9 @@ const SCORE_GATE: f32 = 0.015;
 const WRIST_SHIFTS_MM: [f32; 7] = [-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0];
 /// Common curls (MCP, degrees; PIP 1.25x, DIP 0.6x) tried for every hand candidate.
 const CURL_GRID_DEG: [f32; 4] = [15.0, 35.0, 55.0, 75.0];
+/// A placement of the hand turned more than 90 degrees from the best one gets its own digits'
+/// fit when its score (squared) is below this multiple of the best's.
+const TURNED_MARGIN: f32 = 1.3;
 /// Gate of the finger search, metres.
 const FINGER_GATE: f32 = 0.01;
 /// Blob points sampled for the scan-to-model term.
@@ -857,7 +962,38 @@ fn hand_from_blob(
     forearm_axis: Vec3,
     start: Option<Quat>,
     move_wrist: bool,
-) -> Option<(Quat, Vec3, f32)> {
+) -> Vec<(Quat, Vec3, f32)> {
+    hand_from_blob_ranked(
+        arm,
+        rig,
+        shape,
+        kp,
+        base,
+        palm,
+        hand,
+        scan,
+        forearm_axis,
+        start,
+        move_wrist,
+    )
+    .unwrap_or_default()
+}
+
+/// [`hand_from_blob`]; `None` when posing fails.
+#[allow(clippy::too_many_arguments)]
+fn hand_from_blob_ranked(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    palm: &[usize],
+    hand: &[usize],
+    scan: &ScanIndex,
+    forearm_axis: Vec3,
+    start: Option<Quat>,
+    move_wrist: bool,
+) -> Option<Vec<(Quat, Vec3, f32)>> {
     let mut o = base.clone();
     o.hand_rotation = None;
     let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
@@ -865,7 +1001,12 @@ fn hand_from_blob(
     let (w, distal0, palmar0) = hand_frame(&p0.keypoints, arm.side());
     let blob_all = blob_points(scan, w, forearm_axis);
     if blob_all.len() < 200 {
-        return fit_hand(arm, rig, shape, kp, base, palm, scan, true, start).map(|h| (h.0, w, h.1));
+        return Some(
+            fit_hand(arm, rig, shape, kp, base, palm, scan, true, start)
+                .map(|h| (h.0, w, h.1))
+                .into_iter()
+                .collect(),
+        );
     }
     let blob = sample(&blob_all);
     let (c, [long, mid, thin]) = principal_axes(&blob_all);
@@ -895,7 +1036,7 @@ fn hand_from_blob(
     let missing_fingers: Vec<usize> = (1..5)
         .filter(|&f| (1..4).all(|j| kp[digit_keypoint(f, j)].is_none()))
         .collect();
-    let mut best: Option<(Quat, Vec3, f32)> = None;
+    let mut refined: Vec<(Quat, Vec3, f32)> = Vec::new();
     let curl = |o: &mut PoseOverrides, q: Quat, c: f32| {
         for &f in &missing_fingers {
             set_curl(o, &axes, &[q; 4], f, [c, c * 1.25, c * 0.6]);
@@ -997,11 +1138,10 @@ fn hand_from_blob(
             q * r0.inverse() * palmar0,
             (wr - w_est).length() * 1e3,
         );
-        if best.is_none_or(|b| s < b.2) {
-            best = Some((q, wr, s));
-        }
+        refined.push((q, wr, s));
     }
-    best
+    refined.sort_by(|a, b| a.2.total_cmp(&b.2));
+    Some(refined)
 }
 
 /// Fit finger `f` (1..=4, all of PIP, DIP and tip missing): a common curl (MCP, 1.25x at the
