@@ -802,12 +802,19 @@ const TURNED_MARGIN: f32 = 1.3;
 const FINGER_GATE: f32 = 0.01;
 /// Blob points sampled for the scan-to-model term.
 const BLOB_SAMPLES: usize = 1500;
-/// Joint limits of the finger search, degrees: (MCP, PIP, DIP) lower and upper.
+/// Joint limits of the finger search, degrees: (MCP, PIP, DIP) lower and upper. The PIP's
+/// bound is a fist's, not the joint's full range: the simulator's stroke fists are 61-74
+/// degrees at the PIP; with the palm placed 10-15 degrees off, the search curled the fingers
+/// into the palm at PIP 95-120 (whole_job's stroke right small demo, stroke right medium 82).
 const FINGER_MIN_DEG: [f32; 3] = [-20.0, 0.0, 0.0];
-const FINGER_MAX_DEG: [f32; 3] = [95.0, 110.0, 80.0];
-/// A finger joint proximal of its knuckle must lie at least this far palmar of the palm's
-/// joint plane (else it went through the palm), metres.
-const PALM_CLEARANCE_M: f32 = 0.012;
+const FINGER_MAX_DEG: [f32; 3] = [90.0, 95.0, 80.0];
+/// A finger joint or tip proximal of its knuckle must lie at least this far palmar of the
+/// palm's joint plane (else it lies inside the palm), metres. The simulator's fists put the
+/// tips 47-70 mm palmar of the knuckles; fingers curled into the palm had theirs at 17-26.
+const PALM_CLEARANCE_M: f32 = 0.03;
+/// Upper bound of the common curl (MCP, degrees) in the hand's placement search: the PIP's
+/// 1.25x of it within [`FINGER_MAX_DEG`].
+const CURL_MAX_DEG: f32 = 76.0;
 /// A finger whose vertices match the scan fewer than this fraction keeps the template's pose,
 /// unless its score is below [`FINGER_CLEARLY_BETTER`] times the template pose's.
 const FINGER_MIN_MATCHED: f32 = 0.3;
@@ -1117,7 +1124,7 @@ fn hand_from_blob_ranked(
                 for &(r, t, dc) in &dirs {
                     let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
                     let wn = wr + t * (mm * 1e-3);
-                    let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], 90.0);
+                    let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], CURL_MAX_DEG);
                     if dc != 0.0 && cn == c {
                         continue;
                     }
