@@ -794,7 +794,7 @@ const SCORE_GATE: f32 = 0.015;
 /// mm.
 const WRIST_SHIFTS_MM: [f32; 7] = [-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0];
 /// Common curls (MCP, degrees; PIP 1.25x, DIP 0.6x) tried for every hand candidate.
-const CURL_GRID_DEG: [f32; 4] = [15.0, 35.0, 55.0, 75.0];
+const CURL_GRID_DEG: [f32; 3] = [35.0, 45.0, 55.0];
 /// A placement of the hand turned more than 90 degrees from the best one gets its own digits'
 /// fit when its score (squared) is below this multiple of the best's.
 const TURNED_MARGIN: f32 = 1.3;
@@ -814,7 +814,7 @@ const FINGER_MAX_DEG: [f32; 3] = [90.0, 95.0, 80.0];
 const PALM_CLEARANCE_M: f32 = 0.03;
 /// Upper bound of the common curl (MCP, degrees) in the hand's placement search: the PIP's
 /// 1.25x of it within [`FINGER_MAX_DEG`].
-const CURL_MAX_DEG: f32 = 76.0;
+const CURL_MAX_DEG: f32 = 60.0;
 /// A finger whose vertices match the scan fewer than this fraction keeps the template's pose,
 /// unless its score is below [`FINGER_CLEARLY_BETTER`] times the template pose's.
 const FINGER_MIN_MATCHED: f32 = 0.3;
