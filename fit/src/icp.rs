@@ -561,7 +561,7 @@ fn blob_overrides(
             "hand placement {i} with its digits: {:.3} mm",
             sc.sqrt() * 1e3
         );
-        if best.as_ref().is_none_or(|b| sc < b.0) {
+        if best.as_ref().is_none_or(|b| sc < SWITCH_MARGIN * b.0) {
             best = Some((sc, oi));
         }
     }
@@ -798,6 +798,11 @@ const CURL_GRID_DEG: [f32; 3] = [35.0, 45.0, 55.0];
 /// A placement of the hand turned more than 90 degrees from the best one gets its own digits'
 /// fit when its score (squared) is below this multiple of the best's.
 const TURNED_MARGIN: f32 = 1.3;
+/// The placement from the first wrist guess (listed first) gives way to a turned-over rival
+/// only when the rival's whole hand with its digits scores below this fraction of it (squared):
+/// the two ways round score within 1-2 % on stroke right small s7 (the rival wrong), 23 % apart
+/// on stroke right large 93 (the rival right).
+const SWITCH_MARGIN: f32 = 0.9;
 /// Gate of the finger search, metres.
 const FINGER_GATE: f32 = 0.01;
 /// Blob points sampled for the scan-to-model term.
@@ -1077,7 +1082,15 @@ fn hand_from_blob_ranked(
         &[45.0]
     };
     let mut ranked: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
+    // The same candidates from the first guess alone (the wrist unshifted, curl 45): the grid's
+    // best start can refine to a worse optimum than this one (stroke right small s7: the right
+    // way round 13.15 mm from the grid's start, 11.89 from this one, and lost to a turned-over
+    // placement at 12.00).
+    let mut plain: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
     for &q0 in &cands {
+        if start.is_none() {
+            plain.push((q0, w_est, 45.0, score_at(&mut o, q0, w_est, 45.0)?));
+        }
         let mut cb: Option<(Vec3, f32, f32)> = None;
         for &t in shifts {
             let wr = w_est + forearm_axis * (t * 1e-3);
@@ -1093,6 +1106,10 @@ fn hand_from_blob_ranked(
         }
     }
     ranked.sort_by(|a, b| a.3.total_cmp(&b.3));
+    ranked.truncate(3);
+    let grid_len = ranked.len();
+    plain.sort_by(|a, b| a.3.total_cmp(&b.3));
+    ranked.extend(plain.into_iter().take(3));
     // Pattern search over the hand's rotation (about the wrist), a shift of the wrist along
     // the forearm's line and the common curl, scored both ways; from the best three
     // candidates.
@@ -1108,7 +1125,7 @@ fn hand_from_blob_ranked(
         )
         .chain([1.0f32, -1.0].map(|c| (Vec3::ZERO, Vec3::ZERO, c)))
         .collect();
-    for (i, &(q0, w0, c0, s0)) in ranked.iter().take(3).enumerate() {
+    for (i, &(q0, w0, c0, s0)) in ranked.iter().enumerate() {
         let (mut q, mut wr, mut c, mut s) = (q0, w0, c0, s0);
         let steps: &[(f32, f32)] = if start.is_some() {
             &[(4.0, 2.0), (2.0, 1.0)]
@@ -1147,7 +1164,19 @@ fn hand_from_blob_ranked(
         );
         refined.push((q, wr, s));
     }
+    // First the best from the first guess's starts (the placement without the grid), then the
+    // rest by score: the grid's placements are its rivals ([`SWITCH_MARGIN`]).
+    let split = refined.len().min(grid_len);
+    let mut rest = refined.split_off(split);
     refined.sort_by(|a, b| a.2.total_cmp(&b.2));
+    rest.sort_by(|a, b| a.2.total_cmp(&b.2));
+    if let Some(first) = rest.first().copied().filter(|_| start.is_none()) {
+        refined.insert(0, first);
+        refined.extend(rest.into_iter().skip(1));
+    } else {
+        refined.extend(rest);
+        refined.sort_by(|a, b| a.2.total_cmp(&b.2));
+    }
     Some(refined)
 }
 
