@@ -458,7 +458,7 @@ fn blob_overrides(
     let palm_measured = pose::palm_keypoints(keypoints).len();
     let start = previous.and_then(|p| p.hand_rotation);
     let mut forearm_axis = None;
-    let mut placements: Vec<(Option<Vec3>, Option<Quat>)> = Vec::new();
+    let mut placements: Vec<(Option<Vec3>, Option<Quat>, bool)> = Vec::new();
     if keypoints[0].is_none() {
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
             return o;
@@ -468,14 +468,36 @@ fn blob_overrides(
             .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
         // The hand from its blob (rotation and the wrist's place together).
+        // The first wrist guess: from the scan's shape ([`wrist_from_shape`]), else 1.1x the
+        // template's forearm (25-33 mm off on large hands).
+        let shaped =
+            wrist_from_shape(scan, elbow, axis, rest_len).map(|t| t + WRIST_PAST_SLIMMEST_M);
+        tracing::debug!(
+            "wrist guess: template {:?}, shape {:?} (along {:.1} / {:?} mm)",
+            at(rest_len * 1.1),
+            shaped.map(at),
+            rest_len * 1.1e3,
+            shaped.map(|t| t * 1e3)
+        );
         o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
         let found = hand_from_blob(
-            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
+            arm,
+            rig,
+            shape,
+            keypoints,
+            &o,
+            &palm,
+            &hand,
+            scan,
+            axis,
+            start,
+            true,
+            shaped.map(at),
         );
         if !found.is_empty() {
             placements = turned_alternatives(&found)
                 .into_iter()
-                .map(|(q, w)| (Some(w), Some(q)))
+                .map(|(q, w, t)| (Some(w), Some(q), t))
                 .collect();
         } else {
             // No blob: the wrist's length along the forearm line by the palm's fit.
@@ -488,7 +510,7 @@ fn blob_overrides(
                 start: None,
             };
             if let Some((w, q)) = search.run(arm, rig, shape, keypoints, scan, &o, at) {
-                placements.push((Some(w), Some(q)));
+                placements.push((Some(w), Some(q), false));
             }
         }
     } else if palm_measured < 3 {
@@ -496,15 +518,15 @@ fn blob_overrides(
         let axis = (w - elbow).normalize_or(Vec3::X);
         forearm_axis = Some(axis);
         let found = hand_from_blob(
-            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false, None,
         );
         placements = turned_alternatives(&found)
             .into_iter()
-            .map(|(q, _)| (None, Some(q)))
+            .map(|(q, _, t)| (None, Some(q), t))
             .collect();
     }
     if placements.len() < 2 {
-        if let Some(&(w, q)) = placements.first() {
+        if let Some(&(w, q, _)) = placements.first() {
             o.wrist = w.or(o.wrist);
             o.hand_rotation = q;
         }
@@ -536,7 +558,7 @@ fn blob_overrides(
     let mut model = hand.clone();
     model.extend(&forearm);
     let mut best: Option<(f32, PoseOverrides)> = None;
-    for (i, &(w, q)) in placements.iter().enumerate() {
+    for (i, &(w, q, turned)) in placements.iter().enumerate() {
         let mut oi = o.clone();
         oi.wrist = w.or(o.wrist);
         oi.hand_rotation = q;
@@ -561,25 +583,42 @@ fn blob_overrides(
             "hand placement {i} with its digits: {:.3} mm",
             sc.sqrt() * 1e3
         );
-        if best.as_ref().is_none_or(|b| sc < SWITCH_MARGIN * b.0) {
+        let margin = if turned { SWITCH_MARGIN } else { 1.0 };
+        if best.as_ref().is_none_or(|b| sc < margin * b.0) {
             best = Some((sc, oi));
         }
     }
     best.map_or(o, |b| b.1)
 }
 
-/// Of the placements [`hand_from_blob`] found (best first): the best, and the best of those
-/// turned more than 90 degrees from it when it scores within [`TURNED_MARGIN`] of the best.
-fn turned_alternatives(found: &[(Quat, Vec3, f32)]) -> Vec<(Quat, Vec3)> {
-    let Some(&(q0, w0, s0)) = found.first() else {
+/// Of the placements [`hand_from_blob`] found (the [`LEADERS`] first): the leaders (one of
+/// two leaders within 3 degrees and 3 mm of each other dropped), and the best of the others
+/// turned more than 90 degrees from the first when it scores within [`TURNED_MARGIN`] of the
+/// best leader. With whether it is that turned-over rival.
+fn turned_alternatives(found: &[(Quat, Vec3, f32)]) -> Vec<(Quat, Vec3, bool)> {
+    let Some(&(q0, _, _)) = found.first() else {
         return Vec::new();
     };
-    let mut out = vec![(q0, w0)];
-    if let Some(&(q, w, _)) = found.iter().skip(1).find(|c| {
-        (c.0 * q0.inverse()).angle_between(Quat::IDENTITY) > std::f32::consts::FRAC_PI_2
-            && c.2 < TURNED_MARGIN * s0
-    }) {
-        out.push((q, w));
+    let turned =
+        |q: Quat| (q * q0.inverse()).angle_between(Quat::IDENTITY) > std::f32::consts::FRAC_PI_2;
+    let n = found.len().min(LEADERS);
+    let mut out: Vec<(Quat, Vec3, bool)> = Vec::new();
+    for &(q, w, _) in &found[..n] {
+        let near = out.iter().any(|&(p, v, _)| {
+            (q * p.inverse()).angle_between(Quat::IDENTITY) < 3f32.to_radians()
+                && w.distance(v) < 0.003
+        });
+        if !near && !turned(q) {
+            out.push((q, w, false));
+        }
+    }
+    let s0 = found[..n].iter().map(|c| c.2).fold(f32::INFINITY, f32::min);
+    if let Some(&(q, w, _)) = found
+        .iter()
+        .filter(|c| turned(c.0))
+        .find(|c| c.2 < TURNED_MARGIN * s0)
+    {
+        out.push((q, w, true));
     }
     out
 }
@@ -798,6 +837,17 @@ const CURL_GRID_DEG: [f32; 3] = [35.0, 45.0, 55.0];
 /// A placement of the hand turned more than 90 degrees from the best one gets its own digits'
 /// fit when its score (squared) is below this multiple of the best's.
 const TURNED_MARGIN: f32 = 1.3;
+/// How many of [`hand_from_blob`]'s placements lead (see there): each is finished with its
+/// digits and the whole hand's best fit kept.
+const LEADERS: usize = 4;
+/// [`wrist_from_shape`]: how much wider than the slimmest slice so far a slice is where the
+/// fist begins.
+const FIST_GROWTH: f32 = 1.3;
+/// The wrist's joint centre lies this far distal of the forearm's slimmest slice before the
+/// fist ([`wrist_from_shape`]), metres: the sim's stroke fists (matrix4 s306-s312, matrix5
+/// s406-s412, fit sim stroke right 5) 14.2-18.8 mm, mean 17.6 (the slices are 5 mm). With it
+/// the guess lies -3.8..+0.8 mm along the line from the true wrist (the template's 1.1x: 7-28).
+const WRIST_PAST_SLIMMEST_M: f32 = 0.018;
 /// The placement from the first wrist guess (listed first) gives way to a turned-over rival
 /// only when the rival's whole hand with its digits scores below this fraction of it (squared):
 /// the two ways round score within 1-2 % on stroke right small s7 (the rival wrong), 23 % apart
@@ -856,6 +906,65 @@ fn hand_frame(kp: &[Vec3; KEYPOINT_COUNT], side: Side) -> (Vec3, Vec3, Vec3) {
         Side::Right => radial.cross(distal),
     };
     (w, distal, palmar.normalize_or(Vec3::Z))
+}
+
+/// The wrist's distance from the elbow along the forearm's line (`elbow`, `axis`) read off the
+/// scan's own shape: 5 mm slices across the line, each one's spread about its own centre
+/// (the RMS distance); walking distally from the forearm's middle, the wrist is the slimmest
+/// slice before the spread grows past [`FIST_GROWTH`] times it (the fist's blob starts).
+/// `None` when too few slices hold points. With the slice spreads (mm) for the log.
+fn wrist_from_shape(scan: &ScanIndex, elbow: Vec3, axis: Vec3, rest_len: f32) -> Option<f32> {
+    const STEP: f32 = 0.005;
+    let n = ((rest_len * 1.8) / STEP) as usize;
+    let mut sums = vec![(Vec3::ZERO, 0.0f32, 0usize); n];
+    for p in scan.points() {
+        let d = *p - elbow;
+        let t = d.dot(axis);
+        let r = d - axis * t;
+        if t < 0.0 || r.length() > 0.12 {
+            continue;
+        }
+        let k = (t / STEP) as usize;
+        if let Some(e) = sums.get_mut(k) {
+            e.0 += r;
+            e.1 += r.length_squared();
+            e.2 += 1;
+        }
+    }
+    let spread: Vec<Option<f32>> = sums
+        .iter()
+        .map(|&(s, q, c)| {
+            (c >= 30).then(|| {
+                let m = s / c as f32;
+                (q / c as f32 - m.length_squared()).max(0.0).sqrt()
+            })
+        })
+        .collect();
+    let first = ((rest_len * 0.5) / STEP) as usize;
+    let mut best: Option<(usize, f32)> = None;
+    for (k, sp) in spread.iter().enumerate().skip(first) {
+        let Some(sp) = *sp else { continue };
+        match best {
+            Some((_, b)) if sp > FIST_GROWTH * b => break,
+            Some((_, b)) if sp >= b => {}
+            _ => best = Some((k, sp)),
+        }
+    }
+    tracing::debug!(
+        "wrist from the shape: slice spreads {}",
+        spread
+            .iter()
+            .enumerate()
+            .skip(first)
+            .filter_map(|(k, s)| s.map(|s| format!(
+                "{:.0}:{:.1}",
+                (k as f32 + 0.5) * STEP * 1e3,
+                s * 1e3
+            )))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    best.map(|(k, _)| (k as f32 + 0.5) * STEP)
 }
 
 /// The hand blob: scan points beyond the wrist `w` along the forearm, within a hand's reach.
@@ -974,6 +1083,7 @@ fn hand_from_blob(
     forearm_axis: Vec3,
     start: Option<Quat>,
     move_wrist: bool,
+    shaped_wrist: Option<Vec3>,
 ) -> Vec<(Quat, Vec3, f32)> {
     hand_from_blob_ranked(
         arm,
@@ -987,6 +1097,7 @@ fn hand_from_blob(
         forearm_axis,
         start,
         move_wrist,
+        shaped_wrist,
     )
     .unwrap_or_default()
 }
@@ -1005,6 +1116,7 @@ fn hand_from_blob_ranked(
     forearm_axis: Vec3,
     start: Option<Quat>,
     move_wrist: bool,
+    shaped_wrist: Option<Vec3>,
 ) -> Option<Vec<(Quat, Vec3, f32)>> {
     let mut o = base.clone();
     o.hand_rotation = None;
@@ -1087,9 +1199,13 @@ fn hand_from_blob_ranked(
     // way round 13.15 mm from the grid's start, 11.89 from this one, and lost to a turned-over
     // placement at 12.00).
     let mut plain: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
+    let mut shaped: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
     for &q0 in &cands {
         if start.is_none() {
             plain.push((q0, w_est, 45.0, score_at(&mut o, q0, w_est, 45.0)?));
+            if let Some(ws) = shaped_wrist.filter(|_| move_wrist) {
+                shaped.push((q0, ws, 45.0, score_at(&mut o, q0, ws, 45.0)?));
+            }
         }
         let mut cb: Option<(Vec3, f32, f32)> = None;
         for &t in shifts {
@@ -1109,7 +1225,17 @@ fn hand_from_blob_ranked(
     ranked.truncate(3);
     let grid_len = ranked.len();
     plain.sort_by(|a, b| a.3.total_cmp(&b.3));
-    ranked.extend(plain.into_iter().take(3));
+    plain.truncate(3);
+    let plain_len = plain.len();
+    // The first guess's starts twice: the curl refined with the rotation, and the curl held
+    // at 45 degrees while the rotation and the wrist move (round 4's search; stroke right seed
+    // 5: the curl refined to 37 with the palm 10 degrees less flexed, the fingers then under-
+    // curled, hand 2.81 mm; held, 1.82).
+    ranked.extend(plain.iter().copied());
+    ranked.extend(plain);
+    // And from the wrist the scan's shape places ([`wrist_from_shape`]), the curl held.
+    shaped.sort_by(|a, b| a.3.total_cmp(&b.3));
+    ranked.extend(shaped.into_iter().take(3));
     // Pattern search over the hand's rotation (about the wrist), a shift of the wrist along
     // the forearm's line and the common curl, scored both ways; from the best three
     // candidates.
@@ -1127,6 +1253,7 @@ fn hand_from_blob_ranked(
         .collect();
     for (i, &(q0, w0, c0, s0)) in ranked.iter().enumerate() {
         let (mut q, mut wr, mut c, mut s) = (q0, w0, c0, s0);
+        let hold_curl = i >= grid_len + plain_len;
         let steps: &[(f32, f32)] = if start.is_some() {
             &[(4.0, 2.0), (2.0, 1.0)]
         } else {
@@ -1142,7 +1269,7 @@ fn hand_from_blob_ranked(
                     let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
                     let wn = wr + t * (mm * 1e-3);
                     let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], CURL_MAX_DEG);
-                    if dc != 0.0 && cn == c {
+                    if dc != 0.0 && (cn == c || hold_curl) {
                         continue;
                     }
                     let sn = score_at(&mut o, qn, wn, cn)?;
@@ -1164,20 +1291,30 @@ fn hand_from_blob_ranked(
         );
         refined.push((q, wr, s));
     }
-    // First the best from the first guess's starts (the placement without the grid), then the
-    // rest by score: the grid's placements are its rivals ([`SWITCH_MARGIN`]).
-    let split = refined.len().min(grid_len);
-    let mut rest = refined.split_off(split);
-    refined.sort_by(|a, b| a.2.total_cmp(&b.2));
-    rest.sort_by(|a, b| a.2.total_cmp(&b.2));
-    if let Some(first) = rest.first().copied().filter(|_| start.is_none()) {
-        refined.insert(0, first);
-        refined.extend(rest.into_iter().skip(1));
-    } else {
-        refined.extend(rest);
+    // The leaders first: the best from the first guess's starts with the curl refined, with
+    // it held, and the grid's best ([`LEADERS`], each finished with its digits by
+    // [`blob_overrides`]); then the rest by score.
+    if start.is_some() {
         refined.sort_by(|a, b| a.2.total_cmp(&b.2));
+        return Some(refined);
     }
-    Some(refined)
+    let mut from_shape = refined.split_off((grid_len + 2 * plain_len).min(refined.len()));
+    let mut held = refined.split_off((grid_len + plain_len).min(refined.len()));
+    let mut freed = refined.split_off(grid_len.min(refined.len()));
+    let mut grid = refined;
+    for v in [&mut from_shape, &mut held, &mut freed, &mut grid] {
+        v.sort_by(|a, b| a.2.total_cmp(&b.2));
+    }
+    let mut out: Vec<(Quat, Vec3, f32)> = Vec::new();
+    let mut rest: Vec<(Quat, Vec3, f32)> = Vec::new();
+    for v in [freed, held, grid, from_shape] {
+        let mut it = v.into_iter();
+        out.extend(it.next());
+        rest.extend(it);
+    }
+    rest.sort_by(|a, b| a.2.total_cmp(&b.2));
+    out.extend(rest);
+    Some(out)
 }
 
 /// Fit finger `f` (1..=4, all of PIP, DIP and tip missing): a common curl (MCP, 1.25x at the
