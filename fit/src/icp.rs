@@ -468,31 +468,9 @@ fn blob_overrides(
             .distance(shape.points[usize::from(arm.keypoints()[ELBOW])]);
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
         // The hand from its blob (rotation and the wrist's place together).
-        // The first wrist guess: from the scan's shape ([`wrist_from_shape`]), else 1.1x the
-        // template's forearm (25-33 mm off on large hands).
-        let shaped =
-            wrist_from_shape(scan, elbow, axis, rest_len).map(|t| t + WRIST_PAST_SLIMMEST_M);
-        tracing::debug!(
-            "wrist guess: template {:?}, shape {:?} (along {:.1} / {:?} mm)",
-            at(rest_len * 1.1),
-            shaped.map(at),
-            rest_len * 1.1e3,
-            shaped.map(|t| t * 1e3)
-        );
         o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
         let found = hand_from_blob(
-            arm,
-            rig,
-            shape,
-            keypoints,
-            &o,
-            &palm,
-            &hand,
-            scan,
-            axis,
-            start,
-            true,
-            shaped.map(at),
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
         );
         if !found.is_empty() {
             placements = turned_alternatives(&found)
@@ -518,7 +496,7 @@ fn blob_overrides(
         let axis = (w - elbow).normalize_or(Vec3::X);
         forearm_axis = Some(axis);
         let found = hand_from_blob(
-            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false, None,
+            arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
         );
         placements = turned_alternatives(&found)
             .into_iter()
@@ -839,15 +817,7 @@ const CURL_GRID_DEG: [f32; 3] = [35.0, 45.0, 55.0];
 const TURNED_MARGIN: f32 = 1.3;
 /// How many of [`hand_from_blob`]'s placements lead (see there): each is finished with its
 /// digits and the whole hand's best fit kept.
-const LEADERS: usize = 4;
-/// [`wrist_from_shape`]: how much wider than the slimmest slice so far a slice is where the
-/// fist begins.
-const FIST_GROWTH: f32 = 1.3;
-/// The wrist's joint centre lies this far distal of the forearm's slimmest slice before the
-/// fist ([`wrist_from_shape`]), metres: the sim's stroke fists (matrix4 s306-s312, matrix5
-/// s406-s412, fit sim stroke right 5) 14.2-18.8 mm, mean 17.6 (the slices are 5 mm). With it
-/// the guess lies -3.8..+0.8 mm along the line from the true wrist (the template's 1.1x: 7-28).
-const WRIST_PAST_SLIMMEST_M: f32 = 0.018;
+const LEADERS: usize = 3;
 /// The placement from the first wrist guess (listed first) gives way to a turned-over rival
 /// only when the rival's whole hand with its digits scores below this fraction of it (squared):
 /// the two ways round score within 1-2 % on stroke right small s7 (the rival wrong), 23 % apart
@@ -906,65 +876,6 @@ fn hand_frame(kp: &[Vec3; KEYPOINT_COUNT], side: Side) -> (Vec3, Vec3, Vec3) {
         Side::Right => radial.cross(distal),
     };
     (w, distal, palmar.normalize_or(Vec3::Z))
-}
-
-/// The wrist's distance from the elbow along the forearm's line (`elbow`, `axis`) read off the
-/// scan's own shape: 5 mm slices across the line, each one's spread about its own centre
-/// (the RMS distance); walking distally from the forearm's middle, the wrist is the slimmest
-/// slice before the spread grows past [`FIST_GROWTH`] times it (the fist's blob starts).
-/// `None` when too few slices hold points. With the slice spreads (mm) for the log.
-fn wrist_from_shape(scan: &ScanIndex, elbow: Vec3, axis: Vec3, rest_len: f32) -> Option<f32> {
-    const STEP: f32 = 0.005;
-    let n = ((rest_len * 1.8) / STEP) as usize;
-    let mut sums = vec![(Vec3::ZERO, 0.0f32, 0usize); n];
-    for p in scan.points() {
-        let d = *p - elbow;
-        let t = d.dot(axis);
-        let r = d - axis * t;
-        if t < 0.0 || r.length() > 0.12 {
-            continue;
-        }
-        let k = (t / STEP) as usize;
-        if let Some(e) = sums.get_mut(k) {
-            e.0 += r;
-            e.1 += r.length_squared();
-            e.2 += 1;
-        }
-    }
-    let spread: Vec<Option<f32>> = sums
-        .iter()
-        .map(|&(s, q, c)| {
-            (c >= 30).then(|| {
-                let m = s / c as f32;
-                (q / c as f32 - m.length_squared()).max(0.0).sqrt()
-            })
-        })
-        .collect();
-    let first = ((rest_len * 0.5) / STEP) as usize;
-    let mut best: Option<(usize, f32)> = None;
-    for (k, sp) in spread.iter().enumerate().skip(first) {
-        let Some(sp) = *sp else { continue };
-        match best {
-            Some((_, b)) if sp > FIST_GROWTH * b => break,
-            Some((_, b)) if sp >= b => {}
-            _ => best = Some((k, sp)),
-        }
-    }
-    tracing::debug!(
-        "wrist from the shape: slice spreads {}",
-        spread
-            .iter()
-            .enumerate()
-            .skip(first)
-            .filter_map(|(k, s)| s.map(|s| format!(
-                "{:.0}:{:.1}",
-                (k as f32 + 0.5) * STEP * 1e3,
-                s * 1e3
-            )))
-            .collect::<Vec<_>>()
-            .join(" ")
-    );
-    best.map(|(k, _)| (k as f32 + 0.5) * STEP)
 }
 
 /// The hand blob: scan points beyond the wrist `w` along the forearm, within a hand's reach.
@@ -1083,7 +994,6 @@ fn hand_from_blob(
     forearm_axis: Vec3,
     start: Option<Quat>,
     move_wrist: bool,
-    shaped_wrist: Option<Vec3>,
 ) -> Vec<(Quat, Vec3, f32)> {
     hand_from_blob_ranked(
         arm,
@@ -1097,7 +1007,6 @@ fn hand_from_blob(
         forearm_axis,
         start,
         move_wrist,
-        shaped_wrist,
     )
     .unwrap_or_default()
 }
@@ -1116,7 +1025,6 @@ fn hand_from_blob_ranked(
     forearm_axis: Vec3,
     start: Option<Quat>,
     move_wrist: bool,
-    shaped_wrist: Option<Vec3>,
 ) -> Option<Vec<(Quat, Vec3, f32)>> {
     let mut o = base.clone();
     o.hand_rotation = None;
@@ -1199,13 +1107,9 @@ fn hand_from_blob_ranked(
     // way round 13.15 mm from the grid's start, 11.89 from this one, and lost to a turned-over
     // placement at 12.00).
     let mut plain: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
-    let mut shaped: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
     for &q0 in &cands {
         if start.is_none() {
             plain.push((q0, w_est, 45.0, score_at(&mut o, q0, w_est, 45.0)?));
-            if let Some(ws) = shaped_wrist.filter(|_| move_wrist) {
-                shaped.push((q0, ws, 45.0, score_at(&mut o, q0, ws, 45.0)?));
-            }
         }
         let mut cb: Option<(Vec3, f32, f32)> = None;
         for &t in shifts {
@@ -1233,9 +1137,6 @@ fn hand_from_blob_ranked(
     // curled, hand 2.81 mm; held, 1.82).
     ranked.extend(plain.iter().copied());
     ranked.extend(plain);
-    // And from the wrist the scan's shape places ([`wrist_from_shape`]), the curl held.
-    shaped.sort_by(|a, b| a.3.total_cmp(&b.3));
-    ranked.extend(shaped.into_iter().take(3));
     // Pattern search over the hand's rotation (about the wrist), a shift of the wrist along
     // the forearm's line and the common curl, scored both ways; from the best three
     // candidates.
@@ -1298,16 +1199,15 @@ fn hand_from_blob_ranked(
         refined.sort_by(|a, b| a.2.total_cmp(&b.2));
         return Some(refined);
     }
-    let mut from_shape = refined.split_off((grid_len + 2 * plain_len).min(refined.len()));
     let mut held = refined.split_off((grid_len + plain_len).min(refined.len()));
     let mut freed = refined.split_off(grid_len.min(refined.len()));
     let mut grid = refined;
-    for v in [&mut from_shape, &mut held, &mut freed, &mut grid] {
+    for v in [&mut held, &mut freed, &mut grid] {
         v.sort_by(|a, b| a.2.total_cmp(&b.2));
     }
     let mut out: Vec<(Quat, Vec3, f32)> = Vec::new();
     let mut rest: Vec<(Quat, Vec3, f32)> = Vec::new();
-    for v in [freed, held, grid, from_shape] {
+    for v in [freed, held, grid] {
         let mut it = v.into_iter();
         out.extend(it.next());
         rest.extend(it);
