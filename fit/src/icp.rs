@@ -341,6 +341,9 @@ pub struct HandSearch {
 /// medium 82 (blob better on both). The score does not tell a turned-over hand well enough
 /// for a finer rule (see the closing note).
 const GRID_MARGIN: f32 = 0.85;
+/// How far past [`FINGER_MAX_DEG`] a finger joint of round 2's grid may bend before its answer
+/// is dropped ([`search`]), degrees.
+const GRID_BEND_SLACK_DEG: f32 = 15.0;
 
 /// [`overrides`] with both hand searches where the hand's pose comes from the scan: the
 /// blob's ([`hand_from_blob`], fingers by [`fit_finger`]) and round 2's (the rotation grid,
@@ -411,11 +414,25 @@ pub fn search(
         sb.sqrt() * 1e3,
         sl.sqrt() * 1e3
     );
-    let grid = match choice {
-        HandChoice::Auto => sl < GRID_MARGIN * sb,
-        HandChoice::Blob => false,
-        HandChoice::Grid => true,
-    };
+    // Round 2's phalanges turn freely: a finger joint bent past the fist's limits
+    // ([`FINGER_MAX_DEG`] plus [`GRID_BEND_SLACK_DEG`]) is no hand's (stroke right medium s412:
+    // its index at 126 / 136 / 76 degrees, the model kept for lying closer to the scan, hand
+    // 12.8 mm off the truth); such a grid answer is not offered.
+    let bent = (1..5).any(|f| {
+        (0..3).any(|j| {
+            legacy.digit_rotations[f][j].is_some_and(|q| {
+                q.angle_between(Quat::IDENTITY).to_degrees()
+                    > FINGER_MAX_DEG[j] + GRID_BEND_SLACK_DEG
+            })
+        })
+    });
+    tracing::debug!("hand: round 2's fingers bent past the limits: {bent}");
+    let grid = !bent
+        && match choice {
+            HandChoice::Auto => sl < GRID_MARGIN * sb,
+            HandChoice::Blob => false,
+            HandChoice::Grid => true,
+        };
     if grid {
         HandSearch {
             overrides: legacy,
