@@ -835,7 +835,7 @@ const TURNED_MARGIN: f32 = 1.3;
 /// How many of [`hand_from_blob`]'s placements lead (see there): each is finished with its
 /// digits and the whole hand's best fit kept.
 const LEADERS: usize = 3;
-/// The placement from the first wrist guess (listed first) gives way to a turned-over rival
+/// The best of the [`LEADERS`] (each finished with its digits) gives way to a turned-over rival
 /// only when the rival's whole hand with its digits scores below this fraction of it (squared):
 /// the two ways round score within 1-2 % on stroke right small s7 (the rival wrong), 23 % apart
 /// on stroke right large 93 (the rival right).
