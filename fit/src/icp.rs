@@ -341,6 +341,9 @@ pub struct HandSearch {
 /// medium 82 (blob better on both). The score does not tell a turned-over hand well enough
 /// for a finer rule (see the closing note).
 const GRID_MARGIN: f32 = 0.85;
+/// How far past [`FINGER_MAX_DEG`] a finger joint of round 2's grid may bend before its answer
+/// is dropped ([`search`]), degrees.
+const GRID_BEND_SLACK_DEG: f32 = 15.0;
 
 /// [`overrides`] with both hand searches where the hand's pose comes from the scan: the
 /// blob's ([`hand_from_blob`], fingers by [`fit_finger`]) and round 2's (the rotation grid,
@@ -411,11 +414,25 @@ pub fn search(
         sb.sqrt() * 1e3,
         sl.sqrt() * 1e3
     );
-    let grid = match choice {
-        HandChoice::Auto => sl < GRID_MARGIN * sb,
-        HandChoice::Blob => false,
-        HandChoice::Grid => true,
-    };
+    // Round 2's phalanges turn freely: a finger joint bent past the fist's limits
+    // ([`FINGER_MAX_DEG`] plus [`GRID_BEND_SLACK_DEG`]) is no hand's (stroke right medium s412:
+    // its index at 126 / 136 / 76 degrees, the model kept for lying closer to the scan, hand
+    // 12.8 mm off the truth); such a grid answer is not offered.
+    let bent = (1..5).any(|f| {
+        (0..3).any(|j| {
+            legacy.digit_rotations[f][j].is_some_and(|q| {
+                q.angle_between(Quat::IDENTITY).to_degrees()
+                    > FINGER_MAX_DEG[j] + GRID_BEND_SLACK_DEG
+            })
+        })
+    });
+    tracing::debug!("hand: round 2's fingers bent past the limits: {bent}");
+    let grid = !bent
+        && match choice {
+            HandChoice::Auto => sl < GRID_MARGIN * sb,
+            HandChoice::Blob => false,
+            HandChoice::Grid => true,
+        };
     if grid {
         HandSearch {
             overrides: legacy,
@@ -458,6 +475,7 @@ fn blob_overrides(
     let palm_measured = pose::palm_keypoints(keypoints).len();
     let start = previous.and_then(|p| p.hand_rotation);
     let mut forearm_axis = None;
+    let mut placements: Vec<(Option<Vec3>, Option<Quat>, bool)> = Vec::new();
     if keypoints[0].is_none() {
         let Some((centre, axis)) = forearm_line(scan, elbow, arm_start) else {
             return o;
@@ -468,11 +486,14 @@ fn blob_overrides(
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
         // The hand from its blob (rotation and the wrist's place together).
         o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
-        if let Some((q, w, _)) = hand_from_blob(
+        let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
-        ) {
-            o.wrist = Some(w);
-            o.hand_rotation = Some(q);
+        );
+        if !found.is_empty() {
+            placements = turned_alternatives(&found)
+                .into_iter()
+                .map(|(q, w, t)| (Some(w), Some(q), t))
+                .collect();
         } else {
             // No blob: the wrist's length along the forearm line by the palm's fit.
             let both: Vec<usize> = palm.iter().chain(&forearm).copied().collect();
@@ -484,20 +505,135 @@ fn blob_overrides(
                 start: None,
             };
             if let Some((w, q)) = search.run(arm, rig, shape, keypoints, scan, &o, at) {
-                o.wrist = Some(w);
-                o.hand_rotation = Some(q);
+                placements.push((Some(w), Some(q), false));
             }
         }
     } else if palm_measured < 3 {
         let w = keypoints[0].unwrap_or(elbow);
         let axis = (w - elbow).normalize_or(Vec3::X);
         forearm_axis = Some(axis);
-        if let Some((q, _, _)) = hand_from_blob(
+        let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
-        ) {
-            o.hand_rotation = Some(q);
+        );
+        placements = turned_alternatives(&found)
+            .into_iter()
+            .map(|(q, _, t)| (None, Some(q), t))
+            .collect();
+    }
+    if placements.len() < 2 {
+        if let Some(&(w, q, _)) = placements.first() {
+            o.wrist = w.or(o.wrist);
+            o.hand_rotation = q;
+        }
+        return blob_digits(
+            arm,
+            rig,
+            shape,
+            keypoints,
+            scan,
+            previous,
+            o,
+            forearm_axis,
+            elbow,
+            &hand,
+        );
+    }
+    // The hand placed two ways round (one turned over the other): each with its digits
+    // fitted, the one whose whole hand fits the scan better both ways kept.
+    let wrists: Vec<Vec3> = placements
+        .iter()
+        .filter_map(|p| p.0.or(keypoints[0]))
+        .collect();
+    let axis = forearm_axis.unwrap_or(Vec3::X);
+    let near = wrists
+        .iter()
+        .map(|w| (*w - elbow).dot(axis))
+        .fold(f32::INFINITY, f32::min);
+    let pts = sample(&blob_points(scan, elbow + axis * (near - 0.02), axis));
+    let mut model = hand.clone();
+    model.extend(&forearm);
+    let mut best: Option<(f32, PoseOverrides)> = None;
+    for (i, &(w, q, turned)) in placements.iter().enumerate() {
+        let mut oi = o.clone();
+        oi.wrist = w.or(o.wrist);
+        oi.hand_rotation = q;
+        let oi = blob_digits(
+            arm,
+            rig,
+            shape,
+            keypoints,
+            scan,
+            previous,
+            oi,
+            forearm_axis,
+            elbow,
+            &hand,
+        );
+        let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oi) else {
+            continue;
+        };
+        let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
+        let sc = fwd + blob_residual(&x, &model, &pts, SCORE_GATE);
+        tracing::debug!(
+            "hand placement {i} with its digits: {:.3} mm",
+            sc.sqrt() * 1e3
+        );
+        let margin = if turned { SWITCH_MARGIN } else { 1.0 };
+        if best.as_ref().is_none_or(|b| sc < margin * b.0) {
+            best = Some((sc, oi));
         }
     }
+    best.map_or(o, |b| b.1)
+}
+
+/// Of the placements [`hand_from_blob`] found (the [`LEADERS`] first): the leaders (one of
+/// two leaders within 3 degrees and 3 mm of each other dropped), and the best of the others
+/// turned more than 90 degrees from the first when it scores within [`TURNED_MARGIN`] of the
+/// best leader. With whether it is that turned-over rival.
+fn turned_alternatives(found: &[(Quat, Vec3, f32)]) -> Vec<(Quat, Vec3, bool)> {
+    let Some(&(q0, _, _)) = found.first() else {
+        return Vec::new();
+    };
+    let turned =
+        |q: Quat| (q * q0.inverse()).angle_between(Quat::IDENTITY) > std::f32::consts::FRAC_PI_2;
+    let n = found.len().min(LEADERS);
+    let mut out: Vec<(Quat, Vec3, bool)> = Vec::new();
+    for &(q, w, _) in &found[..n] {
+        let near = out.iter().any(|&(p, v, _)| {
+            (q * p.inverse()).angle_between(Quat::IDENTITY) < 3f32.to_radians()
+                && w.distance(v) < 0.003
+        });
+        if !near && !turned(q) {
+            out.push((q, w, false));
+        }
+    }
+    let s0 = found[..n].iter().map(|c| c.2).fold(f32::INFINITY, f32::min);
+    if let Some(&(q, w, _)) = found
+        .iter()
+        .filter(|c| turned(c.0))
+        .find(|c| c.2 < TURNED_MARGIN * s0)
+    {
+        out.push((q, w, true));
+    }
+    out
+}
+
+/// [`blob_overrides`]' digits with the hand placed (`o`): the fingers, the thumb, the other
+/// phalanges with a missing distal keypoint.
+#[allow(clippy::too_many_arguments, clippy::too_many_lines)]
+fn blob_digits(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    scan: &ScanIndex,
+    previous: Option<&PoseOverrides>,
+    mut o: PoseOverrides,
+    forearm_axis: Option<Vec3>,
+    elbow: Vec3,
+    hand: &[usize],
+) -> PoseOverrides {
+    let hand = hand.to_vec();
     // Fingers with none of PIP, DIP, tip measured: their flexion by a 1-D search.
     let axes = rest_flex_axes(arm, rig, shape);
     let w = keypoints[0].or(o.wrist).unwrap_or(elbow);
@@ -688,16 +824,39 @@ fn fit_phalanx(
 const HAND_TRIM: f32 = 0.8;
 /// Gate of the candidates' score, metres.
 const SCORE_GATE: f32 = 0.015;
+/// Shifts of the first wrist guess along the forearm's line tried for every hand candidate,
+/// mm.
+const WRIST_SHIFTS_MM: [f32; 7] = [-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0];
+/// Common curls (MCP, degrees; PIP 1.25x, DIP 0.6x) tried for every hand candidate.
+const CURL_GRID_DEG: [f32; 3] = [35.0, 45.0, 55.0];
+/// A placement of the hand turned more than 90 degrees from the best one gets its own digits'
+/// fit when its score (squared) is below this multiple of the best's.
+const TURNED_MARGIN: f32 = 1.3;
+/// How many of [`hand_from_blob`]'s placements lead (see there): each is finished with its
+/// digits and the whole hand's best fit kept.
+const LEADERS: usize = 3;
+/// The best of the [`LEADERS`] (each finished with its digits) gives way to a turned-over rival
+/// only when the rival's whole hand with its digits scores below this fraction of it (squared):
+/// the two ways round score within 1-2 % on stroke right small s7 (the rival wrong), 23 % apart
+/// on stroke right large 93 (the rival right).
+const SWITCH_MARGIN: f32 = 0.9;
 /// Gate of the finger search, metres.
 const FINGER_GATE: f32 = 0.01;
 /// Blob points sampled for the scan-to-model term.
 const BLOB_SAMPLES: usize = 1500;
-/// Joint limits of the finger search, degrees: (MCP, PIP, DIP) lower and upper.
+/// Joint limits of the finger search, degrees: (MCP, PIP, DIP) lower and upper. The PIP's
+/// bound is a fist's, not the joint's full range: the simulator's stroke fists are 61-74
+/// degrees at the PIP; with the palm placed 10-15 degrees off, the search curled the fingers
+/// into the palm at PIP 95-120 (whole_job's stroke right small demo, stroke right medium 82).
 const FINGER_MIN_DEG: [f32; 3] = [-20.0, 0.0, 0.0];
-const FINGER_MAX_DEG: [f32; 3] = [95.0, 110.0, 80.0];
-/// A finger joint proximal of its knuckle must lie at least this far palmar of the palm's
-/// joint plane (else it went through the palm), metres.
-const PALM_CLEARANCE_M: f32 = 0.012;
+const FINGER_MAX_DEG: [f32; 3] = [90.0, 95.0, 80.0];
+/// A finger joint or tip proximal of its knuckle must lie at least this far palmar of the
+/// palm's joint plane (else it lies inside the palm), metres. The simulator's fists put the
+/// tips 47-70 mm palmar of the knuckles; fingers curled into the palm had theirs at 17-26.
+const PALM_CLEARANCE_M: f32 = 0.03;
+/// Upper bound of the common curl (MCP, degrees) in the hand's placement search: the PIP's
+/// 1.25x of it within [`FINGER_MAX_DEG`].
+const CURL_MAX_DEG: f32 = 60.0;
 /// A finger whose vertices match the scan fewer than this fraction keeps the template's pose,
 /// unless its score is below [`FINGER_CLEARLY_BETTER`] times the template pose's.
 const FINGER_MIN_MATCHED: f32 = 0.3;
@@ -852,7 +1011,38 @@ fn hand_from_blob(
     forearm_axis: Vec3,
     start: Option<Quat>,
     move_wrist: bool,
-) -> Option<(Quat, Vec3, f32)> {
+) -> Vec<(Quat, Vec3, f32)> {
+    hand_from_blob_ranked(
+        arm,
+        rig,
+        shape,
+        kp,
+        base,
+        palm,
+        hand,
+        scan,
+        forearm_axis,
+        start,
+        move_wrist,
+    )
+    .unwrap_or_default()
+}
+
+/// [`hand_from_blob`]; `None` when posing fails.
+#[allow(clippy::too_many_arguments)]
+fn hand_from_blob_ranked(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    base: &PoseOverrides,
+    palm: &[usize],
+    hand: &[usize],
+    scan: &ScanIndex,
+    forearm_axis: Vec3,
+    start: Option<Quat>,
+    move_wrist: bool,
+) -> Option<Vec<(Quat, Vec3, f32)>> {
     let mut o = base.clone();
     o.hand_rotation = None;
     let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
@@ -860,7 +1050,12 @@ fn hand_from_blob(
     let (w, distal0, palmar0) = hand_frame(&p0.keypoints, arm.side());
     let blob_all = blob_points(scan, w, forearm_axis);
     if blob_all.len() < 200 {
-        return fit_hand(arm, rig, shape, kp, base, palm, scan, true, start).map(|h| (h.0, w, h.1));
+        return Some(
+            fit_hand(arm, rig, shape, kp, base, palm, scan, true, start)
+                .map(|h| (h.0, w, h.1))
+                .into_iter()
+                .collect(),
+        );
     }
     let blob = sample(&blob_all);
     let (c, [long, mid, thin]) = principal_axes(&blob_all);
@@ -890,7 +1085,7 @@ fn hand_from_blob(
     let missing_fingers: Vec<usize> = (1..5)
         .filter(|&f| (1..4).all(|j| kp[digit_keypoint(f, j)].is_none()))
         .collect();
-    let mut best: Option<(Quat, Vec3, f32)> = None;
+    let mut refined: Vec<(Quat, Vec3, f32)> = Vec::new();
     let curl = |o: &mut PoseOverrides, q: Quat, c: f32| {
         for &f in &missing_fingers {
             set_curl(o, &axes, &[q; 4], f, [c, c * 1.25, c * 0.6]);
@@ -903,8 +1098,6 @@ fn hand_from_blob(
         let (fwd, _) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
         Some(fwd + blob_residual(&x, hand, &blob, SCORE_GATE))
     };
-    // Pattern search over the hand's rotation (about the wrist) and a shift of the wrist,
-    // scored both ways; from the best three candidates.
     let w_est = o.wrist.unwrap_or(w);
     let score_at = |o: &mut PoseOverrides, q: Quat, wr: Vec3, c: f32| -> Option<f32> {
         o.wrist = Some(wr);
@@ -912,25 +1105,73 @@ fn hand_from_blob(
         o.wrist = base.wrist;
         s
     };
-    let mut ranked: Vec<(Quat, f32)> = Vec::new();
-    for q0 in cands {
-        let s = score_at(&mut o, q0, w_est, 45.0)?;
-        ranked.push((q0, s));
+    // Every candidate at every wrist place along the forearm's line and every common curl
+    // (the first wrist guess lies 25-30 mm off on large hands, and a candidate scored there
+    // at one curl loses to a turned-over one that fits the wrong place better).
+    let shifts: &[f32] = if move_wrist && start.is_none() {
+        &WRIST_SHIFTS_MM
+    } else {
+        &[0.0]
+    };
+    let curls: &[f32] = if start.is_none() {
+        &CURL_GRID_DEG
+    } else {
+        &[45.0]
+    };
+    let mut ranked: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
+    // The same candidates from the first guess alone (the wrist unshifted, curl 45): the grid's
+    // best start can refine to a worse optimum than this one (stroke right small s7: the right
+    // way round 13.15 mm from the grid's start, 11.89 from this one, and lost to a turned-over
+    // placement at 12.00).
+    let mut plain: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
+    for &q0 in &cands {
+        if start.is_none() {
+            plain.push((q0, w_est, 45.0, score_at(&mut o, q0, w_est, 45.0)?));
+        }
+        let mut cb: Option<(Vec3, f32, f32)> = None;
+        for &t in shifts {
+            let wr = w_est + forearm_axis * (t * 1e-3);
+            for &c in curls {
+                let s = score_at(&mut o, q0, wr, c)?;
+                if cb.is_none_or(|b| s < b.2) {
+                    cb = Some((wr, c, s));
+                }
+            }
+        }
+        if let Some((wr, c, s)) = cb {
+            ranked.push((q0, wr, c, s));
+        }
     }
-    ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let dirs: Vec<(Vec3, Vec3)> = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z]
+    ranked.sort_by(|a, b| a.3.total_cmp(&b.3));
+    ranked.truncate(3);
+    let grid_len = ranked.len();
+    plain.sort_by(|a, b| a.3.total_cmp(&b.3));
+    plain.truncate(3);
+    let plain_len = plain.len();
+    // The first guess's starts twice: the curl refined with the rotation, and the curl held
+    // at 45 degrees while the rotation and the wrist move (round 4's search; stroke right seed
+    // 5: the curl refined to 37 with the palm 10 degrees less flexed, the fingers then under-
+    // curled, hand 2.81 mm; held, 1.82).
+    ranked.extend(plain.iter().copied());
+    ranked.extend(plain);
+    // Pattern search over the hand's rotation (about the wrist), a shift of the wrist along
+    // the forearm's line and the common curl, scored both ways; from the best three
+    // candidates.
+    let dirs: Vec<(Vec3, Vec3, f32)> = [Vec3::X, Vec3::Y, Vec3::Z, -Vec3::X, -Vec3::Y, -Vec3::Z]
         .into_iter()
-        .map(|r| (r, Vec3::ZERO))
+        .map(|r| (r, Vec3::ZERO, 0.0))
         .chain(
             // Along the forearm's centre line only (off it the forearm would bend).
             [forearm_axis, -forearm_axis]
                 .into_iter()
                 .filter(|_| move_wrist)
-                .map(|t| (Vec3::ZERO, t)),
+                .map(|t| (Vec3::ZERO, t, 0.0)),
         )
+        .chain([1.0f32, -1.0].map(|c| (Vec3::ZERO, Vec3::ZERO, c)))
         .collect();
-    for (i, &(q0, s0)) in ranked.iter().take(3).enumerate() {
-        let (mut q, mut wr, mut s) = (q0, w_est, s0);
+    for (i, &(q0, w0, c0, s0)) in ranked.iter().enumerate() {
+        let (mut q, mut wr, mut c, mut s) = (q0, w0, c0, s0);
+        let hold_curl = i >= grid_len + plain_len;
         let steps: &[(f32, f32)] = if start.is_some() {
             &[(4.0, 2.0), (2.0, 1.0)]
         } else {
@@ -942,38 +1183,55 @@ fn hand_from_blob(
             while improved && guard < 6 {
                 improved = false;
                 guard += 1;
-                for &(r, t) in &dirs {
+                for &(r, t, dc) in &dirs {
                     let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
                     let wn = wr + t * (mm * 1e-3);
-                    let sn = score_at(&mut o, qn, wn, 45.0)?;
+                    let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], CURL_MAX_DEG);
+                    if dc != 0.0 && (cn == c || hold_curl) {
+                        continue;
+                    }
+                    let sn = score_at(&mut o, qn, wn, cn)?;
                     if sn < s {
-                        (q, wr, s) = (qn, wn, sn);
+                        (q, wr, c, s) = (qn, wn, cn, sn);
                         improved = true;
                     }
                 }
             }
         }
-        let mut cb = (45.0f32, s);
-        for c in [15.0f32, 30.0, 60.0, 75.0] {
-            let sc = score_at(&mut o, q, wr, c)?;
-            if sc < cb.1 {
-                cb = (c, sc);
-            }
-        }
         tracing::debug!(
             "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm",
-            cb.0,
+            c,
             s0.sqrt() * 1e3,
-            cb.1.sqrt() * 1e3,
+            s.sqrt() * 1e3,
             q * r0.inverse() * distal0,
             q * r0.inverse() * palmar0,
             (wr - w_est).length() * 1e3,
         );
-        if best.is_none_or(|b| cb.1 < b.2) {
-            best = Some((q, wr, cb.1));
-        }
+        refined.push((q, wr, s));
     }
-    best
+    // The leaders first: the best from the first guess's starts with the curl refined, with
+    // it held, and the grid's best ([`LEADERS`], each finished with its digits by
+    // [`blob_overrides`]); then the rest by score.
+    if start.is_some() {
+        refined.sort_by(|a, b| a.2.total_cmp(&b.2));
+        return Some(refined);
+    }
+    let mut held = refined.split_off((grid_len + plain_len).min(refined.len()));
+    let mut freed = refined.split_off(grid_len.min(refined.len()));
+    let mut grid = refined;
+    for v in [&mut held, &mut freed, &mut grid] {
+        v.sort_by(|a, b| a.2.total_cmp(&b.2));
+    }
+    let mut out: Vec<(Quat, Vec3, f32)> = Vec::new();
+    let mut rest: Vec<(Quat, Vec3, f32)> = Vec::new();
+    for v in [freed, held, grid] {
+        let mut it = v.into_iter();
+        out.extend(it.next());
+        rest.extend(it);
+    }
+    rest.sort_by(|a, b| a.2.total_cmp(&b.2));
+    out.extend(rest);
+    Some(out)
 }
 
 /// Fit finger `f` (1..=4, all of PIP, DIP and tip missing): a common curl (MCP, 1.25x at the
