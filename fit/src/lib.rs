@@ -273,11 +273,14 @@ pub fn fit_with(
     };
     let second = fit_once(input, arm, &second_settings)?;
     let (a, b) = (closeness(&first, input), closeness(&second, input));
+    let keep_second = b < a;
     tracing::debug!(
-        "hand searches: kept {:?} {a:?}, other {b:?}",
-        first.hand_search
+        "hand searches: first {:?} {a:?}, second {:?} {b:?}; kept the {}",
+        first.hand_search,
+        second.hand_search,
+        if keep_second { "second" } else { "first" }
     );
-    Ok(if b < a { second } else { first })
+    Ok(if keep_second { second } else { first })
 }
 
 /// How a fit ranks: a model failing its checks last, then by the RMS distance of the scan's
