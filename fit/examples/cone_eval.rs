@@ -31,6 +31,8 @@ fn parse(v: &str) -> ConeShape {
             s.hinge_sigma = Some(x.parse().unwrap());
         } else if let Some(x) = k.strip_prefix("taper=") {
             s.taper = Some(two(x));
+        } else if let Some(x) = k.strip_prefix("centre=") {
+            s.centre_sigma = (x != "none").then(|| x.parse().unwrap());
         } else if let Some(x) = k.strip_prefix("str=") {
             s.strength_m = x.parse().unwrap();
         }

@@ -627,6 +627,10 @@ pub struct ConeShape {
     /// The semi-axes' taper (metres per metre along the axis) pulled toward `.0` with spread
     /// `.1`.
     pub taper: Option<(f64, f64)>,
+    /// The section's centre along the elbow's hinge, at the elbow, pulled toward the
+    /// forearm's centre line there (the elbow keypoint's hinge offset without the forearm's
+    /// cone), spread in metres.
+    pub centre_sigma: Option<f64>,
     /// A pull of one spread weighs as much as every fitted point off by this much (metres).
     pub strength_m: f64,
 }
@@ -638,6 +642,7 @@ impl ConeShape {
         aspect: None,
         hinge_sigma: None,
         taper: None,
+        centre_sigma: None,
         strength_m: 0.0,
     };
 }
@@ -661,6 +666,9 @@ pub const HINGE_SIGMA: f64 = 0.1;
 pub const TAPER: (f64, f64) = (0.03, 0.03);
 /// A pull of one spread weighs as much as every fitted point off by this much (metres).
 pub const SHAPE_STRENGTH_M: f64 = 1e-4;
+/// The spread of the upper arm's section centre along the hinge at the elbow about the
+/// forearm's centre line (metres): see [`ConeShape::centre_sigma`].
+pub const CENTRE_SIGMA: f64 = 0.001;
 
 impl Default for ConeShape {
     /// The semi-axes tied, the section's orientation pulled toward the elbow's hinge
@@ -671,13 +679,14 @@ impl Default for ConeShape {
             aspect: None,
             hinge_sigma: Some(HINGE_SIGMA),
             taper: Some(TAPER),
+            centre_sigma: Some(CENTRE_SIGMA),
             strength_m: SHAPE_STRENGTH_M,
         }
     }
 }
 
-/// Penalty rows in [`Cone::fit_penalised`] (aspect, orientation, taper).
-const PENALTIES: usize = 3;
+/// Penalty rows in [`Cone::fit_penalised`] (aspect, orientation, taper, centre).
+const PENALTIES: usize = 4;
 
 /// Fit the upper arm's elliptic cone to the scan's upper-arm points (from [`START`] of
 /// elbow -> arm start to the arm start, nearer the upper arm's axis than the forearm's):
@@ -757,6 +766,17 @@ pub fn fit_upper_cone_with(
         sc.p[4] = r0 / m.sqrt();
         sc.p[6] = r0 * m.sqrt();
     }
+    // The hinge in the cone's frame, and where along it the forearm's centre line crosses the
+    // elbow's plane (relative to the elbow keypoint).
+    let hinge_local = phi_h.map(|ph| DVec2::new(ph.cos(), ph.sin()));
+    let hinge_ref = match (hinge_local, fore_cone) {
+        (Some(h), Some(fc)) => {
+            let f0 = fc.e1 * fc.p[0] as f32 + fc.e2 * fc.p[2] as f32;
+            let f0 = f0 + fc.origin - elbow;
+            f64::from(f0.dot(sc.e1)) * h.x + f64::from(f0.dot(sc.e2)) * h.y
+        }
+        _ => 0.0,
+    };
     let w = (sample.len() as f64).sqrt() * shape.strength_m;
     let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
     let penalty = |p: &[f64; 9]| -> [f64; PENALTIES] {
@@ -773,6 +793,9 @@ pub fn fit_upper_cone_with(
         }
         if let Some((m, sd)) = shape.taper {
             out[2] = w * (p[5] - m) / sd;
+        }
+        if let (Some(h), Some(sd)) = (hinge_local, shape.centre_sigma) {
+            out[3] = w * (p[0] * h.x + p[2] * h.y - hinge_ref) / sd;
         }
         out
     };
@@ -1038,10 +1061,11 @@ mod tests {
 
     /// The ring's view of an upper arm: a third of its circumference (the elbow's inside and
     /// one side of the hinge), 0.3 mm noise. The truth is an elliptic cone (aspect 0.88, the
-    /// major axis along the hinge, tapering 0.03 m/m, its centre 3 mm off the keypoints' line
-    /// across the hinge). Fitted with the hinge and taper pulls ([`ConeShape::default`]) the
-    /// hidden two thirds land within a few tenths of a millimetre; round 4's tied cone, free
-    /// to trade its size against its centre and a turn, lands farther.
+    /// major axis along the hinge, tapering 0.03 m/m, its centre 2 mm off the keypoints' line
+    /// toward the forearm and on the forearm's centre line along the hinge). Fitted with the
+    /// hinge, taper and centre pulls ([`ConeShape::default`]) the hidden two thirds land within
+    /// a few tenths of a millimetre; round 4's tied cone, free to trade its size against its
+    /// centre and a turn, lands farther.
     #[test]
     fn the_hinge_and_taper_pulls_hold_the_hidden_side_of_a_one_sided_arc() {
         use rand::SeedableRng;
@@ -1057,7 +1081,7 @@ mod tests {
             let th = deg.to_radians();
             let major = 0.046 + 0.03 * t;
             let minor = 0.88 * major;
-            Vec3::Y * t + u * (0.002 + minor * th.cos()) + v * (0.003 + major * th.sin())
+            Vec3::Y * t + u * (0.002 + minor * th.cos()) + v * (major * th.sin())
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
         let noise = rand_distr::Normal::new(0.0f32, 3e-4).unwrap();
