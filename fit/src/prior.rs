@@ -376,7 +376,20 @@ pub struct Elbow {
     pub excess: [f32; SLICES],
     /// Unit vector square to the upper arm's axis toward the forearm (the elbow's inside).
     pub inside: Vec3,
+    /// The skin's bridge over the crease between the closed forearm and the arm's cone on the
+    /// elbow's back and sides ([`Elbow::bridge`]): per [`BRIDGE_ANGLES`] direction round the
+    /// upper arm's section (from its `e1`) and per slice boundary (`k` [`SLICE_M`] from the
+    /// elbow), how far (metres) the bridged surface lies outside the widened union.
+    pub lift: [[f32; SLICES + 1]; BRIDGE_ANGLES],
 }
+
+/// Directions round the upper arm in [`Elbow::lift`].
+pub const BRIDGE_ANGLES: usize = 36;
+/// The longest crease the skin bridges along the upper arm's back, metres: the stretch from
+/// the olecranon's point to where the triceps' tendon meets the arm's section. Over it the
+/// profile of the elbow's back (the union widened by the seen excess) is made concave
+/// ([`Elbow::bridge`]).
+pub const BRIDGE_M: f32 = 0.05;
 
 /// An elbow whose segments' axes make a smaller sine than this (flexed less than about 12
 /// degrees) counts as straight: no inside ([`Elbow::angular_weight`]).
@@ -450,6 +463,7 @@ impl Elbow {
             fore,
             excess: [0.0; SLICES],
             inside: Vec3::ZERO,
+            lift: [[0.0; SLICES + 1]; BRIDGE_ANGLES],
         })
     }
 
@@ -517,10 +531,24 @@ impl Elbow {
     }
 
     /// `q` (near the upper arm's end at the elbow) moved along the ray from its section's
-    /// centre on `upper` onto the union of `upper` and this closed forearm: the farther of the
-    /// two surfaces along that ray.
+    /// centre on `upper` onto the union of `upper` and this closed forearm (the farther of the
+    /// two surfaces along that ray), widened by the seen excess and bridged ([`Elbow::lift`]).
     #[must_use]
     pub fn target(&self, upper: &Cone, q: Vec3) -> Vec3 {
+        let m = self.widened_target(upper, q);
+        let (t, xy) = upper.local(q);
+        let (c, _, _, _) = Cone::section(&upper.p, t);
+        let l = self.lift_at(t as f32, (xy - c).to_angle() as f32);
+        if l <= 0.0 {
+            return m;
+        }
+        let centre =
+            upper.origin + upper.axis * t as f32 + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
+        m + (m - centre).normalize_or_zero() * l
+    }
+
+    /// [`Elbow::target`] without the bridge.
+    fn widened_target(&self, upper: &Cone, q: Vec3) -> Vec3 {
         let m = self.union_target(upper, q);
         let t = (q - upper.origin).dot(upper.axis);
         let e = self.excess_at(t);
@@ -532,6 +560,64 @@ impl Elbow {
         let centre =
             upper.origin + upper.axis * t as f32 + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
         m + (m - centre).normalize_or_zero() * e
+    }
+
+    /// The bridge's lift at `t` metres from the elbow, `angle` radians from `e1` round the
+    /// upper arm (bilinear in [`Elbow::lift`]; 0 beyond its reach).
+    #[must_use]
+    pub fn lift_at(&self, t: f32, angle: f32) -> f32 {
+        let x = t / SLICE_M;
+        if !(0.0..SLICES as f32).contains(&x) {
+            return 0.0;
+        }
+        let y =
+            angle.rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU * BRIDGE_ANGLES as f32;
+        let (i, j) = (x.floor() as usize, y.floor() as usize % BRIDGE_ANGLES);
+        let (fx, fy) = (x - x.floor(), y - y.floor());
+        let j1 = (j + 1) % BRIDGE_ANGLES;
+        let row = |j: usize| self.lift[j][i] * (1.0 - fx) + self.lift[j][i + 1] * fx;
+        row(j) * (1.0 - fy) + row(j1) * fy
+    }
+
+    /// Fill [`Elbow::lift`]: per direction round the upper arm, the widened union's radius at
+    /// each slice boundary from the elbow to [`SLICES`] slices up, and its concave majorant
+    /// over spans of at most [`BRIDGE_M`] (skin stretched over the elbow's back does not
+    /// follow a crease between the olecranon and the arm); on the elbow's back and sides only
+    /// ([`Elbow::angular_weight`]).
+    fn bridge(&mut self, upper: &Cone) {
+        // Not past where the cone alone takes over ([`target`]: from [`FULL`] of the length).
+        let n = ((FULL * upper.length / SLICE_M).floor() as usize).min(SLICES) + 1;
+        self.lift = [[0.0; SLICES + 1]; BRIDGE_ANGLES];
+        let span = (BRIDGE_M / SLICE_M).round() as usize;
+        for j in 0..BRIDGE_ANGLES {
+            let ang = std::f64::consts::TAU * j as f64 / BRIDGE_ANGLES as f64;
+            let dir = DVec2::new(ang.cos(), ang.sin());
+            let mut r = vec![0.0f32; n];
+            let mut w = 0.0f32;
+            for (k, rk) in r.iter_mut().enumerate() {
+                let t = SLICE_M * k as f32;
+                let (c, a, b, _) = Cone::section(&upper.p, f64::from(t));
+                let xy = c + dir * (0.5 * (a + b));
+                let centre =
+                    upper.origin + upper.axis * t + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
+                let q =
+                    upper.origin + upper.axis * t + upper.e1 * xy.x as f32 + upper.e2 * xy.y as f32;
+                *rk = self.widened_target(upper, q).distance(centre);
+                if k == 0 {
+                    w = self.angular_weight(upper, q);
+                }
+            }
+            for k in 0..n {
+                let mut h = r[k];
+                for i in k.saturating_sub(span)..k {
+                    for l in k + 1..n.min(i + span + 1) {
+                        let f = (k - i) as f32 / (l - i) as f32;
+                        h = h.max(r[i] + (r[l] - r[i]) * f);
+                    }
+                }
+                self.lift[j][k] = (h - r[k]) * w;
+            }
+        }
     }
 
     /// The union's surface along `q`'s ray (see [`Elbow::target`], without the excess).
@@ -984,6 +1070,7 @@ pub fn apply_with(
                 })
                 .collect();
             e.measure(&sc, &near);
+            e.bridge(&sc);
             e
         });
         record.elbow_excess_mm = record.elbow.map_or(0.0, |e| {
