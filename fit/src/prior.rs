@@ -12,7 +12,9 @@
 //! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull toward it).
 //! The scan's arc (a third of the circumference) lets the section's size, its centre across
 //! the hinge and a small turn trade off, so the fit pulls the section's major axis toward the
-//! elbow's hinge and its taper toward an arm's ([`ConeShape`], [`HINGE_SIGMA`], [`TAPER`]). Then
+//! elbow's hinge, its taper toward an arm's and its centre along the hinge at the elbow toward
+//! the forearm's centre line ([`ConeShape`], [`HINGE_SIGMA`], [`TAPER`], [`CENTRE_SIGMA`]).
+//! Near the joint the elbow's prior ([`Elbow`]) takes over, its back bridged ([`BRIDGE_M`]). Then
 //! ([`apply`]) the posed template's upper arm is moved onto the cone (radially within each
 //! section, ramped in from the elbow), and the surface
 //! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
@@ -753,7 +755,10 @@ pub const TAPER: (f64, f64) = (0.03, 0.03);
 /// A pull of one spread weighs as much as every fitted point off by this much (metres).
 pub const SHAPE_STRENGTH_M: f64 = 1e-4;
 /// The spread of the upper arm's section centre along the hinge at the elbow about the
-/// forearm's centre line (metres): see [`ConeShape::centre_sigma`].
+/// forearm's centre line (metres; see [`ConeShape::centre_sigma`]): the segments' centre lines
+/// meet at the joint. Without it the one-sided arc traded the section's hidden end along the
+/// hinge against its centre (mid upper-arm circumference +5.1 mm on one tuning scan; the
+/// cone's halfway perimeter over 16 scans 2.0 -> 0.5 mm RMS off the truth with it).
 pub const CENTRE_SIGMA: f64 = 0.001;
 
 impl Default for ConeShape {
