@@ -1156,8 +1156,8 @@ mod tests {
     /// major axis along the hinge, tapering 0.03 m/m, its centre 2 mm off the keypoints' line
     /// toward the forearm and on the forearm's centre line along the hinge). Fitted with the
     /// hinge, taper and centre pulls ([`ConeShape::default`]) the hidden two thirds land within
-    /// a few tenths of a millimetre; round 4's tied cone, free to trade its size against its
-    /// centre and a turn, lands farther.
+    /// a few hundredths of a millimetre; without the centre pull, or round 4's tied cone, free
+    /// to trade its size against its centre and a turn, it lands farther.
     #[test]
     fn the_hinge_and_taper_pulls_hold_the_hidden_side_of_a_one_sided_arc() {
         use rand::SeedableRng;
@@ -1177,13 +1177,17 @@ mod tests {
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
         let noise = rand_distr::Normal::new(0.0f32, 3e-4).unwrap();
+        // A scan sees skin: none of the cone inside the forearm (0.04 m round its axis).
+        let outside_forearm = |q: Vec3| (q - fore * q.dot(fore).max(0.0)).length() > 0.04;
         let mut scan = Vec::new();
         for i in 0..=110 {
             let t = i as f32 * 1e-3;
             for k in 0..40 {
                 let q = surface(t, 240.0 + 3.0 * k as f32);
                 let r = (q - Vec3::Y * t).normalize();
-                scan.push(q + r * noise.sample(&mut rng));
+                if outside_forearm(q) {
+                    scan.push(q + r * noise.sample(&mut rng));
+                }
             }
         }
         // The forearm's proximal part, seen all round.
@@ -1211,9 +1215,19 @@ mod tests {
         };
         let shaped = hidden_rms(&ConeShape::default());
         let tied = hidden_rms(&ConeShape::TIED);
-        eprintln!("hidden RMS: shaped {shaped:.3} mm, tied {tied:.3} mm");
+        let no_centre = hidden_rms(&ConeShape {
+            centre_sigma: None,
+            ..ConeShape::default()
+        });
+        eprintln!(
+            "hidden RMS: shaped {shaped:.3} mm, without the centre pull {no_centre:.3}, tied {tied:.3} mm"
+        );
         assert!(shaped < 0.5, "shaped {shaped:.2} mm (tied {tied:.2})");
         assert!(shaped < tied, "shaped {shaped:.2} mm, tied {tied:.2}");
+        assert!(
+            shaped < no_centre,
+            "shaped {shaped:.2} mm, without the centre pull {no_centre:.2}"
+        );
     }
 
     /// A flexed elbow (110 degrees between the segments) whose upper arm widens by 3 mm at the
@@ -1233,11 +1247,16 @@ mod tests {
             let th = deg.to_radians();
             Vec3::new(th.cos() * r, t, th.sin() * r)
         };
+        // A scan sees skin: none of the upper arm inside the forearm (0.04 m round its axis).
+        let outside_forearm = |q: Vec3| (q - fore * q.dot(fore).max(0.0)).length() > 0.04;
         let mut scan = Vec::new();
         for i in 0..=110 {
             let t = i as f32 * 1e-3;
             for k in 0..90 {
-                scan.push(around(t, 180.0 + 2.0 * k as f32, radius(t)));
+                let q = around(t, 180.0 + 2.0 * k as f32, radius(t));
+                if outside_forearm(q) {
+                    scan.push(q);
+                }
             }
         }
         let side = fore.cross(Vec3::Z).normalize();
