@@ -126,7 +126,9 @@ fn bounds(preset: Preset) -> [f64; 6] {
         // were 2.2 / 3.0.
         // Round 5 (the cone's hinge and taper pulls): arm 0.95, hidden 1.64 measured; were
         // 1.3 / 2.3.
-        Preset::Stroke => [1.05, 1.0, 3.5, 1.8, 0.6, 3.0],
+        // Round 6 (the cone's centre along the hinge, the elbow's back bridged): arm 0.76,
+        // hidden 1.50 measured; were 1.05 / 1.8.
+        Preset::Stroke => [0.9, 1.0, 3.5, 1.65, 0.6, 3.0],
         // Round 3 (the fingertip convention): hand 0.16 / 0.19, scan std 0.14 / 0.16 measured
         // (healthy right 3, sports-injury left 4); were 0.80 / 0.95 and 0.39 / 0.50 with the
         // tips mapped onto the template's joint cubes, bounds 1.0 and 0.6.
@@ -135,7 +137,9 @@ fn bounds(preset: Preset) -> [f64; 6] {
         // Round 5 (the cone's hinge and taper pulls): arm 1.12 / 0.95, hidden 1.60 / 1.44
         // measured (the fixtures' cones were close already: round 4 1.13 / 0.95, 1.62 / 1.43);
         // were 1.3 / 1.8.
-        _ => [1.2, 1.0, 0.4, 1.7, 0.3, 0.3],
+        // Round 6 (the cone's centre along the hinge, the elbow's back bridged): arm 0.99 /
+        // 0.73, hidden 1.41 / 1.14 measured; were 1.2 / 1.7.
+        _ => [1.1, 1.0, 0.4, 1.55, 0.3, 0.3],
     }
 }
 
