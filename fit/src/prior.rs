@@ -12,7 +12,9 @@
 //! cylinder about the keypoints' axis (see [`PRIOR_SIGMA`] for why without a pull toward it).
 //! The scan's arc (a third of the circumference) lets the section's size, its centre across
 //! the hinge and a small turn trade off, so the fit pulls the section's major axis toward the
-//! elbow's hinge and its taper toward an arm's ([`ConeShape`], [`HINGE_SIGMA`], [`TAPER`]). Then
+//! elbow's hinge, its taper toward an arm's and its centre along the hinge at the elbow toward
+//! the forearm's centre line ([`ConeShape`], [`HINGE_SIGMA`], [`TAPER`], [`CENTRE_SIGMA`]).
+//! Near the joint the elbow's prior ([`Elbow`]) takes over, its back bridged ([`BRIDGE_M`]). Then
 //! ([`apply`]) the posed template's upper arm is moved onto the cone (radially within each
 //! section, ramped in from the elbow), and the surface
 //! fit ([`crate::surface::nonrigid_with_prior`]) holds every upper-arm vertex without a scan
@@ -376,7 +378,20 @@ pub struct Elbow {
     pub excess: [f32; SLICES],
     /// Unit vector square to the upper arm's axis toward the forearm (the elbow's inside).
     pub inside: Vec3,
+    /// The skin's bridge over the crease between the closed forearm and the arm's cone on the
+    /// elbow's back and sides ([`Elbow::bridge`]): per [`BRIDGE_ANGLES`] direction round the
+    /// upper arm's section (from its `e1`) and per slice boundary (`k` [`SLICE_M`] from the
+    /// elbow), how far (metres) the bridged surface lies outside the widened union.
+    pub lift: [[f32; SLICES + 1]; BRIDGE_ANGLES],
 }
+
+/// Directions round the upper arm in [`Elbow::lift`].
+pub const BRIDGE_ANGLES: usize = 36;
+/// The longest crease the skin bridges along the upper arm's back, metres: the stretch from
+/// the olecranon's point to where the triceps' tendon meets the arm's section. Over it the
+/// profile of the elbow's back (the union widened by the seen excess) is made concave
+/// ([`Elbow::bridge`]).
+pub const BRIDGE_M: f32 = 0.05;
 
 /// An elbow whose segments' axes make a smaller sine than this (flexed less than about 12
 /// degrees) counts as straight: no inside ([`Elbow::angular_weight`]).
@@ -450,6 +465,7 @@ impl Elbow {
             fore,
             excess: [0.0; SLICES],
             inside: Vec3::ZERO,
+            lift: [[0.0; SLICES + 1]; BRIDGE_ANGLES],
         })
     }
 
@@ -517,10 +533,24 @@ impl Elbow {
     }
 
     /// `q` (near the upper arm's end at the elbow) moved along the ray from its section's
-    /// centre on `upper` onto the union of `upper` and this closed forearm: the farther of the
-    /// two surfaces along that ray.
+    /// centre on `upper` onto the union of `upper` and this closed forearm (the farther of the
+    /// two surfaces along that ray), widened by the seen excess and bridged ([`Elbow::lift`]).
     #[must_use]
     pub fn target(&self, upper: &Cone, q: Vec3) -> Vec3 {
+        let m = self.widened_target(upper, q);
+        let (t, xy) = upper.local(q);
+        let (c, _, _, _) = Cone::section(&upper.p, t);
+        let l = self.lift_at(t as f32, (xy - c).to_angle() as f32);
+        if l <= 0.0 {
+            return m;
+        }
+        let centre =
+            upper.origin + upper.axis * t as f32 + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
+        m + (m - centre).normalize_or_zero() * l
+    }
+
+    /// [`Elbow::target`] without the bridge.
+    fn widened_target(&self, upper: &Cone, q: Vec3) -> Vec3 {
         let m = self.union_target(upper, q);
         let t = (q - upper.origin).dot(upper.axis);
         let e = self.excess_at(t);
@@ -532,6 +562,64 @@ impl Elbow {
         let centre =
             upper.origin + upper.axis * t as f32 + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
         m + (m - centre).normalize_or_zero() * e
+    }
+
+    /// The bridge's lift at `t` metres from the elbow, `angle` radians from `e1` round the
+    /// upper arm (bilinear in [`Elbow::lift`]; 0 beyond its reach).
+    #[must_use]
+    pub fn lift_at(&self, t: f32, angle: f32) -> f32 {
+        let x = t / SLICE_M;
+        if !(0.0..SLICES as f32).contains(&x) {
+            return 0.0;
+        }
+        let y =
+            angle.rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU * BRIDGE_ANGLES as f32;
+        let (i, j) = (x.floor() as usize, y.floor() as usize % BRIDGE_ANGLES);
+        let (fx, fy) = (x - x.floor(), y - y.floor());
+        let j1 = (j + 1) % BRIDGE_ANGLES;
+        let row = |j: usize| self.lift[j][i] * (1.0 - fx) + self.lift[j][i + 1] * fx;
+        row(j) * (1.0 - fy) + row(j1) * fy
+    }
+
+    /// Fill [`Elbow::lift`]: per direction round the upper arm, the widened union's radius at
+    /// each slice boundary from the elbow to [`SLICES`] slices up, and its concave majorant
+    /// over spans of at most [`BRIDGE_M`] (skin stretched over the elbow's back does not
+    /// follow a crease between the olecranon and the arm); on the elbow's back and sides only
+    /// ([`Elbow::angular_weight`]).
+    fn bridge(&mut self, upper: &Cone) {
+        // Not past where the cone alone takes over ([`target`]: from [`FULL`] of the length).
+        let n = ((FULL * upper.length / SLICE_M).floor() as usize).min(SLICES) + 1;
+        self.lift = [[0.0; SLICES + 1]; BRIDGE_ANGLES];
+        let span = (BRIDGE_M / SLICE_M).round() as usize;
+        for j in 0..BRIDGE_ANGLES {
+            let ang = std::f64::consts::TAU * j as f64 / BRIDGE_ANGLES as f64;
+            let dir = DVec2::new(ang.cos(), ang.sin());
+            let mut r = vec![0.0f32; n];
+            let mut w = 0.0f32;
+            for (k, rk) in r.iter_mut().enumerate() {
+                let t = SLICE_M * k as f32;
+                let (c, a, b, _) = Cone::section(&upper.p, f64::from(t));
+                let xy = c + dir * (0.5 * (a + b));
+                let centre =
+                    upper.origin + upper.axis * t + upper.e1 * c.x as f32 + upper.e2 * c.y as f32;
+                let q =
+                    upper.origin + upper.axis * t + upper.e1 * xy.x as f32 + upper.e2 * xy.y as f32;
+                *rk = self.widened_target(upper, q).distance(centre);
+                if k == 0 {
+                    w = self.angular_weight(upper, q);
+                }
+            }
+            for k in 0..n {
+                let mut h = r[k];
+                for i in k.saturating_sub(span)..k {
+                    for l in k + 1..n.min(i + span + 1) {
+                        let f = (k - i) as f32 / (l - i) as f32;
+                        h = h.max(r[i] + (r[l] - r[i]) * f);
+                    }
+                }
+                self.lift[j][k] = (h - r[k]) * w;
+            }
+        }
     }
 
     /// The union's surface along `q`'s ray (see [`Elbow::target`], without the excess).
@@ -627,6 +715,10 @@ pub struct ConeShape {
     /// The semi-axes' taper (metres per metre along the axis) pulled toward `.0` with spread
     /// `.1`.
     pub taper: Option<(f64, f64)>,
+    /// The section's centre along the elbow's hinge, at the elbow, pulled toward the
+    /// forearm's centre line there (the elbow keypoint's hinge offset without the forearm's
+    /// cone), spread in metres.
+    pub centre_sigma: Option<f64>,
     /// A pull of one spread weighs as much as every fitted point off by this much (metres).
     pub strength_m: f64,
 }
@@ -638,6 +730,7 @@ impl ConeShape {
         aspect: None,
         hinge_sigma: None,
         taper: None,
+        centre_sigma: None,
         strength_m: 0.0,
     };
 }
@@ -661,6 +754,12 @@ pub const HINGE_SIGMA: f64 = 0.1;
 pub const TAPER: (f64, f64) = (0.03, 0.03);
 /// A pull of one spread weighs as much as every fitted point off by this much (metres).
 pub const SHAPE_STRENGTH_M: f64 = 1e-4;
+/// The spread of the upper arm's section centre along the hinge at the elbow about the
+/// forearm's centre line (metres; see [`ConeShape::centre_sigma`]): the segments' centre lines
+/// meet at the joint. Without it the one-sided arc traded the section's hidden end along the
+/// hinge against its centre (mid upper-arm circumference +5.1 mm on one tuning scan; the
+/// cone's halfway perimeter over 16 scans 2.0 -> 0.5 mm RMS off the truth with it).
+pub const CENTRE_SIGMA: f64 = 0.001;
 
 impl Default for ConeShape {
     /// The semi-axes tied, the section's orientation pulled toward the elbow's hinge
@@ -671,13 +770,14 @@ impl Default for ConeShape {
             aspect: None,
             hinge_sigma: Some(HINGE_SIGMA),
             taper: Some(TAPER),
+            centre_sigma: Some(CENTRE_SIGMA),
             strength_m: SHAPE_STRENGTH_M,
         }
     }
 }
 
-/// Penalty rows in [`Cone::fit_penalised`] (aspect, orientation, taper).
-const PENALTIES: usize = 3;
+/// Penalty rows in [`Cone::fit_penalised`] (aspect, orientation, taper, centre).
+const PENALTIES: usize = 4;
 
 /// Fit the upper arm's elliptic cone to the scan's upper-arm points (from [`START`] of
 /// elbow -> arm start to the arm start, nearer the upper arm's axis than the forearm's):
@@ -757,6 +857,17 @@ pub fn fit_upper_cone_with(
         sc.p[4] = r0 / m.sqrt();
         sc.p[6] = r0 * m.sqrt();
     }
+    // The hinge in the cone's frame, and where along it the forearm's centre line crosses the
+    // elbow's plane (relative to the elbow keypoint).
+    let hinge_local = phi_h.map(|ph| DVec2::new(ph.cos(), ph.sin()));
+    let hinge_ref = match (hinge_local, fore_cone) {
+        (Some(h), Some(fc)) => {
+            let f0 = fc.e1 * fc.p[0] as f32 + fc.e2 * fc.p[2] as f32;
+            let f0 = f0 + fc.origin - elbow;
+            f64::from(f0.dot(sc.e1)) * h.x + f64::from(f0.dot(sc.e2)) * h.y
+        }
+        _ => 0.0,
+    };
     let w = (sample.len() as f64).sqrt() * shape.strength_m;
     let mid = f64::from(len) * 0.5 * (1.0 + f64::from(START));
     let penalty = |p: &[f64; 9]| -> [f64; PENALTIES] {
@@ -773,6 +884,9 @@ pub fn fit_upper_cone_with(
         }
         if let Some((m, sd)) = shape.taper {
             out[2] = w * (p[5] - m) / sd;
+        }
+        if let (Some(h), Some(sd)) = (hinge_local, shape.centre_sigma) {
+            out[3] = w * (p[0] * h.x + p[2] * h.y - hinge_ref) / sd;
         }
         out
     };
@@ -961,6 +1075,7 @@ pub fn apply_with(
                 })
                 .collect();
             e.measure(&sc, &near);
+            e.bridge(&sc);
             e
         });
         record.elbow_excess_mm = record.elbow.map_or(0.0, |e| {
@@ -1038,10 +1153,11 @@ mod tests {
 
     /// The ring's view of an upper arm: a third of its circumference (the elbow's inside and
     /// one side of the hinge), 0.3 mm noise. The truth is an elliptic cone (aspect 0.88, the
-    /// major axis along the hinge, tapering 0.03 m/m, its centre 3 mm off the keypoints' line
-    /// across the hinge). Fitted with the hinge and taper pulls ([`ConeShape::default`]) the
-    /// hidden two thirds land within a few tenths of a millimetre; round 4's tied cone, free
-    /// to trade its size against its centre and a turn, lands farther.
+    /// major axis along the hinge, tapering 0.03 m/m, its centre 2 mm off the keypoints' line
+    /// toward the forearm and on the forearm's centre line along the hinge). Fitted with the
+    /// hinge, taper and centre pulls ([`ConeShape::default`]) the hidden two thirds land within
+    /// a few hundredths of a millimetre; without the centre pull, or round 4's tied cone, free
+    /// to trade its size against its centre and a turn, it lands farther.
     #[test]
     fn the_hinge_and_taper_pulls_hold_the_hidden_side_of_a_one_sided_arc() {
         use rand::SeedableRng;
@@ -1057,17 +1173,21 @@ mod tests {
             let th = deg.to_radians();
             let major = 0.046 + 0.03 * t;
             let minor = 0.88 * major;
-            Vec3::Y * t + u * (0.002 + minor * th.cos()) + v * (0.003 + major * th.sin())
+            Vec3::Y * t + u * (0.002 + minor * th.cos()) + v * (major * th.sin())
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
         let noise = rand_distr::Normal::new(0.0f32, 3e-4).unwrap();
+        // A scan sees skin: none of the cone inside the forearm (0.04 m round its axis).
+        let outside_forearm = |q: Vec3| (q - fore * q.dot(fore).max(0.0)).length() > 0.04;
         let mut scan = Vec::new();
         for i in 0..=110 {
             let t = i as f32 * 1e-3;
             for k in 0..40 {
                 let q = surface(t, 240.0 + 3.0 * k as f32);
                 let r = (q - Vec3::Y * t).normalize();
-                scan.push(q + r * noise.sample(&mut rng));
+                if outside_forearm(q) {
+                    scan.push(q + r * noise.sample(&mut rng));
+                }
             }
         }
         // The forearm's proximal part, seen all round.
@@ -1095,9 +1215,19 @@ mod tests {
         };
         let shaped = hidden_rms(&ConeShape::default());
         let tied = hidden_rms(&ConeShape::TIED);
-        eprintln!("hidden RMS: shaped {shaped:.3} mm, tied {tied:.3} mm");
+        let no_centre = hidden_rms(&ConeShape {
+            centre_sigma: None,
+            ..ConeShape::default()
+        });
+        eprintln!(
+            "hidden RMS: shaped {shaped:.3} mm, without the centre pull {no_centre:.3}, tied {tied:.3} mm"
+        );
         assert!(shaped < 0.5, "shaped {shaped:.2} mm (tied {tied:.2})");
         assert!(shaped < tied, "shaped {shaped:.2} mm, tied {tied:.2}");
+        assert!(
+            shaped < no_centre,
+            "shaped {shaped:.2} mm, without the centre pull {no_centre:.2}"
+        );
     }
 
     /// A flexed elbow (110 degrees between the segments) whose upper arm widens by 3 mm at the
@@ -1117,11 +1247,16 @@ mod tests {
             let th = deg.to_radians();
             Vec3::new(th.cos() * r, t, th.sin() * r)
         };
+        // A scan sees skin: none of the upper arm inside the forearm (0.04 m round its axis).
+        let outside_forearm = |q: Vec3| (q - fore * q.dot(fore).max(0.0)).length() > 0.04;
         let mut scan = Vec::new();
         for i in 0..=110 {
             let t = i as f32 * 1e-3;
             for k in 0..90 {
-                scan.push(around(t, 180.0 + 2.0 * k as f32, radius(t)));
+                let q = around(t, 180.0 + 2.0 * k as f32, radius(t));
+                if outside_forearm(q) {
+                    scan.push(q);
+                }
             }
         }
         let side = fore.cross(Vec3::Z).normalize();
