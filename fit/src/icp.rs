@@ -319,6 +319,10 @@ pub enum HandChoice {
     Blob,
     /// Round 2's grid.
     Grid,
+    /// Round 2's grid, even with a finger bent past the fist's limits: `fit_with`'s fallback
+    /// when neither model passes its checks (stroke left large seed 510: the blob's fist left
+    /// 53 self-intersecting pairs at the index finger after every repair; this one none).
+    GridAnyBend,
 }
 
 /// What [`search`] found.
@@ -427,12 +431,12 @@ pub fn search(
         })
     });
     tracing::debug!("hand: round 2's fingers bent past the limits: {bent}");
-    let grid = !bent
-        && match choice {
-            HandChoice::Auto => sl < GRID_MARGIN * sb,
-            HandChoice::Blob => false,
-            HandChoice::Grid => true,
-        };
+    let grid = match choice {
+        HandChoice::GridAnyBend => true,
+        HandChoice::Auto => !bent && sl < GRID_MARGIN * sb,
+        HandChoice::Blob => false,
+        HandChoice::Grid => !bent,
+    };
     if grid {
         HandSearch {
             overrides: legacy,

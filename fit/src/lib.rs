@@ -271,6 +271,7 @@ pub fn fit_with(
         hand_choice: other,
         ..settings.clone()
     };
+    let arm_for_fallback = arm.clone();
     let second = fit_once(input, arm, &second_settings)?;
     let (a, b) = (closeness(&first, input), closeness(&second, input));
     let keep_second = b < a;
@@ -280,7 +281,30 @@ pub fn fit_with(
         second.hand_search,
         if keep_second { "second" } else { "first" }
     );
-    Ok(if keep_second { second } else { first })
+    let (kept, fails) = if keep_second {
+        (second, b.0)
+    } else {
+        (first, a.0)
+    };
+    if !fails {
+        return Ok(kept);
+    }
+    // Neither model passes its checks (a fist whose fingers the repair cannot free: stroke left
+    // large seed 510, 53 pairs left at the index finger even in the template's angles): round
+    // 2's grid answer, its bent fingers allowed, if its model passes. (The blob's other
+    // placements were tried on that seed and came to the same repaired model.)
+    let settings = FitSettings {
+        hand_choice: icp::HandChoice::GridAnyBend,
+        ..settings.clone()
+    };
+    if let Ok(next) = fit_once(input, arm_for_fallback, &settings) {
+        let c = closeness(&next, input);
+        tracing::debug!("hand fallback, round 2's grid with any bend: {c:?}");
+        if !c.0 {
+            return Ok(next);
+        }
+    }
+    Ok(kept)
 }
 
 /// How a fit ranks: a model failing its checks last, then by the RMS distance of the scan's
