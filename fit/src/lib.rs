@@ -297,15 +297,19 @@ pub fn fit_with(
         hand_choice: icp::HandChoice::GridAnyBend,
         ..settings.clone()
     };
-    if let Ok(next) = fit_once(input, arm_for_fallback, &settings) {
+    if let Ok(mut next) = fit_once(input, arm_for_fallback, &settings) {
         let c = closeness(&next, input);
         tracing::debug!("hand fallback, round 2's grid with any bend: {c:?}");
         if !c.0 {
+            next.warnings.push(FALLBACK_WARNING.to_owned());
             return Ok(next);
         }
     }
     Ok(kept)
 }
+
+/// The warning on a model from [`fit_with`]'s last fallback.
+pub const FALLBACK_WARNING: &str = "the hand's best placement on the scan gave a model that fails its checks (self-intersections the repair could not remove); the hand is posed by the second search instead, with finger joints bent past a hand's limits: check the hand before using the model";
 
 /// How a fit ranks: a model failing its checks last, then by the RMS distance of the scan's
 /// points (every 4th, inside the cap plane) to the model's surface.
