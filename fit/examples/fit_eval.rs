@@ -570,17 +570,6 @@ fn bands(
     // [band][seen 0 / hidden 1] = (sum w d^2, sum w)
     let mut acc = [[(0.0f64, 0.0f64); 2]; 8];
     let mut seen_area = [(0.0f64, 0.0f64); 8];
-    let areas = |p: &[glam::Vec3], t: &[[u32; 3]]| {
-        let mut out = vec![0.0f64; p.len()];
-        for tri in t {
-            let [x, y, z] = tri.map(|i| p[i as usize]);
-            let ar = f64::from((y - x).cross(z - x).length()) / 6.0;
-            for &i in tri {
-                out[i as usize] += ar;
-            }
-        }
-        out
-    };
     let mut add = |pts: &[glam::Vec3],
                    area: &[f64],
                    other: &limbrig_geometry::Bvh,
@@ -606,9 +595,9 @@ fn bands(
             }
         }
     };
-    let ta = areas(truth.vertices(), truth.triangles());
+    let ta = score::vertex_areas(truth.vertices(), truth.triangles());
     add(truth.vertices(), &ta, &mb, &vec![false; ta.len()], true);
-    let ma = areas(&fit.model.positions, &fit.model.triangles);
+    let ma = score::vertex_areas(&fit.model.positions, &fit.model.triangles);
     add(&fit.model.positions, &ma, &tb, &fit.model.cap, false);
     let rms = |x: (f64, f64)| {
         if x.1 > 0.0 {
@@ -800,22 +789,7 @@ fn hidden_by_region(
     truth: &limbrig_geometry::TriangleMesh,
     scan: &[glam::Vec3],
 ) {
-    let region = |v: usize| {
-        let (j, w) = fit.model.skin[v];
-        let mut s = [0.0f32; 3];
-        for k in 0..4 {
-            let name = &fit.template.bones()[usize::from(j[k])].name;
-            let r = if name.starts_with("upperarm") {
-                0
-            } else if name.starts_with("lowerarm") {
-                1
-            } else {
-                2
-            };
-            s[r] += w[k];
-        }
-        (0..3).max_by(|&a, &b| s[a].total_cmp(&s[b])).unwrap_or(0)
-    };
+    let region = |v: usize| score::vertex_region(fit, v);
     let mv = &fit.model.positions;
     let mt = &fit.model.triangles;
     let model = limbrig_geometry::TriangleMesh::new(mv.clone(), mt.clone()).unwrap();
@@ -825,19 +799,8 @@ fn hidden_by_region(
     let kp = fit.pose.keypoints;
     let axis = (kp[22] - kp[21]).normalize();
     let beyond = |p: glam::Vec3| (p - kp[22]).dot(axis) > 0.0;
-    let areas = |p: &[glam::Vec3], t: &[[u32; 3]]| {
-        let mut out = vec![0.0f64; p.len()];
-        for tri in t {
-            let [x, y, z] = tri.map(|i| p[i as usize]);
-            let ar = f64::from((y - x).cross(z - x).length()) / 6.0;
-            for &i in tri {
-                out[i as usize] += ar;
-            }
-        }
-        out
-    };
     let mut acc = [(0.0f64, 0.0f64); 3];
-    let ma = areas(mv, mt);
+    let ma = score::vertex_areas(mv, mt);
     for (v, c) in tb.closest_points(mv).into_iter().enumerate() {
         let Some(c) = c else { continue };
         if fit.model.cap[v] || beyond(mv[v]) || st.nearest_within(mv[v], 0.003).is_some() {
@@ -849,7 +812,7 @@ fn hidden_by_region(
         acc[r].1 += ma[v];
     }
     let tv = truth.vertices();
-    let ta = areas(tv, truth.triangles());
+    let ta = score::vertex_areas(tv, truth.triangles());
     for (i, c) in mb.closest_points(tv).into_iter().enumerate() {
         let Some(c) = c else { continue };
         if beyond(tv[i]) || st.nearest_within(tv[i], 0.003).is_some() {

@@ -492,7 +492,8 @@ fn blob_overrides(
         o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
         let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
-        );
+        )
+        .unwrap_or_default();
         if !found.is_empty() {
             placements = turned_alternatives(&found)
                 .into_iter()
@@ -518,7 +519,8 @@ fn blob_overrides(
         forearm_axis = Some(axis);
         let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, false,
-        );
+        )
+        .unwrap_or_default();
         placements = turned_alternatives(&found)
             .into_iter()
             .map(|(q, _, t)| (None, Some(q), t))
@@ -1001,40 +1003,10 @@ fn set_curl(o: &mut PoseOverrides, axes: &[Vec3; 4], mc: &[Quat; 4], f: usize, a
 /// from the blob's principal axes (each direction of the long and middle axes as wrist ->
 /// knuckles, both sides of the thinnest as the palm), plus the pronation x flexion x
 /// deviation grid's best, each refined by rotation-only ICP of the palm and scored on the whole
-/// hand (fingers at their best common curl) both ways. Returns (rotation, score).
+/// hand (fingers at their best common curl) both ways. Returns (rotation, wrist, score), the
+/// leaders first; `None` when posing fails.
 #[allow(clippy::too_many_arguments)]
 fn hand_from_blob(
-    arm: &TemplateArm,
-    rig: &Rig,
-    shape: &Shape,
-    kp: &[Option<Vec3>; KEYPOINT_COUNT],
-    base: &PoseOverrides,
-    palm: &[usize],
-    hand: &[usize],
-    scan: &ScanIndex,
-    forearm_axis: Vec3,
-    start: Option<Quat>,
-    move_wrist: bool,
-) -> Vec<(Quat, Vec3, f32)> {
-    hand_from_blob_ranked(
-        arm,
-        rig,
-        shape,
-        kp,
-        base,
-        palm,
-        hand,
-        scan,
-        forearm_axis,
-        start,
-        move_wrist,
-    )
-    .unwrap_or_default()
-}
-
-/// [`hand_from_blob`]; `None` when posing fails.
-#[allow(clippy::too_many_arguments)]
-fn hand_from_blob_ranked(
     arm: &TemplateArm,
     rig: &Rig,
     shape: &Shape,

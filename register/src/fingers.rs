@@ -912,15 +912,7 @@ mod tests {
     /// 2.5 mm short.
     fn perturbed(truth: &[DVec3]) -> Keypoints {
         let mut k = Keypoints::default();
-        let put = |k: &mut Keypoints, i: usize, p: DVec3| {
-            k.0[i] = Keypoint {
-                position: Some(p.to_array()),
-                source: KeypointSource::Landmarks,
-                agreed: 2,
-                seen: 2,
-                ..Keypoint::missing(i)
-            };
-        };
+        let put = |k: &mut Keypoints, i: usize, p: DVec3| k.0[i] = Keypoint::landmark(i, p, 2);
         put(&mut k, 0, truth[0]);
         for i in 1..21 {
             let d = (i - 1) / 4;

@@ -695,13 +695,7 @@ mod tests {
     }
 
     fn landmark(index: usize, agreed: usize) -> Keypoint {
-        Keypoint {
-            position: Some([0.01 * index as f64, 0.0, 0.0]),
-            source: KeypointSource::Landmarks,
-            agreed,
-            seen: agreed,
-            ..Keypoint::missing(index)
-        }
+        Keypoint::landmark(index, DVec3::new(0.01 * index as f64, 0.0, 0.0), agreed)
     }
 
     /// A hand's lone landmark from one acquisition is dropped (and says so); one that two
@@ -866,15 +860,7 @@ mod tests {
 
     fn hand_keypoints(wrist: DVec3) -> Keypoints {
         let mut k = Keypoints::default();
-        let put = |k: &mut Keypoints, i: usize, p: DVec3| {
-            k.0[i] = Keypoint {
-                position: Some(p.to_array()),
-                source: KeypointSource::Landmarks,
-                agreed: 2,
-                seen: 2,
-                ..Keypoint::missing(i)
-            };
-        };
+        let put = |k: &mut Keypoints, i: usize, p: DVec3| k.0[i] = Keypoint::landmark(i, p, 2);
         put(&mut k, 0, wrist);
         // Knuckles 56 mm wide, the middle MCP 92 mm distal of the true wrist (ratio 1.64).
         put(&mut k, 5, DVec3::new(0.028, 0.0, 0.30));

@@ -168,6 +168,18 @@ impl Keypoint {
         }
     }
 
+    /// A landmark at `p` that `agreed` acquisitions found (test fixtures).
+    #[cfg(test)]
+    pub(crate) fn landmark(index: usize, p: DVec3, agreed: usize) -> Self {
+        Self {
+            position: Some(p.to_array()),
+            source: KeypointSource::Landmarks,
+            agreed,
+            seen: agreed,
+            ..Self::missing(index)
+        }
+    }
+
     /// The position as a vector, if found.
     #[must_use]
     pub fn point(&self) -> Option<DVec3> {

@@ -48,7 +48,7 @@ impl std::fmt::Display for Score {
 }
 
 /// Area per vertex (a third of each incident triangle).
-fn vertex_areas(p: &[Vec3], t: &[[u32; 3]]) -> Vec<f64> {
+pub fn vertex_areas(p: &[Vec3], t: &[[u32; 3]]) -> Vec<f64> {
     let mut a = vec![0.0; p.len()];
     for tri in t {
         let [x, y, z] = tri.map(|i| p[i as usize]);
@@ -61,7 +61,7 @@ fn vertex_areas(p: &[Vec3], t: &[[u32; 3]]) -> Vec<f64> {
 }
 
 /// Region of a model vertex: 0 arm, 1 forearm, 2 hand (by its skin's bones).
-fn vertex_region(fit: &FitResult, v: usize) -> usize {
+pub fn vertex_region(fit: &FitResult, v: usize) -> usize {
     let (j, w) = fit.model.skin[v];
     let mut s = [0.0f32; 3];
     for k in 0..4 {
