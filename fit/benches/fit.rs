@@ -30,6 +30,7 @@ fn input() -> FitInput {
         keypoints: scan.keypoints,
         sources: [KeypointSource::Measured; 23],
         side: limbrig_template::Side::Right,
+        forearm_axis: None,
     }
 }
 

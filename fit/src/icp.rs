@@ -22,6 +22,7 @@
 use glam::{Mat3, Quat, Vec3};
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT};
 use limbrig_template::{Shape, Side, TemplateArm};
+use rayon::prelude::*;
 
 use crate::pose::{self, PoseOverrides, Rig, digit_keypoint, frame_onto};
 use crate::scan::ScanIndex;
@@ -118,12 +119,24 @@ fn posed(
 }
 
 /// The forearm's centre line from the scan: a point on it and its direction (away from the
-/// elbow). First guess: toward the centroid of the points 80-170 mm from the elbow on the side
-/// away from the arm start; then three times the main axis of the points 50-170 mm along the
+/// elbow). Registration's axis when the scan carries it ([`ScanIndex::forearm_axis`]: fitted
+/// to the slices that hold to a line, it passes within 0.7-1.2 mm of the true wrist on the 16
+/// stroke demos of seeds 306-712 and is 0.16-0.35 deg off the true elbow -> wrist, where the
+/// line below is up to 1.8 deg off and misses the wrist by up to 4.6 mm on the large left
+/// arms: session 10). Otherwise, first guess: toward the centroid of the points 80-170 mm
+/// from the elbow on the side away from the arm start; then three times the main axis of the points 50-170 mm along the
 /// current line and within 60 mm of it (a cut by the arm start's side alone would drop the top
 /// of the forearm near a flexed elbow and tilt the axis).
 fn forearm_line(scan: &ScanIndex, elbow: Vec3, arm_start: Vec3) -> Option<(Vec3, Vec3)> {
     let up = (arm_start - elbow).normalize_or_zero();
+    if let Some((origin, direction)) = scan.forearm_axis() {
+        let away = if direction.dot(up) > 0.0 {
+            -direction
+        } else {
+            direction
+        };
+        return Some((origin, away));
+    }
     let first: Vec<Vec3> = scan
         .points()
         .iter()
@@ -424,6 +437,7 @@ pub fn search_all(
     scan: &ScanIndex,
     previous: Option<&HandSearch>,
 ) -> HandSearches {
+    let t = std::time::Instant::now();
     let blob = blob_overrides(
         arm,
         rig,
@@ -432,6 +446,7 @@ pub fn search_all(
         scan,
         previous.and_then(|p| p.blob.as_ref()),
     );
+    tracing::debug!("hand: the blob's search {:.0} ms", crate::ms(t));
     let searched = hand_is_searched(keypoints);
     let only_blob = |blob: PoseOverrides| HandSearches {
         blob,
@@ -441,7 +456,9 @@ pub fn search_all(
     let (Some(elbow), true) = (keypoints[ELBOW], searched) else {
         return only_blob(blob);
     };
+    let t = std::time::Instant::now();
     let legacy = legacy_overrides(arm, rig, shape, keypoints, scan);
+    tracing::debug!("hand: round 2's search {:.0} ms", crate::ms(t));
     let palm_bones: Vec<usize> = std::iter::once(rig.wrist).chain(rig.metacarpal).collect();
     let hand_bones: Vec<usize> = palm_bones
         .iter()
@@ -679,10 +696,16 @@ fn blob_overrides_with(
         let at = |len: f32| centre + axis * (len - (centre - elbow).dot(axis));
         // The hand from its blob (rotation and the wrist's place together).
         o.wrist = previous.and_then(|p| p.wrist).or(Some(at(rest_len * 1.1)));
+        let t = std::time::Instant::now();
         let found = hand_from_blob(
             arm, rig, shape, keypoints, &o, &palm, &hand, scan, axis, start, true,
         )
         .unwrap_or_default();
+        tracing::debug!(
+            "hand: {} placements from the blob in {:.0} ms",
+            found.len(),
+            crate::ms(t)
+        );
         if !found.is_empty() {
             placements = turned_alternatives(&found)
                 .into_iter()
@@ -747,28 +770,36 @@ fn blob_overrides_with(
     let pts = sample(&blob_points(scan, elbow + axis * (near - 0.02), axis));
     let mut model = hand.clone();
     model.extend(&forearm);
+    // Each placement finished with its digits on its own (in parallel), then compared in the
+    // placements' order.
+    let finished: Vec<Option<(f32, PoseOverrides)>> = placements
+        .par_iter()
+        .map(|&(w, q, _)| {
+            let mut oi = o.clone();
+            oi.wrist = w.or(o.wrist);
+            oi.hand_rotation = q;
+            let oi = blob_digits(
+                arm,
+                rig,
+                shape,
+                keypoints,
+                scan,
+                previous,
+                oi,
+                forearm_axis,
+                elbow,
+                &hand,
+            );
+            let (_, x, n) = posed(arm, rig, shape, keypoints, &oi)?;
+            let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
+            Some((fwd + blob_residual(&x, &model, &pts, SCORE_GATE), oi))
+        })
+        .collect();
     let mut best: Option<(f32, PoseOverrides)> = None;
-    for (i, &(w, q, turned)) in placements.iter().enumerate() {
-        let mut oi = o.clone();
-        oi.wrist = w.or(o.wrist);
-        oi.hand_rotation = q;
-        let oi = blob_digits(
-            arm,
-            rig,
-            shape,
-            keypoints,
-            scan,
-            previous,
-            oi,
-            forearm_axis,
-            elbow,
-            &hand,
-        );
-        let Some((_, x, n)) = posed(arm, rig, shape, keypoints, &oi) else {
+    for (i, (done, &(_, _, turned))) in finished.into_iter().zip(&placements).enumerate() {
+        let Some((sc, oi)) = done else {
             continue;
         };
-        let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
-        let sc = fwd + blob_residual(&x, &model, &pts, SCORE_GATE);
         tracing::debug!(
             "hand placement {i} with its digits: {:.3} mm",
             sc.sqrt() * 1e3
@@ -1297,23 +1328,34 @@ fn hand_from_blob(
     // way round 13.15 mm from the grid's start, 11.89 from this one, and lost to a turned-over
     // placement at 12.00).
     let mut plain: Vec<(Quat, Vec3, f32, f32)> = Vec::new();
-    for &q0 in &cands {
-        if start.is_none() {
-            plain.push((q0, w_est, 45.0, score_at(&mut o, q0, w_est, 45.0)?));
-        }
-        let mut cb: Option<(Vec3, f32, f32)> = None;
-        for &t in shifts {
-            let wr = w_est + forearm_axis * (t * 1e-3);
-            for &c in curls {
-                let s = score_at(&mut o, q0, wr, c)?;
-                if cb.is_none_or(|b| s < b.2) {
-                    cb = Some((wr, c, s));
+    // Each candidate on its own (the two cores share them; the order of the answers is the
+    // candidates', so the result does not depend on the threads).
+    type Scored = (Quat, Vec3, f32, f32);
+    let per_candidate: Vec<(Option<Scored>, Option<Scored>)> = cands
+        .par_iter()
+        .map(|&q0| -> Option<(Option<Scored>, Option<Scored>)> {
+            let mut o = o.clone();
+            let first = if start.is_none() {
+                Some((q0, w_est, 45.0, score_at(&mut o, q0, w_est, 45.0)?))
+            } else {
+                None
+            };
+            let mut cb: Option<(Vec3, f32, f32)> = None;
+            for &t in shifts {
+                let wr = w_est + forearm_axis * (t * 1e-3);
+                for &c in curls {
+                    let s = score_at(&mut o, q0, wr, c)?;
+                    if cb.is_none_or(|b| s < b.2) {
+                        cb = Some((wr, c, s));
+                    }
                 }
             }
-        }
-        if let Some((wr, c, s)) = cb {
-            ranked.push((q0, wr, c, s));
-        }
+            Some((first, cb.map(|(wr, c, s)| (q0, wr, c, s))))
+        })
+        .collect::<Option<Vec<_>>>()?;
+    for (first, best) in per_candidate {
+        plain.extend(first);
+        ranked.extend(best);
     }
     ranked.sort_by(|a, b| a.3.total_cmp(&b.3));
     ranked.truncate(3);
@@ -1342,35 +1384,44 @@ fn hand_from_blob(
         )
         .chain([1.0f32, -1.0].map(|c| (Vec3::ZERO, Vec3::ZERO, c)))
         .collect();
-    for (i, &(q0, w0, c0, s0)) in ranked.iter().enumerate() {
-        let (mut q, mut wr, mut c, mut s) = (q0, w0, c0, s0);
-        let hold_curl = i >= grid_len + plain_len;
-        let steps: &[(f32, f32)] = if start.is_some() {
-            &[(4.0, 2.0), (2.0, 1.0)]
-        } else {
-            &[(16.0, 8.0), (8.0, 4.0), (4.0, 2.0), (2.0, 1.0)]
-        };
-        for &(deg, mm) in steps {
-            let mut improved = true;
-            let mut guard = 0;
-            while improved && guard < 6 {
-                improved = false;
-                guard += 1;
-                for &(r, t, dc) in &dirs {
-                    let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
-                    let wn = wr + t * (mm * 1e-3);
-                    let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], CURL_MAX_DEG);
-                    if dc != 0.0 && (cn == c || hold_curl) {
-                        continue;
-                    }
-                    let sn = score_at(&mut o, qn, wn, cn)?;
-                    if sn < s {
-                        (q, wr, c, s) = (qn, wn, cn, sn);
-                        improved = true;
+    // Each start refined on its own, in parallel (their answers in the starts' order).
+    let finished: Vec<(Quat, Vec3, f32, f32)> = ranked
+        .par_iter()
+        .enumerate()
+        .map(|(i, &(q0, w0, c0, s0))| -> Option<(Quat, Vec3, f32, f32)> {
+            let mut o = o.clone();
+            let (mut q, mut wr, mut c, mut s) = (q0, w0, c0, s0);
+            let hold_curl = i >= grid_len + plain_len;
+            let steps: &[(f32, f32)] = if start.is_some() {
+                &[(4.0, 2.0), (2.0, 1.0)]
+            } else {
+                &[(16.0, 8.0), (8.0, 4.0), (4.0, 2.0), (2.0, 1.0)]
+            };
+            for &(deg, mm) in steps {
+                let mut improved = true;
+                let mut guard = 0;
+                while improved && guard < 6 {
+                    improved = false;
+                    guard += 1;
+                    for &(r, t, dc) in &dirs {
+                        let qn = (Quat::from_scaled_axis(r * deg.to_radians()) * q).normalize();
+                        let wn = wr + t * (mm * 1e-3);
+                        let cn = (c + dc * deg).clamp(CURL_GRID_DEG[0], CURL_MAX_DEG);
+                        if dc != 0.0 && (cn == c || hold_curl) {
+                            continue;
+                        }
+                        let sn = score_at(&mut o, qn, wn, cn)?;
+                        if sn < s {
+                            (q, wr, c, s) = (qn, wn, cn, sn);
+                            improved = true;
+                        }
                     }
                 }
             }
-        }
+            Some((q, wr, c, s))
+        })
+        .collect::<Option<Vec<_>>>()?;
+    for (i, (&(_, _, _, s0), &(q, wr, c, s))) in ranked.iter().zip(&finished).enumerate() {
         tracing::debug!(
             "hand candidate {i}: curl {:.0} deg, score {:.3} -> {:.3} mm, distal {:.2} palmar {:.2}, wrist moved {:.1} mm",
             c,

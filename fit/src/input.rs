@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use glam::Vec3;
 use limbrig_geometry::keypoints::{ARM_START, ELBOW, KEYPOINT_COUNT, KEYPOINT_NAMES};
 use limbrig_register::scandir::{
-    KEYPOINTS_JSON, KeypointSource as ScanSource, SCAN_PLY, ScanDir, ScanDirError, Side as ScanSide,
+    KEYPOINTS_JSON, KeypointSource as ScanSource, REGISTRATION_JSON, SCAN_PLY, ScanDir,
+    ScanDirError, Side as ScanSide,
 };
 use limbrig_template::Side;
 
@@ -49,6 +50,10 @@ pub struct FitInput {
     pub sources: [KeypointSource; KEYPOINT_COUNT],
     /// The patient's arm side.
     pub side: Side,
+    /// The forearm's axis as registration fitted it to the scan's slices (a point on it and
+    /// its unit direction), when it did: the fit's search for a missing wrist runs along it.
+    /// `None` falls back to the fit's own line through the forearm's points.
+    pub forearm_axis: Option<(Vec3, Vec3)>,
 }
 
 /// Errors from reading or checking the input. Each names the problem and the file when there
@@ -398,6 +403,10 @@ pub fn read_scan_dir(dir: &Path) -> Result<FitInput, InputError> {
             index,
             file: format!(", in {}", dir.join(SCAN_PLY).display()),
         },
+        InputError::Json { path, message } if path.is_relative() => InputError::Json {
+            path: dir.join(path),
+            message,
+        },
         e => e,
     })?;
     input.validate()?;
@@ -431,6 +440,13 @@ impl FitInput {
                 sources[i] = source;
             }
         }
+        let forearm_axis = scan
+            .forearm_axis()
+            .map_err(|message| InputError::Json {
+                path: PathBuf::from(REGISTRATION_JSON),
+                message,
+            })?
+            .map(|a| (a.origin.as_vec3(), a.direction.as_vec3()));
         let (points, normals, _, _) = scan.cloud.into_parts();
         if let Some(index) = points.iter().position(|p| !p.is_finite()) {
             return Err(InputError::NonFinite {
@@ -445,6 +461,7 @@ impl FitInput {
             keypoints,
             sources,
             side,
+            forearm_axis,
         })
     }
 }

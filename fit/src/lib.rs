@@ -232,7 +232,7 @@ pub fn weight_map(arm: &TemplateArm, rig: &pose::Rig, hand: f32) -> Vec<f32> {
         .collect()
 }
 
-fn ms(t: Instant) -> f64 {
+pub(crate) fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
@@ -276,7 +276,7 @@ fn fit_searched(
         return fit_once(input, arm, settings, &mut SearchMemo::default());
     }
     let mut memo = SearchMemo::default();
-    let first = fit_once(input, arm.clone(), settings, &mut memo)?;
+    let first = pose_stages(input, arm.clone(), settings, &mut memo)?;
     // A hand posed by the scan's search (no hand landmarks: the stroke fist): the two searches'
     // scores on the posed template cannot tell a fist turned over from one the right way round
     // (stroke right small seed 7: 10.5 vs 11.6 mm, and the one kept lay 11.5 mm from the truth,
@@ -285,40 +285,91 @@ fn fit_searched(
     let other = match first.hand_search {
         Some("grid") => icp::HandChoice::Blob,
         Some("blob") => icp::HandChoice::Grid,
-        _ => return Ok(first),
+        _ => return surface_stages(input, first, settings),
     };
     let second_settings = FitSettings {
         hand_choice: other,
         ..settings.clone()
     };
-    let arm_for_fallback = arm.clone();
     // The other choice picks the same answer at every search (round 2's fingers bent past the
     // limits, or the same side of the margin): the second fit would be the first again.
     if memo.same_picks(other) {
         tracing::debug!("hand searches: the other choice picks the same answers; one fit");
-        if !check::check(&first.model).ok() {
-            return fallback(input, arm_for_fallback, settings, first, &mut memo);
-        }
-        return Ok(first);
+        let first = surface_stages(input, first, settings)?;
+        // Only whether it fails matters with one fit.
+        let a = (!check::check(&first.model).ok(), 0.0);
+        return match choose_fit(a, None) {
+            Choice::Keep(_) => Ok(first),
+            Choice::Fallback(_) => fallback(input, arm, settings, first, &mut memo),
+        };
     }
-    let second = fit_once(input, arm, &second_settings, &mut memo)?;
-    let (a, b) = (closeness(&first, input), closeness(&second, input));
-    let keep_second = b < a;
+    // Every search of the second fit is made (or reused) before either surface fit runs, so
+    // the two surface fits, which share nothing, run side by side.
+    let second = pose_stages(input, arm.clone(), &second_settings, &mut memo)?;
+    let finish = |posed: PosedFit, settings: &FitSettings| {
+        surface_stages(input, posed, settings).map(|f| {
+            let c = closeness(&f, input);
+            (f, c)
+        })
+    };
+    let (first, second) = rayon::join(
+        || finish(first, settings),
+        || finish(second, &second_settings),
+    );
+    let ((first, a), (second, b)) = (first?, second?);
+    let choice = choose_fit(a, Some(b));
     tracing::debug!(
-        "hand searches: first {:?} {a:?}, second {:?} {b:?}; kept the {}",
+        "hand searches: first {:?} {a:?}, second {:?} {b:?}; {choice:?}",
         first.hand_search,
         second.hand_search,
-        if keep_second { "second" } else { "first" }
     );
-    let (kept, fails) = if keep_second {
-        (second, b.0)
-    } else {
-        (first, a.0)
+    let (Choice::Keep(which) | Choice::Fallback(which)) = choice;
+    let kept = match which {
+        Which::First => first,
+        Which::Second => second,
     };
-    if !fails {
-        return Ok(kept);
+    match choice {
+        Choice::Keep(_) => Ok(kept),
+        Choice::Fallback(_) => fallback(input, arm, settings, kept, &mut memo),
     }
-    fallback(input, arm_for_fallback, settings, kept, &mut memo)
+}
+
+/// One of [`fit_searched`]'s two fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Which {
+    First,
+    Second,
+}
+
+/// [`fit_searched`]'s choice between its fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Choice {
+    /// This model: it passes its checks.
+    Keep(Which),
+    /// Neither passes: try the last fallback ([`fallback`]), else this model.
+    Fallback(Which),
+}
+
+/// Which of the fits to keep from their [`closeness`] (fails its checks, RMS to the scan):
+/// one that passes its checks before one that fails, then the closer to the scan (the first
+/// on a tie); the last fallback when the one kept fails. `second`: `None` when only one fit
+/// ran.
+fn choose_fit(first: (bool, f64), second: Option<(bool, f64)>) -> Choice {
+    let (which, fails) = match second {
+        Some(b) if b < first => (Which::Second, b.0),
+        _ => (Which::First, first.0),
+    };
+    if fails {
+        Choice::Fallback(which)
+    } else {
+        Choice::Keep(which)
+    }
+}
+
+/// Whether the last fallback's model (its [`closeness`]) replaces the one kept: when it passes
+/// its checks.
+fn fallback_replaces(fallback: (bool, f64)) -> bool {
+    !fallback.0
 }
 
 /// [`fit_searched`]'s last resort when neither model passes its checks.
@@ -340,7 +391,7 @@ fn fallback(
     if let Ok(mut next) = fit_once(input, arm_for_fallback, &settings, memo) {
         let c = closeness(&next, input);
         tracing::debug!("hand fallback, round 2's grid with any bend: {c:?}");
-        if !c.0 {
+        if fallback_replaces(c) {
             next.warnings.push(FALLBACK_WARNING.to_owned());
             return Ok(next);
         }
@@ -445,6 +496,36 @@ fn fit_once(
     settings: &FitSettings,
     memo: &mut SearchMemo,
 ) -> Result<FitResult, FitError> {
+    let posed = pose_stages(input, arm, settings, memo)?;
+    surface_stages(input, posed, settings)
+}
+
+/// A fit up to its posed template ([`pose_stages`]): what [`surface_stages`] goes on from. The
+/// hand searches (and so the memo) are all in the first part, so two fits' surface stages can
+/// run side by side.
+struct PosedFit {
+    arm: TemplateArm,
+    rig: pose::Rig,
+    stages: Vec<StageRecord>,
+    scan: scan::ScanIndex,
+    cap_plane: surface::CapPlane,
+    coeffs: shape::Coefficients,
+    shaped: Shape,
+    overrides: pose::PoseOverrides,
+    pose: pose::Pose,
+    posed_positions: Vec<Vec3>,
+    hand_search: Option<&'static str>,
+}
+
+/// [`fit_once`]'s first part: the scan's index, the missing keypoints (the hand searches),
+/// shape and pose.
+fn pose_stages(
+    input: &FitInput,
+    arm: TemplateArm,
+    settings: &FitSettings,
+    memo: &mut SearchMemo,
+) -> Result<PosedFit, FitError> {
+    let t_all = Instant::now();
     memo.at = 0;
     input.validate()?;
     if arm.side() != input.side {
@@ -476,7 +557,8 @@ fn fit_once(
         .filter(|(p, _)| (**p - cap_plane0.origin).dot(cap_plane0.normal) < 0.0)
         .map(|(p, n)| (*p, *n))
         .unzip();
-    let scan = scan::ScanIndex::averaged(&points, &normals, settings.scan_cell)?;
+    let scan = scan::ScanIndex::averaged(&points, &normals, settings.scan_cell)?
+        .with_forearm_axis(input.forearm_axis);
     stages.push(StageRecord {
         stage: "index".into(),
         rms_mm: 0.0,
@@ -552,6 +634,46 @@ fn fit_once(
         matched: 0,
         ms: ms(t),
     });
+    tracing::debug!(
+        "fit ({:?}): index, searches, shape and pose {:.0} ms",
+        settings.hand_choice,
+        ms(t_all)
+    );
+    Ok(PosedFit {
+        arm,
+        rig,
+        stages,
+        scan,
+        cap_plane: cap_plane0,
+        coeffs,
+        shaped,
+        overrides,
+        pose: p,
+        posed_positions,
+        hand_search: hand_search.source,
+    })
+}
+
+/// [`fit_once`]'s second part: the surface fit, the repair and the result.
+fn surface_stages(
+    input: &FitInput,
+    posed: PosedFit,
+    settings: &FitSettings,
+) -> Result<FitResult, FitError> {
+    let t_all = Instant::now();
+    let PosedFit {
+        arm,
+        rig,
+        mut stages,
+        scan,
+        cap_plane: cap_plane0,
+        coeffs,
+        shaped,
+        overrides,
+        pose: p,
+        posed_positions,
+        hand_search,
+    } = posed;
 
     let cap_set: std::collections::HashSet<u32> = rig.cap.iter().copied().collect();
     let skin: Vec<subdiv::Skin> = arm
@@ -787,7 +909,14 @@ fn fit_once(
         template: arm,
         repair,
         warnings,
-        hand_search: hand_search.source,
+        hand_search,
+    })
+    .inspect(|_| {
+        tracing::debug!(
+            "fit ({:?}): surface and repair {:.0} ms",
+            settings.hand_choice,
+            ms(t_all)
+        );
     })
 }
 
@@ -914,4 +1043,68 @@ pub fn fit_scan_dir_as(
         from_template,
         warnings: result.warnings.clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PASS: bool = false;
+    const FAIL: bool = true;
+
+    #[test]
+    fn the_closer_passing_fit_is_kept() {
+        assert_eq!(
+            choose_fit((PASS, 0.3e-3), Some((PASS, 0.2e-3))),
+            Choice::Keep(Which::Second)
+        );
+        assert_eq!(
+            choose_fit((PASS, 0.2e-3), Some((PASS, 0.8e-3))),
+            Choice::Keep(Which::First)
+        );
+        // A tie keeps the first.
+        assert_eq!(
+            choose_fit((PASS, 0.2e-3), Some((PASS, 0.2e-3))),
+            Choice::Keep(Which::First)
+        );
+    }
+
+    #[test]
+    fn a_passing_fit_beats_a_closer_failing_one() {
+        assert_eq!(
+            choose_fit((FAIL, 0.1e-3), Some((PASS, 0.9e-3))),
+            Choice::Keep(Which::Second)
+        );
+        assert_eq!(
+            choose_fit((PASS, 0.9e-3), Some((FAIL, 0.1e-3))),
+            Choice::Keep(Which::First)
+        );
+        // A model whose mesh could not be measured (infinite RMS) but passes still wins.
+        assert_eq!(
+            choose_fit((FAIL, 0.1e-3), Some((PASS, f64::INFINITY))),
+            Choice::Keep(Which::Second)
+        );
+    }
+
+    #[test]
+    fn the_fallback_runs_only_when_the_kept_fit_fails() {
+        // Both fail: the closer is the one kept should the fallback fail too.
+        assert_eq!(
+            choose_fit((FAIL, 0.5e-3), Some((FAIL, 0.4e-3))),
+            Choice::Fallback(Which::Second)
+        );
+        assert_eq!(
+            choose_fit((FAIL, 0.4e-3), Some((FAIL, 0.5e-3))),
+            Choice::Fallback(Which::First)
+        );
+        // One fit only.
+        assert_eq!(
+            choose_fit((FAIL, 0.0), None),
+            Choice::Fallback(Which::First)
+        );
+        assert_eq!(choose_fit((PASS, 0.0), None), Choice::Keep(Which::First));
+        // The fallback's model replaces the kept one only when it passes, however close.
+        assert!(fallback_replaces((PASS, 2e-3)));
+        assert!(!fallback_replaces((FAIL, 0.1e-3)));
+    }
 }

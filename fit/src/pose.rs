@@ -633,6 +633,23 @@ pub fn pose(
             {
                 v = dir * (THUMB_DISTAL_OVER_PROXIMAL * m.distance(i));
             }
+            // A finger's missing DIP or tip after its measured MCP and PIP (the hand's own
+            // keypoints, no `digit_scales`): the phalanx takes the table's proportion to the
+            // measured proximal phalanx instead of the template's, whose phalanges are
+            // 0.63-0.71 of a hand's (healthy right large s720: the network missed the middle
+            // DIP and tip, the finger came out 10.9 mm short, the hand length -11.2 mm).
+            if f > 0
+                && j > 0
+                && overrides.digit_scales.is_none()
+                && keypoints[kt].is_none()
+                && let (Some(m), Some(p)) = (
+                    keypoints[digit_keypoint(f, 0)],
+                    keypoints[digit_keypoint(f, 1)],
+                )
+                && let Some(dir) = v.try_normalize()
+            {
+                v = dir * (m.distance(p) * finger_phalanx_over_proximal(f, j));
+            }
             let mut tail = match (keypoints[kt], overrides.digit_rotations[f][j]) {
                 (Some(t), _) => t,
                 (None, Some(q)) => {
@@ -897,6 +914,27 @@ pub const THUMB_PLANE_MIN_SIN: f32 = 0.087;
 /// thumb 10.7 mm short.
 pub const THUMB_DISTAL_OVER_PROXIMAL: f32 = 0.8;
 
+/// The table's length of digit `f`'s (0 thumb .. 4 little) phalanx `j`, mm, in Buryanov &
+/// Kotiuk's table ([`BK_FINGER_MM`], [`BK_THUMB_MM`]): the distal one with its pulp
+/// ([`BK_PULP_MM`], [`BK_THUMB_PULP_MM`]), to the tip's centre.
+fn table_phalanx_mm(f: usize, j: usize) -> f32 {
+    match (f, j) {
+        (0, 2) => BK_THUMB_MM[2] + BK_THUMB_PULP_MM,
+        (0, _) => BK_THUMB_MM[j],
+        (_, 2) => BK_FINGER_MM[f - 1][3] + BK_PULP_MM[f - 1],
+        _ => BK_FINGER_MM[f - 1][j + 1],
+    }
+}
+
+/// Finger `f`'s (1 index .. 4 little) phalanx `j` (1 middle, 2 distal with its pulp, to the
+/// tip's centre) over its proximal phalanx, in the table ([`table_phalanx_mm`]): a missing
+/// DIP's or tip's phalanx from the measured proximal one. The simulator's fingers follow the
+/// table's phalanges within 1 mm.
+#[must_use]
+pub fn finger_phalanx_over_proximal(f: usize, j: usize) -> f32 {
+    table_phalanx_mm(f, j) / table_phalanx_mm(f, 0)
+}
+
 /// The keypoints the hand's rigid fit uses: the wrist (always: measured or found on the scan)
 /// and the measured thumb CMC and MCPs; when those are fewer than three, the measured PIPs and
 /// the thumb's MCP too (registration can miss every MCP and still see the PIPs: sports-injury
@@ -953,14 +991,6 @@ pub fn anatomical_digit_scales(
     let palm: f32 = rig.metacarpal.iter().map(|&b| len(b)).sum();
     let table: f32 = BK_FINGER_MM.iter().map(|r| r[0]).sum();
     let k = palm_length.map_or(palm / (table * 1e-3), |l| l / (palm_mm() * 1e-3));
-    // The table's length of digit `f`'s phalanx `j` (the distal one with its pulp, to the
-    // tip's centre).
-    let want = |f: usize, j: usize| match (f, j) {
-        (0, 2) => BK_THUMB_MM[2] + BK_THUMB_PULP_MM,
-        (0, _) => BK_THUMB_MM[j],
-        (_, 2) => BK_FINGER_MM[f - 1][3] + BK_PULP_MM[f - 1],
-        _ => BK_FINGER_MM[f - 1][j + 1],
-    };
     let tips = tip_geometry(arm, rig, shape);
     let mut scales = [[1.0f32; 3]; 5];
     for (f, row) in scales.iter_mut().enumerate() {
@@ -972,7 +1002,7 @@ pub fn anatomical_digit_scales(
                 _ => len(b),
             };
             if l > 1e-4 {
-                *s = (k * want(f, j) * 1e-3 / l).clamp(0.5, 2.0);
+                *s = (k * table_phalanx_mm(f, j) * 1e-3 / l).clamp(0.5, 2.0);
             }
         }
     }
@@ -1341,6 +1371,52 @@ mod tests {
         .keypoints;
         assert!(thumb_cmc_from_palm(k[0], k[5], k[0], k[17], Side::Right).is_none());
         assert!(thumb_cmc_from_palm(k[0], k[5], k[9], k[5], Side::Right).is_none());
+    }
+
+    /// A measured finger whose DIP and tip the network missed (the middle finger, its MCP
+    /// and PIP measured 10 % longer than the template's): its middle and distal phalanges take
+    /// the table's proportion to the measured proximal one, not the template's lengths; a
+    /// finger with its DIP measured keeps it.
+    #[test]
+    fn a_missing_dip_and_tip_take_the_tables_proportion_to_the_proximal_phalanx() {
+        let (arm, rig, shape) = template();
+        let rest = Rest {
+            arm: &arm,
+            shape: &shape,
+        };
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] = std::array::from_fn(|k| Some(rest.kp(k)));
+        let (mcp, pip) = (rest.kp(digit_keypoint(2, 0)), rest.kp(digit_keypoint(2, 1)));
+        let pip = mcp + (pip - mcp) * 1.1;
+        kp[digit_keypoint(2, 1)] = Some(pip);
+        kp[digit_keypoint(2, 2)] = None;
+        kp[digit_keypoint(2, 3)] = None;
+        let p = pose(&arm, &rig, &shape, &kp, &PoseOverrides::default()).unwrap();
+        let k = &p.keypoints;
+        let prox = mcp.distance(pip);
+        let middle = k[digit_keypoint(2, 1)].distance(k[digit_keypoint(2, 2)]);
+        let distal = k[digit_keypoint(2, 2)].distance(k[digit_keypoint(2, 3)]);
+        // The table's middle finger: 44.6 / 26.3 / 17.4 + 4.0 mm.
+        assert!(
+            (middle / prox - 26.3 / 44.6).abs() < 1e-3,
+            "{}",
+            middle / prox
+        );
+        assert!(
+            (distal / prox - 21.4 / 44.6).abs() < 1e-3,
+            "{}",
+            distal / prox
+        );
+        // The template's own proportion is not the table's (so the figures above are the
+        // rule's, not the template's lengths).
+        let own = rest
+            .kp(digit_keypoint(2, 1))
+            .distance(rest.kp(digit_keypoint(2, 2)));
+        assert!((own / (prox / 1.1) - 26.3 / 44.6).abs() > 0.05, "{own}");
+        // The index, all measured, is where its keypoints are.
+        for j in 1..4 {
+            let i = digit_keypoint(1, j);
+            assert!(k[i].distance(kp[i].unwrap()) < 1e-6);
+        }
     }
 
     /// A thumb bent in one plane (the simulator's way): an MCP swung 12 degrees out of the

@@ -11,6 +11,7 @@ pub struct ScanIndex {
     points: Vec<Vec3>,
     normals: Vec<Vec3>,
     tree: KdTree,
+    forearm_axis: Option<(Vec3, Vec3)>,
 }
 
 /// A correspondence target: a point on the scan's local plane and its unit normal.
@@ -76,7 +77,22 @@ impl ScanIndex {
             points,
             normals,
             tree,
+            forearm_axis: None,
         })
+    }
+
+    /// The same scan with the forearm's axis registration fitted to it (a point on it and its
+    /// unit direction; [`crate::FitInput::forearm_axis`]).
+    #[must_use]
+    pub fn with_forearm_axis(mut self, axis: Option<(Vec3, Vec3)>) -> Self {
+        self.forearm_axis = axis;
+        self
+    }
+
+    /// The forearm's axis registration fitted, when it was given.
+    #[must_use]
+    pub fn forearm_axis(&self) -> Option<(Vec3, Vec3)> {
+        self.forearm_axis
     }
 
     /// The points.

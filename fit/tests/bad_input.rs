@@ -232,3 +232,47 @@ fn a_missing_arm_keypoint_or_side_is_named() {
     );
     assert!(!written);
 }
+
+#[test]
+fn registrations_forearm_axis_is_read_and_a_malformed_one_is_named() {
+    let root = tempfile::tempdir().unwrap();
+    let (pts, nrm, kp) = template_scan(Side::Right);
+    let d = root.path().join("axis");
+    write_dir(&d, &pts, &nrm, &kp, "right");
+    // Absent: the fit's own line.
+    let input = limbrig_fit::input::read_scan_dir(&d).unwrap();
+    assert_eq!(input.forearm_axis, None);
+    let reg = |axis: &str| {
+        std::fs::write(
+            d.join("registration.json"),
+            format!(
+                r#"{{"format": "limbrig-registration/1", "side": "right", "acquisitions": [],
+                    "centreline": {{"forearm_axis": {axis}}}}}"#
+            ),
+        )
+        .unwrap();
+    };
+    // Given: read back, the direction made a unit vector.
+    reg(r#"{"origin": [0.01, 0.02, -0.15], "direction": [0.0, 0.0, 2.0]}"#);
+    let (o, dir) = limbrig_fit::input::read_scan_dir(&d)
+        .unwrap()
+        .forearm_axis
+        .unwrap();
+    assert!(o.distance(Vec3::new(0.01, 0.02, -0.15)) < 1e-7, "{o}");
+    assert!(dir.distance(Vec3::Z) < 1e-7, "{dir}");
+    // Malformed: a named error on registration.json, nothing written.
+    for bad in [
+        r#"{"origin": [0.01, 0.02], "direction": [0.0, 0.0, 1.0]}"#,
+        r#"{"origin": [0.01, 0.02, "x"], "direction": [0.0, 0.0, 1.0]}"#,
+        r#"{"origin": [0.01, 0.02, 0.0], "direction": [0.0, 0.0, 0.0]}"#,
+    ] {
+        reg(bad);
+        let (e, written) = run(&d, None);
+        let text = e.to_string();
+        assert!(
+            text.contains("registration.json") && text.contains("forearm_axis"),
+            "{text}"
+        );
+        assert!(!written);
+    }
+}

@@ -45,6 +45,7 @@ fn make(preset: Preset, side: Side, seed: u64) -> Case {
             }
         }),
         side: side_of(side),
+        forearm_axis: None,
     };
     let fit = fit(&input, &FitSettings::default()).unwrap();
     let score = score(&fit, &scan.truth, &input.points, &input.keypoints);

@@ -24,8 +24,12 @@ pub const BK_THUMB_PULP_MM: f32 = 5.7;
 
 /// The wrist's joint centre to the middle metacarpal's base, mm (the capitate's length, about
 /// 22 mm in adults): with [`BK_FINGER_MM`]'s middle metacarpal the palm (wrist -> middle MCP)
-/// is 86.8 mm in the table. The simulator's hands have the same proportion (its medium: palm
-/// 92.3 mm, index MCP -> tip centre 87.0 against the table's 81.8 x 92.3 / 86.8 = 87.0).
+/// is 86.8 mm in the table. The simulator's index has the table's proportion to its palm (its
+/// medium: palm 92.3 mm, index MCP -> tip centre 87.0 against the table's 81.8 x 92.3 / 86.8 =
+/// 87.0), but its middle, ring and little fingers are 2-4 % short of it (ratios 1.035, 1.024,
+/// 1.021 against the palm's 1.064), so a palm scaled by the fingers' median comes out ~3 %
+/// short on the simulator: the wrist prior lies +1.2..+4.2 mm distal there (session 10).
+/// The table's means are kept: they are a population's, the simulator's hand is one template's.
 pub const CAPITATE_MM: f32 = 22.2;
 
 /// The table's palm, wrist -> middle MCP, mm: the middle metacarpal plus the capitate.

@@ -89,9 +89,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let p1 = |i: usize| k.0[i].point();
     let pt = |i: usize| Some(t(i));
     let mut angles = Vec::new();
-    for d in 1..5 {
+    for d in 0..5 {
         let b = 1 + 4 * d;
-        for (name, a, m, c) in [("pip", b, b + 1, b + 2), ("dip", b + 1, b + 2, b + 3)] {
+        let names = if d == 0 {
+            ["mcp", "ip"]
+        } else {
+            ["pip", "dip"]
+        };
+        for (name, a, m, c) in [(names[0], b, b + 1, b + 2), (names[1], b + 1, b + 2, b + 3)] {
             if let (Some(x0), Some(x1), Some(xt)) =
                 (ang(&p0, a, m, c), ang(&p1, a, m, c), ang(&pt, a, m, c))
             {

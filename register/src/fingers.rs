@@ -779,11 +779,12 @@ pub fn refine(k: &mut Keypoints, points: &[Vec3], normals: &[Vec3]) -> FingerRef
                 continue;
             }
             let mut p = nearest_to_lines(l, &axes);
-            // A finger's DIP along its phalanges at the joint's bulge (the middle phalanx's
-            // head): the axes of two nearly straight phalanges hardly fix it along, and held by
-            // the landmark it lay 1.1 mm (median) off on the 32 rigid demos.
-            if d > 0
-                && j == 2
+            // A finger's DIP (the thumb's IP) along its phalanges at the joint's bulge (the
+            // middle phalanx's head, the thumb's proximal one's): the axes of two nearly
+            // straight phalanges hardly fix it along, and held by the landmark the DIPs lay 1.1
+            // mm (median) off on the 32 rigid demos, the thumb's IPs 1.1 mm (mostly distal) on
+            // the 24 rigid tuning demos.
+            if j == 2
                 && let (Some(a0), Some(a1)) = (out.axes[d][1], out.axes[d][2])
             {
                 let pool: Vec<usize> = segments
@@ -1000,7 +1001,10 @@ fn claim(i: usize, segments: &[Segment], in_box: &[usize], points: &[Vec3]) -> V
 /// +-[`BULGE_HALF_BINS`] mm, smoothed over 3 bins; the peak (a parabola through its bins) must
 /// stand [`BULGE_PROMINENCE_M`] above both ends. The simulated DIPs bulge 1-1.5 mm above the
 /// shafts 7 mm either side, the peak within 0.5 mm of the joint centre (the PIPs' 0.4-0.8 mm
-/// proximal of it, so they are left to their axes and landmark).
+/// proximal of it, so they are left to their axes and landmark). The thumb's IP too: on the
+/// simulator's true surface and bone lines its peak lies 0.6-1.6 mm proximal of the joint, but
+/// from the scan's axes (tilted in the bend plane by the pulp and the dorsal bulges) the IPs
+/// came out 0.2 mm proximal on average on the 24 rigid tuning demos, so no offset is applied.
 fn joint_bulge(p: DVec3, a0: &Axis, a1: &Axis, pool: &[usize], points: &[Vec3]) -> Option<f64> {
     let n = 2 * BULGE_HALF_BINS + 1;
     let mut bins: Vec<Vec<f64>> = vec![Vec::new(); n];
@@ -1627,6 +1631,27 @@ mod tests {
         eprintln!("  little tip found {:.2} mm", tip.distance(truth[20]) * 1e3);
         assert_eq!(k.0[20].note, Some(TIP_FOUND_AT_END));
         assert!(tip.distance(truth[20]) < 1.5e-3);
+    }
+
+    #[test]
+    fn the_thumbs_ip_goes_to_its_bulge() {
+        // The network's thumb IP 3 mm distal or proximal (s505's +2.1 mm after the axes): the
+        // thumb's two phalanges (12 deg apart) hold it along only partly, its bulge does.
+        let (points, normals, truth) = sim_hand();
+        let u = (truth[4] - truth[3]).normalize();
+        for shift in [3e-3, -3e-3] {
+            let mut k = perturbed(&truth);
+            k.0[3].position = Some((truth[3] + u * shift).to_array());
+            let _ = refine(&mut k, &points, &normals);
+            let e = k.0[3].point().expect("kept") - truth[3];
+            eprintln!(
+                "  thumb IP from {:+.0} mm: {:.2} mm ({:+.2} along)",
+                shift * 1e3,
+                e.length() * 1e3,
+                e.dot(u) * 1e3
+            );
+            assert!(e.length() < 0.8e-3, "{:.2} mm", e.length() * 1e3);
+        }
     }
 
     #[test]

@@ -619,10 +619,15 @@ pub fn wrist_from_palm_views(
 pub const PALM_OVER_FINGERS_CV: f64 = 0.05;
 
 /// The network's wrist's spread along the forearm is taken as no better than this, mm, however
-/// close its views agree: round 8 (W) found the palm-side views' bias common to every view of a
-/// session (e.g. +3.1..+7.2 mm on all three of s305's), so their scatter alone understates it.
-/// 3 mm is the length tolerance, the level the wrist must meet; set before measuring.
-pub const NETWORK_WRIST_FLOOR_MM: f64 = 3.0;
+/// close its views agree: the palm-side views share one bias per session (round 8 (W): +3.1..+7.2
+/// mm on all three of s305's; session 10: s705's 15 views agree within 1.75 mm and sit 8.8 mm
+/// distal), so their scatter alone understates the network's error. TUNED on the 23 rigid tuning
+/// demos of seeds 301-511 with a middle MCP (the fused wrist's error along the forearm, mean
+/// absolute / worst / within 3 mm, for floors of 3, 4, 5, 6, 8 mm: 1.86 / 5.8 / 17, 1.73 / 5.1
+/// / 19, 1.66 / 4.6 / 19, 1.70 / 4.3 / 19, 1.96 / 3.8 / 19); there the network alone misses by
+/// 3.3 mm RMS about no bias, while the views' spreads are 0.3-1.8 mm. With the prior's ~4.5 mm
+/// the prior's weight is about 0.55. Was 3 mm (the length tolerance, set before measuring).
+pub const NETWORK_WRIST_FLOOR_MM: f64 = 5.0;
 
 /// The prior and the network disagree when their gap along the forearm is more than this many
 /// times their spreads combined (root sum of squares).
@@ -1129,7 +1134,7 @@ mod tests {
     /// A hand of the table's proportions at 1.1 times its size, fingers straight along +z from
     /// MCPs 5 mm off the forearm's centreline (z): the prior puts the wrist one scaled palm
     /// (86.8 x 1.1 mm) proximal of the middle MCP; the fusion weighs it by the stated spreads
-    /// (network at its 3 mm floor, prior at 5 % of the palm: 4.77 mm, weight 0.283); a network
+    /// (network at its 5 mm floor, prior at 5 % of the palm: 4.77 mm, weight 0.523); a network
     /// wrist 30 mm off is noted as a disagreement; a fist without finger chains, or one finger
     /// only, and an override change nothing.
     #[test]
@@ -1168,9 +1173,9 @@ mod tests {
         // The network's wrist 4 mm distal of the prior's, its views within 1 mm (floored).
         let net = DVec3::new(0.0, 0.0, want + 0.004);
         let (q, weight, note, gap) = fuse_wrist(net, Some(1.0), &prior, &axis);
-        let (vn, vp) = (0.003f64.powi(2), prior.sigma.powi(2));
+        let (vn, vp) = ((NETWORK_WRIST_FLOOR_MM * 1e-3).powi(2), prior.sigma.powi(2));
         assert!((weight - vn / (vn + vp)).abs() < 1e-12, "{weight}");
-        assert!((0.27..0.29).contains(&weight), "{weight}");
+        assert!((0.51..0.53).contains(&weight), "{weight}");
         assert!(
             (q.z - (want + 0.004 * (1.0 - weight))).abs() < 1e-6,
             "{}",
@@ -1179,9 +1184,9 @@ mod tests {
         assert_eq!(note, WRIST_FUSED_WITH_PRIOR);
         assert!((gap + 4.0).abs() < 1e-3, "{gap}");
         // A wider network spread gives the prior more weight.
-        let (_, wide, _, _) = fuse_wrist(net, Some(6.0), &prior, &axis);
-        assert!(wide > 0.6, "{wide}");
-        // 30 mm apart is far beyond 2 x sqrt(3^2 + 4.8^2) = 11 mm: fused and noted.
+        let (_, wide, _, _) = fuse_wrist(net, Some(8.0), &prior, &axis);
+        assert!(wide > 0.7, "{wide}");
+        // 30 mm apart is far beyond 2 x sqrt(5^2 + 4.8^2) = 14 mm: fused and noted.
         let far = DVec3::new(0.0, 0.0, want + 0.030);
         let (q, _, note, gap) = fuse_wrist(far, Some(1.0), &prior, &axis);
         assert_eq!(note, WRIST_PRIOR_DISAGREES);
@@ -1195,7 +1200,7 @@ mod tests {
         let mut kk = k.clone();
         put(&mut kk, 0, far);
         let w = fuse_wrist_keypoint(&mut kk, &axis).expect("applied");
-        assert!((0.27..0.29).contains(&w));
+        assert!((0.51..0.53).contains(&w));
         assert_eq!(kk.0[0].note, Some(WRIST_PRIOR_DISAGREES));
         assert!(axis.distance(kk.0[0].point().expect("wrist")) < 1e-12);
         // The JSON round trip keeps the note.

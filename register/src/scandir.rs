@@ -424,6 +424,37 @@ impl ScanDir {
         })
     }
 
+    /// The forearm's axis registration fitted to the scan's slices (`registration.json`'s
+    /// `centreline.forearm_axis`), as registration wrote it: a point on it and its unit
+    /// direction, scan frame, metres.
+    /// `Ok(None)` when registration found no centreline (the entry is absent or null).
+    ///
+    /// # Errors
+    /// The reason, when the entry is there but is not an origin and a direction of three finite
+    /// numbers each, the direction nonzero.
+    pub fn forearm_axis(&self) -> Result<Option<crate::axis::Axis>, String> {
+        let axis = &self.registration["centreline"]["forearm_axis"];
+        if axis.is_null() {
+            return Ok(None);
+        }
+        let vec3 = |key: &str| -> Result<DVec3, String> {
+            let bad = || format!("centreline.forearm_axis.{key} is not three finite numbers");
+            let a = axis[key].as_array().ok_or_else(bad)?;
+            let v: Vec<f64> = a.iter().filter_map(serde_json::Value::as_f64).collect();
+            match v[..] {
+                [x, y, z] if a.len() == 3 && v.iter().all(|c| c.is_finite()) => {
+                    Ok(DVec3::new(x, y, z))
+                }
+                _ => Err(bad()),
+            }
+        };
+        let origin = vec3("origin")?;
+        let direction = vec3("direction")?
+            .try_normalize()
+            .ok_or_else(|| "centreline.forearm_axis.direction is zero".to_owned())?;
+        Ok(Some(crate::axis::Axis { origin, direction }))
+    }
+
     /// Write into a new directory `dir` (built in `dir.partial`, then renamed; never replaces).
     ///
     /// # Errors
