@@ -67,8 +67,13 @@ fn residual_gated(
 ) -> (f32, Vec<(usize, Vec3, Vec3)>) {
     let mut sum = 0.0;
     let mut matches = Vec::with_capacity(verts.len());
+    // Each query starts from the leaf that answered the previous vertex (exact for any start;
+    // neighbouring vertices of a region lie near each other, so most answers are a leaf away).
+    let mut hint = limbrig_geometry::KdTree::NO_HINT;
     for &v in verts {
-        match scan.nearest_compatible(posed[v], normals[v], gate, 0.3) {
+        let (t, next) = scan.nearest_compatible_hinted(posed[v], normals[v], gate, 0.3, hint);
+        hint = next;
+        match t {
             Some(t) => {
                 let r = t.normal.dot(posed[v] - t.point);
                 sum += r * r;
@@ -115,6 +120,74 @@ fn posed(
     let p = pose::pose(arm, rig, shape, kp, o).ok()?;
     let x = pose::skin(arm, &p, &shape.positions);
     let n = crate::surface::vertex_normals(&x, arm.triangles());
+    Some((p, x, n))
+}
+
+/// The vertices a score reads and what posing them takes: the vertices to skin (the region
+/// and its triangles' other corners) and the triangles around the region, in the mesh's
+/// order, so their normals sum the same faces in the same order as the whole mesh's.
+/// With the shape's fingertip geometry, which every pose of that shape needs.
+struct Posing {
+    /// The region, as given.
+    verts: Vec<usize>,
+    skin: Vec<u32>,
+    triangles: Vec<[u32; 3]>,
+    tips: [Option<pose::TipGeometry>; 5],
+}
+
+impl Posing {
+    /// `shape` is the one every [`posed_in`] with this posing poses.
+    fn new(arm: &TemplateArm, rig: &Rig, shape: &Shape, verts: &[usize]) -> Self {
+        let n = arm.positions().len();
+        let mut inside = vec![false; n];
+        for &v in verts {
+            inside[v] = true;
+        }
+        let triangles: Vec<[u32; 3]> = arm
+            .triangles()
+            .iter()
+            .filter(|t| t.iter().any(|&i| inside[i as usize]))
+            .copied()
+            .collect();
+        let mut skinned = inside;
+        for t in &triangles {
+            for &i in t {
+                skinned[i as usize] = true;
+            }
+        }
+        let skin = (0..n as u32).filter(|&v| skinned[v as usize]).collect();
+        Self {
+            verts: verts.to_vec(),
+            skin,
+            triangles,
+            tips: pose::tip_geometry(arm, rig, shape),
+        }
+    }
+}
+
+/// [`posed`] for the region of `posing` only: the pose, the region's positions and normals
+/// (the same values as [`posed`]'s); the other vertices' entries are not to be read.
+fn posed_in(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    kp: &[Option<Vec3>; KEYPOINT_COUNT],
+    o: &PoseOverrides,
+    posing: &Posing,
+) -> Option<(pose::Pose, Vec<Vec3>, Vec<Vec3>)> {
+    let p = pose::pose_with_tips(arm, rig, shape, &posing.tips, kp, o).ok()?;
+    let x = pose::skin_some(arm, &p, &shape.positions, &posing.skin);
+    let mut n = vec![Vec3::ZERO; x.len()];
+    for t in &posing.triangles {
+        let [a, b, c] = t.map(|i| x[i as usize]);
+        let face = (b - a).cross(c - a);
+        for &i in t {
+            n[i as usize] += face;
+        }
+    }
+    for &v in &posing.verts {
+        n[v] = n[v].try_normalize().unwrap_or(Vec3::Y);
+    }
     Some((p, x, n))
 }
 
@@ -682,7 +755,7 @@ fn blob_overrides_with(
         .copied()
         .chain(rig.digit.iter().flatten().copied())
         .collect();
-    let hand = region(arm, &hand_bones);
+    let hand = Posing::new(arm, rig, shape, &region(arm, &hand_bones));
     let start = previous.and_then(|p| p.hand_rotation);
     let mut forearm_axis = None;
     let mut placements: Vec<(Option<Vec3>, Option<Quat>, bool)> = Vec::new();
@@ -768,7 +841,7 @@ fn blob_overrides_with(
         .map(|w| (*w - elbow).dot(axis))
         .fold(f32::INFINITY, f32::min);
     let pts = sample(&blob_points(scan, elbow + axis * (near - 0.02), axis));
-    let mut model = hand.clone();
+    let mut model = hand.verts.clone();
     model.extend(&forearm);
     // Each placement finished with its digits on its own (in parallel), then compared in the
     // placements' order.
@@ -791,7 +864,7 @@ fn blob_overrides_with(
                 &hand,
             );
             let (_, x, n) = posed(arm, rig, shape, keypoints, &oi)?;
-            let (fwd, _) = trimmed_residual(&x, &n, &hand, scan, SCORE_GATE);
+            let (fwd, _) = trimmed_residual(&x, &n, &hand.verts, scan, SCORE_GATE);
             Some((fwd + blob_residual(&x, &model, &pts, SCORE_GATE), oi))
         })
         .collect();
@@ -857,9 +930,8 @@ fn blob_digits(
     mut o: PoseOverrides,
     forearm_axis: Option<Vec3>,
     elbow: Vec3,
-    hand: &[usize],
+    hand: &Posing,
 ) -> PoseOverrides {
-    let hand = hand.to_vec();
     // Fingers with none of PIP, DIP, tip measured: their flexion by a 1-D search.
     let axes = rest_flex_axes(arm, rig, shape);
     let w = keypoints[0].or(o.wrist).unwrap_or(elbow);
@@ -877,7 +949,7 @@ fn blob_digits(
             continue;
         }
         fits[f] = fit_finger(
-            arm, rig, shape, keypoints, &o, f, &own, &hand, &blob, &axes, scan, None, true,
+            arm, rig, shape, keypoints, &o, f, &own, hand, &blob, &axes, scan, None, true,
         );
         if let Some(ff) = fits[f].filter(FingerFit::accepted) {
             o.digit_rotations[f] = ff.rotations.map(Some);
@@ -898,7 +970,7 @@ fn blob_digits(
                 o,
                 f,
                 &own,
-                &hand,
+                hand,
                 &blob,
                 &axes,
                 scan,
@@ -921,7 +993,7 @@ fn blob_digits(
     if thumb_missing && own_thumb.len() >= 8 {
         let prev = previous.map(|p| p.digit_rotations[0]);
         thumb = fit_thumb(
-            arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan, prev,
+            arm, rig, shape, keypoints, &o, &own_thumb, hand, &blob, scan, prev,
         );
     }
     // Other phalanges with a missing distal keypoint, proximal to distal.
@@ -947,7 +1019,7 @@ fn blob_digits(
     // ([`THUMB_PHALANX_MARGIN`]).
     if let Some((q, s)) = thumb {
         let phalanx = thumb_score(
-            arm, rig, shape, keypoints, &o, &own_thumb, &hand, &blob, scan,
+            arm, rig, shape, keypoints, &o, &own_thumb, hand, &blob, scan,
         );
         tracing::debug!(
             "thumb: its search {:.2} mm, the phalanx searches {:.2} mm",
@@ -973,7 +1045,7 @@ fn blob_digits(
                     &o,
                     f,
                     &own,
-                    &hand,
+                    hand,
                     &blob,
                     &axes,
                     scan,
@@ -1168,14 +1240,16 @@ fn trimmed_residual(
     scan: &ScanIndex,
     gate: f32,
 ) -> (f32, f32) {
+    let mut hint = limbrig_geometry::KdTree::NO_HINT;
     let mut r: Vec<f32> = verts
         .iter()
         .map(|&v| {
-            scan.nearest_compatible(posed[v], normals[v], gate, 0.3)
-                .map_or(gate * gate, |t| {
-                    let d = t.normal.dot(posed[v] - t.point);
-                    d * d
-                })
+            let (t, next) = scan.nearest_compatible_hinted(posed[v], normals[v], gate, 0.3, hint);
+            hint = next;
+            t.map_or(gate * gate, |t| {
+                let d = t.normal.dot(posed[v] - t.point);
+                d * d
+            })
         })
         .collect();
     let matched = r.iter().filter(|&&x| x < gate * gate).count() as f32 / r.len().max(1) as f32;
@@ -1194,10 +1268,14 @@ fn blob_residual(posed: &[Vec3], verts: &[usize], blob: &[Vec3], gate: f32) -> f
     let Ok(tree) = limbrig_geometry::KdTree::build(&pts) else {
         return gate * gate;
     };
+    // Warm-started from the previous sample's leaf (exact; the samples keep the scan's order,
+    // in which neighbours lie near each other).
+    let mut hint = limbrig_geometry::KdTree::NO_HINT;
     blob.iter()
         .map(|&q| {
-            tree.nearest_within(q, gate)
-                .map_or(gate * gate, |n| n.distance_squared)
+            let (n, next) = tree.nearest_within_hinted(q, gate, hint);
+            hint = next;
+            n.map_or(gate * gate, |n| n.distance_squared)
         })
         .sum::<f32>()
         / blob.len().max(1) as f32
@@ -1241,7 +1319,7 @@ fn hand_from_blob(
     kp: &[Option<Vec3>; KEYPOINT_COUNT],
     base: &PoseOverrides,
     palm: &[usize],
-    hand: &[usize],
+    hand: &Posing,
     scan: &ScanIndex,
     forearm_axis: Vec3,
     start: Option<Quat>,
@@ -1249,7 +1327,7 @@ fn hand_from_blob(
 ) -> Option<Vec<(Quat, Vec3, f32)>> {
     let mut o = base.clone();
     o.hand_rotation = None;
-    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let (p0, _, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
     let r0 = p0.bones[rig.wrist].rotation;
     let (w, distal0, palmar0) = hand_frame(&p0.keypoints, arm.side());
     let blob_all = blob_points(scan, w, forearm_axis);
@@ -1298,9 +1376,9 @@ fn hand_from_blob(
     let score = |o: &mut PoseOverrides, q: Quat, c: f32| -> Option<f32> {
         o.hand_rotation = Some(q);
         curl(o, q, c);
-        let (_, x, n) = posed(arm, rig, shape, kp, o)?;
-        let (fwd, _) = trimmed_residual(&x, &n, hand, scan, SCORE_GATE);
-        Some(fwd + blob_residual(&x, hand, &blob, SCORE_GATE))
+        let (_, x, n) = posed_in(arm, rig, shape, kp, o, hand)?;
+        let (fwd, _) = trimmed_residual(&x, &n, &hand.verts, scan, SCORE_GATE);
+        Some(fwd + blob_residual(&x, &hand.verts, &blob, SCORE_GATE))
     };
     let w_est = o.wrist.unwrap_or(w);
     let score_at = |o: &mut PoseOverrides, q: Quat, wr: Vec3, c: f32| -> Option<f32> {
@@ -1471,7 +1549,7 @@ fn fit_finger(
     base: &PoseOverrides,
     f: usize,
     own: &[usize],
-    hand: &[usize],
+    hand: &Posing,
     blob: &[Vec3],
     axes: &[Vec3; 4],
     scan: &ScanIndex,
@@ -1480,7 +1558,7 @@ fn fit_finger(
 ) -> Option<FingerFit> {
     let mut o = base.clone();
     o.digit_rotations[f] = [None; 3];
-    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let (p0, _, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
     let mc: [Quat; 4] = std::array::from_fn(|i| p0.bones[rig.metacarpal[i]].rotation);
     let (w, distal, palmar) = hand_frame(&p0.keypoints, arm.side());
     let knuckle = p0.keypoints[digit_keypoint(f, 0)];
@@ -1494,7 +1572,7 @@ fn fit_finger(
             return Some((f32::INFINITY, 0.0));
         }
         set_curl(o, axes, &mc, f, a);
-        let (p, x, n) = posed(arm, rig, shape, kp, o)?;
+        let (p, x, n) = posed_in(arm, rig, shape, kp, o, hand)?;
         for j in 1..4 {
             let k = p.keypoints[digit_keypoint(f, j)];
             let back = (k - knuckle).dot(distal) < 0.0;
@@ -1529,7 +1607,10 @@ fn fit_finger(
             })
             .sum();
         let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
-        Some((r + blob_residual(&x, hand, blob, FINGER_GATE) + clash, m))
+        Some((
+            r + blob_residual(&x, &hand.verts, blob, FINGER_GATE) + clash,
+            m,
+        ))
     };
     let (rest_score, _) = eval(&mut o, [0.0; 3])?;
     let mut best = ([0.0f32; 3], f32::INFINITY, 0.0f32);
@@ -1567,7 +1648,7 @@ fn fit_finger(
     // How much of the finger beyond its proximal phalanx the scan sees (a fist's middle
     // fingers often not at all: then the search's curl is a guess).
     let distal_matched = {
-        let (_, x, n) = posed(arm, rig, shape, kp, &o)?;
+        let (_, x, n) = posed_in(arm, rig, shape, kp, &o, hand)?;
         let far = region(arm, &rig.digit[f][1..]);
         trimmed_residual(&x, &n, &far, scan, FINGER_GATE).1
     };
@@ -1701,11 +1782,11 @@ fn thumb_score(
     kp: &[Option<Vec3>; KEYPOINT_COUNT],
     o: &PoseOverrides,
     own: &[usize],
-    hand: &[usize],
+    hand: &Posing,
     blob: &[Vec3],
     scan: &ScanIndex,
 ) -> Option<(f32, f32)> {
-    let (p, x, n) = posed(arm, rig, shape, kp, o)?;
+    let (p, x, n) = posed_in(arm, rig, shape, kp, o, hand)?;
     let seg_dist = |q: Vec3| -> f32 {
         (1..5)
             .flat_map(|f| (0..3).map(move |j| (f, j)))
@@ -1746,7 +1827,7 @@ fn thumb_score(
         .sum();
     let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
     Some((
-        r + blob_residual(&x, hand, blob, FINGER_GATE) + clash + deep,
+        r + blob_residual(&x, &hand.verts, blob, FINGER_GATE) + clash + deep,
         m,
     ))
 }
@@ -1812,14 +1893,14 @@ fn fit_thumb(
     kp: &[Option<Vec3>; KEYPOINT_COUNT],
     base: &PoseOverrides,
     own: &[usize],
-    hand: &[usize],
+    hand: &Posing,
     blob: &[Vec3],
     scan: &ScanIndex,
     previous: Option<[Option<Quat>; 3]>,
 ) -> Option<([Quat; 3], f32)> {
     let mut o = base.clone();
     o.digit_rotations[0] = [None; 3];
-    let (p0, _, _) = posed(arm, rig, shape, kp, &o)?;
+    let (p0, _, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
     let k = &p0.keypoints;
     let (w, distal, palmar) = hand_frame(k, arm.side());
     let (cmc, mcp) = (k[1], k[2]);
@@ -2153,6 +2234,46 @@ mod tests {
                 );
                 assert!((flexed - mcp).dot(palmar) > (tip - mcp).dot(palmar));
             }
+        }
+    }
+
+    /// Posing a region only gives the region exactly what posing the whole mesh does (the
+    /// searches score with [`posed_in`]; their answers must not depend on it), for a hand
+    /// turned and a finger curled, on both templates.
+    #[test]
+    fn posing_a_region_matches_posing_the_whole_mesh_on_it() {
+        for side in [Side::Left, Side::Right] {
+            let arm = limbrig_template::builtin(side).unwrap();
+            let rig = Rig::new(&arm).unwrap();
+            let shape = arm.default_shape();
+            let kp: [Option<Vec3>; KEYPOINT_COUNT] =
+                std::array::from_fn(|k| Some(shape.points[usize::from(arm.keypoints()[k])]));
+            let mut o = PoseOverrides {
+                hand_rotation: Some(Quat::from_euler(glam::EulerRot::XYZ, 0.3, -0.2, 0.5)),
+                ..PoseOverrides::default()
+            };
+            o.digit_rotations[2][1] = Some(Quat::from_rotation_x(0.7));
+            let bones: Vec<usize> = std::iter::once(rig.wrist)
+                .chain(rig.metacarpal)
+                .chain(rig.digit.iter().flatten().copied())
+                .collect();
+            let hand = region(&arm, &bones);
+            assert!(hand.len() > 100 && hand.len() < arm.positions().len());
+            let posing = Posing::new(&arm, &rig, &shape, &hand);
+            let (p, x, n) = posed(&arm, &rig, &shape, &kp, &o).unwrap();
+            let (pr, xr, nr) = posed_in(&arm, &rig, &shape, &kp, &o, &posing).unwrap();
+            assert_eq!(p, pr);
+            for &v in &hand {
+                assert_eq!(x[v], xr[v], "vertex {v}");
+                assert_eq!(n[v], nr[v], "normal {v}");
+            }
+            // It does skip the rest: the upper arm is not skinned.
+            let upper = region(&arm, &rig.upper);
+            assert!(
+                upper
+                    .iter()
+                    .any(|&v| xr[v] == Vec3::ZERO && x[v] != Vec3::ZERO)
+            );
         }
     }
 

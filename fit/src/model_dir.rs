@@ -196,6 +196,50 @@ fn surface_samples(m: &RigMesh, spacing: f32) -> (Vec<Vec3>, Vec<Vec3>) {
     (pts, nrm)
 }
 
+/// The model's files for CAD and animation: `model.glb`, `model.stl`, `model.ply` (`partial`
+/// is the directory they will be written in, for the PLY writer's messages).
+fn model_files(
+    result: &FitResult,
+    partial: &Path,
+) -> Result<Vec<(&'static str, Vec<u8>)>, ModelDirError> {
+    let label = format!("arm-{}", result.side.name());
+    let glb = export::glb(
+        &result.template,
+        &result.model,
+        &result.pose.joints,
+        &result.pose.frames,
+        &label,
+    )?;
+    let stl = export::stl_mm(&result.model.positions, &result.model.triangles);
+    let ply = ply_bytes(&result.model, &partial.join("model.ply"))?;
+    Ok(vec![
+        ("model.glb", glb),
+        ("model.stl", stl),
+        ("model.ply", ply),
+    ])
+}
+
+/// `model.png`: the model from three sides, its keypoints marked.
+fn model_picture(result: &FitResult) -> Result<limbrig_geometry::RgbImage, ModelDirError> {
+    let (pts, nrm) = surface_samples(&result.model, 0.0008);
+    let markers: Vec<(Vec3, [u8; 3])> = result
+        .pose
+        .keypoints
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (*p, limbrig_preview::digit_colour(i.min(20))))
+        .collect();
+    Ok(limbrig_preview::render(
+        &limbrig_preview::Scene {
+            points: &pts,
+            colours: None,
+            normals: Some(&nrm),
+            markers: &markers,
+        },
+        limbrig_preview::DEFAULT_TILE,
+    )?)
+}
+
 /// Write the model directory for `result` at `out` (see the module docs).
 ///
 /// # Errors
@@ -215,11 +259,23 @@ pub fn write(
     if std::fs::symlink_metadata(out).is_ok() {
         return Err(ModelDirError::Exists(out.to_owned()));
     }
-    let checks = check(&result.model);
+    let partial = out.with_file_name(format!("{}.partial", name.to_string_lossy()));
+    // The picture (a third of this step) is drawn while the model is checked and encoded.
+    let (picture, checked) = rayon::join(
+        || model_picture(result),
+        || {
+            let checks = check(&result.model);
+            let files = checks
+                .failure()
+                .is_none()
+                .then(|| model_files(result, &partial));
+            (checks, files)
+        },
+    );
+    let (checks, encoded) = checked;
     if let Some(f) = checks.failure() {
         return Err(ModelDirError::Check(f));
     }
-    let partial = out.with_file_name(format!("{}.partial", name.to_string_lossy()));
     if std::fs::symlink_metadata(&partial).is_ok() {
         return Err(ModelDirError::Partial(partial));
     }
@@ -235,15 +291,9 @@ pub fn write(
         let arm = &result.template;
         let label = format!("arm-{}", result.side.name());
         let glb = |mesh| export::glb(arm, mesh, &result.pose.joints, &result.pose.frames, &label);
-        put("model.glb", &glb(&result.model)?)?;
-        put(
-            "model.stl",
-            &export::stl_mm(&result.model.positions, &result.model.triangles),
-        )?;
-        put(
-            "model.ply",
-            &ply_bytes(&result.model, &partial.join("model.ply"))?,
-        )?;
+        for (file, bytes) in encoded.unwrap_or_else(|| Ok(Vec::new()))? {
+            put(file, &bytes)?;
+        }
         let kp = keypoints_json(result, input);
         put("keypoints.json", &json_bytes(&kp))?;
         let fj = fit_json(result, scan_dir, &checks, timings_ms);
@@ -255,24 +305,7 @@ pub fn write(
                 &ply_bytes(&result.posed, &partial.join("posed.ply"))?,
             )?;
         }
-        let (pts, nrm) = surface_samples(&result.model, 0.0008);
-        let markers: Vec<(Vec3, [u8; 3])> = result
-            .pose
-            .keypoints
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (*p, limbrig_preview::digit_colour(i.min(20))))
-            .collect();
-        let img = limbrig_preview::render(
-            &limbrig_preview::Scene {
-                points: &pts,
-                colours: None,
-                normals: Some(&nrm),
-                markers: &markers,
-            },
-            limbrig_preview::DEFAULT_TILE,
-        )?;
-        limbrig_preview::write_png(&partial.join("model.png"), &img)?;
+        limbrig_preview::write_png(&partial.join("model.png"), &picture?)?;
         files.push("model.png".into());
         Ok((files, fj))
     })();

@@ -396,6 +396,29 @@ pub fn pose(
     keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
     overrides: &PoseOverrides,
 ) -> Result<Pose, PoseError> {
+    pose_with_tips(
+        arm,
+        rig,
+        shape,
+        &tip_geometry(arm, rig, shape),
+        keypoints,
+        overrides,
+    )
+}
+
+/// [`pose`] with `shape`'s [`tip_geometry`] computed once by the caller (the searches pose
+/// one shape thousands of times).
+///
+/// # Errors
+/// As [`pose`].
+pub fn pose_with_tips(
+    arm: &TemplateArm,
+    rig: &Rig,
+    shape: &Shape,
+    tips: &[Option<TipGeometry>; 5],
+    keypoints: &[Option<Vec3>; KEYPOINT_COUNT],
+    overrides: &PoseOverrides,
+) -> Result<Pose, PoseError> {
     let rest = Rest { arm, shape };
     let names = limbrig_geometry::keypoints::KEYPOINT_NAMES;
     let need = |k: usize| keypoints[k].ok_or(PoseError::Missing(k, names[k]));
@@ -528,7 +551,6 @@ pub fn pose(
     } else {
         KeypointUse::Template
     };
-    let tips = tip_geometry(arm, rig, shape);
     let derived = derive_palm_joints(&rest, keypoints, w_m);
     let mut kp_out = [Vec3::ZERO; KEYPOINT_COUNT];
     kp_out[0] = w_m;
@@ -1060,16 +1082,32 @@ fn stretch_onto(r_parent: Quat, rh: Vec3, rt: Vec3, head: Vec3, tail: Vec3) -> B
 pub fn skin(arm: &TemplateArm, pose: &Pose, rest: &[Vec3]) -> Vec<Vec3> {
     rest.iter()
         .zip(arm.joints().iter().zip(arm.weights()))
-        .map(|(&p, (j, w))| {
-            let mut out = Vec3::ZERO;
-            for k in 0..4 {
-                if w[k] > 0.0 {
-                    out += w[k] * pose.bones[usize::from(j[k])].apply(p);
-                }
-            }
-            out
-        })
+        .map(|(&p, (j, w))| skin_one(pose, p, j, w))
         .collect()
+}
+
+/// [`skin`] of the vertices `only` (indices into `rest`), the same arithmetic; every other
+/// entry of the result is zero. For the searches, which score a region of the mesh.
+#[must_use]
+pub fn skin_some(arm: &TemplateArm, pose: &Pose, rest: &[Vec3], only: &[u32]) -> Vec<Vec3> {
+    let mut out = vec![Vec3::ZERO; rest.len()];
+    let (joints, weights) = (arm.joints(), arm.weights());
+    for &v in only {
+        let v = v as usize;
+        out[v] = skin_one(pose, rest[v], &joints[v], &weights[v]);
+    }
+    out
+}
+
+/// One vertex's linear blend.
+fn skin_one(pose: &Pose, p: Vec3, j: &[u8; 4], w: &[f32; 4]) -> Vec3 {
+    let mut out = Vec3::ZERO;
+    for k in 0..4 {
+        if w[k] > 0.0 {
+            out += w[k] * pose.bones[usize::from(j[k])].apply(p);
+        }
+    }
+    out
 }
 
 /// The blended linear part `sum_k w_k R_k S_k` per vertex (the derivative of [`skin`] in the rest
