@@ -1018,9 +1018,13 @@ fn blob_digits(
     // The thumb's own search against the per-phalanx one, on the same score
     // ([`THUMB_PHALANX_MARGIN`]).
     if let Some((q, s)) = thumb {
-        let phalanx = thumb_score(
-            arm, rig, shape, keypoints, &o, &own_thumb, hand, &blob, scan,
-        );
+        // One score: the whole hand's look-up (the pose is its own still pose).
+        let phalanx = posed_in(arm, rig, shape, keypoints, &o, hand).and_then(|(p, x, _)| {
+            let whole = DigitBlob::new(arm, rig, 0, &hand.verts, (&p, &x), &blob, FINGER_GATE);
+            thumb_score(
+                arm, rig, shape, keypoints, &o, &own_thumb, hand, &whole, scan,
+            )
+        });
         tracing::debug!(
             "thumb: its search {:.2} mm, the phalanx searches {:.2} mm",
             s.sqrt() * 1e3,
@@ -1264,9 +1268,84 @@ fn trimmed_residual(
 /// Scan-to-model term: mean clamped squared distance of the blob samples to the nearest of
 /// `verts` (posed).
 fn blob_residual(posed: &[Vec3], verts: &[usize], blob: &[Vec3], gate: f32) -> f32 {
+    blob_distances(posed, verts, blob, gate).iter().sum::<f32>() / blob.len().max(1) as f32
+}
+
+/// [`blob_residual`] over a hand of which one digit moves: the other vertices' part of each
+/// sample's nearest distance is found once (they stay where the digit's own search found
+/// them), so a score looks up only the moving digit's vertices, which most samples lie
+/// beyond the gate of. The same value as [`blob_residual`] on the whole hand: each sample's
+/// distance is the smaller of its two parts, summed in the samples' order.
+struct DigitBlob<'a> {
+    blob: &'a [Vec3],
+    gate: f32,
+    /// The bones the digit's rotations move (its phalanges).
+    bones: [usize; 3],
+    /// The pose the other vertices were placed by.
+    still_pose: Vec<pose::BoneMap>,
+    moving: Vec<usize>,
+    /// Per sample: its squared distance to the nearest still vertex within the gate, or the
+    /// gate squared.
+    still: Vec<f32>,
+    whole: Vec<usize>,
+}
+
+impl<'a> DigitBlob<'a> {
+    /// Digit `f` of the hand `hand`, posed by `p0` at `x0` (its own rotations any).
+    fn new(
+        arm: &TemplateArm,
+        rig: &Rig,
+        f: usize,
+        hand: &[usize],
+        (p0, x0): (&pose::Pose, &[Vec3]),
+        blob: &'a [Vec3],
+        gate: f32,
+    ) -> Self {
+        let bones = rig.digit[f];
+        let (joints, weights) = (arm.joints(), arm.weights());
+        let (moving, still_verts): (Vec<usize>, Vec<usize>) = hand.iter().partition(|&&v| {
+            (0..4).any(|k| weights[v][k] > 0.0 && bones.contains(&usize::from(joints[v][k])))
+        });
+        let still = blob_distances(x0, &still_verts, blob, gate);
+        Self {
+            blob,
+            gate,
+            bones,
+            still_pose: p0.bones.clone(),
+            moving,
+            still,
+            whole: hand.to_vec(),
+        }
+    }
+
+    /// The residual of the hand at `x` posed by `p`; the whole hand's look-up when `p` moved
+    /// more than the digit's bones.
+    fn residual(&self, p: &pose::Pose, x: &[Vec3]) -> f32 {
+        let only_digit = p.bones.len() == self.still_pose.len()
+            && p.bones
+                .iter()
+                .zip(&self.still_pose)
+                .enumerate()
+                .all(|(b, (m, m0))| self.bones.contains(&b) || m == m0);
+        if !only_digit {
+            return blob_residual(x, &self.whole, self.blob, self.gate);
+        }
+        let moving = blob_distances(x, &self.moving, self.blob, self.gate);
+        moving
+            .iter()
+            .zip(&self.still)
+            .map(|(&a, &b)| a.min(b))
+            .sum::<f32>()
+            / self.blob.len().max(1) as f32
+    }
+}
+
+/// Per sample of `blob`: its squared distance to the nearest of `verts` (posed at `posed`)
+/// within `gate`, or the gate squared.
+fn blob_distances(posed: &[Vec3], verts: &[usize], blob: &[Vec3], gate: f32) -> Vec<f32> {
     let pts: Vec<Vec3> = verts.iter().map(|&v| posed[v]).collect();
     let Ok(tree) = limbrig_geometry::KdTree::build(&pts) else {
-        return gate * gate;
+        return vec![gate * gate; blob.len()];
     };
     // Warm-started from the previous sample's leaf (exact; the samples keep the scan's order,
     // in which neighbours lie near each other).
@@ -1277,8 +1356,7 @@ fn blob_residual(posed: &[Vec3], verts: &[usize], blob: &[Vec3], gate: f32) -> f
             hint = next;
             n.map_or(gate * gate, |n| n.distance_squared)
         })
-        .sum::<f32>()
-        / blob.len().max(1) as f32
+        .collect()
 }
 
 /// Per finger (index..little): the lateral flexion axis in the rest frame (rotating the
@@ -1558,7 +1636,8 @@ fn fit_finger(
 ) -> Option<FingerFit> {
     let mut o = base.clone();
     o.digit_rotations[f] = [None; 3];
-    let (p0, _, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
+    let (p0, x0, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
+    let digit_blob = DigitBlob::new(arm, rig, f, &hand.verts, (&p0, &x0), blob, FINGER_GATE);
     let mc: [Quat; 4] = std::array::from_fn(|i| p0.bones[rig.metacarpal[i]].rotation);
     let (w, distal, palmar) = hand_frame(&p0.keypoints, arm.side());
     let knuckle = p0.keypoints[digit_keypoint(f, 0)];
@@ -1607,10 +1686,7 @@ fn fit_finger(
             })
             .sum();
         let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
-        Some((
-            r + blob_residual(&x, &hand.verts, blob, FINGER_GATE) + clash,
-            m,
-        ))
+        Some((r + digit_blob.residual(&p, &x) + clash, m))
     };
     let (rest_score, _) = eval(&mut o, [0.0; 3])?;
     let mut best = ([0.0f32; 3], f32::INFINITY, 0.0f32);
@@ -1783,7 +1859,7 @@ fn thumb_score(
     o: &PoseOverrides,
     own: &[usize],
     hand: &Posing,
-    blob: &[Vec3],
+    blob: &DigitBlob<'_>,
     scan: &ScanIndex,
 ) -> Option<(f32, f32)> {
     let (p, x, n) = posed_in(arm, rig, shape, kp, o, hand)?;
@@ -1826,10 +1902,7 @@ fn thumb_score(
         })
         .sum();
     let (r, m) = trimmed_residual(&x, &n, own, scan, FINGER_GATE);
-    Some((
-        r + blob_residual(&x, &hand.verts, blob, FINGER_GATE) + clash + deep,
-        m,
-    ))
+    Some((r + blob.residual(&p, &x) + clash + deep, m))
 }
 
 /// The posed template's thumb through the palm: its self-intersecting pairs of triangles
@@ -1900,7 +1973,8 @@ fn fit_thumb(
 ) -> Option<([Quat; 3], f32)> {
     let mut o = base.clone();
     o.digit_rotations[0] = [None; 3];
-    let (p0, _, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
+    let (p0, x0, _) = posed_in(arm, rig, shape, kp, &o, hand)?;
+    let blob = &DigitBlob::new(arm, rig, 0, &hand.verts, (&p0, &x0), blob, FINGER_GATE);
     let k = &p0.keypoints;
     let (w, distal, palmar) = hand_frame(k, arm.side());
     let (cmc, mcp) = (k[1], k[2]);
@@ -2273,6 +2347,61 @@ mod tests {
                 upper
                     .iter()
                     .any(|&v| xr[v] == Vec3::ZERO && x[v] != Vec3::ZERO)
+            );
+        }
+    }
+
+    /// The one-digit blob term is the whole hand's, exactly: for a finger curled and the
+    /// thumb turned from where the still part was found, and when more than the digit moved
+    /// (the hand turned: the whole hand's look-up).
+    #[test]
+    fn a_digits_blob_term_is_the_whole_hands() {
+        let side = Side::Right;
+        let arm = limbrig_template::builtin(side).unwrap();
+        let rig = Rig::new(&arm).unwrap();
+        let shape = arm.default_shape();
+        let mut kp: [Option<Vec3>; KEYPOINT_COUNT] =
+            std::array::from_fn(|k| Some(shape.points[usize::from(arm.keypoints()[k])]));
+        // The digits' joints beyond the knuckles missing, as on a fist: their rotations pose them.
+        for f in 0..5 {
+            for j in 1..4 {
+                kp[digit_keypoint(f, j)] = None;
+            }
+        }
+        let bones: Vec<usize> = std::iter::once(rig.wrist)
+            .chain(rig.metacarpal)
+            .chain(rig.digit.iter().flatten().copied())
+            .collect();
+        let hand = region(&arm, &bones);
+        let posing = Posing::new(&arm, &rig, &shape, &hand);
+        let o0 = PoseOverrides::default();
+        let (p0, x0, _) = posed_in(&arm, &rig, &shape, &kp, &o0, &posing).unwrap();
+        // Samples: the rest hand's vertices pushed off by up to 12 mm, some beyond the gate.
+        let blob: Vec<Vec3> = hand
+            .iter()
+            .step_by(3)
+            .enumerate()
+            .map(|(i, &v)| {
+                let t = i as f32;
+                x0[v] + Vec3::new(t.sin(), (1.7 * t).cos(), (0.3 * t).sin()) * 0.007
+            })
+            .collect();
+        for (f, j, angle) in [(2, 0, 0.6f32), (2, 1, 1.1), (0, 0, 0.5), (4, 2, 0.4)] {
+            let term = DigitBlob::new(&arm, &rig, f, &hand, (&p0, &x0), &blob, FINGER_GATE);
+            assert!(!term.moving.is_empty() && term.moving.len() < hand.len() / 2);
+            let mut o = o0.clone();
+            o.digit_rotations[f][j] = Some(Quat::from_rotation_z(angle));
+            let (p, x, _) = posed_in(&arm, &rig, &shape, &kp, &o, &posing).unwrap();
+            let whole = blob_residual(&x, &hand, &blob, FINGER_GATE);
+            assert_eq!(term.residual(&p, &x), whole, "digit {f} phalanx {j}");
+            let rest = blob_residual(&x0, &hand, &blob, FINGER_GATE);
+            assert!(whole > rest, "digit {f} phalanx {j}: {whole} vs {rest}");
+            // The hand turned too: not the digit's move alone.
+            o.hand_rotation = Some(Quat::from_rotation_x(0.2));
+            let (p, x, _) = posed_in(&arm, &rig, &shape, &kp, &o, &posing).unwrap();
+            assert_eq!(
+                term.residual(&p, &x),
+                blob_residual(&x, &hand, &blob, FINGER_GATE)
             );
         }
     }
