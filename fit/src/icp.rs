@@ -1287,7 +1287,7 @@ struct DigitBlob<'a> {
     /// Per sample: its squared distance to the nearest still vertex within the gate, or the
     /// gate squared.
     still: Vec<f32>,
-    whole: Vec<usize>,
+    whole: &'a [usize],
 }
 
 impl<'a> DigitBlob<'a> {
@@ -1296,7 +1296,7 @@ impl<'a> DigitBlob<'a> {
         arm: &TemplateArm,
         rig: &Rig,
         f: usize,
-        hand: &[usize],
+        hand: &'a [usize],
         (p0, x0): (&pose::Pose, &[Vec3]),
         blob: &'a [Vec3],
         gate: f32,
@@ -1314,7 +1314,7 @@ impl<'a> DigitBlob<'a> {
             still_pose: p0.bones.clone(),
             moving,
             still,
-            whole: hand.to_vec(),
+            whole: hand,
         }
     }
 
@@ -1328,7 +1328,7 @@ impl<'a> DigitBlob<'a> {
                 .enumerate()
                 .all(|(b, (m, m0))| self.bones.contains(&b) || m == m0);
         if !only_digit {
-            return blob_residual(x, &self.whole, self.blob, self.gate);
+            return blob_residual(x, self.whole, self.blob, self.gate);
         }
         let moving = blob_distances(x, &self.moving, self.blob, self.gate);
         moving

@@ -202,14 +202,7 @@ fn model_files(
     result: &FitResult,
     partial: &Path,
 ) -> Result<Vec<(&'static str, Vec<u8>)>, ModelDirError> {
-    let label = format!("arm-{}", result.side.name());
-    let glb = export::glb(
-        &result.template,
-        &result.model,
-        &result.pose.joints,
-        &result.pose.frames,
-        &label,
-    )?;
+    let glb = mesh_glb(result, &result.model)?;
     let stl = export::stl_mm(&result.model.positions, &result.model.triangles);
     let ply = ply_bytes(&result.model, &partial.join("model.ply"))?;
     Ok(vec![
@@ -217,6 +210,18 @@ fn model_files(
         ("model.stl", stl),
         ("model.ply", ply),
     ])
+}
+
+/// `mesh` (the model or the posed template) rigged with the fit's skeleton, as glTF bytes.
+fn mesh_glb(result: &FitResult, mesh: &RigMesh) -> Result<Vec<u8>, ModelDirError> {
+    let label = format!("arm-{}", result.side.name());
+    Ok(export::glb(
+        &result.template,
+        mesh,
+        &result.pose.joints,
+        &result.pose.frames,
+        &label,
+    )?)
 }
 
 /// `model.png`: the model from three sides, its keypoints marked.
@@ -263,14 +268,7 @@ pub fn write(
     // The picture (a third of this step) is drawn while the model is checked and encoded.
     let (picture, checked) = rayon::join(
         || model_picture(result),
-        || {
-            let checks = check(&result.model);
-            let files = checks
-                .failure()
-                .is_none()
-                .then(|| model_files(result, &partial));
-            (checks, files)
-        },
+        || (check(&result.model), model_files(result, &partial)),
     );
     let (checks, encoded) = checked;
     if let Some(f) = checks.failure() {
@@ -288,10 +286,7 @@ pub fn write(
             files.push(file.to_owned());
             Ok(())
         };
-        let arm = &result.template;
-        let label = format!("arm-{}", result.side.name());
-        let glb = |mesh| export::glb(arm, mesh, &result.pose.joints, &result.pose.frames, &label);
-        for (file, bytes) in encoded.unwrap_or_else(|| Ok(Vec::new()))? {
+        for (file, bytes) in encoded? {
             put(file, &bytes)?;
         }
         let kp = keypoints_json(result, input);
@@ -299,7 +294,7 @@ pub fn write(
         let fj = fit_json(result, scan_dir, &checks, timings_ms);
         put("fit.json", &json_bytes(&fj))?;
         if stages {
-            put("posed.glb", &glb(&result.posed)?)?;
+            put("posed.glb", &mesh_glb(result, &result.posed)?)?;
             put(
                 "posed.ply",
                 &ply_bytes(&result.posed, &partial.join("posed.ply"))?,
